@@ -1,0 +1,314 @@
+"""Typed, validated, frozen configuration loaded from YAML.
+
+Every config file maps onto a pydantic model with ``extra="forbid"`` and ``frozen=True``: an
+unknown key, a wrong type or a value out of range fails at load time with a :class:`ConfigError`
+that names the file, the dotted key and what was expected.
+
+Units are part of every key name (``mass_kg``, ``dt_s``...). Rotor geometry is given the way PX4
+documents it (x forward, y right, arm length normalised to 1, spin CW/CCW); the model converts it
+to the core's z-up frame (see :mod:`companion.core.model`).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal, TypeVar, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "configs"
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is wrong; the message says where and what was expected."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
+
+
+# --------------------------------------------------------------------------- vehicle
+class Rotor(_Frozen):
+    """One rotor in PX4's convention: body x forward, y right, normalised by the arm length."""
+
+    x: FiniteFloat = Field(ge=-1.5, le=1.5)
+    y: FiniteFloat = Field(ge=-1.5, le=1.5)
+    spin: Literal["cw", "ccw"]
+
+
+class Inertia(_Frozen):
+    jxx_kgm2: PosFloat
+    jyy_kgm2: PosFloat
+    jzz_kgm2: PosFloat
+
+
+class VehicleConfig(_Frozen):
+    """Airframe and actuator parameters (paper Table I by default)."""
+
+    name: str = "hexa_x"
+    mass_kg: PosFloat
+    arm_length_m: PosFloat
+    inertia: Inertia
+    drag_coefficient_m: PosFloat = Field(description="yaw moment per newton of thrust (b)")
+    gravity_mps2: PosFloat = 9.81
+    dt_s: PosFloat = Field(le=0.1)
+    thrust_min_n: NonNegFloat = 0.0
+    thrust_max_n: PosFloat = 8.0
+    rotors: list[Rotor] = Field(min_length=3, max_length=12)
+
+    @model_validator(mode="after")
+    def _check(self) -> "VehicleConfig":
+        if self.thrust_min_n >= self.thrust_max_n:
+            raise ValueError(f"thrust_min_n ({self.thrust_min_n}) must be below thrust_max_n ({self.thrust_max_n})")
+        hover = self.mass_kg * self.gravity_mps2
+        if hover >= len(self.rotors) * self.thrust_max_n:
+            raise ValueError(f"the rotors cannot lift the vehicle: m g = {hover:.2f} N >= "
+                             f"{len(self.rotors)} x {self.thrust_max_n} N")
+        return self
+
+    @property
+    def n_motors(self) -> int:
+        return len(self.rotors)
+
+
+# --------------------------------------------------------------------------- controller
+class NMPCConfig(_Frozen):
+    """Nonlinear MPC of paper eq. (7)-(10); weights and rho are ours (the paper gives none)."""
+
+    preset: str = "default"
+    horizon_np: int = Field(ge=1, le=500)
+    horizon_nc: int = Field(ge=1, le=50)
+    q_tracking: Annotated[list[NonNegFloat], Field(min_length=4, max_length=4)] = [1.0, 1.0, 1.0, 1.0]
+    r_rate: NonNegFloat = 0.1
+    rho: PosFloat = 50.0
+    w_state_soft: NonNegFloat = 1.0
+    w_rate_soft: NonNegFloat = 1.0
+    state_constraint: Literal["first", "horizon"] = "horizon"
+    reference_preview: bool = False
+    roll_max_deg: PosFloat = Field(50.0, le=89.0)
+    pitch_max_deg: PosFloat = Field(50.0, le=89.0)
+    vx_max_mps: PosFloat = 4.0
+    vy_max_mps: PosFloat = 4.0
+    vz_max_mps: PosFloat = 2.0
+    du_max_n_per_s: PosFloat = 4.0
+    max_eval: int = Field(200, ge=2)
+    time_budget_ms: PosFloat = 8.0
+    ftol_rel: PosFloat = 1e-6
+    xtol_rel: PosFloat = 1e-4
+
+    @model_validator(mode="after")
+    def _check(self) -> "NMPCConfig":
+        if self.horizon_nc > self.horizon_np:
+            raise ValueError(f"horizon_nc ({self.horizon_nc}) must not exceed horizon_np ({self.horizon_np})")
+        return self
+
+
+# --------------------------------------------------------------------------- scenarios
+class LemniscateRef(_Frozen):
+    """Gerono lemniscate of paper eq. (13): x = a sin(w t), y = a sin(w t) cos(w t), z = z0 + c t."""
+
+    type: Literal["lemniscate"]
+    amplitude_m: PosFloat = 5.0
+    omega_radps: PosFloat = 1.0 / 3.0
+    z0_m: FiniteFloat = 1.0
+    climb_mps: FiniteFloat = 0.1
+    yaw_rad: FiniteFloat = 0.0
+
+
+class HoverRef(_Frozen):
+    type: Literal["hover"]
+    position_m: Vec3 = [0.0, 0.0, 1.0]
+    yaw_rad: FiniteFloat = 0.0
+
+
+class Waypoint(_Frozen):
+    t_s: NonNegFloat
+    position_m: Vec3
+    yaw_rad: FiniteFloat = 0.0
+
+
+class WaypointsRef(_Frozen):
+    """Piecewise-linear interpolation between timed waypoints; holds the last one."""
+
+    type: Literal["waypoints"]
+    waypoints: list[Waypoint] = Field(min_length=1)
+
+    @field_validator("waypoints")
+    @classmethod
+    def _increasing(cls, wps: list[Waypoint]) -> list[Waypoint]:
+        ts = [w.t_s for w in wps]
+        if any(b <= a for a, b in zip(ts, ts[1:])):
+            raise ValueError(f"waypoint times must increase strictly, got {ts}")
+        return wps
+
+
+Reference = Annotated[Union[LemniscateRef, HoverRef, WaypointsRef], Field(discriminator="type")]
+
+
+class FaultStep(_Frozen):
+    """From ``t_s`` on, motor i delivers (1 - theta[i]) of its commanded thrust."""
+
+    t_s: NonNegFloat
+    theta: list[Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]]
+
+
+class SensorNoise(_Frozen):
+    """Standard deviations of the measurement noise, per group of channels."""
+
+    angle_rad: NonNegFloat = 0.0
+    rate_radps: NonNegFloat = 0.0
+    position_m: NonNegFloat = 0.0
+
+
+MeasChannel = Literal["phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z"]
+
+
+class SensorFault(_Frozen):
+    """A fault on one measurement channel (names as in the paper's Y: angles, angle rates, x y z).
+
+    ``spike``: add ``beta * sigma`` every ``period_samples`` samples (paper eq. 17);
+    ``bias``: add ``value``; ``noise``: add Gaussian noise of std ``value``;
+    ``freeze``: hold the value seen at ``t_start_s``; ``dropout``: the channel is missing (NaN).
+    """
+
+    channel: MeasChannel
+    kind: Literal["spike", "bias", "noise", "freeze", "dropout"]
+    t_start_s: NonNegFloat = 0.0
+    t_end_s: PosFloat = 1e9
+    period_samples: int = Field(10, ge=1)
+    beta: FiniteFloat = 5.0
+    sigma: NonNegFloat = 0.1
+    value: FiniteFloat = 0.0
+
+
+class PlantConfig(_Frozen):
+    substeps: int = Field(4, ge=1, le=100)
+    motor_tau_s: NonNegFloat = 0.0
+    ground_friction: NonNegFloat = 0.5
+    sensor_noise: SensorNoise = SensorNoise()
+
+
+class InitialState(_Frozen):
+    position_m: Vec3 | None = None  # None: the reference's position at t = 0
+    yaw_rad: FiniteFloat = 0.0
+    on_ground: bool = False
+
+
+class ScenarioConfig(_Frozen):
+    name: str
+    duration_s: PosFloat = Field(le=36000)
+    seed: int = 0
+    vehicle: str = "hexacopter.yaml"
+    controller: str = "default"
+    reference: Reference
+    initial: InitialState = InitialState()
+    plant: PlantConfig = PlantConfig()
+    actuator_faults: list[FaultStep] = []
+    sensor_faults: list[SensorFault] = []
+
+    @field_validator("actuator_faults")
+    @classmethod
+    def _sorted(cls, steps: list[FaultStep]) -> list[FaultStep]:
+        ts = [s.t_s for s in steps]
+        if ts != sorted(ts):
+            raise ValueError(f"fault steps must be in time order, got times {ts}")
+        return steps
+
+
+# --------------------------------------------------------------------------- loading
+M = TypeVar("M", bound=BaseModel)
+
+
+def _format_errors(src: str, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        got = e.get("input")
+        got_s = "" if isinstance(got, dict) else f" (got {got!r})"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        lines.append(f"{src}: key '{key}': {msg}{got_s}")
+    return "\n".join(lines)
+
+
+def validate(model: type[M], data: Any, src: str = "<config>") -> M:
+    """Validate a mapping into ``model``; raise :class:`ConfigError` naming ``src`` and the key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{src}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_errors(src, err)) from None
+
+
+def read_yaml(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config: {err.strerror or err}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+
+
+def load(model: type[M], path: str | Path) -> M:
+    return validate(model, read_yaml(path), str(path))
+
+
+def resolve(name: str | Path, subdir: str = "") -> Path:
+    """A config given by path, or by bare name inside ``configs/<subdir>``."""
+    p = Path(name)
+    if p.exists():
+        return p
+    cand = CONFIG_DIR / subdir / p
+    if cand.exists():
+        return cand
+    if cand.with_suffix(".yaml").exists():
+        return cand.with_suffix(".yaml")
+    raise ConfigError(f"{name}: no such config file (looked in . and {CONFIG_DIR / subdir})")
+
+
+def load_vehicle(name: str | Path = "hexacopter.yaml") -> VehicleConfig:
+    return load(VehicleConfig, resolve(name))
+
+
+def load_scenario(name: str | Path) -> ScenarioConfig:
+    return load(ScenarioConfig, resolve(name, "scenarios"))
+
+
+def load_controller(preset: str = "default", path: str | Path = "controller.yaml") -> NMPCConfig:
+    """A named preset from ``configs/controller.yaml`` (sections ``presets.<name>``)."""
+    p = resolve(path)
+    data = read_yaml(p)
+    if not isinstance(data, dict) or not isinstance(data.get("presets"), dict):
+        raise ConfigError(f"{p}: expected a top-level 'presets' mapping")
+    unknown = set(data) - {"presets"}
+    if unknown:
+        raise ConfigError(f"{p}: key '{sorted(unknown)[0]}': unknown key")
+    presets = data["presets"]
+    if preset not in presets:
+        raise ConfigError(f"{p}: key 'presets.{preset}': no such preset (have {sorted(presets)})")
+    body = dict(presets[preset] or {})
+    body.setdefault("preset", preset)
+    return validate(NMPCConfig, body, f"{p} [presets.{preset}]")
+
+
+def dump(obj: BaseModel) -> dict:
+    """A JSON-ready dict of a config, for recording what a run used."""
+    return json.loads(obj.model_dump_json())
+
+
+def deg(x: float) -> float:
+    return x * math.pi / 180.0

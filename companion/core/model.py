@@ -1,0 +1,294 @@
+"""Hexacopter model of the paper (section II-A) in its z-up frame, with analytic Jacobians.
+
+State (paper eq. 1), indices in brackets::
+
+    X = [phi(0) phid(1) theta(2) thetad(3) psi(4) psid(5) x(6) xd(7) y(8) yd(9) z(10) zd(11)]
+
+Frames: world x north, y west, z up (NWU); body x forward, y left, z up (FLU), Euler ZYX. The
+MAVLink side is NED/FRD; :mod:`companion.core.frames` converts (roll is the same, pitch and yaw
+change sign).
+
+Inputs are the motor thrusts u = [F1..Fn] in newtons, in PX4's motor order. The actuator fault
+theta_i in [0, 1] is a loss of effectiveness: the vehicle receives (1 - theta_i) u_i.
+
+The rotor thrusts reach the body through the allocation matrix ``A`` (4 x n), rows
+``[T, tau_phi, tau_theta, tau_psi]``, computed from the rotor geometry in the vehicle config
+(:func:`allocation_matrix`), never typed by hand.
+
+Everything below the config layer is plain arrays and numba kernels: ``params`` is
+``[m, g, Jxx, Jyy, Jzz]``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from companion.config import VehicleConfig
+
+NX = 12
+NY = 9
+# Rows of C (paper eq. 3): angles and angle rates, then x, y, z.
+MEAS_IDX = np.array([0, 1, 2, 3, 4, 5, 6, 8, 10], dtype=np.int64)
+# gamma = H X (paper eq. 6): psi, x, y, z.
+TRACK_IDX = np.array([4, 6, 8, 10], dtype=np.int64)
+STATE_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "xd", "y", "yd", "z", "zd")
+MEAS_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
+
+
+def measurement_matrix() -> np.ndarray:
+    """C of paper eq. (3): 9 x 12."""
+    C = np.zeros((NY, NX))
+    C[np.arange(NY), MEAS_IDX] = 1.0
+    return C
+
+
+def allocation_matrix(vehicle: VehicleConfig) -> np.ndarray:
+    """Map rotor thrusts to [T, tau_phi, tau_theta, tau_psi] in the core (FLU) body frame.
+
+    Geometry comes in PX4's FRD convention (x forward, y right). A rotor at body position
+    (x, y_flu) pushing up with force F gives torque r x F = (y_flu F, -x F, 0). Its drag torque
+    is opposite its spin: a counter-clockwise rotor (seen from above) yaws the body clockwise,
+    i.e. negative about z-up: tau_psi = -b F for CCW, +b F for CW.
+    """
+    L, b = vehicle.arm_length_m, vehicle.drag_coefficient_m
+    n = vehicle.n_motors
+    A = np.zeros((4, n))
+    for i, r in enumerate(vehicle.rotors):
+        x_fwd, y_flu = r.x * L, -r.y * L
+        A[0, i] = 1.0
+        A[1, i] = y_flu
+        A[2, i] = -x_fwd
+        A[3, i] = -b if r.spin == "ccw" else b
+    return A
+
+
+@dataclass(frozen=True)
+class Model:
+    """What the controller and estimator believe about the vehicle (arrays only)."""
+
+    params: np.ndarray  # [m, g, Jxx, Jyy, Jzz]
+    A: np.ndarray  # 4 x n allocation
+    dt: float
+    u_min: float
+    u_max: float
+
+    @property
+    def n_motors(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def mass(self) -> float:
+        return float(self.params[0])
+
+    @property
+    def weight(self) -> float:
+        return float(self.params[0] * self.params[1])
+
+    @classmethod
+    def from_config(cls, vehicle: VehicleConfig) -> "Model":
+        p = np.array([vehicle.mass_kg, vehicle.gravity_mps2, vehicle.inertia.jxx_kgm2,
+                      vehicle.inertia.jyy_kgm2, vehicle.inertia.jzz_kgm2])
+        return cls(p, allocation_matrix(vehicle), vehicle.dt_s, vehicle.thrust_min_n, vehicle.thrust_max_n)
+
+    def hover_thrust(self, theta: np.ndarray | None = None) -> np.ndarray:
+        """Per-motor command giving every motor the effective thrust m g / n (zero net torque).
+
+        With a fault estimate, each command is raised by 1 / (1 - theta_i); clipped to bounds.
+        This is the controller's safe fallback.
+        """
+        n = self.n_motors
+        eff = np.full(n, self.weight / n)
+        if theta is not None:
+            th = np.clip(np.nan_to_num(np.asarray(theta, float), nan=0.0), 0.0, 0.95)
+            eff = eff / (1.0 - th)
+        return np.clip(eff, self.u_min, self.u_max)
+
+    def f(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
+        """Continuous dynamics dX/dt."""
+        th = np.zeros(self.n_motors) if theta is None else theta
+        out = np.empty(NX)
+        deriv(x, self.A @ ((1.0 - th) * u), self.params, out)
+        return out
+
+    def step(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
+        """Discrete model X_{k+1} = f_d(X_k, u_k, theta_k) (forward Euler at dt)."""
+        th = np.zeros(self.n_motors) if theta is None else theta
+        out = np.empty(NX)
+        euler_step(x, self.A @ ((1.0 - th) * u), self.params, self.dt, out)
+        return out
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None):
+        """Discrete Jacobians (F = d f_d / dX, B = d f_d / du, E = d f_d / d theta)."""
+        th = np.zeros(self.n_motors) if theta is None else theta
+        Fd = np.empty((NX, NX))
+        Bd = np.empty((NX, self.n_motors))
+        Ed = np.empty((NX, self.n_motors))
+        discrete_jacobians(x, u, th, self.A, self.params, self.dt, Fd, Bd, Ed)
+        return Fd, Bd, Ed
+
+
+# ----------------------------------------------------------------------------- kernels
+@njit(cache=True, fastmath=False)
+def deriv(x, w, p, out):
+    """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi]."""
+    m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
+    T = w[0]
+    sphi, cphi = np.sin(x[0]), np.cos(x[0])
+    sth, cth = np.sin(x[2]), np.cos(x[2])
+    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    out[0] = x[1]
+    out[1] = x[3] * x[5] * (jyy - jzz) / jxx + w[1] / jxx
+    out[2] = x[3]
+    out[3] = x[1] * x[5] * (jzz - jxx) / jyy + w[2] / jyy
+    out[4] = x[5]
+    out[5] = x[1] * x[3] * (jxx - jyy) / jzz + w[3] / jzz
+    out[6] = x[7]
+    out[7] = (cphi * sth * cpsi + sphi * spsi) * T / m
+    out[8] = x[9]
+    out[9] = (cphi * sth * spsi - sphi * cpsi) * T / m
+    out[10] = x[11]
+    out[11] = cphi * cth * T / m - g
+
+
+@njit(cache=True)
+def euler_step(x, w, p, dt, out):
+    d = np.empty(12)
+    deriv(x, w, p, d)
+    for i in range(12):
+        out[i] = x[i] + dt * d[i]
+
+
+@njit(cache=True)
+def jac_x(x, w, p, J):
+    """J = d deriv / dX (12 x 12)."""
+    m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
+    T = w[0]
+    sphi, cphi = np.sin(x[0]), np.cos(x[0])
+    sth, cth = np.sin(x[2]), np.cos(x[2])
+    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    a1 = (jyy - jzz) / jxx
+    a2 = (jzz - jxx) / jyy
+    a3 = (jxx - jyy) / jzz
+    J[:, :] = 0.0
+    J[0, 1] = 1.0
+    J[1, 3] = a1 * x[5]
+    J[1, 5] = a1 * x[3]
+    J[2, 3] = 1.0
+    J[3, 1] = a2 * x[5]
+    J[3, 5] = a2 * x[1]
+    J[4, 5] = 1.0
+    J[5, 1] = a3 * x[3]
+    J[5, 3] = a3 * x[1]
+    J[6, 7] = 1.0
+    tm = T / m
+    J[7, 0] = (-sphi * sth * cpsi + cphi * spsi) * tm
+    J[7, 2] = cphi * cth * cpsi * tm
+    J[7, 4] = (-cphi * sth * spsi + sphi * cpsi) * tm
+    J[8, 9] = 1.0
+    J[9, 0] = (-sphi * sth * spsi - cphi * cpsi) * tm
+    J[9, 2] = cphi * cth * spsi * tm
+    J[9, 4] = (cphi * sth * cpsi + sphi * spsi) * tm
+    J[10, 11] = 1.0
+    J[11, 0] = -sphi * cth * tm
+    J[11, 2] = -cphi * sth * tm
+
+
+@njit(cache=True)
+def jac_w(x, p, J):
+    """J = d deriv / dw (12 x 4), w = [T, tau_phi, tau_theta, tau_psi]."""
+    m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
+    sphi, cphi = np.sin(x[0]), np.cos(x[0])
+    sth, cth = np.sin(x[2]), np.cos(x[2])
+    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    J[:, :] = 0.0
+    J[1, 1] = 1.0 / jxx
+    J[3, 2] = 1.0 / jyy
+    J[5, 3] = 1.0 / jzz
+    J[7, 0] = (cphi * sth * cpsi + sphi * spsi) / m
+    J[9, 0] = (cphi * sth * spsi - sphi * cpsi) / m
+    J[11, 0] = cphi * cth / m
+
+
+@njit(cache=True)
+def vjp(x, w, p, lam, gx, gw):
+    """Vector-Jacobian products: gx = (d deriv/dX)^T lam, gw = (d deriv/dw)^T lam.
+
+    Written out term by term (the Jacobians are sparse) for the NMPC adjoint.
+    """
+    m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
+    T = w[0]
+    sphi, cphi = np.sin(x[0]), np.cos(x[0])
+    sth, cth = np.sin(x[2]), np.cos(x[2])
+    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    a1 = (jyy - jzz) / jxx
+    a2 = (jzz - jxx) / jyy
+    a3 = (jxx - jyy) / jzz
+    tm = T / m
+    r7 = cphi * sth * cpsi + sphi * spsi
+    r9 = cphi * sth * spsi - sphi * cpsi
+    r11 = cphi * cth
+    l7, l9, l11 = lam[7], lam[9], lam[11]
+    gx[0] = tm * (l7 * (-sphi * sth * cpsi + cphi * spsi) + l9 * (-sphi * sth * spsi - cphi * cpsi)
+                  - l11 * sphi * cth)
+    gx[1] = lam[0] + lam[3] * a2 * x[5] + lam[5] * a3 * x[3]
+    gx[2] = tm * (l7 * cphi * cth * cpsi + l9 * cphi * cth * spsi - l11 * cphi * sth)
+    gx[3] = lam[1] * a1 * x[5] + lam[2] + lam[5] * a3 * x[1]
+    gx[4] = tm * (l7 * (-cphi * sth * spsi + sphi * cpsi) + l9 * r7)
+    gx[5] = lam[1] * a1 * x[3] + lam[3] * a2 * x[1] + lam[4]
+    gx[6] = 0.0
+    gx[7] = lam[6]
+    gx[8] = 0.0
+    gx[9] = lam[8]
+    gx[10] = 0.0
+    gx[11] = lam[10]
+    gw[0] = (l7 * r7 + l9 * r9 + l11 * r11) / m
+    gw[1] = lam[1] / jxx
+    gw[2] = lam[3] / jyy
+    gw[3] = lam[5] / jzz
+
+
+@njit(cache=True)
+def discrete_jacobians(x, u, theta, A, p, dt, Fd, Bd, Ed):
+    """Jacobians of the Euler step: Fd = I + dt Jx, Bd = dt Jw A diag(1-theta), Ed = -dt Jw A diag(u)."""
+    n = u.shape[0]
+    ueff = (1.0 - theta) * u
+    w = A @ ueff
+    Jx = np.empty((12, 12))
+    jac_x(x, w, p, Jx)
+    Jw = np.empty((12, 4))
+    jac_w(x, p, Jw)
+    JwA = Jw @ A
+    for i in range(12):
+        for j in range(12):
+            Fd[i, j] = dt * Jx[i, j]
+        Fd[i, i] += 1.0
+        for j in range(n):
+            Bd[i, j] = dt * JwA[i, j] * (1.0 - theta[j])
+            Ed[i, j] = -dt * JwA[i, j] * u[j]
+
+
+@njit(cache=True)
+def rk4_substeps(x, w, p, h, n, out):
+    """n classical RK4 steps of size h with the wrench w held (the plant's integrator)."""
+    y = x.copy()
+    k1 = np.empty(12)
+    k2 = np.empty(12)
+    k3 = np.empty(12)
+    k4 = np.empty(12)
+    tmp = np.empty(12)
+    for _ in range(n):
+        deriv(y, w, p, k1)
+        for i in range(12):
+            tmp[i] = y[i] + 0.5 * h * k1[i]
+        deriv(tmp, w, p, k2)
+        for i in range(12):
+            tmp[i] = y[i] + 0.5 * h * k2[i]
+        deriv(tmp, w, p, k3)
+        for i in range(12):
+            tmp[i] = y[i] + h * k3[i]
+        deriv(tmp, w, p, k4)
+        for i in range(12):
+            y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    out[:] = y

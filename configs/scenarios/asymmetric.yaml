@@ -1,0 +1,9 @@
+# Paper eq. (15): three asymmetric actuator faults over 100 s of lemniscate.
+name: asymmetric
+duration_s: 100
+controller: default
+reference: {type: lemniscate}
+actuator_faults:
+  - {t_s: 10.0, theta: [0.10, 0.05, 0.20, 0.15, 0.10, 0.07]}
+  - {t_s: 40.0, theta: [0.15, 0.10, 0.10, 0.05, 0.12, 0.15]}
+  - {t_s: 70.0, theta: [0.12, 0.20, 0.15, 0.12, 0.20, 0.05]}

@@ -1,0 +1,1 @@
+"""Bundled stand-in for a PX4 flight controller: the plant (physics) and, on top, a MAVLink vehicle."""

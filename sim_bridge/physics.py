@@ -1,0 +1,167 @@
+"""The plant: what the simulated vehicle really does. The only plant in the project.
+
+Used by the MAVLink simulator and by the in-process experiments, so the two can be compared flight
+for flight. It is a separate object from the controller's :class:`companion.core.model.Model`: by
+default it has the same equations, but it integrates them with RK4 sub-steps, has ground contact
+(cannot sink below z = 0, slides with friction when on the ground), per-motor fault schedules,
+optional first-order motor lag and seeded sensor noise. The controller never reads its internals;
+it gets :meth:`Plant.measure` (and, in "truth" runs, :attr:`Plant.state` by explicit choice).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from companion.config import FaultStep, PlantConfig, SensorFault, VehicleConfig
+from companion.core.model import MEAS_IDX, MEAS_NAMES, NX, NY, allocation_matrix, rk4_substeps
+
+
+class FaultSchedule:
+    """Piecewise-constant actuator faults: theta(t) of the last step with t_s <= t (else zero)."""
+
+    def __init__(self, steps: list[FaultStep] | None, n_motors: int):
+        self.n = n_motors
+        self.times = np.array([s.t_s for s in steps or []], dtype=float)
+        self.values = np.zeros((len(self.times), n_motors))
+        for k, s in enumerate(steps or []):
+            if len(s.theta) != n_motors:
+                raise ValueError(f"actuator_faults[{k}].theta has {len(s.theta)} entries, the vehicle "
+                                 f"has {n_motors} motors")
+            self.values[k] = s.theta
+        self.extra = np.zeros(n_motors)  # injected at run time (MAV_CMD_INJECT_FAILURE)
+
+    @classmethod
+    def constant(cls, theta, n_motors: int, t0: float = 0.0) -> "FaultSchedule":
+        return cls([FaultStep(t_s=t0, theta=list(np.broadcast_to(theta, (n_motors,))))], n_motors)
+
+    def __call__(self, t: float) -> np.ndarray:
+        k = int(np.searchsorted(self.times, t + 1e-12, side="right")) - 1
+        base = self.values[k] if k >= 0 else np.zeros(self.n)
+        return np.maximum(base, self.extra)
+
+    def change_times(self) -> list[float]:
+        return [float(t) for t in self.times]
+
+
+class SensorFaults:
+    """Applies :class:`SensorFault` entries to a measurement; also says which samples it corrupted
+    (the ground truth for detection scores)."""
+
+    def __init__(self, faults: list[SensorFault] | None, seed: int = 0):
+        self.faults = list(faults or [])
+        self.idx = [MEAS_NAMES.index(f.channel) for f in self.faults]
+        self.rng = np.random.default_rng(seed + 7919)
+        self.frozen: dict[int, float] = {}
+
+    def apply(self, y: np.ndarray, t: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (corrupted y, bool mask of corrupted channels) for sample k at time t."""
+        y = y.copy()
+        mask = np.zeros(NY, dtype=bool)
+        for j, (f, i) in enumerate(zip(self.faults, self.idx)):
+            if not (f.t_start_s <= t < f.t_end_s):
+                continue
+            if f.kind == "spike":
+                if k % f.period_samples == 0:
+                    y[i] += f.beta * f.sigma
+                    mask[i] = True
+            elif f.kind == "bias":
+                y[i] += f.value
+                mask[i] = True
+            elif f.kind == "noise":
+                y[i] += f.value * self.rng.standard_normal()
+                mask[i] = True
+            elif f.kind == "freeze":
+                y[i] = self.frozen.setdefault(j, y[i])
+                mask[i] = True
+            elif f.kind == "dropout":
+                y[i] = np.nan
+                mask[i] = True
+        return y, mask
+
+
+@njit(cache=True)
+def _advance(x, u_act, u_cmd, omt, A, p, h, n, alpha, mu, u_min, u_max):
+    """n sub-steps: motor lag, RK4, ground contact. Updates x and u_act in place."""
+    out = np.empty(12)
+    g = p[1]
+    for _ in range(n):
+        for i in range(u_act.shape[0]):
+            u_act[i] += alpha * (u_cmd[i] - u_act[i])
+            u_act[i] = min(max(u_act[i], u_min), u_max)
+        w = A @ (omt * u_act)
+        rk4_substeps(x, w, p, h, 1, out)
+        x[:] = out
+        if x[10] <= 0.0:
+            x[10] = 0.0
+            if x[11] < 0.0:
+                x[11] = 0.0
+            # Coulomb friction on the ground plane: slow horizontal speed by mu g h.
+            v = math.sqrt(x[7] * x[7] + x[9] * x[9])
+            if v > 0.0:
+                s = max(v - mu * g * h, 0.0) / v
+                x[7] *= s
+                x[9] *= s
+
+
+class Plant:
+    """A simulated hexacopter. ``step(u, dt)`` advances time; ``measure()`` gives Y = C X + v."""
+
+    def __init__(self, vehicle: VehicleConfig, cfg: PlantConfig | None = None,
+                 faults: FaultSchedule | None = None, seed: int = 0, x0: np.ndarray | None = None,
+                 sensor_faults: list[SensorFault] | None = None):
+        self.vehicle = vehicle
+        self.cfg = cfg or PlantConfig()
+        self.n = vehicle.n_motors
+        self.params = np.array([vehicle.mass_kg, vehicle.gravity_mps2, vehicle.inertia.jxx_kgm2,
+                                vehicle.inertia.jyy_kgm2, vehicle.inertia.jzz_kgm2])
+        self.A = allocation_matrix(vehicle)
+        self.faults = faults or FaultSchedule(None, self.n)
+        self.rng = np.random.default_rng(seed)
+        self.state = np.zeros(NX) if x0 is None else np.array(x0, dtype=float)
+        if self.state.shape != (NX,) or not np.all(np.isfinite(self.state)):
+            raise ValueError(f"initial state must be 12 finite numbers, got {x0!r}")
+        self.t = 0.0
+        hover = vehicle.mass_kg * vehicle.gravity_mps2 / self.n
+        self.u_act = np.full(self.n, hover if self.state[10] > 0 else 0.0)
+        sn = self.cfg.sensor_noise
+        self.noise_std = np.array([sn.angle_rad, sn.rate_radps] * 3 + [sn.position_m] * 3)
+        self.sensor_faults = SensorFaults(sensor_faults, seed)
+        self.k = 0  # measurement sample counter
+        self.last_anomaly_mask = np.zeros(NY, dtype=bool)
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.faults(self.t)
+
+    def step(self, u_cmd: np.ndarray, dt: float) -> np.ndarray:
+        """Hold the motor commands for dt seconds. Commands are clipped to the motor range."""
+        u = np.asarray(u_cmd, dtype=float)
+        if u.shape != (self.n,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"motor command must be {self.n} finite numbers, got {u_cmd!r}")
+        v = self.vehicle
+        u = np.clip(u, v.thrust_min_n, v.thrust_max_n)
+        n = self.cfg.substeps
+        h = dt / n
+        tau = self.cfg.motor_tau_s
+        alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-h / tau)
+        omt = 1.0 - self.faults(self.t)
+        _advance(self.state, self.u_act, u, omt, self.A, self.params, h, n, alpha,
+                 self.cfg.ground_friction, v.thrust_min_n, v.thrust_max_n)
+        self.t += dt
+        return self.state
+
+    def measure(self) -> np.ndarray:
+        """The paper's 9 measurements (eq. 3) with seeded Gaussian noise and the scenario's sensor
+        faults. Which channels a sensor fault touched is left in :attr:`last_anomaly_mask`."""
+        y = self.state[MEAS_IDX].copy()
+        if np.any(self.noise_std > 0):
+            y += self.noise_std * self.rng.standard_normal(NY)
+        y, self.last_anomaly_mask = self.sensor_faults.apply(y, self.t, self.k)
+        self.k += 1
+        return y
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.state[10] <= 0.0)
