@@ -1,19 +1,25 @@
-# NMPC presets (paper eq. 7-10). The paper gives no weights and no rho: these are ours, tuned as
-# recorded in README.md ("NMPC tuning"). Units: q on [psi rad, x m, y m, z m] squared errors,
-# r on squared thrust changes per step [N^2], soft-constraint weights on the max-norm of softplus
-# of the normalised constraints (c / bound).
+# NMPC presets (paper eq. 7-10). The paper gives no weights and no rho: these are ours, tuned by
+# the grid recorded in README.md ("NMPC tuning"). Units: q on [psi rad, x m, y m, z m] squared
+# errors per predicted step, r on squared thrust changes per step [N^2], soft-constraint weights on
+# the max-norm of softplus of the normalised constraints (c / bound - 1).
 presets:
-  # The paper's configuration as written: Np = 100, Nc = 1, constant reference over the horizon,
-  # state soft constraint on the first predicted state only.
+  # The paper's configuration as written: Np = 100, Nc = 1, reference held constant along the
+  # horizon (eq. 7d), state soft constraint on the first predicted state only.
   paper:
     horizon_np: 100
     horizon_nc: 1
+    q_tracking: [1.0, 10.0, 10.0, 10.0]
+    r_rate: 0.1
+    rho: 50.0
     state_constraint: first
     reference_preview: false
-  # Ours: the paper's horizons, with the state soft constraint over the whole horizon
-  # (see README for the measured reason).
+  # Ours: the paper's horizons, with the state soft constraint over the whole horizon and the
+  # reference sampled along the horizon (README: each deviation with its measured reason).
   default:
     horizon_np: 100
     horizon_nc: 1
+    q_tracking: [1.0, 10.0, 10.0, 10.0]
+    r_rate: 0.1
+    rho: 50.0
     state_constraint: horizon
-    reference_preview: false
+    reference_preview: true

@@ -1,0 +1,565 @@
+"""State and actuator-fault estimation: EKF baseline and AEKF (paper section II-B).
+
+One implementation, two modes. :class:`AEKF` runs the adaptive recursion of Zhang (2018) on the
+model linearised at the estimate (``/work/shared/notes/paper-method.md``), estimating the 12
+states and the 6 loss-of-effectiveness faults theta jointly. :class:`EKF` is the same filter with
+``adaptive=False``: theta stays fixed at 0 and the Zhang auxiliaries are not propagated.
+
+Per step k (u = command applied over the previous period, y = measurement at k), the kernel
+:func:`_filter_step` computes, in this order::
+
+    x-     = f_d(x+, u, theta)                  prior (forward-Euler model of Model.step)
+    F, Phi = d f_d / dX, d f_d / d theta       (Phi = E = -B_nom diag(u))
+    P-     = F P+ F' + Q
+    e      = y - C x-                           innovation (psi row wrapped to (-pi, pi])
+    Sigma  = C P- C' + R                        rows in use only (finite y, finite r, mask)
+    K      = P- C' Sigma^-1                     Cholesky solve, no inverse
+    P+     = (I - K C) P- (I - K C)' + K R K'   Joseph form, then symmetrised
+    -- adaptive only:
+    Omega  = C (F Ups + Phi)
+    Ups    = (I - K C) (F Ups + Phi)
+    Lambda = (lambda Sigma + Omega S Omega')^-1           (Cholesky)
+    Gamma  = S Omega' Lambda
+    S      = [(I - Gamma Omega) S (I - Gamma Omega)' + lambda Gamma Sigma Gamma'] / lambda
+             (Joseph-form equivalent of (S - S Omega' Lambda Omega S) / lambda)
+    S      <- eigenvalues clipped to [s_min, s_max]        (anti wind-up, see below)
+    theta  = clip(theta + Gamma e, theta_lo, theta_hi)     (internal box, wider than [0, 1])
+    x+     = x- + K e + Ups Gamma e
+    -- EKF:
+    x+     = x- + K e
+
+Numerical choices (measured figures in ``docs/estimation.md``):
+
+* Joseph form for P and the Joseph-equivalent form for S, followed by symmetrisation. With a mix
+  of tiny (1e-6) and huge (1e4, anomaly) variances the short form (I - K C) P loses symmetry and
+  definiteness through cancellation; the Joseph form is a sum of two PSD terms.
+* All inverses are Cholesky factorisations of the (at most 9 x 9) innovation matrices, written out
+  in the kernel; a failed factorisation marks the filter diverged instead of producing NaN.
+* Anti wind-up: with forgetting, S grows by 1 / lambda per step in every direction that the input
+  does not excite (a saturated or idle motor, or the 2-dimensional null space of the 4 x 6
+  allocation at constant thrusts): 1.02^100 = 7x per second. S's eigenvalues are capped at
+  ``s_max`` (and floored at ``s_min``), checked cheaply through the trace first. When no
+  measurement row is used, S is not forgotten at all (no information, no forgetting).
+* Theta: the internal estimate is projected onto the box ``theta_internal`` (default [-0.5, 1.5]),
+  the value handed out is clipped to ``clip`` ([0, 1]). Clipping the internal estimate to [0, 1]
+  would bias it at a healthy motor (noise below 0 is cut off, above 0 kept) and stall the
+  estimator in the null-space directions; the wider box only stops wandering.
+* Yaw: the state psi is kept continuous (unwrapped); only the psi innovation is wrapped.
+
+Robustness: a non-finite or masked measurement row, or a row with infinite variance, is simply not
+used; with no rows the step is a prediction. A non-finite input is replaced by the last valid one
+and adaptation is skipped for that step (status ``BAD_INPUT``). A non-finite result, a failed
+factorisation or trace(P) above ``p_max_trace`` restores the previous estimate and marks the
+filter unhealthy (status ``DIVERGED``) until :meth:`AEKF.reset`.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from numba import njit
+from pydantic import Field, model_validator
+
+from companion.config import CONFIG_DIR, FiniteFloat, NonNegFloat, PosFloat, _Frozen, load, resolve
+from companion.core.model import MEAS_IDX, NX, NY, Model, discrete_jacobians, euler_step
+
+__all__ = ["EstimatorConfig", "Status", "AEKF", "EKF", "make_estimator", "load_estimator_config"]
+
+PSI_ROW = 4  # row of psi in y
+
+
+# ----------------------------------------------------------------------------- config
+class EstimatorConfig(_Frozen):
+    """State/fault estimator settings (``configs/estimator.yaml`` documents every default)."""
+
+    kind: Literal["truth", "ekf", "aekf"] = "aekf"
+    q_diag: Annotated[list[NonNegFloat], Field(min_length=NX, max_length=NX)]
+    r_diag: Annotated[list[PosFloat], Field(min_length=NY, max_length=NY)]
+    p0_diag: Annotated[list[PosFloat], Field(min_length=NX, max_length=NX)]
+    s0: PosFloat = 0.1
+    theta0: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
+    forgetting: float = Field(0.98, gt=0.0, le=1.0, allow_inf_nan=False)
+    s_max: PosFloat = 1.0
+    s_min: PosFloat = 1e-9
+    theta_internal: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] = [-0.5, 1.5]
+    clip: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] = [0.0, 1.0]
+    p_max_trace: PosFloat = 1e8
+    wrap_yaw: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> "EstimatorConfig":
+        for name in ("theta_internal", "clip"):
+            lo, hi = getattr(self, name)
+            if lo >= hi:
+                raise ValueError(f"{name}: lower bound {lo} must be below upper bound {hi}")
+        if self.s_min >= self.s_max:
+            raise ValueError(f"s_min ({self.s_min}) must be below s_max ({self.s_max})")
+        if self.s0 > self.s_max:
+            raise ValueError(f"s0 ({self.s0}) must not exceed s_max ({self.s_max})")
+        return self
+
+
+def load_estimator_config(path: str | Path = "estimator.yaml", **overrides) -> EstimatorConfig:
+    """Load ``configs/estimator.yaml`` (or a given file); keyword overrides are validated too."""
+    cfg = load(EstimatorConfig, resolve(path))
+    if overrides:
+        cfg = EstimatorConfig.model_validate({**cfg.model_dump(), **overrides})
+    return cfg
+
+
+class Status(enum.IntEnum):
+    OK = 0
+    NO_MEASUREMENT = 1  # no usable row: prediction only
+    BAD_INPUT = 2       # non-finite u: last valid u used, no adaptation this step
+    DIVERGED = 3        # estimate restored to the previous one; call reset()
+
+
+# ----------------------------------------------------------------------------- kernels
+@njit(cache=True)
+def _chol(A, m, L):
+    """Lower Cholesky factor of the leading m x m block of A into L; False if not PD."""
+    for j in range(m):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 0.0) or not math.isfinite(s):
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(L, m, B, ncol):
+    """Solve (L L') X = B in place for the leading m x ncol block of B."""
+    for c in range(ncol):
+        for i in range(m):
+            t = B[i, c]
+            for k in range(i):
+                t -= L[i, k] * B[k, c]
+            B[i, c] = t / L[i, i]
+        for i in range(m - 1, -1, -1):
+            t = B[i, c]
+            for k in range(i + 1, m):
+                t -= L[k, i] * B[k, c]
+            B[i, c] = t / L[i, i]
+
+
+@njit(cache=True)
+def _symmetrise(M):
+    n = M.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (M[i, j] + M[j, i])
+            M[i, j] = v
+            M[j, i] = v
+
+
+@njit(cache=True)
+def _clip_eig(S, s_min, s_max):
+    """Clip the eigenvalues of the symmetric S into [s_min, s_max] (in place). True if changed."""
+    n = S.shape[0]
+    tr = 0.0
+    dmin = np.inf
+    for i in range(n):
+        tr += S[i, i]
+        dmin = min(dmin, S[i, i])
+    # max eig <= trace and min eig <= min diag: only decompose when a bound may be violated.
+    if tr <= s_max and dmin >= 10.0 * s_min:
+        return False
+    w, V = np.linalg.eigh(S)
+    changed = False
+    for i in range(n):
+        if w[i] > s_max:
+            w[i] = s_max
+            changed = True
+        elif not (w[i] >= s_min):
+            w[i] = s_min
+            changed = True
+    if changed:
+        for i in range(n):
+            for j in range(n):
+                t = 0.0
+                for k in range(n):
+                    t += V[i, k] * w[k] * V[j, k]
+                S[i, j] = t
+    return changed
+
+
+@njit(cache=True)
+def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
+                 th_lo, th_hi, wrap, p_max_trace,
+                 x_new, th_new, P_new, S_new, Ups_new,
+                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out):
+    """One predict + update. Reads (x, th, P, S, Ups), writes the *_new buffers and the logs.
+
+    Returns 0 ok, 1 no measurement row used, 3 diverged (the *_new buffers are then garbage).
+    """
+    n = u.shape[0]
+    # ---- predict: x- = f_d(x, u, theta), P- = F P F' + Q
+    ueff = np.empty(n)
+    for j in range(n):
+        ueff[j] = (1.0 - th[j]) * u[j]
+    w = A @ ueff
+    euler_step(x, w, p, dt, x_prior)
+    Fd = np.empty((NX, NX))
+    Bd = np.empty((NX, n))
+    Ed = np.empty((NX, n))
+    discrete_jacobians(x, u, th, A, p, dt, Fd, Bd, Ed)
+    FP = Fd @ P
+    for i in range(NX):
+        for j in range(NX):
+            t = Q[i, j]
+            for k in range(NX):
+                t += FP[i, k] * Fd[j, k]
+            P_prior[i, j] = t
+    _symmetrise(P_prior)
+
+    # ---- innovation e = y - C x- on every row (logged even for rows not used)
+    for i in range(NY):
+        e = y[i] - x_prior[MEAS_IDX[i]]
+        if wrap and i == PSI_ROW and math.isfinite(e):
+            e -= 2.0 * math.pi * math.floor(e / (2.0 * math.pi) + 0.5)
+        innov[i] = e
+    for i in range(NY):
+        for j in range(NY):
+            sigma_full[i, j] = P_prior[MEAS_IDX[i], MEAS_IDX[j]]
+        sigma_full[i, i] += r[i]
+
+    rows = np.empty(NY, np.int64)
+    m = 0
+    for i in range(NY):
+        if use[i]:
+            rows[m] = i
+            m += 1
+    K_out[:, :] = 0.0
+    Gamma_out[:, :] = 0.0
+
+    if m == 0:  # prediction only; S is not forgotten without information
+        x_new[:] = x_prior
+        P_new[:, :] = P_prior
+        th_new[:] = th
+        S_new[:, :] = S
+        if adapt:
+            FU = Fd @ Ups
+            for i in range(NX):
+                for j in range(n):
+                    Ups_new[i, j] = FU[i, j] + Ed[i, j]
+        else:
+            Ups_new[:, :] = Ups
+        status = 1
+    else:
+        # ---- Sigma = C P- C' + R (used rows), K = P- C' Sigma^-1 via Cholesky
+        Sig = np.empty((m, m))
+        for a in range(m):
+            for b in range(m):
+                Sig[a, b] = sigma_full[rows[a], rows[b]]
+        L = np.zeros((m, m))
+        if not _chol(Sig, m, L):
+            return 3
+        Kt = np.empty((m, NX))  # K' = Sigma^-1 C P-
+        for a in range(m):
+            for j in range(NX):
+                Kt[a, j] = P_prior[MEAS_IDX[rows[a]], j]
+        _chol_solve(L, m, Kt, NX)
+        ev = np.empty(m)
+        for a in range(m):
+            ev[a] = innov[rows[a]]
+        # ---- Joseph form: P+ = (I - K C) P- (I - K C)' + K R K'
+        IKC = np.eye(NX)
+        for i in range(NX):
+            for a in range(m):
+                IKC[i, MEAS_IDX[rows[a]]] -= Kt[a, i]
+        T = IKC @ P_prior
+        for i in range(NX):
+            for j in range(NX):
+                t = 0.0
+                for k in range(NX):
+                    t += T[i, k] * IKC[j, k]
+                for a in range(m):
+                    t += Kt[a, i] * r[rows[a]] * Kt[a, j]
+                P_new[i, j] = t
+        _symmetrise(P_new)
+        for i in range(NX):
+            t = x_prior[i]
+            for a in range(m):
+                t += Kt[a, i] * ev[a]
+                K_out[i, rows[a]] = Kt[a, i]
+            x_new[i] = t
+
+        if adapt:
+            # ---- M = F Ups + Phi ; Omega = C M ; Ups = (I - K C) M
+            M = Fd @ Ups
+            for i in range(NX):
+                for j in range(n):
+                    M[i, j] += Ed[i, j]
+            Om = np.empty((m, n))
+            for a in range(m):
+                for j in range(n):
+                    Om[a, j] = M[MEAS_IDX[rows[a]], j]
+            for i in range(NX):
+                for j in range(n):
+                    t = M[i, j]
+                    for a in range(m):
+                        t -= Kt[a, i] * Om[a, j]
+                    Ups_new[i, j] = t
+            # ---- Lambda^-1 = lam Sigma + Omega S Omega' ; Gamma' = Lambda Omega S
+            OS = Om @ S  # m x n
+            Li = np.empty((m, m))
+            for a in range(m):
+                for b in range(m):
+                    t = lam * Sig[a, b]
+                    for j in range(n):
+                        t += OS[a, j] * Om[b, j]
+                    Li[a, b] = t
+            _symmetrise(Li)
+            L2 = np.zeros((m, m))
+            if not _chol(Li, m, L2):
+                return 3
+            Gt = OS.copy()  # m x n -> Gamma'
+            _chol_solve(L2, m, Gt, n)
+            # ---- S = [(I - G Om) S (I - G Om)' + lam G Sigma G'] / lam
+            IGO = np.eye(n)
+            for i in range(n):
+                for j in range(n):
+                    for a in range(m):
+                        IGO[i, j] -= Gt[a, i] * Om[a, j]
+            TS = IGO @ S
+            GS = np.empty((n, m))  # Gamma Sigma
+            for i in range(n):
+                for b in range(m):
+                    t = 0.0
+                    for a in range(m):
+                        t += Gt[a, i] * Sig[a, b]
+                    GS[i, b] = t
+            for i in range(n):
+                for j in range(n):
+                    t = 0.0
+                    for k in range(n):
+                        t += TS[i, k] * IGO[j, k]
+                    g = 0.0
+                    for b in range(m):
+                        g += GS[i, b] * Gt[b, j]
+                    S_new[i, j] = (t + lam * g) / lam
+            _symmetrise(S_new)
+            _clip_eig(S_new, s_min, s_max)
+            # ---- theta += Gamma e ; x+ += Ups Gamma e
+            ge = np.empty(n)
+            for j in range(n):
+                t = 0.0
+                for a in range(m):
+                    t += Gt[a, j] * ev[a]
+                    Gamma_out[j, rows[a]] = Gt[a, j]
+                ge[j] = t
+                th_new[j] = min(max(th[j] + t, th_lo), th_hi)
+            for i in range(NX):
+                t = 0.0
+                for j in range(n):
+                    t += Ups_new[i, j] * ge[j]
+                x_new[i] += t
+        else:
+            th_new[:] = th
+            S_new[:, :] = S
+            Ups_new[:, :] = Ups
+        status = 0
+
+    # ---- health: finite and bounded
+    tr = 0.0
+    for i in range(NX):
+        tr += P_new[i, i]
+        if not math.isfinite(x_new[i]) or not (P_new[i, i] > 0.0):
+            return 3
+    if not (tr < p_max_trace):
+        return 3
+    for j in range(n):
+        if not math.isfinite(th_new[j]) or not (S_new[j, j] > 0.0) or not math.isfinite(S_new[j, j]):
+            return 3
+    return status
+
+
+# ----------------------------------------------------------------------------- filter
+class AEKF:
+    """Joint state / actuator-fault estimator (``adaptive=True``) or EKF baseline (``False``).
+
+    ``est = AEKF(model, cfg); est.reset(x0); x_hat, theta_hat = est.step(y, u_applied)``.
+
+    After each :meth:`step` the filter keeps, for logging and for the anomaly detector:
+    ``x_prior``, ``P_prior``, ``x_post`` (= ``x``), ``P_post`` (= ``P``), ``innovation`` (9, every
+    row against the prior, NaN where y is not finite), ``innovation_cov`` (9 x 9, C P- C' + R with
+    the R of that step), ``used`` (bool 9, rows that entered the update), ``K`` (12 x 9, zero
+    columns for unused rows), ``Gamma`` (6 x 9), ``S`` and ``Upsilon`` (Zhang's auxiliaries),
+    ``status`` (:class:`Status`).
+    """
+
+    def __init__(self, model: Model, cfg: EstimatorConfig, adaptive: bool | None = None):
+        if cfg.kind == "truth":
+            raise ValueError("kind 'truth' has no estimator: the pipeline passes the plant state")
+        self.model = model
+        self.cfg = cfg
+        self.adaptive = (cfg.kind == "aekf") if adaptive is None else bool(adaptive)
+        self.n = model.n_motors
+        self.Q = np.diag(np.asarray(cfg.q_diag, float))
+        self.R_diag = np.asarray(cfg.r_diag, float)
+        self._A = np.ascontiguousarray(model.A, dtype=float)
+        self._p = np.ascontiguousarray(model.params, dtype=float)
+        self._dt = float(model.dt)
+        self._lam = float(cfg.forgetting)
+        self._clip_lo, self._clip_hi = map(float, cfg.clip)
+        self._th_lo, self._th_hi = map(float, cfg.theta_internal)
+        n = self.n
+        # Two buffer sets, swapped after an accepted step (no copies on the hot path).
+        self._buf = [
+            dict(x=np.zeros(NX), th=np.zeros(n), P=np.eye(NX), S=np.eye(n), Ups=np.zeros((NX, n)))
+            for _ in range(2)]
+        self.x_prior = np.zeros(NX)
+        self.P_prior = np.eye(NX)
+        self.innovation = np.full(NY, np.nan)
+        self.innovation_cov = np.full((NY, NY), np.nan)
+        self.K = np.zeros((NX, NY))
+        self.Gamma = np.zeros((n, NY))
+        self.used = np.zeros(NY, dtype=bool)
+        self._use = np.zeros(NY, dtype=np.bool_)
+        self.reset(np.zeros(NX))
+
+    # -- state access ---------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        return self._buf[0]["x"]
+
+    x_post = x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._buf[0]["P"]
+
+    P_post = P
+
+    @property
+    def theta_internal(self) -> np.ndarray:
+        """The unclipped internal estimate (box ``cfg.theta_internal``)."""
+        return self._buf[0]["th"]
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Fault estimate for the controller, clipped to ``cfg.clip`` ([0, 1])."""
+        return np.clip(self._buf[0]["th"], self._clip_lo, self._clip_hi)
+
+    @property
+    def S(self) -> np.ndarray:
+        return self._buf[0]["S"]
+
+    @property
+    def Upsilon(self) -> np.ndarray:
+        return self._buf[0]["Ups"]
+
+    @property
+    def healthy(self) -> bool:
+        return self._healthy
+
+    # -- lifecycle ------------------------------------------------------------------
+    def reset(self, x0: np.ndarray, theta0: np.ndarray | None = None) -> None:
+        """Restart at state x0 (12,) with P0, S0, Upsilon = 0 and theta0 (default cfg.theta0)."""
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (NX,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be {NX} finite numbers, got {x0!r}")
+        cfg = self.cfg
+        th0 = np.full(self.n, cfg.theta0) if theta0 is None else np.asarray(theta0, float)
+        if th0.shape != (self.n,) or not np.all(np.isfinite(th0)):
+            raise ValueError(f"theta0 must be {self.n} finite numbers, got {theta0!r}")
+        if not self.adaptive:
+            th0 = np.zeros(self.n) if theta0 is None else th0
+        b = self._buf[0]
+        b["x"][:] = x0
+        b["th"][:] = th0
+        b["P"][:, :] = np.diag(np.asarray(cfg.p0_diag, float))
+        b["S"][:, :] = cfg.s0 * np.eye(self.n)
+        b["Ups"][:, :] = 0.0
+        self.x_prior[:] = x0
+        self.P_prior[:, :] = b["P"]
+        self._u_last = self.model.hover_thrust()
+        self._healthy = True
+        self.status = Status.OK
+        self.k = 0
+        self.n_rejected_rows = 0
+        self.n_bad_input = 0
+
+    # -- the step -------------------------------------------------------------------
+    def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,
+             mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one period: ``u`` (n,) applied over the last dt, ``y`` (9,) measured now.
+
+        ``r_diag`` (9,) overrides the measurement variances for this step (``inf`` drops a row);
+        ``mask`` (bool 9) marks rows to use (False = rejected). Non-finite y rows are never used.
+        Returns copies of ``(x_hat, theta_hat_clipped)``. A diverged filter keeps returning its
+        last good estimate with ``healthy`` False until :meth:`reset`.
+        """
+        if not self._healthy:
+            self.status = Status.DIVERGED
+            return self.x.copy(), self.theta
+        y = np.asarray(y, dtype=float)
+        u = np.asarray(u, dtype=float)
+        if y.shape != (NY,):
+            raise ValueError(f"y must have {NY} entries, got shape {y.shape}")
+        if u.shape != (self.n,):
+            raise ValueError(f"u must have {self.n} entries, got shape {u.shape}")
+        if r_diag is None:
+            r = self.R_diag
+        else:
+            r = np.asarray(r_diag, dtype=float)
+            if r.shape != (NY,) or np.any(np.isnan(r)) or np.any(r <= 0):
+                raise ValueError(f"r_diag must be {NY} positive variances (inf drops a row), got {r_diag!r}")
+        use = self._use
+        np.isfinite(y, out=use)
+        use &= np.isfinite(r)
+        if mask is not None:
+            use &= np.asarray(mask, dtype=bool)
+        adapt = self.adaptive
+        bad_u = not np.all(np.isfinite(u))
+        if bad_u:
+            u = self._u_last
+            adapt = False
+            self.n_bad_input += 1
+        else:
+            self._u_last = u.copy()
+        cur, new = self._buf
+        st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
+                          self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
+                          self.cfg.s_max, self._th_lo, self._th_hi, self.cfg.wrap_yaw,
+                          self.cfg.p_max_trace,
+                          new["x"], new["th"], new["P"], new["S"], new["Ups"],
+                          self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
+                          self.K, self.Gamma)
+        self.k += 1
+        self.n_rejected_rows += int(NY - use.sum())
+        self.used = use.copy()
+        if st == 3:
+            self._healthy = False
+            self.status = Status.DIVERGED
+        else:
+            self._buf.reverse()
+            self.status = Status.BAD_INPUT if bad_u else Status(st)
+        return self.x.copy(), self.theta
+
+
+class EKF(AEKF):
+    """The EKF baseline: the same filter with theta fixed (at 0 unless reset says otherwise)."""
+
+    def __init__(self, model: Model, cfg: EstimatorConfig):
+        super().__init__(model, cfg, adaptive=False)
+
+
+def make_estimator(model: Model, cfg: EstimatorConfig) -> AEKF | None:
+    """The estimator ``cfg.kind`` names; ``None`` for ``truth`` (the pipeline uses the plant state)."""
+    if cfg.kind == "truth":
+        return None
+    return AEKF(model, cfg, adaptive=(cfg.kind == "aekf"))

@@ -1,0 +1,324 @@
+"""Fault-tolerant nonlinear MPC of the paper (section II-C, eq. 7-10), solved with NLopt SLSQP.
+
+Decision variables: the motor thrusts over the control horizon, zeta = [u_0 .. u_{Nc-1}]; the last
+is held to the end of the prediction horizon Np. The cost (eq. 7a) is
+
+    J = sum_{i=1}^{Np} 1/2 |gamma_i - gamma_ref,i|^2_Q                       tracking of [psi x y z]
+      + w_s * sum_{i in S} || softplus(rho c_s(X_i)) / rho ||_inf             state soft constraint
+      + sum_{j=0}^{Nc-1} 1/2 r |u_j - u_{j-1}|^2                               input rate
+      + w_c * || softplus(rho c_c(u_0 - u_prev)) / rho ||_inf                 rate soft constraint
+
+with c_s = [|phi|, |theta|, |xd|, |yd|, |zd|] / bounds - 1 and c_c = |du| / (du_max dt) - 1. The
+constraints are normalised by their bounds, so one rho serves quantities of different units
+(equivalent to the paper's form with a per-constraint rho). S is {1} in the paper (the first
+predicted state; ``state_constraint: first``) or {1..Np} (``horizon``, our default: see README).
+The fault estimate theta and the reference are held along the horizon as in eq. (7d); with
+``reference_preview`` the reference is sampled along the horizon instead.
+
+Gradients are exact: the rollout and its adjoint (reverse-mode sweep through the Euler steps) are
+one numba kernel, so one objective call costs one forward and one backward pass.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import nlopt
+import numpy as np
+from numba import njit
+
+from companion.config import NMPCConfig, deg
+from companion.core.model import Model, deriv, vjp
+
+_SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
+
+
+class SolveStatus(Enum):
+    CONVERGED = "converged"  # NLopt reported ftol/xtol/stopval success
+    BUDGET = "budget"  # hit max evaluations or the time budget: best iterate returned
+    FAILED = "failed"  # NLopt error or non-finite cost: fallback returned
+    INVALID_INPUT = "invalid_input"  # non-finite state, reference or fault: fallback returned
+
+
+@dataclass
+class NMPCResult:
+    """One solve. ``u`` is always finite and within bounds; check ``usable`` before trusting it
+    as an optimum (otherwise it is the fallback)."""
+
+    u: np.ndarray
+    status: SolveStatus
+    cost: float
+    n_eval: int
+    solve_ms: float
+    zeta: np.ndarray
+    predicted: np.ndarray | None = None  # X_1 of the chosen input (for body-rate output)
+    message: str = ""
+
+    @property
+    def success(self) -> bool:
+        return self.status is SolveStatus.CONVERGED
+
+    @property
+    def usable(self) -> bool:
+        return self.status in (SolveStatus.CONVERGED, SolveStatus.BUDGET)
+
+
+@njit(cache=True)
+def _softplus(z):
+    if z > 0:
+        return z + math.log1p(math.exp(-z))
+    return math.log1p(math.exp(z))
+
+
+@njit(cache=True)
+def _sigmoid(z):
+    if z >= 0:
+        return 1.0 / (1.0 + math.exp(-z))
+    e = math.exp(z)
+    return e / (1.0 + e)
+
+
+@njit(cache=True)
+def _soft_state(x, sb, rho, gx_out, scale):
+    """w * ||softplus(rho c)/rho||_inf for c = |x[idx]|/sb - 1; adds scale * gradient to gx_out."""
+    best = -1.0
+    jbest = 0
+    for j in range(5):
+        v = x[_SOFT_IDX[j]]
+        c = abs(v) / sb[j] - 1.0
+        s = _softplus(rho * c) / rho
+        if s > best:
+            best = s
+            jbest = j
+    k = _SOFT_IDX[jbest]
+    v = x[k]
+    c = abs(v) / sb[jbest] - 1.0
+    sgn = 1.0 if v >= 0 else -1.0
+    gx_out[k] += scale * _sigmoid(rho * c) * sgn / sb[jbest]
+    return best
+
+
+@njit(cache=True)
+def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
+              horizon_soft, X, W, grad):
+    """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
+
+    ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``X`` (Np+1 x 12) and ``W`` (nc x 4)
+    are work arrays. Returns J.
+    """
+    n = omt.shape[0]
+    npred = ref.shape[0]
+    # wrench of each control block
+    for b in range(nc):
+        for k in range(4):
+            acc = 0.0
+            for i in range(n):
+                acc += A[k, i] * omt[i] * z[b * n + i]
+            W[b, k] = acc
+    # forward rollout
+    X[0, :] = x0
+    d = np.empty(12)
+    for i in range(npred):
+        b = i if i < nc else nc - 1
+        deriv(X[i], W[b], p, d)
+        for k in range(12):
+            X[i + 1, k] = X[i, k] + dt * d[k]
+    J = 0.0
+    for g in range(nc * n):
+        grad[g] = 0.0
+    # input-rate terms
+    for b in range(nc):
+        for i in range(n):
+            prev = u_prev[i] if b == 0 else z[(b - 1) * n + i]
+            du = z[b * n + i] - prev
+            J += 0.5 * r * du * du
+            grad[b * n + i] += r * du
+            if b > 0:
+                grad[(b - 1) * n + i] -= r * du
+    # rate soft constraint on the first move
+    best = -1.0
+    ib = 0
+    for i in range(n):
+        du = z[i] - u_prev[i]
+        c = abs(du) / du_step - 1.0
+        s = _softplus(rho * c) / rho
+        if s > best:
+            best = s
+            ib = i
+    J += w_c * best
+    du = z[ib] - u_prev[ib]
+    c = abs(du) / du_step - 1.0
+    grad[ib] += w_c * _sigmoid(rho * c) * (1.0 if du >= 0 else -1.0) / du_step
+    # backward (adjoint) sweep; lam holds dJ/dX_i
+    lam = np.zeros(12)
+    gx = np.empty(12)
+    gw = np.empty(4)
+    for i in range(npred, 0, -1):
+        xi = X[i]
+        # stage cost at X_i: tracking
+        e0 = xi[4] - ref[i - 1, 0]
+        e1 = xi[6] - ref[i - 1, 1]
+        e2 = xi[8] - ref[i - 1, 2]
+        e3 = xi[10] - ref[i - 1, 3]
+        J += 0.5 * (q[0] * e0 * e0 + q[1] * e1 * e1 + q[2] * e2 * e2 + q[3] * e3 * e3)
+        lam[4] += q[0] * e0
+        lam[6] += q[1] * e1
+        lam[8] += q[2] * e2
+        lam[10] += q[3] * e3
+        if horizon_soft or i == 1:
+            J += w_s * _soft_state(xi, sb, rho, lam, w_s)
+        # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_b)
+        b = (i - 1) if (i - 1) < nc else nc - 1
+        vjp(X[i - 1], W[b], p, lam, gx, gw)
+        for k in range(n):
+            gu = A[0, k] * gw[0] + A[1, k] * gw[1] + A[2, k] * gw[2] + A[3, k] * gw[3]
+            grad[b * n + k] += dt * omt[k] * gu
+        for k in range(12):
+            lam[k] += dt * gx[k]
+    return J
+
+
+@dataclass
+class NMPC:
+    """The optimal-control problem, built once; :meth:`solve` is one receding-horizon step."""
+
+    model: Model
+    cfg: NMPCConfig
+    _z: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        c, m = self.cfg, self.model
+        self.n = m.n_motors
+        self.nz = c.horizon_nc * self.n
+        self.q = np.asarray(c.q_tracking, float)
+        self.sb = np.array([deg(c.roll_max_deg), deg(c.pitch_max_deg), c.vx_max_mps, c.vy_max_mps, c.vz_max_mps])
+        self.du_step = c.du_max_n_per_s * m.dt
+        self._X = np.empty((c.horizon_np + 1, 12))
+        self._W = np.empty((c.horizon_nc, 4))
+        self._g = np.empty(self.nz)
+        self.lb = np.full(self.nz, m.u_min)
+        self.ub = np.full(self.nz, m.u_max)
+        self._z = np.tile(m.hover_thrust(), c.horizon_nc)
+        self.n_solves = 0
+        self.n_failed = 0
+
+    def reset(self, u0: np.ndarray | None = None) -> None:
+        u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
+        self._z = np.tile(np.clip(u, self.model.u_min, self.model.u_max), self.cfg.horizon_nc)
+
+    # ------------------------------------------------------------------ cost evaluation
+    def cost(self, z, x0, u_prev, theta, ref, grad=None) -> float:
+        """Cost at z (and gradient into ``grad`` if given). ``ref``: Np x 4 or a single [psi x y z]."""
+        ref = self._ref_array(ref)
+        g = self._g if grad is None else grad
+        c = self.cfg
+        return cost_grad(np.asarray(z, float), c.horizon_nc, np.asarray(x0, float),
+                         np.asarray(u_prev, float), 1.0 - np.asarray(theta, float), ref,
+                         self.model.params, self.model.A, self.model.dt, self.q, c.r_rate, c.rho,
+                         self.sb, self.du_step, c.w_state_soft, c.w_rate_soft,
+                         c.state_constraint == "horizon", self._X, self._W, g)
+
+    def _ref_array(self, ref) -> np.ndarray:
+        ref = np.asarray(ref, float)
+        if ref.ndim == 1:
+            return np.ascontiguousarray(np.broadcast_to(ref, (self.cfg.horizon_np, 4)))
+        if ref.shape != (self.cfg.horizon_np, 4):
+            raise ValueError(f"reference must be [psi x y z] or Np x 4 = ({self.cfg.horizon_np}, 4), got {ref.shape}")
+        return np.ascontiguousarray(ref)
+
+    def fallback(self, theta) -> np.ndarray:
+        return self.model.hover_thrust(theta)
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None) -> NMPCResult:
+        """One SLSQP solve from the shifted previous solution.
+
+        Never raises on bad numbers and never returns a non-finite or out-of-range ``u``: invalid
+        inputs or a failed solve give the fallback (hover trim corrected by ``theta``).
+        """
+        t0 = time.perf_counter()
+        self.n_solves += 1
+        x0 = np.asarray(x0, float)
+        u_prev = np.asarray(u_prev, float)
+        theta = np.asarray(theta, float)
+        try:
+            refa = self._ref_array(ref)
+        except ValueError as err:
+            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, str(err))
+        bad = [name for name, a, shape in (("state", x0, (12,)), ("u_prev", u_prev, (self.n,)),
+                                           ("theta", theta, (self.n,)))
+               if a.shape != shape or not np.all(np.isfinite(a))]
+        if not np.all(np.isfinite(refa)):
+            bad.append("reference")
+        if bad:
+            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite or mis-shaped " + ", ".join(bad))
+        theta = np.clip(theta, 0.0, 0.99)
+        u_prev = np.clip(u_prev, self.model.u_min, self.model.u_max)
+        c = self.cfg
+        omt = 1.0 - theta
+        params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
+        horizon = c.state_constraint == "horizon"
+        X, W = self._X, self._W
+        best = [math.inf, None]
+        neval = [0]
+
+        def f(z, grad):
+            g = grad if grad.size else self._g
+            J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
+                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W, g)
+            neval[0] += 1
+            if J < best[0] and math.isfinite(J):
+                best[0] = J
+                best[1] = z.copy()
+            return J
+
+        opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
+        opt.set_min_objective(f)
+        opt.set_lower_bounds(self.lb)
+        opt.set_upper_bounds(self.ub)
+        opt.set_maxeval(c.max_eval)
+        opt.set_ftol_rel(c.ftol_rel)
+        opt.set_xtol_rel(c.xtol_rel)
+        budget = c.time_budget_ms if budget_ms is None else budget_ms
+        opt.set_maxtime(max(budget, 0.05) / 1000.0)
+        # warm start: previous solution shifted by one step, the last block repeated
+        z0 = np.empty(self.nz)
+        n = self.n
+        z0[:-n] = self._z[n:]
+        z0[-n:] = self._z[-n:]
+        z0 = np.clip(z0, self.lb, self.ub)
+        msg = ""
+        try:
+            opt.optimize(z0)
+            code = opt.last_optimize_result()
+            status = (SolveStatus.CONVERGED if code in (nlopt.SUCCESS, nlopt.FTOL_REACHED, nlopt.XTOL_REACHED,
+                                                        nlopt.STOPVAL_REACHED) else SolveStatus.BUDGET)
+            msg = f"nlopt code {code}"
+        except nlopt.RoundoffLimited:
+            status, msg = SolveStatus.CONVERGED, "roundoff limited (best iterate)"
+        except (RuntimeError, ValueError, nlopt.ForcedStop) as err:  # nlopt failure modes
+            status, msg = SolveStatus.FAILED, f"nlopt: {err}"
+        zbest = best[1]
+        if zbest is None or not np.all(np.isfinite(zbest)):
+            return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
+        zbest = np.clip(zbest, self.lb, self.ub)
+        self._z = zbest
+        # predicted first state for the chosen input (for body-rate outputs)
+        pred = np.empty(12)
+        dd = np.empty(12)
+        deriv(x0, A @ (omt * zbest[:n]), params, dd)
+        pred[:] = x0 + dt * dd
+        return NMPCResult(u=zbest[:n].copy(), status=status, cost=best[0], n_eval=neval[0],
+                          solve_ms=(time.perf_counter() - t0) * 1e3, zeta=zbest.copy(),
+                          predicted=pred, message=msg)
+
+    def _fail(self, status, theta, t0, msg) -> NMPCResult:
+        self.n_failed += 1
+        th = np.asarray(theta, float)
+        th = th if th.shape == (self.n,) else np.zeros(self.n)
+        u = self.fallback(th)
+        return NMPCResult(u=u, status=status, cost=math.nan, n_eval=0,
+                          solve_ms=(time.perf_counter() - t0) * 1e3, zeta=np.tile(u, self.cfg.horizon_nc),
+                          message=msg)

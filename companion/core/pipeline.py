@@ -1,0 +1,108 @@
+"""Algorithm 1 of the paper as one object: measurement in, thrusts out.
+
+    1. screen the measurement Y_k for anomalies (detector: inflates R of flagged channels)
+    2. state and fault estimate X_k, theta_k (EKF / AEKF; or the truth, when a run asks for it)
+    3. solve the NMPC from X_k with theta_k held along the horizon
+    4. apply the first move
+
+The pipeline is pure: no clock, no I/O. The in-process experiments and the MAVLink companion
+both drive this same object. It never returns a non-finite or out-of-range command: a failed or
+invalid step yields the NMPC fallback (hover trim corrected by the fault estimate) and says so.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from companion.core.model import Model, NY
+from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
+from companion.core.trajectories import Trajectory
+
+
+class Estimator(Protocol):
+    """What the pipeline needs of a state/fault estimator."""
+
+    def reset(self, x0: np.ndarray) -> None: ...
+
+    def step(self, y: np.ndarray, u_applied: np.ndarray, r_diag: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class Detector(Protocol):
+    """What the pipeline needs of an anomaly detector: per-channel flags and R diagonal."""
+
+    def screen(self, y: np.ndarray, r_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class PassThrough:
+    """No anomaly screening: every channel passes with its nominal variance (NaN still flagged)."""
+
+    def screen(self, y, r_diag):
+        flags = ~np.isfinite(y)
+        return flags, r_diag
+
+
+@dataclass
+class StepOutput:
+    u: np.ndarray
+    x_hat: np.ndarray
+    theta_hat: np.ndarray
+    flags: np.ndarray
+    result: NMPCResult
+
+
+@dataclass
+class FTCPipeline:
+    model: Model
+    nmpc: NMPC
+    trajectory: Trajectory
+    estimator: Estimator | None = None  # None: the caller passes the true state (``truth`` runs)
+    detector: Detector = field(default_factory=PassThrough)
+    r_nominal: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = self.model.n_motors
+        self.u_prev = self.model.hover_thrust()
+        self.theta_hat = np.zeros(n)
+        self.x_hat = np.zeros(12)
+        if self.r_nominal is None:
+            self.r_nominal = np.full(NY, 1e-4)
+        self.n_fallback = 0
+        self.n_anomalies = 0
+
+    def reset(self, x0: np.ndarray, u0: np.ndarray | None = None) -> None:
+        self.x_hat = np.asarray(x0, float).copy()
+        self.u_prev = self.model.hover_thrust() if u0 is None else np.asarray(u0, float).copy()
+        self.theta_hat = np.zeros(self.model.n_motors)
+        self.nmpc.reset(self.u_prev)
+        if self.estimator is not None:
+            self.estimator.reset(self.x_hat)
+
+    def step(self, t: float, y: np.ndarray | None = None, x_true: np.ndarray | None = None,
+             theta_true: np.ndarray | None = None, budget_ms: float | None = None) -> StepOutput:
+        """One control period at time t. ``y`` is the 9-channel measurement (NaN = missing)."""
+        flags = np.zeros(NY, dtype=bool)
+        if self.estimator is None:
+            if x_true is None:
+                raise ValueError("a pipeline without an estimator needs x_true (truth run)")
+            self.x_hat = np.asarray(x_true, float)
+            self.theta_hat = np.zeros(self.model.n_motors) if theta_true is None else np.asarray(theta_true, float)
+        else:
+            y = np.asarray(y, float)
+            flags, r_diag = self.detector.screen(y, self.r_nominal)
+            self.n_anomalies += int(flags.any())
+            x, th = self.estimator.step(y, self.u_prev, r_diag)
+            self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+        c = self.nmpc.cfg
+        ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
+        res = self.nmpc.solve(self.x_hat, self.u_prev, self.theta_hat, ref, budget_ms)
+        if not res.usable:
+            self.n_fallback += 1
+        u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
+        self.u_prev = u
+        return StepOutput(u=u, x_hat=self.x_hat, theta_hat=self.theta_hat, flags=flags, result=res)
+
+
+__all__ = ["FTCPipeline", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]

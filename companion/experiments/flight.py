@@ -1,0 +1,177 @@
+"""In-process closed-loop flight: plant (sim_bridge.physics) + the Algorithm 1 pipeline.
+
+``fly`` returns arrays keyed by name and a summary; ``save_flight`` writes them (arrays first, so
+``companion plot DIR`` can redraw the figures without flying again).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import NMPCConfig, ScenarioConfig, VehicleConfig, dump, load_controller, load_vehicle
+from companion.core.model import MEAS_IDX, STATE_NAMES, Model
+from companion.core.nmpc import NMPC
+from companion.core.pipeline import FTCPipeline
+from companion.core.trajectories import make_trajectory
+from sim_bridge.physics import FaultSchedule, Plant
+
+FLIP_RAD = math.pi / 2  # |roll| or |pitch| beyond 90 deg: the vehicle has flipped
+
+
+@dataclass
+class FlightResult:
+    arrays: dict[str, np.ndarray]
+    summary: dict
+    config: dict
+
+
+def make_estimator(kind: str, model: Model):
+    """Build the estimator named by ``kind`` (truth | ekf | aekf)."""
+    if kind == "truth":
+        return None
+    from companion.core import estimation  # the estimation layer (EKF/AEKF)
+
+    return estimation.make_estimator(kind, model)
+
+
+def make_detector(kind: str):
+    if kind == "none":
+        from companion.core.pipeline import PassThrough
+
+        return PassThrough()
+    from companion.core import anomaly
+
+    return anomaly.make_detector(kind)
+
+
+def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
+    x0 = np.zeros(12)
+    ref0 = traj.sample(0.0)
+    pos = scn.initial.position_m if scn.initial.position_m is not None else ref0[1:]
+    x0[[6, 8, 10]] = pos
+    if scn.initial.on_ground:
+        x0[10] = 0.0
+    x0[4] = scn.initial.yaw_rad
+    return x0
+
+
+def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: VehicleConfig | None = None,
+        estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
+        faults: FaultSchedule | None = None, stop_on_flip: bool = True) -> FlightResult:
+    vehicle = vehicle or load_vehicle(scn.vehicle)
+    controller = controller or load_controller(scn.controller)
+    seed = scn.seed if seed is None else seed
+    model = Model.from_config(vehicle)
+    traj = make_trajectory(scn.reference)
+    x0 = initial_state(scn, traj)
+    faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
+    plant = Plant(vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
+    est = make_estimator(estimator, model)
+    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, make_detector(anomaly))
+    pipe.reset(x0)
+    dt = model.dt
+    n = int(round(scn.duration_s / dt))
+    nm = model.n_motors
+    rec = {k: np.full((n,) + s, np.nan) for k, s in [
+        ("t", ()), ("x", (12,)), ("x_hat", (12,)), ("ref", (4,)), ("u", (nm,)), ("theta", (nm,)),
+        ("theta_hat", (nm,)), ("y", (9,)), ("flags", (9,)), ("true_anomaly", (9,)), ("solve_ms", ()),
+        ("n_eval", ()), ("status", ())]}
+    status_code = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
+    crashed = False
+    wall0 = time.perf_counter()
+    k_end = n
+    for k in range(n):
+        t = k * dt
+        y = plant.measure()
+        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta)
+        rec["t"][k] = t
+        rec["x"][k] = plant.state
+        rec["x_hat"][k] = out.x_hat
+        rec["ref"][k] = traj.sample(t)
+        rec["u"][k] = out.u
+        rec["theta"][k] = plant.theta
+        rec["theta_hat"][k] = out.theta_hat
+        rec["y"][k] = y
+        rec["flags"][k] = out.flags
+        rec["true_anomaly"][k] = plant.last_anomaly_mask
+        rec["solve_ms"][k] = out.result.solve_ms
+        rec["n_eval"][k] = out.result.n_eval
+        rec["status"][k] = status_code[out.result.status.value]
+        plant.step(out.u, dt)
+        s = plant.state
+        if not np.all(np.isfinite(s)) or abs(s[0]) > FLIP_RAD or abs(s[2]) > FLIP_RAD:
+            crashed = True
+            if stop_on_flip:
+                k_end = k + 1
+                break
+    wall = time.perf_counter() - wall0
+    arrays = {k: v[:k_end] for k, v in rec.items()}
+    summary = summarize(arrays, crashed, wall, faults)
+    summary.update(scenario=scn.name, estimator=estimator, anomaly=anomaly, seed=seed,
+                   controller=controller.preset, fallbacks=pipe.n_fallback)
+    cfg = {"scenario": dump(scn), "controller": dump(controller), "vehicle": dump(vehicle),
+           "estimator": estimator, "anomaly": anomaly, "seed": seed}
+    return FlightResult(arrays, summary, cfg)
+
+
+def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None = None) -> dict:
+    err = a["x"][:, [6, 8, 10]] - a["ref"][:, 1:]
+    dist = np.sqrt((err ** 2).sum(axis=1))
+    t = a["t"]
+    rmse = float(np.sqrt(np.mean((err ** 2).sum(axis=1)))) if len(t) else math.nan  # eq. (14)
+    last = t >= (t[-1] - 5.0) if len(t) else np.zeros(0, bool)
+    solve = a["solve_ms"]
+    s = {
+        "rmse_xyz_m": rmse,
+        "duration_s": float(t[-1] + (t[1] - t[0])) if len(t) > 1 else 0.0,
+        "crashed": bool(crashed),
+        "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(a["x"][:, [0, 2]])))) if len(t) else math.nan,
+        "final_error_m": float(np.mean(dist[last])) if len(t) else math.nan,
+        "solve_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
+                     "max": float(np.max(solve))},
+        "wall_s": float(wall),
+        "status_counts": {name: int(np.sum(a["status"] == code)) for code, name in
+                          enumerate(["converged", "budget", "failed", "invalid_input"])},
+    }
+    th, th_hat = a["theta"], a["theta_hat"]
+    s["fault_error"] = {"mean_abs": float(np.nanmean(np.abs(th_hat - th))),
+                        "final_max_abs": float(np.nanmax(np.abs(th_hat[-1] - th[-1])))}
+    return s
+
+
+# ------------------------------------------------------------------------- saving
+def save_flight(res: FlightResult, out: str | Path, plots: bool = True) -> Path:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "arrays.npz", **res.arrays)
+    (out / "summary.json").write_text(json.dumps(res.summary, indent=2))
+    (out / "config.json").write_text(json.dumps(res.config, indent=2))
+    write_csv(res.arrays, out / "flight.csv")
+    if plots:
+        from companion.experiments import plots as P
+
+        P.plot_flight(out)
+    return out
+
+
+def write_csv(a: dict, path: Path) -> None:
+    nm = a["u"].shape[1]
+    head = (["t"] + list(STATE_NAMES) + [f"ref_{k}" for k in ("psi", "x", "y", "z")]
+            + [f"u{i + 1}" for i in range(nm)] + [f"theta{i + 1}" for i in range(nm)]
+            + [f"theta_hat{i + 1}" for i in range(nm)] + ["solve_ms", "status"])
+    cols = np.column_stack([a["t"], a["x"], a["ref"], a["u"], a["theta"], a["theta_hat"], a["solve_ms"],
+                            a["status"]])
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(head)
+        for row in cols:
+            w.writerow([f"{v:.6g}" for v in row])
+
+
+__all__ = ["fly", "save_flight", "FlightResult", "summarize", "MEAS_IDX"]
