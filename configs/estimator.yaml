@@ -1,0 +1,40 @@
+# State / actuator-fault estimator (companion.core.estimation.EstimatorConfig).
+# Units: state X = [phi phid theta thetad psi psid x xd y yd z zd] in rad, rad/s, m, m/s;
+# measurements y = [phi phid theta thetad psi psid x y z]. Variances are per filter step (dt 0.01 s).
+kind: aekf            # truth | ekf | aekf  (truth: the pipeline passes the plant state, no filter)
+
+# Process noise Q (per step). The model is the plant's own equations, so Q only has to cover
+# forward-Euler vs RK4 discretisation (~1e-4 relative per step), motor lag if configured, and the
+# change of theta between steps the adaptive law has not yet absorbed. Acceleration-level states
+# (rates, velocities) get the larger values: a 1 N unmodelled thrust change moves a rate by
+# ~0.1 rad/s per second, i.e. ~1e-3 per step -> variance 1e-6.
+q_diag: [1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6,
+         1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6]
+
+# Measurement noise R: "small sensor noise" of a good attitude/position solution:
+# angles 3 mrad std, rates 10 mrad/s, positions 1 cm. The anomaly detector raises a channel to
+# 1e4 for a step (per-step override), which makes the update ignore it.
+r_diag: [1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4]
+
+# Initial state covariance: measured states start within a few R of the truth; velocities
+# (not measured) may be off by ~0.3 m/s at start-up.
+p0_diag: [1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3,
+          1.0e-3, 1.0e-1, 1.0e-3, 1.0e-1, 1.0e-3, 1.0e-1]
+
+# Zhang's S (theta "covariance" of the adaptive law): S0 = s0 I. Public scripts use 0.1 .. 0.65;
+# 0.1 keeps the first steps calm (theta moves at most ~0.1 per unit of normalised innovation).
+s0: 0.1
+theta0: 0.0           # start healthy
+forgetting: 0.98      # lambda of the paper's Table I (memory ~ 1 / (1 - lambda) = 50 steps = 0.5 s)
+
+# Anti wind-up: S's eigenvalues are kept in [s_min, s_max]. Without a cap, S grows by 1/lambda per
+# step in every unexcited direction (saturated motor, allocation null space): x7 per second.
+s_max: 1.0
+s_min: 1.0e-9
+
+# Theta: internal estimate projected onto this box; the value handed out is clipped to `clip`.
+theta_internal: [-0.5, 1.5]
+clip: [0.0, 1.0]
+
+p_max_trace: 1.0e8    # trace(P) beyond this = diverged (status DIVERGED, reset needed)
+wrap_yaw: true        # psi innovation taken modulo 2 pi
