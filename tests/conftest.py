@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+
+from companion.config import load_controller, load_vehicle
+from companion.core.model import Model
+
+
+@pytest.fixture(scope="session")
+def vehicle():
+    return load_vehicle()
+
+
+@pytest.fixture(scope="session")
+def model(vehicle):
+    return Model.from_config(vehicle)
+
+
+@pytest.fixture(scope="session")
+def ctrl_default():
+    return load_controller("default")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)

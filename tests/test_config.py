@@ -1,0 +1,70 @@
+"""Config loading: wrong keys, types and ranges fail at load with the file and key named."""
+import pytest
+
+from companion.config import (ConfigError, ScenarioConfig, VehicleConfig, load_controller, load_scenario,
+                              load_vehicle, read_yaml, validate)
+
+
+def test_shipped_configs_load():
+    v = load_vehicle()
+    assert v.n_motors == 6 and v.mass_kg == 1.5 and v.dt_s == 0.01
+    for name in ("lemniscate", "hover", "waypoints", "asymmetric"):
+        load_scenario(name)
+    for preset in ("paper", "default"):
+        c = load_controller(preset)
+        assert c.horizon_np == 100 and c.horizon_nc == 1
+    assert load_controller("paper").state_constraint == "first"
+
+
+def test_unknown_key_named(tmp_path):
+    d = read_yaml(load_vehicle.__defaults__[0] if False else "configs/hexacopter.yaml")
+    d["mass"] = 2.0
+    with pytest.raises(ConfigError, match=r"veh.yaml: key 'mass': unknown key"):
+        validate(VehicleConfig, d, "veh.yaml")
+
+
+def test_out_of_range_named():
+    d = read_yaml("configs/hexacopter.yaml")
+    d["rotors"][2]["spin"] = "sideways"
+    d["mass_kg"] = -1
+    with pytest.raises(ConfigError) as e:
+        validate(VehicleConfig, d, "veh.yaml")
+    assert "key 'mass_kg'" in str(e.value) and "key 'rotors.2.spin'" in str(e.value)
+
+
+def test_cannot_lift():
+    d = read_yaml("configs/hexacopter.yaml")
+    d["mass_kg"] = 10.0
+    with pytest.raises(ConfigError, match="cannot lift"):
+        validate(VehicleConfig, d, "veh.yaml")
+
+
+def test_bad_yaml_and_missing_file(tmp_path):
+    p = tmp_path / "s.yaml"
+    p.write_text("name: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_scenario(p)
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_scenario(tmp_path / "nope.yaml")
+
+
+def test_scenario_checks():
+    with pytest.raises(ConfigError, match="fault steps must be in time order"):
+        validate(ScenarioConfig, {"name": "a", "duration_s": 5, "reference": {"type": "hover"},
+                                  "actuator_faults": [{"t_s": 3, "theta": [0] * 6}, {"t_s": 1, "theta": [0] * 6}]})
+    with pytest.raises(ConfigError, match=r"key 'actuator_faults.0.theta.1'"):
+        validate(ScenarioConfig, {"name": "a", "duration_s": 5, "reference": {"type": "hover"},
+                                  "actuator_faults": [{"t_s": 3, "theta": [0, 1.5, 0, 0, 0, 0]}]})
+    with pytest.raises(ConfigError, match="reference"):
+        validate(ScenarioConfig, {"name": "a", "duration_s": 5, "reference": {"type": "spiral"}})
+
+
+def test_controller_preset_errors():
+    with pytest.raises(ConfigError, match="no such preset"):
+        load_controller("nonexistent")
+
+
+def test_horizon_consistency():
+    from companion.config import NMPCConfig
+    with pytest.raises(Exception, match="horizon_nc"):
+        NMPCConfig(horizon_np=5, horizon_nc=10)

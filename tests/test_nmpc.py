@@ -1,0 +1,101 @@
+"""NMPC: exact gradients, bad input, step response, closed-loop lemniscate (paper section II-C)."""
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import NMPCConfig, dump, load_controller, load_scenario
+from companion.core.nmpc import NMPC, SolveStatus
+from companion.experiments.flight import fly
+
+
+def _cfg(**kw):
+    base = dump(load_controller("default"))
+    base.update(kw)
+    return NMPCConfig(**base)
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(horizon_nc=3, horizon_np=30, state_constraint="first"),
+                                dict(reference_preview=False, r_rate=1.0)])
+def test_gradient_matches_central_differences(model, rng, kw):
+    mpc = NMPC(model, _cfg(**kw))
+    x0 = np.zeros(12)
+    x0[[0, 1, 2, 3, 5, 7, 9, 10, 11]] = rng.normal(0, 0.3, 9)
+    x0[10] = 1.0
+    u_prev = model.hover_thrust() + rng.normal(0, 0.2, 6)
+    theta = rng.uniform(0, 0.3, 6)
+    ref = np.column_stack([np.zeros(mpc.cfg.horizon_np), np.linspace(0, 1, mpc.cfg.horizon_np),
+                           np.linspace(0, -0.5, mpc.cfg.horizon_np), np.full(mpc.cfg.horizon_np, 1.5)])
+    for _ in range(3):
+        z = np.tile(model.hover_thrust(), mpc.cfg.horizon_nc) + rng.normal(0, 0.3, mpc.nz)
+        g = np.empty(mpc.nz)
+        mpc.cost(z, x0, u_prev, theta, ref, g)
+        num = np.empty(mpc.nz)
+        h = 1e-6
+        for i in range(mpc.nz):
+            d = np.zeros(mpc.nz)
+            d[i] = h
+            num[i] = (mpc.cost(z + d, x0, u_prev, theta, ref) - mpc.cost(z - d, x0, u_prev, theta, ref)) / (2 * h)
+        assert np.allclose(g, num, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(num).max()))
+
+
+def test_cost_is_zero_grad_at_hover_on_reference(model):
+    mpc = NMPC(model, _cfg(w_state_soft=0.0, w_rate_soft=0.0))
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    u = model.hover_thrust()
+    g = np.empty(6)
+    J = mpc.cost(u, x0, u, np.zeros(6), np.array([0, 0, 0, 2.0]), g)
+    assert J == pytest.approx(0.0, abs=1e-18)
+    assert np.allclose(g, 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", ["state", "ref", "theta", "u_prev"])
+def test_non_finite_input_gives_fallback(model, bad):
+    mpc = NMPC(model, _cfg())
+    x0 = np.zeros(12)
+    x0[10] = 1
+    args = dict(x0=x0, u_prev=model.hover_thrust(), theta=np.zeros(6), ref=np.array([0, 0, 0, 1.0]))
+    key = {"state": "x0", "ref": "ref", "theta": "theta", "u_prev": "u_prev"}[bad]
+    a = args[key].copy()
+    a[0] = math.nan if bad != "ref" else math.inf
+    args[key] = a
+    res = mpc.solve(**args)
+    assert res.status is SolveStatus.INVALID_INPUT and not res.usable
+    assert np.all(np.isfinite(res.u))
+    assert np.all((res.u >= model.u_min) & (res.u <= model.u_max))
+
+
+def test_wrong_reference_shape_is_reported(model):
+    mpc = NMPC(model, _cfg())
+    res = mpc.solve(np.zeros(12), model.hover_thrust(), np.zeros(6), np.zeros((3, 4)))
+    assert res.status is SolveStatus.INVALID_INPUT and "reference" in res.message
+
+
+def test_time_budget_is_respected(model):
+    mpc = NMPC(model, _cfg(max_eval=100000, ftol_rel=1e-15, xtol_rel=1e-15))
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    res = mpc.solve(x0, model.hover_thrust(), np.zeros(6), np.array([0, 3.0, 3.0, 3.0]), budget_ms=0.2)
+    assert res.usable and np.all(np.isfinite(res.u))
+    # the guard allows one SLSQP iteration past the deadline at most; generous for shared machines
+    assert res.solve_ms < 50
+
+
+def test_step_response_settles(model):
+    scn = load_scenario("hover")  # from 1 m to a 2 m hover
+    res = fly(scn, load_controller("default"))
+    a = res.arrays
+    z = a["x"][:, 10]
+    assert not res.summary["crashed"]
+    assert abs(z[-1] - 2.0) < 0.05
+    assert np.all(np.abs(z[-200:] - 2.0) < 0.05)  # settled over the last 2 s
+    assert np.max(z) < 2.5  # bounded overshoot
+
+
+def test_closed_loop_lemniscate(model):
+    res = fly(load_scenario("lemniscate"), load_controller("default"))
+    s = res.summary
+    assert not s["crashed"]
+    assert s["rmse_xyz_m"] <= 0.3
+    assert s["status_counts"]["failed"] == 0 and s["status_counts"]["invalid_input"] == 0
