@@ -1,0 +1,251 @@
+"""Experiments III-C (ESN vs moving average under white noise, Fig. 5) and III-D (spike detection
+MCC heatmaps, Fig. 6) as pure functions, plus plotting from saved results.
+
+Inputs are measured signals as a dict ``name -> 1-D array`` with the keys ``roll`` (phi, rad),
+``roll_rate`` (phid, rad/s) and ``y`` (m), all sampled at the same rate (the paper's dt = 0.01 s).
+They are the inputs of the first ESN group (phi, phid, y); the other six channels are held at 0.
+
+Protocol (ours, the paper gives no split)
+    The first ``train_frac`` (default 0.5) of every signal is clean training data: the ESN readout
+    is RLS-trained on it from a reset (first ``washout_samples`` not used). The rest is the test
+    segment, which is where noise or spikes are added. The moving average needs no training.
+
+    * :func:`esn_noise`: for each noise level n and repeat r, white Gaussian noise of standard
+      deviation ``n * range(test signal)`` is added to the test input; both predictors make
+      one-step predictions from the reset state with the readout frozen (``adapt=False``, the
+      trained network as in the paper) and the NRMSE of eq. (16) is computed against the clean
+      next sample (``nrmse``) and, for reference, against the noisy next sample
+      (``nrmse_noisy_target``), each over the test segment after the first ``skip`` samples,
+      normalised by the range of the target used; the mean over the repeats is returned.
+    * :func:`anomaly_mcc`: spikes ``m + beta sigma`` (eq. 17, sigma = standard deviation of the
+      clean test signal) every ``period`` samples, on one signal at a time; the detector runs on
+      the test segment from a reset with its trained spread and the configured online adaptation;
+      MCC (eq. 18) of that channel's flags against the spike positions, scored after the first
+      ``skip`` samples. ``mcc[method][signal][i_beta][i_period]``: outer index beta, inner period.
+"""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
+                                    mcc, nrmse)
+
+SIGNALS = ("roll", "roll_rate", "y")
+CHANNEL = {"roll": 0, "roll_rate": 1, "y": 7}  # index in MEAS_NAMES
+LABELS = {"roll": "roll angle", "roll_rate": "roll rate", "y": "y position"}
+METHODS = ("esn", "lpf")
+
+
+def dev_signals(duration_s: float = 100.0, dt: float = 0.01, seed: int = 0,
+                noise: tuple[float, float, float] = (0.001, 0.005, 0.005)) -> dict[str, np.ndarray]:
+    """Development signals shaped like a lemniscate flight: y = 5 sin(t/3) cos(t/3) and the roll
+    that produces its lateral acceleration (phi ~ -y''/g, a few degrees) with bursts of a 1.3 Hz
+    attitude oscillation (a controller correcting), the roll rate its derivative. ``noise``: sensor
+    noise std (rad, rad/s, m). Not flight data; the real logs replace these."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s, dt)
+    y = 5.0 * np.sin(t / 3.0) * np.cos(t / 3.0)
+    ydd = -2.5 * (4.0 / 9.0) * np.sin(2.0 * t / 3.0)
+    w = 2 * np.pi * 1.3
+    env = 0.01 * np.exp(-(((t % 20.0) - 3.0) ** 2) / 4.0)
+    phi = -ydd / 9.81 + env * np.sin(w * t)
+    denv = env * (-2.0 * ((t % 20.0) - 3.0) / 4.0)
+    phid = -(-2.5 * (4.0 / 9.0) * (2.0 / 3.0) * np.cos(2.0 * t / 3.0)) / 9.81 + denv * np.sin(w * t) \
+        + env * w * np.cos(w * t)
+    out = {"roll": phi, "roll_rate": phid, "y": y}
+    for (k, v), s in zip(out.items(), noise):
+        out[k] = v + rng.normal(0.0, s, v.shape) if s > 0 else v
+    return out
+
+
+def _stack(signals: Mapping[str, np.ndarray]) -> np.ndarray:
+    missing = [s for s in SIGNALS if s not in signals]
+    if missing:
+        raise ValueError(f"signals need keys {SIGNALS}; missing {missing}")
+    n = {len(np.asarray(signals[s])) for s in SIGNALS}
+    if len(n) != 1:
+        raise ValueError(f"signals must have the same length, got {sorted(n)}")
+    Y = np.zeros((n.pop(), NY))
+    for s in SIGNALS:
+        v = np.asarray(signals[s], dtype=float)
+        if v.ndim != 1 or not np.all(np.isfinite(v)):
+            raise ValueError(f"signal {s!r} must be a finite 1-D array")
+        Y[:, CHANNEL[s]] = v
+    return Y
+
+
+def _split(Y: np.ndarray, train_frac: float, cfg: AnomalyConfig):
+    n = int(round(train_frac * Y.shape[0]))
+    if n <= cfg.washout_samples + 10 or Y.shape[0] - n < 100:
+        raise ValueError(f"{Y.shape[0]} samples are too few for train_frac={train_frac}")
+    return Y[:n], Y[n:]
+
+
+def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int = 5, seed: int = 0,
+              cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 100,
+              adapt: bool = False) -> dict:
+    """Paper III-C / Fig. 5. Returns ``{"noise": [...], "nrmse": {esn|lpf: {signal: [...]}},
+    "nrmse_noisy_target": (same), "protocol": {...}}`` (means over ``repeats``)."""
+    cfg = cfg or AnomalyConfig()
+    levels = np.round(np.arange(0, 101) * 0.01, 10) if noise_levels is None else np.asarray(noise_levels, float)
+    Y = _stack(signals)
+    train, test = _split(Y, train_frac, cfg)
+    esn = EsnPredictor(cfg).fit(train)
+    lpf = MovingAveragePredictor(cfg)
+    rng = np.random.default_rng(seed)
+    span = test.max(axis=0) - test.min(axis=0)
+    res = {m: {s: np.zeros((len(levels), repeats)) for s in SIGNALS} for m in METHODS}
+    res_n = copy.deepcopy(res)
+    for i, lvl in enumerate(levels):
+        for r in range(repeats):
+            noisy = test + rng.normal(size=test.shape) * (lvl * span)
+            for m, pred in (("esn", esn), ("lpf", lpf)):
+                p = copy.deepcopy(pred).predict_series(noisy, adapt=adapt) if adapt else \
+                    pred.predict_series(noisy, adapt=False)
+                for s in SIGNALS:
+                    c = CHANNEL[s]
+                    res[m][s][i, r] = nrmse(p[skip:, c], test[skip:, c])
+                    res_n[m][s][i, r] = nrmse(p[skip:, c], noisy[skip:, c])
+    return {
+        "noise": [float(v) for v in levels],
+        "nrmse": {m: {s: res[m][s].mean(axis=1).tolist() for s in SIGNALS} for m in METHODS},
+        "nrmse_noisy_target": {m: {s: res_n[m][s].mean(axis=1).tolist() for s in SIGNALS} for m in METHODS},
+        "protocol": {"train_frac": train_frac, "skip": skip, "repeats": repeats, "seed": seed,
+                     "adapt": adapt, "target": "clean next sample (nrmse); noisy (nrmse_noisy_target)",
+                     "noise_std": "level * range of the clean test signal",
+                     "n_train": int(train.shape[0]), "n_test": int(test.shape[0]),
+                     "config": json.loads(cfg.model_dump_json())},
+    }
+
+
+def spike_mask(n: int, period: int, start: int) -> np.ndarray:
+    mask = np.zeros(n, dtype=bool)
+    mask[start::period] = True
+    return mask
+
+
+def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, seed: int = 0,
+                cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 100) -> dict:
+    """Paper III-D / Fig. 6. Returns ``{"periods", "betas", "mcc": {esn|lpf: {signal:
+    [[per period] per beta]}}, "confusion": (same nesting, dicts), "protocol"}``.
+
+    ``seed`` seeds the ESN reservoirs (the spike positions are deterministic: every ``period``
+    samples from ``skip + period // 2``)."""
+    periods = list(range(10, 101, 10)) if periods is None else [int(p) for p in periods]
+    betas = list(range(1, 11)) if betas is None else [float(b) for b in betas]
+    base = cfg or AnomalyConfig()
+    Y = _stack(signals)
+    train, test = _split(Y, train_frac, base)
+    sigma = test.std(axis=0)
+    dets = {}
+    for m in METHODS:
+        c = base.model_copy(update={"method": m, "seed": seed})
+        dets[m] = Detector(c).train(train)
+    out = {m: {s: [[0.0] * len(periods) for _ in betas] for s in SIGNALS} for m in METHODS}
+    conf = {m: {s: [[None] * len(periods) for _ in betas] for s in SIGNALS} for m in METHODS}
+    n = test.shape[0]
+    for s in SIGNALS:
+        c = CHANNEL[s]
+        for j, per in enumerate(periods):
+            truth = spike_mask(n, per, skip + per // 2)
+            for i, beta in enumerate(betas):
+                Yt = test.copy()
+                Yt[truth, c] += beta * sigma[c]
+                for m in METHODS:
+                    det = copy.deepcopy(dets[m])
+                    det.reset()
+                    flags, _ = det.run(Yt)
+                    f, tr = flags[skip:, c], truth[skip:]
+                    out[m][s][i][j] = mcc(f, tr)
+                    conf[m][s][i][j] = {"tp": int(np.sum(f & tr)), "fp": int(np.sum(f & ~tr)),
+                                        "tn": int(np.sum(~f & ~tr)), "fn": int(np.sum(~f & tr))}
+    return {"periods": periods, "betas": betas, "mcc": out, "confusion": conf,
+            "protocol": {"nesting": "mcc[method][signal][i_beta][i_period]", "train_frac": train_frac,
+                         "skip": skip, "seed": seed, "sigma": {s: float(sigma[CHANNEL[s]]) for s in SIGNALS},
+                         "spike_start": "skip + period // 2", "n_test": int(n),
+                         "config": json.loads(base.model_dump_json())}}
+
+
+# --------------------------------------------------------------------------- summaries
+def fraction_esn_ge_lpf(res: dict, tol: float = 1e-12) -> float:
+    """Share of (signal, beta, period) cells where the ESN's MCC >= the moving average's."""
+    a = np.array([res["mcc"]["esn"][s] for s in SIGNALS])
+    b = np.array([res["mcc"]["lpf"][s] for s in SIGNALS])
+    return float(np.mean(a >= b - tol))
+
+
+def fraction_esn_below_lpf(res: dict) -> dict[str, float]:
+    """Per signal, the share of noise levels where the ESN's NRMSE < the moving average's."""
+    return {s: float(np.mean(np.array(res["nrmse"]["esn"][s]) < np.array(res["nrmse"]["lpf"][s])))
+            for s in SIGNALS}
+
+
+# --------------------------------------------------------------------------- plots
+def save_json(res: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(res, indent=1))
+    return path
+
+
+def _read(res_or_path) -> dict:
+    if isinstance(res_or_path, (str, Path)):
+        return json.loads(Path(res_or_path).read_text())
+    return res_or_path
+
+
+def plot_noise(res_or_path, png: str | Path, key: str = "nrmse") -> Path:
+    """Fig. 5: NRMSE against noise level, one panel per signal, ESN and moving average."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = _read(res_or_path)
+    noise = 100 * np.asarray(res["noise"])
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
+    for ax, s, tag in zip(axes, SIGNALS, "abc"):
+        ax.plot(noise, res[key]["esn"][s], label="ESN")
+        ax.plot(noise, res[key]["lpf"][s], label="moving average (10)")
+        ax.set_title(f"({tag}) {LABELS[s]}")
+        ax.set_xlabel("white noise [% of signal range]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("NRMSE")
+    axes[0].legend()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return Path(png)
+
+
+def plot_mcc(res_or_path, png: str | Path) -> Path:
+    """Fig. 6: MCC heatmaps, rows ESN / moving average, columns roll, roll rate, y;
+    horizontal axis beta, vertical axis spike period."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    res = _read(res_or_path)
+    periods, betas = res["periods"], res["betas"]
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7), constrained_layout=True)
+    im = None
+    for r, (m, name) in enumerate((("esn", "a) ESN"), ("lpf", "b) moving average"))):
+        for c, s in enumerate(SIGNALS):
+            ax = axes[r, c]
+            M = np.asarray(res["mcc"][m][s]).T  # rows period, columns beta
+            im = ax.imshow(M, origin="lower", vmin=-1, vmax=1, cmap="viridis", aspect="auto")
+            ax.set_xticks(range(len(betas)), [f"{b:g}" for b in betas])
+            ax.set_yticks(range(len(periods)), [str(p) for p in periods])
+            for (pi, bi), v in np.ndenumerate(M):
+                ax.text(bi, pi, f"{v:.2f}", ha="center", va="center", fontsize=6,
+                        color="k" if v > 0.3 else "w")
+            ax.set_title(f"{name}: {LABELS[s]}")
+            ax.set_xlabel("spike amplitude beta [sigma]")
+            if c == 0:
+                ax.set_ylabel("spike period [samples]")
+    fig.colorbar(im, ax=axes, shrink=0.6, label="MCC")
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+    return Path(png)
