@@ -3,13 +3,14 @@
 # measurements y = [phi phid theta thetad psi psid x y z]. Variances are per filter step (dt 0.01 s).
 kind: aekf            # truth | ekf | aekf  (truth: the pipeline passes the plant state, no filter)
 
-# Process noise Q (per step). The model is the plant's own equations, so Q only has to cover
-# forward-Euler vs RK4 discretisation (~1e-4 relative per step), motor lag if configured, and the
-# change of theta between steps the adaptive law has not yet absorbed. Acceleration-level states
-# (rates, velocities) get the larger values: a 1 N unmodelled thrust change moves a rate by
-# ~0.1 rad/s per second, i.e. ~1e-3 per step -> variance 1e-6.
-q_diag: [1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6,
-         1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6, 1.0e-8, 1.0e-6]
+# Process noise Q (per step). The model is the plant's own equations, so Q covers forward-Euler
+# vs RK4 discretisation, motor lag if configured, and above all the fault change the adaptive law
+# has not absorbed yet: a 0.1 step fault on one motor is a 0.25 N error, i.e. ~2e-3 rad/s per step
+# on a rate and ~2e-4 m/s on a velocity. Angles and positions are integrals of those: 1e-8.
+# Measured (docs/estimation.md): 1e-5 on rates and velocities settles theta faster than 1e-6 or
+# 1e-7 (a smaller Q makes the filter explain the fault with the state, e.g. a drifting zd).
+q_diag: [1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5,
+         1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5]
 
 # Measurement noise R: "small sensor noise" of a good attitude/position solution:
 # angles 3 mrad std, rates 10 mrad/s, positions 1 cm. The anomaly detector raises a channel to
