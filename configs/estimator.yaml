@@ -22,15 +22,20 @@ r_diag: [1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4]
 p0_diag: [1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3,
           1.0e-3, 1.0e-1, 1.0e-3, 1.0e-1, 1.0e-3, 1.0e-1]
 
-# Zhang's S (theta "covariance" of the adaptive law): S0 = s0 I. Public scripts use 0.1 .. 0.65;
-# 0.1 keeps the first steps calm (theta moves at most ~0.1 per unit of normalised innovation).
-s0: 0.1
+# Zhang's S (theta "covariance" of the adaptive law): S0 = s0 I. Public scripts use 0.1 .. 0.65.
+# Ours is 0.03 = s_max (below): under excitation S settles far below either value, so convergence
+# is unchanged (measured: identical times for s_max 0.03 / 0.1 / 0.3), while in unexcited
+# directions a smaller S means a smaller gain, i.e. less noise-driven wandering.
+s0: 0.03
 theta0: 0.0           # start healthy
 forgetting: 0.98      # lambda of the paper's Table I (memory ~ 1 / (1 - lambda) = 50 steps = 0.5 s)
 
 # Anti wind-up: S's eigenvalues are kept in [s_min, s_max]. Without a cap, S grows by 1/lambda per
-# step in every unexcited direction (saturated motor, allocation null space): x7 per second.
-s_max: 1.0
+# step in every unexcited direction (saturated motor, allocation null space): x7 per second,
+# measured 2.4e3 after 5 s and 5.9e7 after 10 s of hover. Measured (benchmarks/aekf.py
+# --convergence, hover only, no excitation): worst final theta error 0.20 with s_max 0.03 against
+# 0.93 with 0.1 or 0.3 (the estimate wanders along the unidentifiable directions to the box).
+s_max: 0.03
 s_min: 1.0e-9
 
 # Theta: internal estimate projected onto this box; the value handed out is clipped to `clip`.

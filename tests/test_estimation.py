@@ -305,7 +305,7 @@ def test_without_cap_S_winds_up():
     u = MODEL.hover_thrust()
     for _ in range(500):
         est.step(x0[MEAS_IDX], u)
-    assert np.linalg.eigvalsh(est.S)[-1] > 1e3
+    assert np.linalg.eigvalsh(est.S)[-1] > 1e4 * CFG.s_max  # 0.98^-500 = 2.4e4
 
 
 def test_config_validation():

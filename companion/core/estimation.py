@@ -193,6 +193,7 @@ def _clip_eig(S, s_min, s_max):
                 for k in range(n):
                     t += V[i, k] * w[k] * V[j, k]
                 S[i, j] = t
+        _symmetrise(S)
     return changed
 
 
