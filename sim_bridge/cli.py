@@ -1,0 +1,155 @@
+"""``sim-bridge``: a MAVLink hexacopter that behaves like PX4 to a companion, MAVSDK or a GCS."""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from companion.config import ConfigError, load_scenario, load_vehicle
+from sim_bridge.link import Link, LinkError, Tlog
+from sim_bridge.params import PARAM_DEFS
+from sim_bridge.settings import LinkConfig, load_settings
+from sim_bridge.simulator import Simulator
+
+log = logging.getLogger("sim_bridge")
+
+EPILOG = """\
+connection strings (pymavlink):
+  udpout:HOST:PORT     send to HOST:PORT, receive replies on the bound port (--bind); PX4 SITL
+                       style default: udpout:127.0.0.1:14540 bound to 14580, so a companion uses
+                       udpin:0.0.0.0:14540 and MAVSDK udpin://0.0.0.0:14540
+  udpin:HOST:PORT      listen; answer whoever sends
+  tcp:HOST:PORT        connect to a TCP server;   tcpin:HOST:PORT  listen for one TCP client
+  /dev/ttyUSB0,921600  serial device and baud rate (a pty works)
+
+clocks:
+  lockstep   each setpoint (SET_ACTUATOR_CONTROL_TARGET / SET_ATTITUDE_TARGET) advances physics
+             by --dt and the telemetry for the new state goes out; without setpoints for
+             --fallback seconds the clock follows the wall (disarmed on the ground: telemetry
+             only, the plant stands still). Deterministic for a seed and a deterministic client.
+  realtime   physics at 1/--dt Hz on the wall clock; setpoints are held between arrivals.
+
+setpoints: SET_ACTUATOR_CONTROL_TARGET group 0, controls 0..5 in 0..1 -> thrust curve
+  (THR_MDL_FAC, SIM_THR_MIN_N, SIM_THR_MAX_N; default linear 0..8 N) = MAVSDK set_actuator_control;
+  SET_ATTITUDE_TARGET body rates (and/or attitude) + thrust 0..1 through the simulator's rate
+  controller and allocation (what stock PX4 >= 1.14 accepts). NaN/inf/out of range: dropped, counted.
+
+parameters (PARAM protocol; set at start with --param NAME=VALUE):
+""" + "\n".join(f"  {d.name:<17}{d.default:<7g}{d.doc}" for d in PARAM_DEFS) + """
+
+examples:
+  sim-bridge                                  # PX4 SITL ports, lockstep, GCS link to 14550
+  sim-bridge --clock realtime --scenario sim_motor_fault.yaml --ground-truth gt.csv --tlog sim.tlog
+  sim-bridge --link /dev/ttyUSB0,921600 --no-gcs
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-bridge", description=__doc__, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="settings YAML (default configs/sim_bridge.yaml)")
+    p.add_argument("--link", help="onboard (companion) link connection string (default udpout:127.0.0.1:14540)")
+    p.add_argument("--bind", type=int, help="local UDP port of a udpout: onboard link (default 14580; 0 = any)")
+    p.add_argument("--gcs", help="ground-station link connection string (default udpout:127.0.0.1:14550)")
+    p.add_argument("--gcs-bind", type=int, help="local UDP port of a udpout: GCS link (default 18570; 0 = any)")
+    p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--extra-link", action="append", default=[], metavar="URL",
+                   help="another link with the onboard stream profile (repeatable)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode (default lockstep)")
+    p.add_argument("--dt", type=float, help="physics step [s] (default 0.01)")
+    p.add_argument("--fallback", type=float, help="lockstep: wall seconds without setpoints before "
+                   "the clock follows the wall (default 0.05)")
+    p.add_argument("--seed", type=int, help="random seed (default: the scenario's, else 0)")
+    p.add_argument("--vehicle", help="vehicle YAML (default hexacopter.yaml)")
+    p.add_argument("--scenario", help="scenario YAML: actuator fault schedule and sensor faults")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
+    p.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
+                   help="default stream rate, e.g. ATTITUDE=250 (0 = off)")
+    p.add_argument("--ground-truth", metavar="CSV", help="write the true state after every physics step")
+    p.add_argument("--tlog", metavar="FILE", help="write a .tlog of all links")
+    p.add_argument("--duration", type=float, help="stop after this many wall seconds")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="-v info, -vv debug")
+    return p
+
+
+def _pairs(items, what):
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep:
+            raise ConfigError(f"--{what} {it!r}: expected NAME=VALUE")
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ConfigError(f"--{what} {it!r}: {v!r} is not a number") from None
+    return out
+
+
+def make_simulator(args) -> Simulator:
+    base = load_settings(args.config)
+    over: dict = {"clock": args.clock, "dt_s": args.dt, "lockstep_fallback_s": args.fallback,
+                  "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario}
+    if args.link or args.bind is not None:
+        over["onboard"] = LinkConfig(url=args.link or base.onboard.url,
+                                     bind_port=args.bind if args.bind is not None else
+                                     (base.onboard.bind_port if not args.link else None))
+    if args.no_gcs:
+        over["gcs"] = None
+    elif args.gcs or args.gcs_bind is not None:
+        g = base.gcs or LinkConfig(url="udpout:127.0.0.1:14550", profile="normal")
+        over["gcs"] = LinkConfig(url=args.gcs or g.url, profile="normal",
+                                 bind_port=args.gcs_bind if args.gcs_bind is not None else
+                                 (g.bind_port if not args.gcs else None))
+    if args.extra_link:
+        over["extra_links"] = [*base.extra_links, *[LinkConfig(url=u) for u in args.extra_link]]
+    if args.param:
+        over["params"] = {**base.params, **_pairs(args.param, "param")}
+    if args.rate:
+        over["stream_rates_hz"] = {**base.stream_rates_hz, **_pairs(args.rate, "rate")}
+    data = base.model_dump()
+    data.update({k: (v.model_dump() if hasattr(v, "model_dump") else
+                     [x.model_dump() for x in v] if isinstance(v, list) else v)
+                 for k, v in over.items() if v is not None or k == "gcs"})
+    from companion.config import validate
+    from sim_bridge.settings import SimBridgeConfig
+    try:
+        settings = validate(SimBridgeConfig, data, args.config or "sim-bridge options")
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    vehicle = load_vehicle(settings.vehicle)
+    scenario = load_scenario(settings.scenario) if settings.scenario else None
+    tlog = Tlog(args.tlog) if args.tlog else None
+    links = []
+    bind0 = lambda b: None if b is None or b == 0 else b  # noqa: E731
+    specs = [("onboard", settings.onboard)] + ([("gcs", settings.gcs)] if settings.gcs else []) + \
+            [(f"extra{i}", lc) for i, lc in enumerate(settings.extra_links)]
+    for name, lc in specs:
+        links.append(Link(name, lc.url, bind0(lc.bind_port), lc.profile, tlog))
+    try:
+        return Simulator(settings, vehicle, scenario, links, ground_truth_path=args.ground_truth)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        sim = make_simulator(args)
+    except (ConfigError, LinkError) as err:
+        print(f"sim-bridge: {err}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, lambda *_: sim.stop())
+    try:
+        sim.run(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

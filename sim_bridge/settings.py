@@ -1,0 +1,68 @@
+"""Simulator settings: validated, frozen, from ``configs/sim_bridge.yaml`` and the command line."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from companion.config import CONFIG_DIR, ConfigError, FiniteFloat, PosFloat, _Frozen, read_yaml, validate
+from sim_bridge.params import PARAM_DEFS
+from sim_bridge.streams import STREAMS
+
+DEFAULT_FILE = CONFIG_DIR / "sim_bridge.yaml"
+
+
+class LinkConfig(_Frozen):
+    url: str = Field(description="pymavlink connection string")
+    bind_port: int | None = Field(None, ge=0, le=65535, description="local UDP port for udpout:")
+    profile: Literal["onboard", "normal"] = "onboard"
+
+
+class HomeConfig(_Frozen):
+    lat_deg: FiniteFloat = Field(47.397742, ge=-90, le=90)
+    lon_deg: FiniteFloat = Field(8.545594, ge=-180, le=180)
+    alt_m: FiniteFloat = 488.0
+
+
+class SimBridgeConfig(_Frozen):
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    dt_s: PosFloat = Field(0.01, le=0.1)
+    lockstep_fallback_s: PosFloat = Field(0.05, le=5.0, description="wall time without setpoints before "
+                                          "the lockstep clock falls back to real time")
+    seed: int | None = None
+    vehicle: str = "hexacopter.yaml"
+    scenario: str | None = None
+    onboard: LinkConfig = LinkConfig(url="udpout:127.0.0.1:14540", bind_port=14580)
+    gcs: LinkConfig | None = LinkConfig(url="udpout:127.0.0.1:14550", bind_port=18570, profile="normal")
+    extra_links: list[LinkConfig] = []
+    params: dict[str, float] = {}
+    stream_rates_hz: dict[str, float] = {}
+    home: HomeConfig = HomeConfig()
+
+    def model_post_init(self, _ctx) -> None:
+        names = {d.name for d in PARAM_DEFS}
+        for k in self.params:
+            if k not in names:
+                raise ValueError(f"params: unknown parameter {k!r} (have {sorted(names)})")
+        for k in self.stream_rates_hz:
+            if k not in STREAMS:
+                raise ValueError(f"stream_rates_hz: unknown stream {k!r} (have {sorted(STREAMS)})")
+
+
+def load_settings(path: str | Path | None = None, **overrides) -> SimBridgeConfig:
+    """Settings from YAML (default ``configs/sim_bridge.yaml`` if present), then overrides."""
+    data: dict = {}
+    src = "<defaults>"
+    p = Path(path) if path is not None else DEFAULT_FILE
+    if path is not None or p.exists():
+        raw = read_yaml(p)
+        if raw is not None and not isinstance(raw, dict):
+            raise ConfigError(f"{p}: expected a mapping at the top level")
+        data = dict(raw or {})
+        src = str(p)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return validate(SimBridgeConfig, data, src)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None

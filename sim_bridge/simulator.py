@@ -1,0 +1,462 @@
+"""The simulator shell: plant + vehicle state machine + links, on a lockstep or real-time clock.
+
+:class:`Simulator` owns the plant (:class:`sim_bridge.physics.Plant`), the PX4-like
+:class:`~sim_bridge.vehicle.Vehicle`, the :class:`~sim_bridge.control.FlightController` and one
+:class:`~sim_bridge.link.Link` (with its own stream scheduler) per connection. ``handle()`` and
+``step()`` do no socket I/O of their own beyond ``link.send``, so tests can drive them with fake
+links; ``run()`` is the select loop.
+
+Clocks (``now_us`` is the vehicle's boot clock, ``plant.t`` the scenario time):
+- lockstep: each setpoint message advances the plant by one ``dt`` and the telemetry due at the
+  new time goes out at once. If no setpoint arrives for ``lockstep_fallback_s`` of wall time the
+  clock falls back to real time: while armed or airborne the plant keeps stepping (so a setpoint
+  loss still ends in the failsafe); while disarmed on the ground only the boot clock and the
+  telemetry advance (the plant, its noise generator and the scenario time stand still), so a
+  flight driven by a deterministic client is identical run to run.
+- realtime: the plant steps every ``dt`` on the wall clock, commands are held between arrivals.
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import select
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+
+from companion.config import ScenarioConfig, VehicleConfig
+from companion.core.model import STATE_NAMES
+from sim_bridge import control as ctl
+from sim_bridge.link import COMPID, SYSID, Link
+from sim_bridge.params import ParamStore
+from sim_bridge.physics import FaultSchedule, Plant
+from sim_bridge.settings import SimBridgeConfig
+from sim_bridge.streams import STREAMS, StreamScheduler
+from sim_bridge.telemetry import Home, Snapshot, TelemetryBuilder
+from sim_bridge.vehicle import ACCEPTED, DENIED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
+
+log = logging.getLogger(__name__)
+
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_SLOW = 0, 1, 5
+SETPOINT_TYPES = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
+IGNORED_TYPES = {"HEARTBEAT", "MANUAL_CONTROL", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS",
+                 "COMMAND_ACK", "PING"}
+
+
+class GroundTruth:
+    """CSV of the true state after every physics step (t, state, motor commands, faults, mode)."""
+
+    def __init__(self, path, n_motors: int):
+        self.f = open(path, "w", newline="")
+        self.w = csv.writer(self.f)
+        self.w.writerow(["t_s", "boot_us", *STATE_NAMES, *[f"u{i + 1}_n" for i in range(n_motors)],
+                         *[f"theta{i + 1}" for i in range(n_motors)], "armed", "mode"])
+
+    def write(self, t, now_us, X, u, theta, armed, mode) -> None:
+        self.w.writerow([repr(round(t, 9)), now_us, *map(repr, X.tolist()), *map(repr, u.tolist()),
+                         *map(repr, theta.tolist()), int(armed), mode])
+
+    def close(self) -> None:
+        self.f.close()
+
+
+class Simulator:
+    def __init__(self, settings: SimBridgeConfig, vehicle_cfg: VehicleConfig,
+                 scenario: ScenarioConfig | None = None, links: list[Link] | None = None,
+                 ground_truth_path=None):
+        self.settings = settings
+        self.vcfg = vehicle_cfg
+        self.scenario = scenario
+        self.dt = settings.dt_s
+        self.dt_us = int(round(settings.dt_s * 1e6))
+        seed = settings.seed if settings.seed is not None else (scenario.seed if scenario else 0)
+        self.seed = seed
+        self.params = ParamStore({"SIM_THR_MIN_N": vehicle_cfg.thrust_min_n,
+                                  "SIM_THR_MAX_N": vehicle_cfg.thrust_max_n, **settings.params})
+        n = vehicle_cfg.n_motors
+        faults = FaultSchedule(scenario.actuator_faults if scenario else None, n)
+        x0 = np.zeros(12)
+        if scenario is not None:
+            x0[4] = scenario.initial.yaw_rad  # on the ground at home, heading from the scenario
+        self.plant = Plant(vehicle_cfg, scenario.plant if scenario else None, faults, seed, x0,
+                           scenario.sensor_faults if scenario else None)
+        self.vehicle = Vehicle(self.params)
+        self.fc = ctl.FlightController(vehicle_cfg, self.params)
+        self.home = Home(settings.home.lat_deg, settings.home.lon_deg, settings.home.alt_m)
+        self.links: list[Link] = []
+        self.schedulers: dict[int, StreamScheduler] = {}
+        self.builders: dict[int, TelemetryBuilder] = {}
+        for link in links or []:
+            self.add_link(link)
+        self.counters: Counter = Counter()
+        self.now_us = 0
+        self.setpoint: ctl.ActuatorSetpoint | ctl.AttitudeSetpoint | None = None
+        self.u_cmd = np.zeros(n)
+        self.y = self.plant.measure()
+        self.snapshot = self._snapshot()
+        self._measured = None
+        self._last_output = Output.OFF
+        self.gt = GroundTruth(ground_truth_path, n) if ground_truth_path else None
+        self.jitter_s: list[float] = []
+        self.steps = 0
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ setup
+    def add_link(self, link: Link) -> None:
+        self.links.append(link)
+        self.schedulers[id(link)] = StreamScheduler(link.profile, self.settings.stream_rates_hz)
+        self.builders[id(link)] = TelemetryBuilder(link.mav, self.home if hasattr(self, "home") else Home(),
+                                                   self.vcfg.gravity_mps2, self.vcfg.mass_kg)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        if self.gt:
+            self.gt.close()
+            self.gt = None
+        for link in self.links:
+            link.close()
+            if link.tlog is not None:
+                link.tlog.close()
+                link.tlog = None
+
+    def stats(self) -> dict:
+        out = dict(self.counters)
+        for link in self.links:
+            for k, v in link.counters.items():
+                out[f"{link.name}.{k}"] = v
+        out["steps"] = self.steps
+        return out
+
+    # ------------------------------------------------------------------ physics
+    def _on_ground(self) -> bool:
+        X = self.plant.state
+        return bool(X[10] <= 0.02 and abs(X[11]) < 0.5)
+
+    def _sensors_ok(self) -> bool:
+        return bool(np.all(np.isfinite(self.y)))
+
+    def _motor_command(self) -> np.ndarray:
+        X = self.plant.state
+        out = self.vehicle.output()
+        if out != self._last_output:
+            self.fc.hold_pos = None  # re-capture the hold point on a mode change
+            if out is Output.TAKEOFF:
+                self.fc.capture_hold(X, z=self.params["MIS_TAKEOFF_ALT"])
+            self._last_output = out
+        if out is Output.OFF:
+            return self.fc.off()
+        if out is Output.IDLE:
+            return self.fc.idle()
+        if out is Output.OFFBOARD:
+            sp = self.setpoint
+            if isinstance(sp, ctl.ActuatorSetpoint):
+                return self.fc.from_actuator(sp)
+            if isinstance(sp, ctl.AttitudeSetpoint):
+                return self.fc.from_attitude(X, sp)
+            return self.fc.idle()
+        if out is Output.LAND:
+            return self.fc.land(X)
+        return self.fc.hold(X)  # HOLD and TAKEOFF (hold point at the takeoff altitude)
+
+    def step(self) -> None:
+        """One physics step of dt, the vehicle's timers, ground truth, then due telemetry."""
+        u = self._motor_command()
+        if not np.all(np.isfinite(u)):  # never hand the plant a NaN, whatever went wrong above
+            self.counters["nonfinite_commands"] += 1
+            u = self.fc.idle()
+        self.u_cmd = u
+        self.plant.step(u, self.dt)
+        self.now_us += self.dt_us
+        self.steps += 1
+        self.y = self.plant.measure()
+        X = self.plant.state
+        at_alt = self.fc.hold_pos is not None and abs(X[10] - self.fc.hold_pos[2]) < 0.2
+        self.vehicle.update(self.now_us, self._on_ground(), at_takeoff_alt=at_alt)
+        if self.gt:
+            self.gt.write(self.plant.t, self.now_us, X, u, self.plant.theta, self.vehicle.armed,
+                          self.vehicle.mode_name)
+        self.snapshot = self._snapshot()
+        self._measured = None
+        self.emit()
+
+    def idle_tick(self) -> None:
+        """Lockstep fallback while disarmed on the ground: boot clock and telemetry only."""
+        self.now_us += self.dt_us
+        self.vehicle.update(self.now_us, self._on_ground())
+        self.snapshot.now_us = self.now_us
+        self.emit()
+
+    def _snapshot(self) -> Snapshot:
+        p = self.plant
+        thrust = float(np.sum(p.u_act * (1.0 - p.theta)))
+        return Snapshot(self.now_us, p.state.copy(), self.y, thrust, self._on_ground())
+
+    # ------------------------------------------------------------------ telemetry
+    def emit(self) -> None:
+        for link in self.links:
+            due = self.schedulers[id(link)].due(self.now_us)
+            if due:
+                self._send_streams(link, due)
+
+    def _send_streams(self, link: Link, names) -> None:
+        b = self.builders[id(link)]
+        if self._measured is None:
+            self._measured = b.measured(self.snapshot)
+        prearm = self.vehicle.prearm_ok(self.now_us, self._sensors_ok()) or self.vehicle.armed
+        for name in names:
+            msg = b.build(name, self.snapshot, self._measured, self.vehicle, prearm)
+            if msg is None:
+                self.counters[f"dropped_{name}"] += 1
+                continue
+            link.send(msg)
+
+    # ------------------------------------------------------------------ input
+    def handle(self, link: Link, msg) -> bool:
+        """Act on one received message; True when it was a setpoint (lockstep steps on it)."""
+        t = msg.get_type()
+        try:
+            if t in SETPOINT_TYPES:
+                self._handle_setpoint(msg)
+                return True
+            if t in ("COMMAND_LONG", "COMMAND_INT"):
+                self._handle_command(link, msg)
+            elif t.startswith("PARAM_"):
+                self._handle_param(link, msg)
+            elif t == "TIMESYNC":
+                if msg.tc1 == 0:
+                    link.send(link.mav.timesync_encode(time.monotonic_ns() if self.settings.clock == "realtime"
+                                                       else self.now_us * 1000, msg.ts1))
+            elif t not in IGNORED_TYPES:
+                self.counters["ignored_messages"] += 1
+                log.debug("ignored %s from %d/%d", t, msg.get_srcSystem(), msg.get_srcComponent())
+        except Exception:  # a handler bug must not take the vehicle down
+            self.counters["handler_errors"] += 1
+            log.exception("error handling %s", t)
+        return False
+
+    @staticmethod
+    def _for_us(msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, SYSID) and tc in (0, COMPID)
+
+    def _handle_setpoint(self, msg) -> None:
+        if not self._for_us(msg):
+            self.counters["other_target"] += 1
+            return
+        try:
+            if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+                sp = ctl.parse_actuator_target(msg.group_mlx, list(msg.controls), self.vcfg.n_motors)
+            else:
+                sp = ctl.parse_attitude_target(msg.type_mask, list(msg.q),
+                                               [msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate],
+                                               msg.thrust)
+        except ctl.SetpointError as err:
+            self.counters["rejected_setpoints"] += 1
+            log.warning("setpoint rejected: %s", err)
+            return
+        self.counters["setpoints"] += 1
+        self.setpoint = sp
+        self.vehicle.on_setpoint(self.now_us)
+
+    def _ack(self, link: Link, msg, result: int) -> None:
+        self.counters[f"ack_{result}"] += 1
+        link.send(link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                              msg.get_srcComponent()))
+
+    def _handle_command(self, link: Link, msg) -> None:
+        if not self._for_us(msg):
+            self.counters["other_target"] += 1
+            return
+        self.counters["commands"] += 1
+        if msg.get_type() == "COMMAND_INT":
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+        else:
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        cmd = msg.command
+        v, now = self.vehicle, self.now_us
+        follow = None
+        if any(isinstance(x, float) and math.isnan(x) for x in p[:3]) and cmd in (400, 176, 511, 512, 420):
+            result = DENIED
+        elif cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
+            result = v.arm(now, p[0] > 0.5, force=int(p[1]) == 21196, sensors_ok=self._sensors_ok())
+        elif cmd == 176:  # MAV_CMD_DO_SET_MODE
+            result = v.set_mode(now, p[0], p[1], p[2])
+        elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
+            ok = self.schedulers[id(link)].set_interval(int(p[0]), p[1], now)
+            result = ACCEPTED if ok else DENIED
+        elif cmd == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
+            iv = self.schedulers[id(link)].get_interval_us(int(p[0]))
+            result = ACCEPTED
+            follow = link.mav.message_interval_encode(int(p[0]), iv)
+        elif cmd in (512, 520):  # MAV_CMD_REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES
+            mid = 148 if cmd == 520 else int(p[0])
+            follow = self._requested(link, mid)
+            result = ACCEPTED if follow is not None else DENIED
+        elif cmd == 420:  # MAV_CMD_INJECT_FAILURE
+            result = self._inject_failure(p)
+        elif cmd == 21:  # MAV_CMD_NAV_LAND
+            result = v.set_mode(now, 1, 4, 6) if v.armed else TEMPORARILY_REJECTED
+        elif cmd == 22:  # MAV_CMD_NAV_TAKEOFF
+            result = v.set_mode(now, 1, 4, 2)
+        else:
+            result = UNSUPPORTED
+            self.counters["unsupported_commands"] += 1
+        self._ack(link, msg, result)
+        if follow is not None:
+            link.send(follow)
+
+    def _requested(self, link: Link, mid: int):
+        b = self.builders[id(link)]
+        if mid == 148:
+            return b.autopilot_version()
+        if mid == 242:
+            return b.home_position(self.now_us)
+        for name, (sid, _, _) in STREAMS.items():
+            if sid == mid:
+                if self._measured is None:
+                    self._measured = b.measured(self.snapshot)
+                return b.build(name, self.snapshot, self._measured, self.vehicle,
+                               self.vehicle.prearm_ok(self.now_us, self._sensors_ok()))
+        return None
+
+    def _inject_failure(self, p) -> int:
+        if int(self.params["SYS_FAILURE_EN"]) != 1:
+            return DENIED
+        unit, ftype, inst = int(p[0]), int(p[1]), int(p[2])
+        n = self.vcfg.n_motors
+        if unit != FAILURE_UNIT_SYSTEM_MOTOR:
+            return UNSUPPORTED
+        if not 0 <= inst <= n:
+            return DENIED
+        theta = {FAILURE_TYPE_OK: 0.0, FAILURE_TYPE_OFF: 1.0,
+                 FAILURE_TYPE_SLOW: self.params["SIM_FAIL_SLOW"]}.get(ftype)
+        if theta is None:
+            return UNSUPPORTED
+        idx = range(n) if inst == 0 else [inst - 1]
+        for i in idx:
+            self.plant.faults.extra[i] = theta
+        log.info("t=%.3f s injected motor failure type %d on %s (theta=%.2f)", self.plant.t, ftype,
+                 "all motors" if inst == 0 else f"motor {inst}", theta)
+        return ACCEPTED
+
+    def _handle_param(self, link: Link, msg) -> None:
+        t = msg.get_type()
+        if t not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            self.counters["ignored_messages"] += 1
+            return
+        if not self._for_us(msg):
+            self.counters["other_target"] += 1
+            return
+        ps = self.params
+        if t == "PARAM_REQUEST_LIST":
+            names = ps.names
+        elif t == "PARAM_REQUEST_READ":
+            name = msg.param_id if msg.param_index < 0 else (
+                ps.names[msg.param_index] if msg.param_index < len(ps) else None)
+            if name not in ps.defs:
+                self.counters["unknown_params"] += 1
+                return  # PX4 stays silent on an unknown parameter
+            names = [name]
+        else:
+            name = msg.param_id
+            if name not in ps.defs:
+                self.counters["unknown_params"] += 1
+                return
+            if not ps.set_from_wire(name, msg.param_value, msg.param_type):
+                self.counters["rejected_params"] += 1
+                log.warning("PARAM_SET %s = %r rejected", name, msg.param_value)
+            names = [name]  # echo the (possibly unchanged) value, as PX4 does
+        for name in names:
+            pid, val, ptype, count, index = ps.wire(name)
+            link.send(link.mav.param_value_encode(pid.encode(), val, ptype, count, index))
+
+    # ------------------------------------------------------------------ loops
+    def poll(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s for input, handle it; returns setpoints seen. Lockstep steps
+        the plant once per setpoint as it is handled."""
+        fds = {}
+        for link in self.links:
+            fd = link.fileno()
+            if fd is not None:
+                fds[fd] = link
+        try:
+            ready, _, _ = select.select(list(fds), [], [], max(0.0, timeout)) if fds else ([], [], [])
+        except (OSError, ValueError):
+            ready = list(fds)
+            time.sleep(max(0.0, min(timeout, 0.01)))
+        if not fds:
+            time.sleep(max(0.0, timeout))
+        n_sp = 0
+        for fd in ready:
+            link = fds[fd]
+            for msg in link.read():
+                if self.handle(link, msg):
+                    n_sp += 1
+                    if self.settings.clock == "lockstep":
+                        self.step()
+        return n_sp
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Serve until :meth:`stop` (or ``duration_s`` of wall time)."""
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        log.info("simulator running: clock=%s dt=%.3f s seed=%d links=%s", self.settings.clock, self.dt,
+                 self.seed, [f"{l.name}={l.spec}" for l in self.links])
+        self.emit()
+        if self.settings.clock == "realtime":
+            self._run_realtime(t_end)
+        else:
+            self._run_lockstep(t_end)
+        log.info("simulator stopped: %s", self.stats())
+
+    def _run_lockstep(self, t_end) -> None:
+        fallback = self.settings.lockstep_fallback_s
+        last_sp = time.monotonic()
+        next_tick = None
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            now = time.monotonic()
+            if next_tick is None and now - last_sp >= fallback:
+                next_tick = now
+            timeout = 0.05 if next_tick is None else next_tick - now
+            if next_tick is None:
+                timeout = min(timeout, last_sp + fallback - now)
+            if self.poll(timeout) > 0:
+                last_sp = time.monotonic()
+                next_tick = None
+                continue
+            now = time.monotonic()
+            if next_tick is not None and now >= next_tick:
+                if self.vehicle.armed or not self._on_ground():
+                    self.step()
+                else:
+                    self.idle_tick()
+                next_tick += self.dt
+                if now - next_tick > 0.5:  # fell far behind (suspended): re-phase
+                    next_tick = now + self.dt
+
+    def _run_realtime(self, t_end) -> None:
+        t0 = time.monotonic()
+        k = 1
+        while not self._stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            deadline = t0 + k * self.dt
+            while True:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                # select() for input until just before the deadline, then spin the last bit.
+                if remaining > 0.0005:
+                    self.poll(remaining - 0.0003)
+            late = time.monotonic() - deadline
+            self.jitter_s.append(late)
+            if len(self.jitter_s) > 200_000:
+                del self.jitter_s[:100_000]
+            self.step()
+            k += 1
+            if late > 0.5:  # suspended: re-phase rather than run a burst of steps
+                t0, k = time.monotonic(), 1
