@@ -41,9 +41,10 @@ Detection rule (the paper names none; ours)
       sqrt(pi/2) so that it estimates a Gaussian standard deviation; it is updated only with
       accepted samples, so a spike cannot raise its own threshold;
     * the channel is flagged when ``|delta| > k_sigma * s + spread_floor``;
-    * peaks are short: after ``max_consecutive`` consecutive finite flagged samples the next one
-      is accepted (the signal has really moved; the predictor re-synchronises instead of locking
-      out the channel for ever);
+    * peaks are short: after ``max_consecutive`` consecutive finite flagged samples the signal has
+      really moved (a level change, not a peak): that channel's next ``resync_samples`` samples
+      are accepted unscreened while the predictor re-synchronises, instead of locking the channel
+      out for ever (a persistent bias is therefore not an anomaly for this rule);
     * during the first ``warmup_samples`` after a reset only non-finite samples are flagged.
 
     A flagged sample never enters the predictor: the prediction is fed instead (for the ESN the
@@ -104,7 +105,8 @@ class AnomalyConfig(_Frozen):
     spread_rate: float = Field(0.01, gt=0, le=1)
     spread_floor: float = Field(1e-5, ge=0, description="added to the threshold, normalised units")
     max_consecutive: int = Field(5, ge=1)
-    warmup_samples: int = Field(20, ge=0)
+    resync_samples: int = Field(200, ge=0, description="samples accepted unscreened after a level change")
+    warmup_samples: int = Field(300, ge=0, description="after a reset only non-finite samples are flagged (reservoir transient, 3 s at 100 Hz)")
     flagged_variance: float = Field(1e4, gt=0)
 
     @property
@@ -243,10 +245,11 @@ def _esn_advance(m9, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, lam
 def _screen(yn, pred, spread, consec, n_seen, prm, iprm, flags, m, delta):
     """The detection rule on one normalised sample. Writes flags, accepted values m and delta.
 
-    prm = [k_sigma, spread_rate, spread_floor, ...]; iprm = [warmup, max_consecutive, ...].
+    prm = [k_sigma, spread_rate, spread_floor, ...]; iprm = [warmup, max_consecutive, ., ., resync].
+    consec[c] > 0: consecutive flags; < 0: re-synchronisation samples left.
     """
     k_sigma, rate, floor = prm[0], prm[1], prm[2]
-    warm, maxc = iprm[0], iprm[1]
+    warm, maxc, resync = iprm[0], iprm[1], iprm[4]
     for c in range(yn.shape[0]):
         v = yn[c]
         if not np.isfinite(v):
@@ -259,15 +262,20 @@ def _screen(yn, pred, spread, consec, n_seen, prm, iprm, flags, m, delta):
         ad = abs(d)
         thr = k_sigma * _SQRT_HALF_PI * spread[c] + floor
         flag = False
-        if n_seen >= warm and ad > thr:
+        if consec[c] < 0:  # re-synchronising after a level change: accept
+            consec[c] += 1
+        elif n_seen >= warm and ad > thr:
             if consec[c] < maxc:
                 flag = True
+            else:
+                consec[c] = -resync
         flags[c] = flag
         if flag:
             consec[c] += 1
             m[c] = pred[c]
         else:
-            consec[c] = 0
+            if consec[c] > 0:
+                consec[c] = 0
             m[c] = v
             # winsorised EWMA of |delta|: an outlier moves the spread by at most rate * thr
             spread[c] = (1.0 - rate) * spread[c] + rate * min(ad, thr)
@@ -279,7 +287,7 @@ def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, sp
     """One Detector step for the ESN: screen y9 (physical units), update, predict the next.
 
     counters = [n_seen]; prm = [k_sigma, spread_rate, spread_floor, lam, b0, leak];
-    iprm = [warmup, max_consecutive, adapt, use_input].
+    iprm = [warmup, max_consecutive, adapt, use_input, resync_samples].
     """
     n = y9.shape[0]
     yn = np.empty(n)
@@ -535,7 +543,7 @@ class Detector:
         self.spread0 = np.zeros(NY)  # initial spread (normalised), from training residuals
         self._prm = np.array([cfg.k_sigma, cfg.spread_rate, cfg.spread_floor, cfg.rls_forgetting])
         self._iprm = np.array([cfg.warmup_samples, cfg.max_consecutive, int(cfg.adapt),
-                               int(cfg.readout_input)], dtype=np.int64)
+                               int(cfg.readout_input), cfg.resync_samples], dtype=np.int64)
         self._flags = np.zeros(NY, dtype=bool)
         self._m = np.zeros(NY)
         self._delta = np.zeros(NY)
