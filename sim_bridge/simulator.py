@@ -42,9 +42,15 @@ log = logging.getLogger(__name__)
 
 FAILURE_UNIT_SYSTEM_MOTOR = 101
 FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_SLOW = 0, 1, 5
+PENDING_OFFBOARD_S = 0.2
 SETPOINT_TYPES = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
 IGNORED_TYPES = {"HEARTBEAT", "MANUAL_CONTROL", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS",
                  "COMMAND_ACK", "PING"}
+
+
+def _int(x: float, default: int = 0) -> int:
+    """An int from a command parameter; NaN (MAVSDK's 'unused') and inf give ``default``."""
+    return int(x) if isinstance(x, (int, float)) and math.isfinite(x) else default
 
 
 class GroundTruth:
@@ -104,6 +110,7 @@ class Simulator:
         self.jitter_s: list[float] = []
         self.steps = 0
         self._stop = threading.Event()
+        self._pending = None  # an offboard command waiting for the setpoint sent just before it
 
     # ------------------------------------------------------------------ setup
     def add_link(self, link: Link) -> None:
@@ -225,7 +232,11 @@ class Simulator:
                 self._handle_setpoint(msg)
                 return True
             if t in ("COMMAND_LONG", "COMMAND_INT"):
-                self._handle_command(link, msg)
+                try:
+                    self._handle_command(link, msg)
+                except Exception:
+                    self._ack(link, msg, 4)  # MAV_RESULT_FAILED rather than a timeout
+                    raise
             elif t.startswith("PARAM_"):
                 self._handle_param(link, msg)
             elif t == "TIMESYNC":
@@ -250,6 +261,12 @@ class Simulator:
         if not self._for_us(msg):
             self.counters["other_target"] += 1
             return
+        if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and msg.group_mlx in (1, 2, 3):
+            # Groups 1-3 (controls 8-31) drive nothing here; MAVSDK sends group 1 beside group 0.
+            # They still count as an offboard setpoint stream, as in PX4 <= 1.13.
+            self.counters["ignored_actuator_groups"] += 1
+            self.vehicle.on_setpoint(self.now_us)
+            return
         try:
             if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
                 sp = ctl.parse_actuator_target(msg.group_mlx, list(msg.controls), self.vcfg.n_motors)
@@ -264,13 +281,14 @@ class Simulator:
         self.counters["setpoints"] += 1
         self.setpoint = sp
         self.vehicle.on_setpoint(self.now_us)
+        self.retry_pending()
 
     def _ack(self, link: Link, msg, result: int) -> None:
         self.counters[f"ack_{result}"] += 1
         link.send(link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
                                               msg.get_srcComponent()))
 
-    def _handle_command(self, link: Link, msg) -> None:
+    def _handle_command(self, link: Link, msg, retry: bool = False) -> None:
         if not self._for_us(msg):
             self.counters["other_target"] += 1
             return
@@ -282,10 +300,12 @@ class Simulator:
         cmd = msg.command
         v, now = self.vehicle, self.now_us
         follow = None
-        if any(isinstance(x, float) and math.isnan(x) for x in p[:3]) and cmd in (400, 176, 511, 512, 420):
-            result = DENIED
+        used = {400: 1, 176: 3, 511: 2, 510: 1, 512: 1, 420: 3}.get(cmd, 0)
+        if any(not math.isfinite(x) for x in p[:used]):
+            result = DENIED  # a NaN/inf in a parameter the command needs
+            self.counters["invalid_commands"] += 1
         elif cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            result = v.arm(now, p[0] > 0.5, force=int(p[1]) == 21196, sensors_ok=self._sensors_ok())
+            result = v.arm(now, p[0] > 0.5, force=_int(p[1]) == 21196, sensors_ok=self._sensors_ok())
         elif cmd == 176:  # MAV_CMD_DO_SET_MODE
             result = v.set_mode(now, p[0], p[1], p[2])
         elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
@@ -308,9 +328,31 @@ class Simulator:
         else:
             result = UNSUPPORTED
             self.counters["unsupported_commands"] += 1
+        if (not retry and result == TEMPORARILY_REJECTED and self._wants_offboard(cmd, p)
+                and self._pending is None):
+            # PX4's commander evaluates commands in its own cycle, after the setpoint that a
+            # client sent just before the command has been seen; hold the answer briefly.
+            self._pending = (link, msg, time.monotonic() + PENDING_OFFBOARD_S)
+            return
         self._ack(link, msg, result)
         if follow is not None:
             link.send(follow)
+
+    def _wants_offboard(self, cmd: int, p) -> bool:
+        if self.vehicle.setpoints_fresh(self.now_us):
+            return False
+        if cmd == 176:
+            return _int(p[1]) == 6
+        return cmd == 400 and p[0] > 0.5 and self.vehicle.main == 6
+
+    def retry_pending(self, final: bool = False) -> None:
+        """Re-evaluate a held offboard command once a setpoint arrived (or give up at its deadline)."""
+        if self._pending is None:
+            return
+        link, msg, deadline = self._pending
+        if self.vehicle.setpoints_fresh(self.now_us) or final or time.monotonic() >= deadline:
+            self._pending = None
+            self._handle_command(link, msg, retry=True)
 
     def _requested(self, link: Link, mid: int):
         b = self.builders[id(link)]
@@ -329,7 +371,7 @@ class Simulator:
     def _inject_failure(self, p) -> int:
         if int(self.params["SYS_FAILURE_EN"]) != 1:
             return DENIED
-        unit, ftype, inst = int(p[0]), int(p[1]), int(p[2])
+        unit, ftype, inst = _int(p[0]), _int(p[1]), _int(p[2])
         n = self.vcfg.n_motors
         if unit != FAILURE_UNIT_SYSTEM_MOTOR:
             return UNSUPPORTED
@@ -394,6 +436,7 @@ class Simulator:
         if not fds:
             time.sleep(max(0.0, timeout))
         n_sp = 0
+        self.retry_pending()
         for fd in ready:
             link = fds[fd]
             for msg in link.read():
