@@ -100,6 +100,7 @@ class NMPCConfig(_Frozen):
     vy_max_mps: PosFloat = 4.0
     vz_max_mps: PosFloat = 2.0
     du_max_n_per_s: PosFloat = 4.0
+    precondition: bool = True
     max_eval: int = Field(200, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6

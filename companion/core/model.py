@@ -130,14 +130,23 @@ class Model:
 
 
 # ----------------------------------------------------------------------------- kernels
-@njit(cache=True, fastmath=False)
-def deriv(x, w, p, out):
-    """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi]."""
+@njit(cache=True)
+def trig(x, out):
+    """[sin phi, cos phi, sin theta, cos theta, sin psi, cos psi] of state x."""
+    out[0] = np.sin(x[0])
+    out[1] = np.cos(x[0])
+    out[2] = np.sin(x[2])
+    out[3] = np.cos(x[2])
+    out[4] = np.sin(x[4])
+    out[5] = np.cos(x[4])
+
+
+@njit(cache=True)
+def deriv_t(x, w, p, tr, out):
+    """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi], trig of x given."""
     m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
     T = w[0]
-    sphi, cphi = np.sin(x[0]), np.cos(x[0])
-    sth, cth = np.sin(x[2]), np.cos(x[2])
-    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    sphi, cphi, sth, cth, spsi, cpsi = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
     out[0] = x[1]
     out[1] = x[3] * x[5] * (jyy - jzz) / jxx + w[1] / jxx
     out[2] = x[3]
@@ -150,6 +159,14 @@ def deriv(x, w, p, out):
     out[9] = (cphi * sth * spsi - sphi * cpsi) * T / m
     out[10] = x[11]
     out[11] = cphi * cth * T / m - g
+
+
+@njit(cache=True)
+def deriv(x, w, p, out):
+    """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi]."""
+    tr = np.empty(6)
+    trig(x, tr)
+    deriv_t(x, w, p, tr, out)
 
 
 @njit(cache=True)
@@ -212,16 +229,14 @@ def jac_w(x, p, J):
 
 
 @njit(cache=True)
-def vjp(x, w, p, lam, gx, gw):
+def vjp_t(x, w, p, tr, lam, gx, gw):
     """Vector-Jacobian products: gx = (d deriv/dX)^T lam, gw = (d deriv/dw)^T lam.
 
     Written out term by term (the Jacobians are sparse) for the NMPC adjoint.
     """
     m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
     T = w[0]
-    sphi, cphi = np.sin(x[0]), np.cos(x[0])
-    sth, cth = np.sin(x[2]), np.cos(x[2])
-    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    sphi, cphi, sth, cth, spsi, cpsi = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
     a1 = (jyy - jzz) / jxx
     a2 = (jzz - jxx) / jyy
     a3 = (jxx - jyy) / jzz
@@ -247,6 +262,14 @@ def vjp(x, w, p, lam, gx, gw):
     gw[1] = lam[1] / jxx
     gw[2] = lam[3] / jyy
     gw[3] = lam[5] / jzz
+
+
+@njit(cache=True)
+def vjp(x, w, p, lam, gx, gw):
+    """:func:`vjp_t` computing the trig of x itself."""
+    tr = np.empty(6)
+    trig(x, tr)
+    vjp_t(x, w, p, tr, lam, gx, gw)
 
 
 @njit(cache=True)

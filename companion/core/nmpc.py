@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from companion.config import NMPCConfig, deg
-from companion.core.model import Model, deriv, vjp
+from companion.core.model import Model, deriv, deriv_t, trig, vjp_t
 
 _SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
 
@@ -82,22 +82,22 @@ def _sigmoid(z):
 
 @njit(cache=True)
 def _soft_state(x, sb, rho, gx_out, scale):
-    """w * ||softplus(rho c)/rho||_inf for c = |x[idx]|/sb - 1; adds scale * gradient to gx_out."""
-    best = -1.0
+    """||softplus(rho c)/rho||_inf for c = |x[idx]|/sb - 1; adds scale * gradient to gx_out.
+
+    softplus is increasing, so the max-norm of the softplus vector is the softplus of the largest
+    constraint value: one transcendental pair per step instead of five.
+    """
+    cbest = -1e300
     jbest = 0
     for j in range(5):
-        v = x[_SOFT_IDX[j]]
-        c = abs(v) / sb[j] - 1.0
-        s = _softplus(rho * c) / rho
-        if s > best:
-            best = s
+        c = abs(x[_SOFT_IDX[j]]) / sb[j] - 1.0
+        if c > cbest:
+            cbest = c
             jbest = j
     k = _SOFT_IDX[jbest]
-    v = x[k]
-    c = abs(v) / sb[jbest] - 1.0
-    sgn = 1.0 if v >= 0 else -1.0
-    gx_out[k] += scale * _sigmoid(rho * c) * sgn / sb[jbest]
-    return best
+    sgn = 1.0 if x[k] >= 0 else -1.0
+    gx_out[k] += scale * _sigmoid(rho * cbest) * sgn / sb[jbest]
+    return _softplus(rho * cbest) / rho
 
 
 @njit(cache=True)
@@ -120,9 +120,11 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
     # forward rollout
     X[0, :] = x0
     d = np.empty(12)
+    TR = np.empty((npred, 6))  # trig of X_0..X_{Np-1}, reused by the backward sweep
     for i in range(npred):
         b = i if i < nc else nc - 1
-        deriv(X[i], W[b], p, d)
+        trig(X[i], TR[i])
+        deriv_t(X[i], W[b], p, TR[i], d)
         for k in range(12):
             X[i + 1, k] = X[i, k] + dt * d[k]
     J = 0.0
@@ -137,20 +139,16 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
             grad[b * n + i] += r * du
             if b > 0:
                 grad[(b - 1) * n + i] -= r * du
-    # rate soft constraint on the first move
-    best = -1.0
+    # rate soft constraint on the first move (max-norm of softplus = softplus of the max)
+    cbest = -1e300
     ib = 0
     for i in range(n):
-        du = z[i] - u_prev[i]
-        c = abs(du) / du_step - 1.0
-        s = _softplus(rho * c) / rho
-        if s > best:
-            best = s
+        c = abs(z[i] - u_prev[i]) / du_step - 1.0
+        if c > cbest:
+            cbest = c
             ib = i
-    J += w_c * best
-    du = z[ib] - u_prev[ib]
-    c = abs(du) / du_step - 1.0
-    grad[ib] += w_c * _sigmoid(rho * c) * (1.0 if du >= 0 else -1.0) / du_step
+    J += w_c * _softplus(rho * cbest) / rho
+    grad[ib] += w_c * _sigmoid(rho * cbest) * (1.0 if z[ib] >= u_prev[ib] else -1.0) / du_step
     # backward (adjoint) sweep; lam holds dJ/dX_i
     lam = np.zeros(12)
     gx = np.empty(12)
@@ -171,7 +169,7 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
             J += w_s * _soft_state(xi, sb, rho, lam, w_s)
         # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_b)
         b = (i - 1) if (i - 1) < nc else nc - 1
-        vjp(X[i - 1], W[b], p, lam, gx, gw)
+        vjp_t(X[i - 1], W[b], p, TR[i - 1], lam, gx, gw)
         for k in range(n):
             gu = A[0, k] * gw[0] + A[1, k] * gw[1] + A[2, k] * gw[2] + A[3, k] * gw[3]
             grad[b * n + k] += dt * omt[k] * gu
@@ -203,6 +201,14 @@ class NMPC:
         self._z = np.tile(m.hover_thrust(), c.horizon_nc)
         self.n_solves = 0
         self.n_failed = 0
+        self._pre = None
+        self._pre_theta = np.zeros(self.n)
+        # Compile (or load from numba's cache) now, not in the first control period: one solve
+        # (NLopt hands the objective a read-only array, a signature of its own).
+        hover = self.model.hover_thrust()
+        self.solve(np.zeros(12), hover, np.zeros(self.n), np.zeros(4))
+        self.reset()
+        self.n_solves = 0
 
     def reset(self, u0: np.ndarray | None = None) -> None:
         u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
@@ -227,6 +233,37 @@ class NMPC:
         if ref.shape != (self.cfg.horizon_np, 4):
             raise ValueError(f"reference must be [psi x y z] or Np x 4 = ({self.cfg.horizon_np}, 4), got {ref.shape}")
         return np.ascontiguousarray(ref)
+
+    def _preconditioner(self, theta: np.ndarray) -> np.ndarray:
+        """M = L^-T of the cost Hessian at a hover on the reference with fault theta.
+
+        The Hessian is the central difference of the exact gradient (2 nz kernel calls), its
+        eigenvalues floored at r_rate; recomputed only when theta moves by more than 0.05.
+        """
+        if self._pre is not None and np.max(np.abs(theta - self._pre_theta)) <= 0.05:
+            return self._pre
+        m, nz = self.model, self.nz
+        u = m.hover_thrust(theta)
+        z = np.tile(u, self.cfg.horizon_nc)
+        x = np.zeros(12)
+        x[10] = 1.0
+        ref = np.array([0.0, 0.0, 0.0, 1.0])
+        H = np.empty((nz, nz))
+        gp, gm = np.empty(nz), np.empty(nz)
+        step = 1e-4
+        for i in range(nz):
+            d = np.zeros(nz)
+            d[i] = step
+            self.cost(z + d, x, u, theta, ref, gp)
+            self.cost(z - d, x, u, theta, ref, gm)
+            H[:, i] = (gp - gm) / (2 * step)
+        H = 0.5 * (H + H.T)
+        w, V = np.linalg.eigh(H)
+        w = np.maximum(w, max(self.cfg.r_rate, 1e-3))
+        # H = V diag(w) V^T; with M = V diag(w^-1/2), M^T H M = I
+        self._pre = V / np.sqrt(w)
+        self._pre_theta = theta.copy()
+        return self._pre
 
     def fallback(self, theta) -> np.ndarray:
         return self.model.hover_thrust(theta)
@@ -266,6 +303,8 @@ class NMPC:
 
         def f(z, grad):
             g = grad if grad.size else self._g
+            # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
+            z = np.minimum(np.maximum(z, self.lb), self.ub)
             J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
                           sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W, g)
             neval[0] += 1
@@ -274,24 +313,51 @@ class NMPC:
                 best[1] = z.copy()
             return J
 
+        # warm start: previous solution shifted by one step, the last block repeated
+        n = self.n
+        z0 = np.empty(self.nz)
+        z0[:-n] = self._z[n:]
+        z0[-n:] = self._z[-n:]
+        z0 = np.clip(z0, self.lb, self.ub)
         opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
-        opt.set_min_objective(f)
-        opt.set_lower_bounds(self.lb)
-        opt.set_upper_bounds(self.ub)
+        if c.precondition:
+            # Solve in v with z = z0 + M v, M = L^-T for the Cholesky factor L of the Hessian at
+            # hover: the problem SLSQP sees is then near unit-conditioned (its BFGS starts from the
+            # identity), so it converges in fewer iterations. The thrust bounds become the linear
+            # constraints lb <= z0 + M v <= ub, which SLSQP handles exactly.
+            M = self._preconditioner(theta)
+            Mt = M.T.copy()
+            G = np.vstack([M, -M])
+            h = np.concatenate([self.ub - z0, z0 - self.lb])
+
+            def fv(v, grad):
+                z = z0 + M @ v
+                J = f(z, self._g)
+                if grad.size:
+                    grad[:] = Mt @ self._g
+                return J
+
+            def cons(res, v, grad):
+                res[:] = G @ v - h
+                if grad.size:
+                    grad[:] = G
+
+            opt.set_min_objective(fv)
+            opt.add_inequality_mconstraint(cons, np.full(2 * self.nz, 1e-10))
+            start = np.zeros(self.nz)
+        else:
+            opt.set_min_objective(f)
+            opt.set_lower_bounds(self.lb)
+            opt.set_upper_bounds(self.ub)
+            start = z0
         opt.set_maxeval(c.max_eval)
         opt.set_ftol_rel(c.ftol_rel)
         opt.set_xtol_rel(c.xtol_rel)
         budget = c.time_budget_ms if budget_ms is None else budget_ms
         opt.set_maxtime(max(budget, 0.05) / 1000.0)
-        # warm start: previous solution shifted by one step, the last block repeated
-        z0 = np.empty(self.nz)
-        n = self.n
-        z0[:-n] = self._z[n:]
-        z0[-n:] = self._z[-n:]
-        z0 = np.clip(z0, self.lb, self.ub)
         msg = ""
         try:
-            opt.optimize(z0)
+            opt.optimize(start)
             code = opt.last_optimize_result()
             status = (SolveStatus.CONVERGED if code in (nlopt.SUCCESS, nlopt.FTOL_REACHED, nlopt.XTOL_REACHED,
                                                         nlopt.STOPVAL_REACHED) else SolveStatus.BUDGET)

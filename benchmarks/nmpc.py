@@ -1,0 +1,160 @@
+"""NMPC solve time along a lemniscate flight, and the same problems solved by CasADi + IPOPT.
+
+    python benchmarks/nmpc.py --json [--preset default] [--casadi-problems 100]
+
+Pinned to one core. Our figures are the closed-loop solves (warm-started as in flight, >= 500).
+For the comparison, a subset of the recorded problems is re-solved from the same warm start by
+both solvers; costs of both optima are evaluated with our own cost function (the CasADi problem
+is an independent symbolic transcription of the same cost, so an agreement also checks ours).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from companion.config import load_controller, load_scenario, load_vehicle  # noqa: E402
+from companion.core.model import Model  # noqa: E402
+from companion.core.nmpc import NMPC  # noqa: E402
+from companion.core.trajectories import make_trajectory  # noqa: E402
+from companion.experiments.flight import initial_state  # noqa: E402
+from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
+
+
+def record_flight(model, cfg, vehicle, n_steps, fault=0.0):
+    scn = load_scenario("lemniscate")
+    traj = make_trajectory(scn.reference)
+    x0 = initial_state(scn, traj)
+    plant = Plant(vehicle, scn.plant, FaultSchedule.constant(fault, 6, 5.0), x0=x0)
+    mpc = NMPC(model, cfg)
+    u = model.hover_thrust()
+    probs, times = [], []
+    for k in range(n_steps):
+        t = k * model.dt
+        ref = np.array(traj.horizon(t, model.dt, cfg.horizon_np, cfg.reference_preview))
+        z0 = mpc._z.copy()
+        probs.append((plant.state.copy(), u.copy(), plant.theta.copy(), ref, z0))
+        r = mpc.solve(plant.state, u, plant.theta, ref)
+        times.append(r.solve_ms)
+        u = r.u
+        plant.step(u, model.dt)
+    return probs, np.array(times)
+
+
+def casadi_solver(model, cfg):
+    import casadi as ca
+
+    n, N, dt = model.n_motors, cfg.horizon_np, model.dt
+    m, g, jxx, jyy, jzz = (float(v) for v in model.params)
+    A = ca.DM(model.A)
+    u = ca.SX.sym("u", n)
+    x0 = ca.SX.sym("x0", 12)
+    up = ca.SX.sym("up", n)
+    omt = ca.SX.sym("omt", n)
+    ref = ca.SX.sym("ref", N, 4)
+    q = [float(v) for v in cfg.q_tracking]
+    rho = cfg.rho
+    sb = [np.radians(cfg.roll_max_deg), np.radians(cfg.pitch_max_deg), cfg.vx_max_mps, cfg.vy_max_mps,
+          cfg.vz_max_mps]
+    du_step = cfg.du_max_n_per_s * dt
+
+    def sp(z):
+        return (ca.fmax(z, 0) + ca.log1p(ca.exp(-ca.fabs(z)))) / rho
+
+    w = ca.mtimes(A, omt * u)
+    T = w[0]
+    x = x0
+    J = 0
+    for i in range(N):
+        phi, phid, th, thd, psi, psid = x[0], x[1], x[2], x[3], x[4], x[5]
+        f = ca.vertcat(
+            phid, thd * psid * (jyy - jzz) / jxx + w[1] / jxx,
+            thd, phid * psid * (jzz - jxx) / jyy + w[2] / jyy,
+            psid, phid * thd * (jxx - jyy) / jzz + w[3] / jzz,
+            x[7], (ca.cos(phi) * ca.sin(th) * ca.cos(psi) + ca.sin(phi) * ca.sin(psi)) * T / m,
+            x[9], (ca.cos(phi) * ca.sin(th) * ca.sin(psi) - ca.sin(phi) * ca.cos(psi)) * T / m,
+            x[11], ca.cos(phi) * ca.cos(th) * T / m - g)
+        x = x + dt * f
+        e = ca.vertcat(x[4], x[6], x[8], x[10]) - ref[i, :].T
+        J += 0.5 * (q[0] * e[0] ** 2 + q[1] * e[1] ** 2 + q[2] * e[2] ** 2 + q[3] * e[3] ** 2)
+        if cfg.state_constraint == "horizon" or i == 0:
+            c = ca.vertcat(*[ca.fabs(x[k]) / sb[j] - 1 for j, k in enumerate((0, 2, 7, 9, 11))])
+            J += cfg.w_state_soft * ca.mmax(sp(rho * c))
+    du = u - up
+    J += 0.5 * cfg.r_rate * ca.sumsqr(du)
+    J += cfg.w_rate_soft * ca.mmax(sp(rho * (ca.fabs(du) / du_step - 1)))
+    p = ca.vertcat(x0, up, omt, ca.reshape(ref, N * 4, 1))
+    nlp = {"x": u, "p": p, "f": J}
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes"}
+    return ca.nlpsol("S", "ipopt", nlp, opts)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--steps", type=int, default=2500, help="closed-loop solves to time (>= 500)")
+    ap.add_argument("--casadi-problems", type=int, default=100)
+    args = ap.parse_args(argv)
+    try:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    except (AttributeError, OSError):
+        pass
+    vehicle = load_vehicle()
+    model = Model.from_config(vehicle)
+    cfg = load_controller(args.preset)
+    record_flight(model, cfg, vehicle, 20)  # JIT warm-up
+    w0 = time.perf_counter()
+    probs, times = record_flight(model, cfg, vehicle, args.steps)
+    wall = time.perf_counter() - w0
+    out = {"preset": cfg.preset, "horizon_np": cfg.horizon_np, "horizon_nc": cfg.horizon_nc,
+           "solves": int(times.size), "solve_ms": {"median": float(np.median(times)),
+                                                   "p99": float(np.percentile(times, 99)),
+                                                   "max": float(times.max())},
+           "flight_25s_wall_s": wall if args.steps == 2500 else None}
+    try:
+        solver = casadi_solver(model, cfg)
+    except ImportError:
+        out["casadi"] = "not installed (pip install casadi)"
+    else:
+        idx = np.linspace(0, len(probs) - 1, args.casadi_problems).astype(int)
+        ours_ms, cas_ms, rel = [], [], []
+        mpc = NMPC(model, cfg)
+        for i in idx:
+            x0, up, th, ref, z0 = probs[i]
+            mpc._z = z0.copy()
+            r = mpc.solve(x0, up, th, ref)
+            ours_ms.append(r.solve_ms)
+            p = np.concatenate([x0, up, 1 - th, ref.reshape(-1, order="F")])
+            t0 = time.perf_counter()
+            sol = solver(x0=z0[:6], p=p, lbx=model.u_min, ubx=model.u_max)
+            cas_ms.append((time.perf_counter() - t0) * 1e3)
+            zc = np.array(sol["x"]).ravel()
+            j_ours = mpc.cost(r.zeta, x0, up, th, ref)
+            j_cas = mpc.cost(np.tile(zc, cfg.horizon_nc), x0, up, th, ref)
+            j_cas_sym = float(sol["f"])
+            rel.append((j_ours - j_cas) / max(abs(j_cas), 1e-12))
+            if abs(j_cas_sym - j_cas) > 1e-6 * max(1.0, abs(j_cas)):
+                out.setdefault("transcription_mismatch", []).append([int(i), j_cas_sym, j_cas])
+        rel = np.array(rel)
+        out.update({"casadi_problems": int(len(idx)), "ours_ms_median_same_problems": float(np.median(ours_ms)),
+                    "casadi_ms_median": float(np.median(cas_ms)),
+                    "speedup_vs_casadi": float(np.median(cas_ms) / np.median(ours_ms)),
+                    "rel_cost_diff_median": float(np.median(rel)),
+                    "rel_cost_diff_max": float(rel.max()),
+                    "fraction_ours_cost_leq_casadi_plus_1e-6": float(np.mean(rel <= 1e-6))})
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
