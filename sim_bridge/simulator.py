@@ -59,11 +59,11 @@ class GroundTruth:
     def __init__(self, path, n_motors: int):
         self.f = open(path, "w", newline="")
         self.w = csv.writer(self.f)
-        self.w.writerow(["t_s", "boot_us", *STATE_NAMES, *[f"u{i + 1}_n" for i in range(n_motors)],
+        self.w.writerow(["t_s", *STATE_NAMES, *[f"u{i + 1}_n" for i in range(n_motors)],
                          *[f"theta{i + 1}" for i in range(n_motors)], "armed", "mode"])
 
-    def write(self, t, now_us, X, u, theta, armed, mode) -> None:
-        self.w.writerow([repr(round(t, 9)), now_us, *map(repr, X.tolist()), *map(repr, u.tolist()),
+    def write(self, t, X, u, theta, armed, mode) -> None:
+        self.w.writerow([repr(round(t, 9)), *map(repr, X.tolist()), *map(repr, u.tolist()),
                          *map(repr, theta.tolist()), int(armed), mode])
 
     def close(self) -> None:
@@ -186,7 +186,7 @@ class Simulator:
         at_alt = self.fc.hold_pos is not None and abs(X[10] - self.fc.hold_pos[2]) < 0.2
         self.vehicle.update(self.now_us, self._on_ground(), at_takeoff_alt=at_alt)
         if self.gt:
-            self.gt.write(self.plant.t, self.now_us, X, u, self.plant.theta, self.vehicle.armed,
+            self.gt.write(self.plant.t, X, u, self.plant.theta, self.vehicle.armed,
                           self.vehicle.mode_name)
         self.snapshot = self._snapshot()
         self._measured = None

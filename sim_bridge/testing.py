@@ -157,3 +157,35 @@ class Client:
             self.conn.close()
         except OSError:
             pass
+
+
+HOVER_CONTROL = 1.5 * 9.81 / 6 / 8.0  # default vehicle, linear 0..8 N curve
+
+
+def lockstep_flight(cl: Client, n_steps: int = 150, climb: float = 0.04, timeout: float = 5.0) -> list:
+    """A deterministic lockstep flight: 10 setpoints, OFFBOARD, arm, then ``n_steps`` setpoints,
+    each answered by the ATTITUDE of the new step before the next is sent. Returns the
+    (time_boot_ms, roll, pitch, yaw) of those ATTITUDE replies."""
+    assert cl.recv("HEARTBEAT", timeout) is not None, "no heartbeat"
+    c = [HOVER_CONTROL + climb] * 6
+    out = []
+    last = [-1]
+
+    def one(ctrl):
+        cl.actuators(ctrl)
+        m = cl.recv("ATTITUDE", timeout, cond=lambda a: a.time_boot_ms > last[0])
+        assert m is not None, "no ATTITUDE reply in lockstep"
+        last[0] = m.time_boot_ms
+        return m
+
+    cl.drain()
+    for _ in range(10):
+        one([0.0] * 6)
+    ack = cl.command(176, 1, 6, 0, timeout=timeout)
+    assert ack is not None and ack.result == 0, ack
+    ack = cl.command(400, 1, timeout=timeout)
+    assert ack is not None and ack.result == 0, ack
+    for k in range(n_steps):
+        m = one(c)
+        out.append((m.time_boot_ms, m.roll, m.pitch, m.yaw))
+    return out
