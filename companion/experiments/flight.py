@@ -31,13 +31,12 @@ class FlightResult:
     config: dict
 
 
-def make_estimator(kind: str, model: Model):
-    """Build the estimator named by ``kind`` (truth | ekf | aekf)."""
-    if kind == "truth":
-        return None
-    from companion.core import estimation  # the estimation layer (EKF/AEKF)
+def make_estimator(kind: str, model: Model, cfg=None):
+    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf)."""
+    from companion.core.estimation import load_estimator_config, make_estimator as make
 
-    return estimation.make_estimator(kind, model)
+    cfg = cfg or load_estimator_config(kind=kind)
+    return make(model, cfg), cfg
 
 
 def make_detector(kind: str):
@@ -72,8 +71,9 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     x0 = initial_state(scn, traj)
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
     plant = Plant(vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
-    est = make_estimator(estimator, model)
-    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, make_detector(anomaly))
+    est, est_cfg = make_estimator(estimator, model)
+    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, make_detector(anomaly),
+                       r_nominal=np.array(est_cfg.r_diag))
     pipe.reset(x0)
     dt = model.dt
     n = int(round(scn.duration_s / dt))
@@ -116,7 +116,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     summary.update(scenario=scn.name, estimator=estimator, anomaly=anomaly, seed=seed,
                    controller=controller.preset, fallbacks=pipe.n_fallback)
     cfg = {"scenario": dump(scn), "controller": dump(controller), "vehicle": dump(vehicle),
-           "estimator": estimator, "anomaly": anomaly, "seed": seed}
+           "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
     return FlightResult(arrays, summary, cfg)
 
 
