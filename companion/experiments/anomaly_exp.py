@@ -18,7 +18,8 @@ Protocol (ours, the paper gives no split)
       (``nrmse_noisy_target``), each over the test segment after the first ``skip`` samples,
       normalised by the range of the target used; the mean over the repeats is returned.
     * :func:`anomaly_mcc`: spikes ``m + beta sigma`` (eq. 17, sigma = standard deviation of the
-      clean test signal) every ``period`` samples, on one signal at a time; the detector runs on
+      clean test signal) every ``period`` samples, on one signal at a time (optionally on top of
+      extra white noise, ``noise_level``); the detector runs on
       the test segment from a reset with its trained spread and the configured online adaptation;
       MCC (eq. 18) of that channel's flags against the spike positions, scored after the first
       ``skip`` samples. ``mcc[method][signal][i_beta][i_period]``: outer index beta, inner period.
@@ -52,9 +53,10 @@ def dev_signals(duration_s: float = 100.0, dt: float = 0.01, seed: int = 0,
     y = 5.0 * np.sin(t / 3.0) * np.cos(t / 3.0)
     ydd = -2.5 * (4.0 / 9.0) * np.sin(2.0 * t / 3.0)
     w = 2 * np.pi * 1.3
-    env = 0.01 * np.exp(-(((t % 20.0) - 3.0) ** 2) / 4.0)
+    a = np.pi / 20.0
+    env = 0.01 * np.sin(a * t) ** 8  # one smooth burst every 20 s
     phi = -ydd / 9.81 + env * np.sin(w * t)
-    denv = env * (-2.0 * ((t % 20.0) - 3.0) / 4.0)
+    denv = 0.08 * a * np.sin(a * t) ** 7 * np.cos(a * t)
     phid = -(-2.5 * (4.0 / 9.0) * (2.0 / 3.0) * np.cos(2.0 * t / 3.0)) / 9.81 + denv * np.sin(w * t) \
         + env * w * np.cos(w * t)
     out = {"roll": phi, "roll_rate": phid, "y": y}
@@ -87,7 +89,7 @@ def _split(Y: np.ndarray, train_frac: float, cfg: AnomalyConfig):
 
 
 def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int = 5, seed: int = 0,
-              cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 100,
+              cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 300,
               adapt: bool = False) -> dict:
     """Paper III-C / Fig. 5. Returns ``{"noise": [...], "nrmse": {esn|lpf: {signal: [...]}},
     "nrmse_noisy_target": (same), "protocol": {...}}`` (means over ``repeats``)."""
@@ -130,18 +132,24 @@ def spike_mask(n: int, period: int, start: int) -> np.ndarray:
 
 
 def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, seed: int = 0,
-                cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 100) -> dict:
+                cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 300,
+                noise_level: float = 0.0) -> dict:
     """Paper III-D / Fig. 6. Returns ``{"periods", "betas", "mcc": {esn|lpf: {signal:
     [[per period] per beta]}}, "confusion": (same nesting, dicts), "protocol"}``.
 
-    ``seed`` seeds the ESN reservoirs (the spike positions are deterministic: every ``period``
-    samples from ``skip + period // 2``)."""
+    ``seed`` seeds the ESN reservoirs and the optional extra white noise (``noise_level`` times
+    the range of each clean test signal, added to the test segment before the spikes; the
+    training segment stays as given). Spike positions are deterministic: every ``period``
+    samples from ``skip + period // 2``. ``skip`` defaults to the detector's warm-up."""
     periods = list(range(10, 101, 10)) if periods is None else [int(p) for p in periods]
     betas = list(range(1, 11)) if betas is None else [float(b) for b in betas]
     base = cfg or AnomalyConfig()
     Y = _stack(signals)
     train, test = _split(Y, train_frac, base)
     sigma = test.std(axis=0)
+    if noise_level > 0:
+        rng = np.random.default_rng(seed)
+        test = test + rng.normal(size=test.shape) * (noise_level * np.ptp(test, axis=0))
     dets = {}
     for m in METHODS:
         c = base.model_copy(update={"method": m, "seed": seed})
@@ -166,6 +174,7 @@ def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, see
                                         "tn": int(np.sum(~f & ~tr)), "fn": int(np.sum(~f & tr))}
     return {"periods": periods, "betas": betas, "mcc": out, "confusion": conf,
             "protocol": {"nesting": "mcc[method][signal][i_beta][i_period]", "train_frac": train_frac,
+                         "noise_level": noise_level,
                          "skip": skip, "seed": seed, "sigma": {s: float(sigma[CHANNEL[s]]) for s in SIGNALS},
                          "spike_start": "skip + period // 2", "n_test": int(n),
                          "config": json.loads(base.model_dump_json())}}
