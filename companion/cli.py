@@ -39,12 +39,35 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=None)
     f.add_argument("--no-plots", action="store_true")
 
+    fs = esub.add_parser("fault-sweep", help="paper III-A / Fig. 3: symmetric fault sweep, EKF vs AEKF")
+    fs.add_argument("--out", required=True)
+    fs.add_argument("--levels", type=_floats, default=None, help="comma-separated fault levels (default 0.00..0.70 step 0.01)")
+    fs.add_argument("--trials", type=int, default=5)
+    fs.add_argument("--estimators", type=_words, default=["ekf", "aekf"])
+    fs.add_argument("--controller", default=None)
+    fs.add_argument("--scenario", default="fault_sweep")
+    _campaign_args(fs)
+
+    asy = esub.add_parser("asymmetric", help="paper III-B / Fig. 4: the eq. (15) asymmetric faults")
+    asy.add_argument("--out", required=True)
+    asy.add_argument("--trials", type=int, default=5)
+    asy.add_argument("--controller", default=None)
+    asy.add_argument("--scenario", default="asymmetric")
+    asy.add_argument("--duration", type=float, default=None, help="shorten the flight [s]")
+    _campaign_args(asy)
+
     d = sub.add_parser("demo", help="fly the paper's lemniscate and print a summary")
     d.add_argument("--out", default="out/demo")
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory from its saved arrays")
     pl.add_argument("dir")
     return p
+
+
+def _campaign_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: local)")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,6 +92,18 @@ def _dispatch(args) -> int:
         return _demo(args)
     if args.cmd == "experiment" and args.experiment == "flight":
         return _flight(args)
+    if args.cmd == "experiment" and args.experiment in ("fault-sweep", "asymmetric"):
+        from companion.experiments import campaigns
+
+        common = dict(workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+                      controller=args.controller, scenario=args.scenario, trials=args.trials)
+        if args.experiment == "fault-sweep":
+            s = campaigns.fault_sweep(args.out, levels=args.levels, estimators=tuple(args.estimators), **common)
+        else:
+            s = campaigns.asymmetric(args.out, duration_s=args.duration, **common)
+        print(json.dumps(s, indent=2))
+        print(f"results in {args.out}")
+        return 0
     raise SystemExit(f"unknown command {args}")
 
 

@@ -1,0 +1,256 @@
+"""The paper's fault experiments (section III-A, Fig. 3; III-B, Fig. 4) as campaigns of flights.
+
+Each campaign writes ``arrays.npz`` (everything the figures need) and ``summary.json`` first, then
+draws its figures from the saved arrays; ``companion plot DIR`` redraws them.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import load_controller, load_scenario
+from companion.experiments.runner import run_tasks
+
+RECOVERY_M = 0.5  # mean position error over the last 5 s at most this: recovered
+TRAJ_LEVELS = (0.0, 0.05, 0.10, 0.40)  # the paper's Fig. 3 right-hand panels
+SETTLE_TOL = 0.02
+
+
+# ----------------------------------------------------------------------------- tasks
+def flight_task(spec: dict) -> dict:
+    """One flight from a picklable spec (runs in a worker process)."""
+    from sim_bridge.physics import FaultSchedule
+    from companion.experiments.flight import fly
+
+    scn = load_scenario(spec["scenario"])
+    if spec.get("duration_s"):
+        scn = scn.model_copy(update={"duration_s": spec["duration_s"]})
+    ctrl = load_controller(spec.get("controller") or scn.controller)
+    faults = None
+    if "level" in spec:
+        faults = FaultSchedule.constant(spec["level"], 6, spec.get("t_fault", 5.0))
+    res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
+              seed=spec["seed"], faults=faults)
+    out = {"summary": res.summary}
+    a = res.arrays
+    stride = spec.get("stride", 0)
+    if stride:
+        for k in spec.get("keep", ()):
+            out[k] = a[k][::stride]
+    return out
+
+
+# ----------------------------------------------------------------------------- Fig. 3
+def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf", "aekf"),
+                scenario: str = "fault_sweep", controller: str | None = None, workers=None,
+                scheduler=None, progress=True) -> dict:
+    """Symmetric fault on all motors at 5 s, 25 s lemniscate, ``trials`` noise seeds per level."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    levels = [round(v, 4) for v in (levels if levels is not None else np.arange(0, 0.705, 0.01))]
+    specs = []
+    for e in estimators:
+        for lv in levels:
+            for tr in range(trials):
+                keep_traj = tr == 0 and any(abs(lv - L) < 1e-9 for L in TRAJ_LEVELS)
+                specs.append({"scenario": scenario, "controller": controller, "estimator": e, "level": lv,
+                              "seed": 1000 + tr, "stride": 5 if keep_traj else 0, "keep": ("x", "ref")})
+    t0 = time.perf_counter()
+    res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
+                    desc="fault sweep")
+    wall = time.perf_counter() - t0
+    E, L, T = len(estimators), len(levels), trials
+    rmse = np.full((E, L, T), np.nan)
+    flipped = np.zeros((E, L, T), bool)
+    final_err = np.full((E, L, T), np.nan)
+    arrays: dict[str, np.ndarray] = {}
+    for spec, r in zip(specs, res):
+        e, lv, tr = estimators.index(spec["estimator"]), levels.index(spec["level"]), spec["seed"] - 1000
+        s = r["summary"]
+        rmse[e, lv, tr] = s["rmse_xyz_m"]
+        flipped[e, lv, tr] = s["crashed"]
+        final_err[e, lv, tr] = s["final_error_m"]
+        if "x" in r:
+            arrays[f"traj_{spec['estimator']}_{spec['level']:.2f}"] = r["x"][:, [6, 8, 10]]
+            arrays[f"ref_{spec['estimator']}_{spec['level']:.2f}"] = r["ref"][:, 1:]
+    ok = ~flipped & (final_err <= RECOVERY_M)
+    summary = {"kind": "fault-sweep", "levels": levels, "trials": trials, "estimators": list(estimators),
+               "rule": f"max_tolerated: largest level such that at it and every lower level, in every trial, "
+                       f"|roll|,|pitch| < 90 deg throughout and mean position error over the last 5 s "
+                       f"<= {RECOVERY_M} m", "wall_s": wall, "flights": len(specs),
+               "flights_per_minute": len(specs) / wall * 60}
+    for e, name in enumerate(estimators):
+        all_ok = ok[e].all(axis=1)
+        bad = np.flatnonzero(~all_ok)
+        max_tol = None if (bad.size and bad[0] == 0) else levels[(bad[0] - 1) if bad.size else L - 1]
+        with np.errstate(invalid="ignore"):
+            summary[name] = {"rmse_mean": _list(np.nanmean(rmse[e], axis=1)),
+                             "rmse_std": _list(np.nanstd(rmse[e], axis=1)),
+                             "max_tolerated": max_tol,
+                             "flipped_trials": [int(v) for v in flipped[e].sum(axis=1)],
+                             "recovered_trials": [int(v) for v in ok[e].sum(axis=1)]}
+    np.savez_compressed(out / "arrays.npz", levels=np.array(levels), rmse=rmse, flipped=flipped,
+                        final_error=final_err, estimators=np.array(estimators), **arrays)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_fault_sweep(out)
+    return summary
+
+
+def _list(a) -> list:
+    return [None if not np.isfinite(v) else float(v) for v in a]
+
+
+def plot_fault_sweep(d: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = Path(d)
+    z = np.load(d / "arrays.npz")
+    levels, rmse, ests = z["levels"], z["rmse"], [str(e) for e in z["estimators"]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for e, name in enumerate(ests):
+        m, s = np.nanmean(rmse[e], axis=1), np.nanstd(rmse[e], axis=1)
+        ax.plot(levels, m, label=f"{name.upper()}-based MPC")
+        ax.fill_between(levels, m - s, m + s, alpha=0.25)
+    ax.set_xlabel("symmetric fault level theta")
+    ax.set_ylabel("position RMSE [m] (eq. 14)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    p1 = d / "fig3_rmse.png"
+    fig.savefig(p1, dpi=110)
+    plt.close(fig)
+    keys = sorted(k for k in z.files if k.startswith("traj_"))
+    p2 = d / "fig3_trajectories.png"
+    if keys:
+        n = len(keys)
+        cols = min(4, n)
+        rows = math.ceil(n / cols)
+        fig = plt.figure(figsize=(3.2 * cols, 3.0 * rows))
+        for i, k in enumerate(keys):
+            ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+            r = z[k.replace("traj_", "ref_")]
+            x = z[k]
+            ax.plot(r[:, 0], r[:, 1], r[:, 2], "k--", lw=0.8)
+            ax.plot(x[:, 0], x[:, 1], x[:, 2], lw=1.2)
+            _, est, lv = k.split("_")
+            ax.set_title(f"{est.upper()}  theta = {lv}", fontsize=9)
+            ax.tick_params(labelsize=6)
+        fig.tight_layout()
+        fig.savefig(p2, dpi=110)
+        plt.close(fig)
+    return [p1, p2]
+
+
+# ----------------------------------------------------------------------------- Fig. 4
+def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", controller: str | None = None,
+               estimator: str = "aekf", workers=None, scheduler=None, progress=True,
+               duration_s: float | None = None) -> dict:
+    """The eq. (15) fault schedule over 100 s; each motor's estimate against the truth."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = [{"scenario": scenario, "controller": controller, "estimator": estimator, "seed": 2000 + tr,
+              "stride": 1, "keep": ("t", "theta", "theta_hat"), "duration_s": duration_s} for tr in range(trials)]
+    t0 = time.perf_counter()
+    res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
+                    desc="asymmetric")
+    wall = time.perf_counter() - t0
+    n = min(len(r["t"]) for r in res)
+    t = res[0]["t"][:n]
+    theta = res[0]["theta"][:n]
+    est = np.stack([r["theta_hat"][:n] for r in res])  # trials x time x motors
+    scn = load_scenario(scenario)
+    changes = [s.t_s for s in scn.actuator_faults if s.t_s < t[-1]]
+    conv_mean = convergence(t, est.mean(axis=0), theta, changes)
+    per_trial = [convergence(t, e, theta, changes) for e in est]
+    worst = [[None if any(p[c][i] is None for p in per_trial) else max(p[c][i] for p in per_trial)
+              for i in range(theta.shape[1])] for c in range(len(changes))]
+    settled = settled_error(t, est, theta, changes, float(t[-1]))
+    summary = {"kind": "asymmetric", "trials": trials, "changes_s": changes, "tolerance": SETTLE_TOL,
+               "convergence_s": conv_mean, "convergence_s_worst_trial": worst,
+               "max_abs_error_settled": max(settled), "max_abs_error_settled_per_segment": settled,
+               "crashed_trials": int(sum(r["summary"]["crashed"] for r in res)),
+               "rmse_xyz_m": [r["summary"]["rmse_xyz_m"] for r in res], "wall_s": wall,
+               "rule": "convergence_s[change][motor]: time from the change until |estimate - truth| <= "
+                       f"{SETTLE_TOL} and stays so until the next change (null: never), computed on the "
+                       "mean over trials (paper Fig. 4 plots the mean); the worst single trial beside it. "
+                       "max_abs_error_settled: largest |error| of any trial over the last 5 s of each "
+                       "fault segment."}
+    np.savez_compressed(out / "arrays.npz", t=t, theta=theta, theta_hat=est, changes=np.array(changes))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_asymmetric(out)
+    return summary
+
+
+def convergence(t, est, truth, changes, tol: float = SETTLE_TOL) -> list[list[float | None]]:
+    """For each change and motor: seconds until the error enters and stays within tol."""
+    out = []
+    bounds = list(changes) + [float(t[-1]) + 1e-9]
+    for c in range(len(changes)):
+        seg = (t >= bounds[c]) & (t < bounds[c + 1])
+        ts = t[seg]
+        row = []
+        for i in range(truth.shape[1]):
+            bad = np.abs(est[seg, i] - truth[seg, i]) > tol
+            if not bad.any():
+                row.append(0.0)
+            elif bad[-1]:
+                row.append(None)
+            else:
+                last_bad = np.flatnonzero(bad)[-1]
+                row.append(float(ts[last_bad + 1] - bounds[c]))
+        out.append(row)
+    return out
+
+
+def settled_error(t, est, truth, changes, t_end: float, window: float = 5.0) -> list[float]:
+    """Per fault segment: the largest |error| of any trial and motor over the last ``window`` s."""
+    bounds = list(changes) + [t_end + 1e-9]
+    res = []
+    for c in range(len(changes)):
+        seg = (t >= bounds[c + 1] - window) & (t < bounds[c + 1])
+        res.append(float(np.max(np.abs(est[:, seg] - truth[None, seg]))))
+    return res
+
+
+def plot_asymmetric(d: str | Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = Path(d)
+    z = np.load(d / "arrays.npz")
+    t, theta, est = z["t"], z["theta"], z["theta_hat"]
+    m, s = est.mean(axis=0), est.std(axis=0)
+    fig, axs = plt.subplots(6, 1, sharex=True, figsize=(7, 9))
+    for i, ax in enumerate(axs):
+        ax.plot(t, theta[:, i], "k--", lw=1, label="true")
+        ax.plot(t, m[:, i], "C0", lw=1, label="estimated (mean)")
+        ax.fill_between(t, m[:, i] - s[:, i], m[:, i] + s[:, i], color="C0", alpha=0.3)
+        ax.set_ylabel(f"theta {i + 1}")
+        ax.set_ylim(-0.05, 0.35)
+        ax.grid(alpha=0.3)
+    axs[0].legend(ncol=2, fontsize=8)
+    axs[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    p = d / "fig4_fault_estimates.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return [p]
+
+
+def redraw(kind: str, d: Path) -> list[Path]:
+    drawers = {"fault-sweep": plot_fault_sweep, "asymmetric": plot_asymmetric}
+    if kind in drawers:
+        return drawers[kind](d)
+    from companion.experiments import anomaly_exp  # the sensor experiments draw their own
+
+    return anomaly_exp.redraw(kind, d)
