@@ -153,6 +153,10 @@ class Link:
                 self.counters[key] += 1
                 log.debug("%s: %s: %s", self.name, key, reason)
                 continue
+            if m.get_type().startswith("UNKNOWN"):
+                self.counters["unknown_messages"] += 1
+                log.debug("%s: unknown message id %s", self.name, m.get_msgId())
+                continue
             self.counters["rx_packets"] += 1
             if self.tlog is not None:
                 self.tlog.write(m.get_msgbuf())

@@ -241,8 +241,8 @@ class Simulator:
                 self._handle_param(link, msg)
             elif t == "TIMESYNC":
                 if msg.tc1 == 0:
-                    link.send(link.mav.timesync_encode(time.monotonic_ns() if self.settings.clock == "realtime"
-                                                       else self.now_us * 1000, msg.ts1))
+                    # tc1 = 0 would read as a request: never answer with 0, even at boot
+                    link.send(link.mav.timesync_encode(max(1, self.now_us * 1000), msg.ts1))
             elif t not in IGNORED_TYPES:
                 self.counters["ignored_messages"] += 1
                 log.debug("ignored %s from %d/%d", t, msg.get_srcSystem(), msg.get_srcComponent())

@@ -95,6 +95,7 @@ class Client:
         self.mav = mavlink.MAVLink(_W(), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.queue: list = []
+        self.seen: dict[str, int] = {}  # every message type parsed, counted
 
     def _pump(self, timeout: float) -> None:
         r, _, _ = select.select([self.fd], [], [], max(0.0, timeout))
@@ -109,6 +110,7 @@ class Client:
             for m in self.mav.parse_buffer(data) or []:
                 if m.get_type() != "BAD_DATA":
                     self.queue.append(m)
+                    self.seen[m.get_type()] = self.seen.get(m.get_type(), 0) + 1
 
     def recv(self, types=None, timeout: float = 2.0, cond=None):
         """The next message of one of ``types`` (satisfying ``cond``), or None at the timeout."""
