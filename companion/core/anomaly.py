@@ -21,8 +21,11 @@ ESN (eq. 11)
     append a constant 1 (a readout bias) always: the positions have a large non-zero mean and a
     reservoir bias of 0.001 is too weak a constant to carry it. Optionally (``readout_input``) the
     current input ``M_k`` is appended as well, the standard "[1; u; x]" ESN readout
-    (Lukosevicius 2012). The default is the value we measured to predict better (see
-    ``docs/anomaly.md``).
+    (Lukosevicius 2012). Default off, as in the paper: measured on our development signals, the
+    input in the readout predicts clean signals about 7x better but passes input noise straight
+    through (roll NRMSE 0.86 against 0.15 without it at 100 % noise, readout frozen), and the
+    reservoir alone (leak 0.1, a bank of slow filters) is what lets the ESN beat the moving
+    average under noise (``docs/anomaly.md``).
 
     Readout training: recursive least squares with forgetting 0.9999995 and P0 = I / alpha
     (alpha = 1e-6), one P per network (the three outputs of a network share its features):
@@ -667,8 +670,9 @@ class Detector:
 
     @classmethod
     def load(cls, path: str | Path, cfg: AnomalyConfig | None = None) -> "Detector":
-        """Load a saved detector. ``cfg``, if given, must agree with the file on every shape; its
-        detection-rule and adaptation settings replace the saved ones."""
+        """Load a saved detector. ``cfg``, if given, must agree with the file on the network
+        (:data:`_TRAINED_KEYS`); its detection-rule, RLS and adaptation settings replace the saved
+        ones. Raises :class:`AnomalyFileError` naming the file and what is wrong."""
         path = Path(path)
         try:
             z = np.load(path, allow_pickle=False)
@@ -686,7 +690,7 @@ class Detector:
                 raise AnomalyFileError(f"{path}: stored config is invalid: {err}") from None
             if cfg is None:
                 cfg = saved
-            for key in ("method", "n_reservoir", "readout_input", "seed"):
+            for key in _TRAINED_KEYS:
                 if getattr(cfg, key) != getattr(saved, key):
                     raise AnomalyFileError(f"{path}: file has {key}={getattr(saved, key)!r}, "
                                            f"config asks for {getattr(cfg, key)!r}")
@@ -703,6 +707,11 @@ class Detector:
                 p.n_trained = int(z["n_trained"]) if "n_trained" in z.files else 0
         det.reset()
         return det
+
+
+#: Settings a trained file fixes: a config given to :meth:`Detector.load` must agree on these.
+_TRAINED_KEYS = ("method", "n_reservoir", "readout_input", "seed", "win_scale", "win_density", "wres_density",
+                 "spectral_radius", "leak_rate", "reservoir_bias")
 
 
 def _get(z, path, key, shape) -> np.ndarray:

@@ -354,7 +354,8 @@ class NMPC:
         opt.set_ftol_rel(c.ftol_rel)
         opt.set_xtol_rel(c.xtol_rel)
         budget = c.time_budget_ms if budget_ms is None else budget_ms
-        opt.set_maxtime(max(budget, 0.05) / 1000.0)
+        if math.isfinite(budget):  # inf: no wall-clock guard (deterministic offline runs)
+            opt.set_maxtime(max(budget, 0.05) / 1000.0)
         msg = ""
         try:
             opt.optimize(start)

@@ -47,7 +47,7 @@ def flight_task(spec: dict) -> dict:
 # ----------------------------------------------------------------------------- Fig. 3
 def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf", "aekf"),
                 scenario: str = "fault_sweep", controller: str | None = None, workers=None,
-                scheduler=None, progress=True) -> dict:
+                scheduler=None, progress=True, duration_s: float | None = None) -> dict:
     """Symmetric fault on all motors at 5 s, 25 s lemniscate, ``trials`` noise seeds per level."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -58,7 +58,8 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
             for tr in range(trials):
                 keep_traj = tr == 0 and any(abs(lv - L) < 1e-9 for L in TRAJ_LEVELS)
                 specs.append({"scenario": scenario, "controller": controller, "estimator": e, "level": lv,
-                              "seed": 1000 + tr, "stride": 5 if keep_traj else 0, "keep": ("x", "ref")})
+                              "seed": 1000 + tr, "stride": 5 if keep_traj else 0, "keep": ("x", "ref"),
+                              "duration_s": duration_s})
     t0 = time.perf_counter()
     res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
                     desc="fault sweep")

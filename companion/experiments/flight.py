@@ -62,7 +62,14 @@ def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
 
 def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: VehicleConfig | None = None,
         estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
-        faults: FaultSchedule | None = None, stop_on_flip: bool = True) -> FlightResult:
+        faults: FaultSchedule | None = None, stop_on_flip: bool = True,
+        wall_clock_budget: bool = False) -> FlightResult:
+    """Fly a scenario in simulated time.
+
+    By default the NMPC runs without its wall-clock time guard (bounded by ``max_eval`` only), so
+    a flight is a pure function of its config and seed, whatever the machine's load; set
+    ``wall_clock_budget`` to apply the controller's real-time budget as the live app does.
+    """
     vehicle = vehicle or load_vehicle(scn.vehicle)
     controller = controller or load_controller(scn.controller)
     seed = scn.seed if seed is None else seed
@@ -84,12 +91,13 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
         ("n_eval", ()), ("status", ())]}
     status_code = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
     crashed = False
+    budget = None if wall_clock_budget else math.inf
     wall0 = time.perf_counter()
     k_end = n
     for k in range(n):
         t = k * dt
         y = plant.measure()
-        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta)
+        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta, budget_ms=budget)
         rec["t"][k] = t
         rec["x"][k] = plant.state
         rec["x_hat"][k] = out.x_hat

@@ -1,0 +1,75 @@
+"""Estimation in the closed loop, and the campaigns through the real runner (local and Dask)."""
+import json
+
+import numpy as np
+import pytest
+
+from companion.config import load_controller, load_scenario
+from companion.experiments import campaigns
+from companion.experiments.flight import fly
+from sim_bridge.physics import FaultSchedule
+
+
+def test_aekf_closed_loop_learns_a_constant_fault():
+    scn = load_scenario("fault_sweep").model_copy(update={"duration_s": 15.0})
+    res = fly(scn, load_controller("default"), estimator="aekf", seed=1,
+              faults=FaultSchedule.constant(0.3, 6, 5.0))
+    a = res.arrays
+    assert not res.summary["crashed"]
+    late = a["t"] > 12.0
+    # the collective loss is what the vehicle's motion reveals first and best
+    assert abs(a["theta_hat"][late].mean() - 0.3) < 0.03
+    assert res.summary["final_error_m"] < 0.5
+
+
+def test_ekf_and_aekf_agree_without_fault():
+    scn = load_scenario("fault_sweep").model_copy(update={"duration_s": 8.0, "actuator_faults": []})
+    e = fly(scn, estimator="ekf", seed=3, faults=FaultSchedule(None, 6))
+    a = fly(scn, estimator="aekf", seed=3, faults=FaultSchedule(None, 6))
+    assert abs(e.summary["rmse_xyz_m"] - a.summary["rmse_xyz_m"]) < 0.05
+    assert np.max(np.abs(e.arrays["x_hat"][:, [6, 8, 10]] - a.arrays["x_hat"][:, [6, 8, 10]])) < 0.1
+    # unidentifiable directions (paired opposite motors) let single estimates wander a little
+    assert np.max(a.arrays["theta_hat"]) < 0.15 and np.mean(a.arrays["theta_hat"]) < 0.03
+
+
+def _small_sweep(tmp, **kw):
+    return campaigns.fault_sweep(tmp, levels=[0.0, 0.3], trials=1, estimators=("ekf", "aekf"),
+                                 duration_s=10.0, progress=False, **kw)
+
+
+def test_reduced_sweep_local_and_dask_identical(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    local = _small_sweep(tmp_path / "local", workers=2)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        dask = _small_sweep(tmp_path / "dask", scheduler=cluster.scheduler_address)
+    for e in ("ekf", "aekf"):
+        assert local[e]["rmse_mean"] == dask[e]["rmse_mean"]
+        assert local[e]["max_tolerated"] == dask[e]["max_tolerated"]
+    assert local["aekf"]["max_tolerated"] == 0.3
+    saved = json.loads((tmp_path / "local" / "summary.json").read_text())
+    assert saved["levels"] == [0.0, 0.3]
+    assert (tmp_path / "local" / "fig3_rmse.png").exists()
+    z = np.load(tmp_path / "local" / "arrays.npz")
+    assert z["rmse"].shape == (2, 2, 1)
+
+
+def test_short_asymmetric_run(tmp_path):
+    s = campaigns.asymmetric(tmp_path, trials=2, duration_s=20.0, workers=2, progress=False)
+    assert s["crashed_trials"] == 0
+    assert len(s["convergence_s"]) == 1 and len(s["convergence_s"][0]) == 6  # one change before 20 s
+    assert (tmp_path / "fig4_fault_estimates.png").exists()
+    from companion.experiments.plots import redraw
+    assert redraw(tmp_path)[0].name == "fig4_fault_estimates.png"
+
+
+def test_convergence_rule():
+    t = np.arange(0, 10, 0.5)
+    truth = np.zeros((t.size, 1))
+    truth[t >= 2] = 0.1
+    est = truth.copy()
+    est[(t >= 2) & (t < 3.5)] = 0.0  # wrong until 3.5 s
+    est[t >= 9.5] = 0.5  # diverges at the end -> never settled for a second change
+    assert campaigns.convergence(t, est, truth, [2.0]) == [[None]]
+    est[t >= 9.5] = 0.1
+    assert campaigns.convergence(t, est, truth, [2.0]) == [[1.5]]
