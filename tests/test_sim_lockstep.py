@@ -38,6 +38,7 @@ def test_two_runs_same_seed_identical_ground_truth(tmp_path):
 def test_sensor_faults_show_on_the_wire(tmp_path):
     port = free_udp_port()
     cl = Client(f"udpin:127.0.0.1:{port}")
+    rolls, yaws = [], []
     try:
         with SimThread(f"udpout:127.0.0.1:{port}", scenario="sim_faults.yaml") as st:
             lockstep_flight(cl, n_steps=20, climb=0.0)
@@ -48,7 +49,6 @@ def test_sensor_faults_show_on_the_wire(tmp_path):
                 t = st.sim.plant.t
                 rolls.append((t, m.roll))
                 yaws.append((t, m.yaw))
-                for p in [q for q in cl.queue if q.get_type() == "LOCAL_POSITION_NED"]:
             stats = st.sim.stats()
     finally:
         cl.close()
