@@ -352,3 +352,7 @@ def test_load_errors_are_clear(tmp_path, trained):
         Detector.load(tmp_path / "other.npz")
     with pytest.raises(AnomalyFileError, match="n_reservoir=50.*asks for 40"):
         Detector.load(path, AnomalyConfig(n_reservoir=40))
+    with pytest.raises(AnomalyFileError, match="leak_rate=0.1.*asks for 0.2"):
+        Detector.load(path, AnomalyConfig(leak_rate=0.2))
+    with pytest.raises(AnomalyFileError, match="method='esn'.*asks for 'lpf'"):
+        Detector.load(path, AnomalyConfig(method="lpf"))
