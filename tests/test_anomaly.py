@@ -356,3 +356,28 @@ def test_load_errors_are_clear(tmp_path, trained):
         Detector.load(path, AnomalyConfig(leak_rate=0.2))
     with pytest.raises(AnomalyFileError, match="method='esn'.*asks for 'lpf'"):
         Detector.load(path, AnomalyConfig(method="lpf"))
+
+
+# --------------------------------------------------------------------------- pipeline hooks
+def test_make_detector_and_screen(tmp_path, trained, Y):
+    det = an.make_detector("lpf")
+    assert det.cfg.method == "lpf" and det.cfg.k_sigma == an.load_config().k_sigma
+    with pytest.raises(ValueError, match="esn, lpf or none"):
+        an.make_detector("kalman")
+    p = trained["esn"].save(tmp_path / "esn.npz")
+    d = an.make_detector("esn", path=p, r_nominal=np.full(9, 1e-3))
+    flags, r = d.screen(Y[3000], None)
+    assert flags.dtype == bool and r.tolist() == [1e-3] * 9
+    f2, r2 = d.screen(Y[3001], None)
+    assert f2 is not flags and r2 is not r  # fresh arrays each call
+
+
+def test_untrained_esn_learns_during_warmup(Y):
+    """Without training data the ESN RLS-trains online after the washout; after the warm-up it
+    screens without false alarms and finds spikes."""
+    det = an.make_detector("esn")
+    Yt, truth = spiky(Y[:3000], period=50, start=1000, channel=7)
+    flags, _ = det.run(Yt)
+    c = an.confusion(flags[400:, 7], truth[400:])
+    assert c["fn"] == 0 and c["fp"] <= 2
+    assert flags[400:, [0, 1, 2, 3, 4, 5, 6, 8]].sum() <= 5

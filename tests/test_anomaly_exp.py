@@ -61,6 +61,9 @@ def test_anomaly_mcc_schema_nesting_and_plots(sig, tmp_path):
     p = ex.save_json(r, tmp_path / "summary.json")
     png = ex.plot_mcc(p, tmp_path / "fig6.png")
     assert png.stat().st_size > 10_000
+    assert ex.redraw("anomaly-mcc", tmp_path)[0].name == "fig6_anomaly_mcc.png"
+    with pytest.raises(ValueError, match="no anomaly figure"):
+        ex.redraw("fault-sweep", tmp_path)
     n = ex.esn_noise(sig, noise_levels=[0.0, 0.1], repeats=1)
     png5 = ex.plot_noise(ex.save_json(n, tmp_path / "noise.json"), tmp_path / "fig5.png")
     assert png5.stat().st_size > 10_000

@@ -290,7 +290,7 @@ def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, sp
     """One Detector step for the ESN: screen y9 (physical units), update, predict the next.
 
     counters = [n_seen]; prm = [k_sigma, spread_rate, spread_floor, lam, b0, leak];
-    iprm = [warmup, max_consecutive, adapt, use_input, resync_samples].
+    iprm = [warmup, max_consecutive, adapt, use_input, resync_samples, washout_samples].
     """
     n = y9.shape[0]
     yn = np.empty(n)
@@ -311,7 +311,7 @@ def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, sp
     G = gidx.shape[0]
     rls_ok = np.empty(G, dtype=np.bool_)
     for g in range(G):
-        ok = counters[0] >= iprm[0]
+        ok = counters[0] > iprm[5]  # past the washout (inside the warm-up all samples are accepted)
         for j in range(3):
             if flags[gidx[g, j]]:
                 ok = False
@@ -546,7 +546,8 @@ class Detector:
         self.spread0 = np.zeros(NY)  # initial spread (normalised), from training residuals
         self._prm = np.array([cfg.k_sigma, cfg.spread_rate, cfg.spread_floor, cfg.rls_forgetting])
         self._iprm = np.array([cfg.warmup_samples, cfg.max_consecutive, int(cfg.adapt),
-                               int(cfg.readout_input), cfg.resync_samples], dtype=np.int64)
+                               int(cfg.readout_input), cfg.resync_samples, cfg.washout_samples],
+                              dtype=np.int64)
         self._flags = np.zeros(NY, dtype=bool)
         self._m = np.zeros(NY)
         self._delta = np.zeros(NY)
@@ -634,6 +635,11 @@ class Detector:
         r[fl] = self.cfg.flagged_variance
         return fl, r
 
+    def screen(self, y9, r_diag: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`step` returning fresh arrays (the pipeline's ``Detector`` protocol)."""
+        flags, r = self.step(y9, r_diag)
+        return flags.copy(), r.copy()
+
     def run(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Screen a (T, 9) series from the current state. Returns (flags (T, 9), predictions
         (T, 9) the samples were compared with, physical units; NaN where none existed)."""
@@ -714,6 +720,34 @@ _TRAINED_KEYS = ("method", "n_reservoir", "readout_input", "seed", "win_scale", 
                  "spectral_radius", "leak_rate", "reservoir_bias")
 
 
+def make_detector(kind: str = "esn", cfg: AnomalyConfig | None = None, path: str | Path | None = None,
+                  train=None, r_nominal: np.ndarray | None = None) -> Detector:
+    """A detector of ``kind`` (esn | lpf | none) with ``cfg`` (default: configs/anomaly.yaml).
+
+    ``path``: load a trained detector saved by :meth:`Detector.save` (the file must match the
+    network settings); else ``train``: (T, 9) flight(s) to train on. With neither, an ESN starts
+    untrained and (with ``adapt``) learns online from the first samples: nothing but NaN/inf is
+    flagged during the warm-up, RLS runs after the washout. Prefer a trained file."""
+    if kind not in ("esn", "lpf", "none"):
+        raise ValueError(f"anomaly detector kind must be esn, lpf or none, got {kind!r}")
+    cfg = validate_cfg((cfg or load_config()).model_dump() | {"method": kind})
+    if path is not None:
+        det = Detector.load(path, cfg)
+    else:
+        det = Detector(cfg)
+        if train is not None:
+            det.train(train)
+    if r_nominal is not None:
+        det.r_nominal = det._check_r(r_nominal)
+    return det
+
+
+def validate_cfg(data: dict, src: str = "<anomaly config>") -> AnomalyConfig:
+    from companion.config import validate
+
+    return validate(AnomalyConfig, data, src)
+
+
 def _get(z, path, key, shape) -> np.ndarray:
     if key not in z.files:
         raise AnomalyFileError(f"{path}: missing array '{key}'")
@@ -749,5 +783,5 @@ def nrmse(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 __all__ = ["AnomalyConfig", "AnomalyFileError", "Detector", "EsnPredictor", "MovingAveragePredictor",
-           "GROUPS", "NORM", "FORMAT_VERSION", "load_config", "make_predictor", "make_reservoirs",
+           "GROUPS", "NORM", "FORMAT_VERSION", "load_config", "make_detector", "make_predictor", "make_reservoirs",
            "spectral_radius", "normalise", "confusion", "mcc", "nrmse", "ConfigError"]

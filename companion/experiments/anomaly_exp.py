@@ -258,3 +258,15 @@ def plot_mcc(res_or_path, png: str | Path) -> Path:
     fig.savefig(png, dpi=120)
     plt.close(fig)
     return Path(png)
+
+
+def redraw(kind: str, d: str | Path) -> list[Path]:
+    """Redraw the figure of a result directory holding ``summary.json`` (``esn-noise`` -> Fig. 5,
+    ``anomaly-mcc`` -> Fig. 6)."""
+    d = Path(d)
+    src = d / "summary.json"
+    if kind == "esn-noise":
+        return [plot_noise(src, d / "fig5_esn_noise.png")]
+    if kind == "anomaly-mcc":
+        return [plot_mcc(src, d / "fig6_anomaly_mcc.png")]
+    raise ValueError(f"no anomaly figure for experiment kind {kind!r}")
