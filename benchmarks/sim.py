@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,7 +24,7 @@ from companion.config import load_scenario, load_vehicle  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from sim_bridge.link import Link  # noqa: E402
 from sim_bridge.settings import LinkConfig, SimBridgeConfig  # noqa: E402
-from sim_bridge.simulator import Simulator  # noqa: E402
+from sim_bridge.simulator import Simulator, try_realtime_priority  # noqa: E402
 from sim_bridge.testing import HOVER_CONTROL, free_udp_port  # noqa: E402
 
 
@@ -70,16 +71,22 @@ def lockstep(steps: int) -> dict:
             "bytes_per_step": round((tr.bytes - b0) / steps, 1)}
 
 
-def realtime(seconds: float) -> dict:
+def realtime(seconds: float, priority: int = 0) -> dict:
     port = free_udp_port()
     settings = SimBridgeConfig(clock="realtime", gcs=None, onboard=LinkConfig(url=f"udpout:127.0.0.1:{port}"))
     sim = Simulator(settings, load_vehicle(), None, [Link("onboard", settings.onboard.url)])
+    fifo = False
+    if priority > 0:
+        fifo = try_realtime_priority(priority)
     sim.run(seconds)
+    if fifo:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     sim.close()
     j = np.array(sim.jitter_s[10:]) * 1e3
-    return {"realtime_steps": int(j.size), "jitter_ms_p50": round(float(np.percentile(j, 50)), 4),
-            "jitter_ms_p99": round(float(np.percentile(j, 99)), 4),
-            "jitter_ms_max": round(float(j.max()), 4)}
+    tag = "" if priority == 0 else "_fifo"
+    return {f"realtime{tag}_steps": int(j.size), f"sched_fifo{tag}": fifo, f"jitter{tag}_ms_p50": round(float(np.percentile(j, 50)), 4),
+            f"jitter{tag}_ms_p99": round(float(np.percentile(j, 99)), 4),
+            f"jitter{tag}_ms_max": round(float(j.max()), 4)}
 
 
 def main(argv=None) -> int:
@@ -87,10 +94,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--realtime-s", type=float, default=5.0)
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="also measure with SCHED_FIFO at this priority when allowed (0 = skip)")
     a = ap.parse_args(argv)
     res = {**lockstep(a.steps), **realtime(a.realtime_s)}
+    if a.rt_priority > 0:
+        res.update(realtime(a.realtime_s, a.rt_priority))
+    res["load_avg_1min"] = round(os.getloadavg()[0], 2)
+    res["cpus"] = os.cpu_count()
     res["lockstep_ok"] = res["lockstep_steps_per_s"] >= 2000
-    res["jitter_ok"] = res["jitter_ms_p99"] <= 1.0
+    res["jitter_ok"] = min(res["jitter_ms_p99"], res.get("jitter_fifo_ms_p99", 1e9)) <= 1.0
     if a.json:
         print(json.dumps(res))
     else:

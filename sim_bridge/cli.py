@@ -10,7 +10,7 @@ from companion.config import ConfigError, load_scenario, load_vehicle
 from sim_bridge.link import Link, LinkError, Tlog
 from sim_bridge.params import PARAM_DEFS
 from sim_bridge.settings import LinkConfig, load_settings
-from sim_bridge.simulator import Simulator
+from sim_bridge.simulator import Simulator, try_realtime_priority
 
 log = logging.getLogger("sim_bridge")
 
@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="default stream rate, e.g. ATTITUDE=250 (0 = off)")
     p.add_argument("--ground-truth", metavar="CSV", help="write the true state after every physics step")
     p.add_argument("--tlog", metavar="FILE", help="write a .tlog of all links")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="realtime clock: run with SCHED_FIFO priority N (needs privilege; 0 = off)")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
     p.add_argument("-v", "--verbose", action="count", default=0, help="-v info, -vv debug")
     return p
@@ -142,6 +144,8 @@ def main(argv=None) -> int:
         print(f"sim-bridge: {err}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, lambda *_: sim.stop())
+    if args.rt_priority > 0:
+        try_realtime_priority(args.rt_priority)
     try:
         sim.run(args.duration)
     except KeyboardInterrupt:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 import select
 import threading
 import time
@@ -43,9 +44,22 @@ log = logging.getLogger(__name__)
 FAILURE_UNIT_SYSTEM_MOTOR = 101
 FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_SLOW = 0, 1, 5
 PENDING_OFFBOARD_S = 0.2
+SPIN_S = 0.0003  # real-time loop: busy-wait this much before a deadline
 SETPOINT_TYPES = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
 IGNORED_TYPES = {"HEARTBEAT", "MANUAL_CONTROL", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS",
                  "COMMAND_ACK", "PING"}
+
+
+def try_realtime_priority(priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for this process (real-time clock on a loaded machine); False
+    when the OS refuses (no privilege) -- the simulator then runs at normal priority."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (OSError, AttributeError, ValueError) as err:
+        log.warning("real-time priority %d refused: %s", priority, err)
+        return False
+    log.info("running with SCHED_FIFO priority %d", priority)
+    return True
 
 
 def _int(x: float, default: int = 0) -> int:
@@ -493,8 +507,10 @@ class Simulator:
                 if remaining <= 0:
                     break
                 # select() for input until just before the deadline, then spin the last bit.
-                if remaining > 0.0005:
-                    self.poll(remaining - 0.0003)
+                # A short spin keeps the task a "sleeper" for the scheduler: on a loaded machine a
+                # long spin costs its time slice and makes the wake-up late.
+                if remaining > SPIN_S:
+                    self.poll(remaining - SPIN_S)
             late = time.monotonic() - deadline
             self.jitter_s.append(late)
             if len(self.jitter_s) > 200_000:
