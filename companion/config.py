@@ -81,6 +81,26 @@ class VehicleConfig(_Frozen):
 
 
 # --------------------------------------------------------------------------- controller
+class ExcitationConfig(_Frozen):
+    """Persistent excitation for fault identifiability (ours; not in the paper).
+
+    Six motor faults act on the vehicle through four channels (thrust, three torques): at a steady
+    operating point only four combinations of them are observable. A small zero-mean multi-sine on
+    each motor (distinct, incommensurate frequencies) makes every motor's loss visible to the
+    AEKF. ``always``: ``amplitude_n`` all the time; ``on_change``: ``amplitude_n`` as a floor and
+    ``burst_amplitude_n`` for ``burst_s`` after the fault estimate moves by more than
+    ``trigger_theta`` within ``trigger_window_s``.
+    """
+
+    mode: Literal["off", "always", "on_change"] = "off"
+    amplitude_n: NonNegFloat = 0.0
+    burst_amplitude_n: NonNegFloat = 0.3
+    burst_s: PosFloat = 3.0
+    trigger_theta: PosFloat = 0.02
+    trigger_window_s: PosFloat = 0.5
+    frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
+
+
 class NMPCConfig(_Frozen):
     """Nonlinear MPC of paper eq. (7)-(10); weights and rho are ours (the paper gives none)."""
 
@@ -101,6 +121,7 @@ class NMPCConfig(_Frozen):
     vz_max_mps: PosFloat = 2.0
     du_max_n_per_s: PosFloat = 4.0
     precondition: bool = True
+    excitation: ExcitationConfig = ExcitationConfig()
     max_eval: int = Field(200, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6

@@ -23,3 +23,6 @@ presets:
     rho: 50.0
     state_constraint: horizon
     reference_preview: true
+    # fault identifiability: a 0.1 N multi-sine floor, 0.3 N for 3 s after the fault estimate
+    # moves (README, "Beyond the paper")
+    excitation: {mode: on_change, amplitude_n: 0.1, burst_amplitude_n: 0.3, burst_s: 3.0}

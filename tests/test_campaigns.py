@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from companion.config import load_controller, load_scenario
+from companion.config import ExcitationConfig, load_controller, load_scenario
 from companion.experiments import campaigns
 from companion.experiments.flight import fly
 from sim_bridge.physics import FaultSchedule
@@ -24,8 +24,10 @@ def test_aekf_closed_loop_learns_a_constant_fault():
 
 def test_ekf_and_aekf_agree_without_fault():
     scn = load_scenario("fault_sweep").model_copy(update={"duration_s": 8.0, "actuator_faults": []})
-    e = fly(scn, estimator="ekf", seed=3, faults=FaultSchedule(None, 6))
-    a = fly(scn, estimator="aekf", seed=3, faults=FaultSchedule(None, 6))
+    # same controller for both, without the fault-triggered excitation (the EKF never triggers it)
+    ctrl = load_controller("default").model_copy(update={"excitation": ExcitationConfig()})
+    e = fly(scn, ctrl, estimator="ekf", seed=3, faults=FaultSchedule(None, 6))
+    a = fly(scn, ctrl, estimator="aekf", seed=3, faults=FaultSchedule(None, 6))
     assert abs(e.summary["rmse_xyz_m"] - a.summary["rmse_xyz_m"]) < 0.05
     assert np.max(np.abs(e.arrays["x_hat"][:, [6, 8, 10]] - a.arrays["x_hat"][:, [6, 8, 10]])) < 0.1
     # unidentifiable directions (paired opposite motors) let single estimates wander a little

@@ -36,6 +36,38 @@ class Detector(Protocol):
     def screen(self, y: np.ndarray, r_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
 
+class Excitation:
+    """Zero-mean multi-sine added to the NMPC's thrusts (see :class:`ExcitationConfig`)."""
+
+    def __init__(self, cfg, n_motors: int, dt: float):
+        self.cfg = cfg
+        f = np.resize(np.asarray(cfg.frequencies_hz, float), n_motors)
+        self.w = 2 * np.pi * f
+        self.phase = 1.1 * np.arange(n_motors)
+        self.window = max(1, int(round(cfg.trigger_window_s / dt)))
+        self.hist: list[np.ndarray] = []
+        self.burst_until = -np.inf
+
+    def __call__(self, t: float, theta_hat: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        if c.mode == "off":
+            return np.zeros_like(self.w)
+        amp = c.amplitude_n
+        if c.mode == "on_change":
+            self.hist.append(np.array(theta_hat, float))
+            if len(self.hist) > self.window:
+                self.hist.pop(0)
+            if np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta:
+                self.burst_until = t + c.burst_s
+            if t < self.burst_until:
+                amp = max(amp, c.burst_amplitude_n)
+        return amp * np.sin(self.w * t + self.phase)
+
+    @property
+    def bursting(self) -> bool:
+        return np.isfinite(self.burst_until)
+
+
 class PassThrough:
     """No anomaly screening: every channel passes with its nominal variance (NaN still flagged)."""
 
@@ -71,10 +103,13 @@ class FTCPipeline:
             self.r_nominal = np.full(NY, 1e-4)
         self.n_fallback = 0
         self.n_anomalies = 0
+        self.excite = Excitation(self.nmpc.cfg.excitation, n, self.model.dt)
+        self.u_applied = self.u_prev.copy()
 
     def reset(self, x0: np.ndarray, u0: np.ndarray | None = None) -> None:
         self.x_hat = np.asarray(x0, float).copy()
         self.u_prev = self.model.hover_thrust() if u0 is None else np.asarray(u0, float).copy()
+        self.u_applied = self.u_prev.copy()
         self.theta_hat = np.zeros(self.model.n_motors)
         self.nmpc.reset(self.u_prev)
         if self.estimator is not None:
@@ -93,7 +128,7 @@ class FTCPipeline:
             y = np.asarray(y, float)
             flags, r_diag = self.detector.screen(y, self.r_nominal)
             self.n_anomalies += int(flags.any())
-            x, th = self.estimator.step(y, self.u_prev, r_diag)
+            x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
@@ -101,6 +136,12 @@ class FTCPipeline:
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
+        if res.usable:
+            u = np.clip(u + self.excite(t, self.theta_hat), self.model.u_min, self.model.u_max)
+        # What the motors get is what the estimator is told, and the reference of the NMPC's
+        # input-rate terms (measured: taking the NMPC's own move as that reference instead halves
+        # the excitation that reaches the estimator: settled errors 0.015 against 0.005).
+        self.u_applied = u
         self.u_prev = u
         return StepOutput(u=u, x_hat=self.x_hat, theta_hat=self.theta_hat, flags=flags, result=res)
 
