@@ -56,11 +56,21 @@ def build_parser() -> argparse.ArgumentParser:
     asy.add_argument("--duration", type=float, default=None, help="shorten the flight [s]")
     _campaign_args(asy)
 
-    d = sub.add_parser("demo", help="fly the paper's lemniscate and print a summary")
-    d.add_argument("--out", default="out/demo")
-
-    pl = sub.add_parser("plot", help="redraw the figures of a result directory from its saved arrays")
+    pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
     pl.add_argument("dir")
+
+    # Subcommands that live with their own code: each module has register(subparsers).
+    import importlib
+
+    for mod, target in (("companion.demo", sub), ("companion.app.cli", sub),
+                        ("companion.experiments.anomaly_cli", esub)):
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as err:
+            if not (err.name and mod.startswith(err.name)):  # the module itself is absent
+                raise
+            continue
+        m.register(target)
     return p
 
 
@@ -82,14 +92,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args) -> int:
+    if getattr(args, "func", None) is not None:
+        return args.func(args)
     if args.cmd == "plot":
         from companion.experiments.plots import redraw
 
         for path in redraw(args.dir):
             print(path)
         return 0
-    if args.cmd == "demo":
-        return _demo(args)
     if args.cmd == "experiment" and args.experiment == "flight":
         return _flight(args)
     if args.cmd == "experiment" and args.experiment in ("fault-sweep", "asymmetric"):
@@ -120,17 +130,3 @@ def _flight(args) -> int:
     return 1 if res.summary["crashed"] else 0
 
 
-def _demo(args) -> int:
-    from companion.config import load_scenario
-    from companion.experiments.flight import fly, save_flight
-
-    scn = load_scenario("lemniscate")
-    res = fly(scn)
-    out = save_flight(res, Path(args.out))
-    s = res.summary
-    print(f"lemniscate {s['duration_s']:.0f} s, NMPC preset '{s['controller']}', true state fed back")
-    print(f"  position RMSE  {s['rmse_xyz_m']:.3f} m   crashed: {s['crashed']}")
-    print(f"  solve time     median {s['solve_ms']['median']:.3f} ms, p99 {s['solve_ms']['p99']:.3f} ms")
-    print(f"  wall time      {s['wall_s']:.2f} s")
-    print(f"  plots          {out}/trajectory3d.png, position_error.png, motors.png")
-    return 1 if s["crashed"] else 0

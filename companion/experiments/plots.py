@@ -64,6 +64,10 @@ def _save(fig, path: Path) -> Path:
 def redraw(d: str | Path) -> list[Path]:
     """Redraw whatever figures a result directory holds (dispatch on its summary's ``kind``)."""
     d = Path(d)
+    if d.is_file():  # a live flight's log (companion run)
+        from companion.app.logs import plot_log
+
+        return plot_log(d)
     summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").exists() else {}
     kind = summary.get("kind", "flight")
     if kind == "flight":
