@@ -375,7 +375,8 @@ def test_make_detector_and_screen(tmp_path, trained, Y):
 def test_untrained_esn_learns_during_warmup(Y):
     """Without training data the ESN RLS-trains online after the washout; after the warm-up it
     screens without false alarms and finds spikes."""
-    det = an.make_detector("esn")
+    det = an.make_detector("esn", path=False)
+    assert det.predictor.n_trained == 0
     Yt, truth = spiky(Y[:3000], period=50, start=1000, channel=7)
     flags, _ = det.run(Yt)
     c = an.confusion(flags[400:, 7], truth[400:])

@@ -61,6 +61,7 @@ Hot path: one numba kernel call per :meth:`Detector.step` (3 networks, predict, 
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Literal, Sequence
@@ -79,6 +80,8 @@ GROUPS = np.array([[0, 1, 7], [2, 3, 6], [4, 5, 8]], dtype=np.int64)
 #: Normalisation divisor per channel: angles / (pi/2), rates / pi, positions / 100.
 NORM = np.array([math.pi / 2, math.pi, math.pi / 2, math.pi, math.pi / 2, math.pi, 100.0, 100.0, 100.0])
 _SQRT_HALF_PI = math.sqrt(math.pi / 2.0)  # E|x| = sigma sqrt(2/pi) for Gaussian x
+
+_log = logging.getLogger(__name__)
 
 assert MEAS_NAMES == ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
 
@@ -671,7 +674,7 @@ class Detector:
         if isinstance(p, EsnPredictor):
             arrays.update(Win=p.Win, Wres=p.Wres, Wout=p.Wout, P=p.P, n_trained=np.array(p.n_trained))
         with open(path, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez_compressed(fh, **arrays)
         return path
 
     @classmethod
@@ -720,23 +723,52 @@ _TRAINED_KEYS = ("method", "n_reservoir", "readout_input", "seed", "win_scale", 
                  "spectral_radius", "leak_rate", "reservoir_bias")
 
 
-def make_detector(kind: str = "esn", cfg: AnomalyConfig | None = None, path: str | Path | None = None,
+#: Where the shipped trained detectors live (``companion experiment train-detector`` writes them).
+DETECTOR_DIR = Path(__file__).resolve().parents[2] / "configs" / "detectors"
+
+
+def default_detector_path(kind: str = "esn") -> Path:
+    """The shipped trained detector of ``kind``: ``configs/detectors/<kind>_default.npz``."""
+    return DETECTOR_DIR / f"{kind}_default.npz"
+
+
+def make_detector(kind: str = "esn", cfg: AnomalyConfig | None = None, path: str | Path | None | bool = None,
                   train=None, r_nominal: np.ndarray | None = None) -> Detector:
     """A detector of ``kind`` (esn | lpf | none) with ``cfg`` (default: configs/anomaly.yaml).
 
     ``path``: load a trained detector saved by :meth:`Detector.save` (the file must match the
-    network settings); else ``train``: (T, 9) flight(s) to train on. With neither, an ESN starts
-    untrained and (with ``adapt``) learns online from the first samples: nothing but NaN/inf is
-    flagged during the warm-up, RLS runs after the washout. Prefer a trained file."""
+    network settings). ``train``: (T, 9) flight(s) to train on instead. With neither, the shipped
+    trained detector :func:`default_detector_path` is loaded if it exists and matches ``cfg``'s
+    network settings (else a warning is logged and the detector starts untrained).
+    ``path=False`` asks for an untrained detector: an ESN then learns online from the first
+    samples (nothing but NaN/inf is flagged during the warm-up, RLS runs after the washout)."""
     if kind not in ("esn", "lpf", "none"):
         raise ValueError(f"anomaly detector kind must be esn, lpf or none, got {kind!r}")
     cfg = validate_cfg((cfg or load_config()).model_dump() | {"method": kind})
+    if path is True:
+        raise ValueError("path must be a file, None (the shipped default) or False (untrained)")
+    if path is False:
+        path = None
+    elif path is None and train is None and kind != "none":
+        default = default_detector_path(kind)
+        if default.exists():
+            try:
+                return _finish(Detector.load(default, cfg), r_nominal)
+            except AnomalyFileError as err:
+                _log.warning("shipped detector not used, starting untrained: %s", err)
+        else:
+            _log.warning("no trained %s detector at %s (companion experiment train-detector); "
+                         "starting untrained", kind, default)
     if path is not None:
         det = Detector.load(path, cfg)
     else:
         det = Detector(cfg)
         if train is not None:
             det.train(train)
+    return _finish(det, r_nominal)
+
+
+def _finish(det: Detector, r_nominal) -> Detector:
     if r_nominal is not None:
         det.r_nominal = det._check_r(r_nominal)
     return det
@@ -783,5 +815,5 @@ def nrmse(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 __all__ = ["AnomalyConfig", "AnomalyFileError", "Detector", "EsnPredictor", "MovingAveragePredictor",
-           "GROUPS", "NORM", "FORMAT_VERSION", "load_config", "make_detector", "make_predictor", "make_reservoirs",
+           "GROUPS", "NORM", "FORMAT_VERSION", "DETECTOR_DIR", "default_detector_path", "load_config", "make_detector", "make_predictor", "make_reservoirs",
            "spectral_radius", "normalise", "confusion", "mcc", "nrmse", "ConfigError"]

@@ -35,6 +35,7 @@ import numpy as np
 
 from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
                                     mcc, nrmse)
+from companion.core.model import MEAS_NAMES
 
 SIGNALS = ("roll", "roll_rate", "y")
 CHANNEL = {"roll": 0, "roll_rate": 1, "y": 7}  # index in MEAS_NAMES
@@ -270,3 +271,99 @@ def redraw(kind: str, d: str | Path) -> list[Path]:
     if kind == "anomaly-mcc":
         return [plot_mcc(src, d / "fig6_anomaly_mcc.png")]
     raise ValueError(f"no anomaly figure for experiment kind {kind!r}")
+
+
+# --------------------------------------------------------------------------- simulated flights
+#: Sensor noise of the training and test flights: configs/scenarios/asymmetric.yaml (the
+#: estimator's nominal R: 3 mrad, 10 mrad/s, 1 cm).
+NOISE_SCENARIO = "asymmetric"
+#: The training flights of the shipped detector: (scenario, seed, duration_s or None = the
+#: scenario's). Lemniscate (the paper's reference), the eq. (15) faults (fault transients and the
+#: fault-triggered excitation), a waypoint square with a yaw turn, and hover. Their seeds differ
+#: from every experiment's (test flights use 7 and 3000+).
+TRAINING_FLIGHTS = (("lemniscate", 101, 60.0), ("asymmetric", 102, 100.0), ("waypoints", 103, None),
+                    ("hover", 104, None))
+
+
+def flight_noise():
+    from companion.config import load_scenario
+
+    return load_scenario(NOISE_SCENARIO).plant.sensor_noise
+
+
+def noisy_flight_task(spec: dict) -> dict:
+    """One in-process flight (picklable spec: ``scenario``, ``seed``, optional ``duration_s``,
+    ``estimator`` (aekf), ``anomaly`` (none), ``sensor_noise`` (dict; default that of
+    :data:`NOISE_SCENARIO`), ``keep`` (array names to return)). Returns ``{"summary", <keep>...}``."""
+    from companion.config import load_scenario
+    from companion.experiments.flight import fly
+
+    scn = load_scenario(spec["scenario"])
+    noise = spec.get("sensor_noise") or flight_noise().model_dump()
+    upd = {"plant": scn.plant.model_copy(update={"sensor_noise": type(scn.plant.sensor_noise)(**noise)})}
+    if spec.get("duration_s"):
+        upd["duration_s"] = float(spec["duration_s"])
+    scn = scn.model_copy(update=upd)
+    res = fly(scn, estimator=spec.get("estimator", "aekf"), anomaly=spec.get("anomaly", "none"),
+              seed=spec["seed"])
+    out = {"summary": res.summary}
+    for k in spec.get("keep", ("y",)):
+        out[k] = res.arrays[k]
+    return out
+
+
+def training_flights(flights=TRAINING_FLIGHTS, workers=None, scheduler=None, progress=True,
+                     duration_scale: float = 1.0) -> list[np.ndarray]:
+    """Fly the training flights (through the campaign runner); their (T, 9) measurements."""
+    from companion.config import load_scenario
+    from companion.experiments.runner import run_tasks
+
+    specs = []
+    for name, seed, dur in flights:
+        d = dur if dur is not None else load_scenario(name).duration_s
+        specs.append({"scenario": name, "seed": seed, "duration_s": d * duration_scale, "keep": ("y",)})
+    res = run_tasks(noisy_flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
+                    desc="training flights")
+    crashed = [s["scenario"] for s, r in zip(specs, res) if r["summary"]["crashed"]]
+    if crashed:
+        raise RuntimeError(f"training flights crashed: {crashed}")
+    return [r["y"] for r in res]
+
+
+def train_detector(out: str | Path | None = None, kind: str = "esn", cfg: AnomalyConfig | None = None,
+                   flights=TRAINING_FLIGHTS, workers=None, scheduler=None, progress=True,
+                   duration_scale: float = 1.0) -> dict:
+    """Train a detector of ``kind`` on simulated flights and save it to ``out`` (default: the
+    shipped file, ``configs/detectors/<kind>_default.npz``). Returns a summary (JSON-ready)."""
+    from companion.core import anomaly as an
+
+    out = Path(out) if out is not None else an.default_detector_path(kind)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Ys = training_flights(flights, workers=workers, scheduler=scheduler, progress=progress,
+                          duration_scale=duration_scale)
+    det = an.make_detector(kind, cfg=cfg, path=False).train(Ys)
+    det.save(out)
+    return {"kind": "train-detector", "detector": kind, "path": str(out),
+            "flights": [{"scenario": n, "seed": s, "samples": int(y.shape[0])} for (n, s, _), y in zip(flights, Ys)],
+            "sensor_noise": flight_noise().model_dump(), "duration_scale": duration_scale,
+            "samples": int(sum(y.shape[0] for y in Ys)),
+            "spread0": dict(zip(MEAS_NAMES, det.spread0.tolist())),
+            "file_bytes": out.stat().st_size}
+
+
+#: The flight whose roll, roll rate and y are the signals of III-C and III-D.
+SIGNAL_FLIGHT = {"scenario": "lemniscate", "seed": 7, "duration_s": 100.0}
+
+
+def flight_signals(duration_s: float = SIGNAL_FLIGHT["duration_s"], seed: int = SIGNAL_FLIGHT["seed"],
+                   scenario: str = SIGNAL_FLIGHT["scenario"]) -> tuple[dict[str, np.ndarray], dict]:
+    """Roll, roll rate and y measured on a simulated lemniscate flight (AEKF-based MPC, sensor
+    noise of :data:`NOISE_SCENARIO`). Returns (signals, description)."""
+    spec = {"scenario": scenario, "seed": seed, "duration_s": duration_s, "keep": ("t", "y")}
+    r = noisy_flight_task(spec)
+    if r["summary"]["crashed"]:
+        raise RuntimeError(f"signal flight crashed: {spec}")
+    y = r["y"]
+    sig = {s: y[:, CHANNEL[s]].copy() for s in SIGNALS}
+    return sig, {**spec, "estimator": "aekf", "sensor_noise": flight_noise().model_dump(),
+                 "samples": int(y.shape[0]), "rmse_xyz_m": r["summary"]["rmse_xyz_m"]}
