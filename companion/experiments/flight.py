@@ -40,13 +40,16 @@ def make_estimator(kind: str, model: Model, cfg=None):
 
 
 def make_detector(kind: str):
+    """The pipeline's anomaly detector for ``kind`` (none | esn | lpf). esn / lpf start from the
+    shipped trained file ``configs/detectors/<kind>_default.npz`` (``companion experiment
+    train-detector`` regenerates it) with the settings of configs/anomaly.yaml."""
     if kind == "none":
         from companion.core.pipeline import PassThrough
 
         return PassThrough()
     from companion.core import anomaly
 
-    return anomaly.make_detector(kind)
+    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
 
 
 def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
