@@ -263,13 +263,17 @@ def plot_mcc(res_or_path, png: str | Path) -> Path:
 
 def redraw(kind: str, d: str | Path) -> list[Path]:
     """Redraw the figure of a result directory holding ``summary.json`` (``esn-noise`` -> Fig. 5,
-    ``anomaly-mcc`` -> Fig. 6)."""
+    ``anomaly-mcc`` -> Fig. 6, ``sensor-faults`` -> fault estimates and errors)."""
     d = Path(d)
     src = d / "summary.json"
     if kind == "esn-noise":
         return [plot_noise(src, d / "fig5_esn_noise.png")]
     if kind == "anomaly-mcc":
         return [plot_mcc(src, d / "fig6_anomaly_mcc.png")]
+    if kind == "sensor-faults":
+        from companion.experiments import sensor_faults
+
+        return sensor_faults.plot(d)
     raise ValueError(f"no anomaly figure for experiment kind {kind!r}")
 
 
@@ -367,3 +371,49 @@ def flight_signals(duration_s: float = SIGNAL_FLIGHT["duration_s"], seed: int = 
     sig = {s: y[:, CHANNEL[s]].copy() for s in SIGNALS}
     return sig, {**spec, "estimator": "aekf", "sensor_noise": flight_noise().model_dump(),
                  "samples": int(y.shape[0]), "rmse_xyz_m": r["summary"]["rmse_xyz_m"]}
+
+
+# --------------------------------------------------------------------------- experiment runs
+def _signals_for(out: Path, signals, flight: dict | None):
+    """Signals given, or measured on :data:`SIGNAL_FLIGHT` (overridable); saved to arrays.npz."""
+    if signals is None:
+        signals, source = flight_signals(**(flight or {}))
+    else:
+        source = {"given": True}
+    np.savez_compressed(out / "arrays.npz", **{s: np.asarray(signals[s], float) for s in SIGNALS})
+    return signals, source
+
+
+def run_esn_noise(out: str | Path, signals=None, flight: dict | None = None, **kw) -> dict:
+    """III-C on flight signals: fly (unless ``signals``), save arrays.npz + summary.json
+    (``kind: esn-noise``), then draw Fig. 5. ``kw`` go to :func:`esn_noise`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    signals, source = _signals_for(out, signals, flight)
+    res = esn_noise(signals, **kw)
+    below = fraction_esn_below_lpf(res)
+    res = {"kind": "esn-noise", **res, "signals_source": source,
+           "esn_below_lpf_fraction": below,
+           "target_roll_and_y_below_everywhere": bool(below["roll"] == 1.0 and below["y"] == 1.0)}
+    save_json(res, out / "summary.json")
+    redraw("esn-noise", out)
+    return res
+
+
+def run_anomaly_mcc(out: str | Path, signals=None, flight: dict | None = None, **kw) -> dict:
+    """III-D on flight signals: fly (unless ``signals``), save arrays.npz + summary.json
+    (``kind: anomaly-mcc``), then draw Fig. 6. ``kw`` go to :func:`anomaly_mcc`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    signals, source = _signals_for(out, signals, flight)
+    res = anomaly_mcc(signals, **kw)
+    frac = fraction_esn_ge_lpf(res)
+    per = {s: float(np.mean(np.array(res["mcc"]["esn"][s]) >= np.array(res["mcc"]["lpf"][s]) - 1e-12))
+           for s in SIGNALS}
+    means = {m: {s: float(np.mean(res["mcc"][m][s])) for s in SIGNALS} for m in METHODS}
+    res = {"kind": "anomaly-mcc", **res, "signals_source": source, "esn_ge_lpf_fraction": frac,
+           "esn_ge_lpf_fraction_per_signal": per, "mean_mcc": means,
+           "target_esn_ge_lpf_in_70pct": bool(frac >= 0.7)}
+    save_json(res, out / "summary.json")
+    redraw("anomaly-mcc", out)
+    return res
