@@ -16,3 +16,7 @@ params:
   COM_OBL_RC_ACT: 4        # Land
 stream_rates_hz: {}        # e.g. {ATTITUDE: 250}
 home: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+security:                  # MAVLink 2 signing + sender allowlist (docs/reliability.md)
+  signing_key_file: null   # key file (64 hex digits, chmod 600) -- never the key itself here
+  signing_key_env: null    # or: name of an environment variable holding the key
+  allow: []                # e.g. ["255:190", "254:*"]; empty = every sender

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
 
 from companion.config import ConfigError, load_scenario, load_vehicle
+from companion.security import SigningKeyError
 from sim_bridge.link import Link, LinkError, Tlog
 from sim_bridge.params import PARAM_DEFS
 from sim_bridge.settings import LinkConfig, load_settings
@@ -37,6 +39,15 @@ setpoints: SET_ACTUATOR_CONTROL_TARGET group 0, controls 0..5 in 0..1 -> thrust 
 
 parameters (PARAM protocol; set at start with --param NAME=VALUE):
 """ + "\n".join(f"  {d.name:<17}{d.default:<7g}{d.doc}" for d in PARAM_DEFS) + """
+
+who may command (docs/reliability.md):
+  --signing-key-file F / --signing-key-env VAR   MAVLink 2 signing on every link: outgoing frames
+             signed, incoming frames without a valid signature dropped and counted, except
+             HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION (as PX4). The key file holds 64 hex
+             digits or 32 raw bytes and must be mode 0600 (python -m companion.security gen F).
+  --allow SYS:COMP   listen only to these senders (repeatable, * = any).
+  In OFFBOARD only the sender that took offboard control may send setpoints; others are counted
+  (foreign_setpoints) and ignored. Counters: --stats-json FILE at exit, and the log.
 
 examples:
   sim-bridge                                  # PX4 SITL ports, lockstep, GCS link to 14550
@@ -70,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tlog", metavar="FILE", help="write a .tlog of all links")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="realtime clock: run with SCHED_FIFO priority N (needs privilege; 0 = off)")
+    p.add_argument("--signing-key-file", metavar="FILE", help="MAVLink 2 signing key file (mode 0600)")
+    p.add_argument("--signing-key-env", metavar="VAR", help="environment variable holding the signing key")
+    p.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
+                   help="sender allowlist entry (repeatable; * = any; default: everyone)")
+    p.add_argument("--stats-json", metavar="FILE", help="write the counters (Simulator.stats) as JSON at exit")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
     p.add_argument("-v", "--verbose", action="count", default=0, help="-v info, -vv debug")
     return p
@@ -107,6 +123,13 @@ def make_simulator(args) -> Simulator:
         over["extra_links"] = [*base.extra_links, *[LinkConfig(url=u) for u in args.extra_link]]
     if args.param:
         over["params"] = {**base.params, **_pairs(args.param, "param")}
+    if args.signing_key_file or args.signing_key_env or args.allow:
+        sec = base.security.model_dump()
+        if args.signing_key_file or args.signing_key_env:
+            sec.update(signing_key_file=args.signing_key_file, signing_key_env=args.signing_key_env)
+        if args.allow:
+            sec["allow"] = [*sec["allow"], *args.allow]
+        over["security"] = sec
     if args.rate:
         over["stream_rates_hz"] = {**base.stream_rates_hz, **_pairs(args.rate, "rate")}
     data = base.model_dump()
@@ -130,8 +153,15 @@ def make_simulator(args) -> Simulator:
         links.append(Link(name, lc.url, bind0(lc.bind_port), lc.profile, tlog))
     try:
         return Simulator(settings, vehicle, scenario, links, ground_truth_path=args.ground_truth)
+    except SigningKeyError as err:
+        raise ConfigError(f"signing key: {err}") from None
     except ValueError as err:
         raise ConfigError(str(err)) from None
+
+
+def write_stats(sim: Simulator, path) -> None:
+    with open(path, "w") as fh:
+        json.dump(sim.stats(), fh, indent=1, sort_keys=True, default=str)
 
 
 def main(argv=None) -> int:
@@ -152,6 +182,8 @@ def main(argv=None) -> int:
         pass
     finally:
         sim.close()
+        if args.stats_json:
+            write_stats(sim, args.stats_json)
     return 0
 
 

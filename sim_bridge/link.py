@@ -6,6 +6,11 @@ socket is bound first, as PX4 SITL binds 14580 and sends to 14540), ``udpin:HOST
 Only the byte transport of pymavlink's ``mavfile`` is used; parsing and packing go through a
 :class:`pymavlink.dialects.v20.common.MAVLink` owned by the link (MAVLink 2, sysid 1, compid 1),
 so no global dialect setting of :mod:`pymavlink.mavutil` is touched.
+
+A :class:`companion.security.LinkPolicy` (``set_policy``) adds MAVLink 2 signing (outgoing frames
+signed; incoming ones without a valid signature dropped and counted as ``rejected_signature``,
+except HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION) and a sender allowlist
+(``rejected_sender``); rejections are logged, rate-limited.
 """
 from __future__ import annotations
 
@@ -17,6 +22,8 @@ from collections import Counter
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
+
+from companion.security import LinkPolicy, is_signature_rejection
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +85,8 @@ class Link:
     """Bytes in -> messages out (with bad frames counted), messages in -> bytes out."""
 
     def __init__(self, name: str, spec: str, bind_port: int | None = None, profile: str = "onboard",
-                 tlog: Tlog | None = None, transport=None, datagram: bool | None = None):
+                 tlog: Tlog | None = None, transport=None, datagram: bool | None = None,
+                 policy: LinkPolicy | None = None):
         self.name, self.spec, self.profile = name, spec, profile
         if transport is None:
             transport, dg = open_transport(spec, bind_port)
@@ -90,6 +98,20 @@ class Link:
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=SYSID, srcComponent=COMPID)
         self.mav.robust_parsing = True
         self.counters: Counter = Counter()
+        self.policy: LinkPolicy | None = None
+        if policy is not None:
+            self.set_policy(policy)
+
+    def set_policy(self, policy: LinkPolicy, link_id: int = 0) -> None:
+        """MAVLink 2 signing and/or a sender allowlist on this link (see companion.security)."""
+        policy.name = self.name
+        self.policy = policy.attach(self.mav, link_id)
+
+    def stats(self) -> dict:
+        out = dict(self.counters)
+        if self.policy is not None:
+            out.update(self.policy.stats())
+        return out
 
     # ------------------------------------------------------------------ I/O
     def fileno(self):
@@ -146,7 +168,15 @@ class Link:
             self.counters["truncated_frames"] += 1
             self._reset_parser()
         good = []
+        pol = self.policy
         for m in msgs:
+            if pol is not None and not pol.accept(m):
+                if m.get_type() != "BAD_DATA":
+                    self.counters["rejected_sender"] += 1
+                    continue
+                if is_signature_rejection(m):
+                    self.counters["rejected_signature"] += 1
+                    continue
             if m.get_type() == "BAD_DATA":
                 reason = str(getattr(m, "reason", ""))
                 key = "unknown_messages" if "unknown MAVLink message ID" in reason else "bad_frames"

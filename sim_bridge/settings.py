@@ -25,6 +25,23 @@ class HomeConfig(_Frozen):
     alt_m: FiniteFloat = 488.0
 
 
+class SecurityConfig(_Frozen):
+    """MAVLink 2 signing (key from a file or an environment variable, never in this file) and a
+    sender allowlist for every link."""
+
+    signing_key_file: str | None = Field(None, description="key file: 64 hex digits or 32 raw bytes, mode 0600")
+    signing_key_env: str | None = Field(None, description="environment variable holding the key (hex)")
+    allow_insecure_key_file: bool = False
+    allow: list[str] = Field([], description="senders listened to, SYS:COMP (* = any); empty = all")
+
+    def model_post_init(self, _ctx) -> None:
+        from companion.security import Allowlist
+
+        if self.signing_key_file and self.signing_key_env:
+            raise ValueError("security: give signing_key_file or signing_key_env, not both")
+        Allowlist.parse(self.allow)
+
+
 class SimBridgeConfig(_Frozen):
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dt_s: PosFloat = Field(0.01, le=0.1)
@@ -39,6 +56,7 @@ class SimBridgeConfig(_Frozen):
     params: dict[str, float] = {}
     stream_rates_hz: dict[str, float] = {}
     home: HomeConfig = HomeConfig()
+    security: SecurityConfig = SecurityConfig()
 
     def model_post_init(self, _ctx) -> None:
         names = {d.name for d in PARAM_DEFS}

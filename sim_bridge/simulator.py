@@ -14,6 +14,16 @@ Clocks (``now_us`` is the vehicle's boot clock, ``plant.t`` the scenario time):
   telemetry advance (the plant, its noise generator and the scenario time stand still), so a
   flight driven by a deterministic client is identical run to run.
 - realtime: the plant steps every ``dt`` on the wall clock, commands are held between arrivals.
+
+Who may command (``settings.security``): MAVLink 2 signing and a sender allowlist on every link
+(:mod:`companion.security`; rejected frames never reach :meth:`handle`). Offboard ownership: on
+entering OFFBOARD the sender of the mode command takes offboard control if it has streamed
+setpoints itself in the last 0.5 s, else the sender of the latest setpoint does; while in
+OFFBOARD, setpoints of any other sender are ignored (counted ``foreign_setpoints``; they neither
+refresh the offboard-loss timer nor step the lockstep clock). Commands (mode changes, disarm) from
+other senders are still honoured, as PX4 does for a GCS. Leaving OFFBOARD releases the ownership.
+Every received setpoint with a NaN/inf field is counted (``nonfinite_setpoints``) before it is
+dropped.
 """
 from __future__ import annotations
 
@@ -29,6 +39,7 @@ from collections import Counter
 import numpy as np
 
 from companion.config import ScenarioConfig, VehicleConfig
+from companion.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
 from companion.core.model import STATE_NAMES
 from sim_bridge import control as ctl
 from sim_bridge.link import COMPID, SYSID, Link
@@ -46,6 +57,7 @@ FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_SLOW = 0, 1, 5
 PENDING_OFFBOARD_S = 0.2
 SPIN_S = 0.0003  # real-time loop: busy-wait this much before a deadline
 SETPOINT_TYPES = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
+MAX_SENDERS = 16  # setpoint senders remembered (for the offboard owner choice)
 IGNORED_TYPES = {"HEARTBEAT", "MANUAL_CONTROL", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS",
                  "COMMAND_ACK", "PING"}
 
@@ -125,8 +137,27 @@ class Simulator:
         self.steps = 0
         self._stop = threading.Event()
         self._pending = None  # an offboard command waiting for the setpoint sent just before it
+        self.offboard_owner: tuple[int, int] | None = None
+        self._sp_by_sender: dict[tuple[int, int], tuple[int, object]] = {}
+        self._rlog = RateLimitedLog(log)
+        self._key = None
+        self._secure_links()
 
     # ------------------------------------------------------------------ setup
+    def _secure_links(self) -> None:
+        """Signing / allowlist from ``settings.security`` on every link without a policy yet."""
+        sec = self.settings.security
+        if self._key is None and (sec.signing_key_file or sec.signing_key_env):
+            self._key = load_key(sec.signing_key_file, sec.signing_key_env, sec.allow_insecure_key_file)
+        if self._key is None and not sec.allow:
+            return
+        for i, link in enumerate(self.links):
+            if link.policy is None:
+                link.set_policy(LinkPolicy(self._key, Allowlist.parse(sec.allow)), link_id=i)
+        if self.links:
+            log.info("links secured: signing %s, allowlist %s", "on" if self._key is not None else "off",
+                     ",".join(sec.allow) or "*")
+
     def add_link(self, link: Link) -> None:
         self.links.append(link)
         self.schedulers[id(link)] = StreamScheduler(link.profile, self.settings.stream_rates_hz)
@@ -149,10 +180,23 @@ class Simulator:
     def stats(self) -> dict:
         out = dict(self.counters)
         for link in self.links:
-            for k, v in link.counters.items():
+            for k, v in link.stats().items():
                 out[f"{link.name}.{k}"] = v
         out["steps"] = self.steps
+        out["offboard_owner"] = "%d:%d" % self.offboard_owner if self.offboard_owner else None
         return out
+
+    def security_summary(self) -> str | None:
+        """One line of what was refused (signing, allowlist, foreign setpoints), None if nothing."""
+        st = self.stats()
+        tot = lambda suffix: sum(v for k, v in st.items() if k.endswith(suffix) and isinstance(v, int))  # noqa: E731
+        parts = {"unsigned": tot("signing_rejected_unsigned"), "badly signed": tot("signing_rejected_bad_signature"),
+                 "not on the allowlist": tot(".rejected_sender"),
+                 "foreign setpoints": st.get("foreign_setpoints", 0),
+                 "non-finite setpoints": st.get("nonfinite_setpoints", 0)}
+        if not any(parts.values()):
+            return None
+        return "rejected: " + ", ".join(f"{v} {k}" for k, v in parts.items() if v)
 
     # ------------------------------------------------------------------ physics
     def _on_ground(self) -> bool:
@@ -199,6 +243,7 @@ class Simulator:
         X = self.plant.state
         at_alt = self.fc.hold_pos is not None and abs(X[10] - self.fc.hold_pos[2]) < 0.2
         self.vehicle.update(self.now_us, self._on_ground(), at_takeoff_alt=at_alt)
+        self._check_owner()
         if self.gt:
             self.gt.write(self.plant.t, X, u, self.plant.theta, self.vehicle.armed,
                           self.vehicle.mode_name)
@@ -210,6 +255,7 @@ class Simulator:
         """Lockstep fallback while disarmed on the ground: boot clock and telemetry only."""
         self.now_us += self.dt_us
         self.vehicle.update(self.now_us, self._on_ground())
+        self._check_owner()
         self.snapshot.now_us = self.now_us
         self.emit()
 
@@ -243,8 +289,7 @@ class Simulator:
         t = msg.get_type()
         try:
             if t in SETPOINT_TYPES:
-                self._handle_setpoint(msg)
-                return True
+                return self._handle_setpoint(msg)
             if t in ("COMMAND_LONG", "COMMAND_INT"):
                 try:
                     self._handle_command(link, msg)
@@ -271,16 +316,35 @@ class Simulator:
         tc = getattr(msg, "target_component", 0)
         return ts in (0, SYSID) and tc in (0, COMPID)
 
-    def _handle_setpoint(self, msg) -> None:
+    @staticmethod
+    def _nonfinite(msg) -> bool:
+        if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
+            vals = list(msg.controls)
+        else:
+            vals = [*msg.q, msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust]
+        return not all(math.isfinite(v) for v in vals)
+
+    def _handle_setpoint(self, msg) -> bool:
+        """True when the setpoint was taken (lockstep steps on it)."""
+        if self._nonfinite(msg):
+            self.counters["nonfinite_setpoints"] += 1
         if not self._for_us(msg):
             self.counters["other_target"] += 1
-            return
+            return False
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        owner = self.offboard_owner
+        if owner is not None and sender != owner and self.vehicle.main == 6:
+            self.counters["foreign_setpoints"] += 1
+            self._rlog(logging.WARNING, "foreign_sp", "ignored %s from %d/%d: offboard control belongs to %d/%d",
+                       msg.get_type(), sender[0], sender[1], owner[0], owner[1])
+            return False
         if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and msg.group_mlx in (1, 2, 3):
             # Groups 1-3 (controls 8-31) drive nothing here; MAVSDK sends group 1 beside group 0.
             # They still count as an offboard setpoint stream, as in PX4 <= 1.13.
             self.counters["ignored_actuator_groups"] += 1
+            self._remember(sender, None)
             self.vehicle.on_setpoint(self.now_us)
-            return
+            return True
         try:
             if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
                 sp = ctl.parse_actuator_target(msg.group_mlx, list(msg.controls), self.vcfg.n_motors)
@@ -290,12 +354,48 @@ class Simulator:
                                                msg.thrust)
         except ctl.SetpointError as err:
             self.counters["rejected_setpoints"] += 1
-            log.warning("setpoint rejected: %s", err)
-            return
+            self._rlog(logging.WARNING, "bad_sp", "setpoint rejected: %s", err)
+            return False
         self.counters["setpoints"] += 1
+        self._remember(sender, sp)
         self.setpoint = sp
         self.vehicle.on_setpoint(self.now_us)
+        if self.offboard_owner is None and self.vehicle.main == 6:
+            self._claim_offboard(sender)
         self.retry_pending()
+        return True
+
+    # ------------------------------------------------------------------ offboard ownership
+    def _remember(self, sender, sp) -> None:
+        prev = self._sp_by_sender.pop(sender, None)
+        if sp is None and prev is not None:
+            sp = prev[1]  # a group-1 message keeps the sender's last group-0 setpoint
+        if len(self._sp_by_sender) >= MAX_SENDERS:
+            self._sp_by_sender.pop(next(iter(self._sp_by_sender)))
+        self._sp_by_sender[sender] = (self.now_us, sp)
+
+    def _claim_offboard(self, cmd_sender=None) -> None:
+        """Entering OFFBOARD: the commanding sender if it streams setpoints, else the latest one."""
+        mine = self._sp_by_sender.get(cmd_sender) if cmd_sender is not None else None
+        if mine is not None and self.now_us - mine[0] < 500_000:
+            owner = cmd_sender
+        elif self._sp_by_sender:
+            owner = next(reversed(self._sp_by_sender))
+        else:
+            return
+        t_us, sp = self._sp_by_sender[owner]
+        if sp is not None:
+            self.setpoint = sp
+        self.vehicle.last_setpoint_us = t_us
+        if owner != self.offboard_owner:
+            log.info("offboard control taken by %d/%d", *owner)
+        self.offboard_owner = owner
+
+    def _check_owner(self) -> None:
+        if self.offboard_owner is not None and self.vehicle.main != 6:
+            log.info("offboard control of %d/%d released (mode %s)", *self.offboard_owner,
+                     self.vehicle.mode_name)
+            self.offboard_owner = None
 
     def _ack(self, link: Link, msg, result: int) -> None:
         self.counters[f"ack_{result}"] += 1
@@ -348,6 +448,11 @@ class Simulator:
             # client sent just before the command has been seen; hold the answer briefly.
             self._pending = (link, msg, time.monotonic() + PENDING_OFFBOARD_S)
             return
+        if result == ACCEPTED and self.vehicle.main == 6 and (cmd == 176 or (cmd == 400 and p[0] > 0.5)):
+            sender = (msg.get_srcSystem(), msg.get_srcComponent())
+            if cmd == 176 or self.offboard_owner is None:
+                self._claim_offboard(sender)
+        self._check_owner()
         self._ack(link, msg, result)
         if follow is not None:
             link.send(follow)
@@ -471,6 +576,9 @@ class Simulator:
         else:
             self._run_lockstep(t_end)
         log.info("simulator stopped: %s", self.stats())
+        summary = self.security_summary()
+        if summary:
+            log.warning("simulator stopped; %s", summary)
 
     def _run_lockstep(self, t_end) -> None:
         fallback = self.settings.lockstep_fallback_s

@@ -16,8 +16,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import load_scenario, load_vehicle
+from companion.security import SigningGuard, setup_signing
 from sim_bridge.link import Link
-from sim_bridge.settings import SimBridgeConfig, LinkConfig
+from sim_bridge.settings import LinkConfig, SecurityConfig, SimBridgeConfig
 from sim_bridge.simulator import Simulator
 
 
@@ -38,10 +39,11 @@ class SimThread:
 
     def __init__(self, link_url: str, clock: str = "lockstep", scenario: str | None = None,
                  params: dict | None = None, ground_truth=None, seed: int = 0, rates=None,
-                 extra_urls=(), fallback_s: float = 0.05):
+                 extra_urls=(), fallback_s: float = 0.05, security: dict | None = None):
         settings = SimBridgeConfig(clock=clock, seed=seed, scenario=scenario, gcs=None,
                                    onboard=LinkConfig(url=link_url), params=params or {},
-                                   stream_rates_hz=rates or {}, lockstep_fallback_s=fallback_s)
+                                   stream_rates_hz=rates or {}, lockstep_fallback_s=fallback_s,
+                                   security=SecurityConfig(**(security or {})))
         links = [Link("onboard", link_url)] + [Link(f"extra{i}", u) for i, u in enumerate(extra_urls)]
         self.sim = Simulator(settings, load_vehicle(settings.vehicle),
                              load_scenario(scenario) if scenario else None, links, ground_truth)
@@ -75,7 +77,8 @@ class _FdTransport:
 class Client:
     """A minimal MAVLink peer for tests (a companion or a GCS)."""
 
-    def __init__(self, url: str | None = None, fd: int | None = None, sysid: int = 255, compid: int = 190):
+    def __init__(self, url: str | None = None, fd: int | None = None, sysid: int = 255, compid: int = 190,
+                 signing_key: bytes | None = None, link_id: int = 0):
         if fd is not None:
             self.conn = _FdTransport(fd)
         elif url.startswith("udpin:"):
@@ -94,6 +97,9 @@ class Client:
                 self.conn.write(buf)
         self.mav = mavlink.MAVLink(_W(), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        self.guard: SigningGuard | None = None
+        if signing_key is not None:
+            self.guard = setup_signing(self.mav, signing_key, link_id=link_id)
         self.queue: list = []
         self.seen: dict[str, int] = {}  # every message type parsed, counted
 
