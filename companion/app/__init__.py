@@ -1,0 +1,11 @@
+"""The live companion: a thin MAVLink shell around the pure core (``companion run``).
+
+- :mod:`.settings`  -- ``configs/companion.yaml`` as a typed, frozen config
+- :mod:`.link`      -- transports (UDP/TCP/serial), parser, typed messages, handlers, tlog
+- :mod:`.telemetry` -- autopilot state and the 9-channel measurement with per-channel freshness
+- :mod:`.plan`      -- the flight plan as one trajectory: takeoff, settle, mission, landing
+- :mod:`.outputs`   -- motor (SET_ACTUATOR_CONTROL_TARGET) and body-rate (SET_ATTITUDE_TARGET) outputs
+- :mod:`.runner`    -- the flight sequence, the fixed-rate loop, deadlines and failsafes
+- :mod:`.logs`      -- the signal log (CSV, flushed), events (JSON lines), ``plot_log``
+- :mod:`.cli`       -- ``companion run``
+"""

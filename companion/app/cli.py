@@ -1,0 +1,63 @@
+"""``companion run``: fly a scenario on a live autopilot (or the bundled simulator) over MAVLink."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(sub) -> None:
+    r = sub.add_parser("run", help="fly a scenario on a live autopilot over MAVLink (offboard)",
+                       description=__doc__ + "\n\nExit status: 0 completed; 10 no heartbeat; 11 streams "
+                       "missing; 12 OFFBOARD refused; 13 arming refused; 20 pilot took over; 21 stale "
+                       "telemetry failsafe; 22 estimator failsafe; 23 link lost; 24 signal; 25 disarmed "
+                       "in flight; 30 internal error.",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("--connect", default=None,
+                   help="pymavlink connection string (default from configs/companion.yaml: udpin:0.0.0.0:14540); "
+                        "udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0,921600")
+    r.add_argument("--scenario", default="lemniscate", help="scenario YAML (path or name in configs/scenarios)")
+    r.add_argument("--config", default=None, help="companion settings YAML (default configs/companion.yaml)")
+    r.add_argument("--output", choices=["motors", "rates"], default=None,
+                   help="motors: SET_ACTUATOR_CONTROL_TARGET (PX4 <= 1.13, sim-bridge); "
+                        "rates: SET_ATTITUDE_TARGET body rates + thrust (stock PX4 >= 1.14)")
+    r.add_argument("--clock", choices=["lockstep", "realtime", "auto"], default=None)
+    r.add_argument("--rate", type=float, default=None, dest="rate_hz", help="control loop rate [Hz] (default 100)")
+    r.add_argument("--duration", type=float, default=None, help="fly this much of the scenario [s]")
+    r.add_argument("--estimator", choices=["ekf", "aekf"], default=None)
+    r.add_argument("--anomaly", choices=["esn", "lpf", "none"], default=None)
+    r.add_argument("--controller", default=None, help="NMPC preset (default: the scenario's)")
+    r.add_argument("--on-signal", choices=["land", "hold"], default=None,
+                   help="SIGINT/SIGTERM: command AUTO.LAND (default) or AUTO.LOITER (hand back)")
+    r.add_argument("--out", default=None, help="log directory (default from the config: out/companion)")
+    r.add_argument("--debug-inject-nan-at", type=float, default=None, metavar="T",
+                   help="testing: the estimator's output turns NaN at flight time T (exercises the failsafe)")
+    r.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    from companion.app.runner import Companion
+    from companion.app.settings import load_companion_config
+    from companion.config import load_controller, load_scenario
+
+    base = load_companion_config(args.config)
+    over = dict(connect=args.connect, output=args.output, clock=args.clock, rate_hz=args.rate_hz,
+                estimator=args.estimator, anomaly=args.anomaly)
+    seq = base.sequence.model_dump()
+    if args.duration is not None:
+        seq["duration_s"] = args.duration
+    fs = base.failsafe.model_dump()
+    if args.on_signal:
+        fs["on_signal"] = args.on_signal
+    cfg = load_companion_config(args.config, sequence=seq, failsafe=fs, **over)
+    scn = load_scenario(args.scenario)
+    ctrl = load_controller(args.controller) if args.controller else None
+    out = args.out or cfg.log.dir
+    comp = Companion(cfg, scn, out, controller=ctrl, inject_nan_at=args.debug_inject_nan_at)
+    end = comp.run()
+    s = comp.result
+    brief = {k: s.get(k) for k in ("end", "exit_code", "text", "flight_s", "rmse_mission_m", "ticks",
+                                   "deadline_misses", "deadline_miss_rate", "fallbacks", "solve_ms", "latency_ms")}
+    print(json.dumps(brief, indent=2, default=str))
+    print(f"logs in {out} (signals.csv, events.jsonl, link.tlog, summary.json)", file=sys.stderr)
+    return end.code

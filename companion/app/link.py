@@ -1,0 +1,441 @@
+"""The companion's MAVLink link: byte transport, parser, typed messages, handlers, tlog.
+
+Layers, each replaceable (issue 7 wraps them to fuzz, impair or sign a link):
+
+- a **transport** moves bytes: ``fileno() / read() -> bytes / write(bytes) / close()`` plus
+  ``datagram`` (UDP: one read = whole frames). :func:`open_transport` builds one from a pymavlink
+  connection string (``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, ``/dev/tty...,BAUD``); any
+  object with those methods can be passed to :class:`Link` instead (an impairment layer, a pty);
+- the :class:`Link` owns a :class:`pymavlink.dialects.v20.common.MAVLink` (``link.mav``; MAVLink 2
+  signing is ``link.mav.setup_signing(...)``), parses what the transport delivers, writes every
+  packet both ways to a ``.tlog``, and hands each message to the handlers registered for its type
+  as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal.
+
+Non-blocking: :meth:`Link.poll` waits at most ``timeout`` for input (``select``), reads what is
+there and dispatches it in the caller's thread, so the control loop owns the timing (no reader
+thread, no locks, no queue latency).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import select
+import socket
+import struct
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from typing import Callable
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+log = logging.getLogger(__name__)
+
+
+class LinkError(RuntimeError):
+    """The link could not be opened (bad connection string, port in use, no such device)."""
+
+
+# ---------------------------------------------------------------------------- transports
+class _MavfileTransport:
+    """Bytes through a pymavlink mavfile (UDP / TCP); no parsing there."""
+
+    def __init__(self, conn, datagram: bool):
+        self.conn = conn
+        self.datagram = datagram
+
+    def fileno(self):
+        return getattr(self.conn, "fd", None) or self.conn.port.fileno()
+
+    def read(self) -> bytes:
+        data = self.conn.recv() if self.datagram else self.conn.recv(4096)
+        if isinstance(data, str):
+            data = data.encode("latin-1")
+        return data or b""
+
+    def write(self, buf: bytes) -> None:
+        self.conn.write(buf)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class SerialTransport:
+    """A serial device (or a pty) through pyserial, non-blocking."""
+
+    datagram = False
+
+    def __init__(self, device: str, baud: int):
+        import serial
+
+        try:
+            self.port = serial.Serial(device, baud, timeout=0, write_timeout=0.05, dsrdtr=False,
+                                      rtscts=False, xonxoff=False)
+        except (serial.SerialException, OSError, ValueError) as err:
+            raise LinkError(f"cannot open serial device {device!r}: {err}") from None
+
+    def fileno(self):
+        return self.port.fileno()
+
+    def read(self) -> bytes:
+        return self.port.read(4096)
+
+    def write(self, buf: bytes) -> None:
+        self.port.write(buf)
+
+    def close(self) -> None:
+        self.port.close()
+
+
+class FdTransport:
+    """A raw file descriptor (a pty master in tests)."""
+
+    datagram = False
+
+    def __init__(self, fd: int):
+        self.fd = fd
+
+    def fileno(self):
+        return self.fd
+
+    def read(self) -> bytes:
+        r, _, _ = select.select([self.fd], [], [], 0)
+        return os.read(self.fd, 4096) if r else b""
+
+    def write(self, buf: bytes) -> None:
+        os.write(self.fd, buf)
+
+    def close(self) -> None:
+        pass
+
+
+def open_transport(url: str):
+    """A transport for a pymavlink connection string."""
+    try:
+        if url.startswith("udpin:"):
+            return _MavfileTransport(mavutil.mavudp(url[6:], input=True), True)
+        if url.startswith("udpout:") or url.startswith("udp:"):
+            return _MavfileTransport(mavutil.mavudp(url.split(":", 1)[1], input=False), True)
+        if url.startswith("tcp:"):
+            return _MavfileTransport(mavutil.mavtcp(url[4:], retries=10), False)
+        if url.startswith("tcpin:"):
+            return _MavfileTransport(mavutil.mavtcpin(url[6:]), False)
+        if url.startswith("/dev/") or url.startswith("COM") or "," in url:
+            dev, _, baud = url.partition(",")
+            return SerialTransport(dev, int(baud or 57600))
+    except (OSError, ValueError) as err:
+        raise LinkError(f"cannot open link {url!r}: {err}") from None
+    raise LinkError(f"unsupported connection string {url!r} "
+                    "(udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, /dev/DEVICE,BAUD)")
+
+
+class Tlog:
+    """A ``.tlog``: every packet prefixed by a big-endian uint64 of microseconds since the epoch
+    (what pymavlink's ``mavlogfile`` and MAVProxy read). Flushed on every ``flush()``."""
+
+    def __init__(self, path):
+        self.f = open(path, "wb")
+
+    def write(self, buf: bytes) -> None:
+        self.f.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+
+    def flush(self) -> None:
+        self.f.flush()
+
+    def close(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+
+
+# ---------------------------------------------------------------------------- typed messages
+@dataclass(frozen=True)
+class Heartbeat:
+    sysid: int
+    compid: int
+    type: int
+    autopilot: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def main_mode(self) -> int:
+        return (self.custom_mode >> 16) & 0xFF
+
+    @property
+    def sub_mode(self) -> int:
+        return (self.custom_mode >> 24) & 0xFF
+
+
+@dataclass(frozen=True)
+class Attitude:
+    time_boot_ms: int
+    roll: float
+    pitch: float
+    yaw: float
+    rollspeed: float
+    pitchspeed: float
+    yawspeed: float
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    time_boot_ms: int
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    vz: float
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    command: int
+    result: int
+
+
+@dataclass(frozen=True)
+class ExtendedSysState:
+    landed_state: int
+
+
+@dataclass(frozen=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+def _src(m):
+    return m.get_srcSystem(), m.get_srcComponent()
+
+
+TYPED: dict[str, Callable] = {
+    "HEARTBEAT": lambda m: Heartbeat(*_src(m), m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status),
+    "ATTITUDE": lambda m: Attitude(m.time_boot_ms, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed),
+    "LOCAL_POSITION_NED": lambda m: LocalPosition(m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz),
+    "COMMAND_ACK": lambda m: CommandAck(m.command, m.result),
+    "EXTENDED_SYS_STATE": lambda m: ExtendedSysState(m.landed_state),
+    "STATUSTEXT": lambda m: StatusText(m.severity, m.text),
+}
+
+
+class _Sink:
+    def __init__(self, link: "Link"):
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link._write(buf)
+
+
+# ---------------------------------------------------------------------------- the link
+class Link:
+    """Messages in (typed, to handlers) and out, over one transport.
+
+    ``accept`` (sysid, compid) filters input: messages from other senders are counted and
+    dropped (``None`` accepts all, e.g. before the autopilot is known).
+    """
+
+    def __init__(self, url: str | None = None, sysid: int = 1, compid: int = 191, transport=None,
+                 tlog_path=None):
+        self.url = url
+        self.transport = transport if transport is not None else open_transport(url)
+        self.mav = mavlink.MAVLink(_Sink(self), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.tlog = Tlog(tlog_path) if tlog_path else None
+        self.handlers: dict[str, list[Callable]] = defaultdict(list)
+        self.any_handlers: list[Callable] = []
+        self.counters: Counter = Counter()
+        self.accept: tuple[int, int] | None = None
+        self.last_rx = None  # time.monotonic() of the last accepted message
+        self.rx_time = 0.0  # time.monotonic() when the batch being dispatched was read
+
+    # -- registration
+    def on(self, msg_type: str, fn: Callable) -> None:
+        """Call ``fn(typed_msg)`` (or the raw pymavlink message for untyped types) on each arrival."""
+        self.handlers[msg_type].append(fn)
+
+    def on_any(self, fn: Callable) -> None:
+        self.any_handlers.append(fn)
+
+    # -- output
+    def _write(self, buf: bytes) -> None:
+        try:
+            self.transport.write(buf)
+        except (OSError, ValueError) as err:
+            self.counters["write_errors"] += 1
+            log.debug("write failed: %s", err)
+            return
+        except Exception as err:  # pyserial's SerialTimeoutException and friends
+            self.counters["write_errors"] += 1
+            log.debug("write failed: %s", err)
+            return
+        self.counters["tx_packets"] += 1
+        if self.tlog is not None:
+            self.tlog.write(buf)
+
+    def send(self, msg) -> None:
+        self.mav.send(msg)
+
+    # -- input
+    def fileno(self):
+        try:
+            return self.transport.fileno()
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Wait up to ``timeout`` s for input, then read and dispatch all of it; returns the number
+        of messages dispatched."""
+        fd = self.fileno()
+        if fd is None:
+            time.sleep(max(0.0, timeout))
+            return 0
+        try:
+            r, _, _ = select.select([fd], [], [], max(0.0, timeout))
+        except (OSError, ValueError):
+            return 0
+        if not r:
+            return 0
+        n = 0
+        for _ in range(64):
+            try:
+                data = self.transport.read()
+            except (OSError, ValueError) as err:
+                self.counters["read_errors"] += 1
+                log.debug("read failed: %s", err)
+                break
+            except Exception as err:  # pyserial raises SerialException on a vanished device
+                self.counters["read_errors"] += 1
+                log.debug("read failed: %s", err)
+                break
+            if not data:
+                break
+            self.rx_time = time.monotonic()
+            n += self.feed(data)
+        return n
+
+    def feed(self, data: bytes) -> int:
+        """Parse bytes and dispatch the messages; bad input is counted, never raised."""
+        self.counters["rx_bytes"] += len(data)
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as err:  # pymavlink raises assorted errors on hostile input
+            self.counters["bad_frames"] += 1
+            log.debug("parser error: %s", err)
+            self._reset_parser()
+            msgs = []
+        if getattr(self.transport, "datagram", False) and self.mav.buf_len() > 0:
+            self.counters["truncated_frames"] += 1
+            self._reset_parser()
+        n = 0
+        for m in msgs:
+            t = m.get_type()
+            if t == "BAD_DATA" or t.startswith("UNKNOWN"):
+                self.counters["bad_frames"] += 1
+                continue
+            if self.tlog is not None:
+                self.tlog.write(m.get_msgbuf())
+            if self.accept is not None and _src(m) != self.accept:
+                self.counters["other_sender"] += 1
+                continue
+            self.counters["rx_packets"] += 1
+            self.last_rx = time.monotonic()
+            self.dispatch(m)
+            n += 1
+        return n
+
+    def dispatch(self, m) -> None:
+        t = m.get_type()
+        fns = list(self.any_handlers)
+        typed = self.handlers.get(t)
+        if typed:
+            conv = TYPED.get(t)
+            try:
+                obj = conv(m) if conv is not None else m
+            except Exception:  # a field pymavlink could not decode
+                self.counters["handler_errors"] += 1
+                log.exception("cannot convert %s", t)
+                obj = None
+            if obj is not None:
+                fns += [lambda _m, fn=fn: fn(obj) for fn in typed]
+        for fn in fns:
+            try:
+                fn(m)
+            except Exception:  # one bad handler must not stop the others or the loop
+                self.counters["handler_errors"] += 1
+                log.exception("handler error on %s", t)
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    # -- helpers
+    def wait_heartbeat(self, timeout: float, sysid: int | None = None, compid: int | None = None,
+                       ) -> Heartbeat | None:
+        """The first autopilot HEARTBEAT (from ``sysid``/``compid`` if given) within ``timeout`` s."""
+        got: list[Heartbeat] = []
+
+        def on_hb(m):
+            if m.get_type() != "HEARTBEAT" or m.type == mavlink.MAV_TYPE_GCS:
+                return
+            if m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return
+            if (sysid is None or m.get_srcSystem() == sysid) and (compid is None or m.get_srcComponent() == compid):
+                got.append(TYPED["HEARTBEAT"](m))
+
+        self.any_handlers.append(on_hb)
+        try:
+            t_end = time.monotonic() + timeout
+            while not got:
+                left = t_end - time.monotonic()
+                if left <= 0:
+                    return None
+                self.poll(min(left, 0.1))
+            return got[0]
+        finally:
+            self.any_handlers.remove(on_hb)
+
+    def heartbeat(self, status: int = mavlink.MAV_STATE_ACTIVE) -> None:
+        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, status))
+
+    def command_long(self, target: tuple[int, int], cmd: int, *params: float) -> None:
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        self.send(self.mav.command_long_encode(target[0], target[1], cmd, 0, *p))
+
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self.send(self.mav.statustext_encode(severity, text[:50].encode("ascii", "replace")))
+
+    def named_value_float(self, time_boot_ms: int, name: str, value: float) -> None:
+        if math.isfinite(value):
+            self.send(self.mav.named_value_float_encode(int(time_boot_ms) & 0xFFFFFFFF, name[:10].encode(), value))
+
+    def flush(self) -> None:
+        if self.tlog is not None:
+            self.tlog.flush()
+
+    def close(self) -> None:
+        try:
+            self.transport.close()
+        except Exception:  # noqa: BLE001 - closing must not raise during shutdown
+            pass
+        if self.tlog is not None:
+            self.tlog.close()
+
+
+def free_port_socket() -> int:  # small helper for tests and the demo
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+__all__ = ["Link", "LinkError", "open_transport", "SerialTransport", "FdTransport", "Tlog", "TYPED",
+           "Heartbeat", "Attitude", "LocalPosition", "CommandAck", "ExtendedSysState", "StatusText"]

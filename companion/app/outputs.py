@@ -1,0 +1,95 @@
+"""Setpoint encoders: motor thrusts [N] -> MAVLink, never NaN and never out of range.
+
+- ``motors``: SET_ACTUATOR_CONTROL_TARGET group 0, controls 0..n-1 in [0, 1] through the inverse of
+  PX4's thrust model (THR_MDL_FAC: F = min + (max - min) ((1 - k) c + k c^2)). PX4 <= 1.13 with a
+  pass-through mixer and the bundled simulator; stock PX4 >= 1.14 ignores message 139.
+- ``rates``: SET_ATTITUDE_TARGET with FRD body rates from the NMPC's first predicted state X_1 and
+  the normalised collective thrust (mean motor thrust through the same inverse curve); what stock
+  PX4 >= 1.14 accepts in offboard mode.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.core.frames import euler_to_body_rates
+from companion.app.settings import ThrustCurve
+
+MAX_RATE_RADPS = 6.0
+# type_mask: ignore the attitude quaternion (bit 7), use body rates and thrust
+ATT_IGNORE_ATTITUDE = 128
+
+
+def thrust_to_control(f_n, curve: ThrustCurve) -> np.ndarray:
+    """Inverse thrust curve: control c in [0, 1] giving thrust F [N] (clipped, NaN -> 0)."""
+    f = np.nan_to_num(np.asarray(f_n, float), nan=curve.min_n, posinf=curve.max_n, neginf=curve.min_n)
+    r = np.clip((f - curve.min_n) / (curve.max_n - curve.min_n), 0.0, 1.0)
+    k = curve.k
+    if k < 1e-9:
+        c = r
+    else:
+        c = (-(1.0 - k) + np.sqrt((1.0 - k) ** 2 + 4.0 * k * r)) / (2.0 * k)
+    return np.clip(c, 0.0, 1.0)
+
+
+def control_to_thrust(c, curve: ThrustCurve) -> np.ndarray:
+    c = np.clip(np.asarray(c, float), 0.0, 1.0)
+    return curve.min_n + (curve.max_n - curve.min_n) * ((1.0 - curve.k) * c + curve.k * c * c)
+
+
+class MotorOutput:
+    kind = "motors"
+
+    def __init__(self, link, target, curve: ThrustCurve, n_motors: int):
+        self.link, self.target, self.curve, self.n = link, target, curve, n_motors
+
+    def controls(self, u) -> list[float]:
+        c = thrust_to_control(u, self.curve)
+        out = [float(v) for v in c[: self.n]] + [0.0] * (8 - min(self.n, 8))
+        return out
+
+    def send(self, u, predicted=None) -> list[float]:
+        c = self.controls(u)
+        self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
+        return c
+
+    def idle(self, control: float = 0.0) -> None:
+        c = [float(min(max(control, 0.0), 1.0))] * self.n + [0.0] * (8 - self.n)
+        self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
+
+
+class RatesOutput:
+    kind = "rates"
+
+    def __init__(self, link, target, curve: ThrustCurve, n_motors: int):
+        self.link, self.target, self.curve, self.n = link, target, curve, n_motors
+
+    def rates_thrust(self, u, predicted) -> tuple[float, float, float, float]:
+        u = np.nan_to_num(np.asarray(u, float), nan=0.0)
+        thrust = float(thrust_to_control(np.array([np.mean(u)]), self.curve)[0])
+        p = q = r = 0.0
+        if predicted is not None and np.all(np.isfinite(predicted)):
+            X = predicted
+            pf, qf, rf = euler_to_body_rates(X[0], X[2], X[1], X[3], X[5])  # FLU
+            p, q, r = pf, -qf, -rf  # FRD
+        rates = [min(max(v, -MAX_RATE_RADPS), MAX_RATE_RADPS) if math.isfinite(v) else 0.0 for v in (p, q, r)]
+        return rates[0], rates[1], rates[2], thrust
+
+    def send(self, u, predicted=None):
+        p, q, r, thrust = self.rates_thrust(u, predicted)
+        self.link.send(self.link.mav.set_attitude_target_encode(0, self.target[0], self.target[1], ATT_IGNORE_ATTITUDE,
+                                                                [1.0, 0.0, 0.0, 0.0], p, q, r, thrust))
+        return [p, q, r, thrust]
+
+    def idle(self, control: float = 0.0) -> None:
+        self.link.send(self.link.mav.set_attitude_target_encode(0, self.target[0], self.target[1], ATT_IGNORE_ATTITUDE,
+                                                                [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                                                                float(min(max(control, 0.0), 1.0))))
+
+
+def make_output(kind: str, link, target, curve: ThrustCurve, n_motors: int):
+    return {"motors": MotorOutput, "rates": RatesOutput}[kind](link, target, curve, n_motors)
+
+
+__all__ = ["thrust_to_control", "control_to_thrust", "MotorOutput", "RatesOutput", "make_output"]

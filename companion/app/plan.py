@@ -1,0 +1,77 @@
+"""The whole flight as one reference for the NMPC: takeoff, settle, the scenario, landing.
+
+Flight time t = 0 is the moment the companion starts flying (armed on the ground at ``p0``):
+
+    [0, t_settle)          takeoff: a cosine blend from p0 to the mission's start point
+    [t_settle, t_mission)  hold the mission's start point (the estimator and the NMPC settle)
+    [t_mission, t_land)    the scenario reference, its own time tau = t - t_mission
+    [t_land, t_end)        straight down from the mission's last point at the landing speed, to
+                           ``land_below_m`` under the ground (the vehicle settles on its legs)
+    [t_end, ...)           held there
+
+Vectorised over t like every :class:`~companion.core.trajectories.Trajectory`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.core.trajectories import Trajectory
+
+PHASES = ("takeoff", "settle", "mission", "land", "landed")
+
+
+class FlightPlan(Trajectory):
+    def __init__(self, mission: Trajectory, duration_s: float, p0, yaw0: float = 0.0, *,
+                 takeoff_speed_mps: float = 0.5, takeoff_min_s: float = 2.0, settle_s: float = 2.0,
+                 land_speed_mps: float = 0.5, land_below_m: float = 0.15):
+        self.mission = mission
+        self.duration = float(duration_s)
+        self.p0 = np.asarray(p0, float)
+        self.start = np.asarray(mission.sample(0.0), float)  # [psi, x, y, z]
+        self.end = np.asarray(mission.sample(self.duration), float)
+        self.yaw0 = float(yaw0)
+        dist = float(np.linalg.norm(self.start[1:] - self.p0))
+        self.t_takeoff = max(takeoff_min_s, dist / takeoff_speed_mps)
+        self.t_mission = self.t_takeoff + settle_s
+        self.t_land = self.t_mission + self.duration
+        self.z_final = -abs(land_below_m)
+        self.land_speed = land_speed_mps
+        self.t_end = self.t_land + max(0.0, self.end[3] - self.z_final) / land_speed_mps
+
+    def sample(self, t) -> np.ndarray:
+        t = np.asarray(t, float)
+        scalar = t.ndim == 0
+        t = np.atleast_1d(t)
+        out = np.empty(t.shape + (4,))
+        # takeoff
+        s = np.clip(t / self.t_takeoff, 0.0, 1.0)
+        b = 0.5 * (1.0 - np.cos(math.pi * s))
+        start = np.concatenate([[self.yaw0], self.p0])
+        out[:] = start + b[:, None] * (self.start - start)
+        m = t >= self.t_takeoff
+        out[m] = self.start
+        m = (t >= self.t_mission) & (t < self.t_land)
+        if m.any():
+            out[m] = self.mission.sample(t[m] - self.t_mission)
+        m = t >= self.t_land
+        if m.any():
+            z = np.maximum(self.end[3] - self.land_speed * (t[m] - self.t_land), self.z_final)
+            out[m] = self.end
+            out[m, 3] = z
+        return out[0] if scalar else out
+
+    def phase(self, t: float) -> str:
+        if t < self.t_takeoff:
+            return "takeoff"
+        if t < self.t_mission:
+            return "settle"
+        if t < self.t_land:
+            return "mission"
+        if t < self.t_end:
+            return "land"
+        return "landed"
+
+
+__all__ = ["FlightPlan", "PHASES"]

@@ -1,0 +1,738 @@
+"""The live companion: flight sequence, fixed-rate loop, deadlines, failsafes, reports.
+
+One thread. Each control step is triggered by a new ATTITUDE sample (the autopilot's clock) or,
+when none comes, by a wall-clock backstop; the step assembles the measurement (fresh rows only),
+runs the pure :class:`~companion.core.pipeline.FTCPipeline` with the time budget the period leaves,
+sends the setpoint and logs the row.
+
+Clocks (``--clock``):
+- ``realtime``: a step at most every period on the wall clock: on the ATTITUDE that arrives at
+  least half a period after the last step, or at the backstop (1.2 periods) without one. The NMPC
+  budget is the period minus the time already used minus ``deadline.margin_ms``.
+- ``lockstep``: the simulator advances one dt per setpoint, so a step runs as soon as the
+  ATTITUDE of the new state arrives (and the LOCAL_POSITION_NED of the same instant, when one is
+  due); the backstop is 20 ms of wall time (a step without new telemetry, the held command
+  re-sent). The NMPC runs without a wall-clock budget (bounded by its evaluation limit), as the
+  in-process flights do, so a lockstep flight is reproducible.
+- ``auto``: probe during the idle stream: lockstep when every setpoint is answered by an ATTITUDE
+  exactly one dt later within 5 ms.
+
+Flight sequence: idle setpoints (``prestream_s``) -> OFFBOARD -> arm -> takeoff, settle, mission,
+landing by the NMPC along :class:`~companion.app.plan.FlightPlan` -> motors idle -> disarm.
+
+Failsafes: telemetry older than ``stale_s`` -> hold the last command ``hold_s``, then AUTO.LAND;
+nothing received for ``link_lost_s`` -> stop sending (the autopilot's offboard-loss failsafe takes
+over); the autopilot leaves OFFBOARD -> stop commanding at once and wait; a non-finite, unhealthy
+or implausible estimate -> fallback (hover trim corrected by the fault estimate), report, AUTO.LAND;
+SIGINT/SIGTERM -> AUTO.LAND (or AUTO.LOITER, ``on_signal: hold``), flush the logs, exit.
+"""
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.app.link import Link
+from companion.app.logs import PHASE_CODES, EventLog, SignalLog, mission_rmse, read_log
+from companion.app.outputs import make_output
+from companion.app.plan import FlightPlan
+from companion.app.settings import STREAM_IDS, CompanionConfig
+from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOITER_SUB, AutopilotState,
+                                     MeasurementAssembler)
+from companion.config import NMPCConfig, ScenarioConfig, dump, load_controller, load_vehicle
+from companion.core.model import Model
+from companion.core.nmpc import NMPC
+from companion.core.pipeline import FTCPipeline
+from companion.core.trajectories import make_trajectory
+
+log = logging.getLogger("companion.app")
+
+CMD_ARM, CMD_SET_MODE, CMD_SET_INTERVAL = 400, 176, 511
+ACCEPTED = 0
+STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
+LOCKSTEP_WAIT_S = 0.02
+SEV = mavlink
+
+
+class End(enum.Enum):
+    """How a run ended: (exit code, sentence)."""
+
+    COMPLETED = (0, "flight completed: landed and disarmed")
+    NO_HEARTBEAT = (10, "no heartbeat from the autopilot")
+    STREAMS_MISSING = (11, "the telemetry the estimator needs does not arrive")
+    OFFBOARD_REFUSED = (12, "the autopilot refused OFFBOARD")
+    ARM_REFUSED = (13, "the autopilot refused to arm")
+    PILOT_TAKEOVER = (20, "the autopilot left OFFBOARD (pilot took over): stopped commanding")
+    FAILSAFE_STALE = (21, "telemetry stale: held the last command, then commanded AUTO.LAND")
+    FAILSAFE_ESTIMATOR = (22, "estimator failed: fallback, then commanded AUTO.LAND")
+    LINK_LOST = (23, "link lost: stopped sending, the autopilot's offboard-loss failsafe takes over")
+    INTERRUPTED = (24, "interrupted by a signal: landing/hold commanded, logs flushed")
+    DISARMED = (25, "the autopilot disarmed during the flight")
+    ERROR = (30, "internal error: stopped sending")
+
+    @property
+    def code(self) -> int:
+        return self.value[0]
+
+    @property
+    def text(self) -> str:
+        return self.value[1]
+
+
+class _NanAfter:
+    """Test hook (``--debug-inject-nan-at T``): an estimator whose output turns NaN at flight time T."""
+
+    def __init__(self, est, t_nan: float, clock):
+        self.est, self.t_nan, self.clock = est, t_nan, clock
+
+    def __getattr__(self, k):
+        return getattr(self.est, k)
+
+    def reset(self, x0, theta0=None):
+        self.est.reset(x0) if theta0 is None else self.est.reset(x0, theta0)
+
+    def step(self, y, u, r_diag=None):
+        x, th = self.est.step(y, u, r_diag)
+        if self.clock() >= self.t_nan:
+            return np.full_like(x, np.nan), th
+        return x, th
+
+
+class Command:
+    """A COMMAND_LONG in flight: re-sent after ``timeout`` without ACK, ``retries`` times."""
+
+    def __init__(self, link, target, ap: AutopilotState, cmd: int, params, timeout: float, retries: int):
+        self.link, self.target, self.ap, self.cmd, self.params = link, target, ap, cmd, params
+        self.timeout, self.retries = timeout, retries
+        self.tries = 0
+        self.sent_at = -math.inf
+        self.result = None
+        ap.acks.pop(cmd, None)
+        self.poll()
+
+    def poll(self):
+        """None while waiting; the MAV_RESULT once acknowledged; -1 when retries ran out."""
+        if self.result is not None:
+            return self.result
+        ack = self.ap.acks.get(self.cmd)
+        if ack is not None and ack[1] >= self.sent_at:
+            self.result = ack[0]
+            return self.result
+        now = time.monotonic()
+        if now - self.sent_at >= self.timeout:
+            if self.tries > self.retries:
+                self.result = -1
+                return -1
+            self.link.command_long(self.target, self.cmd, *self.params)
+            self.tries += 1
+            self.sent_at = now
+        return None
+
+
+class Companion:
+    def __init__(self, cfg: CompanionConfig, scenario: ScenarioConfig, out_dir, *,
+                 controller: NMPCConfig | None = None, transport=None, inject_nan_at: float | None = None):
+        from companion.experiments.flight import make_detector, make_estimator
+
+        self.cfg = cfg
+        self.scn = scenario
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        vehicle = load_vehicle(scenario.vehicle)
+        self.model = Model.from_config(vehicle)
+        self.ctrl = controller or load_controller(scenario.controller)
+        self.nmpc = NMPC(self.model, self.ctrl)
+        est, self.est_cfg = make_estimator(cfg.estimator, self.model)
+        if inject_nan_at is not None:
+            est = _NanAfter(est, inject_nan_at, lambda: self.t)
+        self.est = est
+        self.mission = make_trajectory(scenario.reference)
+        self.duration = cfg.sequence.duration_s or scenario.duration_s
+        self.pipe = FTCPipeline(self.model, self.nmpc, self.mission, est, make_detector(cfg.anomaly),
+                                r_nominal=np.array(self.est_cfg.r_diag))
+        self.transport = transport
+        self.n = self.model.n_motors
+        self.period = cfg.period_s
+        self.ap = AutopilotState()
+        self.meas = MeasurementAssembler()
+        self.events = EventLog(self.out / "events.jsonl")
+        self.sig = SignalLog(self.out / "signals.csv", self.n, cfg.log.flush_s)
+        self.link: Link | None = None
+        self.out_enc = None
+        self.clock = cfg.clock
+        self.phase = "connect"
+        self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
+        self.t0_ms = None
+        self.ap_ms = 0.0
+        self.plan: FlightPlan | None = None
+        self.last_send = -math.inf
+        self.last_tick = None
+        self.last_u = self.model.hover_thrust()
+        self.hold_u = None
+        self.signal_received: int | None = None
+        self.stats = dict(ticks=0, timeout_ticks=0, deadline_misses=0, fallbacks=0, setpoints=0,
+                          statustexts=0)
+        self.latency_ms: list[float] = []
+        self.compute_ms: list[float] = []
+        self.solve_ms: list[float] = []
+        self.first_setpoint_boot_ms = None
+        self._fault_reported = np.zeros(self.n, bool)
+        self._last_anomaly_text = -math.inf
+        self._last_report_ms = -math.inf
+        self._last_hb = -math.inf
+        self._landed_since = None
+        self._hold_since = None
+        self._cmd: Command | None = None
+        self._end_after_ack: End | None = None
+        self._theta_good = np.zeros(self.n)
+
+    # ------------------------------------------------------------------ reporting
+    def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
+        ev = self.events.write(kind, phase=self.phase, t=None if not math.isfinite(self.t) else round(self.t, 3),
+                               boot_ms=self.ap_ms, text=text, **fields)
+        (log.warning if severity is not None and severity <= SEV.MAV_SEVERITY_WARNING else log.info)(
+            "%s%s", kind, f": {text}" if text else "")
+        if severity is not None and text and self.link is not None:
+            self.link.statustext(f"FTC: {text}", severity)
+            self.stats["statustexts"] += 1
+        return ev
+
+    def _on_signal(self, signum, frame) -> None:
+        self.signal_received = signum
+
+    # ------------------------------------------------------------------ connection
+    def _connect(self) -> End | None:
+        cfg = self.cfg
+        self.link = Link(cfg.connect, cfg.sysid, cfg.compid, transport=self.transport,
+                         tlog_path=self.out / "link.tlog")
+        self.event("connecting", f"{cfg.connect}")
+        tgt = (cfg.target.sysid, cfg.target.compid)
+        t_end = time.monotonic() + cfg.heartbeat_timeout_s
+        hb = None
+        while hb is None and time.monotonic() < t_end:
+            self.link.heartbeat(SEV.MAV_STATE_STANDBY)
+            hb = self.link.wait_heartbeat(min(1.0, max(0.0, t_end - time.monotonic())), *tgt)
+            if self.signal_received:
+                return End.INTERRUPTED
+        if hb is None:
+            self.event("no_heartbeat", f"no HEARTBEAT from system {tgt[0]} component {tgt[1]} on {cfg.connect} "
+                       f"within {cfg.heartbeat_timeout_s:.0f} s: is the autopilot running and the "
+                       "connection string right (PX4 SITL onboard link: udpin:0.0.0.0:14540)?")
+            return End.NO_HEARTBEAT
+        self.link.accept = tgt
+        now = time.monotonic
+        self.link.on("HEARTBEAT", lambda m: self.ap.on_heartbeat(m, now()))
+        self.link.on("EXTENDED_SYS_STATE", self.ap.on_ext)
+        self.link.on("COMMAND_ACK", lambda m: self.ap.on_ack(m, now()))
+        self.link.on("ATTITUDE", lambda m: self.meas.on_attitude(m, self.link.rx_time))
+        self.link.on("LOCAL_POSITION_NED", lambda m: self.meas.on_position(m, self.link.rx_time))
+        self.ap.on_heartbeat(hb, now())
+        self.event("heartbeat", f"autopilot {tgt[0]}/{tgt[1]} type {hb.type} autopilot {hb.autopilot} mode {self.ap.mode}")
+        self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
+        return self._request_streams()
+
+    def _request_streams(self) -> End | None:
+        cfg = self.cfg
+        tgt = (cfg.target.sysid, cfg.target.compid)
+        for name, hz in cfg.streams_hz.items():
+            iv = 0.0 if hz == 0 else (-1.0 if hz < 0 else 1e6 / hz)
+            c = Command(self.link, tgt, self.ap, CMD_SET_INTERVAL, [STREAM_IDS[name], iv], cfg.command_timeout_s, 2)
+            t_end = time.monotonic() + cfg.command_timeout_s * 4
+            while c.poll() is None and time.monotonic() < t_end:
+                self.link.poll(0.01)
+            if c.result != ACCEPTED:
+                self.event("stream_request", f"SET_MESSAGE_INTERVAL {name} {hz} Hz not accepted (result {c.result})",
+                           severity=SEV.MAV_SEVERITY_WARNING if name in ("ATTITUDE", "LOCAL_POSITION_NED") else None)
+        # check what arrives over one second (at least one sample of each within the timeout)
+        counts = {"ATTITUDE": 0, "LOCAL_POSITION_NED": 0}
+
+        def count(m):
+            if m.get_type() in counts:
+                counts[m.get_type()] += 1
+
+        self.link.on_any(count)
+        t0 = time.monotonic()
+        t_end = t0 + cfg.streams_timeout_s
+        window_end = t0 + 1.0
+        while time.monotonic() < max(window_end, t0) and time.monotonic() < t_end:
+            self.link.poll(0.02)
+        while min(counts.values()) == 0 and time.monotonic() < t_end:
+            self.link.poll(0.02)
+        self.link.any_handlers.remove(count)
+        dt = time.monotonic() - t0
+        rates = {k: v / dt for k, v in counts.items()}
+        if min(counts.values()) == 0:
+            missing = [k for k, v in counts.items() if v == 0]
+            self.event("streams_missing", f"no {', '.join(missing)} within {cfg.streams_timeout_s:.0f} s", rates=rates)
+            return End.STREAMS_MISSING
+        for k, r in rates.items():
+            want = cfg.streams_hz.get(k, 0)
+            if want > 0 and r < cfg.stream_min_fraction * want:
+                self.event("stream_slow", f"{k} at {r:.0f} Hz, asked {want:.0f} Hz", rates=rates,
+                           severity=SEV.MAV_SEVERITY_WARNING)
+        self.event("streams", "telemetry arriving", rates={k: round(v, 1) for k, v in rates.items()})
+        return None
+
+    # ------------------------------------------------------------------ timing
+    def _pos_interval_ms(self) -> float:
+        hz = self.cfg.streams_hz.get("LOCAL_POSITION_NED", 30.0)
+        return 1000.0 / (hz if hz > 0 else 30.0)
+
+    def _wait_trigger(self) -> str:
+        lock = self.clock == "lockstep"
+        now = time.monotonic()
+        if lock:
+            earliest = 0.0
+            base = max(self.last_send, self.last_tick if self.last_tick is not None else -math.inf)
+            deadline = (base if math.isfinite(base) else now) + LOCKSTEP_WAIT_S
+        else:
+            base = self.last_tick if self.last_tick is not None else now - self.period
+            earliest = base + 0.5 * self.period
+            deadline = base + 1.2 * self.period
+        while True:
+            now = time.monotonic()
+            if self.meas.new_attitude and now >= earliest:
+                if lock:
+                    t_end = now + 0.003
+                    while self.meas.pos_pending(self._pos_interval_ms()) and time.monotonic() < t_end:
+                        self.link.poll(0.0005)
+                return "attitude"
+            if now >= deadline:
+                return "timeout"
+            wait = (earliest - now) if self.meas.new_attitude else (deadline - now)
+            self.link.poll(max(0.0, min(wait, 0.05)))
+
+    def _advance_clock(self, trigger: str) -> None:
+        if trigger == "attitude" and self.meas.att is not None:
+            self.ap_ms = float(self.meas.att.time_boot_ms)
+        elif self.clock == "lockstep" or self.meas.latest_ms is None:
+            self.ap_ms += self.period * 1000.0
+        else:  # realtime: the autopilot's clock runs with the wall
+            rx = max(r for r in (self.meas.att_rx, self.meas.pos_rx) if r is not None)
+            self.ap_ms = max(self.ap_ms, self.meas.latest_ms + (time.monotonic() - rx) * 1000.0)
+        if self.t0_ms is not None:
+            self.t = (self.ap_ms - self.t0_ms) / 1000.0
+
+    def _probe_clock(self) -> None:
+        """``auto``: lockstep when each setpoint is answered within 5 ms by an ATTITUDE one dt later."""
+        hits = 0
+        for _ in range(8):
+            self.link.poll(0.0)
+            self.meas.take()
+            before = self.meas.att.time_boot_ms if self.meas.att else -1
+            self._send_idle()
+            t_end = time.monotonic() + 0.005
+            while not self.meas.new_attitude and time.monotonic() < t_end:
+                self.link.poll(0.0005)
+            a = self.meas.att
+            if self.meas.new_attitude and a is not None and abs(a.time_boot_ms - before - self.period * 1000) < 0.5:
+                hits += 1
+            time.sleep(0.002)
+        self.clock = "lockstep" if hits == 8 else "realtime"
+        self.event("clock", f"clock {self.clock} (probe {hits}/8)")
+
+    # ------------------------------------------------------------------ outputs
+    def _send_idle(self) -> None:
+        if self.first_setpoint_boot_ms is None:
+            self.first_setpoint_boot_ms = self.meas.latest_ms
+        self.out_enc.idle(self.cfg.sequence.idle_control)
+        self.last_send = time.monotonic()
+        self.stats["setpoints"] += 1
+
+    def _send(self, u, predicted=None) -> None:
+        if self.first_setpoint_boot_ms is None:
+            self.first_setpoint_boot_ms = self.meas.latest_ms
+        self.out_enc.send(u, predicted)
+        self.last_send = time.monotonic()
+        self.stats["setpoints"] += 1
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self._last_hb >= 1.0:
+            self.link.heartbeat(SEV.MAV_STATE_CRITICAL if self.phase in ("hold", "autoland") else SEV.MAV_STATE_ACTIVE)
+            self._last_hb = now
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> End:
+        old = {}
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                old[s] = signal.signal(s, self._on_signal)
+        end = End.ERROR
+        try:
+            end = self._connect() or self._loop()
+        except Exception as err:  # noqa: BLE001 - report, stop sending, keep the logs
+            log.exception("companion stopped by an error")
+            self.event("error", f"internal error: {err!r}", severity=SEV.MAV_SEVERITY_CRITICAL)
+            end = End.ERROR
+        finally:
+            self._finish(end)
+            for s, h in old.items():
+                signal.signal(s, h)
+        return end
+
+    def _loop(self) -> End:
+        cfg = self.cfg
+        if self.clock == "auto":
+            self._probe_clock()
+        self.event("sequence", f"streaming idle setpoints ({cfg.output}, clock {self.clock})")
+        self.phase = "prestream"
+        prestream_until = None
+        tgt = (cfg.target.sysid, cfg.target.compid)
+        while True:
+            trig = self._wait_trigger()
+            tick_start = time.monotonic()
+            self.last_tick = tick_start
+            self._advance_clock(trig)
+            self._heartbeat()
+            # --- checks valid in every phase
+            if self.signal_received is not None:
+                return self._interrupted()
+            if self.link.last_rx is not None and tick_start - self.link.last_rx > cfg.failsafe.link_lost_s:
+                self.phase = "link_lost"
+                self.event("link_lost", f"nothing received for {cfg.failsafe.link_lost_s:.1f} s: stopped sending; "
+                           "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T) takes over",
+                           severity=SEV.MAV_SEVERITY_CRITICAL)
+                return End.LINK_LOST
+            ph = self.phase
+            self.meas.new_attitude = False  # this tick consumes the trigger, whatever the phase
+            if ph == "prestream":
+                self.meas.take()
+                self._send_idle()
+                if prestream_until is None:
+                    prestream_until = self.ap_ms + cfg.sequence.prestream_s * 1000
+                elif self.ap_ms >= prestream_until:
+                    self._cmd = Command(self.link, tgt, self.ap, CMD_SET_MODE, [1, 6, 0], cfg.command_timeout_s,
+                                        cfg.command_retries)
+                    self.phase = "offboard_wait"
+            elif ph == "offboard_wait":
+                self.meas.take()
+                self._send_idle()
+                r = self._cmd.poll()
+                if r == ACCEPTED and self.ap.offboard:
+                    self.event("offboard", "OFFBOARD engaged")
+                    self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [1], cfg.command_timeout_s, cfg.command_retries)
+                    self.phase = "arm_wait"
+                elif r is not None and r != ACCEPTED:
+                    self.event("offboard_refused", f"OFFBOARD refused (result {r})", severity=SEV.MAV_SEVERITY_ERROR)
+                    return End.OFFBOARD_REFUSED
+            elif ph == "arm_wait":
+                self._send_idle()
+                r = self._cmd.poll()
+                if r == ACCEPTED and self.ap.armed:
+                    self.meas.take()
+                    x0 = self.meas.latest_state()
+                    if x0 is None:
+                        continue
+                    self._start_flight(x0)
+                elif r is not None and r != ACCEPTED:
+                    self.event("arm_refused", f"arming refused (result {r})", severity=SEV.MAV_SEVERITY_ERROR)
+                    return End.ARM_REFUSED
+                elif not self.ap.offboard:
+                    return self._takeover()
+            elif ph in ("flying", "hold"):
+                end = self._fly_tick(trig, tick_start)
+                if end is not None:
+                    return end
+            elif ph == "disarm_wait":
+                self.meas.take()
+                self._send_idle()
+                r = self._cmd.poll()
+                if not self.ap.armed:
+                    self.event("disarmed", "landed and disarmed", severity=SEV.MAV_SEVERITY_INFO)
+                    return End.COMPLETED
+                if r is not None and r != ACCEPTED:
+                    self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [0], cfg.command_timeout_s, cfg.command_retries)
+            elif ph == "autoland":
+                end = self._autoland_tick()
+                if end is not None:
+                    return end
+            elif ph == "takeover":
+                self.meas.take()
+                if not self.ap.armed:
+                    self.event("takeover_done", "vehicle disarmed after the takeover")
+                    return End.PILOT_TAKEOVER
+                if time.monotonic() - self._takeover_at > cfg.failsafe.takeover_wait_s:
+                    self.event("takeover_timeout", "still armed after the takeover wait: exiting")
+                    return End.PILOT_TAKEOVER
+
+    # ------------------------------------------------------------------ flight
+    def _start_flight(self, x0: np.ndarray) -> None:
+        s = self.cfg.sequence
+        self.t0_ms = self.ap_ms
+        self.t = 0.0
+        self.plan = FlightPlan(self.mission, self.duration, x0[[6, 8, 10]], float(x0[4]),
+                               takeoff_speed_mps=s.takeoff_speed_mps, takeoff_min_s=s.takeoff_min_s,
+                               settle_s=s.settle_s, land_speed_mps=s.land_speed_mps, land_below_m=s.land_below_m)
+        self.pipe.trajectory = self.plan
+        x0 = x0.copy()
+        x0[[7, 9, 11]] = 0.0  # on the ground
+        self.pipe.reset(x0)
+        self.phase = "flying"
+        self.event("takeoff", f"armed: taking off, mission {self.scn.name} {self.duration:.0f} s from "
+                   f"t = {self.plan.t_mission:.1f} s, landing at {self.plan.t_land:.1f} s",
+                   severity=SEV.MAV_SEVERITY_INFO, plan=dict(t_mission=self.plan.t_mission, t_land=self.plan.t_land,
+                                                             t_end=self.plan.t_end))
+
+    def _takeover(self) -> End | None:
+        self.phase = "takeover"
+        self._takeover_at = time.monotonic()
+        self.event("takeover", f"autopilot left OFFBOARD (now {self.ap.mode}): stopped commanding",
+                   severity=SEV.MAV_SEVERITY_WARNING)
+        return None
+
+    def _command_land(self, why: End, u_hold, mode: str = "land") -> None:
+        cfg = self.cfg
+        self.hold_u = np.asarray(u_hold, float)
+        sub = LAND_SUB if mode == "land" else LOITER_SUB
+        self._cmd = Command(self.link, (cfg.target.sysid, cfg.target.compid), self.ap, CMD_SET_MODE,
+                            [1 | 128, AUTO_MAIN, sub], cfg.command_timeout_s, cfg.command_retries)
+        self._autoland_end = why
+        self._autoland_acked = False
+        self._autoland_at = time.monotonic()
+        self.phase = "autoland"
+
+    def _autoland_tick(self) -> End | None:
+        self.meas.take()
+        r = self._cmd.poll()
+        if not self._autoland_acked:
+            if r == ACCEPTED:
+                self._autoland_acked = True
+                self.event("autopilot_mode", f"autopilot accepted {self.ap.mode if not self.ap.offboard else 'the mode change'}: "
+                           "setpoints stopped")
+                if self._autoland_end is End.INTERRUPTED:
+                    return End.INTERRUPTED
+            elif r is not None:
+                self.event("mode_refused", f"autopilot did not accept the mode change (result {r}): setpoints stopped",
+                           severity=SEV.MAV_SEVERITY_CRITICAL)
+                return self._autoland_end
+            elif self.ap.offboard:
+                self._send(self.hold_u)  # keep the vehicle commanded until the autopilot takes over
+            return None
+        if not self.ap.armed:
+            self.event("landed", "the autopilot landed and disarmed")
+            return self._autoland_end
+        if time.monotonic() - self._autoland_at > 120.0:
+            return self._autoland_end
+        return None
+
+    def _interrupted(self) -> End:
+        name = signal.Signals(self.signal_received).name
+        fs = self.cfg.failsafe
+        if self.phase in ("flying", "hold"):
+            self.event("signal", f"{name}: {'landing (AUTO.LAND)' if fs.on_signal == 'land' else 'handing back (AUTO.LOITER)'}",
+                       severity=SEV.MAV_SEVERITY_WARNING)
+            self._command_land(End.INTERRUPTED, self.last_u, fs.on_signal)
+            self.signal_received = None
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                self.link.poll(0.005)
+                if self._autoland_tick() is not None or self._autoland_acked:
+                    break
+            return End.INTERRUPTED
+        self.event("signal", f"{name} before the flight: stopping", severity=SEV.MAV_SEVERITY_WARNING)
+        if self.ap.armed and self.phase not in ("takeover", "autoland"):
+            self.link.command_long((self.cfg.target.sysid, self.cfg.target.compid), CMD_ARM, 0)
+        return End.INTERRUPTED
+
+    def _fly_tick(self, trig: str, tick_start: float) -> End | None:
+        cfg, fs = self.cfg, self.cfg.failsafe
+        if not self.ap.offboard:
+            return self._takeover()
+        if not self.ap.armed:
+            self.event("disarmed", "the autopilot disarmed during the flight", severity=SEV.MAV_SEVERITY_CRITICAL)
+            return End.DISARMED
+        att_age, pos_age = self.meas.ages_ms(self.ap_ms)
+        stale = max(att_age, pos_age) > fs.stale_s * 1000.0
+        self.stats["ticks"] += 1
+        if trig == "timeout":
+            self.stats["timeout_ticks"] += 1
+        if stale:
+            if self.phase != "hold":
+                self.phase = "hold"
+                self._hold_since = self.ap_ms
+                self.event("stale", f"telemetry stale (attitude {att_age:.0f} ms, position {pos_age:.0f} ms): "
+                           f"holding the last command", severity=SEV.MAV_SEVERITY_WARNING)
+            y, _, _ = self.meas.take()
+            self._send(self.last_u)
+            self._log_row(y, None, tick_start, trig)
+            if self.ap_ms - self._hold_since >= fs.hold_s * 1000.0:
+                self.event("failsafe_stale", f"telemetry stale for {fs.stale_s + fs.hold_s:.2f} s: commanding AUTO.LAND",
+                           severity=SEV.MAV_SEVERITY_CRITICAL)
+                self._command_land(End.FAILSAFE_STALE, self.last_u)
+            return None
+        if self.phase == "hold":
+            x = self.meas.latest_state()
+            self.phase = "flying"
+            self.event("telemetry_back", "telemetry fresh again: resuming", severity=SEV.MAV_SEVERITY_INFO)
+            if x is not None and self.est is not None:
+                self.est.reset(x, np.clip(self.pipe.theta_hat, 0, 1))
+                self.pipe.x_hat = x
+        y, _, _ = self.meas.take()
+        t = self.t
+        if self.clock == "lockstep":
+            budget = math.inf
+        else:
+            used = (time.monotonic() - tick_start) * 1000.0
+            budget = max(0.5, self.period * 1000.0 - used - cfg.deadline.margin_ms)
+        out = self.pipe.step(t, y, budget_ms=budget)
+        res = out.result
+        fallback = not res.usable
+        # --- estimator health
+        why = None
+        xh, th = out.x_hat, out.theta_hat
+        if not (np.all(np.isfinite(xh)) and np.all(np.isfinite(th))):
+            why = "non-finite state or fault estimate"
+        elif self.est is not None and not getattr(self.est, "healthy", True):
+            why = "estimator diverged (covariance)"
+        else:
+            ym = self.meas.latest_state()
+            if ym is not None and np.linalg.norm(xh[[6, 8, 10]] - ym[[6, 8, 10]]) > fs.max_position_error_m:
+                why = f"estimate {np.linalg.norm(xh[[6, 8, 10]] - ym[[6, 8, 10]]):.1f} m from the measured position"
+            elif max(abs(xh[0]), abs(xh[2])) > math.radians(fs.max_tilt_deg):
+                why = f"estimated tilt beyond {fs.max_tilt_deg:.0f} deg"
+        if why is not None:
+            u = self.nmpc.fallback(self._theta_good)
+            self._send(u)
+            self.stats["fallbacks"] += 1
+            self._log_row(y, out, tick_start, trig, u_sent=u, fallback=True)
+            self.event("failsafe_estimator", f"{why}: fallback hover trim, commanding AUTO.LAND",
+                       severity=SEV.MAV_SEVERITY_CRITICAL)
+            self._command_land(End.FAILSAFE_ESTIMATOR, u)
+            return None
+        self._theta_good = np.clip(th, 0.0, 0.99)
+        u = out.u
+        self._send(u, res.predicted)
+        self.last_u = u
+        if fallback:
+            self.stats["fallbacks"] += 1
+        self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
+        self._report(out, y)
+        return self._landing_check(y)
+
+    def _landing_check(self, y) -> End | None:
+        s = self.cfg.sequence
+        if self.plan.phase(self.t) not in ("land", "landed"):
+            return None
+        z = self.meas.latest_state()
+        on_ground = self.ap.landed_state == LANDED_ON_GROUND or (
+            z is not None and z[10] < s.landed_z_m and abs(z[11]) < 0.3)
+        if not on_ground:
+            self._landed_since = None
+            if self.t > self.plan.t_end + 15.0:
+                self.event("landing_timeout", "not on the ground 15 s after the landing reference ended: AUTO.LAND",
+                           severity=SEV.MAV_SEVERITY_WARNING)
+                self._command_land(End.COMPLETED, self.last_u)
+            return None
+        if self._landed_since is None:
+            self._landed_since = self.t
+        if self.t - self._landed_since >= s.landed_hold_s:
+            self.event("touchdown", "on the ground: motors idle, disarming", severity=SEV.MAV_SEVERITY_INFO)
+            self._send_idle()
+            cfg = self.cfg
+            self._cmd = Command(self.link, (cfg.target.sysid, cfg.target.compid), self.ap, CMD_ARM, [0],
+                                cfg.command_timeout_s, cfg.command_retries)
+            self.phase = "disarm_wait"
+        return None
+
+    def _report(self, out, y) -> None:
+        rep = self.cfg.report
+        th = out.theta_hat
+        if self.ap_ms - self._last_report_ms >= 1000.0 / rep.fault_hz:
+            self._last_report_ms = self.ap_ms
+            for i, v in enumerate(th):
+                self.link.named_value_float(self.ap_ms, f"theta{i + 1}", float(v))
+        hi = th > rep.fault_threshold
+        for i in np.flatnonzero(hi & ~self._fault_reported):
+            self.event("motor_fault", f"motor {i + 1} fault estimate {th[i]:.2f}", severity=SEV.MAV_SEVERITY_WARNING,
+                       motor=int(i + 1), theta=float(th[i]))
+        self._fault_reported = (self._fault_reported & (th > 0.8 * rep.fault_threshold)) | hi
+        flags = out.flags & np.isfinite(y)  # a missing row is not an anomaly
+        if flags.any() and self.ap_ms - self._last_anomaly_text >= rep.anomaly_statustext_s * 1000.0:
+            from companion.core.model import MEAS_NAMES
+
+            self._last_anomaly_text = self.ap_ms
+            names = ",".join(MEAS_NAMES[i] for i in np.flatnonzero(flags))
+            self.event("anomaly", f"sensor anomaly on {names}", severity=SEV.MAV_SEVERITY_NOTICE)
+
+    def _log_row(self, y, out, tick_start: float, trig: str, u_sent=None, fallback: bool = False) -> None:
+        now = time.monotonic()
+        compute = (now - tick_start) * 1000.0
+        lat = (now - self.meas.att_rx) * 1000.0 if (trig == "attitude" and self.meas.att_rx) else math.nan
+        miss = compute > self.period * 1000.0
+        if miss:
+            self.stats["deadline_misses"] += 1
+        self.compute_ms.append(compute)
+        if math.isfinite(lat):
+            self.latency_ms.append(lat)
+        n = self.n
+        if out is not None:
+            xh, th, flags = out.x_hat, out.theta_hat, int(np.dot(out.flags.astype(int), 1 << np.arange(9)))
+            status, solve = STATUS_CODES[out.result.status.value], out.result.solve_ms
+            self.solve_ms.append(solve)
+        else:
+            xh, th, flags, status, solve = np.full(12, np.nan), np.full(n, np.nan), 0, -1, math.nan
+        u = self.last_u if u_sent is None else u_sent
+        ref = self.plan.sample(self.t) if self.plan is not None else np.full(4, np.nan)
+        code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self.plan.phase(self.t), 0)
+        self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
+                        *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
+                        int(miss), int(fallback)])
+
+    # ------------------------------------------------------------------ end
+    def summary(self, end: End) -> dict:
+        def stats(v):
+            v = np.asarray(v, float)
+            v = v[np.isfinite(v)]
+            if not len(v):
+                return {"median": math.nan, "p99": math.nan, "max": math.nan}
+            return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
+
+        s = {"end": end.name, "exit_code": end.code, "text": end.text, "scenario": self.scn.name,
+             "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
+             "flight_s": float(self.t) if math.isfinite(self.t) else 0.0, **self.stats,
+             "deadline_miss_rate": self.stats["deadline_misses"] / max(1, self.stats["ticks"]),
+             "solve_ms": stats(self.solve_ms), "compute_ms": stats(self.compute_ms),
+             "latency_ms": stats(self.latency_ms), "pipeline_fallbacks": self.pipe.n_fallback,
+             "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
+             "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},
+             "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.cfg.estimator,
+             "anomaly": self.cfg.anomaly}
+        if self.plan is not None:
+            s["plan"] = {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land, "t_end": self.plan.t_end}
+        try:
+            self.sig.flush()
+            a = read_log(self.out / "signals.csv")
+            s["rmse_mission_m"] = mission_rmse(a)
+            th = np.column_stack([a[f"theta_hat{i + 1}"] for i in range(self.n)]) if len(a["t_s"]) else None
+            s["theta_hat_final"] = th[-1].tolist() if th is not None and len(th) else None
+        except Exception as err:  # noqa: BLE001 - a summary must still be written
+            s["rmse_mission_m"] = math.nan
+            s["log_error"] = repr(err)
+        return s
+
+    def _finish(self, end: End) -> None:
+        try:
+            self.event("end", f"{end.name}: {end.text}", severity=(SEV.MAV_SEVERITY_INFO if end is End.COMPLETED
+                                                                   else SEV.MAV_SEVERITY_WARNING)
+                       if self.link is not None and end not in (End.LINK_LOST, End.NO_HEARTBEAT) else None,
+                       exit_code=end.code)
+            s = self.summary(end)
+            (self.out / "summary.json").write_text(json.dumps(s, indent=2, default=str))
+            self.result = s
+        finally:
+            self.sig.close()
+            self.events.close()
+            if self.link is not None:
+                self.link.close()
+
+
+__all__ = ["Companion", "End"]

@@ -1,0 +1,119 @@
+"""``configs/companion.yaml`` as a frozen, validated config (:class:`CompanionConfig`)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from companion.config import ConfigError, NonNegFloat, PosFloat, _Frozen, load, resolve, validate
+
+STREAM_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31,
+              "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33, "HIGHRES_IMU": 105,
+              "ALTITUDE": 141, "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331, "TIMESYNC": 111,
+              "BATTERY_STATUS": 147}
+
+
+class Target(_Frozen):
+    sysid: int = Field(1, ge=1, le=255)
+    compid: int = Field(1, ge=0, le=255)
+
+
+class ThrustCurve(_Frozen):
+    """PX4's THR_MDL_FAC thrust model: F = min + (max - min) ((1 - k) c + k c^2), c in [0, 1]."""
+
+    min_n: NonNegFloat = 0.0
+    max_n: PosFloat = 8.0
+    k: float = Field(0.0, ge=0.0, le=1.0)
+
+
+class Sequence(_Frozen):
+    prestream_s: NonNegFloat = 0.5
+    idle_control: float = Field(0.0, ge=0.0, le=0.3)
+    takeoff_speed_mps: PosFloat = 0.5
+    takeoff_min_s: PosFloat = 2.0
+    settle_s: NonNegFloat = 2.0
+    land_speed_mps: PosFloat = 0.5
+    land_below_m: NonNegFloat = 0.15
+    landed_z_m: PosFloat = 0.06
+    landed_hold_s: NonNegFloat = 0.5
+    duration_s: PosFloat | None = None
+
+
+class Failsafe(_Frozen):
+    stale_s: PosFloat = 0.1
+    hold_s: NonNegFloat = 0.5
+    link_lost_s: PosFloat = 1.0
+    takeover_wait_s: PosFloat = 30.0
+    on_signal: Literal["land", "hold"] = "land"
+    max_position_error_m: PosFloat = 5.0
+    max_tilt_deg: PosFloat = Field(70.0, le=89.0)
+
+
+class Deadline(_Frozen):
+    margin_ms: NonNegFloat = 1.5
+
+
+class Report(_Frozen):
+    fault_hz: PosFloat = 5.0
+    fault_threshold: float = Field(0.1, gt=0.0, le=1.0)
+    anomaly_statustext_s: PosFloat = 1.0
+
+
+class LogSettings(_Frozen):
+    dir: str = "out/companion"
+    flush_s: PosFloat = 0.2
+
+
+class CompanionConfig(_Frozen):
+    connect: str = "udpin:0.0.0.0:14540"
+    output: Literal["motors", "rates"] = "motors"
+    clock: Literal["lockstep", "realtime", "auto"] = "auto"
+    rate_hz: PosFloat = Field(100.0, le=1000.0)
+    estimator: Literal["ekf", "aekf"] = "aekf"
+    anomaly: Literal["esn", "lpf", "none"] = "esn"
+    sysid: int = Field(1, ge=1, le=255)
+    compid: int = Field(191, ge=1, le=255)
+    target: Target = Target()
+    heartbeat_timeout_s: PosFloat = 10.0
+    streams_timeout_s: PosFloat = 5.0
+    command_timeout_s: PosFloat = 0.5
+    command_retries: int = Field(4, ge=0, le=50)
+    streams_hz: dict[str, float] = {"ATTITUDE": 100.0, "LOCAL_POSITION_NED": 50.0}
+    stream_min_fraction: float = Field(0.5, gt=0.0, le=1.0)
+    thrust_curve: ThrustCurve = ThrustCurve()
+    sequence: Sequence = Sequence()
+    failsafe: Failsafe = Failsafe()
+    deadline: Deadline = Deadline()
+    report: Report = Report()
+    log: LogSettings = LogSettings()
+
+    @field_validator("streams_hz")
+    @classmethod
+    def _known_streams(cls, v: dict[str, float]) -> dict[str, float]:
+        for name, hz in v.items():
+            if name not in STREAM_IDS:
+                raise ValueError(f"unknown stream {name!r} (have {sorted(STREAM_IDS)})")
+            if not (hz == -1 or hz >= 0):
+                raise ValueError(f"stream {name}: rate must be >= 0 Hz or -1 (off), got {hz}")
+        for need in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            if v.get(need, 0) == -1:
+                raise ValueError(f"stream {need} is needed by the estimator and cannot be off")
+        return v
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+def load_companion_config(path: str | Path | None = None, **overrides) -> CompanionConfig:
+    """Load ``configs/companion.yaml`` (or ``path``); keyword overrides replace top-level keys."""
+    p = resolve(path or "companion.yaml")
+    cfg = load(CompanionConfig, p)
+    over = {k: v for k, v in overrides.items() if v is not None}
+    if over:
+        cfg = validate(CompanionConfig, cfg.model_dump() | over, f"{p} (with overrides {sorted(over)})")
+    return cfg
+
+
+__all__ = ["CompanionConfig", "load_companion_config", "ConfigError", "STREAM_IDS"]

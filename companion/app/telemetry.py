@@ -1,0 +1,156 @@
+"""What the companion knows of the autopilot: its state, and the paper's measurement.
+
+:class:`MeasurementAssembler` keeps the latest ATTITUDE and LOCAL_POSITION_NED with their
+autopilot timestamps (``time_boot_ms``, never arrival times). :meth:`~MeasurementAssembler.take`
+returns the 9-channel measurement of one control step: rows from a sample not used before are
+filled, the others are NaN (the estimator predicts them), so a 50 Hz position stream under a
+100 Hz loop gives a position update every other step and a stale stream gives none. Samples that
+go back in time, repeat a timestamp or carry non-finite numbers are dropped and counted.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, unwrap_to
+from companion.app.link import Attitude, CommandAck, ExtendedSysState, Heartbeat, LocalPosition
+
+OFFBOARD_MAIN = 6
+AUTO_MAIN, LOITER_SUB, LAND_SUB = 4, 3, 6
+LANDED_ON_GROUND = 1
+
+
+@dataclass
+class AutopilotState:
+    """From HEARTBEAT, EXTENDED_SYS_STATE and COMMAND_ACK of the autopilot."""
+
+    heartbeat: Heartbeat | None = None
+    hb_time: float | None = None  # monotonic arrival of the last heartbeat
+    landed_state: int = 0
+    acks: dict = field(default_factory=dict)  # command -> (result, monotonic time)
+
+    def on_heartbeat(self, hb: Heartbeat, now: float) -> None:
+        self.heartbeat, self.hb_time = hb, now
+
+    def on_ext(self, m: ExtendedSysState) -> None:
+        self.landed_state = m.landed_state
+
+    def on_ack(self, a: CommandAck, now: float) -> None:
+        self.acks[a.command] = (a.result, now)
+
+    @property
+    def armed(self) -> bool:
+        return self.heartbeat is not None and self.heartbeat.armed
+
+    @property
+    def offboard(self) -> bool:
+        return self.heartbeat is not None and self.heartbeat.main_mode == OFFBOARD_MAIN
+
+    @property
+    def mode(self) -> str:
+        hb = self.heartbeat
+        if hb is None:
+            return "?"
+        names = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
+        if hb.main_mode == AUTO_MAIN:
+            return "AUTO." + {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL",
+                              6: "LAND"}.get(hb.sub_mode, str(hb.sub_mode))
+        return names.get(hb.main_mode, str(hb.main_mode))
+
+
+class MeasurementAssembler:
+    """ATTITUDE + LOCAL_POSITION_NED -> the core's 9-channel measurement, per-channel freshness."""
+
+    def __init__(self):
+        self.att: Attitude | None = None
+        self.pos: LocalPosition | None = None
+        self.att_rx = self.pos_rx = None  # monotonic arrival times
+        self._att_used = self._pos_used = -1
+        self._psi = 0.0
+        self.counters: Counter = Counter()
+        self.new_attitude = False  # set on a new ATTITUDE, cleared by take()
+
+    # -- handlers
+    def on_attitude(self, a: Attitude, now: float) -> None:
+        vals = (a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed)
+        if not all(math.isfinite(v) for v in vals):
+            self.counters["nonfinite_attitude"] += 1
+            return
+        if self.att is not None and a.time_boot_ms <= self.att.time_boot_ms:
+            self.counters["old_attitude"] += 1
+            return
+        self.att, self.att_rx = a, now
+        self.new_attitude = True
+
+    def on_position(self, p: LocalPosition, now: float) -> None:
+        if not all(math.isfinite(v) for v in (p.x, p.y, p.z)):
+            self.counters["nonfinite_position"] += 1
+            return
+        if self.pos is not None and p.time_boot_ms <= self.pos.time_boot_ms:
+            self.counters["old_position"] += 1
+            return
+        self.pos, self.pos_rx = p, now
+
+    # -- queries
+    @property
+    def latest_ms(self) -> int | None:
+        """The newest autopilot timestamp seen on either stream."""
+        ts = [m.time_boot_ms for m in (self.att, self.pos) if m is not None]
+        return max(ts) if ts else None
+
+    def ages_ms(self, now_ms: float) -> tuple[float, float]:
+        """Age of the latest attitude and position samples at autopilot time ``now_ms``."""
+        a = math.inf if self.att is None else now_ms - self.att.time_boot_ms
+        p = math.inf if self.pos is None else now_ms - self.pos.time_boot_ms
+        return a, p
+
+    def pos_pending(self, interval_ms: float) -> bool:
+        """True when a position sample is due at the latest attitude's timestamp (lockstep waits
+        for it briefly, as the simulator sends it right after the attitude of the same step)."""
+        if self.att is None or self.pos is None:
+            return False
+        return (self.pos.time_boot_ms < self.att.time_boot_ms
+                and self.att.time_boot_ms - self.pos.time_boot_ms >= interval_ms - 0.5)
+
+    def take(self) -> tuple[np.ndarray, bool, bool]:
+        """(y9, attitude fresh, position fresh) for this step; each sample is used once."""
+        y = np.full(9, np.nan)
+        att_new = self.att is not None and self.att.time_boot_ms != self._att_used
+        pos_new = self.pos is not None and self.pos.time_boot_ms != self._pos_used
+        if att_new:
+            a = self.att
+            phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
+            psi = unwrap_to(psi, self._psi)  # continuous yaw for the filter
+            self._psi = psi
+            phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
+            y[0:6] = (phi, phid, theta, thetad, psi, psid)
+            self._att_used = a.time_boot_ms
+        if pos_new:
+            p = self.pos
+            y[6:9] = ned_to_core([p.x, p.y, p.z])
+            self._pos_used = p.time_boot_ms
+        self.new_attitude = False
+        if not att_new:
+            self.counters["stale_attitude_rows"] += 1
+        if not pos_new:
+            self.counters["stale_position_rows"] += 1
+        return y, att_new, pos_new
+
+    def latest_state(self) -> np.ndarray | None:
+        """A 12-state from the latest samples (velocities from LOCAL_POSITION_NED), for a reset."""
+        if self.att is None or self.pos is None:
+            return None
+        a, p = self.att, self.pos
+        phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
+        psi = unwrap_to(psi, self._psi)
+        phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
+        x, y, z = ned_to_core([p.x, p.y, p.z])
+        vx, vy, vz = ned_to_core([p.vx, p.vy, p.vz])
+        X = np.array([phi, phid, theta, thetad, psi, psid, x, vx, y, vy, z, vz])
+        return X if np.all(np.isfinite(X)) else None
+
+
+__all__ = ["AutopilotState", "MeasurementAssembler", "OFFBOARD_MAIN", "AUTO_MAIN", "LOITER_SUB", "LAND_SUB"]
