@@ -49,6 +49,9 @@ failsafe:
   on_signal: land               # SIGINT/SIGTERM: land (AUTO.LAND) | hold (AUTO.LOITER, hand back)
   max_position_error_m: 5.0     # |estimate - measurement| beyond this: estimator diverged
   max_tilt_deg: 70.0
+rates:
+  lead: 5.0                     # --output rates: 1 / (autopilot rate-loop gain x dt); sim-bridge MC_RATE_K 20 -> 5
+  estimator: ekf                # the autopilot allocates: per-motor fault estimates are not trusted here
 deadline:
   margin_ms: 1.5                # NMPC budget = period - time already used - margin
 report:

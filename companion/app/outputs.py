@@ -49,7 +49,7 @@ class MotorOutput:
         out = [float(v) for v in c[: self.n]] + [0.0] * (8 - min(self.n, 8))
         return out
 
-    def send(self, u, predicted=None) -> list[float]:
+    def send(self, u, predicted=None, x_now=None) -> list[float]:
         c = self.controls(u)
         self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
         return c
@@ -65,19 +65,28 @@ class RatesOutput:
     def __init__(self, link, target, curve: ThrustCurve, n_motors: int):
         self.link, self.target, self.curve, self.n = link, target, curve, n_motors
 
-    def rates_thrust(self, u, predicted) -> tuple[float, float, float, float]:
+    lead = 1.0  # set from the config: 1 / (rate-loop gain x dt)
+
+    def rates_thrust(self, u, predicted, x_now=None) -> tuple[float, float, float, float]:
+        """FRD body rates and normalised thrust. The rate setpoint leads the NMPC's X_1 by the
+        autopilot's rate loop: w_sp = w_0 + lead (w_1 - w_0), with lead = 1 / (K dt) for a
+        proportional rate loop of gain K [1/s], so that the loop's torque over the period is the
+        torque of the NMPC's own thrusts (lead 1: X_1's rates as they are)."""
         u = np.nan_to_num(np.asarray(u, float), nan=0.0)
         thrust = float(thrust_to_control(np.array([np.mean(u)]), self.curve)[0])
         p = q = r = 0.0
         if predicted is not None and np.all(np.isfinite(predicted)):
             X = predicted
-            pf, qf, rf = euler_to_body_rates(X[0], X[2], X[1], X[3], X[5])  # FLU
-            p, q, r = pf, -qf, -rf  # FRD
+            w1 = np.array(euler_to_body_rates(X[0], X[2], X[1], X[3], X[5]))  # FLU
+            if x_now is not None and np.all(np.isfinite(x_now)):
+                w0 = np.array(euler_to_body_rates(x_now[0], x_now[2], x_now[1], x_now[3], x_now[5]))
+                w1 = w0 + self.lead * (w1 - w0)
+            p, q, r = w1[0], -w1[1], -w1[2]  # FRD
         rates = [min(max(v, -MAX_RATE_RADPS), MAX_RATE_RADPS) if math.isfinite(v) else 0.0 for v in (p, q, r)]
         return rates[0], rates[1], rates[2], thrust
 
-    def send(self, u, predicted=None):
-        p, q, r, thrust = self.rates_thrust(u, predicted)
+    def send(self, u, predicted=None, x_now=None):
+        p, q, r, thrust = self.rates_thrust(u, predicted, x_now)
         self.link.send(self.link.mav.set_attitude_target_encode(0, self.target[0], self.target[1], ATT_IGNORE_ATTITUDE,
                                                                 [1.0, 0.0, 0.0, 0.0], p, q, r, thrust))
         return [p, q, r, thrust]

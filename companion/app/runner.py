@@ -150,7 +150,8 @@ class Companion:
         self.model = Model.from_config(vehicle)
         self.ctrl = controller or load_controller(scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
-        est, self.est_cfg = make_estimator(cfg.estimator, self.model)
+        self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
+        est, self.est_cfg = make_estimator(self.est_kind, self.model)
         if inject_nan_at is not None:
             est = _NanAfter(est, inject_nan_at, lambda: self.t)
         self.est = est
@@ -193,6 +194,7 @@ class Companion:
         self._cmd: Command | None = None
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
+        self._proj = np.linalg.pinv(self.model.A) @ self.model.A
 
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
@@ -237,6 +239,8 @@ class Companion:
         self.ap.on_heartbeat(hb, now())
         self.event("heartbeat", f"autopilot {tgt[0]}/{tgt[1]} type {hb.type} autopilot {hb.autopilot} mode {self.ap.mode}")
         self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
+        if cfg.output == "rates":
+            self.out_enc.lead = cfg.rates.lead
         return self._request_streams()
 
     def _request_streams(self) -> End | None:
@@ -301,7 +305,7 @@ class Companion:
             now = time.monotonic()
             if self.meas.new_attitude and now >= earliest:
                 if lock:
-                    t_end = now + 0.003
+                    t_end = now + 0.01
                     while self.meas.pos_pending(self._pos_interval_ms()) and time.monotonic() < t_end:
                         self.link.poll(0.0005)
                 return "attitude"
@@ -347,10 +351,10 @@ class Companion:
         self.last_send = time.monotonic()
         self.stats["setpoints"] += 1
 
-    def _send(self, u, predicted=None) -> None:
+    def _send(self, u, predicted=None, x_now=None) -> None:
         if self.first_setpoint_boot_ms is None:
             self.first_setpoint_boot_ms = self.meas.latest_ms
-        self.out_enc.send(u, predicted)
+        self.out_enc.send(u, predicted, x_now)
         self.last_send = time.monotonic()
         self.stats["setpoints"] += 1
 
@@ -610,7 +614,11 @@ class Companion:
             return None
         self._theta_good = np.clip(th, 0.0, 0.99)
         u = out.u
-        self._send(u, res.predicted)
+        self._send(u, res.predicted, xh)
+        if self.cfg.output == "rates":
+            # the autopilot allocates [T, tau] with its pseudo-inverse: the thrusts the motors get
+            # are the projection of ours onto the allocation's row space (what the estimator is told)
+            self.pipe.u_applied = np.clip(self._proj @ u, self.model.u_min, self.model.u_max)
         self.last_u = u
         if fallback:
             self.stats["fallbacks"] += 1
@@ -704,7 +712,7 @@ class Companion:
              "latency_ms": stats(self.latency_ms), "pipeline_fallbacks": self.pipe.n_fallback,
              "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
              "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},
-             "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.cfg.estimator,
+             "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.est_kind,
              "anomaly": self.cfg.anomaly}
         if self.plan is not None:
             s["plan"] = {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land, "t_end": self.plan.t_end}

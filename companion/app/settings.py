@@ -50,6 +50,17 @@ class Failsafe(_Frozen):
     max_tilt_deg: PosFloat = Field(70.0, le=89.0)
 
 
+class RatesSettings(_Frozen):
+    """``--output rates``: the autopilot's rate loop, so the rate setpoint reproduces the NMPC's
+    torques (sim-bridge: MC_RATE_K = 20 1/s at dt 0.01 s -> lead 5)."""
+
+    lead: float = Field(5.0, ge=1.0, le=50.0)
+    # The autopilot allocates the thrusts (its pseudo-inverse, its saturation): the companion does
+    # not know each motor's thrust, so per-motor fault estimation is off by default (measured: the
+    # AEKF's estimate runs away within 0.5 s of takeoff, the EKF hovers within 2 cm).
+    estimator: Literal["ekf", "aekf"] = "ekf"
+
+
 class Deadline(_Frozen):
     margin_ms: NonNegFloat = 1.5
 
@@ -84,6 +95,7 @@ class CompanionConfig(_Frozen):
     thrust_curve: ThrustCurve = ThrustCurve()
     sequence: Sequence = Sequence()
     failsafe: Failsafe = Failsafe()
+    rates: RatesSettings = RatesSettings()
     deadline: Deadline = Deadline()
     report: Report = Report()
     log: LogSettings = LogSettings()

@@ -1,0 +1,158 @@
+"""Process helpers for the live-companion tests, the demo and the loop benchmark.
+
+Every wait is bounded; every child is killed on exit (``with`` blocks), whatever happened.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import pty
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tty
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+PY = sys.executable
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _kill(p: subprocess.Popen, grace: float = 3.0) -> None:
+    if p.poll() is not None:
+        return
+    try:
+        p.send_signal(signal.SIGCONT)  # a stopped child cannot act on SIGTERM
+        p.terminate()
+        p.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(timeout=grace)
+    except ProcessLookupError:
+        pass
+
+
+class SimProcess:
+    """``sim-bridge`` as a child process: ``with SimProcess(link, ...) as sim: sim.proc``."""
+
+    def __init__(self, link: str, scenario: str | None = None, clock: str = "lockstep", gcs_port: int | None = None,
+                 ground_truth=None, log_path=None, extra=(), bind: int = 0):
+        self.args = [PY, "-m", "sim_bridge", "--link", link, "--clock", clock]
+        if link.startswith("udpout:"):
+            self.args += ["--bind", str(bind)]
+        if gcs_port is None:
+            self.args += ["--no-gcs"]
+        else:
+            self.args += ["--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0"]
+        if scenario:
+            self.args += ["--scenario", scenario]
+        if ground_truth:
+            self.args += ["--ground-truth", str(ground_truth)]
+        self.args += list(extra)
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "SimProcess":
+        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            _kill(self.proc)
+
+
+def companion_args(connect: str, scenario: str, out, *extra) -> list[str]:
+    return [PY, "-m", "companion", "run", "--connect", connect, "--scenario", scenario, "--out", str(out), *extra]
+
+
+class CompanionProcess:
+    def __init__(self, args: list[str], log_path=None):
+        self.args, self.log_path = args, log_path
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "CompanionProcess":
+        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
+        self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        return self
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            _kill(self.proc)
+
+
+def wait_for(pred, timeout: float, step: float = 0.05) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
+def read_events(out) -> list[dict]:
+    from companion.app.logs import read_events as r
+
+    return r(Path(out) / "events.jsonl")
+
+
+def has_event(out, kind: str) -> bool:
+    return any(e.get("event") == kind for e in read_events(out))
+
+
+def ground_truth_modes(path) -> list[str]:
+    with open(path) as f:
+        return [row["mode"] for row in csv.DictReader(f)]
+
+
+class PtyPair:
+    """Two pseudo-terminals joined like a null-modem cable: what one side's program writes to
+    ``a`` the other reads from ``b`` (a serial bench without hardware)."""
+
+    def __init__(self):
+        self.ma, sa = pty.openpty()
+        self.mb, sb = pty.openpty()
+        for fd in (sa, sb, self.ma, self.mb):
+            tty.setraw(fd)
+        self.a, self.b = os.ttyname(sa), os.ttyname(sb)
+        self._slaves = (sa, sb)
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._pump, daemon=True)
+
+    def _pump(self) -> None:
+        peer = {self.ma: self.mb, self.mb: self.ma}
+        while not self._stop.is_set():
+            r, _, _ = select.select(list(peer), [], [], 0.05)
+            for fd in r:
+                try:
+                    data = os.read(fd, 65536)
+                    os.write(peer[fd], data)
+                except OSError:
+                    pass
+
+    def __enter__(self) -> "PtyPair":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self.thread.join(timeout=2)
+        for fd in (self.ma, self.mb, *self._slaves):
+            try:
+                os.close(fd)
+            except OSError:
+                pass

@@ -1,0 +1,136 @@
+"""Each failsafe of the companion process, exercised against the simulator process (lockstep,
+UDP loopback): stale telemetry, estimator NaN, link lost, SIGTERM, SIGKILL, no heartbeat."""
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from companion.app.logs import read_log
+from companion.app.testing import (CompanionProcess, SimProcess, companion_args, free_udp_port, has_event,
+                                   read_events, wait_for)
+from sim_bridge.testing import Client
+
+TIMEOUT = 90
+LAND_MODE = (4 << 16) | (6 << 24)
+
+
+class Rig:
+    """Simulator (with a GCS link this test listens on) + companion, both child processes."""
+
+    def __init__(self, tmp_path, scenario, *extra):
+        self.port, self.gport = free_udp_port(), free_udp_port()
+        self.out = tmp_path / "comp"
+        self.gcs = Client(f"udpin:127.0.0.1:{self.gport}")
+        self.sim = SimProcess(f"udpout:127.0.0.1:{self.port}", f"{scenario}.yaml", gcs_port=self.gport,
+                              log_path=tmp_path / "sim.log")
+        self.comp = CompanionProcess(companion_args(f"udpin:127.0.0.1:{self.port}", scenario, self.out,
+                                                    "--clock", "lockstep", *extra), log_path=tmp_path / "comp.log")
+
+    def __enter__(self):
+        self.sim.__enter__()
+        self.comp.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.comp.__exit__(*exc)
+        self.sim.__exit__(*exc)
+        self.gcs.close()
+
+    def summary(self):
+        return json.loads((self.out / "summary.json").read_text())
+
+    def wait_flying(self, after_s: float = 0.0):
+        assert wait_for(lambda: has_event(self.out, "takeoff"), 30), "companion never took off"
+        time.sleep(after_s)
+
+    def wait_mode(self, custom_mode: int, timeout: float = 15.0, armed=None):
+        def ok(m):
+            return (m.custom_mode == custom_mode and m.get_srcComponent() == 1
+                    and (armed is None or bool(m.base_mode & 128) == armed))
+        return self.gcs.recv("HEARTBEAT", timeout, cond=ok)
+
+
+def test_stale_telemetry_holds_then_lands(tmp_path):
+    """The simulator stops sending ATTITUDE and LOCAL_POSITION_NED (sensor dropout at t = 6 s):
+    the companion holds the last command for hold_s, commands AUTO.LAND, and exits 21 once the
+    autopilot has landed and disarmed."""
+    with Rig(tmp_path, "app_stale") as r:
+        rc = r.comp.wait(TIMEOUT)
+        s = r.summary()
+    ev = [e["event"] for e in read_events(r.out)]
+    assert rc == 21 and s["end"] == "FAILSAFE_STALE", s
+    assert ev.index("stale") < ev.index("failsafe_stale") < ev.index("autopilot_mode") < ev.index("landed")
+    hold = [e for e in read_events(r.out) if e["event"] in ("stale", "failsafe_stale")]
+    assert hold[1]["boot_ms"] - hold[0]["boot_ms"] == pytest.approx(500, abs=30)  # hold_s on the autopilot clock
+    assert s["measurement"]["stale_attitude_rows"] > 50
+
+
+def test_estimator_nan_falls_back_and_lands(tmp_path):
+    """A NaN in the estimator's output (test hook) -> fallback hover trim, STATUSTEXT, AUTO.LAND."""
+    with Rig(tmp_path, "app_hover", "--debug-inject-nan-at", "4.0") as r:
+        r.wait_flying()
+        assert r.gcs is not None
+        rc = r.comp.wait(TIMEOUT)
+        s = r.summary()
+    assert rc == 22 and s["end"] == "FAILSAFE_ESTIMATOR", s
+    fe = [e for e in read_events(r.out) if e["event"] == "failsafe_estimator"][0]
+    assert fe["t"] == pytest.approx(4.0, abs=0.02) and "non-finite" in fe["text"]
+    sig = read_log(r.out / "signals.csv")
+    assert np.all(np.isfinite(sig["u1"])) and sig["fallback"][-1] == 1
+
+
+def test_link_lost_stops_sending_and_autopilot_lands(tmp_path):
+    """The simulator freezes (SIGSTOP): nothing arrives; the companion holds, then after
+    link_lost_s stops sending and exits 23. Resumed, the simulator's own offboard-loss failsafe
+    (COM_OF_LOSS_T) lands the vehicle."""
+    with Rig(tmp_path, "app_hover") as r:
+        r.wait_flying(3.0)
+        os.kill(r.sim.proc.pid, signal.SIGSTOP)
+        try:
+            rc = r.comp.wait(10)
+        finally:
+            os.kill(r.sim.proc.pid, signal.SIGCONT)
+        s = r.summary()
+        assert rc == 23 and s["end"] == "LINK_LOST", s
+        r.gcs.drain()
+        assert r.wait_mode(LAND_MODE, 10) is not None, "simulator did not enter its LAND failsafe"
+
+
+def test_sigterm_lands_and_flushes_logs(tmp_path):
+    with Rig(tmp_path, "app_hover") as r:
+        r.wait_flying(3.0)
+        r.comp.proc.send_signal(signal.SIGTERM)
+        rc = r.comp.wait(10)
+        s = r.summary()
+        assert rc == 24 and s["end"] == "INTERRUPTED", s
+        assert r.wait_mode(LAND_MODE, 5) is not None
+    assert any(e["event"] == "signal" and "SIGTERM" in e["text"] for e in read_events(r.out))
+    assert len(read_log(r.out / "signals.csv")["t_s"]) == s["ticks"]
+
+
+def test_sigkill_leaves_a_readable_log(tmp_path):
+    with Rig(tmp_path, "app_hover") as r:
+        r.wait_flying(2.5)
+        r.comp.proc.kill()
+        r.comp.wait(5)
+        time.sleep(0.1)
+        a = read_log(r.out / "signals.csv")
+    assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0)
+    assert (r.out / "link.tlog").stat().st_size > 10000
+
+
+def test_no_heartbeat_says_so(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("heartbeat_timeout_s: 1.0\n")
+    port = free_udp_port()
+    out = tmp_path / "o"
+    t0 = time.monotonic()
+    with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, "--config", str(cfg)),
+                          log_path=tmp_path / "log") as c:
+        rc = c.wait(30)
+    assert rc == 10 and time.monotonic() - t0 < 20
+    text = (tmp_path / "log").read_text()
+    assert "no HEARTBEAT from system 1 component 1" in text and "connection string" in text
