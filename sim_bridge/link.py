@@ -149,6 +149,7 @@ class Link:
                 break
             if not data:
                 break
+            self.counters["rx_datagrams"] += 1
             out.extend(self.feed(data))
         return out
 

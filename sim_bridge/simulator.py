@@ -341,6 +341,9 @@ class Simulator:
         if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and msg.group_mlx in (1, 2, 3):
             # Groups 1-3 (controls 8-31) drive nothing here; MAVSDK sends group 1 beside group 0.
             # They still count as an offboard setpoint stream, as in PX4 <= 1.13.
+            if not all(math.isfinite(v) for v in msg.controls):
+                self.counters["rejected_setpoints"] += 1
+                return False
             self.counters["ignored_actuator_groups"] += 1
             self._remember(sender, None)
             self.vehicle.on_setpoint(self.now_us)
