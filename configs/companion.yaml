@@ -4,6 +4,7 @@ connect: udpin:0.0.0.0:14540    # pymavlink connection string (PX4 SITL's onboar
 output: motors                  # motors: SET_ACTUATOR_CONTROL_TARGET | rates: SET_ATTITUDE_TARGET
 clock: auto                     # lockstep | realtime | auto (lockstep when the autopilot is sim-bridge in lockstep)
 rate_hz: 100                    # control loop rate (the model's dt is 0.01 s: keep 100)
+rt_priority: 0                  # > 0: ask for SCHED_FIFO at this priority (needs CAP_SYS_NICE; refused -> normal)
 estimator: aekf                 # ekf | aekf
 anomaly: esn                    # esn | lpf | none
 sysid: 1                        # our system id (the autopilot's, as a companion on the same vehicle)
@@ -53,7 +54,7 @@ rates:
   lead: 5.0                     # --output rates: 1 / (autopilot rate-loop gain x dt); sim-bridge MC_RATE_K 20 -> 5
   estimator: ekf                # the autopilot allocates: per-motor fault estimates are not trusted here
 deadline:
-  margin_ms: 1.5                # NMPC budget = period - time already used - margin
+  margin_ms: 3.0                # NMPC budget = period - time already used - margin
 report:
   fault_hz: 5                   # NAMED_VALUE_FLOAT theta1..thetaN
   fault_threshold: 0.1          # STATUSTEXT when a motor's fault estimate crosses this

@@ -23,6 +23,7 @@ def register(sub) -> None:
                         "rates: SET_ATTITUDE_TARGET body rates + thrust (stock PX4 >= 1.14)")
     r.add_argument("--clock", choices=["lockstep", "realtime", "auto"], default=None)
     r.add_argument("--rate", type=float, default=None, dest="rate_hz", help="control loop rate [Hz] (default 100)")
+    r.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority (0 = off; needs privilege)")
     r.add_argument("--duration", type=float, default=None, help="fly this much of the scenario [s]")
     r.add_argument("--estimator", choices=["ekf", "aekf"], default=None)
     r.add_argument("--anomaly", choices=["esn", "lpf", "none"], default=None)
@@ -42,7 +43,7 @@ def main(args: argparse.Namespace) -> int:
 
     base = load_companion_config(args.config)
     over = dict(connect=args.connect, output=args.output, clock=args.clock, rate_hz=args.rate_hz,
-                estimator=args.estimator, anomaly=args.anomaly)
+                estimator=args.estimator, anomaly=args.anomaly, rt_priority=args.rt_priority)
     seq = base.sequence.model_dump()
     if args.duration is not None:
         seq["duration_s"] = args.duration

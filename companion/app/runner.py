@@ -32,6 +32,7 @@ import enum
 import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -365,7 +366,18 @@ class Companion:
             self._last_hb = now
 
     # ------------------------------------------------------------------ run
+    def _realtime_priority(self) -> None:
+        prio = self.cfg.rt_priority
+        if prio <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.event("priority", f"SCHED_FIFO priority {prio}")
+        except (OSError, AttributeError) as err:
+            self.event("priority", f"SCHED_FIFO priority {prio} refused ({err}): normal priority")
+
     def run(self) -> End:
+        self._realtime_priority()
         old = {}
         if threading.current_thread() is threading.main_thread():
             for s in (signal.SIGINT, signal.SIGTERM):
@@ -567,6 +579,11 @@ class Companion:
                            f"holding the last command", severity=SEV.MAV_SEVERITY_WARNING)
             y, _, _ = self.meas.take()
             self._send(self.last_u)
+            if self.est is not None:  # predict only (fresh rows, if any, still update): keeps its clock
+                try:
+                    self.est.step(y, self.last_u, np.asarray(self.est_cfg.r_diag, float))
+                except ValueError:
+                    pass
             self._log_row(y, None, tick_start, trig)
             if self.ap_ms - self._hold_since >= fs.hold_s * 1000.0:
                 self.event("failsafe_stale", f"telemetry stale for {fs.stale_s + fs.hold_s:.2f} s: commanding AUTO.LAND",
@@ -574,12 +591,8 @@ class Companion:
                 self._command_land(End.FAILSAFE_STALE, self.last_u)
             return None
         if self.phase == "hold":
-            x = self.meas.latest_state()
             self.phase = "flying"
             self.event("telemetry_back", "telemetry fresh again: resuming", severity=SEV.MAV_SEVERITY_INFO)
-            if x is not None and self.est is not None:
-                self.est.reset(x, np.clip(self.pipe.theta_hat, 0, 1))
-                self.pipe.x_hat = x
         y, _, _ = self.meas.take()
         t = self.t
         if self.clock == "lockstep":

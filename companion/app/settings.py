@@ -62,7 +62,7 @@ class RatesSettings(_Frozen):
 
 
 class Deadline(_Frozen):
-    margin_ms: NonNegFloat = 1.5
+    margin_ms: NonNegFloat = 3.0
 
 
 class Report(_Frozen):
@@ -81,6 +81,7 @@ class CompanionConfig(_Frozen):
     output: Literal["motors", "rates"] = "motors"
     clock: Literal["lockstep", "realtime", "auto"] = "auto"
     rate_hz: PosFloat = Field(100.0, le=1000.0)
+    rt_priority: int = Field(0, ge=0, le=99)
     estimator: Literal["ekf", "aekf"] = "aekf"
     anomaly: Literal["esn", "lpf", "none"] = "esn"
     sysid: int = Field(1, ge=1, le=255)

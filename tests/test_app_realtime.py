@@ -1,0 +1,28 @@
+"""Real time: the companion process at 100 Hz against the simulator process on its wall clock,
+60 s of flight (takeoff 2 s, settle 2 s, 53.2 s hover mission, 2.3 s landing, 0.5 s on the
+ground), deadline misses below 0.5 % of the steps.
+
+Both processes ask for SCHED_FIFO (refused without privilege: they then run at normal priority,
+and on a loaded 2-core machine the OS scheduler, not the companion, sets the miss rate: measured
+2.1 % at load average 8 without it)."""
+import json
+
+from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port
+
+
+def test_realtime_100hz_60s_deadlines(tmp_path):
+    port = free_udp_port()
+    out = tmp_path / "rt"
+    with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=["--rt-priority", "50"], log_path=tmp_path / "sim.log"):
+        with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, "--clock", "realtime",
+                                             "--rate", "100", "--duration", "53.2", "--rt-priority", "40"),
+                              log_path=tmp_path / "comp.log") as c:
+            rc = c.wait(120)
+    s = json.loads((out / "summary.json").read_text())
+    print(json.dumps({k: s[k] for k in ("flight_s", "ticks", "deadline_misses", "deadline_miss_rate", "timeout_ticks",
+                                        "compute_ms", "latency_ms", "solve_ms", "rmse_mission_m")}, indent=1))
+    assert rc == 0 and s["end"] == "COMPLETED", s
+    assert 59.5 <= s["flight_s"] <= 60.6
+    assert s["ticks"] >= 0.97 * 100 * s["flight_s"]
+    assert s["deadline_miss_rate"] < 0.005
+    assert s["rmse_mission_m"] < 0.1
