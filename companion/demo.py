@@ -1,17 +1,43 @@
-"""``companion demo``: the main demonstration (see README)."""
+"""``companion demo``: the main demonstration (see README).
+
+By default the real thing: ``sim-bridge`` in lockstep as a child process, the live companion
+(:class:`companion.app.runner.Companion`, the same code as ``companion run``) against it over UDP
+loopback, the paper's lemniscate with the eq. (15) asymmetric motor faults (scenario
+``asymmetric``, shortened with ``--duration``), takeoff from the ground, landing, disarm. The
+summary takes the truth from the simulator's ground-truth CSV: position RMSE over the mission,
+fault-estimate error, solve times. ``--in-process`` flies the old in-process loop instead.
+The simulator child is killed on any exit (normal, error, SIGINT, SIGTERM).
+"""
 from __future__ import annotations
 
 import argparse
+import csv
+import json
+import signal
+import sys
 from pathlib import Path
+
+import numpy as np
 
 
 def register(sub) -> None:
-    d = sub.add_parser("demo", help="fly the paper's lemniscate and print a summary")
+    d = sub.add_parser("demo", help="fly the paper's lemniscate with the eq. (15) faults: companion vs sim-bridge over UDP")
     d.add_argument("--out", default="out/demo")
+    d.add_argument("--scenario", default="asymmetric")
+    d.add_argument("--duration", type=float, default=80.0,
+                   help="mission length [s] (default 80: all three fault steps of eq. 15; the scenario has 100)")
+    d.add_argument("--output", choices=["motors", "rates"], default="motors")
+    d.add_argument("--in-process", action="store_true", help="the in-process loop (no MAVLink), true state fed back")
     d.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.in_process:
+        return _in_process(args)
+    return _live(args)
+
+
+def _in_process(args) -> int:
     from companion.config import load_scenario
     from companion.experiments.flight import fly, save_flight
 
@@ -19,9 +45,106 @@ def main(args: argparse.Namespace) -> int:
     res = fly(scn)
     out = save_flight(res, Path(args.out))
     s = res.summary
-    print(f"lemniscate {s['duration_s']:.0f} s, NMPC preset '{s['controller']}', true state fed back")
+    print(f"lemniscate {s['duration_s']:.0f} s, NMPC preset '{s['controller']}', true state fed back (in-process)")
     print(f"  position RMSE  {s['rmse_xyz_m']:.3f} m   crashed: {s['crashed']}")
     print(f"  solve time     median {s['solve_ms']['median']:.3f} ms, p99 {s['solve_ms']['p99']:.3f} ms")
     print(f"  wall time      {s['wall_s']:.2f} s")
     print(f"  plots          {out}/trajectory3d.png, position_error.png, motors.png")
     return 1 if s["crashed"] else 0
+
+
+def _read_gt(path: Path) -> dict[str, np.ndarray]:
+    with open(path) as f:
+        r = csv.reader(f)
+        head = next(r)
+        rows = [row for row in r if len(row) == len(head)]
+    cols = {}
+    for i, k in enumerate(head):
+        if k == "mode":
+            continue
+        cols[k] = np.array([float(row[i]) for row in rows])
+    return cols
+
+
+def truth_metrics(log: dict, gt: dict, first_setpoint_boot_ms: float, n_motors: int) -> dict:
+    """Mission RMSE of the true position and fault-estimate error, the companion's log rows matched
+    to the simulator's ground truth in time. In lockstep the plant steps once per setpoint from the
+    companion's first one, so plant time = (time_boot_ms - boot time of that setpoint) / 1000."""
+    from companion.app.logs import PHASE_CODES
+
+    m = log["phase"] == PHASE_CODES["mission"]
+    tp = (log["t_boot_ms"][m] - first_setpoint_boot_ms) / 1000.0
+    true = {k: np.interp(tp, gt["t_s"], gt[k]) for k in ("x", "y", "z")}
+    err = np.column_stack([true[k] - log[f"ref_{k}"][m] for k in ("x", "y", "z")])
+    rmse = float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
+    # theta is piecewise constant: take the value in force (no interpolation across a step)
+    idx = np.clip(np.searchsorted(gt["t_s"], tp, side="right") - 1, 0, len(gt["t_s"]) - 1)
+    th_true = np.column_stack([gt[f"theta{i + 1}"][idx] for i in range(n_motors)])
+    th_hat = np.column_stack([log[f"theta_hat{i + 1}"][m] for i in range(n_motors)])
+    e = np.abs(th_hat - th_true)
+    settled = np.ones(len(tp), bool)
+    steps = np.flatnonzero(np.any(np.diff(th_true, axis=0) != 0, axis=1)) + 1
+    for k in steps:  # leave 3 s after each fault step out of the "settled" error
+        settled[k: k + 300] = False
+    return {"rmse_true_m": rmse, "fault_error_mean_abs": float(np.nanmean(e)),
+            "fault_error_settled_mean_abs": float(np.nanmean(e[settled])) if settled.any() else float("nan"),
+            "fault_error_final_max_abs": float(np.nanmax(e[-1])), "theta_true_final": th_true[-1].tolist(),
+            "theta_hat_final": th_hat[-1].tolist(), "fault_steps_at_mission_s": [float(tp[k] - tp[0]) for k in steps]}
+
+
+def _live(args) -> int:
+    from companion.app.logs import plot_log, read_log
+    from companion.app.runner import Companion
+    from companion.app.settings import load_companion_config
+    from companion.app.testing import SimProcess, free_udp_port
+    from companion.config import load_scenario
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scn = load_scenario(args.scenario)
+    port = free_udp_port()
+    base = load_companion_config()
+    seq = base.sequence.model_dump() | {"duration_s": min(args.duration, scn.duration_s)}
+    cfg = load_companion_config(connect=f"udpin:127.0.0.1:{port}", clock="lockstep", output=args.output,
+                                sequence=seq)
+
+    def on_term(signum, frame):
+        raise SystemExit(128 + signum)
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    gt_path = out / "ground_truth.csv"
+    print(f"demo: sim-bridge (lockstep, scenario {scn.name}) <-UDP 127.0.0.1:{port}-> companion "
+          f"(output {args.output}), mission {seq['duration_s']:.0f} s; logs in {out}", flush=True)
+    try:
+        with SimProcess(f"udpout:127.0.0.1:{port}", f"{scn.name}.yaml", ground_truth=gt_path,
+                        log_path=out / "sim-bridge.log", extra=["--tlog", str(out / "sim.tlog")]):
+            comp = Companion(cfg, scn, out)
+            end = comp.run()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    s = comp.result
+    log = read_log(out / "signals.csv")
+    try:
+        tm = truth_metrics(log, _read_gt(gt_path), s["first_setpoint_boot_ms"], comp.n)
+    except Exception as err:  # noqa: BLE001 - the flight summary still prints
+        tm = {"error": repr(err)}
+    s["truth"] = tm
+    (out / "summary.json").write_text(json.dumps(s, indent=2, default=str))
+    plots = plot_log(out / "signals.csv")
+    print(f"{scn.name}: {s['text']} (exit {end.code}) after {s['flight_s']:.1f} s of flight")
+    if "rmse_true_m" in tm:
+        print(f"  position RMSE      {tm['rmse_true_m']:.3f} m over the {seq['duration_s']:.0f} s mission (true position)")
+        print(f"  fault estimate     mean |theta_hat - theta| {tm['fault_error_mean_abs']:.3f}, "
+              f"{tm['fault_error_settled_mean_abs']:.3f} outside the 3 s after each step; "
+              f"final max {tm['fault_error_final_max_abs']:.3f}")
+        print(f"  final theta        true {np.round(tm['theta_true_final'], 2).tolist()}")
+        print(f"                     est. {np.round(tm['theta_hat_final'], 2).tolist()}")
+    sm, lat = s["solve_ms"], s["latency_ms"]
+    print(f"  solve time         median {sm['median']:.2f} ms, p99 {sm['p99']:.2f} ms; "
+          f"telemetry->setpoint median {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms")
+    print(f"  steps              {s['ticks']}, fallbacks {s['fallbacks']}, deadline misses {s['deadline_misses']} "
+          "(lockstep: no wall-clock budget)")
+    print(f"  plots              {', '.join(str(p) for p in plots)}")
+    print(f"  logs               {out}/signals.csv, events.jsonl, link.tlog, summary.json, ground_truth.csv")
+    sys.stdout.flush()
+    return end.code
