@@ -1,0 +1,139 @@
+"""Known-answer tests of the companion app's pure parts: thrust curve, flight plan, measurement
+assembly (freshness, timestamps, NaN on the wire), link dispatch, tlog, config validation."""
+import math
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.app.link import Attitude, Link, LocalPosition
+from companion.app.outputs import RatesOutput, control_to_thrust, thrust_to_control
+from companion.app.plan import FlightPlan
+from companion.app.settings import CompanionConfig, ThrustCurve, load_companion_config
+from companion.app.telemetry import MeasurementAssembler
+from companion.config import ConfigError, LemniscateRef
+from companion.core.frames import px4_from_state
+from companion.core.trajectories import Lemniscate
+
+
+@pytest.mark.parametrize("k", [0.0, 0.3, 1.0])
+def test_thrust_curve_inverse(k):
+    c = ThrustCurve(min_n=0.5, max_n=8.0, k=k)
+    u = np.linspace(0.5, 8.0, 31)
+    assert np.allclose(control_to_thrust(thrust_to_control(u, c), c), u, atol=1e-9)
+    out = thrust_to_control([np.nan, np.inf, -1.0, 99.0], c)
+    assert np.all((out >= 0) & (out <= 1)) and np.all(np.isfinite(out))
+
+
+def test_flight_plan_phases_and_continuity():
+    m = Lemniscate(LemniscateRef(type="lemniscate"))
+    p = FlightPlan(m, 10.0, [0.0, 0.0, 0.0], 0.0, takeoff_speed_mps=0.5, takeoff_min_s=2.0, settle_s=2.0,
+                   land_speed_mps=0.5, land_below_m=0.15)
+    assert p.t_takeoff == 2.0 and p.t_mission == 4.0 and p.t_land == 14.0
+    assert p.t_end == pytest.approx(14.0 + (m.sample(10.0)[3] + 0.15) / 0.5)
+    t = np.arange(0, p.t_end + 1, 0.01)
+    r = p.sample(t)
+    assert np.allclose(r[0], [0, 0, 0, 0]) and np.allclose(p.sample(p.t_mission + 3.0), m.sample(3.0))
+    assert np.max(np.abs(np.diff(r[:, 1:], axis=0))) < 0.02  # no jumps (<= 2 m/s)
+    assert r[-1, 3] == pytest.approx(-0.15)
+    assert [p.phase(x) for x in (1, 3, 5, 15, 99)] == ["takeoff", "settle", "mission", "land", "landed"]
+
+
+def test_measurement_freshness_and_timestamps():
+    X = np.array([0.1, 0.2, -0.05, 0.1, 0.3, -0.2, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0])
+    d = px4_from_state(X)
+    a = MeasurementAssembler()
+    att = lambda ms: Attitude(ms, d["roll"], d["pitch"], d["yaw"], d["rollspeed"], d["pitchspeed"], d["yawspeed"])
+    pos = lambda ms: LocalPosition(ms, *d["pos_ned"], 0.0, 0.0, 0.0)
+    a.on_attitude(att(10), 0.0)
+    a.on_position(pos(10), 0.0)
+    y, fa, fp = a.take()
+    assert fa and fp and np.allclose(y, X[[0, 1, 2, 3, 4, 5, 6, 8, 10]], atol=1e-9)
+    y, fa, fp = a.take()  # nothing new: every row NaN (the estimator predicts)
+    assert not fa and not fp and np.all(np.isnan(y))
+    a.on_attitude(att(20), 0.0)
+    y, fa, fp = a.take()  # attitude fresh, position not (a slower stream)
+    assert fa and not fp and np.all(np.isfinite(y[:6])) and np.all(np.isnan(y[6:]))
+    a.on_attitude(att(15), 0.0)  # back in time
+    a.on_attitude(Attitude(30, math.nan, 0, 0, 0, 0, 0), 0.0)  # NaN on the wire
+    a.on_position(LocalPosition(40, math.inf, 0, 0, 0, 0, 0), 0.0)
+    assert a.att.time_boot_ms == 20 and a.pos.time_boot_ms == 10
+    assert a.counters["old_attitude"] == 1 and a.counters["nonfinite_attitude"] == 1
+    assert a.counters["nonfinite_position"] == 1
+    assert a.ages_ms(120.0) == (100.0, 110.0)
+    # yaw stays continuous across the +-pi wrap of PX4's yaw
+    a2 = MeasurementAssembler()
+    ys = []
+    for k, yaw in enumerate([3.1, -3.1, -3.0]):
+        a2.on_attitude(Attitude(k + 1, 0, 0, yaw, 0, 0, 0), 0.0)
+        ys.append(a2.take()[0][4])
+    assert np.max(np.abs(np.diff(ys))) < 0.2
+
+
+class _Loop:
+    """A transport that hands back what was written (datagram-like)."""
+    datagram = True
+
+    def __init__(self):
+        self.buf = []
+
+    def fileno(self):
+        return None
+
+    def read(self):
+        return self.buf.pop(0) if self.buf else b""
+
+    def write(self, b):
+        self.buf.append(bytes(b))
+
+    def close(self):
+        pass
+
+
+def test_link_handler_errors_are_not_fatal_and_tlog_reads(tmp_path):
+    tr = _Loop()
+    link = Link(transport=tr, sysid=1, compid=1, tlog_path=tmp_path / "x.tlog")
+    got = []
+    link.on("ATTITUDE", lambda m: 1 / 0)
+    link.on("ATTITUDE", lambda m: got.append(m))
+    link.send(link.mav.attitude_encode(5, 0.1, 0.2, 0.3, 0, 0, 0))
+    link.send(link.mav.heartbeat_encode(13, 12, 1, 0, 3))
+    link.feed(tr.read() + b"\xfd\x09garbage")  # a truncated frame after a good one
+    link.feed(tr.read())
+    assert len(got) == 1 and isinstance(got[0], Attitude) and got[0].time_boot_ms == 5
+    assert link.counters["handler_errors"] == 1 and link.counters["rx_packets"] == 2
+    link.accept = (9, 9)
+    link.send(link.mav.attitude_encode(6, 0, 0, 0, 0, 0, 0))
+    link.feed(tr.read())
+    assert link.counters["other_sender"] == 1 and len(got) == 1
+    link.close()
+    mf = mavutil.mavlink_connection(str(tmp_path / "x.tlog"))
+    types = []
+    while (m := mf.recv_match()) is not None:
+        types.append(m.get_type())
+    assert types.count("ATTITUDE") == 4 and "HEARTBEAT" in types  # both directions, every packet
+
+
+def test_rates_output_lead_and_limits():
+    o = RatesOutput(None, (1, 1), ThrustCurve(), 6)
+    x0 = np.zeros(12)
+    x1 = np.zeros(12)
+    x1[1] = 0.1  # phid = 0.1 rad/s after one step
+    o.lead = 5.0
+    p, q, r, thr = o.rates_thrust(np.full(6, 2.4525), x1, x0)
+    assert p == pytest.approx(0.5) and q == 0 and r == 0 and thr == pytest.approx(2.4525 / 8)
+    p, q, r, thr = o.rates_thrust(np.full(6, np.nan), np.full(12, np.nan), x0)
+    assert (p, q, r) == (0, 0, 0) and thr == 0.0
+
+
+def test_config_validation_names_the_key(tmp_path):
+    assert load_companion_config().compid == 191
+    f = tmp_path / "c.yaml"
+    f.write_text("streams_hz: {ATTITUDE: -1}\n")
+    with pytest.raises(ConfigError, match="streams_hz"):
+        load_companion_config(f)
+    f.write_text("output: servo\n")
+    with pytest.raises(ConfigError, match="output"):
+        load_companion_config(f)
+    assert CompanionConfig().period_s == 0.01
