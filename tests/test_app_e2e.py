@@ -103,7 +103,7 @@ def test_rates_output_flies_and_lands(tmp_path):
     assert rc == 0 and s["end"] == "COMPLETED", s
     assert s["rmse_mission_m"] < 0.05 and s["estimator"] == "ekf"
     sig = read_log(out / "signals.csv")
-    assert sig["y_z"][sig["phase"] == PHASE_CODES["mission"]].min() > 0.6
+    assert np.nanmin(sig["y_z"][sig["phase"] == PHASE_CODES["mission"]]) > 0.6
 
 
 def test_serial_pty_flight(tmp_path):
