@@ -137,8 +137,8 @@ def plot(d: str | Path) -> list[Path]:
     fig, axs = plt.subplots(6, 1, sharex=True, figsize=(7, 9))
     for i, ax in enumerate(axs):
         ax.plot(t, theta[:, i], "k--", lw=1, label="true")
-        for k, m in enumerate(methods):
-            ax.plot(t, np.nanmean(est[k, :, :, i], axis=0), f"C{k}", lw=0.9, label=LABEL.get(m, m))
+        for k in reversed(range(len(methods))):  # no gating underneath, ESN on top
+            ax.plot(t, np.nanmean(est[k, :, :, i], axis=0), f"C{k}", lw=0.8, label=LABEL.get(methods[k], methods[k]))
         ax.set_ylabel(f"theta {i + 1}")
         ax.set_ylim(-0.05, 0.4)
         ax.grid(alpha=0.3)
@@ -147,22 +147,30 @@ def plot(d: str | Path) -> list[Path]:
     fig.suptitle("fault estimates with measurement spikes (mean over seeds)", fontsize=10)
     fig.tight_layout()
     p1 = d / "sensor_faults_estimates.png"
-    fig.savefig(p1, dpi=100)
+    fig.savefig(p1, dpi=85)
     plt.close(fig)
 
-    fig, axs = plt.subplots(1, 2, figsize=(8, 3.2))
+    fig = plt.figure(figsize=(9, 5.6))
+    ax_t = fig.add_subplot(2, 1, 1)
+    for k, m in enumerate(methods):
+        err = np.nanmean(np.abs(est[k] - theta[None]), axis=(0, 2))
+        ax_t.plot(t, err, f"C{k}", lw=0.8, label=LABEL.get(m, m))
+    ax_t.set_ylabel("mean |theta_hat - theta|")
+    ax_t.set_xlabel("time [s]")
+    ax_t.grid(alpha=0.3)
+    ax_t.legend(fontsize=7)
+    axs = [fig.add_subplot(2, 2, 3), fig.add_subplot(2, 2, 4)]
     x = np.arange(fe.shape[1])
     w = 0.8 / len(methods)
     for k, m in enumerate(methods):
         axs[0].bar(x + k * w, fe[k], w, label=LABEL.get(m, m), color=f"C{k}")
         axs[1].bar(x + k * w, rm[k], w, color=f"C{k}")
-    axs[0].set_ylabel("mean |theta_hat - theta|")
+    axs[0].set_ylabel("fault error, flight mean")
     axs[1].set_ylabel("position RMSE [m]")
     for ax in axs:
         ax.set_xlabel("seed")
         ax.set_xticks(x + 0.4 - w / 2, [str(v) for v in x])
         ax.grid(alpha=0.3, axis="y")
-    axs[0].legend(fontsize=7)
     fig.tight_layout()
     p2 = d / "sensor_faults_errors.png"
     fig.savefig(p2, dpi=100)
