@@ -43,6 +43,8 @@ def _signal_args(p: argparse.ArgumentParser) -> None:
                    help="seed of the lemniscate flight the signals come from")
     p.add_argument("--duration", type=float, default=SIGNAL_FLIGHT["duration_s"],
                    help="length of that flight [s] (first half trains, second half tests)")
+    p.add_argument("--scheduler", default=None, help="fly it on a Dask scheduler tcp://HOST:PORT (default: local)")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def register(esub) -> None:
@@ -77,6 +79,11 @@ def register(esub) -> None:
     p.set_defaults(func=cmd_train_detector)
 
 
+def _flight(args) -> dict:
+    return {"seed": args.flight_seed, "duration_s": args.duration, "scheduler": args.scheduler,
+            "progress": not args.no_progress}
+
+
 def _brief(res: dict, keys) -> str:
     return json.dumps({k: res[k] for k in keys if k in res}, indent=2)
 
@@ -84,7 +91,7 @@ def _brief(res: dict, keys) -> str:
 def cmd_esn_noise(args) -> int:
     from companion.experiments import anomaly_exp as ex
 
-    res = ex.run_esn_noise(args.out, flight={"seed": args.flight_seed, "duration_s": args.duration},
+    res = ex.run_esn_noise(args.out, flight=_flight(args),
                            noise_levels=args.levels, repeats=args.repeats, seed=args.seed, adapt=args.adapt)
     print(_brief(res, ("kind", "esn_below_lpf_fraction", "target_roll_and_y_below_everywhere")))
     print(f"results in {args.out}")
@@ -94,7 +101,7 @@ def cmd_esn_noise(args) -> int:
 def cmd_anomaly_mcc(args) -> int:
     from companion.experiments import anomaly_exp as ex
 
-    res = ex.run_anomaly_mcc(args.out, flight={"seed": args.flight_seed, "duration_s": args.duration},
+    res = ex.run_anomaly_mcc(args.out, flight=_flight(args),
                              periods=args.periods, betas=args.betas, seed=args.seed,
                              noise_level=args.noise_level)
     print(_brief(res, ("kind", "esn_ge_lpf_fraction", "esn_ge_lpf_fraction_per_signal", "mean_mcc",

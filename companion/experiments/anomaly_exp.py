@@ -360,11 +360,16 @@ SIGNAL_FLIGHT = {"scenario": "lemniscate", "seed": 7, "duration_s": 100.0}
 
 
 def flight_signals(duration_s: float = SIGNAL_FLIGHT["duration_s"], seed: int = SIGNAL_FLIGHT["seed"],
-                   scenario: str = SIGNAL_FLIGHT["scenario"]) -> tuple[dict[str, np.ndarray], dict]:
+                   scenario: str = SIGNAL_FLIGHT["scenario"], scheduler: str | None = None,
+                   progress: bool = True) -> tuple[dict[str, np.ndarray], dict]:
     """Roll, roll rate and y measured on a simulated lemniscate flight (AEKF-based MPC, sensor
-    noise of :data:`NOISE_SCENARIO`). Returns (signals, description)."""
+    noise of :data:`NOISE_SCENARIO`), flown through the campaign runner (in-process, or on the
+    Dask ``scheduler``). Returns (signals, description)."""
+    from companion.experiments.runner import run_tasks
+
     spec = {"scenario": scenario, "seed": seed, "duration_s": duration_s, "keep": ("t", "y")}
-    r = noisy_flight_task(spec)
+    (r,) = run_tasks(noisy_flight_task, [spec], workers=1, scheduler=scheduler, progress=progress,
+                     desc="signal flight")
     if r["summary"]["crashed"]:
         raise RuntimeError(f"signal flight crashed: {spec}")
     y = r["y"]
