@@ -1,5 +1,7 @@
 # Sensor-anomaly detector (paper section II-D, Table I); see companion/core/anomaly.py and
 # docs/anomaly.md. Internal units are normalised: angles/(pi/2), rates/pi, positions/100.
+# Trained weights: configs/detectors/<method>_default.npz, loaded by default (regenerate with
+# `companion experiment train-detector [--kind lpf]`); the file fixes the network settings below.
 method: esn              # esn | lpf (moving average, the paper's baseline) | none (flag NaN/inf only)
 adapt: true              # keep RLS-training the readout online (false: frozen after training)
 seed: 0
