@@ -31,6 +31,12 @@ def register(sub) -> None:
     r.add_argument("--on-signal", choices=["land", "hold"], default=None,
                    help="SIGINT/SIGTERM: command AUTO.LAND (default) or AUTO.LOITER (hand back)")
     r.add_argument("--out", default=None, help="log directory (default from the config: out/companion)")
+    r.add_argument("--signing-key-file", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (64 hex digits, mode 0600; python -m companion.security gen FILE)")
+    r.add_argument("--signing-key-env", default=None, metavar="VAR",
+                   help="environment variable holding the signing key (64 hex digits)")
+    r.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
+                   help="listen only to these senders (repeatable, * = any; default: the target autopilot)")
     r.add_argument("--debug-inject-nan-at", type=float, default=None, metavar="T",
                    help="testing: the estimator's output turns NaN at flight time T (exercises the failsafe)")
     r.set_defaults(func=main)
@@ -50,15 +56,27 @@ def main(args: argparse.Namespace) -> int:
     fs = base.failsafe.model_dump()
     if args.on_signal:
         fs["on_signal"] = args.on_signal
-    cfg = load_companion_config(args.config, sequence=seq, failsafe=fs, **over)
+    sec = base.security.model_dump()
+    if args.signing_key_file or args.signing_key_env:
+        sec.update(signing_key_file=args.signing_key_file, signing_key_env=args.signing_key_env)
+    if args.allow:
+        sec["allow"] = [*sec["allow"], *args.allow]
+    cfg = load_companion_config(args.config, sequence=seq, failsafe=fs, security=sec, **over)
     scn = load_scenario(args.scenario)
     ctrl = load_controller(args.controller) if args.controller else None
     out = args.out or cfg.log.dir
-    comp = Companion(cfg, scn, out, controller=ctrl, inject_nan_at=args.debug_inject_nan_at)
+    from companion.security import SigningKeyError
+
+    try:
+        comp = Companion(cfg, scn, out, controller=ctrl, inject_nan_at=args.debug_inject_nan_at)
+    except SigningKeyError as err:
+        print(f"companion run: signing key: {err}", file=sys.stderr)
+        return 2
     end = comp.run()
     s = comp.result
     brief = {k: s.get(k) for k in ("end", "exit_code", "text", "flight_s", "rmse_mission_m", "ticks",
-                                   "deadline_misses", "deadline_miss_rate", "fallbacks", "solve_ms", "latency_ms")}
+                                   "deadline_misses", "deadline_miss_rate", "fallbacks", "solve_ms", "latency_ms",
+                                   "security")}
     print(json.dumps(brief, indent=2, default=str))
     print(f"logs in {out} (signals.csv, events.jsonl, link.tlog, summary.json)", file=sys.stderr)
     return end.code

@@ -9,7 +9,8 @@ Layers, each replaceable (issue 7 wraps them to fuzz, impair or sign a link):
 - the :class:`Link` owns a :class:`pymavlink.dialects.v20.common.MAVLink` (``link.mav``; MAVLink 2
   signing is ``link.mav.setup_signing(...)``), parses what the transport delivers, writes every
   packet both ways to a ``.tlog``, and hands each message to the handlers registered for its type
-  as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal.
+  as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal;
+- a :class:`companion.security.LinkPolicy` (``policy=``) signs the link and filters senders.
 
 Non-blocking: :meth:`Link.poll` waits at most ``timeout`` for input (``select``), reads what is
 there and dispatches it in the caller's thread, so the control loop owns the timing (no reader
@@ -30,6 +31,8 @@ from typing import Callable
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
+
+from companion.security import is_signature_rejection
 
 log = logging.getLogger(__name__)
 
@@ -159,6 +162,7 @@ class Heartbeat:
     base_mode: int
     custom_mode: int
     system_status: int
+    signed: bool = False  # carried a valid MAVLink 2 signature
 
     @property
     def armed(self) -> bool:
@@ -217,7 +221,8 @@ def _src(m):
 
 
 TYPED: dict[str, Callable] = {
-    "HEARTBEAT": lambda m: Heartbeat(*_src(m), m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status),
+    "HEARTBEAT": lambda m: Heartbeat(*_src(m), m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status,
+                                    m.get_signed()),
     "ATTITUDE": lambda m: Attitude(m.time_boot_ms, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed),
     "LOCAL_POSITION_NED": lambda m: LocalPosition(m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz),
     "COMMAND_ACK": lambda m: CommandAck(m.command, m.result),
@@ -243,7 +248,7 @@ class Link:
     """
 
     def __init__(self, url: str | None = None, sysid: int = 1, compid: int = 191, transport=None,
-                 tlog_path=None):
+                 tlog_path=None, policy=None):
         self.url = url
         self.transport = transport if transport is not None else open_transport(url)
         self.mav = mavlink.MAVLink(_Sink(self), srcSystem=sysid, srcComponent=compid)
@@ -255,6 +260,31 @@ class Link:
         self.accept: tuple[int, int] | None = None
         self.last_rx = None  # time.monotonic() of the last accepted message
         self.rx_time = 0.0  # time.monotonic() when the batch being dispatched was read
+        self.policy = None
+        if policy is not None:
+            self.set_policy(policy)
+
+    # -- who may command (issue 7)
+    def set_policy(self, policy) -> None:
+        """Signing and a sender allowlist (:class:`companion.security.LinkPolicy`): outgoing frames
+        signed, incoming frames without a valid signature dropped and counted (HEARTBEAT, RADIO_STATUS,
+        ADSB_VEHICLE, COLLISION accepted unsigned, as PX4), senders not on the allowlist dropped and
+        counted. With signing on, only signed messages count as the link being alive
+        (``last_rx``) and :meth:`wait_heartbeat` waits for a signed heartbeat."""
+        self.policy = policy.attach(self.mav)
+
+    @property
+    def signing(self) -> bool:
+        return self.policy is not None and self.policy.signing
+
+    def security_stats(self) -> dict:
+        if self.policy is None:
+            return {"signing": False}
+        key = self.policy.key
+        return {"signing": self.policy.signing, "key_fingerprint": key.fingerprint if key is not None else None,
+                "allowlist": str(self.policy.allowlist), **self.policy.stats(),
+                "rejected_signature": int(self.counters["rejected_signature"]),
+                "rejected_sender": int(self.counters["rejected_sender"])}
 
     # -- registration
     def on(self, msg_type: str, fn: Callable) -> None:
@@ -335,18 +365,29 @@ class Link:
             self.counters["truncated_frames"] += 1
             self._reset_parser()
         n = 0
+        pol = self.policy
         for m in msgs:
             t = m.get_type()
             if t == "BAD_DATA" or t.startswith("UNKNOWN"):
-                self.counters["bad_frames"] += 1
+                if pol is not None and t == "BAD_DATA" and is_signature_rejection(m):
+                    pol.accept(m)  # rate-limited warning with the sender (never the key)
+                    self.counters["rejected_signature"] += 1
+                else:
+                    self.counters["bad_frames"] += 1
                 continue
             if self.tlog is not None:
                 self.tlog.write(m.get_msgbuf())
+            if pol is not None and not pol.accept(m):
+                self.counters["rejected_sender"] += 1
+                continue
             if self.accept is not None and _src(m) != self.accept:
                 self.counters["other_sender"] += 1
                 continue
             self.counters["rx_packets"] += 1
-            self.last_rx = time.monotonic()
+            if pol is None or not pol.signing or m.get_signed():
+                self.last_rx = time.monotonic()
+            else:
+                self.counters["rx_unsigned_accepted"] += 1
             self.dispatch(m)
             n += 1
         return n
@@ -388,6 +429,8 @@ class Link:
                 return
             if m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
                 return
+            if self.signing and not m.get_signed():
+                return  # an unsigned heartbeat proves nothing about who is there
             if (sysid is None or m.get_srcSystem() == sysid) and (compid is None or m.get_srcComponent() == compid):
                 got.append(TYPED["HEARTBEAT"](m))
 

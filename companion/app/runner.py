@@ -41,8 +41,9 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.app.health import HealthMonitor, RunningStats
 from companion.app.link import Link
-from companion.app.logs import PHASE_CODES, EventLog, SignalLog, mission_rmse, read_log
+from companion.app.logs import PHASE_CODES, EventLog, SignalLog
 from companion.app.outputs import make_output
 from companion.app.plan import FlightPlan
 from companion.app.settings import STREAM_IDS, CompanionConfig
@@ -53,6 +54,7 @@ from companion.core.model import Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
+from companion.security import Allowlist, LinkPolicy, load_key
 
 log = logging.getLogger("companion.app")
 
@@ -145,6 +147,10 @@ class Companion:
 
         self.cfg = cfg
         self.scn = scenario
+        sec = cfg.security
+        key = load_key(file=sec.signing_key_file, env=sec.signing_key_env)  # SigningKeyError: before any I/O
+        self.policy = LinkPolicy(key, Allowlist.parse(sec.allow or [f"{cfg.target.sysid}:{cfg.target.compid}"]),
+                                 name="autopilot", logger=log)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         vehicle = load_vehicle(scenario.vehicle)
@@ -182,9 +188,13 @@ class Companion:
         self.signal_received: int | None = None
         self.stats = dict(ticks=0, timeout_ticks=0, deadline_misses=0, fallbacks=0, setpoints=0,
                           statustexts=0)
-        self.latency_ms: list[float] = []
-        self.compute_ms: list[float] = []
-        self.solve_ms: list[float] = []
+        self.latency_ms = RunningStats()  # bounded: an hour of steps costs what a second does
+        self.compute_ms = RunningStats()
+        self.solve_ms = RunningStats()
+        self.health = HealthMonitor(est, cfg.log.health_s, cfg.log.cov_check_every)
+        self._err2, self._err_n = 0.0, 0  # mission position error (measured), online
+        self._theta_last = None
+        self.unsigned_heartbeats = 0
         self.first_setpoint_boot_ms = None
         self._fault_reported = np.zeros(self.n, bool)
         self._last_anomaly_text = -math.inf
@@ -208,6 +218,14 @@ class Companion:
             self.stats["statustexts"] += 1
         return ev
 
+    def _on_heartbeat(self, hb) -> None:
+        if self.link.signing and not hb.signed:
+            # accepted on the link (as PX4 does) but an unsigned heartbeat may not tell us the
+            # autopilot's mode or arming state: that would let anyone fake a takeover or a disarm
+            self.unsigned_heartbeats += 1
+            return
+        self.ap.on_heartbeat(hb, time.monotonic())
+
     def _on_signal(self, signum, frame) -> None:
         self.signal_received = signum
 
@@ -215,8 +233,10 @@ class Companion:
     def _connect(self) -> End | None:
         cfg = self.cfg
         self.link = Link(cfg.connect, cfg.sysid, cfg.compid, transport=self.transport,
-                         tlog_path=self.out / "link.tlog")
-        self.event("connecting", f"{cfg.connect}")
+                         tlog_path=self.out / "link.tlog", policy=self.policy)
+        key = self.policy.key
+        self.event("connecting", f"{cfg.connect}", signing=self.policy.signing,
+                   key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist))
         tgt = (cfg.target.sysid, cfg.target.compid)
         t_end = time.monotonic() + cfg.heartbeat_timeout_s
         hb = None
@@ -232,7 +252,7 @@ class Companion:
             return End.NO_HEARTBEAT
         self.link.accept = tgt
         now = time.monotonic
-        self.link.on("HEARTBEAT", lambda m: self.ap.on_heartbeat(m, now()))
+        self.link.on("HEARTBEAT", self._on_heartbeat)
         self.link.on("EXTENDED_SYS_STATE", self.ap.on_ext)
         self.link.on("COMMAND_ACK", lambda m: self.ap.on_ack(m, now()))
         self.link.on("ATTITUDE", lambda m: self.meas.on_attitude(m, self.link.rx_time))
@@ -691,31 +711,35 @@ class Companion:
         miss = compute > self.period * 1000.0
         if miss:
             self.stats["deadline_misses"] += 1
-        self.compute_ms.append(compute)
-        if math.isfinite(lat):
-            self.latency_ms.append(lat)
+        self.compute_ms.add(compute)
+        self.latency_ms.add(lat)
         n = self.n
         if out is not None:
             xh, th, flags = out.x_hat, out.theta_hat, int(np.dot(out.flags.astype(int), 1 << np.arange(9)))
             status, solve = STATUS_CODES[out.result.status.value], out.result.solve_ms
-            self.solve_ms.append(solve)
+            self.solve_ms.add(solve)
+            self._theta_last = th
+            rec = self.health.step(self.t, solve)
+            if rec is not None:
+                self.events.write("health", phase=self.phase, t=round(self.t, 3), boot_ms=self.ap_ms, **rec)
         else:
             xh, th, flags, status, solve = np.full(12, np.nan), np.full(n, np.nan), 0, -1, math.nan
         u = self.last_u if u_sent is None else u_sent
         ref = self.plan.sample(self.t) if self.plan is not None else np.full(4, np.nan)
         code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self.plan.phase(self.t), 0)
+        if code == PHASE_CODES["mission"] and np.all(np.isfinite(y[6:9])):
+            e = y[6:9] - ref[1:4]
+            self._err2 += float(e @ e)
+            self._err_n += 1
         self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
                         *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
                         int(miss), int(fallback)])
 
     # ------------------------------------------------------------------ end
     def summary(self, end: End) -> dict:
-        def stats(v):
-            v = np.asarray(v, float)
-            v = v[np.isfinite(v)]
-            if not len(v):
-                return {"median": math.nan, "p99": math.nan, "max": math.nan}
-            return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
+        def stats(v: RunningStats):
+            d = v.summary()
+            return {k: d[k] for k in ("median", "p99", "max")}
 
         s = {"end": end.name, "exit_code": end.code, "text": end.text, "scenario": self.scn.name,
              "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
@@ -726,18 +750,18 @@ class Companion:
              "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
              "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},
              "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.est_kind,
-             "anomaly": self.cfg.anomaly}
+             "anomaly": self.cfg.anomaly,
+             "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),
+                          "unsigned_heartbeats_ignored": self.unsigned_heartbeats},
+             "health": self.health.summary()}
         if self.plan is not None:
             s["plan"] = {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land, "t_end": self.plan.t_end}
-        try:
-            self.sig.flush()
-            a = read_log(self.out / "signals.csv")
-            s["rmse_mission_m"] = mission_rmse(a)
-            th = np.column_stack([a[f"theta_hat{i + 1}"] for i in range(self.n)]) if len(a["t_s"]) else None
-            s["theta_hat_final"] = th[-1].tolist() if th is not None and len(th) else None
-        except Exception as err:  # noqa: BLE001 - a summary must still be written
-            s["rmse_mission_m"] = math.nan
-            s["log_error"] = repr(err)
+        # mission RMSE (paper eq. 14, measured position vs reference over the mission phase), kept
+        # online as the rows are logged: an hour's signals.csv is not read back into memory
+        self.sig.flush()
+        s["rmse_mission_m"] = math.sqrt(self._err2 / self._err_n) if self._err_n else math.nan
+        s["mission_rows"] = self._err_n
+        s["theta_hat_final"] = [float(v) for v in self._theta_last] if self._theta_last is not None else None
         return s
 
     def _finish(self, end: End) -> None:

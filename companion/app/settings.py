@@ -74,6 +74,25 @@ class Report(_Frozen):
 class LogSettings(_Frozen):
     dir: str = "out/companion"
     flush_s: PosFloat = 0.2
+    health_s: PosFloat = 60.0  # a ``health`` record (RSS, solve times, covariances) per this much flight time
+    cov_check_every: int = Field(100, ge=1)  # estimator covariance check period [control steps]
+
+
+class Security(_Frozen):
+    """MAVLink 2 signing and the sender allowlist (docs/reliability.md). The key itself is never
+    here: a file path (mode 0600) or the name of an environment variable."""
+
+    signing_key_file: str | None = None
+    signing_key_env: str | None = None
+    allow: list[str] = []  # "SYS:COMP" entries the companion listens to; empty = the target autopilot only
+
+    @field_validator("allow")
+    @classmethod
+    def _entries(cls, v: list[str]) -> list[str]:
+        from companion.security import Allowlist
+
+        Allowlist.parse(v)  # raises ValueError with the bad entry
+        return v
 
 
 class CompanionConfig(_Frozen):
@@ -100,6 +119,7 @@ class CompanionConfig(_Frozen):
     deadline: Deadline = Deadline()
     report: Report = Report()
     log: LogSettings = LogSettings()
+    security: Security = Security()
 
     @field_validator("streams_hz")
     @classmethod
