@@ -65,6 +65,57 @@ class _MavfileTransport:
         self.conn.close()
 
 
+class UdpInTransport:
+    """``udpin:HOST:PORT``: listen, and answer only the confirmed peer.
+
+    pymavlink's ``mavudp`` server sends every write to *every* address it ever received from, for
+    ever: one datagram from a rogue (or a fuzzer) and the companion's setpoints go there too, and a
+    sender that rotates its source port grows that set without bound. Here the reply address is
+    the source of the last datagram that held a message the :class:`Link` accepted from the
+    autopilot (signed, when signing is on): :meth:`confirm`, called by the link. Until then
+    writes go to the last datagram's source (how the link finds the autopilot at all)."""
+
+    datagram = True
+
+    def __init__(self, host: str, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, int(port)))
+        self.sock.setblocking(False)
+        self.peer = None  # confirmed
+        self.last_src = None
+        self.peer_changes = 0
+
+    def fileno(self):
+        return self.sock.fileno()
+
+    def read(self) -> bytes:
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except ConnectionRefusedError:
+            return b""
+        self.last_src = addr
+        return data
+
+    def confirm(self) -> None:
+        if self.last_src is not None and self.last_src != self.peer:
+            self.peer = self.last_src
+            self.peer_changes += 1
+
+    def write(self, buf: bytes) -> None:
+        dest = self.peer or self.last_src
+        if dest is not None:
+            try:
+                self.sock.sendto(buf, dest)
+            except (BlockingIOError, ConnectionRefusedError):
+                pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 class SerialTransport:
     """A serial device (or a pty) through pyserial, non-blocking."""
 
@@ -118,7 +169,8 @@ def open_transport(url: str):
     """A transport for a pymavlink connection string."""
     try:
         if url.startswith("udpin:"):
-            return _MavfileTransport(mavutil.mavudp(url[6:], input=True), True)
+            host, _, port = url[6:].rpartition(":")
+            return UdpInTransport(host or "0.0.0.0", int(port))
         if url.startswith("udpout:") or url.startswith("udp:"):
             return _MavfileTransport(mavutil.mavudp(url.split(":", 1)[1], input=False), True)
         if url.startswith("tcp:"):
@@ -261,6 +313,7 @@ class Link:
         self.last_rx = None  # time.monotonic() of the last accepted message
         self.rx_time = 0.0  # time.monotonic() when the batch being dispatched was read
         self.policy = None
+        self._trusted = 0  # messages that passed every filter (and the signature check, if on)
         if policy is not None:
             self.set_policy(policy)
 
@@ -348,7 +401,10 @@ class Link:
             if not data:
                 break
             self.rx_time = time.monotonic()
+            before = self._trusted
             n += self.feed(data)
+            if self._trusted != before and hasattr(self.transport, "confirm"):
+                self.transport.confirm()  # answer the address the autopilot's (signed) message came from
         return n
 
     def feed(self, data: bytes) -> int:
@@ -386,6 +442,8 @@ class Link:
             self.counters["rx_packets"] += 1
             if pol is None or not pol.signing or m.get_signed():
                 self.last_rx = time.monotonic()
+                if self.accept is not None or pol is not None:
+                    self._trusted += 1
             else:
                 self.counters["rx_unsigned_accepted"] += 1
             self.dispatch(m)
