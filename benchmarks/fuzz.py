@@ -8,10 +8,13 @@ whether the flight continued, loop rate (ATTITUDE rate seen by the pilot; nomina
 ``nan_setpoints_seen`` (the simulator's count of received setpoints with a NaN/inf field: here the
 fuzzer's own, all of which must have been dropped) and the simulator's counters.
 
-``--target companion``: ``companion run`` against a simulator, with the fuzz stream (profile
-``to_companion``: telemetry with NaN/inf/extreme values impersonating the autopilot, 1/1) injected
-into the companion's port. Raises a clear error if ``companion.app`` cannot be imported. Here
-``nan_setpoints_seen`` counts NaN setpoints the *companion* sent to the simulator (target: 0).
+``--target companion``: ``companion run`` against a simulator (lockstep by default), with the fuzz
+stream (profile ``to_companion``: telemetry with NaN/inf/extreme values impersonating the
+autopilot, 1/1, unsigned) injected into the companion's port from takeoff on; the flight must go
+on and complete (landed, disarmed, exit 0). Here ``nan_setpoints_seen`` counts NaN setpoints the
+*companion* sent to the simulator (target: 0). ``--signing``: both signed, the fuzzer keyless.
+
+    python benchmarks/fuzz.py --target companion --frames 1000000 --json
 """
 from __future__ import annotations
 
@@ -34,73 +37,123 @@ class TargetNotAvailable(RuntimeError):
     pass
 
 
-def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = "hover",
+def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = "app_hover",
+                           clock: str = "lockstep", signing: bool = False, duration_s: float | None = None,
                            log=print) -> dict:
-    """Fuzz ``companion run``'s MAVLink input while it flies the simulator (real-time clocks)."""
+    """Fuzz ``companion run``'s MAVLink input while it flies the simulator.
+
+    Both are child processes on loopback; the fuzz stream goes from a third socket into the
+    companion's port from takeoff on, until ``frames`` are sent or the companion exits. The
+    mission lasts ``duration_s`` simulated seconds (default: long enough to outlast the fuzzing at
+    the lockstep speed of this machine), then the companion lands and exits; ``flight_completed``
+    is that exit (0, COMPLETED). Crash: the companion died on a signal or exited with an internal
+    error (30); hang: its signal log stopped growing for 2.5 s while it was alive and flying, or it
+    did not exit in time. ``nan_setpoints_seen`` is the simulator's count of received setpoints
+    with a NaN/inf field (``--stats-json nonfinite_setpoints``): here only the companion sends
+    setpoints, target 0. ``loop`` gives the control steps per wall second before and during the
+    fuzzing (lockstep: the simulator advances one step per setpoint, so this is the loop rate) and
+    the companion's steps without fresh telemetry. ``signing``: both sides signed, the fuzzer has
+    no key (its frames then die at the signature check, heartbeats excepted).
+    """
     try:
         import companion.app  # noqa: F401
     except ImportError as err:
-        raise TargetNotAvailable(f"--target companion: not available yet (companion.app cannot be imported: "
-                                 f"{err}); use --target sim") from None
+        raise TargetNotAvailable(f"--target companion: companion.app cannot be imported ({err}); use --target sim") from None
+    from companion.app.logs import read_events
+    from companion.security import generate_key_file
     from sim_bridge.testing import Client
 
     comp_port, gcs_port = _free_port(), _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_companion_"))
     stats_path = tmp / "sim_stats.json"
     fuzz_s = frames / rate
-    duration = fuzz_s + 25.0
+    if duration_s is None:  # lockstep runs 2-3x faster than real time here; slower under the fuzz load
+        duration_s = max(10.0, 4.0 * fuzz_s + 5.0) if clock == "lockstep" else fuzz_s + 10.0
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", "realtime", "--seed", str(seed),
+    sec = []
+    if signing:
+        key_path = tmp / "mav.key"
+        generate_key_file(key_path)
+        sec = ["--signing-key-file", str(key_path)]
+    sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", clock, "--seed", str(seed),
                             "--link", f"udpout:127.0.0.1:{comp_port}", "--bind", "0",
                             "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0",
-                            "--stats-json", str(stats_path), "--duration", str(duration + 120)],
-                           env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / "sim_stderr.txt", "w"))
-    gcs = Client(f"udpin:127.0.0.1:{gcs_port}", sysid=254, compid=190)
+                            "--stats-json", str(stats_path), *sec],
+                           cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / "sim_stderr.txt", "w"),
+                           start_new_session=True)
+    key = bytes.fromhex((tmp / "mav.key").read_text()) if signing else None
+    gcs = Client(f"udpin:127.0.0.1:{gcs_port}", sysid=254, compid=190, signing_key=key)
+    comp_out = tmp / "companion"
     comp = subprocess.Popen([sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{comp_port}",
-                             "--scenario", scenario, "--clock", "realtime", "--duration", str(duration),
-                             "--out", str(tmp / "companion")],
-                            env=env, stdout=subprocess.PIPE, stderr=open(tmp / "companion_stderr.txt", "w"),
-                            text=True)
-    res = {"target": "companion", "frames_requested": frames, "seed": seed, "scenario": scenario, "logs": str(tmp)}
-    state = {"armed": False, "offboard": False, "failsafe": False, "att": 0}
+                             "--scenario", scenario, "--clock", clock, "--duration", f"{duration_s:g}",
+                             "--out", str(comp_out), *sec],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=open(tmp / "companion_stderr.txt", "w"),
+                            text=True, start_new_session=True)
+    res = {"target": "companion", "frames_requested": frames, "seed": seed, "scenario": scenario, "clock": clock,
+           "signing": signing, "mission_s": duration_s, "logs": str(tmp)}
+    sig_path = comp_out / "signals.csv"
+    watch = {"size": 0, "t_grow": time.monotonic(), "max_stall_s": 0.0, "hang": False}
 
-    def watch(until: float, stop_when=None) -> None:
-        while time.monotonic() < until and comp.poll() is None:
-            m = gcs.recv({"HEARTBEAT", "ATTITUDE"}, timeout=0.2)
-            if m is None:
-                continue
-            if m.get_type() == "ATTITUDE":
-                state["att"] += 1
-            elif m.get_srcComponent() == 1:
-                state["armed"] = bool(m.base_mode & 128)
-                state["offboard"] = m.custom_mode == 6 << 16
-                state["failsafe"] |= state["armed"] and m.system_status == 5
-            if stop_when is not None and stop_when():
-                return
+    def rows_growing() -> None:
+        now = time.monotonic()
+        try:
+            size = sig_path.stat().st_size
+        except OSError:
+            size = 0
+        if size != watch["size"]:
+            watch["size"], watch["t_grow"] = size, now
+        stall = now - watch["t_grow"]
+        watch["max_stall_s"] = max(watch["max_stall_s"], stall)
+        if stall > 2.5 and comp.poll() is None:
+            watch["hang"] = True
 
+    def ticks() -> int:
+        try:
+            return max(0, sig_path.read_bytes().count(b"\n") - 1)
+        except OSError:
+            return 0
+
+    out = ""
     try:
-        watch(time.monotonic() + 60.0, lambda: state["armed"] and state["offboard"])
-        res["offboard_reached"] = state["armed"] and state["offboard"]
-        if not res["offboard_reached"]:
-            raise RuntimeError("the companion never took the vehicle into OFFBOARD (see logs in %s)" % tmp)
-        time.sleep(3.0)
+        t_end = time.monotonic() + 90.0
+        while time.monotonic() < t_end and comp.poll() is None:
+            if any(e.get("event") == "takeoff" for e in read_events(comp_out)):
+                break
+            time.sleep(0.1)
+        else:
+            raise RuntimeError(f"the companion never took off (logs in {tmp})")
+        time.sleep(2.0)
+        k0, t0 = ticks(), time.monotonic()
+        time.sleep(2.0)
+        k1, t1 = ticks(), time.monotonic()
         log(f"companion flying; fuzzing {frames} frames at {rate:g}/s into its port {comp_port}")
         sender = FuzzSender(("127.0.0.1", comp_port), FuzzGenerator(seed, profile="to_companion"), rate)
-        state["att"], t0 = 0, time.monotonic()
-        res["fuzz"] = sender.run(frames, max_wall_s=fuzz_s * 3 + 60,
-                                 should_stop=lambda: comp.poll() is not None)
+        stop_watch = {"stop": False}
+
+        def watcher():
+            while not stop_watch["stop"]:
+                rows_growing()
+                time.sleep(0.25)
+
+        import threading
+        th = threading.Thread(target=watcher, daemon=True)
+        th.start()
+        res["fuzz"] = sender.run(frames, max_wall_s=fuzz_s * 3 + 60, should_stop=lambda: comp.poll() is not None)
         sender.close()
-        watch(time.monotonic() + 1.0)
-        res["flight_continued"] = bool(comp.poll() is None and state["armed"] and state["offboard"]
-                                       and not state["failsafe"])
-        res["attitude_rate_hz"] = round(state["att"] / (time.monotonic() - t0), 1)
+        k2, t2 = ticks(), time.monotonic()
+        res["flight_continued"] = comp.poll() is None  # still flying when the last frame went out
+        res["all_frames_sent"] = res["fuzz"]["datagrams_sent"] >= frames
         try:
-            out, _ = comp.communicate(timeout=duration + 60)
-            res["hangs"] = 0
+            out, _ = comp.communicate(timeout=duration_s * 3 + 120)
         except subprocess.TimeoutExpired:
-            res["hangs"] = 1
+            watch["hang"] = True
             comp.kill()
             out, _ = comp.communicate(timeout=10)
+        stop_watch["stop"] = True
+        th.join(timeout=2)
+        res["loop"] = {"steps_per_s_before": round((k1 - k0) / (t1 - t0), 1),
+                       "steps_per_s_during": round((k2 - k1) / max(1e-9, t2 - t1), 1),
+                       "longest_log_stall_s": round(watch["max_stall_s"], 2)}
     finally:
         for p in (comp, sim):
             if p.poll() is None:
@@ -109,21 +162,28 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
                     p.wait(timeout=15)
                 except subprocess.TimeoutExpired:
                     p.kill()
+                    p.wait(timeout=5)
         gcs.close()
-    try:
-        summary = json.loads(out[out.index("{"):]) if out and "{" in out else {}
-    except ValueError:
-        summary = {}
+    summary = json.loads((comp_out / "summary.json").read_text()) if (comp_out / "summary.json").exists() else {}
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
+    rc = comp.returncode
     res.update({
         "frames_sent": res.get("fuzz", {}).get("datagrams_sent", 0),
-        "crashes": int(comp.returncode is None or comp.returncode < 0),
-        "companion_exit_code": comp.returncode,
-        "loop_rate": {"ticks": summary.get("ticks"), "deadline_miss_rate": summary.get("deadline_miss_rate")},
-        "companion_summary": summary,
+        "crashes": int(rc is None or rc < 0 or rc == 30),
+        "hangs": int(watch["hang"]),
+        "companion_exit_code": rc,
+        "end": summary.get("end"),
+        "flight_completed": rc == 0 and summary.get("end") == "COMPLETED",
+        "rmse_mission_m": summary.get("rmse_mission_m"),
         "nan_setpoints_seen": stats.get("nonfinite_setpoints", 0),
+        "companion": {k: summary.get(k) for k in ("ticks", "timeout_ticks", "fallbacks", "deadline_misses",
+                                                  "setpoints", "heartbeats_mismatched", "solve_ms", "measurement",
+                                                  "link", "security")},
         "sim_counters": {k: v for k, v in stats.items() if not k.startswith("dropped_")},
     })
+    res["loop"]["timeout_ticks"] = summary.get("timeout_ticks")
+    res["ok"] = bool(res["crashes"] == 0 and res["hangs"] == 0 and res["nan_setpoints_seen"] == 0
+                     and res["flight_continued"] and res["flight_completed"])
     return res
 
 
@@ -133,8 +193,12 @@ def main(argv=None) -> int:
     p.add_argument("--target", choices=["sim", "companion"], default="sim")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rate", type=float, default=5000.0, help="datagrams per second (floods 5x faster)")
-    p.add_argument("--signing", action="store_true", help="sim target: signing on (the fuzzer has no key)")
-    p.add_argument("--scenario", default="hover", help="companion target: scenario to fly")
+    p.add_argument("--signing", action="store_true", help="signing on (simulator; companion target: both), "
+                   "the fuzzer has no key")
+    p.add_argument("--scenario", default="app_hover", help="companion target: scenario to fly")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="companion target: clocks")
+    p.add_argument("--mission-s", type=float, default=None,
+                   help="companion target: mission length [simulated s] (default: outlasts the fuzzing)")
     p.add_argument("--json", action="store_true", help="print the result as JSON (default: also JSON)")
     a = p.parse_args(argv)
     if not 1 <= a.frames <= 50_000_000:
@@ -148,14 +212,16 @@ def main(argv=None) -> int:
             res = run_sim_campaign(a.frames, a.seed, a.rate, signing=a.signing,
                                    max_wall_s=a.frames / a.rate * 3 + 120, log=log)
         else:
-            res = run_companion_campaign(a.frames, a.seed, a.rate, a.scenario, log=log)
+            res = run_companion_campaign(a.frames, a.seed, a.rate, a.scenario, a.clock, a.signing, a.mission_s,
+                                         log=log)
     except TargetNotAvailable as err:
         print(f"benchmarks/fuzz.py: {err}", file=sys.stderr)
         return 2
     res["wall_s"] = round(time.monotonic() - t0, 1)
     res.pop("sim_stderr_tail", None)
     print(json.dumps(res, indent=2, default=str))
-    ok = res.get("crashes") == 0 and res.get("hangs") == 0 and res.get("flight_continued")
+    ok = res.get("crashes") == 0 and res.get("hangs") == 0 and res.get("flight_continued") and \
+        res.get("ok", True)
     return 0 if ok else 1
 
 

@@ -195,6 +195,7 @@ class Companion:
         self._err2, self._err_n = 0.0, 0  # mission position error (measured), online
         self._theta_last = None
         self.unsigned_heartbeats = 0
+        self._hb_kind = None  # (MAV_TYPE, MAV_AUTOPILOT) of the autopilot's first heartbeat
         self.first_setpoint_boot_ms = None
         self._fault_reported = np.zeros(self.n, bool)
         self._last_anomaly_text = -math.inf
@@ -223,6 +224,11 @@ class Companion:
             # accepted on the link (as PX4 does) but an unsigned heartbeat may not tell us the
             # autopilot's mode or arming state: that would let anyone fake a takeover or a disarm
             self.unsigned_heartbeats += 1
+            return
+        first = self._hb_kind
+        if first is not None and (hb.type, hb.autopilot) != first:
+            # a vehicle does not change its MAV_TYPE or autopilot: corrupted or forged
+            self.stats["heartbeats_mismatched"] = self.stats.get("heartbeats_mismatched", 0) + 1
             return
         self.ap.on_heartbeat(hb, time.monotonic())
 
@@ -258,6 +264,7 @@ class Companion:
         self.link.on("ATTITUDE", lambda m: self.meas.on_attitude(m, self.link.rx_time))
         self.link.on("LOCAL_POSITION_NED", lambda m: self.meas.on_position(m, self.link.rx_time))
         self.ap.on_heartbeat(hb, now())
+        self._hb_kind = (hb.type, hb.autopilot)
         self.event("heartbeat", f"autopilot {tgt[0]}/{tgt[1]} type {hb.type} autopilot {hb.autopilot} mode {self.ap.mode}")
         self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
         if cfg.output == "rates":
@@ -664,8 +671,9 @@ class Companion:
         if self.plan.phase(self.t) not in ("land", "landed"):
             return None
         z = self.meas.latest_state()
-        on_ground = self.ap.landed_state == LANDED_ON_GROUND or (
-            z is not None and z[10] < s.landed_z_m and abs(z[11]) < 0.3)
+        low = z is not None and z[10] < s.landed_z_m
+        on_ground = (low and abs(z[11]) < 0.3) or (
+            self.ap.landed_state == LANDED_ON_GROUND and z is not None and z[10] < 0.3)  # and not in the air
         if not on_ground:
             self._landed_since = None
             if self.t > self.plan.t_end + 15.0:

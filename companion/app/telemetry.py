@@ -64,6 +64,14 @@ class AutopilotState:
 class MeasurementAssembler:
     """ATTITUDE + LOCAL_POSITION_NED -> the core's 9-channel measurement, per-channel freshness."""
 
+    # plausibility (issue 7, fuzzing): beyond these a sample is not a measurement of a multicopter
+    MAX_ANGLE = math.pi + 0.01  # rad (ATTITUDE roll, pitch, yaw are in [-pi, pi])
+    MAX_RATE = 100.0  # rad/s
+    MAX_POS = 1e5  # m
+    MAX_VEL = 1e3  # m/s
+    MAX_JUMP_MS = 3000  # a timestamp further ahead than this is held until a second sample confirms it
+    CONFIRM_MS = 1000  # ... by following it within this much
+
     def __init__(self):
         self.att: Attitude | None = None
         self.pos: LocalPosition | None = None
@@ -72,6 +80,27 @@ class MeasurementAssembler:
         self._psi = 0.0
         self.counters: Counter = Counter()
         self.new_attitude = False  # set on a new ATTITUDE, cleared by take()
+        self._jump = {"attitude": None, "position": None}  # a far-ahead timestamp waiting for confirmation
+
+    def _time_ok(self, kind: str, prev, t_ms: int) -> bool:
+        """New, and not far ahead of the previous sample unless a second sample confirms the jump
+        (a forged or corrupted timestamp far in the future would make every real sample 'old')."""
+        if prev is None:
+            return True
+        if t_ms <= prev.time_boot_ms:
+            self.counters[f"old_{kind}"] += 1
+            return False
+        if t_ms - prev.time_boot_ms <= self.MAX_JUMP_MS:
+            self._jump[kind] = None
+            return True
+        cand = self._jump[kind]
+        if cand is not None and 0 < t_ms - cand <= self.CONFIRM_MS:
+            self._jump[kind] = None
+            self.counters[f"time_jump_{kind}_confirmed"] += 1
+            return True
+        self._jump[kind] = t_ms
+        self.counters[f"time_jump_{kind}"] += 1
+        return False
 
     # -- handlers
     def on_attitude(self, a: Attitude, now: float) -> None:
@@ -79,18 +108,22 @@ class MeasurementAssembler:
         if not all(math.isfinite(v) for v in vals):
             self.counters["nonfinite_attitude"] += 1
             return
-        if self.att is not None and a.time_boot_ms <= self.att.time_boot_ms:
-            self.counters["old_attitude"] += 1
+        if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
+            self.counters["implausible_attitude"] += 1
+            return
+        if not self._time_ok("attitude", self.att, a.time_boot_ms):
             return
         self.att, self.att_rx = a, now
         self.new_attitude = True
 
     def on_position(self, p: LocalPosition, now: float) -> None:
-        if not all(math.isfinite(v) for v in (p.x, p.y, p.z)):
+        if not all(math.isfinite(v) for v in (p.x, p.y, p.z, p.vx, p.vy, p.vz)):
             self.counters["nonfinite_position"] += 1
             return
-        if self.pos is not None and p.time_boot_ms <= self.pos.time_boot_ms:
-            self.counters["old_position"] += 1
+        if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
+            self.counters["implausible_position"] += 1
+            return
+        if not self._time_ok("position", self.pos, p.time_boot_ms):
             return
         self.pos, self.pos_rx = p, now
 
