@@ -122,7 +122,7 @@ class NMPCConfig(_Frozen):
     du_max_n_per_s: PosFloat = 4.0
     precondition: bool = True
     excitation: ExcitationConfig = ExcitationConfig()
-    max_eval: int = Field(200, ge=2)
+    max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6
     xtol_rel: PosFloat = 1e-4
