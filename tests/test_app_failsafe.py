@@ -112,14 +112,40 @@ def test_sigterm_lands_and_flushes_logs(tmp_path):
 
 
 def test_sigkill_leaves_a_readable_log(tmp_path):
+    """SIGKILL mid-flight: signals.csv, events.jsonl and link.tlog are complete and readable up to
+    the last flush (a torn last line / packet at most), and the simulator's own offboard-loss
+    failsafe (COM_OF_LOSS_T) lands and disarms the vehicle."""
     with Rig(tmp_path, "app_hover") as r:
         r.wait_flying(2.5)
         r.comp.proc.kill()
         r.comp.wait(5)
+        t_kill = time.monotonic()
+        r.gcs.drain()
+        land = r.wait_mode(LAND_MODE, 10)
+        assert land is not None, "simulator did not enter its LAND failsafe"
+        assert time.monotonic() - t_kill < 1.0 + 2.0  # COM_OF_LOSS_T = 1 s (+ heartbeat period, load)
+        down = r.wait_mode(LAND_MODE, 20, armed=False)
+        assert down is not None, "simulator did not land and disarm"
         time.sleep(0.1)
         a = read_log(r.out / "signals.csv")
-    assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0)
+    assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0) and np.all(np.isfinite(a["u1"]))
+    assert not (r.out / "summary.json").exists()  # killed: no summary, the logs are what is left
+    lines = (r.out / "events.jsonl").read_text().splitlines()
+    ev = [json.loads(x) for x in lines]  # every line complete (flushed line by line)
+    assert [e["event"] for e in ev][:2] == ["connecting", "heartbeat"] and "takeoff" in [e["event"] for e in ev]
     assert (r.out / "link.tlog").stat().st_size > 10000
+    from pymavlink import mavutil
+
+    mf = mavutil.mavlink_connection(str(r.out / "link.tlog"))
+    seen, n = {}, 0
+    while n < 200000:
+        m = mf.recv_match()
+        if m is None:
+            break
+        n += 1
+        seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+    assert seen.get("BAD_DATA", 0) <= 1  # at most the packet torn by the kill
+    assert seen.get("SET_ACTUATOR_CONTROL_TARGET", 0) >= len(a["t_s"]) and seen.get("ATTITUDE", 0) > 100
 
 
 def test_no_heartbeat_says_so(tmp_path):

@@ -1,0 +1,178 @@
+"""Impaired links (issue 7): the companion process flies the simulator process through the UDP
+impairment proxy (``sim_bridge.impair.ImpairProxy``) on loopback; position RMSE against loss rate.
+
+    python benchmarks/link.py --json                            # loss 0, 2, 5, 10, 20 % with 20 ms jitter
+    python benchmarks/link.py --json --loss 0 0.1 --repeats 2   # fewer points, repeated
+
+Topology: ``sim-bridge --link udpout:127.0.0.1:P`` -> proxy listening on P -> the companion's
+``udpin:127.0.0.1:C`` (and back to the simulator's bound port). The same impairment in both
+directions (loss, one-way delay + uniform jitter), seeded.
+
+Clock: **real time** on both sides. In lockstep the simulator advances one step per setpoint, so
+a lost setpoint stalls the plant until the companion re-sends (a "timeout tick" 20 ms later), a
+lost ATTITUDE is a step without telemetry, and delay and jitter cost only wall time: the vehicle
+would see none of the link's timing, and the figure would measure nothing. In real time the
+physics runs at 100 Hz on the wall clock whatever the link does, as a real vehicle does, so lost
+or late setpoints are held by the autopilot and lost or late telemetry is predicted by the
+estimator: what the RMSE should measure.
+
+RMSE: the companion's ``summary.json: rmse_mission_m`` -- the simulator's LOCAL_POSITION_NED
+samples that arrived, against the reference, over the mission phase (paper eq. 14). (The
+simulator's ground-truth CSV is written too, for the mode sequence and the landing; its time is
+the plant's scenario time, not the autopilot boot time the companion logs, so it is not used for
+the RMSE.)
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from companion.app.logs import read_events  # noqa: E402
+from companion.app.testing import free_udp_port  # noqa: E402
+from sim_bridge.impair import ImpairProxy, Impairment  # noqa: E402
+
+LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)
+
+
+def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0.0, scenario: str = "app_lemniscate",
+                 duration_s: float | None = None, clock: str = "realtime", seed: int = 1, outage=None,
+                 out_dir=None, extra=(), timeout_s: float = 180.0, land_wait_s: float = 0.0) -> dict:
+    """One flight through the proxy. ``outage`` = (start after takeoff [s], length [s]) in both
+    directions. ``land_wait_s``: after the companion exits, watch the ground truth this long for
+    the simulator's own landing (AUTO.LAND, on the ground, disarmed)."""
+    out = Path(out_dir or tempfile.mkdtemp(prefix="link_"))
+    out.mkdir(parents=True, exist_ok=True)
+    p_proxy, p_comp = free_udp_port(), free_udp_port()
+    gt = out / "gt.csv"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    imp = Impairment(loss=loss, delay_ms=delay_ms, jitter_ms=jitter_ms)
+    res = {"loss": loss, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "clock": clock, "scenario": scenario,
+           "seed": seed, "outage": outage, "logs": str(out)}
+    with ImpairProxy(p_proxy, ("127.0.0.1", p_comp), a2b=imp, b2a=imp, seed=seed) as px:
+        sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", clock, "--seed", str(seed),
+                                "--link", f"udpout:127.0.0.1:{p_proxy}", "--bind", "0", "--no-gcs",
+                                "--scenario", f"{scenario}.yaml", "--ground-truth", str(gt),
+                                "--stats-json", str(out / "sim_stats.json")],
+                               cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(out / "sim.log", "w"),
+                               start_new_session=True)
+        args = [sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{p_comp}",
+                "--scenario", scenario, "--clock", clock, "--out", str(out / "companion"), *extra]
+        if duration_s is not None:
+            args += ["--duration", f"{duration_s:g}"]
+        comp = subprocess.Popen(args, cwd=REPO, env=env, stdout=open(out / "companion.stdout", "w"),
+                                stderr=open(out / "companion.log", "w"), start_new_session=True)
+        try:
+            if outage is not None:
+                t_end = time.monotonic() + 90
+                while time.monotonic() < t_end and comp.poll() is None:
+                    if any(e.get("event") == "takeoff" for e in read_events(out / "companion")):
+                        break
+                    time.sleep(0.05)
+                time.sleep(outage[0])
+                px.outage(outage[1])
+                res["outage_started_wall"] = time.time()
+            try:
+                comp.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                res["timed_out"] = True
+            if land_wait_s > 0:
+                t_end = time.monotonic() + land_wait_s
+                while time.monotonic() < t_end and not _landed(gt):
+                    time.sleep(0.25)
+            res["proxy"] = px.stats()
+        finally:
+            for p in (comp, sim):
+                if p.poll() is None:
+                    p.terminate()
+                    try:
+                        p.wait(timeout=15)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        p.wait(timeout=5)
+    s = json.loads((out / "companion" / "summary.json").read_text()) if (out / "companion" / "summary.json").exists() else {}
+    res.update({"exit_code": comp.returncode, "end": s.get("end"), "rmse_mission_m": s.get("rmse_mission_m"),
+                "ticks": s.get("ticks"), "timeout_ticks": s.get("timeout_ticks"),
+                "deadline_miss_rate": s.get("deadline_miss_rate"), "fallbacks": s.get("fallbacks"),
+                "stale_rows": s.get("measurement", {}).get("stale_attitude_rows"),
+                "events": [e.get("event") for e in read_events(out / "companion")]})
+    res["sim_modes"] = _modes(gt)
+    res["sim_landed_disarmed"] = _landed(gt)
+    return res
+
+
+def _modes(gt) -> list[str]:
+    """The simulator's mode sequence (changes only) from its ground truth."""
+    out = []
+    try:
+        with open(gt) as f:
+            for r in csv.DictReader(f):
+                if not out or out[-1] != r["mode"]:
+                    out.append(r["mode"])
+    except OSError:
+        pass
+    return out
+
+
+def _landed(gt) -> bool:
+    """The simulator's own failsafe landed the vehicle: AUTO.LAND seen, now disarmed on the ground."""
+    try:
+        with open(gt, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 4000))
+            tail = f.read().decode(errors="replace").splitlines()[-2:]
+        with open(gt) as f:
+            head = f.readline().strip().split(",")
+        seen_land = "AUTO.LAND" in _modes(gt)
+        r = dict(zip(head, tail[-1].split(",")))
+        return seen_land and r.get("armed") == "0" and float(r.get("z", "1")) < 0.05
+    except (OSError, ValueError, IndexError):
+        return False
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--loss", type=float, nargs="+", default=list(LOSSES), help="loss rates (both directions)")
+    p.add_argument("--jitter-ms", type=float, default=20.0)
+    p.add_argument("--delay-ms", type=float, default=0.0)
+    p.add_argument("--scenario", default="app_lemniscate")
+    p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    if not 1 <= a.repeats <= 10 or len(a.loss) > 20:
+        p.error("--repeats in 1..10, at most 20 loss rates")
+    rows = []
+    t0 = time.monotonic()
+    for loss in a.loss:
+        for k in range(a.repeats):
+            r = fly_impaired(loss, a.jitter_ms, a.delay_ms, a.scenario, clock=a.clock, seed=1 + k)
+            print(f"[link] loss {loss:.0%} jitter {a.jitter_ms:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
+                  f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
+            rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks", "timeout_ticks", "deadline_miss_rate",
+                                              "fallbacks", "stale_rows")})
+    clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["rmse_mission_m"] is not None]
+    base = float(np.mean(clean)) if clean else math.nan
+    for r in rows:
+        r["ratio_to_clean"] = round(r["rmse_mission_m"] / base, 2) if base and r["rmse_mission_m"] else None
+    res = {"scenario": a.scenario, "clock": a.clock, "jitter_ms": a.jitter_ms, "delay_ms": a.delay_ms,
+           "rmse_source": "companion summary.json rmse_mission_m (measured position vs reference, mission phase)",
+           "clean_rmse_m": base, "points": rows, "wall_s": round(time.monotonic() - t0, 1)}
+    print(json.dumps(res, indent=2, default=str))
+    return 0 if all(r["end"] == "COMPLETED" for r in rows if r["loss"] <= 0.1) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""Fuzz the companion's MAVLink input (issue 7): a short seeded campaign of benchmarks/fuzz.py
+--target companion: 20,000 datagrams (random bytes, truncated, bit-flipped, bad CRC, NaN / inf /
+extreme telemetry impersonating the autopilot, unknown ids, floods) into the companion's port
+during a lockstep hover flight. Zero crashes, zero hangs, no non-finite setpoint reached the
+simulator (its --stats-json nonfinite_setpoints), the flight went on and completed."""
+import importlib.util
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_fuzz", REPO / "benchmarks" / "fuzz.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_companion_survives_20k_fuzz_frames_in_a_lockstep_flight():
+    res = _bench().run_companion_campaign(20_000, seed=3, rate=5000.0, scenario="app_hover", clock="lockstep",
+                                          log=lambda *a: None)
+    assert res["frames_sent"] == 20_000 and res["all_frames_sent"], res
+    assert res["crashes"] == 0 and res["hangs"] == 0, res
+    assert res["nan_setpoints_seen"] == 0, res
+    assert res["flight_continued"] and res["flight_completed"], res
+    c = res["companion"]
+    assert c["link"]["bad_frames"] > 1000 and c["link"].get("handler_errors", 0) == 0, c["link"]
+    m = c["measurement"]
+    assert m.get("nonfinite_attitude", 0) + m.get("nonfinite_position", 0) > 50, m
+    assert c["fallbacks"] == 0 and res["rmse_mission_m"] < 0.3, res
+    assert res["loop"]["longest_log_stall_s"] < 2.5
