@@ -1,7 +1,7 @@
 """Impaired links (issue 7): the companion process flies the simulator process through the UDP
 impairment proxy (``sim_bridge.impair.ImpairProxy``) on loopback; position RMSE against loss rate.
 
-    python benchmarks/link.py --json                            # loss 0, 2, 5, 10, 20 % with 20 ms jitter
+    python benchmarks/link.py --json                            # clean, then loss 0, 2, 5, 10, 20 % with 20 ms jitter
     python benchmarks/link.py --json --loss 0 0.1 --repeats 2   # fewer points, repeated
 
 Topology: ``sim-bridge --link udpout:127.0.0.1:P`` -> proxy listening on P -> the companion's
@@ -156,14 +156,24 @@ def main(argv=None) -> int:
         p.error("--repeats in 1..10, at most 20 loss rates")
     rows = []
     t0 = time.monotonic()
-    for loss in a.loss:
+    plan = [(0.0, 0.0)] * a.repeats + [(loss, a.jitter_ms) for loss in a.loss for _ in range(a.repeats)]
+    seen = {}
+    for loss, jit in plan:
+        k = seen[(loss, jit)] = seen.get((loss, jit), -1) + 1
+        r = fly_impaired(loss, jit, a.delay_ms if jit else 0.0, a.scenario, clock=a.clock, seed=1 + k)
+        print(f"[link] loss {loss:.0%} jitter {jit:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
+              f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
+        rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks",
+                                          "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows")})
+    for loss in ():
         for k in range(a.repeats):
             r = fly_impaired(loss, a.jitter_ms, a.delay_ms, a.scenario, clock=a.clock, seed=1 + k)
             print(f"[link] loss {loss:.0%} jitter {a.jitter_ms:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
                   f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
             rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks", "timeout_ticks", "deadline_miss_rate",
                                               "fallbacks", "stale_rows")})
-    clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["rmse_mission_m"] is not None]
+    clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["jitter_ms"] == 0
+             and r["rmse_mission_m"] is not None]
     base = float(np.mean(clean)) if clean else math.nan
     for r in rows:
         r["ratio_to_clean"] = round(r["rmse_mission_m"] / base, 2) if base and r["rmse_mission_m"] else None
@@ -172,6 +182,7 @@ def main(argv=None) -> int:
            "clean_rmse_m": base, "points": rows, "wall_s": round(time.monotonic() - t0, 1)}
     print(json.dumps(res, indent=2, default=str))
     return 0 if all(r["end"] == "COMPLETED" for r in rows if r["loss"] <= 0.1) else 1
+    # (the clean point -- no loss, no jitter -- is flown first: the reference of ratio_to_clean)
 
 
 if __name__ == "__main__":

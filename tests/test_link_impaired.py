@@ -1,0 +1,56 @@
+"""Impaired links between the companion and simulator processes (issue 7), through the UDP
+impairment proxy, on the real-time clock (lockstep would make the link's timing invisible to the
+vehicle: the plant waits for each setpoint; benchmarks/link.py explains). RMSE: the companion's
+summary.json rmse_mission_m (measured position vs reference over the mission)."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("bench_link", REPO / "benchmarks" / "link.py")
+bench = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(bench)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    return bench.fly_impaired(0.0, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path_factory.mktemp("clean"))
+
+
+def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
+    """10 % loss both ways: the RMSE stays within 2x the clean link's; with 20 ms jitter on top
+    (uniform +-20 ms, clipped at 0) the companion keeps flying the lemniscate to the end (no
+    failsafe, no fallback); its RMSE is reported (see docs/reliability.md for the figures)."""
+    assert clean["end"] == "COMPLETED", clean
+    loss = bench.fly_impaired(0.10, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "loss")
+    assert loss["end"] == "COMPLETED" and loss["fallbacks"] == 0, loss
+    assert loss["rmse_mission_m"] <= 2.0 * clean["rmse_mission_m"], (loss["rmse_mission_m"], clean["rmse_mission_m"])
+    assert sum(v["dropped_loss"] for k, v in loss["proxy"].items() if isinstance(v, dict) and "dropped_loss" in v) > 100
+    jit = bench.fly_impaired(0.10, 20.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "jitter")
+    assert jit["end"] == "COMPLETED" and jit["fallbacks"] == 0, jit
+    print(f"RMSE clean {clean['rmse_mission_m']:.3f}, 10 % loss {loss['rmse_mission_m']:.3f}, "
+          f"+ 20 ms jitter {jit['rmse_mission_m']:.3f} m")
+    assert jit["rmse_mission_m"] <= 4.0 * clean["rmse_mission_m"]
+
+
+def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
+    """A 0.8 s outage (> stale_s 0.1 s + hold_s 0.5 s, < link_lost_s 1 s and COM_OF_LOSS_T 1 s):
+    the companion holds, then commands AUTO.LAND (delivered once the link is back), exit 21."""
+    r = bench.fly_impaired(0.0, 0.0, scenario="app_hover", duration_s=8, outage=(2.0, 0.8), out_dir=tmp_path,
+                           land_wait_s=15)
+    assert r["exit_code"] == 21 and r["end"] == "FAILSAFE_STALE", r
+    ev = r["events"]
+    assert ev.index("stale") < ev.index("failsafe_stale") < ev.index("autopilot_mode")
+    assert "AUTO.LAND" in r["sim_modes"] and r["sim_landed_disarmed"], r["sim_modes"]
+
+
+def test_outage_beyond_com_of_loss_t_simulator_lands(tmp_path):
+    """A 4 s outage: the companion goes stale, then link-lost (stops sending, exit 23); the
+    simulator's own offboard-loss failsafe (COM_OF_LOSS_T 1 s) lands and disarms the vehicle."""
+    r = bench.fly_impaired(0.0, 0.0, scenario="app_hover", duration_s=8, outage=(2.0, 4.0), out_dir=tmp_path,
+                           land_wait_s=20)
+    assert r["exit_code"] == 23 and r["end"] == "LINK_LOST", r
+    assert "stale" in r["events"] and "link_lost" in r["events"]
+    modes = r["sim_modes"]
+    assert modes[-1] == "AUTO.LAND" and "OFFBOARD" in modes and r["sim_landed_disarmed"], modes
