@@ -165,13 +165,6 @@ def main(argv=None) -> int:
               f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
         rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks",
                                           "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows")})
-    for loss in ():
-        for k in range(a.repeats):
-            r = fly_impaired(loss, a.jitter_ms, a.delay_ms, a.scenario, clock=a.clock, seed=1 + k)
-            print(f"[link] loss {loss:.0%} jitter {a.jitter_ms:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
-                  f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
-            rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks", "timeout_ticks", "deadline_miss_rate",
-                                              "fallbacks", "stale_rows")})
     clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["jitter_ms"] == 0
              and r["rmse_mission_m"] is not None]
     base = float(np.mean(clean)) if clean else math.nan
