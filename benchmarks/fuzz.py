@@ -67,8 +67,8 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_companion_"))
     stats_path = tmp / "sim_stats.json"
     fuzz_s = frames / rate
-    if duration_s is None:  # lockstep runs 2-3x faster than real time here; slower under the fuzz load
-        duration_s = max(10.0, 4.0 * fuzz_s + 5.0) if clock == "lockstep" else fuzz_s + 10.0
+    if duration_s is None:  # lockstep runs up to ~7x faster than real time on an idle machine, ~1x under the fuzz
+        duration_s = 8.0 * (fuzz_s + 2.5) + 5.0 if clock == "lockstep" else fuzz_s + 10.0
     env = dict(os.environ, PYTHONPATH=str(REPO))
     sec = []
     if signing:
@@ -122,9 +122,9 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
             time.sleep(0.1)
         else:
             raise RuntimeError(f"the companion never took off (logs in {tmp})")
-        time.sleep(2.0)
+        time.sleep(0.5)
         k0, t0 = ticks(), time.monotonic()
-        time.sleep(2.0)
+        time.sleep(1.0)
         k1, t1 = ticks(), time.monotonic()
         log(f"companion flying; fuzzing {frames} frames at {rate:g}/s into its port {comp_port}")
         sender = FuzzSender(("127.0.0.1", comp_port), FuzzGenerator(seed, profile="to_companion"), rate)
