@@ -31,6 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from sim_bridge.fuzz import FuzzGenerator, FuzzSender, _free_port, run_sim_campaign  # noqa: E402
+from companion.app.testing import stop_process  # noqa: E402
 
 
 class TargetNotAvailable(RuntimeError):
@@ -156,13 +157,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
                        "longest_log_stall_s": round(watch["max_stall_s"], 2)}
     finally:
         for p in (comp, sim):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(timeout=5)
+            stop_process(p, grace=15.0)
         gcs.close()
     summary = json.loads((comp_out / "summary.json").read_text()) if (comp_out / "summary.json").exists() else {}
     stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}

@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from companion.app.logs import read_events  # noqa: E402
-from companion.app.testing import free_udp_port  # noqa: E402
+from companion.app.testing import free_udp_port, stop_process  # noqa: E402
 from sim_bridge.impair import ImpairProxy, Impairment  # noqa: E402
 
 LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)
@@ -95,13 +95,7 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
             res["proxy"] = px.stats()
         finally:
             for p in (comp, sim):
-                if p.poll() is None:
-                    p.terminate()
-                    try:
-                        p.wait(timeout=15)
-                    except subprocess.TimeoutExpired:
-                        p.kill()
-                        p.wait(timeout=5)
+                stop_process(p, grace=15.0)
     s = json.loads((out / "companion" / "summary.json").read_text()) if (out / "companion" / "summary.json").exists() else {}
     res.update({"exit_code": comp.returncode, "end": s.get("end"), "rmse_mission_m": s.get("rmse_mission_m"),
                 "ticks": s.get("ticks"), "timeout_ticks": s.get("timeout_ticks"),

@@ -38,38 +38,10 @@ from companion.core.pipeline import FTCPipeline  # noqa: E402
 from companion.core.trajectories import make_trajectory  # noqa: E402
 from companion.experiments.flight import FLIP_RAD, initial_state, make_detector, make_estimator  # noqa: E402
 from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
+from companion.app.health import cov_health, rss_mb  # noqa: E402
 
 MEM_LIMIT_MB = 20.0
 DRIFT_LIMIT = 1.5
-
-
-def rss_mb() -> float:
-    """Resident set size of this process in MB (Linux /proc; psutil-free)."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def cov_health(M: np.ndarray) -> tuple[bool, bool, float]:
-    """(finite, positive definite, smallest eigenvalue) of a covariance matrix."""
-    M = np.asarray(M, float)
-    if not np.all(np.isfinite(M)):
-        return False, False, math.nan
-    sym = 0.5 * (M + M.T)
-    try:
-        np.linalg.cholesky(sym)
-        pd = True
-    except np.linalg.LinAlgError:
-        pd = False
-    asym = float(np.max(np.abs(M - M.T))) if M.size else 0.0
-    scale = max(1e-300, float(np.max(np.abs(M))))
-    return True, pd and asym <= 1e-6 * scale, float(np.linalg.eigvalsh(sym)[0])
 
 
 def soak(scenario: str = "soak", sim_hours: float = 1.0, block_s: float = 600.0, estimator: str = "aekf",

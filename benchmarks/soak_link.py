@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from companion.app.health import rss_mb  # noqa: E402
 from companion.app.logs import read_events  # noqa: E402
-from companion.app.testing import free_udp_port  # noqa: E402
+from companion.app.testing import free_udp_port, stop_process  # noqa: E402
 
 MEM_LIMIT_MB = 20.0
 DRIFT_LIMIT = 1.5
@@ -86,13 +86,7 @@ def soak_link(sim_hours: float = 1.0, block_min: float = 10.0, scenario: str = "
             time.sleep(5.0)
     finally:
         for p in (comp, sim):
-            if p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(timeout=10)
+            stop_process(p, grace=20.0)
     wall = time.monotonic() - wall0
     summary = json.loads((comp_out / "summary.json").read_text()) if (comp_out / "summary.json").exists() else {}
     stats = json.loads(sim_stats.read_text()) if sim_stats.exists() else {}

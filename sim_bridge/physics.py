@@ -127,6 +127,10 @@ class Plant:
         self.u_act = np.full(self.n, hover if self.state[10] > 0 else 0.0)
         sn = self.cfg.sensor_noise
         self.noise_std = np.array([sn.angle_rad, sn.rate_radps] * 3 + [sn.position_m] * 3)
+        # Compile (or load from numba's cache) the integrator now, on scratch copies: a first
+        # physics step that stalls for a JIT compile would stall a lockstep simulator's link.
+        _advance(self.state.copy(), self.u_act.copy(), self.u_act.copy(), np.ones(self.n), self.A,
+                 self.params, 1e-4, 1, 1.0, self.cfg.ground_friction, vehicle.thrust_min_n, vehicle.thrust_max_n)
         self.sensor_faults = SensorFaults(sensor_faults, seed)
         self.k = 0  # measurement sample counter
         self.last_anomaly_mask = np.zeros(NY, dtype=bool)

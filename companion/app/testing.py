@@ -27,7 +27,8 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _kill(p: subprocess.Popen, grace: float = 3.0) -> None:
+def stop_process(p: subprocess.Popen, grace: float = 3.0) -> None:
+    """Terminate a child (SIGCONT first: a stopped child cannot act on SIGTERM), then kill it."""
     if p.poll() is not None:
         return
     try:
@@ -69,7 +70,7 @@ class SimProcess:
 
     def __exit__(self, *exc) -> None:
         if self.proc is not None:
-            _kill(self.proc)
+            stop_process(self.proc)
 
 
 def companion_args(connect: str, scenario: str, out, *extra) -> list[str]:
@@ -92,7 +93,7 @@ class CompanionProcess:
 
     def __exit__(self, *exc) -> None:
         if self.proc is not None:
-            _kill(self.proc)
+            stop_process(self.proc)
 
 
 def wait_for(pred, timeout: float, step: float = 0.05) -> bool:

@@ -11,6 +11,7 @@ invalid step yields the NMPC fallback (hover trim corrected by the fault estimat
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -105,6 +106,19 @@ class FTCPipeline:
         self.n_anomalies = 0
         self.excite = Excitation(self.nmpc.cfg.excitation, n, self.model.dt)
         self.u_applied = self.u_prev.copy()
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the detector and estimator kernels once on copies (JIT compile or cache load), so
+        the first control period of a live flight does not stall; the originals are untouched."""
+        x = np.zeros(12)
+        x[10] = 1.0
+        y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+        copy.deepcopy(self.detector).screen(y, self.r_nominal)
+        if self.estimator is not None:
+            est = copy.deepcopy(self.estimator)
+            est.reset(x)
+            est.step(y, self.u_prev, self.r_nominal)
 
     def reset(self, x0: np.ndarray, u0: np.ndarray | None = None) -> None:
         self.x_hat = np.asarray(x0, float).copy()
