@@ -5,7 +5,7 @@ import argparse
 import json
 import logging
 import sys
-from pathlib import Path
+
 
 from companion.config import ConfigError
 

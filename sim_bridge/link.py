@@ -16,45 +16,17 @@ from __future__ import annotations
 
 import logging
 import socket
-import struct
-import time
 from collections import Counter
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.security import LinkPolicy, is_signature_rejection
+from companion.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
 SYSID, COMPID = 1, 1
-
-
-class LinkError(RuntimeError):
-    """A link could not be opened (bad connection string, port in use, no such device)."""
-
-
-class _Sink:
-    """The MAVLink object's ``file``: bytes go to the transport and the tlog."""
-
-    def __init__(self, link: "Link"):
-        self.link = link
-
-    def write(self, buf: bytes) -> None:
-        self.link._write(buf)
-
-
-class Tlog:
-    """A .tlog: each packet prefixed by a big-endian uint64 of microseconds since the epoch."""
-
-    def __init__(self, path):
-        self.f = open(path, "wb")
-
-    def write(self, buf: bytes) -> None:
-        self.f.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
-
-    def close(self) -> None:
-        self.f.close()
 
 
 def open_transport(spec: str, bind_port: int | None = None):
@@ -95,7 +67,7 @@ class Link:
         self.conn = transport
         self.datagram = dg
         self.tlog = tlog
-        self.mav = mavlink.MAVLink(_Sink(self), srcSystem=SYSID, srcComponent=COMPID)
+        self.mav = mavlink.MAVLink(WriteSink(self), srcSystem=SYSID, srcComponent=COMPID)
         self.mav.robust_parsing = True
         self.counters: Counter = Counter()
         self.policy: LinkPolicy | None = None

@@ -23,7 +23,6 @@ import math
 import os
 import select
 import socket
-import struct
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass
@@ -33,12 +32,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.security import is_signature_rejection
+from companion.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
-
-
-class LinkError(RuntimeError):
-    """The link could not be opened (bad connection string, port in use, no such device)."""
 
 
 # ---------------------------------------------------------------------------- transports
@@ -186,24 +182,6 @@ def open_transport(url: str):
                     "(udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT, /dev/DEVICE,BAUD)")
 
 
-class Tlog:
-    """A ``.tlog``: every packet prefixed by a big-endian uint64 of microseconds since the epoch
-    (what pymavlink's ``mavlogfile`` and MAVProxy read). Flushed on every ``flush()``."""
-
-    def __init__(self, path):
-        self.f = open(path, "wb")
-
-    def write(self, buf: bytes) -> None:
-        self.f.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
-
-    def flush(self) -> None:
-        self.f.flush()
-
-    def close(self) -> None:
-        if not self.f.closed:
-            self.f.close()
-
-
 # ---------------------------------------------------------------------------- typed messages
 @dataclass(frozen=True)
 class Heartbeat:
@@ -283,14 +261,6 @@ TYPED: dict[str, Callable] = {
 }
 
 
-class _Sink:
-    def __init__(self, link: "Link"):
-        self.link = link
-
-    def write(self, buf: bytes) -> None:
-        self.link._write(buf)
-
-
 # ---------------------------------------------------------------------------- the link
 class Link:
     """Messages in (typed, to handlers) and out, over one transport.
@@ -303,7 +273,7 @@ class Link:
                  tlog_path=None, policy=None):
         self.url = url
         self.transport = transport if transport is not None else open_transport(url)
-        self.mav = mavlink.MAVLink(_Sink(self), srcSystem=sysid, srcComponent=compid)
+        self.mav = mavlink.MAVLink(WriteSink(self), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.tlog = Tlog(tlog_path) if tlog_path else None
         self.handlers: dict[str, list[Callable]] = defaultdict(list)

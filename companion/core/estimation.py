@@ -63,7 +63,7 @@ import numpy as np
 from numba import njit
 from pydantic import Field, model_validator
 
-from companion.config import CONFIG_DIR, FiniteFloat, NonNegFloat, PosFloat, _Frozen, load, resolve
+from companion.config import FiniteFloat, NonNegFloat, PosFloat, _Frozen, load, resolve
 from companion.core.model import MEAS_IDX, NX, NY, Model, discrete_jacobians, euler_step
 
 __all__ = ["EstimatorConfig", "Status", "AEKF", "EKF", "make_estimator", "load_estimator_config"]
