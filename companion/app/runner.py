@@ -97,6 +97,8 @@ class _NanAfter:
         self.est, self.t_nan, self.clock = est, t_nan, clock
 
     def __getattr__(self, k):
+        if k == "est":  # not yet set (copy/pickle build the object without __init__)
+            raise AttributeError(k)
         return getattr(self.est, k)
 
     def reset(self, x0, theta0=None):
@@ -159,6 +161,7 @@ class Companion:
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
         est, self.est_cfg = make_estimator(self.est_kind, self.model)
+        self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         if inject_nan_at is not None:
             est = _NanAfter(est, inject_nan_at, lambda: self.t)
         self.est = est
@@ -177,7 +180,6 @@ class Companion:
         self.out_enc = None
         self.clock = cfg.clock
         self.phase = "connect"
-        self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         self.t0_ms = None
         self.ap_ms = 0.0
         self.plan: FlightPlan | None = None
