@@ -52,6 +52,8 @@ def test_reduced_sweep_local_and_dask_identical(tmp_path):
     saved = json.loads((tmp_path / "local" / "summary.json").read_text())
     assert saved["levels"] == [0.0, 0.3]
     assert (tmp_path / "local" / "fig3_rmse.png").exists()
+    rec = json.loads((tmp_path / "local" / "config.json").read_text())
+    assert rec["controller"]["horizon_np"] == 100 and set(rec["estimators"]) == {"ekf", "aekf"}
     z = np.load(tmp_path / "local" / "arrays.npz")
     assert z["rmse"].shape == (2, 2, 1)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import load_controller, load_scenario
+from companion.config import dump, load_controller, load_scenario, load_vehicle
 from companion.experiments.runner import run_tasks
 
 RECOVERY_M = 0.5  # mean position error over the last 5 s at most this: recovered
@@ -97,8 +97,20 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
     np.savez_compressed(out / "arrays.npz", levels=np.array(levels), rmse=rmse, flipped=flipped,
                         final_error=final_err, estimators=np.array(estimators), **arrays)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _record_config(out, scenario, controller, estimators, levels=levels, trials=trials, duration_s=duration_s)
     plot_fault_sweep(out)
     return summary
+
+
+def _record_config(out: Path, scenario: str, controller: str | None, estimators, **extra) -> None:
+    """Write the exact configuration a campaign ran with (``config.json``)."""
+    from companion.core.estimation import load_estimator_config
+
+    scn = load_scenario(scenario)
+    cfg = {"scenario": dump(scn), "controller": dump(load_controller(controller or scn.controller)),
+           "vehicle": dump(load_vehicle(scn.vehicle)),
+           "estimators": {e: dump(load_estimator_config(kind=e)) for e in estimators}, **extra}
+    (out / "config.json").write_text(json.dumps(cfg, indent=2))
 
 
 def _list(a) -> list:
@@ -186,6 +198,7 @@ def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", c
                        "fault segment."}
     np.savez_compressed(out / "arrays.npz", t=t, theta=theta, theta_hat=est, changes=np.array(changes))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _record_config(out, scenario, controller, [estimator], trials=trials, duration_s=duration_s)
     plot_asymmetric(out)
     return summary
 
