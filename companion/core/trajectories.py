@@ -1,16 +1,19 @@
 """References gamma_ref(t) = [psi, x, y, z] (paper eq. 12-13), vectorised over time."""
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 from companion.config import HoverRef, LemniscateRef, WaypointsRef
 
 
-class Trajectory:
+class Trajectory(ABC):
     """``sample(t)`` takes a scalar or an array of times and returns (..., 4) [psi, x, y, z]."""
 
-    def sample(self, t) -> np.ndarray:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abstractmethod
+    def sample(self, t) -> np.ndarray:
+        """The reference at time(s) t."""
 
     def __call__(self, t) -> np.ndarray:
         return self.sample(t)

@@ -9,12 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 
-
-def _floats(s: str) -> list[float]:
-    try:
-        return [float(v) for v in s.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {s!r}") from None
+from companion.cli import _campaign_args, _floats, _words
 
 
 def _ints(s: str) -> list[int]:
@@ -22,16 +17,6 @@ def _ints(s: str) -> list[int]:
         return [int(v) for v in s.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
-
-
-def _words(s: str) -> list[str]:
-    return [v.strip() for v in s.split(",") if v.strip()]
-
-
-def _runner_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores)")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (default: local)")
-    p.add_argument("--no-progress", action="store_true")
 
 
 def _signal_args(p: argparse.ArgumentParser) -> None:
@@ -68,14 +53,14 @@ def register(esub) -> None:
     p.add_argument("--methods", type=_words, default=["esn", "none"], help="comma-separated: esn, lpf, none")
     p.add_argument("--scenario", default="sensor_faults")
     p.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
-    _runner_args(p)
+    _campaign_args(p)
     p.set_defaults(func=cmd_sensor_faults)
 
     p = esub.add_parser("train-detector", help="train the anomaly detector on simulated flights and save it")
     p.add_argument("--out", default=None, help="output .npz (default: configs/detectors/<kind>_default.npz)")
     p.add_argument("--kind", default="esn", choices=["esn", "lpf"])
     p.add_argument("--duration-scale", type=float, default=1.0, help="shorten the training flights (tests)")
-    _runner_args(p)
+    _campaign_args(p)
     p.set_defaults(func=cmd_train_detector)
 
 
