@@ -142,23 +142,44 @@ def trig(x, out):
 
 
 @njit(cache=True)
+def dyn_consts(p):
+    """Constants of the equations of motion from p = [m, g, Jxx, Jyy, Jzz]:
+    (1/m, g, 1/Jxx, 1/Jyy, 1/Jzz, (Jyy-Jzz)/Jxx, (Jzz-Jxx)/Jyy, (Jxx-Jyy)/Jzz). Computed once per
+    rollout so the per-step kernels multiply instead of divide."""
+    m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
+    return (1.0 / m, g, 1.0 / jxx, 1.0 / jyy, 1.0 / jzz, (jyy - jzz) / jxx, (jzz - jxx) / jyy,
+            (jxx - jyy) / jzz)
+
+
+@njit(cache=True)
+def ang_acc(phid, thd, psid, tau_phi, tau_th, tau_psi, c):
+    """(phi'', theta'', psi'') of eq. (1): Euler's equations with the body torques; c = dyn_consts."""
+    return (c[5] * thd * psid + tau_phi * c[2],
+            c[6] * phid * psid + tau_th * c[3],
+            c[7] * phid * thd + tau_psi * c[4])
+
+
+@njit(cache=True)
+def lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c):
+    """(x'', y'', z'') of eq. (1) (z up) for the total thrust T; c = dyn_consts."""
+    tm = T * c[0]
+    return ((cphi * sth * cpsi + sphi * spsi) * tm,
+            (cphi * sth * spsi - sphi * cpsi) * tm,
+            cphi * cth * tm - c[1])
+
+
+@njit(cache=True)
 def deriv_t(x, w, p, tr, out):
     """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi], trig of x given."""
-    m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
-    T = w[0]
-    sphi, cphi, sth, cth, spsi, cpsi = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
+    c = dyn_consts(p)
     out[0] = x[1]
-    out[1] = x[3] * x[5] * (jyy - jzz) / jxx + w[1] / jxx
     out[2] = x[3]
-    out[3] = x[1] * x[5] * (jzz - jxx) / jyy + w[2] / jyy
     out[4] = x[5]
-    out[5] = x[1] * x[3] * (jxx - jyy) / jzz + w[3] / jzz
+    out[1], out[3], out[5] = ang_acc(x[1], x[3], x[5], w[1], w[2], w[3], c)
     out[6] = x[7]
-    out[7] = (cphi * sth * cpsi + sphi * spsi) * T / m
     out[8] = x[9]
-    out[9] = (cphi * sth * spsi - sphi * cpsi) * T / m
     out[10] = x[11]
-    out[11] = cphi * cth * T / m - g
+    out[7], out[9], out[11] = lin_acc(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], c)
 
 
 @njit(cache=True)
@@ -229,18 +250,15 @@ def jac_w(x, p, J):
 
 
 @njit(cache=True)
-def vjp_t(x, w, p, tr, lam, gx, gw):
-    """Vector-Jacobian products: gx = (d deriv/dX)^T lam, gw = (d deriv/dw)^T lam.
+def vjp_c(x, T, c, tr, lam, gx, gw):
+    """Vector-Jacobian products: gx = (d deriv/dX)^T lam, gw = (d deriv/dw)^T lam, for the thrust T
+    of w, c = dyn_consts and tr = trig of x.
 
     Written out term by term (the Jacobians are sparse) for the NMPC adjoint.
     """
-    m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
-    T = w[0]
+    im, ijxx, ijyy, ijzz, a1, a2, a3 = c[0], c[2], c[3], c[4], c[5], c[6], c[7]
     sphi, cphi, sth, cth, spsi, cpsi = tr[0], tr[1], tr[2], tr[3], tr[4], tr[5]
-    a1 = (jyy - jzz) / jxx
-    a2 = (jzz - jxx) / jyy
-    a3 = (jxx - jyy) / jzz
-    tm = T / m
+    tm = T * im
     r7 = cphi * sth * cpsi + sphi * spsi
     r9 = cphi * sth * spsi - sphi * cpsi
     r11 = cphi * cth
@@ -258,10 +276,16 @@ def vjp_t(x, w, p, tr, lam, gx, gw):
     gx[9] = lam[8]
     gx[10] = 0.0
     gx[11] = lam[10]
-    gw[0] = (l7 * r7 + l9 * r9 + l11 * r11) / m
-    gw[1] = lam[1] / jxx
-    gw[2] = lam[3] / jyy
-    gw[3] = lam[5] / jzz
+    gw[0] = (l7 * r7 + l9 * r9 + l11 * r11) * im
+    gw[1] = lam[1] * ijxx
+    gw[2] = lam[3] * ijyy
+    gw[3] = lam[5] * ijzz
+
+
+@njit(cache=True)
+def vjp_t(x, w, p, tr, lam, gx, gw):
+    """:func:`vjp_c` for the wrench w and parameters p."""
+    vjp_c(x, w[0], dyn_consts(p), tr, lam, gx, gw)
 
 
 @njit(cache=True)

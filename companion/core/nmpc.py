@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from companion.config import NMPCConfig, deg
-from companion.core.model import Model, deriv, deriv_t, trig, vjp_t
+from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc, trig, vjp_c
 
 _SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
 
@@ -81,23 +81,14 @@ def _sigmoid(z):
 
 
 @njit(cache=True)
-def _soft_state(x, sb, rho, gx_out, scale):
-    """||softplus(rho c)/rho||_inf for c = |x[idx]|/sb - 1; adds scale * gradient to gx_out.
-
-    softplus is increasing, so the max-norm of the softplus vector is the softplus of the largest
-    constraint value: one transcendental pair per step instead of five.
-    """
-    cbest = -1e300
-    jbest = 0
-    for j in range(5):
-        c = abs(x[_SOFT_IDX[j]]) / sb[j] - 1.0
-        if c > cbest:
-            cbest = c
-            jbest = j
-    k = _SOFT_IDX[jbest]
-    sgn = 1.0 if x[k] >= 0 else -1.0
-    gx_out[k] += scale * _sigmoid(rho * cbest) * sgn / sb[jbest]
-    return _softplus(rho * cbest) / rho
+def _softplus_sigmoid(z):
+    """(softplus(z), sigmoid(z)) with one exp: e = exp(-|z|), softplus = max(z, 0) + log1p(e).
+    For e < 1e-5, log1p(e) is its series e - e^2/2 + e^3/3 (next term e^4/4, below 2.5e-16 e)."""
+    e = math.exp(-abs(z))
+    lp = e * (1.0 - e * (0.5 - e / 3.0)) if e < 1e-5 else math.log1p(e)
+    if z >= 0:
+        return z + lp, 1.0 / (1.0 + e)
+    return lp, e / (1.0 + e)
 
 
 @njit(cache=True)
@@ -107,9 +98,15 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
 
     ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``X`` (Np+1 x 12) and ``W`` (nc x 4)
     are work arrays. Returns J.
+
+    The forward rollout is three passes, same Euler steps: the attitude subsystem (no trig), the
+    trig of every predicted attitude (independent calls, so they pipeline), the translational
+    subsystem. The state soft constraint's softplus/sigmoid are likewise batched before the
+    backward (adjoint) sweep, which is then pure arithmetic.
     """
     n = omt.shape[0]
     npred = ref.shape[0]
+    c = dyn_consts(p)
     # wrench of each control block
     for b in range(nc):
         for k in range(4):
@@ -117,16 +114,28 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
             for i in range(n):
                 acc += A[k, i] * omt[i] * z[b * n + i]
             W[b, k] = acc
-    # forward rollout
     X[0, :] = x0
-    d = np.empty(12)
+    for i in range(npred):  # attitude and body rates
+        b = i if i < nc else nc - 1
+        aphi, ath, apsi = ang_acc(X[i, 1], X[i, 3], X[i, 5], W[b, 1], W[b, 2], W[b, 3], c)
+        X[i + 1, 0] = X[i, 0] + dt * X[i, 1]
+        X[i + 1, 1] = X[i, 1] + dt * aphi
+        X[i + 1, 2] = X[i, 2] + dt * X[i, 3]
+        X[i + 1, 3] = X[i, 3] + dt * ath
+        X[i + 1, 4] = X[i, 4] + dt * X[i, 5]
+        X[i + 1, 5] = X[i, 5] + dt * apsi
     TR = np.empty((npred, 6))  # trig of X_0..X_{Np-1}, reused by the backward sweep
     for i in range(npred):
-        b = i if i < nc else nc - 1
         trig(X[i], TR[i])
-        deriv_t(X[i], W[b], p, TR[i], d)
-        for k in range(12):
-            X[i + 1, k] = X[i, k] + dt * d[k]
+    for i in range(npred):  # positions and velocities
+        b = i if i < nc else nc - 1
+        ax, ay, az = lin_acc(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0], c)
+        X[i + 1, 6] = X[i, 6] + dt * X[i, 7]
+        X[i + 1, 7] = X[i, 7] + dt * ax
+        X[i + 1, 8] = X[i, 8] + dt * X[i, 9]
+        X[i + 1, 9] = X[i, 9] + dt * ay
+        X[i + 1, 10] = X[i, 10] + dt * X[i, 11]
+        X[i + 1, 11] = X[i, 11] + dt * az
     J = 0.0
     for g in range(nc * n):
         grad[g] = 0.0
@@ -143,33 +152,54 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
     cbest = -1e300
     ib = 0
     for i in range(n):
-        c = abs(z[i] - u_prev[i]) / du_step - 1.0
-        if c > cbest:
-            cbest = c
+        cc = abs(z[i] - u_prev[i]) / du_step - 1.0
+        if cc > cbest:
+            cbest = cc
             ib = i
-    J += w_c * _softplus(rho * cbest) / rho
-    grad[ib] += w_c * _sigmoid(rho * cbest) * (1.0 if z[ib] >= u_prev[ib] else -1.0) / du_step
+    spv, sig = _softplus_sigmoid(rho * cbest)
+    J += w_c * spv / rho
+    grad[ib] += w_c * sig * (1.0 if z[ib] >= u_prev[ib] else -1.0) / du_step
+    # state soft constraint at X_i (i in S): ||softplus(rho c)/rho||_inf is the softplus of the
+    # largest c = |x_k| / sb_k - 1, since softplus is increasing: one exp per state.
+    last = npred if horizon_soft else 1
+    kk = np.empty(last + 1, dtype=np.int64)
+    gk = np.empty(last + 1)
+    for i in range(1, last + 1):
+        cb = -1e300
+        jb = 0
+        for j in range(5):
+            cj = abs(X[i, _SOFT_IDX[j]]) / sb[j] - 1.0
+            if cj > cb:
+                cb = cj
+                jb = j
+        kk[i] = jb
+        gk[i] = cb
+    for i in range(1, last + 1):
+        jb = kk[i]
+        spv, sig = _softplus_sigmoid(rho * gk[i])
+        J += w_s * spv / rho
+        gk[i] = w_s * sig * (1.0 if X[i, _SOFT_IDX[jb]] >= 0 else -1.0) / sb[jb]
+        kk[i] = _SOFT_IDX[jb]
     # backward (adjoint) sweep; lam holds dJ/dX_i
     lam = np.zeros(12)
     gx = np.empty(12)
     gw = np.empty(4)
     for i in range(npred, 0, -1):
-        xi = X[i]
         # stage cost at X_i: tracking
-        e0 = xi[4] - ref[i - 1, 0]
-        e1 = xi[6] - ref[i - 1, 1]
-        e2 = xi[8] - ref[i - 1, 2]
-        e3 = xi[10] - ref[i - 1, 3]
+        e0 = X[i, 4] - ref[i - 1, 0]
+        e1 = X[i, 6] - ref[i - 1, 1]
+        e2 = X[i, 8] - ref[i - 1, 2]
+        e3 = X[i, 10] - ref[i - 1, 3]
         J += 0.5 * (q[0] * e0 * e0 + q[1] * e1 * e1 + q[2] * e2 * e2 + q[3] * e3 * e3)
         lam[4] += q[0] * e0
         lam[6] += q[1] * e1
         lam[8] += q[2] * e2
         lam[10] += q[3] * e3
-        if horizon_soft or i == 1:
-            J += w_s * _soft_state(xi, sb, rho, lam, w_s)
+        if i <= last:
+            lam[kk[i]] += gk[i]
         # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_b)
         b = (i - 1) if (i - 1) < nc else nc - 1
-        vjp_t(X[i - 1], W[b], p, TR[i - 1], lam, gx, gw)
+        vjp_c(X[i - 1], W[b, 0], c, TR[i - 1], lam, gx, gw)
         for k in range(n):
             gu = A[0, k] * gw[0] + A[1, k] * gw[1] + A[2, k] * gw[2] + A[3, k] * gw[3]
             grad[b * n + k] += dt * omt[k] * gu
