@@ -121,6 +121,8 @@ class NMPCConfig(_Frozen):
     vz_max_mps: PosFloat = 2.0
     du_max_n_per_s: PosFloat = 4.0
     precondition: bool = True
+    nlopt_api: Literal["c", "python"] = Field(
+        "c", description="drive NLopt through its C API with compiled callbacks (c) or its Python API")
     excitation: ExcitationConfig = ExcitationConfig()
     max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0

@@ -99,3 +99,71 @@ def test_closed_loop_lemniscate(model):
     assert not s["crashed"]
     assert s["rmse_xyz_m"] <= 0.3
     assert s["status_counts"]["failed"] == 0 and s["status_counts"]["invalid_input"] == 0
+
+
+def _problems(model, rng, n=12):
+    """Varied problems: tilted, moving states, faults up to 0.6 on one motor, references near and
+    far (the far ones push motors onto their thrust bounds)."""
+    out = []
+    for k in range(n):
+        x0 = np.zeros(12)
+        x0[[0, 1, 2, 3, 5, 7, 9, 11]] = rng.normal(0, 0.15, 8)
+        x0[10] = 1.0
+        theta = np.zeros(6)
+        theta[k % 6] = rng.uniform(0, 0.6)
+        far = 6.0 if k % 3 == 0 else 0.5
+        ref = np.array([0.0, rng.normal(0, far), rng.normal(0, far), 1.0 + abs(rng.normal(0, far))])
+        u_prev = model.hover_thrust(theta) + rng.normal(0, 0.1, 6)
+        out.append((x0, u_prev, theta, ref))
+    return out
+
+
+def test_c_api_and_python_api_solve_the_same_problem(model, rng):
+    """The compiled-callback path drives the same NLopt SLSQP on the same functions: same optima."""
+    c_mpc = NMPC(model, _cfg())
+    py_mpc = NMPC(model, _cfg(nlopt_api="python"))
+    assert c_mpc.nlopt_api == "c" and py_mpc.nlopt_api == "python"
+    hit_bound = False
+    for x0, u_prev, theta, ref in _problems(model, rng):
+        rc = c_mpc.solve(x0, u_prev, theta, ref, budget_ms=math.inf)
+        rp = py_mpc.solve(x0, u_prev, theta, ref, budget_ms=math.inf)
+        assert rc.usable and rp.usable
+        assert np.all((rc.u >= model.u_min) & (rc.u <= model.u_max))
+        # the optimum, not the path: the C path may skip the bound rows, so iterates can differ
+        assert rc.cost <= rp.cost + 1e-6 * max(1.0, abs(rp.cost))
+        assert np.allclose(rc.u, rp.u, atol=2e-3), (rc.u, rp.u)
+        hit_bound |= bool(np.any(rc.u >= model.u_max - 1e-6) or np.any(rc.u <= model.u_min + 1e-6))
+    assert hit_bound, "no problem reached a thrust bound: the bounded path went untested"
+
+
+def test_bound_rows_are_restored_when_the_optimum_leaves_the_bounds(model):
+    """From a warm start clear of the bounds, a far reference drives a motor to u_max: the solve
+    without the bound rows leaves the bounds, is repeated with them, and the answer respects them."""
+    mpc = NMPC(model, _cfg())
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    theta = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.6])
+    u = model.hover_thrust(theta)
+    for _ in range(60):  # climb hard towards 30 m with a 0.6 fault: thrust saturates
+        r = mpc.solve(x0, u, theta, np.array([0.0, 0.0, 0.0, 30.0]), budget_ms=math.inf)
+        assert r.usable and np.all((r.u >= model.u_min) & (r.u <= model.u_max))
+        u = r.u
+    assert np.max(u) == pytest.approx(model.u_max, abs=1e-6)
+    assert mpc.n_bound_resolves >= 1
+
+
+def test_copies_own_their_solver_data(model, rng):
+    """deepcopy/pickle give a controller with its own C problem (no shared data block)."""
+    import copy
+    import pickle
+
+    mpc = NMPC(model, _cfg())
+    probs = _problems(model, rng, 4)
+    mpc.solve(*probs[0], budget_ms=math.inf)
+    twin = copy.deepcopy(mpc)
+    thawed = pickle.loads(pickle.dumps(mpc))
+    a = mpc.solve(*probs[1], budget_ms=math.inf)
+    b = twin.solve(*probs[1], budget_ms=math.inf)
+    c = thawed.solve(*probs[1], budget_ms=math.inf)
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.u, c.u)
+    assert twin._c_problem().D.ctypes.data != mpc._c_problem().D.ctypes.data

@@ -33,6 +33,7 @@ from companion.config import NMPCConfig, deg
 from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc, trig, vjp_c
 
 _SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
+_BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
 
 
 class SolveStatus(Enum):
@@ -250,32 +251,88 @@ def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc
 
 
 @njit(cache=True)
-def epi_constraints(res, vs, grad, want_grad, M, z0, h, u_prev, du_step, rho, n):
-    """Rows: z0 + M v <= ub, -(z0 + M v) <= -lb (as M v - h), and the rate epigraph
-    softplus(rho c_i)/rho - s <= 0 for each motor i of the first move."""
+def epi_constraints(res, vs, grad, want_grad, M, z0, h, u_prev, du_step, rho, n, bounds=True):
+    """Rows: with ``bounds``, z0 + M v <= ub and -(z0 + M v) <= -lb (as M v - h, 2 nz rows); then
+    the rate epigraph softplus(rho c_i)/rho - s <= 0 for each motor i of the first move (n rows)."""
     nz = z0.shape[0]
     s = vs[nz]
+    e0 = 2 * nz if bounds else 0
     for i in range(nz):
+        if not bounds and i >= n:
+            break
         dz = 0.0
         for j in range(nz):
             dz += M[i, j] * vs[j]
-        res[i] = dz - h[i]
-        res[nz + i] = -dz - h[nz + i]
+        if bounds:
+            res[i] = dz - h[i]
+            res[nz + i] = -dz - h[nz + i]
+            if want_grad:
+                for j in range(nz):
+                    grad[i, j] = M[i, j]
+                    grad[nz + i, j] = -M[i, j]
+                grad[i, nz] = 0.0
+                grad[nz + i, nz] = 0.0
         if i < n:
             du = z0[i] + dz - u_prev[i]
             cc = rho * (abs(du) / du_step - 1.0)
-            res[2 * nz + i] = _softplus(cc) / rho - s
+            res[e0 + i] = _softplus(cc) / rho - s
             if want_grad:
                 fac = _sigmoid(cc) * (1.0 if du >= 0 else -1.0) / du_step
                 for j in range(nz):
-                    grad[2 * nz + i, j] = fac * M[i, j]
-                grad[2 * nz + i, nz] = -1.0
-        if want_grad:
-            for j in range(nz):
-                grad[i, j] = M[i, j]
-                grad[nz + i, j] = -M[i, j]
-            grad[i, nz] = 0.0
-            grad[nz + i, nz] = 0.0
+                    grad[e0 + i, j] = fac * M[i, j]
+                grad[e0 + i, nz] = -1.0
+
+
+@njit(cache=True)
+def _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre):
+    """Checks and conditions one solve's inputs. Returns (bad, theta, u_prev, 1 - theta, z0,
+    max |theta - theta_pre|): bad
+    has bit 0..3 set for a non-finite state, u_prev, theta, reference; theta is clipped to
+    [0, 0.99], u_prev to the thrust bounds; z0 is the warm start (the last solution shifted by
+    one block, the last block repeated, within the bounds)."""
+    bad = 0
+    for k, a in enumerate((x0, u_prev, theta)):
+        for v in a:
+            if not math.isfinite(v):
+                bad |= 1 << k
+                break
+    for v in ref.ravel():
+        if not math.isfinite(v):
+            bad |= 8
+            break
+    th = np.minimum(np.maximum(theta, 0.0), 0.99)
+    up = np.minimum(np.maximum(u_prev, u_min), u_max)
+    nz = z_last.shape[0]
+    z0 = np.empty(nz)
+    for i in range(nz):
+        zi = z_last[i + n] if i + n < nz else z_last[i]
+        z0[i] = min(max(zi, u_min), u_max)
+    return bad, th, up, 1.0 - th, z0, np.max(np.abs(th - theta_pre))
+
+
+@njit(cache=True)
+def _finish(z, x0, omt, A, p, dt, u_min, u_max):
+    """(finite, z within the bounds, X_1 predicted for the first block: for body-rate outputs)."""
+    for v in z:
+        if not math.isfinite(v):
+            return False, z, x0
+    zc = np.minimum(np.maximum(z, u_min), u_max)
+    n = omt.shape[0]
+    w = A @ (omt * zc[:n])
+    d = np.empty(12)
+    deriv(x0, w, p, d)
+    return True, zc, x0 + dt * d
+
+
+def _status_of(code: int) -> tuple[SolveStatus, str]:
+    """NLopt result code (the C enum; the Python API's constants are the same numbers)."""
+    if code in (nlopt.SUCCESS, nlopt.STOPVAL_REACHED, nlopt.FTOL_REACHED, nlopt.XTOL_REACHED):
+        return SolveStatus.CONVERGED, f"nlopt code {code}"
+    if code in (nlopt.MAXEVAL_REACHED, nlopt.MAXTIME_REACHED):
+        return SolveStatus.BUDGET, f"nlopt code {code}"
+    if code == nlopt.ROUNDOFF_LIMITED:
+        return SolveStatus.CONVERGED, "roundoff limited (best iterate)"
+    return SolveStatus.FAILED, f"nlopt failed, code {code}"
 
 
 @dataclass
@@ -303,12 +360,44 @@ class NMPC:
         self.n_failed = 0
         self._pre = None
         self._pre_theta = np.zeros(self.n)
+        self._capi = None  # nlopt_capi.SlsqpEpigraph, built at the first solve (not copied)
+        self.n_bound_resolves = 0  # C API: solves repeated with the thrust-bound rows
+        self.nlopt_api = "python"
+        if c.nlopt_api == "c" and c.precondition:
+            from companion.core import nlopt_capi  # imports this module; compiles the callbacks
+
+            if nlopt_capi.available():
+                self.nlopt_api = "c"
         # Compile (or load from numba's cache) now, not in the first control period: one solve
         # (NLopt hands the objective a read-only array, a signature of its own).
         hover = self.model.hover_thrust()
         self.solve(np.zeros(12), hover, np.zeros(self.n), np.zeros(4))
         self.reset()
         self.n_solves = 0
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_capi"] = None  # a C handle pointing at this instance's data block
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def _c_problem(self):
+        """The :class:`companion.core.nlopt_capi.SlsqpEpigraph` of this controller."""
+        if self._capi is None:
+            from companion.core import nlopt_capi
+
+            c, m = self.cfg, self.model
+            P = nlopt_capi.SlsqpEpigraph(
+                self.nz, c.horizon_nc, self.n, c.horizon_np, horizon_soft=c.state_constraint == "horizon",
+                dt=m.dt, r=c.r_rate, rho=c.rho, du_step=self.du_step, w_s=c.w_state_soft, w_c=c.w_rate_soft,
+                ftol_rel=c.ftol_rel, xtol_rel=c.xtol_rel, max_eval=c.max_eval)
+            for name, val in (("p", m.params), ("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb),
+                              ("ub", self.ub)):
+                P.v[name][...] = val
+            self._capi = P
+        return self._capi
 
     def reset(self, u0: np.ndarray | None = None) -> None:
         u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
@@ -334,13 +423,15 @@ class NMPC:
             raise ValueError(f"reference must be [psi x y z] or Np x 4 = ({self.cfg.horizon_np}, 4), got {ref.shape}")
         return np.ascontiguousarray(ref)
 
-    def _preconditioner(self, theta: np.ndarray) -> np.ndarray:
+    def _preconditioner(self, theta: np.ndarray, dtheta: float | None = None) -> np.ndarray:
         """M = L^-T of the cost Hessian at a hover on the reference with fault theta.
 
         The Hessian is the central difference of the exact gradient (2 nz kernel calls), its
         eigenvalues floored at r_rate; recomputed only when theta moves by more than 0.05.
         """
-        if self._pre is not None and np.max(np.abs(theta - self._pre_theta)) <= 0.05:
+        if dtheta is None:
+            dtheta = float(np.max(np.abs(theta - self._pre_theta)))
+        if self._pre is not None and dtheta <= 0.05:
             return self._pre
         m, nz = self.model, self.nz
         u = m.hover_thrust(theta)
@@ -384,17 +475,15 @@ class NMPC:
             refa = self._ref_array(ref)
         except ValueError as err:
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, str(err))
-        bad = [name for name, a, shape in (("state", x0, (12,)), ("u_prev", u_prev, (self.n,)),
-                                           ("theta", theta, (self.n,)))
-               if a.shape != shape or not np.all(np.isfinite(a))]
-        if not np.all(np.isfinite(refa)):
-            bad.append("reference")
-        if bad:
-            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite or mis-shaped " + ", ".join(bad))
-        theta = np.clip(theta, 0.0, 0.99)
-        u_prev = np.clip(u_prev, self.model.u_min, self.model.u_max)
+        if x0.shape != (12,) or u_prev.shape != (self.n,) or theta.shape != (self.n,):
+            return self._fail(SolveStatus.INVALID_INPUT, theta, t0,
+                              f"mis-shaped input: state {x0.shape}, u_prev {u_prev.shape}, theta {theta.shape}")
         c = self.cfg
-        omt = 1.0 - theta
+        bad, theta, u_prev, omt, z0, dth = _prepare(x0, u_prev, theta, refa, self._z, self.n, self.model.u_min,
+                                                    self.model.u_max, self._pre_theta)
+        if bad:
+            names = [nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference")) if bad >> bit & 1]
+            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
         params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
         X, W = self._X, self._W
@@ -413,12 +502,10 @@ class NMPC:
                 best[1] = z.copy()
             return J
 
-        # warm start: previous solution shifted by one step, the last block repeated
+        budget = c.time_budget_ms if budget_ms is None else budget_ms
+        # inf: no wall-clock guard (deterministic offline runs)
+        maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
         n = self.n
-        z0 = np.empty(self.nz)
-        z0[:-n] = self._z[n:]
-        z0[-n:] = self._z[-n:]
-        z0 = np.clip(z0, self.lb, self.ub)
         if c.precondition:
             # Solve in v with z = z0 + M v, M = H^-1/2 for the cost Hessian H at hover: the problem
             # SLSQP sees is then near unit-conditioned (its BFGS starts from the identity), so it
@@ -430,71 +517,98 @@ class NMPC:
             # the cost. Same optimum, but smooth: the max-norm's kink between motors otherwise
             # costs SLSQP 5-6x more iterations whenever the rate bound is active (measured: median
             # 65 -> 11 evaluations per solve with the AEKF in the loop).
-            M = self._preconditioner(theta)
+            M = self._preconditioner(theta, dth)
             nz = self.nz
-            h = np.concatenate([self.ub - z0, z0 - self.lb])
-            zbuf = np.empty(nz)
-            best_z = z0.copy()
-            stats = np.array([math.inf, 0.0])
-            lb, ub, g = self.lb, self.ub, self._g
-
-            def fv(vs, grad):
-                return epi_objective(vs, grad, grad.size > 0, M, z0, lb, ub, zbuf, g, best_z, stats,
-                                     c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                                     sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W)
-
-            no_grad = np.empty((2 * nz + n, nz + 1))
-
-            def cons(res, vs, grad):
-                want = grad.size > 0
-                epi_constraints(res, vs, grad if want else no_grad, want, M, z0, h, u_prev, self.du_step,
-                                c.rho, n)
-
-            opt = nlopt.opt(nlopt.LD_SLSQP, nz + 1)
-            opt.set_min_objective(fv)
-            opt.add_inequality_mconstraint(cons, np.full(2 * nz + n, 1e-8))
             start = np.zeros(nz + 1)
             start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
+            if self.nlopt_api == "c":
+                status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
+            else:
+                h = np.concatenate([self.ub - z0, z0 - self.lb])
+                zbuf = np.empty(nz)
+                best_z = z0.copy()
+                stats = np.array([math.inf, 0.0])
+                lb, ub, g = self.lb, self.ub, self._g
+
+                def fv(vs, grad):
+                    return epi_objective(vs, grad, grad.size > 0, M, z0, lb, ub, zbuf, g, best_z, stats,
+                                         c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
+                                         sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W)
+
+                no_grad = np.empty((2 * nz + n, nz + 1))
+
+                def cons(res, vs, grad):
+                    want = grad.size > 0
+                    epi_constraints(res, vs, grad if want else no_grad, want, M, z0, h, u_prev, self.du_step,
+                                    c.rho, n)
+
+                opt = nlopt.opt(nlopt.LD_SLSQP, nz + 1)
+                opt.set_min_objective(fv)
+                opt.add_inequality_mconstraint(cons, np.full(2 * nz + n, 1e-8))
+                status, msg = self._run_python(opt, start, maxtime)
         else:
             opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
             opt.set_min_objective(f)
             opt.set_lower_bounds(self.lb)
             opt.set_upper_bounds(self.ub)
-            start = z0
-        opt.set_maxeval(c.max_eval)
-        opt.set_ftol_rel(c.ftol_rel)
-        opt.set_xtol_rel(c.xtol_rel)
-        budget = c.time_budget_ms if budget_ms is None else budget_ms
-        if math.isfinite(budget):  # inf: no wall-clock guard (deterministic offline runs)
-            opt.set_maxtime(max(budget, 0.05) / 1000.0)
-        msg = ""
-        try:
-            opt.optimize(start)
-            code = opt.last_optimize_result()
-            status = (SolveStatus.CONVERGED if code in (nlopt.SUCCESS, nlopt.FTOL_REACHED, nlopt.XTOL_REACHED,
-                                                        nlopt.STOPVAL_REACHED) else SolveStatus.BUDGET)
-            msg = f"nlopt code {code}"
-        except nlopt.RoundoffLimited:
-            status, msg = SolveStatus.CONVERGED, "roundoff limited (best iterate)"
-        except (RuntimeError, ValueError, nlopt.ForcedStop) as err:  # nlopt failure modes
-            status, msg = SolveStatus.FAILED, f"nlopt: {err}"
+            status, msg = self._run_python(opt, z0, maxtime)
         if c.precondition:
             neval[0] = int(stats[1])
             if math.isfinite(stats[0]):
                 best[:] = [float(stats[0]), best_z]
         zbest = best[1]
-        if zbest is None or not np.all(np.isfinite(zbest)):
+        if zbest is None:
             return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
-        zbest = np.clip(zbest, self.lb, self.ub)
+        ok, zbest, pred = _finish(zbest, x0, omt, A, params, dt, self.model.u_min, self.model.u_max)
+        if not ok:
+            return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
         self._z = zbest
-        # predicted first state for the chosen input (for body-rate outputs)
-        pred = np.empty(12)
-        dd = np.empty(12)
-        deriv(x0, A @ (omt * zbest[:n]), params, dd)
-        pred[:] = x0 + dt * dd
         return NMPCResult(u=zbest[:n].copy(), status=status, cost=best[0], n_eval=neval[0],
                           solve_ms=(time.perf_counter() - t0) * 1e3, zeta=zbest.copy(),
                           predicted=pred, message=msg)
+
+    def _solve_c(self, x0, u_prev, omt, refa, M, z0, start, maxtime, t0):
+        """The preconditioned epigraph problem through NLopt's C API (compiled callbacks).
+
+        While the warm start is clear of the thrust bounds (by ``_BOUND_MARGIN`` rate steps) it is
+        solved first without their 2 nz constraint rows, which makes SLSQP's QP subproblem about a
+        third the size: an optimum that lies inside the bounds is the optimum with them. If NLopt's
+        final point leaves the bounds (or the run fails), it is solved again with them, in the time
+        that is left; if none is left the best iterate (always evaluated inside the bounds) stands.
+        """
+        from companion.core.nlopt_capi import inside, load
+
+        P = self._c_problem()
+        v = P.v
+        code = None
+        if load(P.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, _BOUND_MARGIN * self.du_step):
+            code = P.optimize(start, maxtime, bounds=False)
+            if (code < 0 and code != nlopt.ROUNDOFF_LIMITED) or not inside(P.D, P.x, 1e-9):
+                left = maxtime - (time.perf_counter() - t0) if math.isfinite(maxtime) else math.inf
+                if left > 5e-5:
+                    self.n_bound_resolves += 1
+                    code = None
+                    maxtime = left
+        if code is None:
+            v["best_z"][:] = z0
+            code = P.optimize(start, maxtime, bounds=True)
+        status, msg = _status_of(code)
+        return status, msg, v["best_z"].copy(), v["stats"]
+
+    def _run_python(self, opt, start, maxtime) -> tuple[SolveStatus, str]:
+        c = self.cfg
+        opt.set_maxeval(c.max_eval)
+        opt.set_ftol_rel(c.ftol_rel)
+        opt.set_xtol_rel(c.xtol_rel)
+        if math.isfinite(maxtime):
+            opt.set_maxtime(maxtime)
+        try:
+            opt.optimize(start)
+        except nlopt.RoundoffLimited:
+            return _status_of(nlopt.ROUNDOFF_LIMITED)
+        except (RuntimeError, ValueError, nlopt.ForcedStop) as err:  # nlopt failure modes
+            return SolveStatus.FAILED, f"nlopt: {err}"
+        return _status_of(opt.last_optimize_result())
 
     def _fail(self, status, theta, t0, msg) -> NMPCResult:
         self.n_failed += 1
