@@ -4,8 +4,11 @@
 
 Pinned to one core. Our figures are the closed-loop solves (warm-started as in flight, >= 500).
 For the comparison, a subset of the recorded problems is re-solved from the same warm start by
-both solvers; costs of both optima are evaluated with our own cost function (the CasADi problem
-is an independent symbolic transcription of the same cost, so an agreement also checks ours).
+both solvers, first each solver in its own loop (``speedup_vs_casadi``), then interleaved, one
+of ours and then IPOPT on each problem (``speedup_vs_casadi_interleaved``: our solve then runs
+with caches full of IPOPT's data, which costs it about 2x). Costs of both optima are evaluated
+with our own cost function (the CasADi problem is an independent symbolic transcription of the
+same cost, so an agreement also checks ours).
 """
 from __future__ import annotations
 
@@ -124,17 +127,37 @@ def main(argv=None) -> int:
         out["casadi"] = "not installed (pip install casadi)"
     else:
         idx = np.linspace(0, len(probs) - 1, args.casadi_problems).astype(int)
-        ours_ms, cas_ms, rel = [], [], []
         mpc = NMPC(model, cfg)
-        for i in idx:
+
+        def ours(i):
             x0, up, th, ref, z0 = probs[i]
             mpc._z = z0.copy()
-            r = mpc.solve(x0, up, th, ref)
-            ours_ms.append(r.solve_ms)
+            return mpc.solve(x0, up, th, ref)
+
+        def theirs(i):
+            x0, up, th, ref, z0 = probs[i]
             p = np.concatenate([x0, up, 1 - th, ref.reshape(-1, order="F")])
             t0 = time.perf_counter()
             sol = solver(x0=z0[:6], p=p, lbx=model.u_min, ubx=model.u_max)
-            cas_ms.append((time.perf_counter() - t0) * 1e3)
+            return (time.perf_counter() - t0) * 1e3, sol
+
+        # Separate loops (each solver in its own steady state, the usual protocol): warm up, then
+        # time every problem `rounds` times and take the median per problem.
+        rounds = 3
+        for i in idx[:10]:
+            ours(i)
+            theirs(i)
+        ours_ms = np.median([[ours(i).solve_ms for i in idx] for _ in range(rounds)], axis=0)
+        cas_ms = np.median([[theirs(i)[0] for i in idx] for _ in range(rounds)], axis=0)
+        # Interleaved (one of ours, then IPOPT on the same problem): each of our solves then starts
+        # with caches and branch predictors full of IPOPT's working set.
+        ours_il, cas_il, rel = [], [], []
+        for i in idx:
+            x0, up, th, ref, z0 = probs[i]
+            r = ours(i)
+            ours_il.append(r.solve_ms)
+            ms, sol = theirs(i)
+            cas_il.append(ms)
             zc = np.array(sol["x"]).ravel()
             j_ours = mpc.cost(r.zeta, x0, up, th, ref)
             j_cas = mpc.cost(np.tile(zc, cfg.horizon_nc), x0, up, th, ref)
@@ -143,9 +166,15 @@ def main(argv=None) -> int:
             if abs(j_cas_sym - j_cas) > 1e-6 * max(1.0, abs(j_cas)):
                 out.setdefault("transcription_mismatch", []).append([int(i), j_cas_sym, j_cas])
         rel = np.array(rel)
-        out.update({"casadi_problems": int(len(idx)), "ours_ms_median_same_problems": float(np.median(ours_ms)),
+        out.update({"casadi_problems": int(len(idx)), "nlopt_api": mpc.nlopt_api,
+                    "protocol": f"same problems, each solver in its own loop, median of {rounds} rounds per "
+                                "problem; *_interleaved: one of ours then IPOPT on each problem",
+                    "ours_ms_median_same_problems": float(np.median(ours_ms)),
                     "casadi_ms_median": float(np.median(cas_ms)),
                     "speedup_vs_casadi": float(np.median(cas_ms) / np.median(ours_ms)),
+                    "ours_ms_median_interleaved": float(np.median(ours_il)),
+                    "casadi_ms_median_interleaved": float(np.median(cas_il)),
+                    "speedup_vs_casadi_interleaved": float(np.median(cas_il) / np.median(ours_il)),
                     "rel_cost_diff_median": float(np.median(rel)),
                     "rel_cost_diff_max": float(rel.max()),
                     "fraction_ours_cost_leq_casadi_plus_1e-6": float(np.mean(rel <= 1e-6))})

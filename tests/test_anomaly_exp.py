@@ -76,3 +76,17 @@ def test_bad_signals_raise(sig):
         ex.anomaly_mcc({**sig, "y": sig["y"][:-1]})
     with pytest.raises(ValueError, match="too few"):
         ex.esn_noise({k: v[:150] for k, v in sig.items()})
+
+
+def test_esn_noise_follows_the_detectors_adaptation_setting(sig):
+    """Default: the configured online RLS (as in flight); ``adapt=False`` freezes the readout and
+    gives a different prediction under noise; the moving average is unaffected."""
+    from companion.core.anomaly import AnomalyConfig
+
+    d = ex.esn_noise(sig, noise_levels=[0.3], repeats=1, seed=2)
+    on = ex.esn_noise(sig, noise_levels=[0.3], repeats=1, seed=2, cfg=AnomalyConfig(adapt=True))
+    off = ex.esn_noise(sig, noise_levels=[0.3], repeats=1, seed=2, adapt=False)
+    assert d["protocol"]["adapt"] is True and off["protocol"]["adapt"] is False
+    assert d["nrmse"] == on["nrmse"]
+    assert off["nrmse"]["esn"]["roll_rate"] != d["nrmse"]["esn"]["roll_rate"]
+    assert off["nrmse"]["lpf"] == d["nrmse"]["lpf"]

@@ -37,7 +37,11 @@ def register(esub) -> None:
     _signal_args(p)
     p.add_argument("--levels", type=_floats, default=None, help="noise levels as fractions (default 0..1 step 0.01)")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--adapt", action="store_true", help="keep RLS-training the ESN during the test")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--adapt", dest="adapt", action="store_const", const=True, default=None,
+                      help="keep RLS-training the ESN during the test (the detector's configured default)")
+    mode.add_argument("--frozen", dest="adapt", action="store_const", const=False,
+                      help="freeze the trained readout during the test")
     p.set_defaults(func=cmd_esn_noise)
 
     p = esub.add_parser("anomaly-mcc", help="paper III-D / Fig. 6: spike-detection MCC heatmaps")

@@ -12,8 +12,9 @@ Protocol (ours, the paper gives no split)
 
     * :func:`esn_noise`: for each noise level n and repeat r, white Gaussian noise of standard
       deviation ``n * range(test signal)`` is added to the test input; both predictors make
-      one-step predictions from the reset state with the readout frozen (``adapt=False``, the
-      trained network as in the paper) and the NRMSE of eq. (16) is computed against the clean
+      one-step predictions from the reset state with the detector's configured online RLS
+      (``AnomalyConfig.adapt``, on by default and in flight; ``adapt=False`` freezes the trained
+      readout) and the NRMSE of eq. (16) is computed against the clean
       next sample (``nrmse``) and, for reference, against the noisy next sample
       (``nrmse_noisy_target``), each over the test segment after the first ``skip`` samples,
       normalised by the range of the target used; the mean over the repeats is returned.
@@ -91,10 +92,11 @@ def _split(Y: np.ndarray, train_frac: float, cfg: AnomalyConfig):
 
 def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int = 5, seed: int = 0,
               cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 300,
-              adapt: bool = False) -> dict:
+              adapt: bool | None = None) -> dict:
     """Paper III-C / Fig. 5. Returns ``{"noise": [...], "nrmse": {esn|lpf: {signal: [...]}},
     "nrmse_noisy_target": (same), "protocol": {...}}`` (means over ``repeats``)."""
     cfg = cfg or AnomalyConfig()
+    adapt = cfg.adapt if adapt is None else bool(adapt)
     levels = np.round(np.arange(0, 101) * 0.01, 10) if noise_levels is None else np.asarray(noise_levels, float)
     Y = _stack(signals)
     train, test = _split(Y, train_frac, cfg)
