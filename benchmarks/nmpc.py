@@ -18,7 +18,12 @@ import os
 import sys
 import time
 
-import numpy as np
+# One core for both solvers: no BLAS/OpenMP worker threads (IPOPT's linear algebra would otherwise
+# leave spinning workers on the pinned core). Set before numpy / casadi load their libraries.
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
