@@ -54,11 +54,10 @@ def test_lockstep_udp_flight_matches_in_process_flight(tmp_path):
     Remaining differences: LOCAL_POSITION_NED arrives at 50 Hz live (every step in-process) and
     the measurement crosses the MAVLink float32 fields and the frame conversions twice.
 
-    The issue asks for 10 %. Measured: 7.4 % with the NMPC before its epigraph reformulation,
-    11-15 % after it (live 0.087-0.096 m over repeated runs against 0.079 m in-process; the
-    in-process value does not change with 50 Hz position rows, 0.080 m). The live flight varies
-    from run to run, so some input to it still depends on wall-clock timing; until that is found
-    this test holds the live flight to 20 %, and the gap is reported as open in the issue."""
+    Measured: live 0.0868 m against 0.0843 m in-process (3.0 %), the same to the digit over five
+    runs, two of them with two busy loops competing for the two cores. (Before the NMPC was driven
+    through NLopt's C API, live runs varied from 0.087 to 0.096 m against 0.079 m: a step that took
+    long enough let some wall-clock timing into the lockstep flight; see docs/companion.md.)"""
     rc, out = _fly_live(tmp_path, "app_lemniscate")
     s = json.loads((out / "summary.json").read_text())
     assert rc == 0, s
@@ -75,8 +74,8 @@ def test_lockstep_udp_flight_matches_in_process_flight(tmp_path):
     err = a["x"][m][:, [6, 8, 10]] - a["ref"][m][:, 1:]
     rmse_in = float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
     rmse_live = s["rmse_mission_m"]
-    print(f"mission RMSE live {rmse_live:.4f} m, in-process {rmse_in:.4f} m")
-    assert abs(rmse_live - rmse_in) <= 0.20 * rmse_in
+    print(f"mission RMSE live {rmse_live:.4f} m, in-process {rmse_in:.4f} m, timeout ticks {s['timeout_ticks']}")
+    assert abs(rmse_live - rmse_in) <= 0.10 * rmse_in
 
     # the logs: signals flushed, tlog readable by pymavlink with our reports in it
     sig = read_log(out / "signals.csv")
