@@ -98,6 +98,7 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
                 stop_process(p, grace=15.0)
     s = json.loads((out / "companion" / "summary.json").read_text()) if (out / "companion" / "summary.json").exists() else {}
     res.update({"exit_code": comp.returncode, "end": s.get("end"), "rmse_mission_m": s.get("rmse_mission_m"),
+                "estimate_age_ms": s.get("estimate_age_ms"), "fusion_lag_ms": s.get("fusion_lag_ms"), "late_rows": s.get("late_rows"),
                 "ticks": s.get("ticks"), "timeout_ticks": s.get("timeout_ticks"),
                 "deadline_miss_rate": s.get("deadline_miss_rate"), "fallbacks": s.get("fallbacks"),
                 "stale_rows": s.get("measurement", {}).get("stale_attitude_rows"),
@@ -158,7 +159,8 @@ def main(argv=None) -> int:
         print(f"[link] loss {loss:.0%} jitter {jit:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
               f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
         rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks",
-                                          "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows")})
+                                          "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows",
+                                          "estimate_age_ms", "fusion_lag_ms", "late_rows")})
     clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["jitter_ms"] == 0
              and r["rmse_mission_m"] is not None]
     base = float(np.mean(clean)) if clean else math.nan

@@ -137,3 +137,54 @@ def test_config_validation_names_the_key(tmp_path):
     with pytest.raises(ConfigError, match="output"):
         load_companion_config(f)
     assert CompanionConfig().period_s == 0.01
+
+
+def _att(t, roll=0.0):
+    from companion.app.link import Attitude
+
+    return Attitude(t, roll, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def _pos(t, x=0.0):
+    from companion.app.link import LocalPosition
+
+    return LocalPosition(t, x, 0.0, -1.0, 0.0, 0.0, 0.0)
+
+
+def test_rows_out_of_order_are_fused_in_time_order():
+    """Jittered arrival: samples become rows at their own timestamps; complete rows go at once,
+    incomplete ones after the lag; rows behind a handed-out one are late and counted."""
+    a = MeasurementAssembler()
+    a.pos_interval_ms = 20.0
+    a.on_attitude(_att(1000), 1.000)
+    a.on_position(_pos(1000), 1.000)
+    assert [t for t, _ in a.take_rows(1000.0, 5.0)] == [1000]
+    # 1010 (no position due) and 1020 (position due) arrive in reverse order, 1020's position late
+    a.on_attitude(_att(1020, 0.02), 1.021)
+    a.on_attitude(_att(1010, 0.01), 1.024)
+    rows = a.take_rows(1024.0, 5.0)
+    assert [t for t, _ in rows] == [1010]  # 1020 waits for its position
+    assert rows[0][1][0] == pytest.approx(0.01) and np.isnan(rows[0][1][6])
+    a.on_position(_pos(1020, 2.0), 1.027)
+    rows = a.take_rows(1027.0, 5.0)
+    assert [t for t, _ in rows] == [1020] and rows[0][1][0] == pytest.approx(0.02)
+    assert rows[0][1][6] == pytest.approx(2.0)  # NED x -> core x
+    # a lost position: row 1040 goes without it once older than the lag
+    a.on_attitude(_att(1030), 1.031)
+    a.on_attitude(_att(1040), 1.041)
+    assert [t for t, _ in a.take_rows(1041.0, 5.0)] == [1030]
+    assert [t for t, _ in a.take_rows(1046.0, 5.0)] == [1040]
+    # a sample for an instant already fused is late
+    a.on_attitude(_att(1035), 1.050)
+    assert a.counters["late_rows"] == 1 and a.take_rows(1050.0, 5.0) == []
+
+
+def test_clock_estimate_uses_the_least_delayed_samples():
+    a = MeasurementAssembler()
+    rng = np.random.default_rng(0)
+    for k in range(400):  # autopilot clock = wall + 5 s; one-way delays 1..21 ms
+        t_ms = 5000 + 10 * k
+        a.on_attitude(_att(t_ms), (t_ms - 5000) / 1000.0 + 0.001 + rng.uniform(0, 0.020))
+    now = (5000 + 10 * 399 - 5000) / 1000.0 + 0.030
+    assert a.ap_now_ms(now) == pytest.approx(5000 + 10 * 399 + 30 - 1, abs=1.5)
+    assert 15.0 < a.delay_spread_p95_ms < 21.0

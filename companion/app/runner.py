@@ -189,10 +189,11 @@ class Companion:
         self.hold_u = None
         self.signal_received: int | None = None
         self.stats = dict(ticks=0, timeout_ticks=0, deadline_misses=0, fallbacks=0, setpoints=0,
-                          statustexts=0)
+                          statustexts=0, late_rows=0)
         self.latency_ms = RunningStats()  # bounded: an hour of steps costs what a second does
         self.compute_ms = RunningStats()
         self.solve_ms = RunningStats()
+        self.age_ms = RunningStats()  # autopilot time of the command minus that of the newest fused row
         self.health = HealthMonitor(est, cfg.log.health_s, cfg.log.cov_check_every)
         self._err2, self._err_n = 0.0, 0  # mission position error (measured), online
         self._theta_last = None
@@ -352,6 +353,11 @@ class Companion:
         else:  # realtime: the autopilot's clock runs with the wall
             rx = max(r for r in (self.meas.att_rx, self.meas.pos_rx) if r is not None)
             self.ap_ms = max(self.ap_ms, self.meas.latest_ms + (time.monotonic() - rx) * 1000.0)
+        if self.clock != "lockstep" and trigger == "attitude":
+            # the least-delayed samples give the clock; a late ATTITUDE does not set it back
+            est = self.meas.ap_now_ms(time.monotonic())
+            if est is not None:
+                self.ap_ms = max(self.ap_ms, est)
         if self.t0_ms is not None:
             self.t = (self.ap_ms - self.t0_ms) / 1000.0
 
@@ -512,15 +518,18 @@ class Companion:
     # ------------------------------------------------------------------ flight
     def _start_flight(self, x0: np.ndarray) -> None:
         s = self.cfg.sequence
-        self.t0_ms = self.ap_ms
-        self.t = 0.0
+        # t = 0 at the autopilot time of the sample x0 comes from: the estimator's time grid
+        self.t0_ms = float(self.meas.att.time_boot_ms) if self.meas.att is not None else self.ap_ms
+        self.t = (self.ap_ms - self.t0_ms) / 1000.0
+        self.meas.pos_interval_ms = self._pos_interval_ms()
+        self.meas.drop_rows()
         self.plan = FlightPlan(self.mission, self.duration, x0[[6, 8, 10]], float(x0[4]),
                                takeoff_speed_mps=s.takeoff_speed_mps, takeoff_min_s=s.takeoff_min_s,
                                settle_s=s.settle_s, land_speed_mps=s.land_speed_mps, land_below_m=s.land_below_m)
         self.pipe.trajectory = self.plan
         x0 = x0.copy()
         x0[[7, 9, 11]] = 0.0  # on the ground
-        self.pipe.reset(x0)
+        self.pipe.reset(x0, t=0.0)
         self.phase = "flying"
         self.event("takeoff", f"armed: taking off, mission {self.scn.name} {self.duration:.0f} s from "
                    f"t = {self.plan.t_mission:.1f} s, landing at {self.plan.t_land:.1f} s",
@@ -606,13 +615,8 @@ class Companion:
                 self._hold_since = self.ap_ms
                 self.event("stale", f"telemetry stale (attitude {att_age:.0f} ms, position {pos_age:.0f} ms): "
                            f"holding the last command", severity=SEV.MAV_SEVERITY_WARNING)
-            y, _, _ = self.meas.take()
+            y = self._fuse()  # rows that do arrive are still fused (the estimator predicts the gap)
             self._send(self.last_u)
-            if self.est is not None:  # predict only (fresh rows, if any, still update): keeps its clock
-                try:
-                    self.est.step(y, self.last_u, np.asarray(self.est_cfg.r_diag, float))
-                except ValueError:
-                    pass
             self._log_row(y, None, tick_start, trig)
             if self.ap_ms - self._hold_since >= fs.hold_s * 1000.0:
                 self.event("failsafe_stale", f"telemetry stale for {fs.stale_s + fs.hold_s:.2f} s: commanding AUTO.LAND",
@@ -622,14 +626,14 @@ class Companion:
         if self.phase == "hold":
             self.phase = "flying"
             self.event("telemetry_back", "telemetry fresh again: resuming", severity=SEV.MAV_SEVERITY_INFO)
-        y, _, _ = self.meas.take()
+        y = self._fuse()
         t = self.t
         if self.clock == "lockstep":
             budget = math.inf
         else:
             used = (time.monotonic() - tick_start) * 1000.0
             budget = max(0.5, self.period * 1000.0 - used - cfg.deadline.margin_ms)
-        out = self.pipe.step(t, y, budget_ms=budget)
+        out = self.pipe.command(t, budget_ms=budget)
         res = out.result
         fallback = not res.usable
         # --- estimator health
@@ -660,13 +664,37 @@ class Companion:
         if self.cfg.output == "rates":
             # the autopilot allocates [T, tau] with its pseudo-inverse: the thrusts the motors get
             # are the projection of ours onto the allocation's row space (what the estimator is told)
-            self.pipe.u_applied = np.clip(self._proj @ u, self.model.u_min, self.model.u_max)
+            self.pipe.set_applied(np.clip(self._proj @ u, self.model.u_min, self.model.u_max))
         self.last_u = u
         if fallback:
             self.stats["fallbacks"] += 1
         self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
         self._report(out, y)
         return self._landing_check(y)
+
+    def _fuse(self) -> np.ndarray:
+        """Fuse the time-stamped rows that are ready (lockstep: every row up to now; real time:
+        complete rows, and the others once older than the link's delay spread). Returns the newest
+        value of each channel among them (NaN where none), for the log and the reports."""
+        tel = self.cfg.telemetry
+        lag = 0.0 if self.clock == "lockstep" else min(tel.fusion_lag_max_ms, max(
+            tel.fusion_lag_min_ms, self.meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
+        y = np.full(9, np.nan)
+        for t_ms, row in self.meas.take_rows(self.ap_ms, lag):
+            t = (t_ms - self.t0_ms) / 1000.0
+            if not self.pipe.observe(t, row):
+                self.stats["late_rows"] += 1
+                continue
+            ok = np.isfinite(row)
+            y[ok] = row[ok]
+            if ok[6] and self.plan is not None and self.plan.phase(t) == "mission":
+                e = row[6:9] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
+                self._err2 += float(e @ e)
+                self._err_n += 1
+        self.meas.take()  # keeps take()'s freshness bookkeeping (and counters) in step
+        if self.pipe.t_est is not None:
+            self.age_ms.add(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
+        return y
 
     def _landing_check(self, y) -> End | None:
         s = self.cfg.sequence
@@ -737,10 +765,6 @@ class Companion:
         u = self.last_u if u_sent is None else u_sent
         ref = self.plan.sample(self.t) if self.plan is not None else np.full(4, np.nan)
         code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self.plan.phase(self.t), 0)
-        if code == PHASE_CODES["mission"] and np.all(np.isfinite(y[6:9])):
-            e = y[6:9] - ref[1:4]
-            self._err2 += float(e @ e)
-            self._err_n += 1
         self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
                         *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
                         int(miss), int(fallback)])
@@ -756,7 +780,8 @@ class Companion:
              "flight_s": float(self.t) if math.isfinite(self.t) else 0.0, **self.stats,
              "deadline_miss_rate": self.stats["deadline_misses"] / max(1, self.stats["ticks"]),
              "solve_ms": stats(self.solve_ms), "compute_ms": stats(self.compute_ms),
-             "latency_ms": stats(self.latency_ms), "pipeline_fallbacks": self.pipe.n_fallback,
+             "latency_ms": stats(self.latency_ms), "estimate_age_ms": stats(self.age_ms),
+             "fusion_lag_ms": self.meas.delay_spread_p95_ms, "pipeline_fallbacks": self.pipe.n_fallback,
              "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
              "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},
              "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.est_kind,

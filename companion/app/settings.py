@@ -95,6 +95,14 @@ class Security(_Frozen):
         return v
 
 
+class TelemetrySettings(_Frozen):
+    """Fusion of time-stamped samples in real time (lockstep fuses every row at once)."""
+
+    fusion_lag_min_ms: NonNegFloat = 2.0  # an incomplete row waits at least this long
+    fusion_lag_max_ms: PosFloat = 40.0  # ... and at most this long
+    fusion_lag_margin_ms: NonNegFloat = 1.0  # added to the link's 95th-percentile delay spread
+
+
 class CompanionConfig(_Frozen):
     connect: str = "udpin:0.0.0.0:14540"
     output: Literal["motors", "rates"] = "motors"
@@ -115,6 +123,7 @@ class CompanionConfig(_Frozen):
     thrust_curve: ThrustCurve = ThrustCurve()
     sequence: Sequence = Sequence()
     failsafe: Failsafe = Failsafe()
+    telemetry: TelemetrySettings = TelemetrySettings()
     rates: RatesSettings = RatesSettings()
     deadline: Deadline = Deadline()
     report: Report = Report()

@@ -6,11 +6,19 @@ returns the 9-channel measurement of one control step: rows from a sample not us
 filled, the others are NaN (the estimator predicts them), so a 50 Hz position stream under a
 100 Hz loop gives a position update every other step and a stale stream gives none. Samples that
 go back in time, repeat a timestamp or carry non-finite numbers are dropped and counted.
+
+In flight the assembler also keeps the samples as time-stamped rows (:meth:`take_rows`), so that
+a sample that arrives late or out of order over a jittery link is fused at its own time by
+:meth:`companion.core.pipeline.FTCPipeline.observe`. A row is handed out when it is complete (its
+attitude, and its position when one is due at that instant) or when it is older than the fusion
+lag: the 95th percentile of the one-way delay spread seen on the link, within configured bounds.
+The autopilot's clock is estimated from the samples with the smallest delay (:meth:`ap_now_ms`),
+as PX4's timesync does with round trips.
 """
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,6 +89,14 @@ class MeasurementAssembler:
         self.counters: Counter = Counter()
         self.new_attitude = False  # set on a new ATTITUDE, cleared by take()
         self._jump = {"attitude": None, "position": None}  # a far-ahead timestamp waiting for confirmation
+        # time-stamped rows for in-flight fusion
+        self.rows: dict[int, np.ndarray] = {}
+        self.fused_ms = -1  # rows at or before this time are no longer wanted
+        self.pos_interval_ms = 20.0
+        self._offset_ms: float | None = None  # arrival (monotonic ms) - autopilot time, minimum-delay
+        self._spread: deque = deque(maxlen=400)  # delay above the minimum, per sample [ms]
+        self._lag_ms = 0.0
+        self._n_clock = 0
 
     def _time_ok(self, kind: str, prev, t_ms: int) -> bool:
         """New, and not far ahead of the previous sample unless a second sample confirms the jump
@@ -111,10 +127,14 @@ class MeasurementAssembler:
         if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
             self.counters["implausible_attitude"] += 1
             return
+        self._clock(a.time_boot_ms, now)
         if not self._time_ok("attitude", self.att, a.time_boot_ms):
+            if self.att is not None and a.time_boot_ms < self.att.time_boot_ms:
+                self._row_attitude(a)  # late, out of order: still a measurement of its own instant
             return
         self.att, self.att_rx = a, now
         self.new_attitude = True
+        self._row_attitude(a)
 
     def on_position(self, p: LocalPosition, now: float) -> None:
         if not all(math.isfinite(v) for v in (p.x, p.y, p.z, p.vx, p.vy, p.vz)):
@@ -123,9 +143,85 @@ class MeasurementAssembler:
         if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
             self.counters["implausible_position"] += 1
             return
+        self._clock(p.time_boot_ms, now)
         if not self._time_ok("position", self.pos, p.time_boot_ms):
+            if self.pos is not None and p.time_boot_ms < self.pos.time_boot_ms:
+                self._row_position(p)
             return
         self.pos, self.pos_rx = p, now
+        self._row_position(p)
+
+    # -- time-stamped rows (in flight)
+    def _row(self, t_ms: int) -> np.ndarray | None:
+        if t_ms <= self.fused_ms:
+            self.counters["late_rows"] += 1
+            return None
+        r = self.rows.get(t_ms)
+        if r is None:
+            if len(self.rows) >= 200:  # nobody is taking rows (not flying): keep the newest
+                del self.rows[min(self.rows)]
+            r = self.rows[t_ms] = np.full(9, np.nan)
+        return r
+
+    def _row_attitude(self, a: Attitude) -> None:
+        r = self._row(a.time_boot_ms)
+        if r is None or math.isfinite(r[0]):
+            return
+        phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
+        psi = unwrap_to(psi, self._psi)
+        self._psi = psi
+        phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
+        r[0:6] = (phi, phid, theta, thetad, psi, psid)
+
+    def _row_position(self, p: LocalPosition) -> None:
+        r = self._row(p.time_boot_ms)
+        if r is None or math.isfinite(r[6]):
+            return
+        r[6:9] = ned_to_core([p.x, p.y, p.z])
+
+    def _clock(self, t_ms: int, now: float) -> None:
+        """Minimum-delay estimate of the autopilot clock offset, and the delay spread."""
+        d = now * 1000.0 - t_ms
+        if self._offset_ms is None or d < self._offset_ms or d - self._offset_ms > 500.0:
+            self._offset_ms = d  # a faster sample (or a clock step: re-anchor)
+        else:
+            self._offset_ms += 0.002  # creep up 0.2 ms/s at 100 Hz: follows clock drift
+        self._spread.append(d - self._offset_ms)
+        self._n_clock += 1
+        if self._n_clock % 50 == 0:
+            self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+
+    def ap_now_ms(self, now: float) -> float | None:
+        """The autopilot's clock now (monotonic ``now``), from the least-delayed samples."""
+        return None if self._offset_ms is None else now * 1000.0 - self._offset_ms
+
+    @property
+    def delay_spread_p95_ms(self) -> float:
+        return self._lag_ms
+
+    def take_rows(self, now_ms: float, lag_ms: float) -> list[tuple[int, np.ndarray]]:
+        """Rows to fuse now, oldest first: each complete one (attitude, and position if one is
+        due at its time) and each older than ``now_ms - lag_ms``, up to the first row that is
+        neither. Rows behind a handed-out one are dropped later as late."""
+        out = []
+        for t in sorted(self.rows):
+            r = self.rows[t]
+            due = False
+            if self.pos is not None:  # on the position stream's grid
+                k = (t - self.pos.time_boot_ms) / self.pos_interval_ms
+                due = abs(k - round(k)) * self.pos_interval_ms < 0.5
+            complete = math.isfinite(r[0]) and (math.isfinite(r[6]) or not due)
+            if not (complete or t <= now_ms - lag_ms):
+                break
+            out.append((t, self.rows.pop(t)))
+            self.fused_ms = t
+        return out
+
+    def drop_rows(self) -> None:
+        """Outside flight: forget the buffered rows up to the newest sample."""
+        self.rows.clear()
+        if self.latest_ms is not None:
+            self.fused_ms = self.latest_ms
 
     # -- queries
     @property

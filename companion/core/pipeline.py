@@ -6,12 +6,17 @@
     4. apply the first move
 
 The pipeline is pure: no clock, no I/O. The in-process experiments and the MAVLink companion
-both drive this same object. It never returns a non-finite or out-of-range command: a failed or
+both drive this same object. :meth:`FTCPipeline.step` is one period with a measurement of that
+instant (in-process, lockstep). Over a real link measurements arrive late, irregularly and out of
+order; there :meth:`FTCPipeline.observe` fuses each time-stamped row at its own time (predicting
+through the gap with the commands that were applied in it) and :meth:`FTCPipeline.command`
+plans from the estimate predicted forward to the time of the command. It never returns a non-finite or out-of-range command: a failed or
 invalid step yields the NMPC fallback (hover trim corrected by the fault estimate) and says so.
 """
 from __future__ import annotations
 
 import copy
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -106,6 +111,11 @@ class FTCPipeline:
         self.n_anomalies = 0
         self.excite = Excitation(self.nmpc.cfg.excitation, n, self.model.dt)
         self.u_applied = self.u_prev.copy()
+        self.flags = np.zeros(NY, dtype=bool)
+        self.t_est: float | None = None  # time of the estimate (observe/command); None: step() only
+        self._u_log: deque = deque(maxlen=256)  # (t, u) of the commands, for observe's prediction
+        self.n_late_rows = 0  # rows not newer than the estimate (dropped by observe)
+        self._nan_row = np.full(NY, np.nan)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -120,14 +130,83 @@ class FTCPipeline:
             est.reset(x)
             est.step(y, self.u_prev, self.r_nominal)
 
-    def reset(self, x0: np.ndarray, u0: np.ndarray | None = None) -> None:
+    def reset(self, x0: np.ndarray, u0: np.ndarray | None = None, t: float | None = None) -> None:
+        """Start from state x0 (at time t, for :meth:`observe`), with the command u0 applied."""
         self.x_hat = np.asarray(x0, float).copy()
         self.u_prev = self.model.hover_thrust() if u0 is None else np.asarray(u0, float).copy()
         self.u_applied = self.u_prev.copy()
         self.theta_hat = np.zeros(self.model.n_motors)
         self.nmpc.reset(self.u_prev)
+        self.t_est = t
+        self._u_log.clear()
+        if t is not None:
+            self._u_log.append((t, self.u_applied.copy()))
         if self.estimator is not None:
             self.estimator.reset(self.x_hat)
+
+    # ------------------------------------------------------------------ asynchronous measurements
+    def _u_at(self, t: float) -> np.ndarray:
+        """The command acting over the step [t, t + dt): the latest one issued before t + dt.
+
+        A command issued inside a step acts over that step: the autopilot integrates each step
+        with the command it holds at the step's end (and in lockstep commands fall on the grid).
+        """
+        end = t + self.model.dt * (1.0 - 1e-6)
+        for tc, u in reversed(self._u_log):
+            if tc < end:
+                return u
+        return self._u_log[0][1] if self._u_log else self.u_applied
+
+    def observe(self, t: float, y: np.ndarray) -> bool:
+        """Fuse the measurement row ``y`` (9 channels, NaN = not measured) taken at time t.
+
+        The estimate is predicted from its own time to t in steps of dt with the commands that
+        were in force (rows with NaN, the last one carrying y), so a row that arrives late or
+        after a gap is fused where it belongs. A row not newer than the estimate (by at least
+        dt/2) is dropped, counted in ``n_late_rows``; returns whether it was fused.
+        """
+        if self.estimator is None:
+            raise ValueError("observe needs an estimator")
+        dt = self.model.dt
+        if self.t_est is None:
+            self.t_est = t - dt
+        k = int(round((t - self.t_est) / dt))
+        if k < 1:
+            self.n_late_rows += 1
+            return False
+        y = np.asarray(y, float)
+        flags, r_diag = self.detector.screen(y, self.r_nominal)
+        self.n_anomalies += int(flags.any())
+        for j in range(k):
+            x, th = self.estimator.step(y if j == k - 1 else self._nan_row, self._u_at(self.t_est + j * dt), r_diag)
+        self.t_est += k * dt
+        self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+        self.flags = flags
+        return True
+
+    def predicted_state(self, t: float) -> np.ndarray:
+        """The estimate predicted from its time to t with the model, the fault estimate and the
+        commands in force (the estimate itself when t is not later)."""
+        x = self.x_hat
+        if self.t_est is None:
+            return x
+        dt = self.model.dt
+        k = int(round((t - self.t_est) / dt))
+        for j in range(max(0, k)):
+            x = self.model.step(x, self._u_at(self.t_est + j * dt), self.theta_hat)
+        return x
+
+    def set_applied(self, u: np.ndarray) -> None:
+        """What the actuators were actually given for the last command (e.g. after the
+        autopilot's own allocation), for the estimator and the input-rate reference."""
+        u = np.asarray(u, float)
+        self.u_applied = self.u_prev = u
+        if self._u_log:
+            self._u_log[-1] = (self._u_log[-1][0], u)
+
+    def command(self, t: float, budget_ms: float | None = None) -> StepOutput:
+        """Plan at time t from the estimate predicted to t (after :meth:`observe`)."""
+        return self._plan(t, self.predicted_state(t), self.flags, budget_ms)
 
     def step(self, t: float, y: np.ndarray | None = None, x_true: np.ndarray | None = None,
              theta_true: np.ndarray | None = None, budget_ms: float | None = None) -> StepOutput:
@@ -144,9 +223,14 @@ class FTCPipeline:
             self.n_anomalies += int(flags.any())
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+            if self.t_est is not None:
+                self.t_est = t
+        return self._plan(t, self.x_hat, flags, budget_ms)
+
+    def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
-        res = self.nmpc.solve(self.x_hat, self.u_prev, self.theta_hat, ref, budget_ms)
+        res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms)
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
@@ -157,7 +241,8 @@ class FTCPipeline:
         # the excitation that reaches the estimator: settled errors 0.015 against 0.005).
         self.u_applied = u
         self.u_prev = u
-        return StepOutput(u=u, x_hat=self.x_hat, theta_hat=self.theta_hat, flags=flags, result=res)
+        self._u_log.append((t, u))
+        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res)
 
 
 __all__ = ["FTCPipeline", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]

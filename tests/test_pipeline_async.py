@@ -1,0 +1,87 @@
+"""Time-stamped fusion in the pipeline (observe / command): rows fused at their own time, late
+rows dropped, gaps predicted with the commands that were in force."""
+import copy
+
+import numpy as np
+import pytest
+
+from companion.config import load_controller, load_scenario
+from companion.core.nmpc import NMPC
+from companion.core.pipeline import FTCPipeline
+from companion.core.trajectories import make_trajectory
+from companion.experiments.flight import initial_state, make_detector, make_estimator
+from sim_bridge.physics import FaultSchedule, Plant
+
+
+def _setup(model, seed=3):
+    scn = load_scenario("lemniscate")
+    traj = make_trajectory(scn.reference)
+    x0 = initial_state(scn, traj)
+    plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.2, 6, 1.0), seed=seed, x0=x0)
+    est, est_cfg = make_estimator("aekf", model)
+    pipe = FTCPipeline(model, NMPC(model, load_controller("default")), traj, est, make_detector("none"),
+                       r_nominal=np.array(est_cfg.r_diag))
+    return plant, pipe, x0
+
+
+def model_vehicle():
+    from companion.config import load_vehicle
+
+    return load_vehicle()
+
+
+def test_observe_then_command_is_step(model):
+    """On the grid, observe + command is exactly step (the in-process and lockstep path)."""
+    plant, a, x0 = _setup(model)
+    b = copy.deepcopy(a)
+    a.reset(x0)
+    b.reset(x0, t=0.0)
+    for k in range(1, 60):
+        t = k * model.dt
+        y = plant.measure()
+        oa = a.step(t, y, budget_ms=float("inf"))
+        assert b.observe(t, y)
+        ob = b.command(t, budget_ms=float("inf"))
+        assert np.array_equal(oa.u, ob.u) and np.array_equal(oa.x_hat, ob.x_hat)
+        assert np.array_equal(oa.theta_hat, ob.theta_hat)
+        plant.step(oa.u, model.dt)
+
+
+def test_late_rows_are_dropped_and_gaps_predicted(model):
+    plant, p, x0 = _setup(model)
+    p.reset(x0, t=0.0)
+    ys = {}
+    for k in range(1, 40):
+        t = k * model.dt
+        ys[k] = plant.measure()
+        if k % 4 == 0:  # every fourth row arrives; the others are lost
+            assert p.observe(t, ys[k])
+        out = p.command(t, budget_ms=float("inf"))
+        plant.step(out.u, model.dt)
+    assert p.t_est == pytest.approx(36 * model.dt)
+    # an old row (before the estimate) is dropped and counted, the estimate untouched
+    x_before = p.x_hat.copy()
+    assert not p.observe(35 * model.dt, ys[35])
+    assert not p.observe(36 * model.dt, ys[36])  # the same instant again
+    assert p.n_late_rows == 2 and np.array_equal(p.x_hat, x_before)
+    # the command plans from the estimate predicted to its time (3 steps past t_est here)
+    x_pred = p.predicted_state(39 * model.dt)
+    assert not np.array_equal(x_pred, p.x_hat)
+    assert np.linalg.norm(x_pred[[6, 8, 10]] - plant.state[[6, 8, 10]]) < 0.05
+
+
+def test_a_gap_is_predicted_with_the_commands_in_force(model):
+    """A row three steps after the estimate: three filter steps, the first two without a
+    measurement, each with the command that acted over that step (issued inside it)."""
+    plant, p, x0 = _setup(model)
+    p.reset(x0, t=0.0)
+    est0 = copy.deepcopy(p.estimator)
+    us = [model.hover_thrust() + 0.01 * i for i in range(3)]
+    for i, u in enumerate(us):  # commands issued 3 ms into each step (a real-time tick)
+        p._u_log.append((i * model.dt + 0.003, u))
+    y = plant.measure()
+    assert p.observe(3 * model.dt, y)
+    nan = np.full(9, np.nan)
+    for i, u in enumerate(us):
+        x, th = est0.step(y if i == 2 else nan, u, p.r_nominal)
+    assert np.allclose(p.x_hat, x) and np.allclose(p.theta_hat, np.clip(th, 0, 1))
