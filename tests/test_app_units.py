@@ -43,21 +43,21 @@ def test_flight_plan_phases_and_continuity():
 def test_measurement_freshness_and_timestamps():
     X = np.array([0.1, 0.2, -0.05, 0.1, 0.3, -0.2, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0])
     d = px4_from_state(X)
-    a = MeasurementAssembler()
+    a = MeasurementAssembler()  # arrival times: the autopilot clock, no delay
     att = lambda ms: Attitude(ms, d["roll"], d["pitch"], d["yaw"], d["rollspeed"], d["pitchspeed"], d["yawspeed"])
     pos = lambda ms: LocalPosition(ms, *d["pos_ned"], 0.0, 0.0, 0.0)
-    a.on_attitude(att(10), 0.0)
-    a.on_position(pos(10), 0.0)
+    a.on_attitude(att(10), 0.010)
+    a.on_position(pos(10), 0.010)
     y, fa, fp = a.take()
     assert fa and fp and np.allclose(y, X[[0, 1, 2, 3, 4, 5, 6, 8, 10]], atol=1e-9)
     y, fa, fp = a.take()  # nothing new: every row NaN (the estimator predicts)
     assert not fa and not fp and np.all(np.isnan(y))
-    a.on_attitude(att(20), 0.0)
+    a.on_attitude(att(20), 0.020)
     y, fa, fp = a.take()  # attitude fresh, position not (a slower stream)
     assert fa and not fp and np.all(np.isfinite(y[:6])) and np.all(np.isnan(y[6:]))
-    a.on_attitude(att(15), 0.0)  # back in time
-    a.on_attitude(Attitude(30, math.nan, 0, 0, 0, 0, 0), 0.0)  # NaN on the wire
-    a.on_position(LocalPosition(40, math.inf, 0, 0, 0, 0, 0), 0.0)
+    a.on_attitude(att(15), 0.021)  # back in time
+    a.on_attitude(Attitude(30, math.nan, 0, 0, 0, 0, 0), 0.030)  # NaN on the wire
+    a.on_position(LocalPosition(40, math.inf, 0, 0, 0, 0, 0), 0.040)
     assert a.att.time_boot_ms == 20 and a.pos.time_boot_ms == 10
     assert a.counters["old_attitude"] == 1 and a.counters["nonfinite_attitude"] == 1
     assert a.counters["nonfinite_position"] == 1
@@ -188,3 +188,22 @@ def test_clock_estimate_uses_the_least_delayed_samples():
     now = (5000 + 10 * 399 - 5000) / 1000.0 + 0.030
     assert a.ap_now_ms(now) == pytest.approx(5000 + 10 * 399 + 30 - 1, abs=1.5)
     assert 15.0 < a.delay_spread_p95_ms < 21.0
+
+
+def test_samples_that_do_not_fit_the_clock_are_dropped():
+    """A forged or corrupt timestamp (here 1-2 s ahead or behind, within the jump rule) does not
+    move the clock or enter the rows; a real clock step is followed after CLOCK_CONFIRM samples."""
+    a = MeasurementAssembler()
+    for k in range(50):
+        a.on_attitude(_att(5000 + 10 * k), 0.001 * (10 * k) + 0.001)
+    now = 0.001 * 490 + 0.001
+    before = a.ap_now_ms(now)
+    a.on_attitude(_att(5490 + 1500), now)  # 1.5 s in the future
+    a.on_attitude(_att(5490 - 1200), now)  # 1.2 s in the past
+    assert a.counters["clock_outliers"] == 2 and a.ap_now_ms(now) == pytest.approx(before)
+    assert max(a.rows) <= 5490
+    # the autopilot's clock steps by +10 s: followed after CLOCK_CONFIRM agreeing samples
+    for k in range(a.CLOCK_CONFIRM):
+        a.on_attitude(_att(15500 + 10 * k), now + 0.010 * (k + 1))
+    assert a.counters["clock_reanchored"] == 1
+    assert a.ap_now_ms(now + 0.010 * a.CLOCK_CONFIRM) == pytest.approx(15500 + 10 * (a.CLOCK_CONFIRM - 1), abs=1)

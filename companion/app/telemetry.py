@@ -79,6 +79,9 @@ class MeasurementAssembler:
     MAX_VEL = 1e3  # m/s
     MAX_JUMP_MS = 3000  # a timestamp further ahead than this is held until a second sample confirms it
     CONFIRM_MS = 1000  # ... by following it within this much
+    CLOCK_EARLY_MS = 5.0  # a sample may arrive at most this much before the clock allows
+    CLOCK_LATE_MS = 500.0  # ... and at most this much after (older: not a live sample)
+    CLOCK_CONFIRM = 10  # agreeing samples needed to move the clock anchor
 
     def __init__(self):
         self.att: Attitude | None = None
@@ -97,6 +100,7 @@ class MeasurementAssembler:
         self._spread: deque = deque(maxlen=400)  # delay above the minimum, per sample [ms]
         self._lag_ms = 0.0
         self._n_clock = 0
+        self._anchors: list = []  # [offset, count, first seen] of candidate new clock anchors
 
     def _time_ok(self, kind: str, prev, t_ms: int) -> bool:
         """New, and not far ahead of the previous sample unless a second sample confirms the jump
@@ -127,7 +131,8 @@ class MeasurementAssembler:
         if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
             self.counters["implausible_attitude"] += 1
             return
-        self._clock(a.time_boot_ms, now)
+        if not self._clock(a.time_boot_ms, now):
+            return
         if not self._time_ok("attitude", self.att, a.time_boot_ms):
             if self.att is not None and a.time_boot_ms < self.att.time_boot_ms:
                 self._row_attitude(a)  # late, out of order: still a measurement of its own instant
@@ -143,7 +148,8 @@ class MeasurementAssembler:
         if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
             self.counters["implausible_position"] += 1
             return
-        self._clock(p.time_boot_ms, now)
+        if not self._clock(p.time_boot_ms, now):
+            return
         if not self._time_ok("position", self.pos, p.time_boot_ms):
             if self.pos is not None and p.time_boot_ms < self.pos.time_boot_ms:
                 self._row_position(p)
@@ -179,17 +185,43 @@ class MeasurementAssembler:
             return
         r[6:9] = ned_to_core([p.x, p.y, p.z])
 
-    def _clock(self, t_ms: int, now: float) -> None:
-        """Minimum-delay estimate of the autopilot clock offset, and the delay spread."""
+    def _clock(self, t_ms: int, now: float) -> bool:
+        """Minimum-delay estimate of the autopilot clock offset, and the delay spread. Returns
+        False for a sample whose timestamp does not fit the clock (arriving more than
+        CLOCK_EARLY_MS before the least-delayed samples allow, or CLOCK_LATE_MS after): a corrupt
+        or forged timestamp; such samples are dropped. A new anchor needs CLOCK_CONFIRM samples
+        that agree within 50 ms of each other (a clock step of the autopilot, or a wrong first
+        anchor)."""
         d = now * 1000.0 - t_ms
-        if self._offset_ms is None or d < self._offset_ms or d - self._offset_ms > 500.0:
-            self._offset_ms = d  # a faster sample (or a clock step: re-anchor)
+        off = self._offset_ms
+        if off is not None and off - self.CLOCK_EARLY_MS <= d <= off + self.CLOCK_LATE_MS:
+            if d < off:
+                self._offset_ms = d  # a faster sample
+            else:
+                self._offset_ms += 0.002  # creep up 0.2 ms/s at 100 Hz: follows clock drift
+            self._spread.append(d - self._offset_ms)
+            self._n_clock += 1
+            if self._n_clock % 50 == 0:
+                self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+            return True
+        if off is None:
+            self._offset_ms = d
+            return True
+        self.counters["clock_outliers"] += 1
+        cands = [c for c in self._anchors if now - c[2] <= 1.0][-7:]  # clusters seen in the last second
+        for c in cands:
+            if abs(d - c[0]) <= 50.0:
+                c[0], c[1] = min(c[0], d), c[1] + 1
+                if c[1] >= self.CLOCK_CONFIRM:
+                    self._offset_ms = c[0]
+                    cands = []
+                    self._spread.clear()
+                    self.counters["clock_reanchored"] += 1
+                break
         else:
-            self._offset_ms += 0.002  # creep up 0.2 ms/s at 100 Hz: follows clock drift
-        self._spread.append(d - self._offset_ms)
-        self._n_clock += 1
-        if self._n_clock % 50 == 0:
-            self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+            cands.append([d, 1, now])
+        self._anchors = cands
+        return False
 
     def ap_now_ms(self, now: float) -> float | None:
         """The autopilot's clock now (monotonic ``now``), from the least-delayed samples."""
