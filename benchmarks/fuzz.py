@@ -8,7 +8,8 @@ whether the flight continued, loop rate (ATTITUDE rate seen by the pilot; nomina
 ``nan_setpoints_seen`` (the simulator's count of received setpoints with a NaN/inf field: here the
 fuzzer's own, all of which must have been dropped) and the simulator's counters.
 
-``--target companion``: ``companion run`` against a simulator (lockstep by default), with the fuzz
+``--target companion``: ``companion run`` against a simulator (real time by default, so the loop
+rate is the 100 Hz control rate; ``--clock lockstep`` measures steps per wall second), with the fuzz
 stream (profile ``to_companion``: telemetry with NaN/inf/extreme values impersonating the
 autopilot, 1/1, unsigned) injected into the companion's port from takeoff on; the flight must go
 on and complete (landed, disarmed, exit 0). Here ``nan_setpoints_seen`` counts NaN setpoints the
@@ -191,7 +192,9 @@ def main(argv=None) -> int:
     p.add_argument("--signing", action="store_true", help="signing on (simulator; companion target: both), "
                    "the fuzzer has no key")
     p.add_argument("--scenario", default="app_hover", help="companion target: scenario to fly")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep", help="companion target: clocks")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="realtime",
+                   help="companion target: clocks (realtime: the 100 Hz loop whose rate is the target; lockstep: "
+                        "steps per wall second are then bounded by the CPU the flood leaves)")
     p.add_argument("--mission-s", type=float, default=None,
                    help="companion target: mission length [simulated s] (default: outlasts the fuzzing)")
     p.add_argument("--json", action="store_true", help="print the result as JSON (default: also JSON)")

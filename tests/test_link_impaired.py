@@ -19,9 +19,10 @@ def clean(tmp_path_factory):
 
 
 def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
-    """10 % loss both ways: the RMSE stays within 2x the clean link's; with 20 ms jitter on top
-    (uniform +-20 ms, clipped at 0) the companion keeps flying the lemniscate to the end (no
-    failsafe, no fallback); its RMSE is reported (see docs/reliability.md for the figures)."""
+    """10 % loss both ways, then 10 % loss with 20 ms jitter on top (uniform +-20 ms, clipped at
+    0): the companion flies the lemniscate to the end (no failsafe, no fallback) with the RMSE
+    within 2x the clean link's (issue 7). The jittered samples are fused at their own time
+    stamps (docs/companion.md); figures from longer flights in docs/reliability.md."""
     assert clean["end"] == "COMPLETED", clean
     loss = bench.fly_impaired(0.10, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "loss")
     assert loss["end"] == "COMPLETED" and loss["fallbacks"] == 0, loss
@@ -31,7 +32,8 @@ def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     assert jit["end"] == "COMPLETED" and jit["fallbacks"] == 0, jit
     print(f"RMSE clean {clean['rmse_mission_m']:.3f}, 10 % loss {loss['rmse_mission_m']:.3f}, "
           f"+ 20 ms jitter {jit['rmse_mission_m']:.3f} m")
-    assert jit["rmse_mission_m"] <= 4.0 * clean["rmse_mission_m"]
+    assert jit["rmse_mission_m"] <= 2.0 * clean["rmse_mission_m"]
+    assert jit["late_rows"] is not None and jit["fusion_lag_ms"] > 5.0  # the lag followed the jitter
 
 
 def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
