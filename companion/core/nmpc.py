@@ -93,6 +93,15 @@ def _softplus_sigmoid(z):
 
 
 @njit(cache=True)
+def _euler_pairs(X, i, o, acc, dt):
+    """Euler step of three (value, rate) pairs X[., o:o+6] from row i to i+1, rates' derivatives acc."""
+    for j in range(3):
+        k = o + 2 * j
+        X[i + 1, k] = X[i, k] + dt * X[i, k + 1]
+        X[i + 1, k + 1] = X[i, k + 1] + dt * acc[j]
+
+
+@njit(cache=True)
 def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
               horizon_soft, X, W, grad):
     """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
@@ -118,25 +127,13 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
     X[0, :] = x0
     for i in range(npred):  # attitude and body rates
         b = i if i < nc else nc - 1
-        aphi, ath, apsi = ang_acc(X[i, 1], X[i, 3], X[i, 5], W[b, 1], W[b, 2], W[b, 3], c)
-        X[i + 1, 0] = X[i, 0] + dt * X[i, 1]
-        X[i + 1, 1] = X[i, 1] + dt * aphi
-        X[i + 1, 2] = X[i, 2] + dt * X[i, 3]
-        X[i + 1, 3] = X[i, 3] + dt * ath
-        X[i + 1, 4] = X[i, 4] + dt * X[i, 5]
-        X[i + 1, 5] = X[i, 5] + dt * apsi
+        _euler_pairs(X, i, 0, ang_acc(X[i, 1], X[i, 3], X[i, 5], W[b, 1], W[b, 2], W[b, 3], c), dt)
     TR = np.empty((npred, 6))  # trig of X_0..X_{Np-1}, reused by the backward sweep
     for i in range(npred):
         trig(X[i], TR[i])
     for i in range(npred):  # positions and velocities
         b = i if i < nc else nc - 1
-        ax, ay, az = lin_acc(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0], c)
-        X[i + 1, 6] = X[i, 6] + dt * X[i, 7]
-        X[i + 1, 7] = X[i, 7] + dt * ax
-        X[i + 1, 8] = X[i, 8] + dt * X[i, 9]
-        X[i + 1, 9] = X[i, 9] + dt * ay
-        X[i + 1, 10] = X[i, 10] + dt * X[i, 11]
-        X[i + 1, 11] = X[i, 11] + dt * az
+        _euler_pairs(X, i, 6, lin_acc(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0], c), dt)
     J = 0.0
     for g in range(nc * n):
         grad[g] = 0.0
