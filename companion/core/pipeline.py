@@ -27,6 +27,9 @@ from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
 from companion.core.trajectories import Trajectory
 
 
+MAX_GAP_STEPS = 200  # observe() predicts through at most this many steps (the command log holds 256)
+
+
 class Estimator(Protocol):
     """What the pipeline needs of a state/fault estimator."""
 
@@ -174,6 +177,9 @@ class FTCPipeline:
         if k < 1:
             self.n_late_rows += 1
             return False
+        if k > MAX_GAP_STEPS:  # a long gap (the failsafes have long acted): bound this step's work
+            self.t_est += (k - MAX_GAP_STEPS) * dt
+            k = MAX_GAP_STEPS
         y = np.asarray(y, float)
         flags, r_diag = self.detector.screen(y, self.r_nominal)
         self.n_anomalies += int(flags.any())
