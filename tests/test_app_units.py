@@ -207,3 +207,15 @@ def test_samples_that_do_not_fit_the_clock_are_dropped():
         a.on_attitude(_att(15500 + 10 * k), now + 0.010 * (k + 1))
     assert a.counters["clock_reanchored"] == 1
     assert a.ap_now_ms(now + 0.010 * a.CLOCK_CONFIRM) == pytest.approx(15500 + 10 * (a.CLOCK_CONFIRM - 1), abs=1)
+
+
+def test_lockstep_clock_is_not_checked_against_the_wall():
+    """In lockstep the autopilot clock runs at whatever pace the steps go (here half the wall's):
+    with the check off (the runner's setting for lockstep) no sample is dropped; a real-time
+    check would drop them once the drift passes CLOCK_LATE_MS."""
+    for check, dropped in ((False, 0), (True, 1)):
+        a = MeasurementAssembler()
+        a.clock_check = check
+        for k in range(200):  # 2 s of autopilot time over 4 s of wall
+            a.on_attitude(_att(1000 + 10 * k), 0.020 * k)
+        assert (a.counters["clock_outliers"] > 0) == bool(dropped)

@@ -179,6 +179,8 @@ class Companion:
         self.link: Link | None = None
         self.out_enc = None
         self.clock = cfg.clock
+        # the autopilot clock follows the wall only in real time (a lockstep clock runs at any pace)
+        self.meas.clock_check = self.clock == "realtime"
         self.phase = "connect"
         self.t0_ms = None
         self.ap_ms = 0.0
@@ -377,6 +379,7 @@ class Companion:
                 hits += 1
             time.sleep(0.002)
         self.clock = "lockstep" if hits == 8 else "realtime"
+        self.meas.clock_check = self.clock == "realtime"
         self.event("clock", f"clock {self.clock} (probe {hits}/8)")
 
     # ------------------------------------------------------------------ outputs

@@ -101,6 +101,7 @@ class MeasurementAssembler:
         self._lag_ms = 0.0
         self._n_clock = 0
         self._anchors: list = []  # [offset, count, first seen] of candidate new clock anchors
+        self.clock_check = True  # False: a lockstep autopilot, whose clock does not follow the wall
 
     def _time_ok(self, kind: str, prev, t_ms: int) -> bool:
         """New, and not far ahead of the previous sample unless a second sample confirms the jump
@@ -192,6 +193,8 @@ class MeasurementAssembler:
         or forged timestamp; such samples are dropped. A new anchor needs CLOCK_CONFIRM samples
         that agree within 50 ms of each other (a clock step of the autopilot, or a wrong first
         anchor)."""
+        if not self.clock_check:
+            return True
         d = now * 1000.0 - t_ms
         off = self._offset_ms
         if off is not None and off - self.CLOCK_EARLY_MS <= d <= off + self.CLOCK_LATE_MS:
