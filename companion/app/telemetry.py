@@ -132,15 +132,12 @@ class MeasurementAssembler:
         if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
             self.counters["implausible_attitude"] += 1
             return
-        if not self._clock(a.time_boot_ms, now):
-            return
-        if not self._time_ok("attitude", self.att, a.time_boot_ms):
-            if self.att is not None and a.time_boot_ms < self.att.time_boot_ms:
-                self._row_attitude(a)  # late, out of order: still a measurement of its own instant
-            return
-        self.att, self.att_rx = a, now
-        self.new_attitude = True
-        self._row_attitude(a)
+        how = self._admit("attitude", self.att, a.time_boot_ms, now)
+        if how == "new":
+            self.att, self.att_rx = a, now
+            self.new_attitude = True
+        if how:
+            self._row_attitude(a)
 
     def on_position(self, p: LocalPosition, now: float) -> None:
         if not all(math.isfinite(v) for v in (p.x, p.y, p.z, p.vx, p.vy, p.vz)):
@@ -149,14 +146,20 @@ class MeasurementAssembler:
         if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
             self.counters["implausible_position"] += 1
             return
-        if not self._clock(p.time_boot_ms, now):
-            return
-        if not self._time_ok("position", self.pos, p.time_boot_ms):
-            if self.pos is not None and p.time_boot_ms < self.pos.time_boot_ms:
-                self._row_position(p)
-            return
-        self.pos, self.pos_rx = p, now
-        self._row_position(p)
+        how = self._admit("position", self.pos, p.time_boot_ms, now)
+        if how == "new":
+            self.pos, self.pos_rx = p, now
+        if how:
+            self._row_position(p)
+
+    def _admit(self, kind: str, prev, t_ms: int, now: float) -> str | None:
+        """"new" (the newest sample), "late" (older than the newest, out of order: still a
+        measurement of its own instant, for the rows) or None (dropped)."""
+        if not self._clock(t_ms, now):
+            return None
+        if self._time_ok(kind, prev, t_ms):
+            return "new"
+        return "late" if prev is not None and t_ms < prev.time_boot_ms else None
 
     # -- time-stamped rows (in flight)
     def _row(self, t_ms: int) -> np.ndarray | None:
