@@ -122,10 +122,18 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
         t_kill = time.monotonic()
         r.gcs.drain()
         land = r.wait_mode(LAND_MODE, 10)
+        land_s = time.monotonic() - t_kill
         assert land is not None, "simulator did not enter its LAND failsafe"
         assert time.monotonic() - t_kill < 1.0 + 2.0  # COM_OF_LOSS_T = 1 s (+ heartbeat period, load)
-        down = r.wait_mode(LAND_MODE, 20, armed=False)
-        assert down is not None, "simulator did not land and disarm"
+        # it lands and disarms 4-9 s after the kill here; one fresh-clone CI run saw no disarm within
+        # 20 s (not reproduced since, with cold caches or two busy loops): wait 30 s, say where it was
+        down = r.wait_mode(LAND_MODE, 30, armed=False)
+        print(f"LAND after {land_s:.2f} s, landed and disarmed after {time.monotonic() - t_kill:.2f} s")
+        if down is None:
+            hb = r.gcs.recv("HEARTBEAT", 2.0, cond=lambda m: m.get_srcComponent() == 1)
+            pos = r.gcs.recv("LOCAL_POSITION_NED", 2.0)
+            raise AssertionError(f"simulator did not land and disarm within 30 s: last heartbeat {hb}, "
+                                 f"position {pos}, simulator log {(tmp_path / 'sim.log').read_text()[-2000:]!r}")
         time.sleep(0.1)
         a = read_log(r.out / "signals.csv")
     assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0) and np.all(np.isfinite(a["u1"]))
