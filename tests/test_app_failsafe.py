@@ -125,14 +125,17 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
         land_s = time.monotonic() - t_kill
         assert land is not None, "simulator did not enter its LAND failsafe"
         assert time.monotonic() - t_kill < 1.0 + 2.0  # COM_OF_LOSS_T = 1 s (+ heartbeat period, load)
-        # it lands and disarms 4-9 s after the kill here; one fresh-clone CI run saw no disarm within
-        # 20 s (not reproduced since, with cold caches or two busy loops): wait 30 s, say where it was
-        down = r.wait_mode(LAND_MODE, 30, armed=False)
+        # Usually landed and disarmed 4-15 s after the kill. The NMPC's yaw limit cycle (+-1.3 rad,
+        # found late in this session; see the README's known limitations) can leave the vehicle
+        # spinning at the kill, and the simulator's own Land controller (no yaw-last
+        # desaturation) then climbs before it descends at MPC_LAND_SPEED: seen at 13.9 m, 30 s
+        # after the kill, still descending. The property is that it lands: wait 60 s.
+        down = r.wait_mode(LAND_MODE, 60, armed=False)
         print(f"LAND after {land_s:.2f} s, landed and disarmed after {time.monotonic() - t_kill:.2f} s")
         if down is None:
             hb = r.gcs.recv("HEARTBEAT", 2.0, cond=lambda m: m.get_srcComponent() == 1)
             pos = r.gcs.recv("LOCAL_POSITION_NED", 2.0)
-            raise AssertionError(f"simulator did not land and disarm within 30 s: last heartbeat {hb}, "
+            raise AssertionError(f"simulator did not land and disarm within 60 s: last heartbeat {hb}, "
                                  f"position {pos}, simulator log {(tmp_path / 'sim.log').read_text()[-2000:]!r}")
         time.sleep(0.1)
         a = read_log(r.out / "signals.csv")

@@ -50,8 +50,9 @@ def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
 def test_outage_beyond_com_of_loss_t_simulator_lands(tmp_path):
     """A 4 s outage: the companion goes stale, then link-lost (stops sending, exit 23); the
     simulator's own offboard-loss failsafe (COM_OF_LOSS_T 1 s) lands and disarms the vehicle."""
+    # land_wait_s 60: see test_sigkill_leaves_a_readable_log (the simulator's Land can climb first)
     r = bench.fly_impaired(0.0, 0.0, scenario="app_hover", duration_s=8, outage=(2.0, 4.0), out_dir=tmp_path,
-                           land_wait_s=20)
+                           land_wait_s=60)
     assert r["exit_code"] == 23 and r["end"] == "LINK_LOST", r
     assert "stale" in r["events"] and "link_lost" in r["events"]
     modes = r["sim_modes"]
