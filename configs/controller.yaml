@@ -8,7 +8,7 @@ presets:
   paper:
     horizon_np: 100
     horizon_nc: 1
-    q_tracking: [1.0, 10.0, 10.0, 10.0]
+    q_tracking: [5.0, 10.0, 10.0, 10.0]  # q_psi 1 let yaw limit-cycle at +-1.3 rad (README)
     r_rate: 0.1
     rho: 50.0
     state_constraint: first
@@ -18,7 +18,7 @@ presets:
   default:
     horizon_np: 100
     horizon_nc: 1
-    q_tracking: [1.0, 10.0, 10.0, 10.0]
+    q_tracking: [5.0, 10.0, 10.0, 10.0]  # q_psi 1 let yaw limit-cycle at +-1.3 rad (README)
     r_rate: 0.1
     rho: 50.0
     state_constraint: horizon

@@ -99,6 +99,8 @@ def test_closed_loop_lemniscate(model):
     assert not s["crashed"]
     assert s["rmse_xyz_m"] <= 0.3
     assert s["status_counts"]["failed"] == 0 and s["status_counts"]["invalid_input"] == 0
+    # yaw held too (q_psi = 1 had let it limit-cycle at +-1.3 rad while x y z tracked)
+    assert np.max(np.abs(res.arrays["x"][:, 4])) < 0.2
 
 
 def _problems(model, rng, n=12):
