@@ -54,8 +54,9 @@ def test_lockstep_udp_flight_matches_in_process_flight(tmp_path):
     Remaining differences: LOCAL_POSITION_NED arrives at 50 Hz live (every step in-process) and
     the measurement crosses the MAVLink float32 fields and the frame conversions twice.
 
-    Measured: live 0.0868 m against 0.0843 m in-process (3.0 %), the same to the digit over five
-    runs, two of them with two busy loops competing for the two cores. (Before the NMPC was driven
+    Measured: live 0.0745 m against 0.0729 m in-process (2.2 %; with the earlier yaw weight
+    q_psi = 1: 0.0868 against 0.0843 m, the same to the digit over five runs, two of them with two
+    busy loops competing for the two cores). (Before the NMPC was driven
     through NLopt's C API, live runs varied from 0.087 to 0.096 m against 0.079 m: a step that took
     long enough let some wall-clock timing into the lockstep flight; see docs/companion.md.)"""
     rc, out = _fly_live(tmp_path, "app_lemniscate")
