@@ -191,7 +191,7 @@ class Companion:
         self.hold_u = None
         self.signal_received: int | None = None
         self.stats = dict(ticks=0, timeout_ticks=0, deadline_misses=0, fallbacks=0, setpoints=0,
-                          statustexts=0, late_rows=0)
+                          statustexts=0)
         self.latency_ms = RunningStats()  # bounded: an hour of steps costs what a second does
         self.compute_ms = RunningStats()
         self.solve_ms = RunningStats()
@@ -685,8 +685,7 @@ class Companion:
         y = np.full(9, np.nan)
         for t_ms, row in self.meas.take_rows(self.ap_ms, lag):
             t = (t_ms - self.t0_ms) / 1000.0
-            if not self.pipe.observe(t, row):
-                self.stats["late_rows"] += 1
+            if not self.pipe.observe(t, row):  # late: counted by the pipeline (summary late_rows)
                 continue
             ok = np.isfinite(row)
             y[ok] = row[ok]
@@ -694,7 +693,7 @@ class Companion:
                 e = row[6:9] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
                 self._err2 += float(e @ e)
                 self._err_n += 1
-        self.meas.take()  # keeps take()'s freshness bookkeeping (and counters) in step
+        self.meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
         if self.pipe.t_est is not None:
             self.age_ms.add(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
         return y
@@ -784,6 +783,7 @@ class Companion:
              "deadline_miss_rate": self.stats["deadline_misses"] / max(1, self.stats["ticks"]),
              "solve_ms": stats(self.solve_ms), "compute_ms": stats(self.compute_ms),
              "latency_ms": stats(self.latency_ms), "estimate_age_ms": stats(self.age_ms),
+             "late_rows": self.pipe.n_late_rows,
              "fusion_lag_ms": self.meas.delay_spread_p95_ms, "pipeline_fallbacks": self.pipe.n_fallback,
              "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
              "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},

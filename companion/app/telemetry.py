@@ -173,15 +173,20 @@ class MeasurementAssembler:
             r = self.rows[t_ms] = np.full(9, np.nan)
         return r
 
+    def _attitude_channels(self, a: Attitude, keep_yaw: bool = True) -> tuple:
+        """(phi, phid, theta, thetad, psi, psid) in the core frame, yaw continuous with the last."""
+        phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
+        psi = unwrap_to(psi, self._psi)
+        if keep_yaw:
+            self._psi = psi
+        phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
+        return phi, phid, theta, thetad, psi, psid
+
     def _row_attitude(self, a: Attitude) -> None:
         r = self._row(a.time_boot_ms)
         if r is None or math.isfinite(r[0]):
             return
-        phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
-        psi = unwrap_to(psi, self._psi)
-        self._psi = psi
-        phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
-        r[0:6] = (phi, phid, theta, thetad, psi, psid)
+        r[0:6] = self._attitude_channels(a)
 
     def _row_position(self, p: LocalPosition) -> None:
         r = self._row(p.time_boot_ms)
@@ -282,28 +287,30 @@ class MeasurementAssembler:
         return (self.pos.time_boot_ms < self.att.time_boot_ms
                 and self.att.time_boot_ms - self.pos.time_boot_ms >= interval_ms - 0.5)
 
-    def take(self) -> tuple[np.ndarray, bool, bool]:
-        """(y9, attitude fresh, position fresh) for this step; each sample is used once."""
-        y = np.full(9, np.nan)
+    def mark_used(self) -> tuple[bool, bool]:
+        """Count this step's use of the latest samples: (attitude fresh, position fresh)."""
         att_new = self.att is not None and self.att.time_boot_ms != self._att_used
         pos_new = self.pos is not None and self.pos.time_boot_ms != self._pos_used
         if att_new:
-            a = self.att
-            phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
-            psi = unwrap_to(psi, self._psi)  # continuous yaw for the filter
-            self._psi = psi
-            phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
-            y[0:6] = (phi, phid, theta, thetad, psi, psid)
-            self._att_used = a.time_boot_ms
-        if pos_new:
-            p = self.pos
-            y[6:9] = ned_to_core([p.x, p.y, p.z])
-            self._pos_used = p.time_boot_ms
-        self.new_attitude = False
-        if not att_new:
+            self._att_used = self.att.time_boot_ms
+        else:
             self.counters["stale_attitude_rows"] += 1
-        if not pos_new:
+        if pos_new:
+            self._pos_used = self.pos.time_boot_ms
+        else:
             self.counters["stale_position_rows"] += 1
+        self.new_attitude = False
+        return att_new, pos_new
+
+    def take(self) -> tuple[np.ndarray, bool, bool]:
+        """(y9, attitude fresh, position fresh) for this step; each sample is used once."""
+        y = np.full(9, np.nan)
+        att, pos = self.att, self.pos
+        att_new, pos_new = self.mark_used()
+        if att_new:
+            y[0:6] = self._attitude_channels(att)
+        if pos_new:
+            y[6:9] = ned_to_core([pos.x, pos.y, pos.z])
         return y, att_new, pos_new
 
     def latest_state(self) -> np.ndarray | None:
@@ -311,9 +318,7 @@ class MeasurementAssembler:
         if self.att is None or self.pos is None:
             return None
         a, p = self.att, self.pos
-        phi, theta, psi = frd_euler_to_core(a.roll, a.pitch, a.yaw)
-        psi = unwrap_to(psi, self._psi)
-        phid, thetad, psid = body_to_euler_rates(phi, theta, a.rollspeed, -a.pitchspeed, -a.yawspeed)
+        phi, phid, theta, thetad, psi, psid = self._attitude_channels(a, keep_yaw=False)
         x, y, z = ned_to_core([p.x, p.y, p.z])
         vx, vy, vz = ned_to_core([p.vx, p.vy, p.vz])
         X = np.array([phi, phid, theta, thetad, psi, psid, x, vx, y, vy, z, vz])
