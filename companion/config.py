@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import json
 import math
+from importlib.resources import files
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = REPO_ROOT / "configs"
+#: The shipped configuration files: the ``configs/`` folder of a source checkout, installed as the
+#: package ``companion.configs`` (see setup.py), so a wheel install finds them too.
+CONFIG_DIR = Path(str(files("companion.configs")))
 
 
 class ConfigError(ValueError):
@@ -292,7 +294,8 @@ def load(model: type[M], path: str | Path) -> M:
 
 
 def resolve(name: str | Path, subdir: str = "") -> Path:
-    """A config given by path, or by bare name inside ``configs/<subdir>``."""
+    """A config given by path (a user's own file), or by bare name among the shipped configs in
+    ``<subdir>`` (:data:`CONFIG_DIR`)."""
     p = Path(name)
     if p.exists():
         return p

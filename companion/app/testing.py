@@ -17,7 +17,6 @@ import time
 import tty
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 
@@ -64,7 +63,7 @@ class SimProcess:
 
     def __enter__(self) -> "SimProcess":
         out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         return self
 
@@ -84,7 +83,7 @@ class CompanionProcess:
 
     def __enter__(self) -> "CompanionProcess":
         out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         return self
 

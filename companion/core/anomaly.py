@@ -70,7 +70,7 @@ import numpy as np
 from numba import njit
 from pydantic import Field
 
-from companion.config import ConfigError, _Frozen, load as _load_cfg, resolve
+from companion.config import CONFIG_DIR, ConfigError, _Frozen, load as _load_cfg, resolve
 from companion.core.model import MEAS_NAMES
 
 NY = 9
@@ -724,7 +724,7 @@ _TRAINED_KEYS = ("method", "n_reservoir", "readout_input", "seed", "win_scale", 
 
 
 #: Where the shipped trained detectors live (``companion experiment train-detector`` writes them).
-DETECTOR_DIR = Path(__file__).resolve().parents[2] / "configs" / "detectors"
+DETECTOR_DIR = CONFIG_DIR / "detectors"
 
 
 def default_detector_path(kind: str = "esn") -> Path:
