@@ -1,4 +1,4 @@
-"""Long MAVLink fuzz campaign (issue 7): ``python benchmarks/fuzz.py --frames 1000000 --json``.
+"""Long MAVLink fuzz campaign: ``python benchmarks/fuzz.py --frames 1000000 --json``.
 
 ``--target sim`` (default): the bundled simulator runs as a process (real-time clock); a hover
 pilot (sim_bridge.testing.HoverPilot) flies it to 2 m in OFFBOARD; the fuzz stream

@@ -1,4 +1,4 @@
-"""Impaired links (issue 7): the companion process flies the simulator process through the UDP
+"""Impaired links: the companion process flies the simulator process through the UDP
 impairment proxy (``sim_bridge.impair.ImpairProxy``) on loopback; position RMSE against loss rate.
 
     python benchmarks/link.py --json                            # clean, then loss 0, 2, 5, 10, 20 % with 20 ms jitter

@@ -2,7 +2,7 @@
 
 Reports telemetry-in -> setpoint-out latency (ATTITUDE read to SET_ACTUATOR_CONTROL_TARGET
 written, median and p99), the deadline-miss rate at the loop rate, NMPC solve times, and the
-companion's resident memory (peak VmRSS sampled from /proc every 0.2 s). Targets (issue 6):
+companion's resident memory (peak VmRSS sampled from /proc every 0.2 s). Targets (README, Performance):
 p99 latency <= 3 ms, RSS <= 200 MB.
 
     python benchmarks/loop.py --json [--duration 20] [--rt-priority 40]

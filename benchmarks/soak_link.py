@@ -1,4 +1,4 @@
-"""Soak over MAVLink (issue 7): ``companion run`` against ``sim-bridge``, both processes, lockstep, for
+"""Soak over MAVLink: ``companion run`` against ``sim-bridge``, both processes, lockstep, for
 one (or more) simulated hours; watched for leaks, solve-time growth and estimator covariances.
 
     python benchmarks/soak_link.py --json > out/soak_link.json       # 1 simulated hour (~30-40 min wall)

@@ -1,4 +1,4 @@
-"""Issue 4 wiring: the experiment subcommands on small grids and short flights, the campaign
+"""The anomaly experiments' wiring: the experiment subcommands on small grids and short flights, the campaign
 runner for sensor-faults, and the shipped trained detector."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fuzz the companion's MAVLink input (issue 7): a short seeded campaign of benchmarks/fuzz.py
+"""Fuzz the companion's MAVLink input: a short seeded campaign of benchmarks/fuzz.py
 --target companion: 20,000 datagrams (random bytes, truncated, bit-flipped, bad CRC, NaN / inf /
 extreme telemetry impersonating the autopilot, unknown ids, floods) into the companion's port
 during a lockstep hover flight. Zero crashes, zero hangs, no non-finite setpoint reached the

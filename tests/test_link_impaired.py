@@ -1,4 +1,4 @@
-"""Impaired links between the companion and simulator processes (issue 7), through the UDP
+"""Impaired links between the companion and simulator processes, through the UDP
 impairment proxy, on the real-time clock (lockstep would make the link's timing invisible to the
 vehicle: the plant waits for each setpoint; benchmarks/link.py explains). RMSE: the companion's
 summary.json rmse_mission_m (measured position vs reference over the mission)."""
@@ -21,7 +21,7 @@ def clean(tmp_path_factory):
 def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     """10 % loss both ways, then 10 % loss with 20 ms jitter on top (uniform +-20 ms, clipped at
     0): the companion flies the lemniscate to the end (no failsafe, no fallback) with the RMSE
-    within 2x the clean link's (issue 7). The jittered samples are fused at their own time
+    within 2x the clean link's. The jittered samples are fused at their own time
     stamps (docs/companion.md); figures from longer flights in docs/reliability.md."""
     assert clean["end"] == "COMPLETED", clean
     loss = bench.fly_impaired(0.10, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "loss")

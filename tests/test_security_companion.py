@@ -1,4 +1,4 @@
-"""Who may command, companion side (issue 7): the companion process and the simulator process both
+"""Who may command, companion side: the companion process and the simulator process both
 signed fly a short flight while rogues on *both* ports (unsigned, and signed with a wrong key)
 spoof telemetry to the companion and commands / setpoints to the simulator; nothing changes,
 everything is counted. Plus: an unsigned autopilot is not trusted, the key never reaches a log,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -33,8 +34,13 @@ def _free_udp_port() -> int:
 def installed(tmp_path_factory):
     """(bin dir, environment) of a fresh venv with only the built wheel of this project in it."""
     root = tmp_path_factory.mktemp("wheel")
+    # build from a copy of the tracked tree: setuptools reuses a build/ folder it finds, and the
+    # checkout's own build/ could hold files that no longer exist
+    src = root / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "out", "*.egg-info",
+                                                             "__pycache__", ".pytest_cache"))
     dist = root / "dist"
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(dist), str(REPO)],
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(dist), str(src)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, f"pip wheel failed:\n{r.stdout}\n{r.stderr}"
     wheels = list(dist.glob("ftc_companion-*.whl"))

@@ -1,4 +1,4 @@
-"""Long-flight health of the companion process, in bounded memory (issue 7's soak).
+"""Long-flight health of the companion process, in bounded memory (for hour-long soaks).
 
 - :class:`RunningStats`: count, mean, max and quantiles (median, p99) of a stream of timings in a
   fixed log-spaced histogram (1.5 % relative resolution from 1 us to 100 s), so an hour of

@@ -1,6 +1,6 @@
 """The companion's MAVLink link: byte transport, parser, typed messages, handlers, tlog.
 
-Layers, each replaceable (issue 7 wraps them to fuzz, impair or sign a link):
+Layers, each replaceable (the fuzzer, the impairment proxy and signing wrap them):
 
 - a **transport** moves bytes: ``fileno() / read() -> bytes / write(bytes) / close()`` plus
   ``datagram`` (UDP: one read = whole frames). :func:`open_transport` builds one from a pymavlink
@@ -287,7 +287,7 @@ class Link:
         if policy is not None:
             self.set_policy(policy)
 
-    # -- who may command (issue 7)
+    # -- who may command
     def set_policy(self, policy) -> None:
         """Signing and a sender allowlist (:class:`companion.security.LinkPolicy`): outgoing frames
         signed, incoming frames without a valid signature dropped and counted (HEARTBEAT, RADIO_STATUS,

@@ -72,7 +72,7 @@ class AutopilotState:
 class MeasurementAssembler:
     """ATTITUDE + LOCAL_POSITION_NED -> the core's 9-channel measurement, per-channel freshness."""
 
-    # plausibility (issue 7, fuzzing): beyond these a sample is not a measurement of a multicopter
+    # plausibility (found by fuzzing the link): beyond these a sample is not a measurement of a multicopter
     MAX_ANGLE = math.pi + 0.01  # rad (ATTITUDE roll, pitch, yaw are in [-pi, pi])
     MAX_RATE = 100.0  # rad/s
     MAX_POS = 1e5  # m

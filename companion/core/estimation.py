@@ -1,7 +1,7 @@
 """State and actuator-fault estimation: EKF baseline and AEKF (paper section II-B).
 
 One implementation, two modes. :class:`AEKF` runs the adaptive recursion of Zhang (2018) on the
-model linearised at the estimate (``/work/shared/notes/paper-method.md``), estimating the 12
+model linearised at the estimate (the recursion is written out below), estimating the 12
 states and the 6 loss-of-effectiveness faults theta jointly. :class:`EKF` is the same filter with
 ``adaptive=False``: theta stays fixed at 0 and the Zhang auxiliaries are not propagated.
 

@@ -1,4 +1,4 @@
-"""``companion experiment esn-noise | anomaly-mcc | sensor-faults | train-detector`` (issue 4).
+"""``companion experiment esn-noise | anomaly-mcc | sensor-faults | train-detector``.
 
 Registered by :func:`companion.cli.build_parser` through :func:`register`. Every experiment
 saves its arrays and ``summary.json`` (with ``kind``) first and then draws its figures, so

@@ -1,4 +1,4 @@
-"""Experiment ``sensor-faults`` (issue 4): the eq. (15) actuator faults plus measurement spikes
+"""Experiment ``sensor-faults``: the eq. (15) actuator faults plus measurement spikes
 (configs/scenarios/sensor_faults.yaml); the AEKF-based MPC with anomaly gating (ESN, optionally
 the moving average) against the same AEKF without gating, over several noise seeds.
 

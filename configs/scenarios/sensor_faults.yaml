@@ -1,4 +1,4 @@
-# Issue 4, experiment sensor-faults: the eq. (15) asymmetric actuator faults of asymmetric.yaml
+# Experiment sensor-faults (beyond the paper): the eq. (15) asymmetric actuator faults of asymmetric.yaml
 # (100 s lemniscate, sensor noise at the estimator's nominal R) plus measurement spikes of
 # beta * sigma (paper eq. 17) on six channels from 5 s on (after the detector's 3 s warm-up).
 # sigma: about the channel's standard deviation on this flight (angles 0.08 rad, rates 0.2 rad/s)
