@@ -122,6 +122,12 @@ class NMPCConfig(_Frozen):
     vy_max_mps: PosFloat = 4.0
     vz_max_mps: PosFloat = 2.0
     du_max_n_per_s: PosFloat = 4.0
+    w_allocation: NonNegFloat = Field(
+        0.0, description="weight of the squared distance of u from the minimum-norm fault-aware allocation of "
+        "its own wrench (0: the null space of the allocation is left free, as in the paper)")
+    rate_reference: Literal["applied", "move"] = Field(
+        "applied", description="u_prev of the input-rate terms: the applied (excited) command, or the NMPC's own "
+        "last move without the excitation")
     precondition: bool = True
     nlopt_api: Literal["c", "python"] = Field(
         "c", description="drive NLopt through its C API with compiled callbacks (c) or its Python API")

@@ -16,7 +16,8 @@ def _cfg(**kw):
 
 
 @pytest.mark.parametrize("kw", [dict(), dict(horizon_nc=3, horizon_np=30, state_constraint="first"),
-                                dict(reference_preview=False, r_rate=1.0)])
+                                dict(reference_preview=False, r_rate=1.0),
+                                dict(horizon_nc=2, horizon_np=40, w_allocation=1.5)])
 def test_gradient_matches_central_differences(model, rng, kw):
     mpc = NMPC(model, _cfg(**kw))
     x0 = np.zeros(12)
@@ -120,10 +121,12 @@ def _problems(model, rng, n=12):
     return out
 
 
-def test_c_api_and_python_api_solve_the_same_problem(model, rng):
+@pytest.mark.parametrize("preset", ["default", "balanced"])
+def test_c_api_and_python_api_solve_the_same_problem(model, rng, preset):
     """The compiled-callback path drives the same NLopt SLSQP on the same functions: same optima."""
-    c_mpc = NMPC(model, _cfg())
-    py_mpc = NMPC(model, _cfg(nlopt_api="python"))
+    base = dump(load_controller(preset))
+    c_mpc = NMPC(model, NMPCConfig(**base))
+    py_mpc = NMPC(model, NMPCConfig(**(base | {"nlopt_api": "python"})))
     assert c_mpc.nlopt_api == "c" and py_mpc.nlopt_api == "python"
     hit_bound = False
     for x0, u_prev, theta, ref in _problems(model, rng):
@@ -169,3 +172,57 @@ def test_copies_own_their_solver_data(model, rng):
     c = thawed.solve(*probs[1], budget_ms=math.inf)
     assert np.array_equal(a.u, b.u) and np.array_equal(a.u, c.u)
     assert twin._c_problem().D.ctypes.data != mpc._c_problem().D.ctypes.data
+
+
+def test_null_projector_is_the_fault_aware_null_space(model, rng):
+    """w P with P the orthogonal projector onto the commands the fault-aware allocation maps to no
+    wrench: P Ae' = 0, P P = P, P symmetric, and 1/2 u' (w P) u the distance to the minimum-norm
+    command of the same wrench."""
+    from companion.core.nmpc import null_projector
+
+    for theta in (np.zeros(6), rng.uniform(0, 0.7, 6), np.array([1.0, 0, 0, 0, 0, 0])):
+        omt = 1.0 - np.clip(theta, 0.0, 0.99)
+        P = np.empty((6, 6))
+        null_projector(model.A, omt, 1.0, P)
+        Ae = model.A * omt
+        assert np.allclose(P @ Ae.T, 0.0, atol=1e-6)
+        assert np.allclose(P @ P, P, atol=1e-6) and np.allclose(P, P.T, atol=1e-9)
+        u = rng.uniform(0, 8, 6)
+        u_min_norm = np.linalg.pinv(Ae) @ (Ae @ u)
+        assert 0.5 * u @ P @ u == pytest.approx(0.5 * np.sum((u - u_min_norm) ** 2), rel=1e-6)
+
+
+def test_allocation_term_pulls_the_null_space_back_and_keeps_the_wrench(model):
+    """From a command that is off along the allocation's null space (motors 3, 4 low and 5, 6 high:
+    the same wrench as the hover trim), the NMPC with the allocation term moves back towards the
+    even split, at most at its rate bound, and without it leaves the null space where it is."""
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    ref = np.array([0.0, 0.0, 0.0, 2.0])
+    trim = model.hover_thrust()
+    off = np.array([0.0, 0.0, -0.5, -0.5, 0.5, 0.5])
+    assert np.allclose(model.A @ off, 0.0, atol=1e-12)
+    for w, moves in ((1.0, True), (0.0, False)):
+        mpc = NMPC(model, _cfg(w_allocation=w, excitation={"mode": "off"}))
+        u = trim + off
+        mpc.reset(u)
+        for _ in range(30):
+            u = mpc.solve(x0, u, np.zeros(6), ref, budget_ms=math.inf).u
+        left = np.abs(u - trim).max()
+        if moves:
+            assert left < 0.5 * 0.5, f"null-space offset still {left:.3f} N after 30 steps: {u}"
+        else:
+            assert left > 0.4, f"without the term the null space should stay put, got {u}"
+        assert np.allclose(model.A @ u, model.A @ trim, atol=0.05)
+
+
+def test_balanced_preset_hovers_without_chatter(model):
+    """With the true state in hover the commands stay near the trim and do not chatter: the NMPC's
+    rate terms reference its own move, so the designed excitation is all that moves the motors
+    (measured with the default preset's rate reference: 0.5 N std and motors 0.8 N apart)."""
+    scn = load_scenario("hover")
+    r = fly(scn, load_controller("balanced"), estimator="truth")
+    u = r.arrays["u"][r.arrays["t"] >= 2.0]
+    amp = load_controller("balanced").excitation.amplitude_n
+    assert u.std(axis=0).max() < amp, f"per-motor std {u.std(axis=0)} (excitation amplitude {amp} N)"
+    assert np.abs(u.mean(axis=0) - model.hover_thrust()).max() < 0.05, f"mean commands {u.mean(axis=0)}"

@@ -30,8 +30,8 @@ from companion.core.nmpc import epi_constraints, epi_objective
 
 # header: [size, nz, nc, n, npred, horizon_soft, dt, r, rho, du_step, w_s, w_c, offsets...]
 FIELDS = ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub", "h", "zbuf", "g",
-          "best_z", "stats", "X", "W", "cgrad")
-(X0, U_PREV, OMT, REF, P, A, Q, SB, M, Z0, LB, UB, H, ZBUF, G, BEST_Z, STATS, X, W, CGRAD) = range(len(FIELDS))
+          "best_z", "stats", "X", "W", "cgrad", "Wn")
+(X0, U_PREV, OMT, REF, P, A, Q, SB, M, Z0, LB, UB, H, ZBUF, G, BEST_Z, STATS, X, W, CGRAD, WN) = range(len(FIELDS))
 _OFF = 12  # header index of the first segment offset
 _HDR = _OFF + len(FIELDS) + 1
 
@@ -71,11 +71,12 @@ def _put(D, k, a):
 
 
 @njit(cache=True)
-def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin):
+def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
     """Writes one solve's data into the block: x0, u_prev, omt, ref, M (``Mp``), z0, the slacks
-    h = [ub - z0, z0 - lb], best_z = z0. Returns True when z0 is more than ``margin`` inside every
-    bound (the bound rows may then be left out)."""
+    h = [ub - z0, z0 - lb], best_z = z0, the allocation weight Wn. Returns True when z0 is more
+    than ``margin`` inside every bound (the bound rows may then be left out)."""
     nz = z0.shape[0]
+    _put(D, WN, Wn.ravel())
     _put(D, X0, x0)
     _put(D, U_PREV, u_prev)
     _put(D, OMT, omt)
@@ -125,7 +126,7 @@ def objective(nv, xp, gp, dp):
                          _seg(dp, D, OMT, n), _seg2(dp, D, REF, npred, 4),
                          _seg(dp, D, P, 5), _seg2(dp, D, A, 4, n), D[6],
                          _seg(dp, D, Q, 4), D[7], D[8], _seg(dp, D, SB, 5), D[9], D[10],
-                         D[11], D[5] != 0.0, _seg2(dp, D, X, npred + 1, 12),
+                         D[11], D[5] != 0.0, _seg2(dp, D, WN, n, n), _seg2(dp, D, X, npred + 1, 12),
                          _seg2(dp, D, W, nc, 4))
 
 @cfunc(types.void(types.uint32, types.intp, types.uint32, types.intp, types.intp, types.intp),
@@ -185,14 +186,15 @@ class SlsqpEpigraph:
         self.m = 2 * nz + n
         sizes = {"x0": 12, "u_prev": n, "omt": n, "ref": npred * 4, "p": 5, "A": 4 * n, "q": 4, "sb": 5,
                  "M": nz * nz, "z0": nz, "lb": nz, "ub": nz, "h": 2 * nz, "zbuf": self.nv, "g": nz,
-                 "best_z": nz, "stats": 2, "X": (npred + 1) * 12, "W": nc * 4, "cgrad": self.m * self.nv}
+                 "best_z": nz, "stats": 2, "X": (npred + 1) * 12, "W": nc * 4, "cgrad": self.m * self.nv,
+                 "Wn": n * n}
         offs = np.cumsum([_HDR] + [sizes[f] for f in FIELDS])
         self.D = np.zeros(int(offs[-1]))
         D = self.D
         D[:_OFF] = [offs[-1], nz, nc, n, npred, float(horizon_soft), dt, r, rho, du_step, w_s, w_c]
         D[_OFF:_OFF + len(offs)] = offs
         shapes = {"ref": (npred, 4), "A": (4, n), "M": (nz, nz), "X": (npred + 1, 12), "W": (nc, 4),
-                  "cgrad": (self.m, self.nv)}
+                  "cgrad": (self.m, self.nv), "Wn": (n, n)}
         self.v = {f: D[offs[i]:offs[i + 1]].reshape(shapes.get(f, (-1,))) for i, f in enumerate(FIELDS)}
         self._tol = np.full(self.m, constraint_tol)
         self.x = np.zeros(self.nv)

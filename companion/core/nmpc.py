@@ -103,11 +103,12 @@ def _euler_pairs(X, i, o, acc, dt):
 
 @njit(cache=True)
 def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
-              horizon_soft, X, W, grad):
+              horizon_soft, Wn, X, W, grad):
     """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
 
-    ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``X`` (Np+1 x 12) and ``W`` (nc x 4)
-    are work arrays. Returns J.
+    ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``Wn`` (n x n) weighs the allocation
+    term 1/2 u_b' Wn u_b of every control block (:func:`null_projector`: the part of u that moves
+    no force or torque); ``X`` (Np+1 x 12) and ``W`` (nc x 4) are work arrays. Returns J.
 
     The forward rollout is three passes, same Euler steps: the attitude subsystem (no trig), the
     trig of every predicted attitude (independent calls, so they pipeline), the translational
@@ -146,6 +147,15 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
             grad[b * n + i] += r * du
             if b > 0:
                 grad[(b - 1) * n + i] -= r * du
+    # allocation: the null-space part of each block, 1/2 u' Wn u with Wn = w_a P_null
+    for b in range(nc):
+        o = b * n
+        for i in range(n):
+            acc = 0.0
+            for j in range(n):
+                acc += Wn[i, j] * z[o + j]
+            J += 0.5 * z[o + i] * acc
+            grad[o + i] += acc
     # rate soft constraint on the first move (max-norm of softplus = softplus of the max)
     cbest = -1e300
     ib = 0
@@ -218,8 +228,31 @@ def _rate_soft_value(z, u_prev, du_step, rho, n):
 
 
 @njit(cache=True)
+def null_projector(A, omt, w, out):
+    """out = w (I - Ae' (Ae Ae')^-1 Ae), Ae = A diag(omt): w times the projector onto the thrusts
+    that the fault-aware allocation Ae maps to no force or torque. 1/2 u' out u is then w/2 times
+    the squared distance of u from the minimum-norm command giving the same wrench (Ae u)."""
+    n = omt.shape[0]
+    Ae = np.empty((4, n))
+    for k in range(4):
+        for i in range(n):
+            Ae[k, i] = A[k, i] * omt[i]
+    G = Ae @ Ae.T
+    tr = G[0, 0] + G[1, 1] + G[2, 2] + G[3, 3]
+    for k in range(4):
+        G[k, k] += 1e-12 * tr  # rank-deficient Ae (too many rotors lost): a pseudo-inverse limit
+    X = np.linalg.solve(G, Ae)
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(4):
+                acc += Ae[k, i] * X[k, j]
+            out[i, j] = w * ((1.0 if i == j else 0.0) - acc)
+
+
+@njit(cache=True)
 def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc, x0, u_prev, omt, ref,
-                  p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, X, W):
+                  p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, Wn, X, W):
     """Objective in the preconditioned epigraph variables vs = [v, s]: z = z0 + M v,
     J = cost without the rate soft term + w_c s. Tracks the best iterate by the true cost in
     best_z / stats[0]; stats[1] counts evaluations."""
@@ -230,7 +263,7 @@ def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc
             acc += M[i, j] * vs[j]
         zbuf[i] = min(max(acc, lb[i]), ub[i])
     J0 = cost_grad(zbuf, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, 0.0,
-                   horizon_soft, X, W, g)
+                   horizon_soft, Wn, X, W, g)
     stats[1] += 1.0
     n = omt.shape[0]
     j_true = J0 + w_c * _rate_soft_value(zbuf, u_prev, du_step, rho, n)
@@ -350,6 +383,7 @@ class NMPC:
         self._X = np.empty((c.horizon_np + 1, 12))
         self._W = np.empty((c.horizon_nc, 4))
         self._g = np.empty(self.nz)
+        self._Wn = np.zeros((self.n, self.n))
         self.lb = np.full(self.nz, m.u_min)
         self.ub = np.full(self.nz, m.u_max)
         self._z = np.tile(m.hover_thrust(), c.horizon_nc)
@@ -410,7 +444,13 @@ class NMPC:
                          np.asarray(u_prev, float), 1.0 - np.asarray(theta, float), ref,
                          self.model.params, self.model.A, self.model.dt, self.q, c.r_rate, c.rho,
                          self.sb, self.du_step, c.w_state_soft, c.w_rate_soft,
-                         c.state_constraint == "horizon", self._X, self._W, g)
+                         c.state_constraint == "horizon", self._null_weight(theta), self._X, self._W, g)
+
+    def _null_weight(self, theta) -> np.ndarray:
+        """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`)."""
+        omt = 1.0 - np.clip(np.asarray(theta, float), 0.0, 0.99)
+        null_projector(self.model.A, omt, self.cfg.w_allocation, self._Wn)
+        return self._Wn
 
     def _ref_array(self, ref) -> np.ndarray:
         ref = np.asarray(ref, float)
@@ -483,6 +523,8 @@ class NMPC:
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
         params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
+        Wn = self._Wn
+        null_projector(A, omt, c.w_allocation, Wn)
         X, W = self._X, self._W
         best = [math.inf, None]
         neval = [0]
@@ -492,7 +534,7 @@ class NMPC:
             # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
             z = np.minimum(np.maximum(z, self.lb), self.ub)
             J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W, g)
+                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, g)
             neval[0] += 1
             if J < best[0] and math.isfinite(J):
                 best[0] = J
@@ -530,7 +572,7 @@ class NMPC:
                 def fv(vs, grad):
                     return epi_objective(vs, grad, grad.size > 0, M, z0, lb, ub, zbuf, g, best_z, stats,
                                          c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                                         sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, X, W)
+                                         sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W)
 
                 no_grad = np.empty((2 * nz + n, nz + 1))
 
@@ -578,7 +620,7 @@ class NMPC:
         P = self._c_problem()
         v = P.v
         code = None
-        if load(P.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, _BOUND_MARGIN * self.du_step):
+        if load(P.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, _BOUND_MARGIN * self.du_step, self._Wn):
             code = P.optimize(start, maxtime, bounds=False)
             if (code < 0 and code != nlopt.ROUNDOFF_LIMITED) or not inside(P.D, P.x, 1e-9):
                 left = maxtime - (time.perf_counter() - t0) if math.isfinite(maxtime) else math.inf

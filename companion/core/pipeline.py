@@ -240,13 +240,19 @@ class FTCPipeline:
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
+        move = u
         if res.usable:
             u = np.clip(u + self.excite(t, self.theta_hat), self.model.u_min, self.model.u_max)
-        # What the motors get is what the estimator is told, and the reference of the NMPC's
-        # input-rate terms (measured: taking the NMPC's own move as that reference instead halves
-        # the excitation that reaches the estimator: settled errors 0.015 against 0.005).
+        # What the motors get is what the estimator is told. The reference of the NMPC's
+        # input-rate terms is the applied command (``rate_reference: applied``; measured: the
+        # NMPC's own move instead halved the excitation reaching the estimator, settled errors
+        # 0.015 against 0.005) or the NMPC's own last move (``move``; measured with the true state
+        # in hover: referencing the excited command makes the rate soft constraint, a max-norm of
+        # 0.04 N per step, chase the multi-sine, and the commands chatter with 0.5 N std and drift
+        # 0.8 N apart along the allocation's null space; from its own move they stay within the
+        # excitation, 0.07 N std).
         self.u_applied = u
-        self.u_prev = u
+        self.u_prev = move if c.rate_reference == "move" else u
         self._u_log.append((t, u))
         return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res)
 
