@@ -72,6 +72,18 @@ PSI_ROW = 4  # row of psi in y
 
 
 # ----------------------------------------------------------------------------- config
+class IsolationConfig(_Frozen):
+    """Single-motor isolation at fault onset (:mod:`companion.core.isolation`)."""
+
+    enabled: bool = False
+    window_steps: int = Field(8, ge=3, le=200)
+    threshold_nm: PosFloat = 0.03
+    min_delta: PosFloat = 0.05
+    max_misfit: float = Field(0.35, gt=0.0, le=1.0)
+    holdoff_s: NonNegFloat = 0.5
+    warmup_s: NonNegFloat = 1.0
+
+
 class EstimatorConfig(_Frozen):
     """State/fault estimator settings (``configs/estimator.yaml`` documents every default)."""
 
@@ -88,6 +100,7 @@ class EstimatorConfig(_Frozen):
     clip: Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)] = [0.0, 1.0]
     p_max_trace: PosFloat = 1e8
     wrap_yaw: bool = True
+    isolation: IsolationConfig = IsolationConfig()
 
     @model_validator(mode="after")
     def _check(self) -> "EstimatorConfig":
@@ -493,6 +506,21 @@ class AEKF:
         self.k = 0
         self.n_rejected_rows = 0
         self.n_bad_input = 0
+
+    def seed_fault(self, theta: np.ndarray) -> None:
+        """Restart the adaptive law from the fault estimate ``theta`` (a single-motor isolation at
+        onset): the internal estimate set, Zhang's Upsilon cleared (its history described the old
+        fault), S back to its initial value so the law can still refine the new estimate; the state
+        and its covariance are kept."""
+        th = np.asarray(theta, float)
+        if th.shape != (self.n,) or not np.all(np.isfinite(th)):
+            raise ValueError(f"theta must be {self.n} finite numbers, got {theta!r}")
+        if not self.adaptive:
+            return
+        b = self._buf[0]
+        b["th"][:] = np.clip(th, self._th_lo, self._th_hi)
+        b["Ups"][:, :] = 0.0
+        b["S"][:, :] = self.cfg.s0 * np.eye(self.n)
 
     # -- the step -------------------------------------------------------------------
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,

@@ -22,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from companion.core.isolation import Isolation, OnsetIsolator
 from companion.core.model import Model, NY
 from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
 from companion.core.trajectories import Trajectory
@@ -119,6 +120,10 @@ class FTCPipeline:
         self._u_log: deque = deque(maxlen=256)  # (t, u) of the commands, for observe's prediction
         self.n_late_rows = 0  # rows not newer than the estimate (dropped by observe)
         self._nan_row = np.full(NY, np.nan)
+        iso = getattr(getattr(self.estimator, "cfg", None), "isolation", None)
+        self.isolator = OnsetIsolator(self.model, iso) if (iso is not None and iso.enabled
+                                                           and getattr(self.estimator, "adaptive", False)) else None
+        self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -146,6 +151,9 @@ class FTCPipeline:
             self._u_log.append((t, self.u_applied.copy()))
         if self.estimator is not None:
             self.estimator.reset(self.x_hat)
+        if self.isolator is not None:
+            self.isolator.reset(warmup=True)
+            self.isolations.clear()
 
     # ------------------------------------------------------------------ asynchronous measurements
     def _u_at(self, t: float) -> np.ndarray:
@@ -184,11 +192,28 @@ class FTCPipeline:
         flags, r_diag = self.detector.screen(y, self.r_nominal)
         self.n_anomalies += int(flags.any())
         for j in range(k):
-            x, th = self.estimator.step(y if j == k - 1 else self._nan_row, self._u_at(self.t_est + j * dt), r_diag)
+            x_prev = self.x_hat if j == 0 else x
+            u_j = self._u_at(self.t_est + j * dt)
+            x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+        self._isolate(self.t_est, np.where(flags, np.nan, y) if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
+
+    def _isolate(self, t: float, y: np.ndarray, x_prev: np.ndarray, u: np.ndarray) -> None:
+        """The onset isolator on this step's rates (flagged or missing rows break its window); a
+        single-motor isolation restarts the estimator's adaptive law from it."""
+        if self.isolator is None:
+            return
+        iso = self.isolator.step(y, x_prev, u, self.theta_hat)
+        if iso is None:
+            return
+        th = iso.theta0.copy()
+        th[iso.motor] = iso.theta_after
+        self.estimator.seed_fault(th)
+        self.theta_hat = np.clip(th, 0.0, 1.0)
+        self.isolations.append((t, iso))
 
     def predicted_state(self, t: float) -> np.ndarray:
         """The estimate predicted from its time to t with the model, the fault estimate and the
@@ -227,8 +252,10 @@ class FTCPipeline:
             y = np.asarray(y, float)
             flags, r_diag = self.detector.screen(y, self.r_nominal)
             self.n_anomalies += int(flags.any())
+            x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+            self._isolate(t, np.where(flags, np.nan, y), x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t
         return self._plan(t, self.x_hat, flags, budget_ms)

@@ -1,0 +1,138 @@
+"""Single-motor fault isolation at onset, from the roll and pitch torque the model does not explain.
+
+Why: the AEKF estimates six motor faults from measurements that, over the first tenths of a second
+after a fault, show essentially one thing: the angular acceleration the lost thrust causes. Roll
+and pitch rates see it within a step or two (a 0.3 loss on a hover motor of this hexacopter rolls
+it at 7 rad/s^2, against 1.4 rad/s^2 of differentiated rate noise per sample); the thrust loss
+shows in z only after 0.2-0.3 s and the yaw moment (b = 0.01 m) is fifty times weaker still. With
+six unknowns and two informative rows the adaptive law spreads the fault over several motors
+(measured: a 0.3 loss on motor 1 estimated as 0.3-1.0 on motors 2, 4, 5 or 6 within 0.2 s), and
+the NMPC, trusting that, flips the vehicle.
+
+What: a bank of single-fault hypotheses. Over a short window the unexplained body torque
+
+    rho = J (a_measured - a_model)         a = d/dt of the measured roll and pitch rates, fitted
+                                           as one slope by least squares over the window,
+                                           a_model from the commanded thrusts and the current
+                                           fault estimate (the model's own angular equations)
+
+is compared with what an extra loss delta on motor i would cause, -delta g_i with
+g_i = (1 - theta_i) u_i [A_phi,i, A_theta,i]. On a hexacopter (and any multicopter whose rotors
+sit at distinct bearings) the directions g_i are distinct, so one rotor explains a torque
+direction at most. A detection is declared when |rho| exceeds ``threshold_nm``, the best motor's
+delta is positive and above ``min_delta`` and its fit leaves at most ``max_misfit`` of |rho|
+unexplained (a torque direction between two rotors, as several simultaneous faults give, is not a
+single fault: nothing is declared and the AEKF alone goes on). The detection names the motor and
+its new fault level theta_i' = 1 - (1 - theta_i)(1 - delta); the pipeline hands that to the
+estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`).
+
+Symmetric faults (all motors alike, Fig. 3) move no torque and are never isolated here.
+Pure: arrays in, a detection out.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.model import Model
+
+RATE_ROWS = (1, 3)  # phid, thetad in the measurement y
+
+
+@dataclass(frozen=True)
+class Isolation:
+    """A single-motor fault found at onset: motor index (0-based), the estimate it was tested
+    against, the motor's new fault level, the unexplained torque and the fraction of it left."""
+
+    motor: int
+    theta0: np.ndarray  # the fault estimate the hypotheses were tested against (window start)
+    theta_after: float  # motor's new fault level
+    torque_nm: tuple[float, float]
+    misfit: float
+
+
+class OnsetIsolator:
+    """The single-fault hypothesis bank (see the module docstring); one :meth:`step` per period."""
+
+    def __init__(self, model: Model, cfg):
+        self.model, self.cfg = model, cfg
+        self.n = model.n_motors
+        self.window = int(cfg.window_steps)
+        self.J = np.array([model.params[2], model.params[3]])
+        self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
+        k = np.arange(self.window) - 0.5 * (self.window - 1)
+        self._slope = k / (k @ k) / model.dt  # least-squares slope of a sampled sequence [1/s]
+        self.n_isolations = 0
+        self.reset(warmup=True)
+
+    def reset(self, warmup: bool = False) -> None:
+        """Empty the window; ``warmup``: also hold off for ``warmup_s`` (after the estimator
+        restarted, its own transient is not a fault)."""
+        self._rows: list[tuple] = []  # per step: measured (phid, thetad), estimate rates, u, theta
+        self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
+
+    def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
+             ) -> Isolation | None:
+        """One period: ``y`` the measurement (9 channels, NaN = missing), ``x_prev`` the estimate the
+        step started from (its rates enter the model's coupling terms), ``u_applied`` the thrusts
+        applied over the step, ``theta_hat`` the current fault estimate (clipped to [0, 1]).
+
+        The hypotheses are tested against the fault estimate of the window's first step (``theta0``
+        of the detection): what the adaptive law did inside the window, on the very data being
+        tested, is not trusted."""
+        r = np.asarray(y, float)[list(RATE_ROWS)]
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(u_applied)) and np.all(np.isfinite(x_prev))
+                and np.all(np.isfinite(theta_hat))):
+            self.reset()  # a gap breaks the slope fit
+            return None
+        self._rows.append((r, np.array([x_prev[1], x_prev[3], x_prev[5]]), np.array(u_applied, float),
+                           np.array(theta_hat, float)))
+        if len(self._rows) > self.window:
+            del self._rows[0]
+        if self._hold > 0:
+            self._hold -= 1
+            return None
+        if len(self._rows) < self.window:
+            return None
+        m, c = self.model, self.cfg
+        p = m.params
+        jxx, jyy, jzz = p[2], p[3], p[4]
+        theta0 = self._rows[0][3]
+        R = np.array([row[0] for row in self._rows])
+        W = np.array([row[2] for row in self._rows]) * (1.0 - theta0) @ m.A.T  # wrench of each step
+        E = np.array([row[1] for row in self._rows])  # phid, thetad, psid of the estimate
+        # the model's angular accelerations (eq. 1); row j acts from sample j-1 to sample j
+        A = np.column_stack([E[:, 1] * E[:, 2] * (jyy - jzz) / jxx + W[:, 1] / jxx,
+                             E[:, 0] * E[:, 2] * (jzz - jxx) / jyy + W[:, 2] / jyy])
+        # rates minus the model's integrated acceleration: the slope of what is left is the
+        # acceleration the model does not explain
+        d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
+        rho = self.J * (self._slope @ d)
+        mag = float(np.hypot(*rho))
+        if mag < c.threshold_nm:
+            return None
+        u = np.mean([row[2] for row in self._rows], axis=0)
+        best = None
+        for i in range(self.n):
+            g = (1.0 - theta0[i]) * u[i] * self.G[:, i]
+            gg = float(g @ g)
+            if gg <= 1e-12:
+                continue
+            delta = -float(rho @ g) / gg
+            misfit = float(np.hypot(*(rho + delta * g))) / mag
+            if delta > 0 and (best is None or misfit < best[2]):
+                best = (i, delta, misfit)
+        if best is None or best[2] > c.max_misfit or best[1] < c.min_delta:
+            return None
+        i, delta, misfit = best
+        th0 = float(theta0[i])
+        th1 = float(min(1.0, 1.0 - (1.0 - th0) * (1.0 - min(delta, 1.0))))
+        self._hold = int(round(c.holdoff_s / m.dt))
+        self._rows.clear()
+        self.n_isolations += 1
+        return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
+                         misfit=misfit)
+
+
+__all__ = ["OnsetIsolator", "Isolation"]
