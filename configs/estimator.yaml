@@ -28,7 +28,7 @@ p0_diag: [1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3,
 # directions a smaller S means a smaller gain, i.e. less noise-driven wandering.
 s0: 0.03
 theta0: 0.0           # start healthy
-forgetting: 0.98      # lambda of the paper's Table I (memory ~ 1 / (1 - lambda) = 50 steps = 0.5 s)
+forgetting: 0.995      # lambda
 
 # Anti wind-up: S's eigenvalues are kept in [s_min, s_max]. Without a cap, S grows by 1/lambda per
 # step in every unexcited direction (saturated motor, allocation null space): x7 per second,
@@ -44,3 +44,12 @@ clip: [0.0, 1.0]
 
 p_max_trace: 1.0e8    # trace(P) beyond this = diverged (status DIVERGED, reset needed)
 wrap_yaw: true        # psi innovation taken modulo 2 pi
+
+# Single-motor isolation at fault onset (companion/core/isolation.py): a bank of one-motor
+# hypotheses on the roll/pitch torque the model does not explain restarts the adaptive law from
+# the motor it names. Window 8 steps (80 ms), 0.03 N m of unexplained torque, at least a 0.05
+# loss, at most 35 % of the torque left unexplained by the best motor (a direction between two
+# rotors, 30 deg off each, leaves 50 %: several motors, not isolated), 0.5 s hold-off after an
+# isolation, 1 s after a restart.
+isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.35,
+            holdoff_s: 0.5, warmup_s: 1.0}
