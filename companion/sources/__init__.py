@@ -1,0 +1,1 @@
+"""Measurement sources that read files (flight logs): the I/O the pure core does not do."""
