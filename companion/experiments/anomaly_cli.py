@@ -1,4 +1,4 @@
-"""``companion experiment esn-noise | anomaly-mcc | sensor-faults | train-detector`` (issue 4).
+"""``companion experiment esn-noise | anomaly-mcc | esn-real | sensor-faults | train-detector``.
 
 Registered by :func:`companion.cli.build_parser` through :func:`register`. Every experiment
 saves its arrays and ``summary.json`` (with ``kind``) first and then draws its figures, so
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from companion.cli import _campaign_args, _floats, _words
 
@@ -50,6 +51,19 @@ def register(esub) -> None:
     p.add_argument("--betas", type=_floats, default=None, help="spike amplitudes [sigma] (default 1..10)")
     p.add_argument("--noise-level", type=float, default=0.0, help="extra white noise, fraction of the signal range")
     p.set_defaults(func=cmd_anomaly_mcc)
+
+    p = esub.add_parser("esn-real", help="the ESN detector (and with --estimator the AEKF) on a real PX4 log (ULog)")
+    p.add_argument("--ulog", required=True, help="PX4 flight log (.ulg)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--levels", type=_floats, default=None, help="added noise levels as fractions (default 0..0.5 step 0.01)")
+    p.add_argument("--trials", type=int, default=5, help="noise repeats per level")
+    p.add_argument("--periods", type=_ints, default=None, help="spike periods [samples] (default 10..100 step 10)")
+    p.add_argument("--betas", type=_floats, default=None, help="spike amplitudes [sigma] (default 1..10)")
+    p.add_argument("--seed", type=int, default=0, help="noise / reservoir seed")
+    p.add_argument("--estimator", action="store_true",
+                   help="also run the AEKF open loop on the log's attitude, position and motor outputs")
+    p.add_argument("--vehicle", default=None, help="vehicle YAML for --estimator (default configs/vehicles/auav_x21_quad.yaml)")
+    p.set_defaults(func=cmd_esn_real)
 
     p = esub.add_parser("sensor-faults", help="eq. (15) faults + measurement spikes: AEKF with vs without ESN gating")
     p.add_argument("--out", required=True)
@@ -95,6 +109,22 @@ def cmd_anomaly_mcc(args) -> int:
                              noise_level=args.noise_level)
     print(_brief(res, ("kind", "esn_ge_lpf_fraction", "esn_ge_lpf_fraction_per_signal", "mean_mcc",
                        "target_esn_ge_lpf_in_70pct")))
+    print(f"results in {args.out}")
+    return 0
+
+
+def cmd_esn_real(args) -> int:
+    from companion.experiments import esn_real
+    from companion.sources.ulog import ULogError
+
+    try:
+        res = esn_real.run(args.ulog, args.out, levels=args.levels, trials=args.trials, periods=args.periods,
+                           betas=args.betas, seed=args.seed, estimator=args.estimator, vehicle=args.vehicle)
+    except ULogError as err:
+        print(f"companion experiment esn-real: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"kind": res["kind"], "targets": res["targets"],
+                      **({"estimator": res["estimator"].get("finding")} if "estimator" in res else {})}, indent=2))
     print(f"results in {args.out}")
     return 0
 

@@ -24,6 +24,14 @@ Protocol (ours, the paper gives no split)
       the test segment from a reset with its trained spread and the configured online adaptation;
       MCC (eq. 18) of that channel's flags against the spike positions, scored after the first
       ``skip`` samples. ``mcc[method][signal][i_beta][i_period]``: outer index beta, inner period.
+
+Signals from a real log (``fresh``, optional, both experiments): a dict ``name -> bool array``
+marking the samples that are the signal's own (a slot of the 100 Hz grid that received a sample
+of its stream); the other slots hold the last fresh value (zero-order hold, the predictors need an
+input every step). Added noise is then drawn per fresh sample and held with it, spikes go on
+fresh samples only (each nominal spike position moves to the next fresh sample, and the spike is
+not held: in flight the slots between two position samples carry no measurement), and every
+score (NRMSE, MCC) is taken over fresh samples only. Without ``fresh`` every sample is fresh.
 """
 from __future__ import annotations
 
@@ -83,6 +91,40 @@ def _stack(signals: Mapping[str, np.ndarray]) -> np.ndarray:
     return Y
 
 
+def _fresh(fresh: Mapping[str, np.ndarray] | None, n: int) -> np.ndarray:
+    """(n, NY) bool: which samples are the signal's own (``fresh[name]``; all when not given)."""
+    F = np.ones((n, NY), dtype=bool)
+    for s, m in (fresh or {}).items():
+        if s not in CHANNEL:
+            raise ValueError(f"fresh mask for unknown signal {s!r} (signals are {SIGNALS})")
+        m = np.asarray(m, dtype=bool)
+        if m.shape != (n,):
+            raise ValueError(f"fresh mask of {s!r} has shape {m.shape}, the signals have {n} samples")
+        F[:, CHANNEL[s]] = m
+    return F
+
+
+def _held(Y: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Y with every non-fresh sample replaced by the latest fresh one of its channel (the first
+    fresh one before any): the zero-order hold that a sample-and-hold input gives."""
+    idx = np.where(F, np.arange(Y.shape[0])[:, None], 0)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    first = np.argmax(F, axis=0)
+    idx = np.maximum(idx, np.where(np.arange(Y.shape[0])[:, None] < first, first, 0))
+    return np.take_along_axis(Y, idx, axis=0)
+
+
+def _snap_to_fresh(truth: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+    """Spike positions moved to the next fresh sample (dropped past the last one)."""
+    if fresh.all():
+        return truth
+    fi = np.flatnonzero(fresh)
+    j = np.searchsorted(fi, np.flatnonzero(truth))
+    out = np.zeros_like(truth)
+    out[fi[j[j < fi.size]]] = True
+    return out
+
+
 def _split(Y: np.ndarray, train_frac: float, cfg: AnomalyConfig):
     n = int(round(train_frac * Y.shape[0]))
     if n <= cfg.washout_samples + 10 or Y.shape[0] - n < 100:
@@ -92,14 +134,17 @@ def _split(Y: np.ndarray, train_frac: float, cfg: AnomalyConfig):
 
 def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int = 5, seed: int = 0,
               cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 300,
-              adapt: bool | None = None) -> dict:
+              adapt: bool | None = None, fresh: Mapping[str, np.ndarray] | None = None) -> dict:
     """Paper III-C / Fig. 5. Returns ``{"noise": [...], "nrmse": {esn|lpf: {signal: [...]}},
-    "nrmse_noisy_target": (same), "protocol": {...}}`` (means over ``repeats``)."""
+    "nrmse_noisy_target": (same), "protocol": {...}}`` (means over ``repeats``). ``fresh``: see
+    the module docstring (signals of a real log)."""
     cfg = cfg or AnomalyConfig()
     adapt = cfg.adapt if adapt is None else bool(adapt)
     levels = np.round(np.arange(0, 101) * 0.01, 10) if noise_levels is None else np.asarray(noise_levels, float)
     Y = _stack(signals)
     train, test = _split(Y, train_frac, cfg)
+    ftest = _fresh(fresh, Y.shape[0])[train.shape[0]:]
+    held = not ftest.all()
     esn = EsnPredictor(cfg).fit(train)
     lpf = MovingAveragePredictor(cfg)
     rng = np.random.default_rng(seed)
@@ -109,13 +154,16 @@ def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int
     for i, lvl in enumerate(levels):
         for r in range(repeats):
             noisy = test + rng.normal(size=test.shape) * (lvl * span)
+            if held:
+                noisy = _held(noisy, ftest)
             for m, pred in (("esn", esn), ("lpf", lpf)):
                 p = copy.deepcopy(pred).predict_series(noisy, adapt=adapt) if adapt else \
                     pred.predict_series(noisy, adapt=False)
                 for s in SIGNALS:
                     c = CHANNEL[s]
-                    res[m][s][i, r] = nrmse(p[skip:, c], test[skip:, c])
-                    res_n[m][s][i, r] = nrmse(p[skip:, c], noisy[skip:, c])
+                    k = ftest[skip:, c]
+                    res[m][s][i, r] = nrmse(p[skip:, c][k], test[skip:, c][k])
+                    res_n[m][s][i, r] = nrmse(p[skip:, c][k], noisy[skip:, c][k])
     return {
         "noise": [float(v) for v in levels],
         "nrmse": {m: {s: res[m][s].mean(axis=1).tolist() for s in SIGNALS} for m in METHODS},
@@ -124,6 +172,7 @@ def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int
                      "adapt": adapt, "target": "clean next sample (nrmse); noisy (nrmse_noisy_target)",
                      "noise_std": "level * range of the clean test signal",
                      "n_train": int(train.shape[0]), "n_test": int(test.shape[0]),
+                     "n_scored": {s: int(ftest[skip:, CHANNEL[s]].sum()) for s in SIGNALS},
                      "config": json.loads(cfg.model_dump_json())},
     }
 
@@ -136,23 +185,27 @@ def spike_mask(n: int, period: int, start: int) -> np.ndarray:
 
 def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, seed: int = 0,
                 cfg: AnomalyConfig | None = None, train_frac: float = 0.5, skip: int = 300,
-                noise_level: float = 0.0) -> dict:
+                noise_level: float = 0.0, fresh: Mapping[str, np.ndarray] | None = None) -> dict:
     """Paper III-D / Fig. 6. Returns ``{"periods", "betas", "mcc": {esn|lpf: {signal:
     [[per period] per beta]}}, "confusion": (same nesting, dicts), "protocol"}``.
 
     ``seed`` seeds the ESN reservoirs and the optional extra white noise (``noise_level`` times
     the range of each clean test signal, added to the test segment before the spikes; the
     training segment stays as given). Spike positions are deterministic: every ``period``
-    samples from ``skip + period // 2``. ``skip`` defaults to the detector's warm-up."""
+    samples from ``skip + period // 2``. ``skip`` defaults to the detector's warm-up. ``fresh``:
+    see the module docstring (signals of a real log)."""
     periods = list(range(10, 101, 10)) if periods is None else [int(p) for p in periods]
     betas = list(range(1, 11)) if betas is None else [float(b) for b in betas]
     base = cfg or AnomalyConfig()
     Y = _stack(signals)
     train, test = _split(Y, train_frac, base)
-    sigma = test.std(axis=0)
+    ftest = _fresh(fresh, Y.shape[0])[train.shape[0]:]
+    sigma = np.array([test[ftest[:, c], c].std() if ftest[:, c].any() else 0.0 for c in range(NY)])
     if noise_level > 0:
         rng = np.random.default_rng(seed)
         test = test + rng.normal(size=test.shape) * (noise_level * np.ptp(test, axis=0))
+        if not ftest.all():
+            test = _held(test, ftest)
     dets = {}
     for m in METHODS:
         c = base.model_copy(update={"method": m, "seed": seed})
@@ -163,7 +216,8 @@ def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, see
     for s in SIGNALS:
         c = CHANNEL[s]
         for j, per in enumerate(periods):
-            truth = spike_mask(n, per, skip + per // 2)
+            truth = _snap_to_fresh(spike_mask(n, per, skip + per // 2), ftest[:, c])
+            k = ftest[skip:, c]
             for i, beta in enumerate(betas):
                 Yt = test.copy()
                 Yt[truth, c] += beta * sigma[c]
@@ -171,7 +225,7 @@ def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, see
                     det = copy.deepcopy(dets[m])
                     det.reset()
                     flags, _ = det.run(Yt)
-                    f, tr = flags[skip:, c], truth[skip:]
+                    f, tr = flags[skip:, c][k], truth[skip:][k]
                     out[m][s][i][j] = mcc(f, tr)
                     conf[m][s][i][j] = {"tp": int(np.sum(f & tr)), "fp": int(np.sum(f & ~tr)),
                                         "tn": int(np.sum(~f & ~tr)), "fn": int(np.sum(~f & tr))}
@@ -180,6 +234,7 @@ def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, see
                          "noise_level": noise_level,
                          "skip": skip, "seed": seed, "sigma": {s: float(sigma[CHANNEL[s]]) for s in SIGNALS},
                          "spike_start": "skip + period // 2", "n_test": int(n),
+                         "n_scored": {s: int(ftest[skip:, CHANNEL[s]].sum()) for s in SIGNALS},
                          "config": json.loads(base.model_dump_json())}}
 
 
@@ -265,7 +320,8 @@ def plot_mcc(res_or_path, png: str | Path) -> Path:
 
 def redraw(kind: str, d: str | Path) -> list[Path]:
     """Redraw the figure of a result directory holding ``summary.json`` (``esn-noise`` -> Fig. 5,
-    ``anomaly-mcc`` -> Fig. 6, ``sensor-faults`` -> fault estimates and errors)."""
+    ``anomaly-mcc`` -> Fig. 6, ``sensor-faults`` -> fault estimates and errors, ``esn-real`` ->
+    Fig. 5 and Fig. 6 of a real log and its signals with their flags)."""
     d = Path(d)
     src = d / "summary.json"
     if kind == "esn-noise":
@@ -276,6 +332,10 @@ def redraw(kind: str, d: str | Path) -> list[Path]:
         from companion.experiments import sensor_faults
 
         return sensor_faults.plot(d)
+    if kind == "esn-real":
+        from companion.experiments import esn_real
+
+        return esn_real.plot(d)
     raise ValueError(f"no anomaly figure for experiment kind {kind!r}")
 
 

@@ -162,22 +162,6 @@ def find_gaps(t_s: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, list[
     return nominal, [(float(t_s[i]), float(d[i])) for i in big]
 
 
-def hold(y: np.ndarray) -> np.ndarray:
-    """Zero-order hold of each column over its NaN slots (leading NaN: the first sample)."""
-    y = np.array(y, dtype=float, copy=True)
-    for c in range(y.shape[1]):
-        col = y[:, c]
-        ok = np.isfinite(col)
-        if not ok.any():
-            continue
-        idx = np.where(ok, np.arange(col.size), 0)
-        np.maximum.accumulate(idx, out=idx)
-        first = np.flatnonzero(ok)[0]
-        idx[:first] = first
-        y[:, c] = col[idx]
-    return y
-
-
 # --------------------------------------------------------------------------- reading
 def open_ulog(path: str | Path, topics=TOPICS):
     """Parse a ULog with pyulog (only ``topics``). :class:`ULogError` if it is missing or unreadable."""
@@ -310,4 +294,4 @@ def trim(src: str | Path, dst: str | Path, start_s: float = 0.0, length_s: float
 
 
 __all__ = ["ULogError", "FlightLog", "Stream", "load", "open_ulog", "attitude_to_core", "rates_to_core",
-           "place_on_grid", "find_gaps", "hold", "trim", "TOPICS", "DT"]
+           "place_on_grid", "find_gaps", "trim", "TOPICS", "DT"]
