@@ -53,6 +53,7 @@ examples:
   sim-bridge                                  # PX4 SITL ports, lockstep, GCS link to 14550
   sim-bridge --clock realtime --scenario sim_motor_fault.yaml --ground-truth gt.csv --tlog sim.tlog
   sim-bridge --link /dev/ttyUSB0,921600 --no-gcs
+  sim-bridge --replay flight.ulg --ground-truth replay.csv   # a recorded flight, open loop
 """
 
 
@@ -86,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
                    help="sender allowlist entry (repeatable; * = any; default: everyone)")
     p.add_argument("--stats-json", metavar="FILE", help="write the counters (Simulator.stats) as JSON at exit")
+    p.add_argument("--replay", metavar="FILE.ulg",
+                   help="open loop: stream a recorded PX4 flight log's attitude and position instead of the "
+                        "simulated plant (setpoints are received and logged, not flown; sim_bridge/replay.py)")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
     p.add_argument("-v", "--verbose", action="count", default=0, help="-v info, -vv debug")
     return p
@@ -152,11 +156,21 @@ def make_simulator(args) -> Simulator:
     for name, lc in specs:
         links.append(Link(name, lc.url, bind0(lc.bind_port), lc.profile, tlog))
     try:
-        return Simulator(settings, vehicle, scenario, links, ground_truth_path=args.ground_truth)
+        sim = Simulator(settings, vehicle, scenario, links, ground_truth_path=args.ground_truth)
     except SigningKeyError as err:
         raise ConfigError(f"signing key: {err}") from None
     except ValueError as err:
         raise ConfigError(str(err)) from None
+    if args.replay:
+        from companion.sources.ulog import ULogError
+        from sim_bridge.replay import attach
+
+        try:
+            attach(sim, args.replay)
+        except ULogError as err:
+            sim.close()
+            raise ConfigError(f"--replay: {err}") from None
+    return sim
 
 
 def write_stats(sim: Simulator, path) -> None:

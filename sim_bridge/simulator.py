@@ -204,7 +204,8 @@ class Simulator:
         return bool(X[10] <= 0.02 and abs(X[11]) < 0.5)
 
     def _sensors_ok(self) -> bool:
-        return bool(np.all(np.isfinite(self.y)))
+        ok = getattr(self.plant, "sensors_ok", None)  # a replayed log reports its own (sim_bridge.replay)
+        return ok() if ok is not None else bool(np.all(np.isfinite(self.y)))
 
     def _motor_command(self) -> np.ndarray:
         X = self.plant.state
@@ -268,6 +269,8 @@ class Simulator:
     def emit(self) -> None:
         for link in self.links:
             due = self.schedulers[id(link)].due(self.now_us)
+            # a replayed log sends its streams at the log's own sample times (sim_bridge.replay)
+            due += [n for n in getattr(self.plant, "fresh_streams", ()) if n not in due]
             if due:
                 self._send_streams(link, due)
 

@@ -87,6 +87,7 @@ class FlightLog:
     params: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     motors: Stream | None = None  # actuator_outputs on their own times (not resampled)
+    velocity: Stream | None = None  # vehicle_local_position vx, vy, vz (core frame), when logged
 
     @property
     def fresh(self) -> np.ndarray:
@@ -224,6 +225,7 @@ def load(path: str | Path, dt: float = DT, min_duration_s: float = 0.0, motors: 
     pos_d = _topic(ulog, path, POSITION)
     t_pos = _times(path, pos_d)
     ned = _fields(path, pos_d, ["x", "y", "z"])
+    vel_ned = _fields(path, pos_d, ["vx", "vy", "vz"]) if all(k in pos_d.data for k in ("vx", "vy", "vz")) else None
     mot = None
     if motors:
         out_d = _topic(ulog, path, OUTPUTS)
@@ -258,6 +260,8 @@ def load(path: str | Path, dt: float = DT, min_duration_s: float = 0.0, motors: 
         y[:, cols[name]] = g
         collisions[name] = lost
         nominal[name], gaps[name] = find_gaps(s.t_s, gap_factor)
+    velocity = None if vel_ned is None else Stream(POSITION, sec(t_pos), ned_to_core(vel_ned).reshape(-1, 3),
+                                                   ("vx", "vy", "vz"))
     motors_stream = None
     if mot is not None:
         motors_stream = Stream(OUTPUTS, sec(mot[0]), mot[1], tuple(f"output[{i}]" for i in range(mot[1].shape[1])))
@@ -266,7 +270,7 @@ def load(path: str | Path, dt: float = DT, min_duration_s: float = 0.0, motors: 
             "ver_sw": ulog.msg_info_dict.get("ver_sw"), "log_duration_s": (ulog.last_timestamp - ulog.start_timestamp) / 1e6,
             "gap_factor": gap_factor}
     return FlightLog(str(path), dt, t0, np.arange(n_slots) * dt, y, streams, rate_d.name, gaps, nominal,
-                     collisions, params, info, motors_stream)
+                     collisions, params, info, motors_stream, velocity)
 
 
 
