@@ -16,6 +16,34 @@ from companion.sources import ulog as ul
 LOG = Path(__file__).parent / "data" / "ulog" / "sample_12s.ulg"
 
 
+def _rename(dst, topic, new_topic=None, fields=None):
+    """A copy of the trimmed log with ``topic`` renamed and some of its fields renamed (base names)."""
+    import copy
+
+    from pyulog import ULog
+
+    fields = fields or {}
+    u = ULog(str(LOG))
+    new = new_topic or topic
+    fmt = copy.deepcopy(u.message_formats.pop(topic))
+    fmt.name = new
+    fmt.fields = [(t, n, fields.get(f, f)) for t, n, f in fmt.fields]
+    u.message_formats[new] = fmt
+
+    def ren(key):
+        base, br, rest = key.partition("[")
+        return fields.get(base, base) + br + rest
+
+    for d in u.data_list:
+        if d.name == topic:
+            d.name = new
+            for fd in d.field_data:
+                fd.field_name = ren(fd.field_name)
+            d.data = {ren(k): v for k, v in d.data.items()}
+    u.write_ulog(str(dst))
+    return dst
+
+
 def test_quaternion_to_core_angles_known_answer():
     q = euler_to_quaternion(0.3, 0.2, 1.0)  # PX4 roll, pitch, yaw (FRD relative to NED)
     a = ul.attitude_to_core(q[None, :])[0]
@@ -80,6 +108,20 @@ def test_trimmed_log_on_the_grid():
     assert s["empty_slots_fraction"]["y"] > 0.85
     assert log.motors is not None and log.motors.values.shape[1] >= 4
     assert log.params["SYS_AUTOSTART"] == 10020
+
+
+def test_rates_from_vehicle_angular_velocity_when_logged(tmp_path):
+    # newer PX4 logs carry the filtered body rates in vehicle_angular_velocity.xyz: preferred
+    p = _rename(tmp_path / "av.ulg", "sensor_combined", "vehicle_angular_velocity", {"gyro_rad": "xyz"})
+    log, ref = ul.load(p), ul.load(LOG)
+    assert log.rate_source == "vehicle_angular_velocity" and ref.rate_source == "sensor_combined"
+    assert np.allclose(log.y, ref.y, equal_nan=True)
+
+
+def test_missing_field_is_named(tmp_path):
+    p = _rename(tmp_path / "nz.ulg", "vehicle_local_position", fields={"z": "z_other"})
+    with pytest.raises(ul.ULogError, match="topic 'vehicle_local_position' has no field 'z'"):
+        ul.load(p)
 
 
 def test_missing_file(tmp_path):

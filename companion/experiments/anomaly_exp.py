@@ -277,6 +277,8 @@ def plot_noise(res_or_path, png: str | Path, key: str = "nrmse") -> Path:
     for ax, s, tag in zip(axes, SIGNALS, "abc"):
         ax.plot(noise, res[key]["esn"][s], label="ESN")
         ax.plot(noise, res[key]["lpf"][s], label="moving average (10)")
+        if not np.any(np.isfinite(res[key]["esn"][s])):  # a constant signal has no range to normalise by
+            ax.text(0.5, 0.5, "NRMSE undefined:\nthe signal is constant", transform=ax.transAxes, ha="center")
         ax.set_title(f"({tag}) {LABELS[s]}")
         ax.set_xlabel("white noise [% of signal range]")
         ax.grid(alpha=0.3)

@@ -110,6 +110,10 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
     fa, flags = false_alarms(held, log.fresh, cfg)
     fa_shipped, _ = false_alarms(held, log.fresh, cfg, shipped=True)
     below = {s: [bool(e < m) for e, m in zip(fig5["nrmse"]["esn"][s], fig5["nrmse"]["lpf"][s])] for s in ax.SIGNALS}
+    ranges = signal_ranges(log)
+    constant = [s for s in ax.SIGNALS if not ranges[s]["range"] > 0]  # NRMSE undefined, spikes of 0 sigma
+    varying = [s for s in ax.SIGNALS if s not in constant]
+    ge = {s: np.array(fig6["mcc"]["esn"][s]) >= np.array(fig6["mcc"]["lpf"][s]) - 1e-12 for s in ax.SIGNALS}
     n_train = int(round(TRAIN_FRAC * log.y.shape[0]))
     arrays = {"t": log.t, "y": log.y, "y_held": held, "fresh": log.fresh, "n_train": np.array(n_train),
               "flags_test": flags, "noise": np.asarray(fig5["noise"]),
@@ -120,7 +124,8 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
         "source": {"file": Path(ulog_path).name, "rate_source": log.rate_source, "duration_s": log.duration_s,
                    "samples": int(log.y.shape[0]), "n_train": n_train, **log.info},
         "gaps": log.gap_summary(),
-        "signal_ranges_test": signal_ranges(log),
+        "signal_ranges_test": ranges,
+        "constant_signals": constant,
         "fig5": fig5, "fig6": fig6,
         "false_alarms": fa, "false_alarms_shipped_detector": fa_shipped,
         "targets": {
@@ -128,9 +133,9 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
             "nrmse_levels_esn_below_lpf": {s: int(sum(below[s])) for s in ax.SIGNALS},
             "nrmse_levels": len(levels),
             "mcc_esn_ge_lpf_fraction": ax.fraction_esn_ge_lpf(fig6),
-            "mcc_esn_ge_lpf_fraction_per_signal": {
-                s: float(np.mean(np.array(fig6["mcc"]["esn"][s]) >= np.array(fig6["mcc"]["lpf"][s]) - 1e-12))
-                for s in ax.SIGNALS},
+            "mcc_esn_ge_lpf_fraction_per_signal": {s: float(np.mean(ge[s])) for s in ax.SIGNALS},
+            # a constant signal's cells are ties at MCC 0 (no spike can be injected): without them
+            "mcc_esn_ge_lpf_fraction_varying_signals": float(np.mean([ge[s] for s in varying])) if varying else None,
             "mcc_target_met": bool(ax.fraction_esn_ge_lpf(fig6) >= 0.7),
             "false_alarm_max_rate": max((v["rate"] for v in fa.values() if v["scored"]), default=float("nan")),
             "false_alarm_channels_over_target": [k for k, v in fa.items() if v["scored"] and v["rate"] > FALSE_ALARM_TARGET],
