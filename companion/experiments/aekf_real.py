@@ -114,6 +114,8 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
         "thrust_max_n_seen": float(thrust.max()),
         "z_measured_range_m": [float(z.min()), float(z.max())] if z.size else None,
         "z_estimate_minus_measured_max_abs_m": float(np.nanmax(np.abs(z_err))),
+        "z_estimate_minus_measured_median_m": float(np.nanmedian(z_err)),
+        "zd_estimate_median_mps": float(np.median(xs[:, 11])),
     }
     fault = summary["theta_clipped_max_after_settle"]
     reports = fault is not None and max(fault) > FAULT_REPORT
