@@ -32,7 +32,6 @@ import logging
 
 import numpy as np
 
-from companion.experiments.anomaly_exp import _held
 from companion.sources import ulog as ul
 from sim_bridge.physics import FaultSchedule
 
@@ -54,13 +53,13 @@ class ReplayPlant:
         fresh = flight.fresh
         self._att_fresh = fresh[:, 0]
         self._pos_fresh = fresh[:, 6]
-        self._held = _held(np.nan_to_num(y), fresh)
+        self._held = ul.zero_order_hold(np.nan_to_num(y), fresh)
         T = y.shape[0]
         vel = np.zeros((T, 3))
         if flight.velocity is not None:
             v, _ = ul.place_on_grid(flight.velocity.t_s, flight.velocity.values, T, flight.dt)
             ok = np.isfinite(v)
-            vel = _held(np.nan_to_num(v), ok) if ok[:, 0].any() else vel
+            vel = ul.zero_order_hold(np.nan_to_num(v), ok) if ok[:, 0].any() else vel
         self._vel = vel
         self.k = 0  # the slot being replayed
         self.t = 0.0

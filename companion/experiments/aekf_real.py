@@ -26,8 +26,7 @@ import numpy as np
 from companion.config import load_vehicle
 from companion.core.estimation import AEKF, load_estimator_config
 from companion.core.model import Model
-from companion.experiments.anomaly_exp import _held
-from companion.sources.ulog import FlightLog, ULogError
+from companion.sources.ulog import FlightLog, ULogError, zero_order_hold
 
 DEFAULT_VEHICLE = "vehicles/auav_x21_quad.yaml"
 SETTLE_S = 5.0
@@ -101,7 +100,7 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
     pwm_lo = curve["pwm_min"]
     spinning = float(np.mean(np.any(pwm > pwm_lo, axis=1)))
     z = y[np.isfinite(y[:, 8]), 8]
-    z_err = xs[:, 10] - _held(np.nan_to_num(y[:, [8]]), np.isfinite(y[:, [8]]))[:, 0]
+    z_err = xs[:, 10] - zero_order_hold(np.nan_to_num(y[:, [8]]), np.isfinite(y[:, [8]]))[:, 0]
     summary = {
         "vehicle": veh.name, "vehicle_yaml": str(vehicle or DEFAULT_VEHICLE), "thrust_curve": curve,
         "settle_s": settle_s,

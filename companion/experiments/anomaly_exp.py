@@ -45,6 +45,7 @@ import numpy as np
 from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
                                     mcc, nrmse)
 from companion.core.model import MEAS_NAMES
+from companion.sources.ulog import zero_order_hold
 
 SIGNALS = ("roll", "roll_rate", "y")
 CHANNEL = {"roll": 0, "roll_rate": 1, "y": 7}  # index in MEAS_NAMES
@@ -104,16 +105,6 @@ def _fresh(fresh: Mapping[str, np.ndarray] | None, n: int) -> np.ndarray:
     return F
 
 
-def _held(Y: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Y with every non-fresh sample replaced by the latest fresh one of its channel (the first
-    fresh one before any): the zero-order hold that a sample-and-hold input gives."""
-    idx = np.where(F, np.arange(Y.shape[0])[:, None], 0)
-    np.maximum.accumulate(idx, axis=0, out=idx)
-    first = np.argmax(F, axis=0)
-    idx = np.maximum(idx, np.where(np.arange(Y.shape[0])[:, None] < first, first, 0))
-    return np.take_along_axis(Y, idx, axis=0)
-
-
 def _snap_to_fresh(truth: np.ndarray, fresh: np.ndarray) -> np.ndarray:
     """Spike positions moved to the next fresh sample (dropped past the last one)."""
     if fresh.all():
@@ -155,7 +146,7 @@ def esn_noise(signals: Mapping[str, np.ndarray], noise_levels=None, repeats: int
         for r in range(repeats):
             noisy = test + rng.normal(size=test.shape) * (lvl * span)
             if held:
-                noisy = _held(noisy, ftest)
+                noisy = zero_order_hold(noisy, ftest)
             for m, pred in (("esn", esn), ("lpf", lpf)):
                 p = copy.deepcopy(pred).predict_series(noisy, adapt=adapt) if adapt else \
                     pred.predict_series(noisy, adapt=False)
@@ -205,7 +196,7 @@ def anomaly_mcc(signals: Mapping[str, np.ndarray], periods=None, betas=None, see
         rng = np.random.default_rng(seed)
         test = test + rng.normal(size=test.shape) * (noise_level * np.ptp(test, axis=0))
         if not ftest.all():
-            test = _held(test, ftest)
+            test = zero_order_hold(test, ftest)
     dets = {}
     for m in METHODS:
         c = base.model_copy(update={"method": m, "seed": seed})

@@ -55,7 +55,7 @@ def log_signals(log: ul.FlightLog) -> tuple[dict, dict, np.ndarray]:
     missing = [MEAS_NAMES[c] for c in range(9) if not fresh[:, c].any()]
     if missing:
         raise ul.ULogError(f"{log.path}: channel(s) {', '.join(missing)} have no sample in the common span")
-    held = ax._held(np.nan_to_num(log.y), fresh)
+    held = ul.zero_order_hold(np.nan_to_num(log.y), fresh)
     signals = {s: held[:, ax.CHANNEL[s]].copy() for s in ax.SIGNALS}
     masks = {s: fresh[:, ax.CHANNEL[s]].copy() for s in ax.SIGNALS}
     return signals, masks, held

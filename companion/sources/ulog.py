@@ -24,7 +24,8 @@ predicts a missing row, as :class:`companion.app.telemetry.MeasurementAssembler`
 sample not new since the last step). When several samples of one stream fall into one slot (the
 248 Hz gyro in a 100 Hz grid, or jitter) the newest wins, as the assembler hands out the latest
 sample once; the others are counted (``collisions``). No interpolation, no hold: a channel is
-only finite where a sample of its own was taken.
+only finite where a sample of its own was taken. A consumer that needs a value every step (the
+ESN's input, the replay's state) holds the last one with :func:`zero_order_hold`.
 
 Gaps: per stream, the nominal interval is the median time between consecutive samples; every
 interval longer than ``gap_factor`` (default 1.5) times it is a gap, reported with its start (s
@@ -163,6 +164,16 @@ def find_gaps(t_s: np.ndarray, factor: float = GAP_FACTOR) -> tuple[float, list[
     return nominal, [(float(t_s[i]), float(d[i])) for i in big]
 
 
+def zero_order_hold(Y: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Y with every non-fresh sample replaced by the latest fresh one of its channel (the first
+    fresh one before any): the zero-order hold that a sample-and-hold input gives."""
+    idx = np.where(F, np.arange(Y.shape[0])[:, None], 0)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    first = np.argmax(F, axis=0)
+    idx = np.maximum(idx, np.where(np.arange(Y.shape[0])[:, None] < first, first, 0))
+    return np.take_along_axis(Y, idx, axis=0)
+
+
 # --------------------------------------------------------------------------- reading
 def open_ulog(path: str | Path, topics=TOPICS):
     """Parse a ULog with pyulog (only ``topics``). :class:`ULogError` if it is missing or unreadable."""
@@ -298,4 +309,4 @@ def trim(src: str | Path, dst: str | Path, start_s: float = 0.0, length_s: float
 
 
 __all__ = ["ULogError", "FlightLog", "Stream", "load", "open_ulog", "attitude_to_core", "rates_to_core",
-           "place_on_grid", "find_gaps", "trim", "TOPICS", "DT"]
+           "place_on_grid", "find_gaps", "zero_order_hold", "trim", "TOPICS", "DT"]
