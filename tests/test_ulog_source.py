@@ -183,3 +183,36 @@ def test_esn_real_end_to_end(tmp_path, capsys):
     assert cli.main(["plot", str(out)]) == 0
     assert all((out / n).stat().st_size > 1000 for n in pngs)
     assert "targets" in capsys.readouterr().out
+
+
+def test_zero_order_hold_and_spikes_on_fresh_samples():
+    from companion.experiments.anomaly_exp import _snap_to_fresh
+
+    Y = np.arange(6.0)[:, None] * np.ones((1, 2))
+    F = np.ones((6, 2), dtype=bool)
+    F[[0, 2, 3], 1] = False
+    H = ul.zero_order_hold(Y, F)
+    assert H[:, 0].tolist() == Y[:, 0].tolist()
+    assert H[:, 1].tolist() == [1.0, 1.0, 1.0, 1.0, 4.0, 5.0]  # leading slot: the first fresh sample
+    truth = np.zeros(6, dtype=bool)
+    truth[[2, 5]] = True
+    assert np.flatnonzero(_snap_to_fresh(truth, F[:, 1])).tolist() == [4, 5]
+
+
+def test_fresh_masks_score_only_fresh_samples():
+    from companion.experiments import anomaly_exp as ax
+
+    rng = np.random.default_rng(0)
+    n = 1600
+    t = np.arange(n) * 0.01
+    fresh_y = np.zeros(n, dtype=bool)
+    fresh_y[::10] = True  # a 10 Hz channel
+    y = np.sin(0.5 * t)
+    y_held = ul.zero_order_hold(y[:, None], fresh_y[:, None])[:, 0]
+    sig = {"roll": 0.05 * np.sin(t) + rng.normal(0, 1e-3, n), "roll_rate": 0.05 * np.cos(t), "y": y_held}
+    r = ax.esn_noise(sig, noise_levels=[0.0], repeats=1, fresh={"y": fresh_y})
+    assert r["protocol"]["n_scored"] == {"roll": 500, "roll_rate": 500, "y": 50}
+    m = ax.anomaly_mcc(sig, periods=[50], betas=[5.0], fresh={"y": fresh_y})
+    assert m["protocol"]["n_scored"]["y"] == 50 and np.isfinite(m["mcc"]["esn"]["y"][0][0])
+    with pytest.raises(ValueError, match="fresh mask of 'y' has shape"):
+        ax.esn_noise(sig, noise_levels=[0.0], repeats=1, fresh={"y": fresh_y[:-1]})
