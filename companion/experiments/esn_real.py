@@ -102,6 +102,11 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
     log = ul.load(ulog_path, min_duration_s=min_duration_s(cfg), motors=estimator)
     signals, masks, held = log_signals(log)
     levels = np.round(np.arange(0, 51) * 0.01, 10) if levels is None else np.asarray(levels, float)
+    est = None
+    if estimator:  # first: a wrong vehicle file fails before the long part
+        from companion.experiments import aekf_real
+
+        est = aekf_real.run(log, vehicle=vehicle)
     out.mkdir(parents=True, exist_ok=True)
     fig5 = ax.esn_noise(signals, noise_levels=levels, repeats=trials, seed=seed, cfg=cfg, train_frac=TRAIN_FRAC,
                         skip=cfg.warmup_samples, fresh=masks)
@@ -141,10 +146,7 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
             "false_alarm_channels_over_target": [k for k, v in fa.items() if v["scored"] and v["rate"] > FALSE_ALARM_TARGET],
         },
     }
-    if estimator:
-        from companion.experiments import aekf_real
-
-        est = aekf_real.run(log, vehicle=vehicle)
+    if est is not None:
         summary["estimator"] = est.pop("summary")
         arrays.update(est)
     np.savez_compressed(out / "arrays.npz", **arrays)
