@@ -1,0 +1,26 @@
+"""The rotor-level plant: the simulated vehicle's own equations, in PX4's frames (NED / FRD).
+
+Independent of the controller's model (nothing here imports ``companion.core``):
+
+- :mod:`~sim_bridge.plant.config`: vehicle files (``configs/vehicles``), plant presets
+  (``configs/plants``: ``matched``, ``realistic``), the controller's belief of a vehicle;
+- :mod:`~sim_bridge.plant.dynamics`: the numba kernels (Newton-Euler, rotors, drag, ground);
+- :mod:`~sim_bridge.plant.wind`: mean wind, 1-cosine gusts, Dryden turbulence (MIL-F-8785C);
+- :mod:`~sim_bridge.plant.sensors`: truth with per-channel delay, bias and noise;
+- :mod:`~sim_bridge.plant.multirotor`: :class:`RotorPlant`, the plant itself;
+- :mod:`~sim_bridge.plant.adapter`: :class:`~sim_bridge.plant.adapter.Plant`, the same interface
+  as :class:`sim_bridge.physics.Plant` (thrusts in newtons, the core's 12-state z-up layout).
+
+Quick use::
+
+    from sim_bridge.plant import RotorPlant, load_preset, controller_belief
+    setup = load_preset("realistic")
+    plant = RotorPlant(setup, seed=1)
+    belief = controller_belief(setup)          # belief.vehicle is a companion.config.VehicleConfig
+"""
+from sim_bridge.plant.config import (Belief, PlantPreset, PlantSetup, VehicleTruth, controller_belief,
+                                     load_preset, load_vehicle_truth)
+from sim_bridge.plant.multirotor import RotorPlant
+
+__all__ = ["Belief", "PlantPreset", "PlantSetup", "VehicleTruth", "RotorPlant", "controller_belief",
+           "load_preset", "load_vehicle_truth"]
