@@ -1,0 +1,241 @@
+"""The rotor-level plant behind the interface of :class:`sim_bridge.physics.Plant`.
+
+This is the shell between the plant (NED/FRD, normalised motor commands) and the controller's
+world (the core's 12-state z-up layout, thrusts in newtons):
+
+- ``step(u_cmd_newtons, dt)``: thrusts clipped to the controller's [thrust_min_n, thrust_max_n]
+  and sent as normalised commands c = (u - min) / (max - min), PX4's linear thrust curve
+  (THR_MDL_FAC = 0), exactly what the companion puts in SET_ACTUATOR_CONTROL_TARGET; the
+  vehicle's ESC map turns c into rotor-speed setpoints. What thrust results is the plant's
+  business (mismatch, lag, faults, battery).
+- ``state``: the truth in the core's layout [phi phid theta thetad psi psid x xd y yd z zd]
+  (world NWU, body FLU, ZYX Euler angles and their rates; psi continuous, not wrapped).
+- ``measure()``: the paper's 9 measurements (angles, angle rates, x y z) from the plant's sensor
+  block (its bias, delay and noise), plus the scenario's ``sensor_noise`` and sensor faults, as
+  the old plant did.
+- ``theta``, ``t``, ``on_ground``, ``last_anomaly_mask``, ``faults`` (a :class:`FaultSchedule`
+  whose ``extra`` run-time faults the simulator sets).
+
+Frames: NED/FRD and the core's NWU/FLU differ by a rotation of pi about x: roll is the same,
+pitch, yaw, east and down change sign, FLU rates are (p, -q, -r) of the FRD rates. The
+conversion is written out here because the plant imports nothing from ``companion.core``.
+
+Switching the experiments over is ``from sim_bridge.plant.adapter import FaultSchedule, Plant``
+(``preset="matched"`` by default) and, for a mismatched preset, building the controller's model
+from :func:`~sim_bridge.plant.config.controller_belief`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.config import PlantConfig
+from sim_bridge.plant.config import PlantSetup, load_preset
+from sim_bridge.plant.multirotor import RotorPlant
+
+NX, NY = 12, 9
+MEAS_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
+_COS_MIN = 1e-6
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def body_to_euler_rates(phi, theta, p, q, r):
+    """ZYX Euler-angle rates from body rates (same frame pair), clamped off gimbal lock."""
+    s, c = math.sin(phi), math.cos(phi)
+    ct = math.cos(theta)
+    if abs(ct) < _COS_MIN:
+        ct = math.copysign(_COS_MIN, ct)
+    tt = math.sin(theta) / ct
+    return p + (q * s + r * c) * tt, q * c - r * s, (q * s + r * c) / ct
+
+
+def euler_to_body_rates(phi, theta, phid, thetad, psid):
+    s, c = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(theta), math.cos(theta)
+    return phid - psid * st, thetad * c + psid * s * ct, -thetad * s + psid * c * ct
+
+
+def core_from_ned(roll, pitch, yaw, rates_frd, pos_ned, vel_ned, psi_ref=None) -> np.ndarray:
+    """The core's 12-state vector from PX4-frame quantities (psi unwrapped next to psi_ref)."""
+    phi, theta = roll, -pitch
+    psi = -yaw if psi_ref is None else psi_ref + _wrap(-yaw - psi_ref)
+    p, q, r = rates_frd[0], -rates_frd[1], -rates_frd[2]
+    phid, thetad, psid = body_to_euler_rates(phi, theta, p, q, r)
+    return np.array([phi, phid, theta, thetad, psi, psid, pos_ned[0], vel_ned[0], -pos_ned[1], -vel_ned[1],
+                     -pos_ned[2], -vel_ned[2]])
+
+
+class FaultSchedule:
+    """Piecewise-constant actuator faults: theta(t) of the last step with t_s <= t, else zero;
+    ``extra`` holds faults injected at run time (the larger of the two applies)."""
+
+    def __init__(self, steps, n_motors: int):
+        steps = list(steps or [])
+        self.n = n_motors
+        self.times = np.array([s.t_s for s in steps], dtype=float)
+        self.values = np.zeros((len(steps), n_motors))
+        for k, s in enumerate(steps):
+            if len(s.theta) != n_motors:
+                raise ValueError(f"actuator_faults[{k}].theta has {len(s.theta)} entries, the vehicle "
+                                 f"has {n_motors} motors")
+            self.values[k] = s.theta
+        self.extra = np.zeros(n_motors)
+
+    @classmethod
+    def constant(cls, theta, n_motors: int, t0: float = 0.0) -> "FaultSchedule":
+        fs = cls(None, n_motors)
+        fs.times = np.array([float(t0)])
+        fs.values = np.broadcast_to(np.asarray(theta, float), (n_motors,)).reshape(1, n_motors).copy()
+        return fs
+
+    def __call__(self, t: float) -> np.ndarray:
+        k = int(np.searchsorted(self.times, t + 1e-12, side="right")) - 1
+        base = self.values[k] if k >= 0 else np.zeros(self.n)
+        return np.maximum(base, self.extra)
+
+    def change_times(self) -> list[float]:
+        return [float(t) for t in self.times]
+
+
+class SensorFaults:
+    """Scenario sensor faults on the 9 measurements (``spike``, ``bias``, ``noise``, ``freeze``,
+    ``dropout``) and the mask of the channels each sample corrupted."""
+
+    def __init__(self, faults, seed: int = 0):
+        self.faults = list(faults or [])
+        self.idx = [MEAS_NAMES.index(f.channel) for f in self.faults]
+        self.rng = np.random.default_rng(seed + 7919)
+        self.frozen: dict[int, float] = {}
+
+    def apply(self, y: np.ndarray, t: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+        y = y.copy()
+        mask = np.zeros(NY, dtype=bool)
+        for j, (f, i) in enumerate(zip(self.faults, self.idx)):
+            if not (f.t_start_s <= t < f.t_end_s):
+                continue
+            hit = True
+            if f.kind == "spike":
+                hit = k % f.period_samples == 0
+                if hit:
+                    y[i] += f.beta * f.sigma
+            elif f.kind == "bias":
+                y[i] += f.value
+            elif f.kind == "noise":
+                y[i] += f.value * self.rng.standard_normal()
+            elif f.kind == "freeze":
+                y[i] = self.frozen.setdefault(j, y[i])
+            elif f.kind == "dropout":
+                y[i] = np.nan
+            mask[i] = mask[i] or hit
+        return y, mask
+
+
+class Plant:
+    """:class:`sim_bridge.physics.Plant`'s interface on the rotor-level plant.
+
+    ``vehicle`` is the controller's :class:`companion.config.VehicleConfig` (its thrust range
+    scales the commands; its motor count must match the plant's). ``cfg`` keys set explicitly in
+    a scenario override the preset: ``substeps``, ``ground_friction`` and, if positive,
+    ``motor_tau_s`` (the rotor time constant). ``preset``: a preset name, path or loaded
+    :class:`PlantSetup`."""
+
+    def __init__(self, vehicle, cfg: PlantConfig | None = None, faults: FaultSchedule | None = None,
+                 seed: int = 0, x0: np.ndarray | None = None, sensor_faults=None,
+                 preset: str | PlantSetup = "matched"):
+        self.vehicle = vehicle
+        self.cfg = cfg or PlantConfig()
+        setup = preset if isinstance(preset, PlantSetup) else load_preset(preset)
+        setup = self._override(setup, self.cfg)
+        self.setup = setup
+        self.n = vehicle.n_motors
+        if len(setup.vehicle.rotors) != self.n:
+            raise ValueError(f"the controller's vehicle has {self.n} motors, the plant's vehicle "
+                             f"'{setup.vehicle.name}' has {len(setup.vehicle.rotors)}")
+        self.fault_kind = setup.preset.fault_kind
+        self.faults = faults or FaultSchedule(None, self.n)
+        self.rng = np.random.default_rng(seed)
+        self.plant = RotorPlant(setup, seed)
+        x = np.zeros(NX) if x0 is None else np.array(x0, dtype=float)
+        if x.shape != (NX,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"initial state must be 12 finite numbers, got {x0!r}")
+        phi, theta, psi = x[0], x[2], x[4]
+        p, q, r = euler_to_body_rates(phi, theta, x[1], x[3], x[5])
+        airborne = x[10] > 0.0
+        self.plant.set_state(position_ned=(x[6], -x[8], -x[10]), velocity_ned=(x[7], -x[9], -x[11]),
+                             euler=(phi, -theta, -psi), rates_frd=(p, -q, -r),
+                             rotor_speeds=None if airborne else np.zeros(self.n))
+        self.t = 0.0
+        self._theta_applied = np.full(self.n, -1.0)
+        self._apply_fault()
+        self.state = np.zeros(NX)
+        self._psi = psi
+        self._update_state()
+        sn = self.cfg.sensor_noise
+        self.noise_std = np.array([sn.angle_rad, sn.rate_radps] * 3 + [sn.position_m] * 3)
+        self.sensor_faults = SensorFaults(sensor_faults, seed)
+        self.k = 0
+        self.last_anomaly_mask = np.zeros(NY, dtype=bool)
+        lo, hi = vehicle.thrust_min_n, vehicle.thrust_max_n
+        self._lo, self._span = lo, hi - lo
+
+    @staticmethod
+    def _override(setup: PlantSetup, cfg: PlantConfig) -> PlantSetup:
+        given = cfg.model_fields_set
+        pre = {k: getattr(cfg, k) for k in ("substeps",) if k in given}
+        if "ground_friction" in given:
+            pre["ground_friction"] = cfg.ground_friction
+        veh = setup.vehicle
+        if "motor_tau_s" in given and cfg.motor_tau_s > 0:
+            veh = veh.model_copy(update={"rotor": veh.rotor.model_copy(update={"time_constant_s": cfg.motor_tau_s})})
+        if not pre and veh is setup.vehicle:
+            return setup
+        return PlantSetup(setup.preset.model_copy(update=pre), veh, setup.preset_path, setup.vehicle_path)
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.faults(self.t)
+
+    def _apply_fault(self) -> None:
+        th = self.faults(self.t)
+        if not np.array_equal(th, self._theta_applied):
+            self.plant.set_fault(th, self.fault_kind)
+            self._theta_applied = th.copy()
+
+    def _update_state(self) -> None:
+        pl = self.plant
+        roll, pitch, yaw = pl.euler
+        self.state[:] = core_from_ned(roll, pitch, yaw, pl.s[10:13], pl.s[0:3], pl.s[3:6], self._psi)
+        self._psi = self.state[4]
+
+    def step(self, u_cmd: np.ndarray, dt: float) -> np.ndarray:
+        """Hold the motor thrust commands [N] for dt seconds (clipped to the controller's range)."""
+        u = np.asarray(u_cmd, dtype=float)
+        if u.shape != (self.n,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"motor command must be {self.n} finite numbers, got {u_cmd!r}")
+        c = np.clip((u - self._lo) / self._span, 0.0, 1.0)
+        self._apply_fault()
+        self.plant.step(c, dt)
+        self.t += dt
+        self._update_state()
+        return self.state
+
+    def measure(self) -> np.ndarray:
+        """The paper's 9 measurements from the plant's sensors, with the scenario's noise and sensor
+        faults; which channels a fault touched is left in :attr:`last_anomaly_mask`."""
+        s = self.plant.sensors.read(self.plant.t)
+        roll, pitch, yaw = s[0], s[1], s[2]
+        x = core_from_ned(roll, pitch, yaw, s[3:6], s[9:12], s[12:15], self.state[4])
+        y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+        if np.any(self.noise_std > 0):
+            y = y + self.noise_std * self.rng.standard_normal(NY)
+        y, self.last_anomaly_mask = self.sensor_faults.apply(y, self.t, self.k)
+        self.k += 1
+        return y
+
+    @property
+    def on_ground(self) -> bool:
+        return bool(self.plant.on_ground or self.plant.s[2] >= 0.0)
