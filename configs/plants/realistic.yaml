@@ -6,7 +6,7 @@ vehicle: hexa_x.yaml
 fault_kind: thrust_coefficient
 substeps: 4
 ground_friction: 0.5
-battery: false      # the vehicle file's battery sag is opt-in (a plant preset with battery: true)
+battery: false      # the vehicle file's battery sag is opt-in (battery: true in a preset)
 wind:
   mean_ned_mps: [0.0, 3.0, 0.0]     # 3 m/s from the west
   turbulence:

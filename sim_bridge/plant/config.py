@@ -303,7 +303,7 @@ class PlantPreset(_Frozen):
     ground_friction: NonNegFloat = 0.5
     wind: WindConfig = WindConfig()
     sensors: SensorsConfig = SensorsConfig()
-    battery: bool = Field(True, description="use the vehicle's battery model if it has one")
+    battery: bool = Field(False, description="use the vehicle's battery model if it has one (opt-in)")
 
 
 @dataclass(frozen=True)
