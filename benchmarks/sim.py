@@ -1,6 +1,13 @@
 """Simulator speed: lockstep physics + telemetry encoding steps/s, and real-time step jitter.
 
     python benchmarks/sim.py [--json] [--steps N] [--realtime-s S]
+    python benchmarks/sim.py --plant [--json] [--steps N]
+
+``--plant``: the rotor-level plant alone (``sim_bridge.plant``), every effect on: the realistic
+preset (motor lag, body and rotor drag, mismatch, mean wind with Dryden turbulence, sensor bias,
+noise and delay) with the battery model and a 1-cosine gust added, stepped at dt = 0.01 s with
+jittered normalised commands and the sensor block read every step; and the same through the
+adapter the experiments use (thrusts in, core state and the paper's 9 measurements out).
 
 Lockstep: one SET_ACTUATOR_CONTROL_TARGET is handled per step (parse-free, through
 ``Simulator.handle``), the plant steps, and all due telemetry of the onboard profile is encoded
@@ -89,6 +96,47 @@ def realtime(seconds: float, priority: int = 0) -> dict:
             f"jitter{tag}_ms_max": round(float(j.max()), 4)}
 
 
+def plant_speed(steps: int) -> dict:
+    from sim_bridge.plant import RotorPlant, load_preset
+    from sim_bridge.plant.adapter import Plant as AdapterPlant
+    from sim_bridge.plant.config import Gust, PlantSetup
+
+    base = load_preset("realistic")
+    wind = base.preset.wind.model_copy(update={"gusts": [
+        Gust(t_start_s=1.0, duration_s=2.0, amplitude_ned_mps=[2.0, 1.0, 0.5])]})
+    setup = PlantSetup(base.preset.model_copy(update={"battery": True, "wind": wind}), base.vehicle, None, None)
+    dt = 0.01
+    pl = RotorPlant(setup, seed=1)
+    pl.set_state(position_ned=(0.0, 0.0, -100.0))
+    c = pl.hover_command() + 0.01 * np.random.default_rng(0).standard_normal((steps, pl.n))
+    for k in range(200):  # warm-up
+        pl.step(c[k], dt)
+        pl.sense()
+    t0 = time.perf_counter()
+    for k in range(steps):
+        pl.step(c[k], dt)
+        pl.sense()
+    el = time.perf_counter() - t0
+    veh = load_vehicle()
+    x0 = np.zeros(12)
+    x0[10] = 100.0
+    ad = AdapterPlant(veh, None, None, 1, x0, None, preset=setup)
+    u = veh.mass_kg * veh.gravity_mps2 / veh.n_motors * 1.1 + 0.05 * np.random.default_rng(1).standard_normal(
+        (steps, veh.n_motors))
+    for k in range(200):
+        ad.step(u[k], dt)
+        ad.measure()
+    t1 = time.perf_counter()
+    for k in range(steps):
+        ad.step(u[k], dt)
+        ad.measure()
+    el_ad = time.perf_counter() - t1
+    assert np.all(np.isfinite(pl.s)) and np.all(np.isfinite(ad.state))
+    return {"plant": setup.preset.name + "+battery+gust", "dt_s": dt, "substeps": setup.preset.substeps,
+            "plant_steps_per_s": round(steps / el, 1), "plant_us_per_step": round(el / steps * 1e6, 2),
+            "adapter_steps_per_s": round(steps / el_ad, 1), "plant_ok": steps / el >= 5000}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -96,7 +144,15 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-s", type=float, default=5.0)
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="also measure with SCHED_FIFO at this priority when allowed (0 = skip)")
+    ap.add_argument("--plant", action="store_true",
+                    help="only the rotor-level plant's steps/s with every effect on")
     a = ap.parse_args(argv)
+    if a.plant:
+        res = plant_speed(a.steps)
+        res["load_avg_1min"] = round(os.getloadavg()[0], 2)
+        res["cpus"] = os.cpu_count()
+        print(json.dumps(res) if a.json else "\n".join(f"{k:>24}: {v}" for k, v in res.items()))
+        return 0
     res = {**lockstep(a.steps), **realtime(a.realtime_s)}
     if a.rt_priority > 0:
         res.update(realtime(a.realtime_s, a.rt_priority))

@@ -233,3 +233,24 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
     return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
                      cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+@njit(cache=True)
+def esc_setpoints(c, w_min, w_max, k, scale, w_cap, out):
+    """Rotor-speed setpoints of normalised commands c (clipped to [0, 1]): PX4's thrust model
+    inverted into speed, scaled by the battery, then held within [w_min, w_cap_i]."""
+    a = w_max * w_max - w_min * w_min
+    for i in range(c.shape[0]):
+        ci = min(1.0, max(0.0, c[i]))
+        w = math.sqrt(w_min * w_min + a * ((1.0 - k) * ci + k * ci * ci)) * scale
+        out[i] = min(max(w, w_min), w_cap[i])
+
+
+@njit(cache=True)
+def shaft_power(s, coef):
+    """Sum of k_Q |w|^3 over the rotors [W]."""
+    p = 0.0
+    for i in range(coef.shape[0]):
+        w = abs(s[NS_BASE + i])
+        p += coef[i, C_KQ] * w * w * w
+    return p

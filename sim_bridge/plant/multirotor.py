@@ -59,6 +59,7 @@ class RotorPlant:
         self.battery = v.battery if pr.battery else None
         self.charge = self.battery.initial_charge if self.battery else 1.0
         self.voltage = self._open_circuit() if self.battery else math.nan
+        self._v_full = self.battery.cells * self.battery.v_full_per_cell if self.battery else 1.0
         self.substeps = pr.substeps
         self.mu = pr.ground_friction
         self.ground = True
@@ -73,6 +74,8 @@ class RotorPlant:
         self.on_ground = True
         self.w_sp = np.zeros(self.n)
         self._wind_now = self.wind.sample(0.0)
+        D.esc_setpoints(np.zeros(self.n), self.w_min, self.w_max, self.k_esc, 1.0, self.w_cap, np.empty(self.n))
+        D.shaft_power(self.s, self.coef)
         # compile (or load from numba's cache) now, on scratch copies, so no first step stalls
         D.advance(self.s.copy(), self.w_sp.copy(), self.geo, self.coef, self.body, np.zeros(3), 1e-4, 1,
                   True, self.mu, np.empty(3))
@@ -119,8 +122,8 @@ class RotorPlant:
         self.w_sp = s[D.NS_BASE:].copy()
         self.on_ground = not airborne
         self.sf = self._specific_force()
-        self.sensors.hist.clear()
-        self.sensors.record(self.t, self.truth_row())
+        self.sensors.clear()
+        self.sensors.record(self.t, self.s, self.sf)
 
     def set_fault(self, theta=None, kind: str | None = None) -> None:
         """Per-rotor fault theta in [0, 1] of ``kind`` (default: the preset's ``fault_kind``).
@@ -150,10 +153,11 @@ class RotorPlant:
         battery model)."""
         if self.battery is None:
             return 1.0
-        return self.voltage / (self.battery.cells * self.battery.v_full_per_cell)
+        return self.voltage / self._v_full
 
     def esc_speed(self, c) -> np.ndarray:
-        """Rotor-speed setpoints of normalised commands c (clipped to [0, 1])."""
+        """Rotor-speed setpoints of normalised commands c (clipped to [0, 1]) before the speed
+        limits: the ESC map at the battery's present voltage."""
         c = np.clip(np.asarray(c, float), 0.0, 1.0)
         k = self.k_esc
         frac = (1.0 - k) * c + k * c * c
@@ -174,8 +178,7 @@ class RotorPlant:
 
     def _battery_step(self, dt: float) -> None:
         b = self.battery
-        w = self.s[D.NS_BASE:]
-        power = float(np.sum(self.coef[:, D.C_KQ] * np.abs(w) ** 3))  # shaft power [W]
+        power = D.shaft_power(self.s, self.coef)
         v_oc = self._open_circuit()
         current = power / (b.efficiency * max(v_oc, 1e-3))
         self.voltage = max(v_oc - b.internal_resistance_ohm * current, 0.0)
@@ -185,19 +188,23 @@ class RotorPlant:
     def step(self, c, dt: float) -> None:
         """Hold normalised motor commands c (n values in [0, 1]) for dt seconds."""
         c = np.asarray(c, float)
-        if c.shape != (self.n,) or not np.all(np.isfinite(c)):
+        if c.shape != (self.n,) or not np.isfinite(c).all():
             raise ValueError(f"motor command must be {self.n} finite numbers in [0, 1], got {c!r}")
-        self.step_speeds(self.esc_speed(c), dt)
+        D.esc_setpoints(c, self.w_min, self.w_max, self.k_esc, self.speed_scale, self.w_cap, self.w_sp)
+        self._advance(dt)
 
     def step_speeds(self, w_sp, dt: float) -> None:
         """Hold rotor-speed setpoints w_sp [rad/s] for dt seconds (clipped to the speed limits)."""
         w = np.asarray(w_sp, float)
-        if w.shape != (self.n,) or not np.all(np.isfinite(w)):
+        if w.shape != (self.n,) or not np.isfinite(w).all():
             raise ValueError(f"rotor speed setpoint must be {self.n} finite numbers, got {w_sp!r}")
+        self.w_sp = np.minimum(np.maximum(w, self.w_min), self.w_cap)
+        self._advance(dt)
+
+    def _advance(self, dt: float) -> None:
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-        self.w_sp = np.minimum(np.maximum(w, self.w_min), self.w_cap)
-        self._wind_now = self.wind.sample(self.t)
+        self.wind.sample(self.t, self._wind_now)
         h = dt / self.substeps
         self.on_ground = bool(D.advance(self.s, self.w_sp, self.geo, self.coef, self.body, self._wind_now, h,
                                         self.substeps, self.ground, self.mu, self.sf))
@@ -205,7 +212,7 @@ class RotorPlant:
         if self.battery is not None:
             self._battery_step(dt)
         self.t += dt
-        self.sensors.record(self.t, self.truth_row())
+        self.sensors.record(self.t, self.s, self.sf)
 
     # ------------------------------------------------------------------ truth
     @property

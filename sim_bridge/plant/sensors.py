@@ -8,9 +8,9 @@ a whole number of plant steps when the plant steps at a fixed dt; 0 reports the 
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
+from numba import njit
 
 from sim_bridge.plant.config import SensorsConfig
 
@@ -20,8 +20,45 @@ SLICES = {name: slice(3 * k, 3 * k + 3) for k, name in enumerate(CHANNELS)}
 ROW = 15
 
 
+@njit(cache=True)
+def _record(hist_t, hist, head, t, s, sf):
+    """Store the truth row of plant state s (and specific force sf) at time t; new head index."""
+    cap = hist_t.shape[0]
+    h = (head + 1) % cap
+    hist_t[h] = t
+    q0, q1, q2, q3 = s[6], s[7], s[8], s[9]
+    hist[h, 0] = math.atan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    hist[h, 1] = math.asin(min(1.0, max(-1.0, 2.0 * (q0 * q2 - q3 * q1))))
+    hist[h, 2] = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
+    for j in range(3):
+        hist[h, 3 + j] = s[10 + j]
+        hist[h, 6 + j] = sf[j]
+        hist[h, 9 + j] = s[j]
+        hist[h, 12 + j] = s[3 + j]
+    return h
+
+
+@njit(cache=True)
+def _read(hist_t, hist, head, count, t, delay, bias, std, noise, out):
+    """Each channel from the newest row at or before t - its delay, plus bias and std * noise."""
+    cap = hist_t.shape[0]
+    for ch in range(5):
+        target = t - delay[ch] + 1e-12
+        idx = head
+        for j in range(count):
+            idx = (head - j) % cap
+            if hist_t[idx] <= target:
+                break
+        for a in range(3):
+            k = 3 * ch + a
+            out[k] = hist[idx, k] + bias[k] + std[k] * noise[k]
+    out[2] = (out[2] + math.pi) % (2.0 * math.pi) - math.pi
+
+
 class SensorBlock:
-    def __init__(self, cfg: SensorsConfig, rng: np.random.Generator):
+    BLOCK = 1024
+
+    def __init__(self, cfg: SensorsConfig, rng: np.random.Generator, capacity: int = 64):
         self.cfg = cfg
         chans = [getattr(cfg, c) for c in CHANNELS]
         self.std = np.concatenate([c.noise_std for c in chans]).astype(float)
@@ -30,37 +67,47 @@ class SensorBlock:
         self.max_delay = float(self.delay.max())
         self.noisy = bool(np.any(self.std > 0))
         self.rng = rng
-        self.hist: deque[tuple[float, np.ndarray]] = deque()
+        self._zeros = np.zeros(ROW)
+        self._noise = np.zeros((0, ROW))
+        self._k = 0
+        self.hist_t = np.full(capacity, -np.inf)
+        self.hist = np.zeros((capacity, ROW))
+        self.head, self.count = -1, 0
 
-    def record(self, t: float, row: np.ndarray) -> None:
-        """Remember the truth row at plant time t (call after every plant step)."""
-        self.hist.append((t, row.copy()))
-        # keep one sample at or before t - max_delay, drop the older ones
-        while len(self.hist) > 2 and self.hist[1][0] <= t - self.max_delay + 1e-12:
-            self.hist.popleft()
+    def clear(self) -> None:
+        self.hist_t[:] = -np.inf
+        self.head, self.count = -1, 0
 
-    def _at(self, t: float) -> np.ndarray:
-        for ti, row in reversed(self.hist):
-            if ti <= t + 1e-12:
-                return row
-        return self.hist[0][1]
+    def record(self, t: float, s: np.ndarray, sf: np.ndarray) -> None:
+        """Remember the truth of plant state s at time t (call after every plant step)."""
+        cap = self.hist_t.shape[0]
+        if self.count == cap and self.hist_t[(self.head + 1) % cap] > t - self.max_delay - 1e-9:
+            self._grow()  # the oldest row is still needed for the longest delay
+        self.head = _record(self.hist_t, self.hist, self.head, t, s, sf)
+        self.count = min(self.count + 1, self.hist_t.shape[0])
+
+    def _grow(self) -> None:
+        cap = self.hist_t.shape[0]
+        order = [(self.head + 1 + j) % cap for j in range(cap)]
+        self.hist_t = np.concatenate([self.hist_t[order], np.full(cap, -np.inf)])
+        self.hist = np.concatenate([self.hist[order], np.zeros((cap, ROW))])
+        self.head = cap - 1
 
     def read(self, t: float) -> np.ndarray:
         """One measurement row (15 values, channel order of :data:`CHANNELS`) at time t."""
-        if not self.hist:
+        if self.count == 0:
             raise RuntimeError("sensor block has no truth recorded yet")
-        if self.max_delay == 0.0:
-            y = self.hist[-1][1].copy()
-        else:
-            y = np.empty(ROW)
-            for k, name in enumerate(CHANNELS):
-                sl = SLICES[name]
-                y[sl] = self._at(t - self.delay[k])[sl]
-        y += self.bias
         if self.noisy:
-            y += self.std * self.rng.standard_normal(ROW)
-        y[2] = (y[2] + math.pi) % (2.0 * math.pi) - math.pi
-        return y
+            if self._k >= len(self._noise):
+                self._noise = self.rng.standard_normal((self.BLOCK, ROW))
+                self._k = 0
+            n = self._noise[self._k]
+            self._k += 1
+        else:
+            n = self._zeros
+        out = np.empty(ROW)
+        _read(self.hist_t, self.hist, self.head, self.count, t, self.delay, self.bias, self.std, n, out)
+        return out
 
     @staticmethod
     def as_dict(y: np.ndarray) -> dict[str, np.ndarray]:

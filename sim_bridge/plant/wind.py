@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from scipy.linalg import expm, solve_continuous_lyapunov
 
 from sim_bridge.plant.config import FT, Gust, Turbulence, WindConfig
@@ -90,31 +91,69 @@ class DrydenTurbulence:
     def output(self) -> np.ndarray:
         return self.C @ self.x
 
-    def step(self, dt: float) -> np.ndarray:
-        """Advance by dt (exact); return the new [u, v, w] in m/s."""
+    def step(self, dt: float, axes: np.ndarray | None = None) -> np.ndarray:
+        """Advance by dt (exact); return the new [u, v, w] in m/s (rotated by ``axes`` if given)."""
         if dt != self._dt:
             self._discretise(dt)
         if self._k >= len(self._buf):
             self._buf = self.rng.standard_normal((self.BLOCK, 5))
             self._k = 0
-        self.x = self.Ad @ self.x + self.Ld @ self._buf[self._k]
+        out = np.empty(3)
+        _dryden_step(self.x, self.Ad, self.Ld, self._buf[self._k], self.C, _EYE if axes is None else axes, out)
         self._k += 1
-        return self.C @ self.x
+        return out
+
+
+_EYE = np.eye(3)
+
+
+@njit(cache=True)
+def _dryden_step(x, Ad, Ld, n, C, axes, out):
+    """x <- Ad x + Ld n in place; out = axes C x."""
+    m = x.shape[0]
+    y = np.empty(m)
+    for i in range(m):
+        acc = 0.0
+        for j in range(m):
+            acc += Ad[i, j] * x[j] + Ld[i, j] * n[j]
+        y[i] = acc
+    x[:] = y
+    c = np.empty(3)
+    for i in range(3):
+        acc = 0.0
+        for j in range(m):
+            acc += C[i, j] * y[j]
+        c[i] = acc
+    for i in range(3):
+        out[i] = axes[i, 0] * c[0] + axes[i, 1] * c[1] + axes[i, 2] * c[2]
+
+
+@njit(cache=True)
+def _sample(t, base, G, out):
+    """out = base + the sum of the gusts in G (rows: t0, T, A_N, A_E, A_D, shape 0 pulse / 1 step)."""
+    for j in range(3):
+        out[j] = base[j]
+    for g in range(G.shape[0]):
+        tau = t - G[g, 0]
+        if tau <= 0.0:
+            continue
+        T = G[g, 1]
+        if G[g, 5] == 0.0:
+            if tau >= T:
+                continue
+            f = 0.5 * (1.0 - math.cos(2.0 * math.pi * tau / T))
+        else:
+            f = 1.0 if tau >= T else 0.5 * (1.0 - math.cos(math.pi * tau / T))
+        for j in range(3):
+            out[j] += f * G[g, 2 + j]
 
 
 def gust_value(g: Gust, t: float) -> np.ndarray:
-    """The gust's NED velocity at time t."""
-    tau = t - g.t_start_s
-    A = np.asarray(g.amplitude_ned_mps, float)
-    if tau <= 0.0:
-        return np.zeros(3)
-    if g.shape == "pulse":
-        if tau >= g.duration_s:
-            return np.zeros(3)
-        return 0.5 * A * (1.0 - math.cos(2.0 * math.pi * tau / g.duration_s))
-    if tau >= g.duration_s:
-        return A.copy()
-    return 0.5 * A * (1.0 - math.cos(math.pi * tau / g.duration_s))
+    """The gust's NED velocity at time t (the plant's own kernel, for one gust)."""
+    G = np.array([[g.t_start_s, g.duration_s, *g.amplitude_ned_mps, 0.0 if g.shape == "pulse" else 1.0]])
+    out = np.empty(3)
+    _sample(t, np.zeros(3), G, out)
+    return out
 
 
 class Wind:
@@ -134,17 +173,20 @@ class Wind:
         self.turb = DrydenTurbulence(cfg.turbulence, speed, rng) if cfg.turbulence is not None else None
         self.turb_ned = self.axes @ self.turb.output() if self.turb else np.zeros(3)
         self.gusts = list(cfg.gusts)
+        self.G = np.array([[g.t_start_s, g.duration_s, *g.amplitude_ned_mps, 0.0 if g.shape == "pulse" else 1.0]
+                           for g in self.gusts], dtype=float).reshape(-1, 6)
+        self._base = self.mean + self.turb_ned
 
     @property
     def active(self) -> bool:
         return bool(np.any(self.mean != 0.0) or self.gusts or self.turb is not None)
 
-    def sample(self, t: float) -> np.ndarray:
-        w = self.mean + self.turb_ned
-        for g in self.gusts:
-            w = w + gust_value(g, t)
-        return w
+    def sample(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(3) if out is None else out
+        _sample(t, self._base, self.G, out)
+        return out
 
     def advance(self, dt: float) -> None:
         if self.turb is not None:
-            self.turb_ned = self.axes @ self.turb.step(dt)
+            self.turb_ned = self.turb.step(dt, self.axes)
+            self._base = self.mean + self.turb_ned
