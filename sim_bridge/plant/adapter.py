@@ -13,8 +13,8 @@ world (the core's 12-state z-up layout, thrusts in newtons):
 - ``measure()``: the paper's 9 measurements (angles, angle rates, x y z) from the plant's sensor
   block (its bias, delay and noise), plus the scenario's ``sensor_noise`` and sensor faults, as
   the old plant did.
-- ``theta``, ``t``, ``on_ground``, ``last_anomaly_mask``, ``faults`` (a :class:`FaultSchedule`
-  whose ``extra`` run-time faults the simulator sets).
+- ``theta``, ``t``, ``on_ground``, ``last_anomaly_mask``, ``u_act`` (rotor thrusts [N] before the
+  fault), ``faults`` (a :class:`FaultSchedule` whose ``extra`` run-time faults the simulator sets).
 
 Frames: NED/FRD and the core's NWU/FLU differ by a rotation of pi about x: roll is the same,
 pitch, yaw, east and down change sign, FLU rates are (p, -q, -r) of the FRD rates. The
@@ -235,6 +235,13 @@ class Plant:
         y, self.last_anomaly_mask = self.sensor_faults.apply(y, self.t, self.k)
         self.k += 1
         return y
+
+    @property
+    def u_act(self) -> np.ndarray:
+        """Each rotor's thrust [N] at its present speed with a healthy propeller (k_T w^2); times
+        (1 - theta) it is the thrust delivered under a thrust-coefficient fault."""
+        w = self.plant.rotor_speeds
+        return self.plant.kT0 * w * w
 
     @property
     def on_ground(self) -> bool:
