@@ -106,31 +106,28 @@ def plant_speed(steps: int) -> dict:
         Gust(t_start_s=1.0, duration_s=2.0, amplitude_ned_mps=[2.0, 1.0, 0.5])]})
     setup = PlantSetup(base.preset.model_copy(update={"battery": True, "wind": wind}), base.vehicle, None, None)
     dt = 0.01
+
+    def seconds(step, read, cmds) -> float:
+        for k in range(200):  # warm-up (numba caches, noise blocks)
+            step(cmds[k], dt)
+            read()
+        t0 = time.perf_counter()
+        for k in range(steps):
+            step(cmds[k], dt)
+            read()
+        return time.perf_counter() - t0
+
     pl = RotorPlant(setup, seed=1)
     pl.set_state(position_ned=(0.0, 0.0, -100.0))
-    c = pl.hover_command() + 0.01 * np.random.default_rng(0).standard_normal((steps, pl.n))
-    for k in range(200):  # warm-up
-        pl.step(c[k], dt)
-        pl.sense()
-    t0 = time.perf_counter()
-    for k in range(steps):
-        pl.step(c[k], dt)
-        pl.sense()
-    el = time.perf_counter() - t0
+    c = pl.hover_command() + 0.01 * np.random.default_rng(0).standard_normal((steps + 200, pl.n))
+    el = seconds(pl.step, pl.sense, c)
     veh = load_vehicle()
     x0 = np.zeros(12)
     x0[10] = 100.0
     ad = AdapterPlant(veh, None, None, 1, x0, None, preset=setup)
     u = veh.mass_kg * veh.gravity_mps2 / veh.n_motors * 1.1 + 0.05 * np.random.default_rng(1).standard_normal(
-        (steps, veh.n_motors))
-    for k in range(200):
-        ad.step(u[k], dt)
-        ad.measure()
-    t1 = time.perf_counter()
-    for k in range(steps):
-        ad.step(u[k], dt)
-        ad.measure()
-    el_ad = time.perf_counter() - t1
+        (steps + 200, veh.n_motors))
+    el_ad = seconds(ad.step, ad.measure, u)
     assert np.all(np.isfinite(pl.s)) and np.all(np.isfinite(ad.state))
     return {"plant": setup.preset.name + "+battery+gust", "dt_s": dt, "substeps": setup.preset.substeps,
             "plant_steps_per_s": round(steps / el, 1), "plant_us_per_step": round(el / steps * 1e6, 2),

@@ -78,15 +78,19 @@ BAD_VEHICLES = [
 ]
 
 
+def fails_naming(loader, path, key, expected):
+    """``loader(path)`` raises a ConfigError naming the file, the key and what was expected."""
+    with pytest.raises(ConfigError) as e:
+        loader(path)
+    msg = str(e.value)
+    assert str(path) in msg and f"key '{key}'" in msg and expected in msg, msg
+
+
 @pytest.mark.parametrize("edit,key,expected", BAD_VEHICLES)
 def test_bad_vehicle_fails_on_load(tmp_path, edit, key, expected):
     d = vehicle_data()
     edit(d)
-    p = write(tmp_path, "bad.yaml", d)
-    with pytest.raises(ConfigError) as e:
-        load_vehicle_truth(p)
-    msg = str(e.value)
-    assert str(p) in msg and f"key '{key}'" in msg and expected in msg, msg
+    fails_naming(load_vehicle_truth, write(tmp_path, "bad.yaml", d), key, expected)
 
 
 def preset_data():
@@ -122,11 +126,7 @@ BAD_PRESETS = [
 def test_bad_preset_fails_on_load(tmp_path, edit, key, expected):
     d = preset_data()
     edit(d)
-    p = write(tmp_path, "bad_preset.yaml", d)
-    with pytest.raises(ConfigError) as e:
-        load_preset(p)
-    msg = str(e.value)
-    assert str(p) in msg and f"key '{key}'" in msg and expected in msg, msg
+    fails_naming(load_preset, write(tmp_path, "bad_preset.yaml", d), key, expected)
 
 
 def test_preset_with_a_bad_vehicle_names_both(tmp_path):
