@@ -115,6 +115,10 @@ def test_fault_input_is_checked():
         pl.set_fault(0.1, kind="broken")
     with pytest.raises(ValueError, match="6 finite"):
         pl.step(np.full(5, 0.3), DT)
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        pl.step(np.full(6, 1.2), DT)
+    with pytest.raises(ValueError, match=">= 0 rad/s"):
+        pl.step_speeds(np.full(6, -10.0), DT)
     with pytest.raises(ValueError, match="dt must be"):
         pl.step(np.full(6, 0.3), 0.0)
 

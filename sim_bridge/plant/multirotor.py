@@ -186,9 +186,9 @@ class RotorPlant:
 
     # ------------------------------------------------------------------ stepping
     def step(self, c, dt: float) -> None:
-        """Hold normalised motor commands c (n values in [0, 1]) for dt seconds."""
+        """Hold normalised motor commands c (n values in [0, 1], else ValueError) for dt seconds."""
         c = np.asarray(c, float)
-        if c.shape != (self.n,) or not np.isfinite(c).all():
+        if c.shape != (self.n,) or not np.isfinite(c).all() or c.min() < 0.0 or c.max() > 1.0:
             raise ValueError(f"motor command must be {self.n} finite numbers in [0, 1], got {c!r}")
         D.esc_setpoints(c, self.w_min, self.w_max, self.k_esc, self.speed_scale, self.w_cap, self.w_sp)
         self._advance(dt)
@@ -196,8 +196,8 @@ class RotorPlant:
     def step_speeds(self, w_sp, dt: float) -> None:
         """Hold rotor-speed setpoints w_sp [rad/s] for dt seconds (clipped to the speed limits)."""
         w = np.asarray(w_sp, float)
-        if w.shape != (self.n,) or not np.isfinite(w).all():
-            raise ValueError(f"rotor speed setpoint must be {self.n} finite numbers, got {w_sp!r}")
+        if w.shape != (self.n,) or not np.isfinite(w).all() or w.min() < 0.0:
+            raise ValueError(f"rotor speed setpoint must be {self.n} finite numbers >= 0 rad/s, got {w_sp!r}")
         self.w_sp = np.minimum(np.maximum(w, self.w_min), self.w_cap)
         self._advance(dt)
 
