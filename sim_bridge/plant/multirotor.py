@@ -74,12 +74,23 @@ class RotorPlant:
         self.on_ground = True
         self.w_sp = np.zeros(self.n)
         self._wind_now = self.wind.sample(0.0)
+        self._warm_up()
+        self.set_state()
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel now, on scratch data, so that no first
+        step stalls a lockstep simulator for a JIT compile."""
+        from sim_bridge.plant import sensors as S
+        from sim_bridge.plant import wind as W
+
         D.esc_setpoints(np.zeros(self.n), self.w_min, self.w_max, self.k_esc, 1.0, self.w_cap, np.empty(self.n))
         D.shaft_power(self.s, self.coef)
-        # compile (or load from numba's cache) now, on scratch copies, so no first step stalls
         D.advance(self.s.copy(), self.w_sp.copy(), self.geo, self.coef, self.body, np.zeros(3), 1e-4, 1,
                   True, self.mu, np.empty(3))
-        self.set_state()
+        ht, hr = np.zeros(2), np.zeros((2, S.ROW))
+        S._record(ht, hr, 0, 0.0, self.s, self.sf)
+        S._read(ht, hr, 0, 1, 0.0, np.zeros(5), np.zeros(S.ROW), np.zeros(S.ROW), np.zeros(S.ROW), np.empty(S.ROW))
+        W._dryden_step(np.zeros(5), np.eye(5), np.eye(5), np.zeros(5), np.zeros((3, 5)), np.eye(3), np.empty(3))
 
     @classmethod
     def from_preset(cls, name: str = "matched", seed: int = 0) -> "RotorPlant":
