@@ -5,8 +5,9 @@ agree within 1 cm and attitudes within 0.5 deg, with drag and motor lag on and o
 
 Frames and conventions (read from rotorpy's ``vehicles/multirotor.py``):
 
-- rotorpy's world is z-up (gravity ``[0, 0, -m g]``), documented ENU; its body frame is FLU
-  (rotor thrust along body +z). Ours: world NED, body FRD. We map
+- rotorpy's world is z-up (gravity ``[0, 0, -m g]``) and ENU: its own PX4 bridge
+  (``vehicles/px4_multirotor.py``) reads x as east, y as north; its body frame is FLU (rotor
+  thrust along body +z). Ours: world NED, body FRD. We map
   ``p_enu = M p_ned`` with ``M = [[0, 1, 0], [1, 0, 0], [0, 0, -1]]`` (x east, y north, z up; a
   proper rotation, det M = +1) and FRD -> FLU by ``Df = diag(1, -1, -1)``. Attitudes:
   ``R_enu_flu = M R_ned_frd Df``; body rates ``w_flu = Df w_frd``; rotor positions likewise
