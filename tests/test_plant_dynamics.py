@@ -277,3 +277,21 @@ def test_same_seed_same_trajectory():
     a, b, c = run(5), run(5), run(6)
     assert np.array_equal(a, b)
     assert not np.allclose(a, c)
+
+
+def test_turbulence_axes_in_ned():
+    """In NED the vertical component has sigma_w and the horizontal ones sigma_u = sigma_v, all
+    around the mean wind."""
+    from sim_bridge.plant.wind import Wind
+
+    cfg = WindConfig(mean_ned_mps=[0.0, 3.0, 0.0],
+                     turbulence=Turbulence(w20_mps=3.0, altitude_m=3.048, advection_speed_mps=10.0))
+    w = Wind(cfg, np.random.default_rng(3))
+    xs = []
+    for k in range(60000):
+        xs.append(w.sample(k * 0.05))
+        w.advance(0.05)
+    xs = np.array(xs)
+    p = w.turb.params
+    assert xs.mean(axis=0) == pytest.approx([0.0, 3.0, 0.0], abs=0.05)
+    assert xs.std(axis=0) == pytest.approx([p["sigma_v_mps"], p["sigma_u_mps"], p["sigma_w_mps"]], rel=0.08)
