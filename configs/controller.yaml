@@ -23,25 +23,15 @@ presets:
     rho: 50.0
     state_constraint: horizon
     reference_preview: true
-    # fault identifiability: a 0.1 N multi-sine floor, 0.3 N for 3 s after the fault estimate
-    # moves (README, "Beyond the paper")
-    excitation: {mode: on_change, amplitude_n: 0.1, burst_amplitude_n: 0.3, burst_s: 3.0}
-  # Ours, for single-motor faults (being evaluated; README "Single-motor faults"): the default with
-  # the NMPC's rate terms taken from its own move (referencing the excited command made the rate
-  # soft constraint chase the multi-sine: 0.5 N std chatter, motors 0.8 N apart along the
-  # allocation's null space, with the true state in hover), the null-space allocation term, a rate
-  # bound a motor can follow (20 N/s; the paper's 4 N/s cannot answer the sudden roll torque of one
-  # weak motor: the NMPC flipped at 0.3 on motor 1 even with the true state), and a stronger designed
-  # excitation in place of the excitation the chatter used to provide.
-  balanced:
-    horizon_np: 100
-    horizon_nc: 1
-    q_tracking: [5.0, 10.0, 10.0, 10.0]
-    r_rate: 0.1
-    rho: 50.0
-    state_constraint: horizon
-    reference_preview: true
+    # The rate terms from the NMPC's own move: referencing the excited command made the rate soft
+    # constraint chase the multi-sine (0.5 N std chatter, motors 0.8 N apart along the
+    # allocation's null space, with the true state in hover).
     rate_reference: move
+    # Keep the motors at the minimum-norm fault-aware allocation of the wrench they make.
     w_allocation: 1.0
+    # A rate bound a motor can follow: at the paper's 4 N/s the NMPC could not answer the roll
+    # torque of one weak motor (it flipped at 0.3 on motor 1 even with the true state).
     du_max_n_per_s: 20.0
-    excitation: {mode: on_change, amplitude_n: 0.3, burst_amplitude_n: 0.8, burst_s: 4.0}
+    # Fault identifiability: a 0.2 N multi-sine floor, 0.8 N for 4 s after the fault estimate
+    # moves (README, "Beyond the paper").
+    excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0}

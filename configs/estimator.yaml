@@ -28,7 +28,12 @@ p0_diag: [1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3,
 # directions a smaller S means a smaller gain, i.e. less noise-driven wandering.
 s0: 0.03
 theta0: 0.0           # start healthy
-forgetting: 0.995      # lambda
+# lambda: the paper's Table I has 0.98 (memory ~ 1 / (1 - lambda) = 50 steps = 0.5 s). Ours is
+# 0.995 (2 s): with the onset isolator below taking the first tenths of a second after a fault,
+# the adaptive law refines rather than finds, and a longer memory halves the noise on the
+# estimate (eq. 15 flights, 5 trials: settled error 0.012 against 0.020 with 0.98, worst-trial
+# convergence 0.58 s against "never" for one motor, because a noise excursion crossed 0.02).
+forgetting: 0.995
 
 # Anti wind-up: S's eigenvalues are kept in [s_min, s_max]. Without a cap, S grows by 1/lambda per
 # step in every unexcited direction (saturated motor, allocation null space): x7 per second,

@@ -121,7 +121,7 @@ def _problems(model, rng, n=12):
     return out
 
 
-@pytest.mark.parametrize("preset", ["default", "balanced"])
+@pytest.mark.parametrize("preset", ["default", "paper"])
 def test_c_api_and_python_api_solve_the_same_problem(model, rng, preset):
     """The compiled-callback path drives the same NLopt SLSQP on the same functions: same optima."""
     base = dump(load_controller(preset))
@@ -216,13 +216,13 @@ def test_allocation_term_pulls_the_null_space_back_and_keeps_the_wrench(model):
         assert np.allclose(model.A @ u, model.A @ trim, atol=0.05)
 
 
-def test_balanced_preset_hovers_without_chatter(model):
+def test_default_preset_hovers_without_chatter(model):
     """With the true state in hover the commands stay near the trim and do not chatter: the NMPC's
     rate terms reference its own move, so the designed excitation is all that moves the motors
-    (measured with the default preset's rate reference: 0.5 N std and motors 0.8 N apart)."""
+    (measured with the applied command as the rate reference: 0.5 N std and motors 0.8 N apart)."""
     scn = load_scenario("hover")
-    r = fly(scn, load_controller("balanced"), estimator="truth")
+    r = fly(scn, load_controller("default"), estimator="truth")
     u = r.arrays["u"][r.arrays["t"] >= 2.0]
-    amp = load_controller("balanced").excitation.amplitude_n
+    amp = load_controller("default").excitation.amplitude_n
     assert u.std(axis=0).max() < amp, f"per-motor std {u.std(axis=0)} (excitation amplitude {amp} N)"
     assert np.abs(u.mean(axis=0) - model.hover_thrust()).max() < 0.05, f"mean commands {u.mean(axis=0)}"
