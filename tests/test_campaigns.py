@@ -30,8 +30,10 @@ def test_ekf_and_aekf_agree_without_fault():
     a = fly(scn, ctrl, estimator="aekf", seed=3, faults=FaultSchedule(None, 6))
     assert abs(e.summary["rmse_xyz_m"] - a.summary["rmse_xyz_m"]) < 0.05
     assert np.max(np.abs(e.arrays["x_hat"][:, [6, 8, 10]] - a.arrays["x_hat"][:, [6, 8, 10]])) < 0.1
-    # unidentifiable directions (paired opposite motors) let single estimates wander a little
-    assert np.max(a.arrays["theta_hat"]) < 0.15 and np.mean(a.arrays["theta_hat"]) < 0.03
+    # unidentifiable directions (paired opposite motors) let single estimates wander a little;
+    # the first half second is the filter's own start-up (velocities unknown at take-over)
+    th = a.arrays["theta_hat"][a.arrays["t"] >= 0.5]
+    assert np.max(th) < 0.15 and np.mean(th) < 0.03, (np.max(th, axis=0), np.mean(th))
 
 
 def _small_sweep(tmp, **kw):

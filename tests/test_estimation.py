@@ -71,9 +71,12 @@ def test_constant_fault_converges_open_loop():
 
 
 def test_changing_fault_converges_in_each_segment():
+    """The adaptive law alone follows fault changes within a 3 s segment at the paper's lambda
+    (0.98). The configured lambda (0.995) remembers 2 s and leaves the onset of a change to the
+    pipeline's single-motor isolator (tests/test_isolation.py; the eq. (15) flights of Fig. 4)."""
     sched = FaultSchedule([FaultStep(t_s=0.0, theta=[0] * 6), FaultStep(t_s=2.0, theta=TH1),
                            FaultStep(t_s=5.0, theta=TH2)], 6)
-    TH, _, TR, _ = fly([aekf()], sched, 800)
+    TH, _, TR, _ = fly([aekf(forgetting=0.98)], sched, 800)
     err = np.abs(TH[0] - TR).max(axis=1)
     # last 0.5 s of each segment (0-2 s healthy, 2-5 s TH1, 5-8 s TH2)
     assert err[150:199].max() < 0.02
@@ -303,9 +306,10 @@ def test_without_cap_S_winds_up():
     x0[10] = 10.0
     est.reset(x0)
     u = MODEL.hover_thrust()
-    for _ in range(500):
+    steps = int(np.ceil(np.log(2e4) / -np.log(CFG.forgetting)))  # lambda^-steps = 2e4
+    for _ in range(steps):
         est.step(x0[MEAS_IDX], u)
-    assert np.linalg.eigvalsh(est.S)[-1] > 1e4 * CFG.s_max  # 0.98^-500 = 2.4e4
+    assert np.linalg.eigvalsh(est.S)[-1] > 1e4 * CFG.s_max
 
 
 def test_config_validation():

@@ -47,7 +47,8 @@ def test_cost_is_zero_grad_at_hover_on_reference(model):
     u = model.hover_thrust()
     g = np.empty(6)
     J = mpc.cost(u, x0, u, np.zeros(6), np.array([0, 0, 0, 2.0]), g)
-    assert J == pytest.approx(0.0, abs=1e-18)
+    # zero up to the allocation projector's regularisation (1e-12 of the trace)
+    assert J == pytest.approx(0.0, abs=1e-9)
     assert np.allclose(g, 0.0, atol=1e-9)
 
 
