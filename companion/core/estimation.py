@@ -79,8 +79,8 @@ class IsolationConfig(_Frozen):
     window_steps: int = Field(8, ge=3, le=200)
     threshold_nm: PosFloat = 0.03
     min_delta: PosFloat = 0.05
-    max_misfit: float = Field(0.35, gt=0.0, le=1.0)
-    holdoff_s: NonNegFloat = 0.5
+    max_misfit: float = Field(0.2, gt=0.0, le=1.0)
+    holdoff_s: NonNegFloat = 1.0
     warmup_s: NonNegFloat = 1.0
 
 
@@ -510,8 +510,9 @@ class AEKF:
     def seed_fault(self, theta: np.ndarray) -> None:
         """Restart the adaptive law from the fault estimate ``theta`` (a single-motor isolation at
         onset): the internal estimate set, Zhang's Upsilon cleared (its history described the old
-        fault), S back to its initial value so the law can still refine the new estimate; the state
-        and its covariance are kept."""
+        fault); S, the state and its covariance are kept. (Measured: resetting S to its initial
+        value made the law take a 0.69 isolation of a 0.7 loss to 1.0 within 60 ms, and the NMPC
+        switched the motor off.)"""
         th = np.asarray(theta, float)
         if th.shape != (self.n,) or not np.all(np.isfinite(th)):
             raise ValueError(f"theta must be {self.n} finite numbers, got {theta!r}")
@@ -520,7 +521,6 @@ class AEKF:
         b = self._buf[0]
         b["th"][:] = np.clip(th, self._th_lo, self._th_hi)
         b["Ups"][:, :] = 0.0
-        b["S"][:, :] = self.cfg.s0 * np.eye(self.n)
 
     # -- the step -------------------------------------------------------------------
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,

@@ -24,7 +24,10 @@ delta is positive and above ``min_delta`` and its fit leaves at most ``max_misfi
 unexplained (a torque direction between two rotors, as several simultaneous faults give, is not a
 single fault: nothing is declared and the AEKF alone goes on). The detection names the motor and
 its new fault level theta_i' = 1 - (1 - theta_i)(1 - delta); the pipeline hands that to the
-estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`).
+estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`). For
+``holdoff_s`` after an isolation only that motor may be isolated again (the first detection, made
+as the window reaches the onset, underestimates the loss, and the next full window corrects it);
+the recovery's own transients are not taken for a second fault.
 
 Symmetric faults (all motors alike, Fig. 3) move no torque and are never isolated here.
 Pure: arrays in, a detection out.
@@ -71,6 +74,7 @@ class OnsetIsolator:
         restarted, its own transient is not a fault)."""
         self._rows: list[tuple] = []  # per step: measured (phid, thetad), estimate rates, u, theta
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
+        self._last: int | None = None  # the motor isolated last (None: none, or in the warm-up)
 
     def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
              ) -> Isolation | None:
@@ -90,9 +94,15 @@ class OnsetIsolator:
                            np.array(theta_hat, float)))
         if len(self._rows) > self.window:
             del self._rows[0]
+        # during the hold-off only the motor isolated last may be updated (a detection made as the
+        # window first reached the onset underestimates the loss; the next full window corrects
+        # it), and in the warm-up none
+        allowed = None
         if self._hold > 0:
             self._hold -= 1
-            return None
+            if self._last is None:
+                return None
+            allowed = self._last
         if len(self._rows) < self.window:
             return None
         m, c = self.model, self.cfg
@@ -114,7 +124,7 @@ class OnsetIsolator:
             return None
         u = np.mean([row[2] for row in self._rows], axis=0)
         best = None
-        for i in range(self.n):
+        for i in range(self.n) if allowed is None else (allowed,):
             g = (1.0 - theta0[i]) * u[i] * self.G[:, i]
             gg = float(g @ g)
             if gg <= 1e-12:
@@ -128,7 +138,9 @@ class OnsetIsolator:
         i, delta, misfit = best
         th0 = float(theta0[i])
         th1 = float(min(1.0, 1.0 - (1.0 - th0) * (1.0 - min(delta, 1.0))))
-        self._hold = int(round(c.holdoff_s / m.dt))
+        if allowed is None:  # a new motor: the hold-off starts; an update leaves it running
+            self._hold = int(round(c.holdoff_s / m.dt))
+        self._last = i
         self._rows.clear()
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
