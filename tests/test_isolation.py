@@ -69,3 +69,26 @@ def test_gaps_and_non_finite_input_are_not_detections(model):
     assert iso.step(y, np.full(12, np.nan), model.hover_thrust(), np.zeros(6)) is None
     assert iso.step(y, np.zeros(12), np.full(6, np.inf), np.zeros(6)) is None
     assert MEAS_IDX[1] == 1 and MEAS_IDX[3] == 3  # the rate rows the isolator reads
+
+
+def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
+    """The pipeline reports a fault estimate outside [0, 1] and faults past what the vehicle can fly
+    (0.7 on every motor: 6 x 8 x 0.3 = 14.4 N < m g); one lost rotor still hovers on the others."""
+    from companion.config import load_controller
+    from companion.core.nmpc import NMPC
+    from companion.core.pipeline import FTCPipeline
+    from companion.core.trajectories import Hover
+    from companion.config import HoverRef
+
+    pipe = FTCPipeline(model, NMPC(model, load_controller("default")), Hover(HoverRef(type="hover")))
+    x = np.zeros(12)
+    x[10] = 1.0
+    pipe.reset(x)
+    assert pipe.step(0.0, x_true=x, theta_true=np.zeros(6)).alerts == ()
+    out = pipe.step(0.01, x_true=x, theta_true=np.full(6, 0.7))
+    assert "no_hover_margin" in out.alerts
+    assert np.all(np.isfinite(out.u)) and np.all((out.u >= 0) & (out.u <= 8))
+    assert pipe.step(0.02, x_true=x, theta_true=np.array([1.0, 0, 0, 0, 0, 0])).alerts == ()
+    out = pipe.step(0.03, x_true=x, theta_true=np.full(6, np.nan))
+    assert "theta_nonfinite" in out.alerts and np.all(np.isfinite(out.u))
+    assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin"}

@@ -105,6 +105,19 @@ class Model:
             eff = eff / (1.0 - th)
         return np.clip(eff, self.u_min, self.u_max)
 
+    def hover_allocation(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """The commands within the thrust bounds whose effective wrench (with the fault theta)
+        comes closest to hovering, [m g, 0, 0, 0], and the distance left [N, N m]: 0 when the
+        vehicle can still hover, > 0 when the faults have taken it past what it can fly (bounded
+        least squares; a non-finite theta counts as healthy)."""
+        from scipy.optimize import lsq_linear
+
+        th = np.zeros(self.n_motors) if theta is None else np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 1.0)
+        Ae = self.A * (1.0 - th)
+        w = np.array([self.weight, 0.0, 0.0, 0.0])
+        sol = lsq_linear(Ae, w, bounds=(self.u_min, self.u_max), method="bvls")
+        return sol.x, float(np.linalg.norm(Ae @ sol.x - w))
+
     def f(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """Continuous dynamics dX/dt."""
         th = np.zeros(self.n_motors) if theta is None else theta

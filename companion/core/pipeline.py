@@ -93,6 +93,7 @@ class StepOutput:
     theta_hat: np.ndarray
     flags: np.ndarray
     result: NMPCResult
+    alerts: tuple[str, ...] = ()  # what the controller reports (see FTCPipeline.ALERTS)
 
 
 @dataclass
@@ -124,6 +125,8 @@ class FTCPipeline:
         self.isolator = OnsetIsolator(self.model, iso) if (iso is not None and iso.enabled
                                                            and getattr(self.estimator, "adaptive", False)) else None
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
+        self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
+        self._hover_gap = 0.0
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -133,6 +136,7 @@ class FTCPipeline:
         x[10] = 1.0
         y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
         copy.deepcopy(self.detector).screen(y, self.r_nominal)
+        self.model.hover_allocation()  # loads the bounded least-squares solver
         if self.estimator is not None:
             est = copy.deepcopy(self.estimator)
             est.reset(x)
@@ -260,6 +264,30 @@ class FTCPipeline:
                 self.t_est = t
         return self._plan(t, self.x_hat, flags, budget_ms)
 
+    #: Alerts a step can raise (the live app reports each when it appears): the estimator's fault
+    #: estimate left [0, 1] (handed out clipped), or is not finite (the NMPC then flies its
+    #: fallback), or the estimated faults leave no thrust combination that hovers (the NMPC still
+    #: flies the best it can within the bounds).
+    ALERTS = {"theta_out_of_range": "fault estimate outside [0, 1] (clipped)",
+              "theta_nonfinite": "fault estimate not finite: fallback thrusts",
+              "no_hover_margin": "the estimated motor faults leave no thrust that can hover"}
+
+    def _alerts(self) -> tuple[str, ...]:
+        out = []
+        th_int = getattr(self.estimator, "theta_internal", None)
+        if th_int is not None and np.all(np.isfinite(th_int)) and (th_int.min() < -0.05 or th_int.max() > 1.05):
+            out.append("theta_out_of_range")
+        th = self.theta_hat
+        if not np.all(np.isfinite(th)):
+            out.append("theta_nonfinite")
+        else:
+            if self._margin_theta is None or np.max(np.abs(th - self._margin_theta)) > 0.01:
+                self._margin_theta = th.copy()
+                self._hover_gap = self.model.hover_allocation(th)[1]
+            if self._hover_gap > 1e-3 * self.model.weight:
+                out.append("no_hover_margin")
+        return tuple(out)
+
     def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
@@ -281,7 +309,7 @@ class FTCPipeline:
         self.u_applied = u
         self.u_prev = move if c.rate_reference == "move" else u
         self._u_log.append((t, u))
-        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res)
+        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts())
 
 
 __all__ = ["FTCPipeline", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]
