@@ -96,6 +96,11 @@ def casadi_solver(model, cfg):
             J += cfg.w_state_soft * ca.mmax(sp(rho * c))
     du = u - up
     J += 0.5 * cfg.r_rate * ca.sumsqr(du)
+    if cfg.w_allocation > 0:
+        # the allocation term: w/2 |u - u_min-norm(Ae u)|^2 with the fault-aware Ae = A diag(omt)
+        Ae = A * ca.repmat(omt.T, 4, 1)
+        u_mn = ca.mtimes(Ae.T, ca.solve(ca.mtimes(Ae, Ae.T), ca.mtimes(Ae, u)))
+        J += 0.5 * cfg.w_allocation * ca.sumsqr(u - u_mn)
     J += cfg.w_rate_soft * ca.mmax(sp(rho * (ca.fabs(du) / du_step - 1)))
     p = ca.vertcat(x0, up, omt, ca.reshape(ref, N * 4, 1))
     nlp = {"x": u, "p": p, "f": J}

@@ -53,10 +53,8 @@ wrap_yaw: true        # psi innovation taken modulo 2 pi
 # Single-motor isolation at fault onset (companion/core/isolation.py): a bank of one-motor
 # hypotheses on the roll/pitch torque the model does not explain restarts the adaptive law from
 # the motor it names. Window 8 steps (80 ms), 0.03 N m of unexplained torque, at least a 0.05
-# loss, at most 20 % of the torque left unexplained by the best motor (a true one-motor loss
-# leaves 0-10 %; a direction between two rotors, 30 deg off each, leaves 50 %: several motors, not
-# isolated), 1 s hold-off for other motors after an isolation (measured: at 0.35 and 0.5 s a
-# recovery transient 0.67 s after a 0.7 loss on motor 1 was isolated as motor 2, and the vehicle
-# flipped), 1 s after a restart.
-isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.2,
-            holdoff_s: 1.0, warmup_s: 1.0}
+# loss, at most 35 % of the torque left unexplained by the best motor (a true one-motor loss leaves
+# 0-10 %; a direction between two rotors, 30 deg off each, leaves 50 %: several motors, not
+# isolated), 0.5 s hold-off after an isolation, 1 s after a restart.
+isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.35,
+            holdoff_s: 0.5, warmup_s: 1.0}

@@ -79,8 +79,8 @@ class IsolationConfig(_Frozen):
     window_steps: int = Field(8, ge=3, le=200)
     threshold_nm: PosFloat = 0.03
     min_delta: PosFloat = 0.05
-    max_misfit: float = Field(0.2, gt=0.0, le=1.0)
-    holdoff_s: NonNegFloat = 1.0
+    max_misfit: float = Field(0.35, gt=0.0, le=1.0)
+    holdoff_s: NonNegFloat = 0.5
     warmup_s: NonNegFloat = 1.0
 
 
@@ -507,29 +507,23 @@ class AEKF:
         self.n_rejected_rows = 0
         self.n_bad_input = 0
 
-    def seed_fault(self, theta: np.ndarray, motor: int, reset_others: bool = True) -> None:
-        """Restart the adaptive law from the fault estimate ``theta`` after a single-motor isolation
-        of ``motor`` at onset: the internal estimate set, Zhang's Upsilon cleared (its history
-        described the old fault), S back to its initial value for the other motors (what else
-        changed with the onset is theirs to learn; not on ``reset_others=False``, a refinement of the
-        same event) and kept for the isolated one, whose value the isolation just gave; the state
-        and its covariance are kept. (Measured: S reset for every
-        motor made the law take a 0.69 isolation of a 0.7 loss to 1.0 within 60 ms, and the NMPC
-        switched the motor off; S kept for every motor slowed the eq. (15) convergence to 4.6 s.)"""
+    def seed_fault(self, theta: np.ndarray) -> None:
+        """Restart the adaptive law from the fault estimate ``theta`` (a single-motor isolation at
+        onset): the internal estimate set, Zhang's Upsilon cleared (its history described the old
+        fault), S back to its initial value so the law can refine the new estimate and learn what
+        else changed; the state and its covariance are kept. (Measured alternatives: S kept for
+        every motor slowed the eq. (15) convergence to 4.6 s in the worst trial; S kept for the
+        isolated motor only, with the fit confirmed over half a window, flipped 12 of 54 single-motor
+        hover flights at 0.5-0.8 against 1 of 54.)"""
         th = np.asarray(theta, float)
         if th.shape != (self.n,) or not np.all(np.isfinite(th)):
             raise ValueError(f"theta must be {self.n} finite numbers, got {theta!r}")
-        if not 0 <= motor < self.n:
-            raise ValueError(f"motor index {motor} outside 0..{self.n - 1}")
         if not self.adaptive:
             return
         b = self._buf[0]
         b["th"][:] = np.clip(th, self._th_lo, self._th_hi)
         b["Ups"][:, :] = 0.0
-        if reset_others:  # a new fault event (a refinement of it leaves S as it is)
-            s_kept = float(b["S"][motor, motor])
-            b["S"][:, :] = self.cfg.s0 * np.eye(self.n)
-            b["S"][motor, motor] = min(s_kept, self.cfg.s0)
+        b["S"][:, :] = self.cfg.s0 * np.eye(self.n)
 
     # -- the step -------------------------------------------------------------------
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,

@@ -24,11 +24,7 @@ delta is positive and above ``min_delta`` and its fit leaves at most ``max_misfi
 unexplained (a torque direction between two rotors, as several simultaneous faults give, is not a
 single fault: nothing is declared and the AEKF alone goes on). The detection names the motor and
 its new fault level theta_i' = 1 - (1 - theta_i)(1 - delta); the pipeline hands that to the
-estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`). A fit
-is declared once the same motor has been the best one for half a window more (the first crossing,
-with the onset inside the window, sees a fraction of the loss: 0.05-0.06 for a 0.7 loss, measured),
-with the other motors at the values they had before the event. For ``holdoff_s`` after an isolation
-nothing else is: the recovery's own transients are not taken for a second fault.
+estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`).
 
 Symmetric faults (all motors alike, Fig. 3) move no torque and are never isolated here.
 Pure: arrays in, a detection out.
@@ -46,16 +42,14 @@ RATE_ROWS = (1, 3)  # phid, thetad in the measurement y
 
 @dataclass(frozen=True)
 class Isolation:
-    """A single-motor fault found at onset: motor index (0-based), the estimate before the fault
-    event, the motor's new fault level, the unexplained torque [N m] and the fraction of it the
-    motor leaves unexplained."""
+    """A single-motor fault found at onset: motor index (0-based), the estimate it was tested
+    against, the motor's new fault level, the unexplained torque and the fraction of it left."""
 
     motor: int
-    theta0: np.ndarray  # the fault estimate before this fault event (the first fit's window start)
+    theta0: np.ndarray  # the fault estimate the hypotheses were tested against (window start)
     theta_after: float  # motor's new fault level
     torque_nm: tuple[float, float]
     misfit: float
-    theta_before: float  # the motor's fault level before the event
 
 
 class OnsetIsolator:
@@ -69,7 +63,6 @@ class OnsetIsolator:
         self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
         k = np.arange(self.window) - 0.5 * (self.window - 1)
         self._slope = k / (k @ k) / model.dt  # least-squares slope of a sampled sequence [1/s]
-        self.confirm = max(1, self.window // 2)  # steps a fit must hold before it is declared
         self.n_isolations = 0
         self.reset(warmup=True)
 
@@ -78,7 +71,6 @@ class OnsetIsolator:
         restarted, its own transient is not a fault)."""
         self._rows: list[tuple] = []  # per step: measured (phid, thetad), estimate rates, u, theta
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
-        self._pending: tuple | None = None  # (motor, windows it has been the best fit, theta0 then)
 
     def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
              ) -> Isolation | None:
@@ -93,13 +85,12 @@ class OnsetIsolator:
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(u_applied)) and np.all(np.isfinite(x_prev))
                 and np.all(np.isfinite(theta_hat))):
             self._rows.clear()  # a gap (or a flagged sample) breaks the slope fit, not the hold-off
-            self._pending = None
             return None
         self._rows.append((r, np.array([x_prev[1], x_prev[3], x_prev[5]]), np.array(u_applied, float),
                            np.array(theta_hat, float)))
         if len(self._rows) > self.window:
             del self._rows[0]
-        if self._hold > 0:  # after an isolation, and in the warm-up
+        if self._hold > 0:
             self._hold -= 1
             return None
         if len(self._rows) < self.window:
@@ -133,29 +124,15 @@ class OnsetIsolator:
             if delta > 0 and (best is None or misfit < best[2]):
                 best = (i, delta, misfit)
         if best is None or best[2] > c.max_misfit or best[1] < c.min_delta:
-            self._pending = None
             return None
         i, delta, misfit = best
-        # confirmation: the same motor over the next half window, so that the window lies past
-        # the onset and the loss is fitted at its full size (the first crossing, with the onset
-        # inside the window, sees a fraction of it)
-        if self._pending is None or self._pending[0] != i:
-            self._pending = (i, 0, theta0.copy())
-        self._pending = (i, self._pending[1] + 1, self._pending[2])
-        if self._pending[1] <= self.confirm:
-            return None
-        base = self._pending[2]
-        self._pending = None
-        th0 = float(base[i])
-        # the loss relative to the estimate before the event (this window's theta0 may already
-        # hold what the adaptive law made of the onset)
-        lost = (1.0 - theta0[i]) * (1.0 - min(delta, 1.0))
-        th1 = float(min(1.0, max(0.0, 1.0 - lost)))
+        th0 = float(theta0[i])
+        th1 = float(min(1.0, 1.0 - (1.0 - th0) * (1.0 - min(delta, 1.0))))
         self._hold = int(round(c.holdoff_s / m.dt))
         self._rows.clear()
         self.n_isolations += 1
-        return Isolation(motor=i, theta0=base, theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
-                         misfit=misfit, theta_before=th0)
+        return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
+                         misfit=misfit)
 
 
 __all__ = ["OnsetIsolator", "Isolation"]

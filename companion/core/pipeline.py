@@ -215,7 +215,7 @@ class FTCPipeline:
             return
         th = iso.theta0.copy()
         th[iso.motor] = iso.theta_after
-        self.estimator.seed_fault(th, iso.motor)
+        self.estimator.seed_fault(th)
         self.theta_hat = np.clip(th, 0.0, 1.0)
         self.isolations.append((t, iso))
 
