@@ -16,7 +16,8 @@ import numpy as np
 
 from companion.config import NMPCConfig, ScenarioConfig, VehicleConfig, dump, load_controller, load_vehicle
 from companion.core.model import MEAS_IDX, STATE_NAMES, Model
-from companion.core.nmpc import NMPC
+from companion.core.cascade import CascadeConfig
+from companion.experiments.controllers import make_controller
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
 from sim_bridge.physics import FaultSchedule, Plant
@@ -66,8 +67,13 @@ def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
 def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: VehicleConfig | None = None,
         estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
         faults: FaultSchedule | None = None, stop_on_flip: bool = True,
-        wall_clock_budget: bool = False) -> FlightResult:
+        wall_clock_budget: bool = False, controller_kind: str = "nmpc",
+        cascade: CascadeConfig | None = None) -> FlightResult:
     """Fly a scenario in simulated time.
+
+    ``controller_kind`` is ``nmpc`` (the preset ``controller``) or ``px4-cascade`` (the PX4-style
+    baseline with the gains ``cascade``, default configs/cascade.yaml; fault-unaware, it gets the
+    estimator's state and ignores its fault estimate).
 
     By default the NMPC runs without its wall-clock time guard (bounded by ``max_eval`` only), so
     a flight is a pure function of its config and seed, whatever the machine's load; set
@@ -82,7 +88,8 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
     plant = Plant(vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
     est, est_cfg = make_estimator(estimator, model)
-    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, make_detector(anomaly),
+    solver = make_controller(controller_kind, model, controller, cascade)
+    pipe = FTCPipeline(model, solver, traj, est, make_detector(anomaly),
                        r_nominal=np.array(est_cfg.r_diag))
     pipe.reset(x0)
     dt = model.dt
@@ -125,9 +132,10 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     arrays = {k: v[:k_end] for k, v in rec.items()}
     summary = summarize(arrays, crashed, wall, faults)
     summary.update(scenario=scn.name, estimator=estimator, anomaly=anomaly, seed=seed,
-                   controller=controller.preset, fallbacks=pipe.n_fallback)
-    cfg = {"scenario": dump(scn), "controller": dump(controller), "vehicle": dump(vehicle),
-           "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
+                   controller=solver.cfg.preset, controller_kind=controller_kind, fallbacks=pipe.n_fallback)
+    cfg = {"scenario": dump(scn), "controller_kind": controller_kind,
+           "controller": dump(solver.cascade_cfg) if controller_kind == "px4-cascade" else dump(controller),
+           "vehicle": dump(vehicle), "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
     return FlightResult(arrays, summary, cfg)
 
 
