@@ -33,7 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     f = esub.add_parser("flight", help="fly one scenario in-process")
     f.add_argument("--scenario", required=True, help="scenario YAML (path or name in configs/scenarios)")
     f.add_argument("--out", required=True, help="output directory")
-    f.add_argument("--controller", default=None, help="controller preset (default: the scenario's)")
+    f.add_argument("--controller", default=None, help="NMPC preset (default: the scenario's)")
+    f.add_argument("--controller-kind", default="nmpc", choices=["nmpc", "px4-cascade"],
+                   help="nmpc (the preset above) or px4-cascade (the PX4-style baseline, gains in --cascade-config)")
+    f.add_argument("--cascade-config", default="cascade.yaml",
+                   help="gains of the px4-cascade controller (path or name in configs/)")
     f.add_argument("--estimator", default="truth", choices=["truth", "ekf", "aekf"])
     f.add_argument("--anomaly", default="none", choices=["none", "esn", "lpf"])
     f.add_argument("--seed", type=int, default=None)
@@ -121,9 +125,13 @@ def _flight(args) -> int:
     from companion.config import load_controller, load_scenario
     from companion.experiments.flight import fly, save_flight
 
+    from companion.core.cascade import load_cascade
+
     scn = load_scenario(args.scenario)
     ctrl = load_controller(args.controller or scn.controller)
-    res = fly(scn, ctrl, estimator=args.estimator, anomaly=args.anomaly, seed=args.seed)
+    cascade = load_cascade(args.cascade_config) if args.controller_kind == "px4-cascade" else None
+    res = fly(scn, ctrl, estimator=args.estimator, anomaly=args.anomaly, seed=args.seed,
+              controller_kind=args.controller_kind, cascade=cascade)
     out = save_flight(res, args.out, plots=not args.no_plots)
     print(json.dumps(res.summary, indent=2))
     print(f"results in {out}")
