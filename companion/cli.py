@@ -19,6 +19,13 @@ def _floats(s: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {s!r}") from None
 
 
+def _ints(s: str) -> list[int]:
+    try:
+        return [int(v) for v in s.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+
+
 def _words(s: str) -> list[str]:
     return [v.strip() for v in s.split(",") if v.strip()]
 
@@ -59,6 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
     asy.add_argument("--scenario", default="asymmetric")
     asy.add_argument("--duration", type=float, default=None, help="shorten the flight [s]")
     _campaign_args(asy)
+
+    ms = esub.add_parser("motor-sweep", help="one motor (or opposite pair) at a time: max_tolerated per motor, "
+                                             "for each controller and estimator")
+    ms.add_argument("--out", required=True)
+    ms.add_argument("--motors", type=_ints, default=[1, 2, 3, 4, 5, 6], help="comma-separated motors 1..6 (PX4 order)")
+    ms.add_argument("--pairs", action="store_true", help="also the opposite pairs 1+2, 3+4, 5+6 at equal theta")
+    ms.add_argument("--levels", type=_floats, default=None, help="comma-separated levels in [0, 1] (default 0.0..0.9 step 0.1)")
+    ms.add_argument("--trials", type=int, default=3, help="noise seeds per level (1000, 1001, ...)")
+    ms.add_argument("--reference", default="hover", choices=["hover", "lemniscate"])
+    ms.add_argument("--controllers", type=_words, default=["nmpc", "px4-cascade"], help="nmpc, px4-cascade")
+    ms.add_argument("--estimators", type=_words, default=["aekf"], help="truth, ekf, aekf")
+    ms.add_argument("--anomaly", default="esn", choices=["none", "esn", "lpf"], help="detector in front of the estimators")
+    ms.add_argument("--controller", default=None, help="NMPC preset (default: the scenario's)")
+    ms.add_argument("--cascade-config", default="cascade.yaml", help="gains of the px4-cascade controller")
+    ms.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
+    _campaign_args(ms)
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
     pl.add_argument("dir")
@@ -106,6 +129,26 @@ def _dispatch(args) -> int:
         return 0
     if args.cmd == "experiment" and args.experiment == "flight":
         return _flight(args)
+    if args.cmd == "experiment" and args.experiment == "motor-sweep":
+        from companion.experiments import motor_sweep
+
+        try:
+            s = motor_sweep.motor_sweep(
+                args.out, motors=args.motors, pairs=args.pairs, levels=args.levels, trials=args.trials,
+                reference=args.reference, controllers=args.controllers, estimators=args.estimators,
+                anomaly=args.anomaly, controller=args.controller, cascade_config=args.cascade_config,
+                workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+                duration_s=args.duration)
+        except ValueError as err:
+            if isinstance(err, ConfigError):
+                raise
+            print(f"companion experiment motor-sweep: error: {err}", file=sys.stderr)
+            return 2
+        print(json.dumps({"max_tolerated": {c: {e: {g: r["max_tolerated"] for g, r in v.items()}
+                                                for e, v in est.items()} for c, est in s["results"].items()}},
+                         indent=2))
+        print(f"results in {args.out}")
+        return 0
     if args.cmd == "experiment" and args.experiment in ("fault-sweep", "asymmetric"):
         from companion.experiments import campaigns
 

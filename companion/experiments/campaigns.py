@@ -31,10 +31,18 @@ def flight_task(spec: dict) -> dict:
         scn = scn.model_copy(update={"duration_s": spec["duration_s"]})
     ctrl = load_controller(spec.get("controller") or scn.controller)
     faults = None
-    if "level" in spec:
+    if "theta" in spec:  # per-motor levels
+        faults = FaultSchedule.constant(spec["theta"], len(spec["theta"]), spec.get("t_fault", 5.0))
+    elif "level" in spec:  # the same level on every motor
         faults = FaultSchedule.constant(spec["level"], 6, spec.get("t_fault", 5.0))
+    kind = spec.get("controller_kind", "nmpc")
+    cascade = None
+    if kind == "px4-cascade":
+        from companion.core.cascade import load_cascade
+
+        cascade = load_cascade(spec.get("cascade_config", "cascade.yaml"))
     res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
-              seed=spec["seed"], faults=faults)
+              seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade)
     out = {"summary": res.summary}
     a = res.arrays
     stride = spec.get("stride", 0)
@@ -42,6 +50,37 @@ def flight_task(spec: dict) -> dict:
         for k in spec.get("keep", ()):
             out[k] = a[k][::stride]
     return out
+
+
+# ----------------------------------------------------------------------------- the rule
+RULE = (f"max_tolerated: largest level such that at it and every lower level, in every trial, "
+        f"|roll|,|pitch| < 90 deg throughout and mean position error over the last 5 s <= {RECOVERY_M} m")
+
+
+def recovered(flipped, final_error) -> np.ndarray:
+    """Per flight: never flipped and mean position error over the last 5 s <= RECOVERY_M (a NaN
+    error, a flight that recorded nothing, is not recovered)."""
+    fe = np.asarray(final_error, float)
+    with np.errstate(invalid="ignore"):
+        return ~np.asarray(flipped, bool) & (fe <= RECOVERY_M)
+
+
+def max_tolerated(levels, ok) -> float | None:
+    """The Fig. 3 rule: the largest level such that at it and at every lower level every trial
+    recovered. ``ok`` is levels x trials (bool, :func:`recovered`), in the order of ``levels``
+    (which need not be sorted); None if the lowest level already failed."""
+    lv = np.asarray(levels, float)
+    ok = np.asarray(ok, bool)
+    if ok.ndim != 2 or ok.shape[0] != lv.size:
+        raise ValueError(f"ok must be levels x trials ({lv.size} x T), got shape {ok.shape}")
+    order = np.argsort(lv, kind="stable")
+    passed = ok[order].all(axis=1)
+    best = None
+    for i, good in zip(order, passed):
+        if not good:
+            break
+        best = levels[i]
+    return best
 
 
 # ----------------------------------------------------------------------------- Fig. 3
@@ -78,16 +117,12 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
         if "x" in r:
             arrays[f"traj_{spec['estimator']}_{spec['level']:.2f}"] = r["x"][:, [6, 8, 10]]
             arrays[f"ref_{spec['estimator']}_{spec['level']:.2f}"] = r["ref"][:, 1:]
-    ok = ~flipped & (final_err <= RECOVERY_M)
+    ok = recovered(flipped, final_err)
     summary = {"kind": "fault-sweep", "levels": levels, "trials": trials, "estimators": list(estimators),
-               "rule": f"max_tolerated: largest level such that at it and every lower level, in every trial, "
-                       f"|roll|,|pitch| < 90 deg throughout and mean position error over the last 5 s "
-                       f"<= {RECOVERY_M} m", "wall_s": wall, "flights": len(specs),
+               "rule": RULE, "wall_s": wall, "flights": len(specs),
                "flights_per_minute": len(specs) / wall * 60}
     for e, name in enumerate(estimators):
-        all_ok = ok[e].all(axis=1)
-        bad = np.flatnonzero(~all_ok)
-        max_tol = None if (bad.size and bad[0] == 0) else levels[(bad[0] - 1) if bad.size else L - 1]
+        max_tol = max_tolerated(levels, ok[e])
         with np.errstate(invalid="ignore"):
             summary[name] = {"rmse_mean": _list(np.nanmean(rmse[e], axis=1)),
                              "rmse_std": _list(np.nanstd(rmse[e], axis=1)),
@@ -265,6 +300,10 @@ def redraw(kind: str, d: Path) -> list[Path]:
     drawers = {"fault-sweep": plot_fault_sweep, "asymmetric": plot_asymmetric}
     if kind in drawers:
         return drawers[kind](d)
+    if kind == "motor-sweep":
+        from companion.experiments import motor_sweep
+
+        return motor_sweep.plot_motor_sweep(d)
     from companion.experiments import anomaly_exp  # the sensor experiments draw their own
 
     return anomaly_exp.redraw(kind, d)
