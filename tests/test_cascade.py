@@ -98,6 +98,16 @@ def test_desaturation_keeps_roll_and_pitch_and_cuts_yaw_first(model):
     assert 0.0 <= got2[3] < w2[3]
 
 
+
+def test_saturated_allocation_is_reported(model, cfg):
+    c = PX4Cascade(model, cfg)
+    out = c.rate_step(_hover_state(), np.array([20.0, 0.0, 0.0]), model.weight)  # far beyond authority
+    assert "allocation saturated" in out.message and "roll" in out.message
+    assert np.all(out.u >= model.u_min) and np.all(out.u <= model.u_max)
+    assert c.sat_pos[0] and not c.sat_neg[0]  # the roll integrator now stops growing that way
+    assert PX4Cascade(model, cfg).rate_step(_hover_state(), np.zeros(3), model.weight).message == ""
+
+
 def test_nan_input_gives_hover_trim_and_a_failure_status(model, cfg):
     c = PX4Cascade(model, cfg)
     c.update(_hover_state(), np.array([0.5, 0.0, 2.0]), 0.0)  # build up some integrator

@@ -195,7 +195,7 @@ class CascadeOutput:
     wrench: np.ndarray  # demanded [T, tau_phi, tau_theta, tau_psi]
     attitude_sp: np.ndarray  # [phi, theta, psi] setpoint [rad]
     rate_sp: np.ndarray  # body-rate setpoint [rad/s]
-    message: str = ""
+    message: str = ""  # what was wrong with the input, or which axes the allocation could not meet
 
 
 def _wrap(a: float) -> float:
@@ -364,8 +364,13 @@ class PX4Cascade:
         tol = 1e-6 * self.tau_max
         self.sat_pos = miss > tol
         self.sat_neg = miss < -tol
+        achieved_t = float(np.sum(self.model.A[0] * u))
+        cut = [name for name, c in zip(("roll", "pitch", "yaw"), self.sat_pos | self.sat_neg) if c]
+        if achieved_t < thrust - 1e-6 * self.t_total_max:
+            cut.insert(0, "thrust")
+        msg = ("allocation saturated: " + ", ".join(cut) + " reduced") if cut else ""
         return CascadeOutput(u=u, status=CascadeStatus.OK, wrench=wrench, attitude_sp=np.full(3, np.nan),
-                             rate_sp=np.asarray(rate_sp, float))
+                             rate_sp=np.asarray(rate_sp, float), message=msg)
 
     def _invalid(self, msg: str) -> CascadeOutput:
         nan3 = np.full(3, np.nan)

@@ -59,8 +59,8 @@ class CascadeSolver:
         a_ff = (r[2, 1:] - 2 * r[1, 1:] + r[0, 1:]) / dt ** 2
         pos_sp = r[0, 1:] - v_ff * dt  # the reference at the time of the state (ref starts one step ahead)
         out = self.cascade.update(x0, pos_sp, r[0, 0], v_ff, a_ff)
-        if out.status is CascadeStatus.OK:
-            return self._result(out.u, SolveStatus.CONVERGED, t0)
+        if out.status is CascadeStatus.OK:  # the message names the axes a saturated allocation cut
+            return self._result(out.u, SolveStatus.CONVERGED, t0, out.message)
         self.n_failed += 1
         return self._result(out.u, SolveStatus.INVALID_INPUT, t0, out.message)
 
