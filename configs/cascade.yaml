@@ -19,7 +19,7 @@ position:                      # mc_pos_control
   mpc_veld_lp_hz: 5.0          # low-pass of the velocity derivative (D term)
   feedforward: true            # the trajectory's velocity and acceleration, as PX4 takes them in offboard
 attitude:                      # mc_att_control: rad/s of rate setpoint per rad of error
-  mc_roll_p: 10.0              # PX4 default 6.5: raised until the first overshoot (docs/baseline.md)
+  mc_roll_p: 10.0              # PX4 default 6.5; raised as PX4 tuning does, while a 10 deg step stays free of overshoot
   mc_pitch_p: 10.0             # PX4 default 6.5
   mc_yaw_p: 2.8
   mc_rollrate_max_degps: 220.0
