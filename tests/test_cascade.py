@@ -170,3 +170,23 @@ def test_lemniscate_with_the_true_state(cfg):
     assert s["controller"] == "px4-cascade" and s["controller_kind"] == "px4-cascade"
     u = res.arrays["u"]
     assert np.all(np.isfinite(u)) and u.min() >= 0.0 and u.max() <= 8.0
+
+
+def test_flight_cli_selects_the_cascade(tmp_path, capsys):
+    import json
+
+    from companion.cli import main
+
+    out = tmp_path / "f"
+    assert main(["experiment", "flight", "--scenario", "hover", "--controller-kind", "px4-cascade",
+                 "--estimator", "aekf", "--out", str(out), "--no-plots"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["controller_kind"] == "px4-cascade" and s["estimator"] == "aekf" and not s["crashed"]
+    assert s["final_error_m"] < 0.05
+    rec = json.loads((out / "config.json").read_text())
+    assert rec["controller_kind"] == "px4-cascade" and rec["controller"]["rate"]["mc_rollrate_p"] == load_cascade().rate.mc_rollrate_p
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("position: {}\n")
+    assert main(["experiment", "flight", "--scenario", "hover", "--controller-kind", "px4-cascade",
+                 "--cascade-config", str(bad), "--out", str(tmp_path / "g")]) == 2
+    assert "bad.yaml" in capsys.readouterr().err
