@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, PlantConfig, load_controller, load_scenario
+from companion.config import ConfigError, PlantConfig, load_controller, load_scenario, resolve
 from companion.core.cascade import Allocator, CascadeStatus, PX4Cascade, load_cascade
 from companion.core.nmpc import SolveStatus
 from companion.experiments.controllers import CascadeSolver, make_controller
@@ -145,7 +145,7 @@ def test_the_cascade_is_fault_unaware(model, cfg):
 def test_config_errors_name_the_file_and_the_key(tmp_path):
     good = load_cascade()
     assert good.rate.mc_rollrate_p > 0
-    text = (load_cascade.__globals__["resolve"]("cascade.yaml")).read_text()
+    text = resolve("cascade.yaml").read_text()
     bad = tmp_path / "bad.yaml"
     bad.write_text(text.replace("mc_roll_p:", "mc_rol_p:"))
     with pytest.raises(ConfigError, match=r"bad.yaml.*attitude.mc_rol_p.*unknown key"):

@@ -38,8 +38,6 @@ from pydantic import Field, model_validator
 from companion.config import NonNegFloat, PosFloat, _Frozen, read_yaml, resolve, validate
 from companion.core.model import Model
 
-G = 9.81
-
 
 # --------------------------------------------------------------------------- configuration
 _Gain = NonNegFloat
