@@ -112,3 +112,15 @@ def test_tiny_grid_end_to_end(tmp_path):
 
     names = sorted(p.name for p in redraw(out))
     assert names == ["motor_sweep_heatmap.png", "motor_sweep_rmse.png"]
+
+
+def test_local_and_dask_give_the_same_sweep(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    kw = dict(motors=[2], pairs=False, levels=[0.0, 0.5], trials=2, controllers=["px4-cascade"],
+              estimators=["aekf"], duration_s=6.0, progress=False)
+    local = ms.motor_sweep(tmp_path / "local", workers=2, **kw)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        dask = ms.motor_sweep(tmp_path / "dask", scheduler=cluster.scheduler_address, **kw)
+    assert local["results"] == dask["results"]
+    assert local["results"]["px4-cascade"]["aekf"]["2"]["max_tolerated"] == 0.5
