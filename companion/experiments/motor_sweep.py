@@ -191,7 +191,8 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
 
 # ----------------------------------------------------------------------------- figures
 def plot_motor_sweep(d: str | Path) -> list[Path]:
-    """Heat maps (motor x level: mean final error, failures crossed) and RMSE curves per motor."""
+    """Heat maps (motor x level: mean error over the last 5 s over the trials, a flipped trial
+    counted as 10 m; levels not tolerated crossed) and RMSE curves per motor."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -220,7 +221,8 @@ def plot_motor_sweep(d: str | Path) -> list[Path]:
         ax.set_xticks(range(len(levels)), [f"{v:g}" for v in levels])
         ax.set_yticks(range(len(labels)), labels)
         ax.set_ylabel("motor")
-        ax.set_title(f"{ctrls[ci]}, {ests[ei]}: error over the last 5 s [m], x: not tolerated", fontsize=9)
+        ax.set_title(f"{ctrls[ci]}, {ests[ei]}: mean error over the last 5 s [m] (a flip counts 10 m), "
+                     "x: not tolerated", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.04)
     axs[-1, 0].set_xlabel("loss of effectiveness theta")
     p1 = d / "motor_sweep_heatmap.png"
