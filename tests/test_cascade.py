@@ -142,6 +142,23 @@ def test_the_cascade_is_fault_unaware(model, cfg):
     np.testing.assert_array_equal(a.u, b.u)
 
 
+def test_the_px4_defaults_file_holds_px4s_defaults():
+    d = load_cascade("cascade_px4_defaults.yaml")
+    p, a, r = d.position, d.attitude, d.rate
+    assert (p.mpc_xy_p, p.mpc_xy_vel_p_acc, p.mpc_xy_vel_i_acc, p.mpc_xy_vel_d_acc) == (0.95, 1.8, 0.4, 0.2)
+    assert (p.mpc_z_p, p.mpc_z_vel_p_acc, p.mpc_z_vel_i_acc, p.mpc_z_vel_d_acc) == (1.0, 4.0, 2.0, 0.0)
+    assert (a.mc_roll_p, a.mc_pitch_p, a.mc_yaw_p) == (6.5, 6.5, 2.8)
+    assert (r.mc_rollrate_p, r.mc_rollrate_i, r.mc_rollrate_d) == (0.15, 0.2, 0.003)
+    assert (r.mc_pitchrate_p, r.mc_pitchrate_i, r.mc_pitchrate_d) == (0.15, 0.2, 0.003)
+    assert (r.mc_yawrate_p, r.mc_yawrate_i, r.mc_rr_int_lim) == (0.2, 0.1, 0.3)
+    # the tuned set differs only where docs/baseline.md says it does
+    t = load_cascade()
+    assert t.position == d.position and t.allocation == d.allocation
+    assert (t.attitude.mc_roll_p, t.attitude.mc_pitch_p, t.attitude.mc_yaw_p) == (10.0, 10.0, 2.8)
+    changed = {k for k, v in t.rate.model_dump().items() if v != getattr(d.rate, k)}
+    assert changed == {"mc_rollrate_p", "mc_pitchrate_p", "mc_yawrate_p", "mc_yawrate_i"}
+
+
 def test_config_errors_name_the_file_and_the_key(tmp_path):
     good = load_cascade()
     assert good.rate.mc_rollrate_p > 0
