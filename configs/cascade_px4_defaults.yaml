@@ -39,5 +39,6 @@ rate:                          # mc_rate_control: normalised torque (1 = full au
   mc_pr_int_lim: 0.3
   mc_yr_int_lim: 0.3
   dterm_cutoff_hz: 30.0        # low-pass of the rate derivative (PX4's IMU_DGYRO_CUTOFF)
+  mc_yaw_tq_cutoff_hz: 2.0     # low-pass of the yaw torque setpoint (PX4's MC_YAW_TQ_CUTOFF); 0: off
 allocation:
   yaw_headroom: 0.15           # PX4: yaw may use 15 % of the range above u_max before it is cut

@@ -98,6 +98,7 @@ class RateGains(_Frozen):
     mc_pr_int_lim: _Gain
     mc_yr_int_lim: _Gain
     dterm_cutoff_hz: _Pos
+    mc_yaw_tq_cutoff_hz: _Gain = 0.0  # low-pass of the yaw torque setpoint; 0: off
 
 
 class AllocationConfig(_Frozen):
@@ -222,6 +223,8 @@ class PX4Cascade:
         self.rate_max = np.radians([a.mc_rollrate_max_degps, a.mc_pitchrate_max_degps, a.mc_yawrate_max_degps])
         self.a_d = 1.0 - math.exp(-2 * math.pi * r.dterm_cutoff_hz * self.dt)
         self.a_v = 1.0 - math.exp(-2 * math.pi * cfg.position.mpc_veld_lp_hz * self.dt)
+        fc = r.mc_yaw_tq_cutoff_hz
+        self.a_yaw = 1.0 if fc <= 0 else 1.0 - math.exp(-2 * math.pi * fc * self.dt)
         self.t_total_max = self.n * model.u_max
         self.reset()
 
@@ -234,6 +237,7 @@ class PX4Cascade:
         self._rate_dot = np.zeros(3)
         self._vel_prev: np.ndarray | None = None
         self._vel_dot = np.zeros(3)
+        self._yaw_tq = 0.0
 
     def hover_trim(self) -> np.ndarray:
         return self.model.hover_thrust()
@@ -305,6 +309,8 @@ class PX4Cascade:
         self._rate_prev = rate.copy()
         e = rate_sp - rate
         tn = self.kp * e + self.rate_int - self.kd * self._rate_dot
+        self._yaw_tq += self.a_yaw * (tn[2] - self._yaw_tq)  # PX4's MC_YAW_TQ_CUTOFF
+        tn[2] = self._yaw_tq
         ei = e.copy()
         ei[self.sat_pos] = np.minimum(ei[self.sat_pos], 0.0)
         ei[self.sat_neg] = np.maximum(ei[self.sat_neg], 0.0)
