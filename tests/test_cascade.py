@@ -207,3 +207,27 @@ def test_flight_cli_selects_the_cascade(tmp_path, capsys):
     assert main(["experiment", "flight", "--scenario", "hover", "--controller-kind", "px4-cascade",
                  "--cascade-config", str(bad), "--out", str(tmp_path / "g")]) == 2
     assert "bad.yaml" in capsys.readouterr().err
+
+
+def test_allocation_is_the_pseudo_inverse_when_it_fits_and_always_in_bounds(model):
+    rng = np.random.default_rng(7)
+    for headroom in (0.15, 0.0):
+        al = Allocator(model.A, model.u_min, model.u_max, headroom)
+        n_fit = 0
+        for _ in range(2000):
+            w = np.array([rng.uniform(0, 50), *rng.normal(0, [1.0, 1.0, 0.1])])
+            u = al.allocate(w)
+            assert np.all(np.isfinite(u)) and np.all(u >= model.u_min) and np.all(u <= model.u_max)
+            raw, no_yaw = al.P @ w, al.P[:, :3] @ w[:3]
+            fits = [np.all((v >= model.u_min) & (v <= model.u_max)) for v in (raw, no_yaw)]
+            if all(fits):  # (PX4 desaturates thrust, roll and pitch before yaw is added)
+                n_fit += 1
+                np.testing.assert_allclose(u, raw, atol=1e-12)  # nothing to desaturate: untouched
+            elif headroom == 0.0:
+                # without yaw headroom the steps end in bounds, so the final clip changes nothing:
+                # desaturation only gives up thrust and torque, never adds any (with PX4's headroom
+                # the clip of what yaw left above u_max can, as in PX4)
+                got = model.A @ u
+                assert got[0] <= w[0] + 1e-9
+                assert np.all(np.abs(got[1:]) <= np.abs(w[1:]) + 1e-9)
+        assert n_fit > 200  # both branches exercised
