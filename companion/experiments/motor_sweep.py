@@ -150,7 +150,7 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
                 cascade_config: str = "cascade.yaml", workers=None, scheduler=None, progress=True,
                 duration_s: float | None = None) -> dict:
     """Fly the grid (locally or on Dask), save arrays and summary, draw the figures."""
-    motors = [int(m) if isinstance(m, (int, np.integer)) and not isinstance(m, bool) else m for m in motors]
+    motors = list(motors)
     levels = [round(float(v), 4) for v in (levels if levels is not None else DEFAULT_LEVELS)]
     controllers, estimators = list(controllers), list(estimators)
     validate_grid(motors, levels, trials, controllers, estimators, reference)
