@@ -183,7 +183,7 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
                         **{k: v for k, v in arrays.items() if k != "done"})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _record_config(out, scenario, controller, estimators, levels=levels, trials=trials, duration_s=duration_s,
-                   motors=motors, pairs=pairs, controllers=controllers, anomaly=anomaly,
+                   motors=[int(m) for m in motors], pairs=pairs, controllers=controllers, anomaly=anomaly,
                    cascade=dump(cascade) if cascade is not None else None)
     plot_motor_sweep(out)
     return summary
