@@ -9,13 +9,20 @@ import sys
 def register(sub) -> None:
     r = sub.add_parser("run", help="fly a scenario on a live autopilot over MAVLink (offboard)",
                        description=__doc__ + "\n\nExit status: 0 completed; 10 no heartbeat; 11 streams "
-                       "missing; 12 OFFBOARD refused; 13 arming refused; 20 pilot took over; 21 stale "
+                       "missing; 12 OFFBOARD refused; 13 arming refused; 14 not ready to arm; 15 setpoint type "
+                       "ignored by the autopilot; 20 pilot took over; 21 stale "
                        "telemetry failsafe; 22 estimator failsafe; 23 link lost; 24 signal; 25 disarmed "
                        "in flight; 30 internal error.",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("--connect", default=None,
                    help="pymavlink connection string (default from configs/companion.yaml: udpin:0.0.0.0:14540); "
                         "udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyACM0,921600")
+    r.add_argument("--greet", default=None, metavar="HOST:PORT",
+                   help="udpin only: write here until the autopilot is heard from (PX4 SITL instance N >= 10: "
+                        "127.0.0.1:<14580+N>, as it sends to 14549 until a partner speaks)")
+    r.add_argument("--target", default=None, metavar="SYS:COMP",
+                   help="the autopilot's system and component id (default from the config: 1:1; PX4 SITL "
+                        "instance N: N+1:1)")
     r.add_argument("--scenario", default="lemniscate", help="scenario YAML (path or name in configs/scenarios)")
     r.add_argument("--config", default=None, help="companion settings YAML (default configs/companion.yaml)")
     r.add_argument("--output", choices=["motors", "rates"], default=None,
@@ -61,6 +68,14 @@ def main(args: argparse.Namespace) -> int:
         sec.update(signing_key_file=args.signing_key_file, signing_key_env=args.signing_key_env)
     if args.allow:
         sec["allow"] = [*sec["allow"], *args.allow]
+    if args.greet is not None:
+        over["greet"] = args.greet
+    if args.target is not None:
+        sys_, _, comp = args.target.partition(":")
+        if not (sys_.isdigit() and comp.isdigit()):
+            print(f"companion run: --target {args.target!r}: expected SYS:COMP, e.g. 21:1", file=sys.stderr)
+            return 2
+        over["target"] = {"sysid": int(sys_), "compid": int(comp)}
     cfg = load_companion_config(args.config, sequence=seq, failsafe=fs, security=sec, **over)
     scn = load_scenario(args.scenario)
     ctrl = load_controller(args.controller) if args.controller else None

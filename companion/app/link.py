@@ -69,17 +69,24 @@ class UdpInTransport:
     sender that rotates its source port grows that set without bound. Here the reply address is
     the source of the last datagram that held a message the :class:`Link` accepted from the
     autopilot (signed, when signing is on): :meth:`confirm`, called by the link. Until then
-    writes go to the last datagram's source (how the link finds the autopilot at all)."""
+    writes go to the last datagram's source (how the link finds the autopilot at all).
+
+    ``greet`` (host, port): where to write before anything has been received. PX4 SITL sends its
+    onboard link to a fixed port only for instances 0-9 (14540 + N); from instance 10 on every
+    instance sends to 14549 until a partner speaks to its local port (14580 + N), and from then
+    on it sends to the first partner's address for as long as it runs. Greeting that port from
+    the port we listen on makes PX4 send here (and keeps it so for later runs on the same port)."""
 
     datagram = True
 
-    def __init__(self, host: str, port: int):
+    def __init__(self, host: str, port: int, greet: tuple[str, int] | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, int(port)))
         self.sock.setblocking(False)
         self.peer = None  # confirmed
         self.last_src = None
+        self.greet = greet
         self.peer_changes = 0
 
     def fileno(self):
@@ -101,7 +108,7 @@ class UdpInTransport:
             self.peer_changes += 1
 
     def write(self, buf: bytes) -> None:
-        dest = self.peer or self.last_src
+        dest = self.peer or self.last_src or self.greet
         if dest is not None:
             try:
                 self.sock.sendto(buf, dest)
@@ -161,12 +168,24 @@ class FdTransport:
         pass
 
 
-def open_transport(url: str):
-    """A transport for a pymavlink connection string."""
+def parse_hostport(text: str, what: str = "address") -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); a clear error otherwise."""
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise LinkError(f"{what} {text!r}: expected HOST:PORT with a port in 1..65535 (e.g. 127.0.0.1:14600)")
+    return host, int(port)
+
+
+def open_transport(url: str, greet: str | None = None):
+    """A transport for a pymavlink connection string (``greet``: HOST:PORT a ``udpin`` link
+    writes to until it has heard from anyone; see :class:`UdpInTransport`)."""
+    if greet is not None and not url.startswith("udpin:"):
+        raise LinkError(f"greet {greet!r} only applies to a udpin: link, not {url!r}")
+    peer = parse_hostport(greet, "greet") if greet is not None else None
     try:
         if url.startswith("udpin:"):
             host, _, port = url[6:].rpartition(":")
-            return UdpInTransport(host or "0.0.0.0", int(port))
+            return UdpInTransport(host or "0.0.0.0", int(port), peer)
         if url.startswith("udpout:") or url.startswith("udp:"):
             return _MavfileTransport(mavutil.mavudp(url.split(":", 1)[1], input=False), True)
         if url.startswith("tcp:"):
@@ -270,9 +289,9 @@ class Link:
     """
 
     def __init__(self, url: str | None = None, sysid: int = 1, compid: int = 191, transport=None,
-                 tlog_path=None, policy=None):
+                 tlog_path=None, policy=None, greet: str | None = None):
         self.url = url
-        self.transport = transport if transport is not None else open_transport(url)
+        self.transport = transport if transport is not None else open_transport(url, greet)
         self.mav = mavlink.MAVLink(WriteSink(self), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.tlog = Tlog(tlog_path) if tlog_path else None
@@ -394,8 +413,13 @@ class Link:
         pol = self.policy
         for m in msgs:
             t = m.get_type()
-            if t == "BAD_DATA" or t.startswith("UNKNOWN"):
-                if pol is not None and t == "BAD_DATA" and is_signature_rejection(m):
+            if t.startswith("UNKNOWN"):
+                # a well-formed frame of a message our dialect does not define (PX4 sends EVENT,
+                # CURRENT_EVENT_SEQUENCE and others outside common.xml): not an error of the link
+                self.counters["unknown_messages"] += 1
+                continue
+            if t == "BAD_DATA":
+                if pol is not None and is_signature_rejection(m):
                     pol.accept(m)  # rate-limited warning with the sender (never the key)
                     self.counters["rejected_signature"] += 1
                 else:

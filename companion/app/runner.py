@@ -63,6 +63,15 @@ ACCEPTED = 0
 STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
 LOCKSTEP_WAIT_S = 0.02
 SEV = mavlink
+OFFBOARD_SIGNAL_WAIT_S = 2.5  # OFFBOARD shown, but system_status UNINIT this long: the setpoints are ignored
+
+
+def result_name(r) -> str:
+    """MAV_RESULT as its name (-1: no COMMAND_ACK after the retries)."""
+    if r is None or r < 0:
+        return "no COMMAND_ACK"
+    e = mavlink.enums["MAV_RESULT"].get(int(r))
+    return e.name.removeprefix("MAV_RESULT_") if e is not None else f"result {r}"
 
 
 class End(enum.Enum):
@@ -73,6 +82,8 @@ class End(enum.Enum):
     STREAMS_MISSING = (11, "the telemetry the estimator needs does not arrive")
     OFFBOARD_REFUSED = (12, "the autopilot refused OFFBOARD")
     ARM_REFUSED = (13, "the autopilot refused to arm")
+    NOT_READY = (14, "the autopilot did not become ready to arm (its pre-flight checks did not pass)")
+    SETPOINT_IGNORED = (15, "the autopilot does not take the chosen setpoint type: OFFBOARD cannot be entered or kept")
     PILOT_TAKEOVER = (20, "the autopilot left OFFBOARD (pilot took over): stopped commanding")
     FAILSAFE_STALE = (21, "telemetry stale: held the last command, then commanded AUTO.LAND")
     FAILSAFE_ESTIMATOR = (22, "estimator failed: fallback, then commanded AUTO.LAND")
@@ -209,6 +220,8 @@ class Companion:
         self._landed_since = None
         self._hold_since = None
         self._cmd: Command | None = None
+        self._offboard_unready_at = None
+        self._t_connect = time.monotonic()
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
@@ -244,11 +257,12 @@ class Companion:
     def _connect(self) -> End | None:
         cfg = self.cfg
         self.link = Link(cfg.connect, cfg.sysid, cfg.compid, transport=self.transport,
-                         tlog_path=self.out / "link.tlog", policy=self.policy)
+                         tlog_path=self.out / "link.tlog", policy=self.policy, greet=cfg.greet)
         key = self.policy.key
         self.event("connecting", f"{cfg.connect}", signing=self.policy.signing,
                    key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist))
         tgt = (cfg.target.sysid, cfg.target.compid)
+        self._t_connect = time.monotonic()
         t_end = time.monotonic() + cfg.heartbeat_timeout_s
         hb = None
         while hb is None and time.monotonic() < t_end:
@@ -265,6 +279,8 @@ class Companion:
         now = time.monotonic
         self.link.on("HEARTBEAT", self._on_heartbeat)
         self.link.on("EXTENDED_SYS_STATE", self.ap.on_ext)
+        self.link.on("SYS_STATUS", self.ap.on_sys_status)
+        self.link.on("STATUSTEXT", self._on_statustext)
         self.link.on("COMMAND_ACK", lambda m: self.ap.on_ack(m, now()))
         self.link.on("ATTITUDE", lambda m: self.meas.on_attitude(m, self.link.rx_time))
         self.link.on("LOCAL_POSITION_NED", lambda m: self.meas.on_position(m, self.link.rx_time))
@@ -274,7 +290,48 @@ class Companion:
         self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
         if cfg.output == "rates":
             self.out_enc.lead = cfg.rates.lead
-        return self._request_streams()
+        return self._request_streams() or self._wait_ready()
+
+    def _on_statustext(self, m) -> None:
+        self.ap.on_statustext(m)
+        self.events.write("autopilot_text", phase=self.phase, boot_ms=self.ap_ms, severity=int(m.severity),
+                          text=str(m.text))
+
+    def _wait(self, timeout: float) -> None:
+        """Poll the link for ``timeout`` s, keeping our heartbeat going (PX4 reports the onboard
+        controller lost without it)."""
+        t_end = time.monotonic() + timeout
+        while True:
+            self._heartbeat()
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return
+            self.link.poll(min(left, 0.02))
+
+    def _booting(self) -> bool:
+        hb = self.ap.heartbeat
+        return hb is not None and hb.system_status in (0, 1)  # UNINIT, BOOT
+
+    def _wait_ready(self) -> End | None:
+        """Wait until the autopilot says it is ready to arm (HEARTBEAT system_status STANDBY), at
+        most ``ready_timeout_s`` since the connection; report why not from SYS_STATUS (and
+        STATUSTEXT, which PX4 sends only to GCS-type links)."""
+        cfg = self.cfg
+        if self.ap.ready:
+            return None
+        self.event("waiting_ready", f"autopilot not ready to arm yet ({self.ap.why_not_ready()}): waiting up to "
+                   f"{cfg.ready_timeout_s:.0f} s")
+        t_end = self._t_connect + cfg.ready_timeout_s
+        while not self.ap.ready and time.monotonic() < t_end:
+            self._wait(0.1)
+            if self.signal_received:
+                return End.INTERRUPTED
+        if not self.ap.ready:
+            self.event("not_ready", f"not ready to arm after {cfg.ready_timeout_s:.0f} s: {self.ap.why_not_ready()}",
+                       severity=SEV.MAV_SEVERITY_ERROR)
+            return End.NOT_READY
+        self.event("ready", f"autopilot ready to arm after {time.monotonic() - self._t_connect:.1f} s")
+        return None
 
     def _request_streams(self) -> End | None:
         cfg = self.cfg
@@ -286,7 +343,8 @@ class Companion:
             while c.poll() is None and time.monotonic() < t_end:
                 self.link.poll(0.01)
             if c.result != ACCEPTED:
-                self.event("stream_request", f"SET_MESSAGE_INTERVAL {name} {hz} Hz not accepted (result {c.result})",
+                self.event("stream_request", f"SET_MESSAGE_INTERVAL {name} {hz} Hz not accepted "
+                           f"({result_name(c.result)})",
                            severity=SEV.MAV_SEVERITY_WARNING if name in ("ATTITUDE", "LOCAL_POSITION_NED") else None)
         # check what arrives over one second (at least one sample of each within the timeout)
         counts = {"ATTITUDE": 0, "LOCAL_POSITION_NED": 0}
@@ -298,18 +356,37 @@ class Companion:
         self.link.on_any(count)
         t0 = time.monotonic()
         t_end = t0 + cfg.streams_timeout_s
-        window_end = t0 + 1.0
-        while time.monotonic() < max(window_end, t0) and time.monotonic() < t_end:
-            self.link.poll(0.02)
-        while min(counts.values()) == 0 and time.monotonic() < t_end:
-            self.link.poll(0.02)
-        self.link.any_handlers.remove(count)
-        dt = time.monotonic() - t0
-        rates = {k: v / dt for k, v in counts.items()}
+        said = False
+        while min(counts.values()) == 0:
+            self._wait(0.02)
+            now = time.monotonic()
+            if now >= t_end and self._booting() and now < self._t_connect + cfg.ready_timeout_s:
+                # PX4 streams ATTITUDE only once its estimator has settled (about 35 s after boot
+                # in SITL); a booting autopilot is given ready_timeout_s
+                if not said:
+                    missing = [k for k, v in counts.items() if v == 0]
+                    self.event("waiting_streams", f"no {', '.join(missing)} yet, autopilot booting "
+                               f"({self.ap.why_not_ready()}): waiting up to {cfg.ready_timeout_s:.0f} s")
+                    said = True
+                continue
+            if now >= t_end or self.signal_received:
+                break
         if min(counts.values()) == 0:
+            self.link.any_handlers.remove(count)
+            dt = time.monotonic() - t0
+            rates = {k: v / dt for k, v in counts.items()}
             missing = [k for k, v in counts.items() if v == 0]
-            self.event("streams_missing", f"no {', '.join(missing)} within {cfg.streams_timeout_s:.0f} s", rates=rates)
+            self.event("streams_missing", f"no {', '.join(missing)} within {dt:.0f} s "
+                       f"({self.ap.why_not_ready()})", rates=rates, severity=SEV.MAV_SEVERITY_ERROR)
             return End.STREAMS_MISSING
+        # the rates over one second once everything arrives
+        for k in counts:
+            counts[k] = 0
+        t1 = time.monotonic()
+        self._wait(1.0)
+        self.link.any_handlers.remove(count)
+        dt = time.monotonic() - t1
+        rates = {k: v / dt for k, v in counts.items()}
         for k, r in rates.items():
             want = cfg.streams_hz.get(k, 0)
             if want > 0 and r < cfg.stream_min_fraction * want:
@@ -471,12 +548,21 @@ class Companion:
                 self.meas.take()
                 self._send_idle()
                 r = self._cmd.poll()
-                if r == ACCEPTED and self.ap.offboard:
+                if r == ACCEPTED and self.ap.offboard and self.ap.ready:
                     self.event("offboard", "OFFBOARD engaged")
                     self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [1], cfg.command_timeout_s, cfg.command_retries)
                     self.phase = "arm_wait"
+                elif r == ACCEPTED and self.ap.offboard:
+                    # PX4 (>= 1.14) accepts OFFBOARD while disarmed and then reports its pre-flight
+                    # checks failing (system_status UNINIT) when no setpoint it acts on arrives
+                    if self._offboard_unready_at is None:
+                        self._offboard_unready_at = time.monotonic()
+                    elif time.monotonic() - self._offboard_unready_at > OFFBOARD_SIGNAL_WAIT_S:
+                        return self._setpoint_ignored("in OFFBOARD with our setpoints streaming, the autopilot "
+                                                      f"reports {self.ap.why_not_ready()}")
                 elif r is not None and r != ACCEPTED:
-                    self.event("offboard_refused", f"OFFBOARD refused (result {r})", severity=SEV.MAV_SEVERITY_ERROR)
+                    self.event("offboard_refused", f"DO_SET_MODE OFFBOARD refused: {result_name(r)} "
+                               f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=r)
                     return End.OFFBOARD_REFUSED
             elif ph == "arm_wait":
                 self._send_idle()
@@ -488,7 +574,11 @@ class Companion:
                         continue
                     self._start_flight(x0)
                 elif r is not None and r != ACCEPTED:
-                    self.event("arm_refused", f"arming refused (result {r})", severity=SEV.MAV_SEVERITY_ERROR)
+                    if self.ap.offboard and not self.ap.ready:
+                        return self._setpoint_ignored(f"COMPONENT_ARM_DISARM refused ({result_name(r)}) in OFFBOARD, "
+                                                      f"{self.ap.why_not_ready()}")
+                    self.event("arm_refused", f"COMPONENT_ARM_DISARM arm refused: {result_name(r)} "
+                               f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=r)
                     return End.ARM_REFUSED
                 elif not self.ap.offboard:
                     return self._takeover()
@@ -538,6 +628,16 @@ class Companion:
                    f"t = {self.plan.t_mission:.1f} s, landing at {self.plan.t_land:.1f} s",
                    severity=SEV.MAV_SEVERITY_INFO, plan=dict(t_mission=self.plan.t_mission, t_land=self.plan.t_land,
                                                              t_end=self.plan.t_end))
+
+    def _setpoint_ignored(self, why: str) -> End:
+        msg = {"motors": "SET_ACTUATOR_CONTROL_TARGET", "rates": "SET_ATTITUDE_TARGET"}[self.cfg.output]
+        self.event("setpoint_ignored", f"the autopilot does not act on {msg} (--output {self.cfg.output}): {why}. "
+                   "Stock PX4 >= 1.14 ignores SET_ACTUATOR_CONTROL_TARGET: use --output rates",
+                   severity=SEV.MAV_SEVERITY_ERROR)
+        if self.ap.offboard:  # hand back: leave OFFBOARD for Hold, never fly on a dropped setpoint type
+            self.link.command_long((self.cfg.target.sysid, self.cfg.target.compid), CMD_SET_MODE,
+                                   1, AUTO_MAIN, LOITER_SUB)
+        return End.SETPOINT_IGNORED
 
     def _takeover(self) -> End | None:
         self.phase = "takeover"

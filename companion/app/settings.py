@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from companion.config import ConfigError, NonNegFloat, PosFloat, _Frozen, load, resolve, validate
 
@@ -105,6 +105,9 @@ class TelemetrySettings(_Frozen):
 
 class CompanionConfig(_Frozen):
     connect: str = "udpin:0.0.0.0:14540"
+    # udpin only: HOST:PORT to write to until the autopilot is heard from (PX4 SITL instance N >= 10
+    # sends its onboard link to 14549 until a partner greets its local port 127.0.0.1:14580+N)
+    greet: str | None = None
     output: Literal["motors", "rates"] = "motors"
     clock: Literal["lockstep", "realtime", "auto"] = "auto"
     rate_hz: PosFloat = Field(100.0, le=1000.0)
@@ -116,6 +119,10 @@ class CompanionConfig(_Frozen):
     target: Target = Target()
     heartbeat_timeout_s: PosFloat = 10.0
     streams_timeout_s: PosFloat = 5.0
+    # a booting autopilot (HEARTBEAT system_status UNINIT/BOOT: PX4 until its preflight checks pass,
+    # tens of seconds after boot, without ATTITUDE until its estimator has settled) is waited for this
+    # long, for its streams and then for it to be ready to arm (system_status STANDBY)
+    ready_timeout_s: PosFloat = 90.0
     command_timeout_s: PosFloat = 0.5
     command_retries: int = Field(4, ge=0, le=50)
     streams_hz: dict[str, float] = {"ATTITUDE": 100.0, "LOCAL_POSITION_NED": 50.0}
@@ -129,6 +136,22 @@ class CompanionConfig(_Frozen):
     report: Report = Report()
     log: LogSettings = LogSettings()
     security: Security = Security()
+
+    @field_validator("greet")
+    @classmethod
+    def _hostport(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        host, sep, port = v.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"expected HOST:PORT with a port in 1..65535 (e.g. 127.0.0.1:14600), got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _greet_udpin(self) -> "CompanionConfig":
+        if self.greet is not None and not self.connect.startswith("udpin:"):
+            raise ValueError(f"greet ({self.greet}) only applies to a udpin: connection, not {self.connect!r}")
+        return self
 
     @field_validator("streams_hz")
     @classmethod

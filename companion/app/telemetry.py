@@ -22,10 +22,15 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, unwrap_to
 from companion.app.link import Attitude, CommandAck, ExtendedSysState, Heartbeat, LocalPosition
 
+MAV_STATE_UNINIT, MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 0, 1, 3, 4
+STATE_NAMES = {e: v.name.removeprefix("MAV_STATE_") for e, v in mavlink.enums["MAV_STATE"].items()}
+SENSOR_ENUM = mavlink.enums["MAV_SYS_STATUS_SENSOR"]
+PREARM_BIT = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 OFFBOARD_MAIN = 6
 AUTO_MAIN, LOITER_SUB, LAND_SUB = 4, 3, 6
 LANDED_ON_GROUND = 1
@@ -39,6 +44,50 @@ class AutopilotState:
     hb_time: float | None = None  # monotonic arrival of the last heartbeat
     landed_state: int = 0
     acks: dict = field(default_factory=dict)  # command -> (result, monotonic time)
+    sensors: tuple | None = None  # SYS_STATUS (present, enabled, health) bit masks
+    texts: deque = field(default_factory=lambda: deque(maxlen=8))  # recent STATUSTEXT (severity, text)
+
+    def on_sys_status(self, m) -> None:
+        self.sensors = (int(m.onboard_control_sensors_present), int(m.onboard_control_sensors_enabled),
+                        int(m.onboard_control_sensors_health))
+
+    def on_statustext(self, m) -> None:
+        self.texts.append((int(m.severity), str(m.text)))
+
+    @property
+    def ready(self) -> bool:
+        """Ready to arm as the autopilot says it: HEARTBEAT system_status STANDBY (PX4 reports
+        UNINIT until its preflight checks pass) or already ACTIVE."""
+        hb = self.heartbeat
+        return hb is not None and hb.system_status in (MAV_STATE_STANDBY, MAV_STATE_ACTIVE)
+
+    def unhealthy(self) -> list[str]:
+        """Names of the SYS_STATUS sensors present and enabled but not healthy, and PX4's pre-arm
+        check bit when it is reported unhealthy (PX4 sets that bit in the health mask only)."""
+        if self.sensors is None:
+            return []
+        present, enabled, health = self.sensors
+        names = []
+        for bit, entry in sorted(SENSOR_ENUM.items()):
+            if bit & (bit - 1) or bit == 0:
+                continue
+            if (present & enabled & bit and not health & bit) or (
+                    bit == PREARM_BIT and present & bit and not health & bit):
+                names.append(entry.name.removeprefix("MAV_SYS_STATUS_"))
+        return names
+
+    def why_not_ready(self) -> str:
+        hb = self.heartbeat
+        state = STATE_NAMES.get(hb.system_status, str(hb.system_status)) if hb is not None else "no heartbeat"
+        parts = [f"system_status {state}"]
+        bad = self.unhealthy()
+        parts.append(f"unhealthy: {', '.join(bad)}" if bad else
+                     ("SYS_STATUS reports every sensor healthy" if self.sensors is not None else "no SYS_STATUS"))
+        if self.texts:
+            parts.append("autopilot said: " + " | ".join(t for _, t in list(self.texts)[-3:]))
+        else:
+            parts.append("no STATUSTEXT (PX4 sends its reasons only to links whose heartbeat says MAV_TYPE_GCS)")
+        return "; ".join(parts)
 
     def on_heartbeat(self, hb: Heartbeat, now: float) -> None:
         self.heartbeat, self.hb_time = hb, now
@@ -82,6 +131,12 @@ class MeasurementAssembler:
     CLOCK_EARLY_MS = 5.0  # a sample may arrive at most this much before the clock allows
     CLOCK_LATE_MS = 500.0  # ... and at most this much after (older: not a live sample)
     CLOCK_CONFIRM = 10  # agreeing samples needed to move the clock anchor
+    SKEW_BUCKET_MS = 500.0  # the clock rate is fitted to the least-delayed sample of each bucket
+    SKEW_WINDOW = 20  # ... over this many buckets
+    MAX_SKEW = 0.05  # |autopilot clock rate - 1| at most this (a real-time autopilot)
+    STEP_WINDOW_MS = 500.0  # no sample this long within STEP_MIN_MS of the offset: the clock stepped
+    STEP_MIN_MS = 3.0
+    STEP_GAP_MS = 2000.0
 
     def __init__(self):
         self.att: Attitude | None = None
@@ -97,6 +152,13 @@ class MeasurementAssembler:
         self.fused_ms = -1  # rows at or before this time are no longer wanted
         self.pos_interval_ms = 20.0
         self._offset_ms: float | None = None  # arrival (monotonic ms) - autopilot time, minimum-delay
+        self._off_t = 0.0  # wall time [ms] of _offset_ms
+        self._win_start: float | None = None  # window of the fastest sample (clock steps)
+        self._win_min = 0.0
+        self._last_step = -math.inf
+        self._skew_known = False
+        self._skew = 0.0  # d(offset)/d(wall): 1 - the autopilot clock's rate
+        self._buckets: deque = deque(maxlen=self.SKEW_WINDOW)  # (bucket, wall ms, least delay)
         self._spread: deque = deque(maxlen=400)  # delay above the minimum, per sample [ms]
         self._lag_ms = 0.0
         self._n_clock = 0
@@ -194,29 +256,83 @@ class MeasurementAssembler:
             return
         r[6:9] = ned_to_core([p.x, p.y, p.z])
 
+    def _offset_at(self, now_ms: float) -> float:
+        """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""
+        return self._offset_ms + self._skew * (now_ms - self._off_t)
+
+    def _track_skew(self, now_ms: float, d: float) -> None:
+        """The autopilot clock's rate against the wall, from the least-delayed sample of each
+        SKEW_BUCKET_MS of wall time over the last SKEW_WINDOW buckets (the median pairwise slope of
+        those minima). A simulator in lockstep with its own physics (PX4 SITL with SIH) runs a few
+        % slower than the wall on a loaded host: a fixed offset would make every sample look older
+        and older (measured: 1.4 %, 14 ms per s, stale after 7 s). Bounded by MAX_SKEW: a clock that
+        runs at half the wall's pace is not a real-time autopilot."""
+        b = int(now_ms // self.SKEW_BUCKET_MS)
+        if self._buckets and self._buckets[-1][0] == b:
+            if d < self._buckets[-1][2]:
+                self._buckets[-1] = (b, now_ms, d)
+            return
+        self._buckets.append((b, now_ms, d))
+        if len(self._buckets) >= 6:
+            # Theil-Sen (median of the pairwise slopes): one bucket without a fast sample (the
+            # first after an anchor, a burst of delay) does not tilt the fit
+            t = np.array([x[1] for x in self._buckets])
+            y = np.array([x[2] for x in self._buckets])
+            i, j = np.triu_indices(len(t), 1)
+            dt = t[j] - t[i]
+            ok = dt > 0
+            if ok.any():
+                slope = float(np.median((y[j] - y[i])[ok] / dt[ok]))
+                self._skew = float(np.clip(slope, -self.MAX_SKEW, self.MAX_SKEW))
+                self._skew_known = True
+
+    def _follow_step(self, now_ms: float, res: float) -> None:
+        """An autopilot whose clock pauses (PX4 SITL in lockstep with its simulator on a busy host:
+        measured 105 ms) steps the offset up for good: no later sample is as fast as before. When
+        no sample of a STEP_WINDOW_MS window came within STEP_MIN_MS of the offset, the offset
+        moves up to the window's fastest sample (until the clock rate is known, at most once per
+    STEP_GAP_MS: a slow clock looks like steps), and not for a clock
+    whose rate is beyond MAX_SKEW (such a clock is not followed: its samples end up dropped). (So a link delay that grows and stays is taken
+        as the autopilot's clock after that window; samples that stop coming still age.)"""
+        if self._win_start is None or now_ms - self._win_start >= self.STEP_WINDOW_MS:
+            if (self._win_start is not None and self._win_min > self.STEP_MIN_MS
+                    and (self._skew_known or now_ms - self._last_step >= self.STEP_GAP_MS)
+                    and abs(self._skew) < self.MAX_SKEW):
+                self._offset_ms += self._win_min
+                self._last_step = now_ms
+                self.counters["clock_steps_followed"] += 1
+            self._win_start, self._win_min = now_ms, res
+            return
+        self._win_min = min(self._win_min, res)
+
     def _clock(self, t_ms: int, now: float) -> bool:
-        """Minimum-delay estimate of the autopilot clock offset, and the delay spread. Returns
-        False for a sample whose timestamp does not fit the clock (arriving more than
-        CLOCK_EARLY_MS before the least-delayed samples allow, or CLOCK_LATE_MS after): a corrupt
-        or forged timestamp; such samples are dropped. A new anchor needs CLOCK_CONFIRM samples
-        that agree within 50 ms of each other (a clock step of the autopilot, or a wrong first
-        anchor)."""
+        """Minimum-delay estimate of the autopilot clock offset (with its rate against the wall),
+        and the delay spread. Returns False for a sample whose timestamp does not fit the clock
+        (arriving more than CLOCK_EARLY_MS before the least-delayed samples allow, or CLOCK_LATE_MS
+        after): a corrupt or forged timestamp; such samples are dropped. A new anchor needs
+        CLOCK_CONFIRM samples that agree within 50 ms of each other (a clock step of the
+        autopilot, or a wrong first anchor)."""
         if not self.clock_check:
             return True
-        d = now * 1000.0 - t_ms
-        off = self._offset_ms
-        if off is not None and off - self.CLOCK_EARLY_MS <= d <= off + self.CLOCK_LATE_MS:
-            if d < off:
-                self._offset_ms = d  # a faster sample
-            else:
-                self._offset_ms += 0.002  # creep up 0.2 ms/s at 100 Hz: follows clock drift
-            self._spread.append(d - self._offset_ms)
-            self._n_clock += 1
-            if self._n_clock % 50 == 0:
-                self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
-            return True
-        if off is None:
-            self._offset_ms = d
+        now_ms = now * 1000.0
+        d = now_ms - t_ms
+        if self._offset_ms is not None:
+            off = self._offset_at(now_ms)
+            if off - self.CLOCK_EARLY_MS <= d <= off + self.CLOCK_LATE_MS:
+                # a faster sample sets the offset; otherwise creep up 0.2 ms/s at 100 Hz (drift the
+                # rate estimate has not caught yet)
+                self._offset_ms = d if d < off else off + 0.002
+                self._off_t = now_ms
+                self._follow_step(now_ms, d - self._offset_ms)
+                self._track_skew(now_ms, d)
+                self._spread.append(d - self._offset_ms)
+                self._n_clock += 1
+                if self._n_clock % 50 == 0:
+                    self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+                return True
+        else:
+            self._offset_ms, self._off_t = d, now_ms
+            self._track_skew(now_ms, d)
             return True
         self.counters["clock_outliers"] += 1
         cands = [c for c in self._anchors if now - c[2] <= 1.0][-7:]  # clusters seen in the last second
@@ -224,9 +340,10 @@ class MeasurementAssembler:
             if abs(d - c[0]) <= 50.0:
                 c[0], c[1] = min(c[0], d), c[1] + 1
                 if c[1] >= self.CLOCK_CONFIRM:
-                    self._offset_ms = c[0]
+                    self._offset_ms, self._off_t = c[0], now_ms
                     cands = []
                     self._spread.clear()
+                    self._buckets.clear()
                     self.counters["clock_reanchored"] += 1
                 break
         else:
@@ -236,7 +353,12 @@ class MeasurementAssembler:
 
     def ap_now_ms(self, now: float) -> float | None:
         """The autopilot's clock now (monotonic ``now``), from the least-delayed samples."""
-        return None if self._offset_ms is None else now * 1000.0 - self._offset_ms
+        return None if self._offset_ms is None else now * 1000.0 - self._offset_at(now * 1000.0)
+
+    @property
+    def clock_rate(self) -> float:
+        """The autopilot's clock rate against the wall (1.0: same pace) as estimated."""
+        return 1.0 - self._skew
 
     @property
     def delay_spread_p95_ms(self) -> float:
