@@ -59,6 +59,8 @@ class VehicleConfig(_Frozen):
     arm_length_m: PosFloat
     inertia: Inertia
     drag_coefficient_m: PosFloat = Field(description="yaw moment per newton of thrust (b)")
+    linear_drag_n_per_mps: NonNegFloat = Field(0.0, description="translational drag force [N] per m/s of "
+                                               "velocity, each axis of the local frame (PX4 SIH: SIH_KDV)")
     gravity_mps2: PosFloat = 9.81
     dt_s: PosFloat = Field(le=0.1)
     thrust_min_n: NonNegFloat = 0.0

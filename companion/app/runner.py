@@ -221,6 +221,7 @@ class Companion:
         self._hold_since = None
         self._cmd: Command | None = None
         self._offboard_unready_at = None
+        self._waiting_ready = False
         self._t_connect = time.monotonic()
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
@@ -290,7 +291,7 @@ class Companion:
         self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
         if cfg.output == "rates":
             self.out_enc.lead = cfg.rates.lead
-        return self._request_streams() or self._wait_ready()
+        return self._request_streams()
 
     def _on_statustext(self, m) -> None:
         self.ap.on_statustext(m)
@@ -312,26 +313,32 @@ class Companion:
         hb = self.ap.heartbeat
         return hb is not None and hb.system_status in (0, 1)  # UNINIT, BOOT
 
-    def _wait_ready(self) -> End | None:
-        """Wait until the autopilot says it is ready to arm (HEARTBEAT system_status STANDBY), at
-        most ``ready_timeout_s`` since the connection; report why not from SYS_STATUS (and
-        STATUSTEXT, which PX4 sends only to GCS-type links)."""
+    def _ready_check(self) -> End | bool:
+        """During the idle stream: True once the autopilot says it is ready to arm (HEARTBEAT
+        system_status STANDBY; PX4 reports UNINIT until its pre-flight checks pass, and in OFFBOARD
+        without a setpoint it acts on), False while waiting (at most ``ready_timeout_s`` since the
+        connection), an End when it will not be: NOT_READY with what SYS_STATUS (and STATUSTEXT,
+        which PX4 sends only to GCS-type links) says, SETPOINT_IGNORED when the autopilot is in
+        OFFBOARD already and stays unready while our setpoints stream."""
         cfg = self.cfg
         if self.ap.ready:
-            return None
-        self.event("waiting_ready", f"autopilot not ready to arm yet ({self.ap.why_not_ready()}): waiting up to "
-                   f"{cfg.ready_timeout_s:.0f} s")
-        t_end = self._t_connect + cfg.ready_timeout_s
-        while not self.ap.ready and time.monotonic() < t_end:
-            self._wait(0.1)
-            if self.signal_received:
-                return End.INTERRUPTED
-        if not self.ap.ready:
-            self.event("not_ready", f"not ready to arm after {cfg.ready_timeout_s:.0f} s: {self.ap.why_not_ready()}",
-                       severity=SEV.MAV_SEVERITY_ERROR)
+            if self._waiting_ready:
+                self.event("ready", f"autopilot ready to arm after {time.monotonic() - self._t_connect:.1f} s")
+                self._waiting_ready = False
+            return True
+        now = time.monotonic()
+        if not self._waiting_ready:
+            self._waiting_ready = now
+            self.event("waiting_ready", f"autopilot not ready to arm yet ({self.ap.mode}, {self.ap.why_not_ready()}): "
+                       f"waiting up to {cfg.ready_timeout_s:.0f} s")
+        if self.ap.offboard and now - self._waiting_ready > OFFBOARD_SIGNAL_WAIT_S + 1.0:
+            return self._setpoint_ignored(f"already in OFFBOARD with our setpoints streaming, the autopilot reports "
+                                          f"{self.ap.why_not_ready()}")
+        if now > self._t_connect + cfg.ready_timeout_s:
+            self.event("not_ready", f"not ready to arm {cfg.ready_timeout_s:.0f} s after connecting: "
+                       f"{self.ap.why_not_ready()}", severity=SEV.MAV_SEVERITY_ERROR)
             return End.NOT_READY
-        self.event("ready", f"autopilot ready to arm after {time.monotonic() - self._t_connect:.1f} s")
-        return None
+        return False
 
     def _request_streams(self) -> End | None:
         cfg = self.cfg
@@ -538,9 +545,12 @@ class Companion:
             if ph == "prestream":
                 self.meas.take()
                 self._send_idle()
+                ready = self._ready_check()
+                if isinstance(ready, End):
+                    return ready
                 if prestream_until is None:
                     prestream_until = self.ap_ms + cfg.sequence.prestream_s * 1000
-                elif self.ap_ms >= prestream_until:
+                elif self.ap_ms >= prestream_until and ready:
                     self._cmd = Command(self.link, tgt, self.ap, CMD_SET_MODE, [1, 6, 0], cfg.command_timeout_s,
                                         cfg.command_retries)
                     self.phase = "offboard_wait"
@@ -736,7 +746,9 @@ class Companion:
         else:
             used = (time.monotonic() - tick_start) * 1000.0
             budget = max(0.5, self.period * 1000.0 - used - cfg.deadline.margin_ms)
-        out = self.pipe.command(t, budget_ms=budget)
+        # --output rates: plan for when the command takes effect through the autopilot's loop
+        delay = self.cfg.rates.delay_ms / 1000.0 if self.cfg.output == "rates" else 0.0
+        out = self.pipe.command(t + delay, budget_ms=budget)
         res = out.result
         fallback = not res.usable
         # --- estimator health

@@ -55,6 +55,10 @@ class RatesSettings(_Frozen):
     torques (sim-bridge: MC_RATE_K = 20 1/s at dt 0.01 s -> lead 5)."""
 
     lead: float = Field(5.0, ge=1.0, le=50.0)
+    # the autopilot's rate loop and motors act this much after a setpoint is sent: the NMPC plans
+    # from the state predicted that far ahead, with the commands already sent (0: sim-bridge, whose
+    # loop acts on the next step; PX4 SIH tracks a rate setpoint about 60 ms late, SIH_T_TAU 50 ms)
+    delay_ms: float = Field(0.0, ge=0.0, le=200.0)
     # The autopilot allocates the thrusts (its pseudo-inverse, its saturation): the companion does
     # not know each motor's thrust, so per-motor fault estimation is off by default (measured: the
     # AEKF's estimate runs away within 0.5 s of takeoff, the EKF hovers within 2 cm).

@@ -89,7 +89,7 @@ class Model:
     @classmethod
     def from_config(cls, vehicle: VehicleConfig) -> "Model":
         p = np.array([vehicle.mass_kg, vehicle.gravity_mps2, vehicle.inertia.jxx_kgm2,
-                      vehicle.inertia.jyy_kgm2, vehicle.inertia.jzz_kgm2])
+                      vehicle.inertia.jyy_kgm2, vehicle.inertia.jzz_kgm2, vehicle.linear_drag_n_per_mps])
         return cls(p, allocation_matrix(vehicle), vehicle.dt_s, vehicle.thrust_min_n, vehicle.thrust_max_n)
 
     def hover_thrust(self, theta: np.ndarray | None = None) -> np.ndarray:
@@ -143,12 +143,14 @@ def trig(x, out):
 
 @njit(cache=True)
 def dyn_consts(p):
-    """Constants of the equations of motion from p = [m, g, Jxx, Jyy, Jzz]:
-    (1/m, g, 1/Jxx, 1/Jyy, 1/Jzz, (Jyy-Jzz)/Jxx, (Jzz-Jxx)/Jyy, (Jxx-Jyy)/Jzz). Computed once per
-    rollout so the per-step kernels multiply instead of divide."""
+    """Constants of the equations of motion from p = [m, g, Jxx, Jyy, Jzz(, kv)]:
+    (1/m, g, 1/Jxx, 1/Jyy, 1/Jzz, (Jyy-Jzz)/Jxx, (Jzz-Jxx)/Jyy, (Jxx-Jyy)/Jzz, kv/m), kv the linear
+    drag [N per m/s] (0 when p has five entries). Computed once per rollout so the per-step
+    kernels multiply instead of divide."""
     m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
+    kd = p[5] / m if p.shape[0] > 5 else 0.0
     return (1.0 / m, g, 1.0 / jxx, 1.0 / jyy, 1.0 / jzz, (jyy - jzz) / jxx, (jzz - jxx) / jyy,
-            (jxx - jyy) / jzz)
+            (jxx - jyy) / jzz, kd)
 
 
 @njit(cache=True)
@@ -169,6 +171,13 @@ def lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c):
 
 
 @njit(cache=True)
+def lin_acc_drag(sphi, cphi, sth, cth, spsi, cpsi, T, vx, vy, vz, c):
+    """:func:`lin_acc` with the linear drag -kv v / m of velocity (vx, vy, vz) (c[8] = kv / m)."""
+    ax, ay, az = lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c)
+    return ax - c[8] * vx, ay - c[8] * vy, az - c[8] * vz
+
+
+@njit(cache=True)
 def deriv_t(x, w, p, tr, out):
     """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi], trig of x given."""
     c = dyn_consts(p)
@@ -179,7 +188,7 @@ def deriv_t(x, w, p, tr, out):
     out[6] = x[7]
     out[8] = x[9]
     out[10] = x[11]
-    out[7], out[9], out[11] = lin_acc(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], c)
+    out[7], out[9], out[11] = lin_acc_drag(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], x[7], x[9], x[11], c)
 
 
 @njit(cache=True)
@@ -231,6 +240,8 @@ def jac_x(x, w, p, J):
     J[10, 11] = 1.0
     J[11, 0] = -sphi * cth * tm
     J[11, 2] = -cphi * sth * tm
+    if p.shape[0] > 5:  # linear drag
+        J[7, 7] = J[9, 9] = J[11, 11] = -p[5] / m
 
 
 @njit(cache=True)
@@ -271,11 +282,11 @@ def vjp_c(x, T, c, tr, lam, gx, gw):
     gx[4] = tm * (l7 * (-cphi * sth * spsi + sphi * cpsi) + l9 * r7)
     gx[5] = lam[1] * a1 * x[3] + lam[3] * a2 * x[1] + lam[4]
     gx[6] = 0.0
-    gx[7] = lam[6]
+    gx[7] = lam[6] - c[8] * l7
     gx[8] = 0.0
-    gx[9] = lam[8]
+    gx[9] = lam[8] - c[8] * l9
     gx[10] = 0.0
-    gx[11] = lam[10]
+    gx[11] = lam[10] - c[8] * l11
     gw[0] = (l7 * r7 + l9 * r9 + l11 * r11) * im
     gw[1] = lam[1] * ijxx
     gw[2] = lam[3] * ijyy

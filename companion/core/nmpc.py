@@ -30,7 +30,7 @@ import numpy as np
 from numba import njit
 
 from companion.config import NMPCConfig, deg
-from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc, trig, vjp_c
+from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc_drag, trig, vjp_c
 
 _SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
 _BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
@@ -133,7 +133,8 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
         trig(X[i], TR[i])
     for i in range(npred):  # positions and velocities
         b = i if i < nc else nc - 1
-        _euler_pairs(X, i, 6, lin_acc(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0], c), dt)
+        _euler_pairs(X, i, 6, lin_acc_drag(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0],
+                                           X[i, 7], X[i, 9], X[i, 11], c), dt)
     J = 0.0
     for g in range(nc * n):
         grad[g] = 0.0
