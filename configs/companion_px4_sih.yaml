@@ -59,7 +59,9 @@ failsafe:
   max_position_error_m: 5.0     # |estimate - measurement| beyond this: estimator diverged
   max_tilt_deg: 70.0
 rates:
-  lead: 5.0                     # --output rates: 1 / (PX4's rate-loop gain x dt), measured on SIH
+  lead: 6.0                     # 1 / (K dt): PX4 SIH tracks a rate setpoint as a first-order loop of
+                                # K ~ 1 / 60 ms (MC_ROLLRATE_P 0.15 through its allocation: ~17 1/s)
+  delay_ms: 80                  # PX4's rate loop + SIH motors (SIH_T_TAU 50 ms): measured rate-tracking lag 60-80 ms
   estimator: ekf                # the autopilot allocates: per-motor fault estimates are not trusted here
 deadline:
   margin_ms: 3.0                # NMPC budget = period - time already used - margin

@@ -625,6 +625,7 @@ class Companion:
         self.t0_ms = float(self.meas.att.time_boot_ms) if self.meas.att is not None else self.ap_ms
         self.t = (self.ap_ms - self.t0_ms) / 1000.0
         self.meas.pos_interval_ms = self._pos_interval_ms()
+        self.meas.grid_ms, self.meas.grid_t0_ms = self.period * 1000.0, self.t0_ms  # the estimator's time grid
         self.meas.drop_rows()
         self.plan = FlightPlan(self.mission, self.duration, x0[[6, 8, 10]], float(x0[4]),
                                takeoff_speed_mps=s.takeoff_speed_mps, takeoff_min_s=s.takeoff_min_s,

@@ -150,6 +150,8 @@ class MeasurementAssembler:
         # time-stamped rows for in-flight fusion
         self.rows: dict[int, np.ndarray] = {}
         self.fused_ms = -1  # rows at or before this time are no longer wanted
+        self.grid_ms: float | None = None  # fusion grid (the control period), set for the flight
+        self.grid_t0_ms = 0.0
         self.pos_interval_ms = 20.0
         self._offset_ms: float | None = None  # arrival (monotonic ms) - autopilot time, minimum-delay
         self._off_t = 0.0  # wall time [ms] of _offset_ms
@@ -224,7 +226,19 @@ class MeasurementAssembler:
         return "late" if prev is not None and t_ms < prev.time_boot_ms else None
 
     # -- time-stamped rows (in flight)
+    def snap(self, t_ms: float) -> float:
+        """A sample time on the fusion grid (``grid_ms`` from ``grid_t0_ms``; exact without one).
+        The estimator advances in steps of dt: a row less than dt/2 after the last one would be
+        dropped as late. PX4 stamps ATTITUDE and LOCAL_POSITION_NED with their own sample times
+        (4-8 ms apart, attitude intervals of 4 to 12 ms): each goes into the row of its nearest
+        grid instant (at most dt/2 = 5 ms from its own time)."""
+        g = self.grid_ms
+        if g is None:
+            return t_ms
+        return self.grid_t0_ms + round((t_ms - self.grid_t0_ms) / g) * g
+
     def _row(self, t_ms: int) -> np.ndarray | None:
+        t_ms = self.snap(t_ms)
         if t_ms <= self.fused_ms:
             self.counters["late_rows"] += 1
             return None
@@ -373,7 +387,7 @@ class MeasurementAssembler:
             r = self.rows[t]
             due = False
             if self.pos is not None:  # on the position stream's grid
-                k = (t - self.pos.time_boot_ms) / self.pos_interval_ms
+                k = (t - self.snap(self.pos.time_boot_ms)) / self.pos_interval_ms
                 due = abs(k - round(k)) * self.pos_interval_ms < 0.5
             complete = math.isfinite(r[0]) and (math.isfinite(r[6]) or not due)
             if not (complete or t <= now_ms - lag_ms):
@@ -386,7 +400,7 @@ class MeasurementAssembler:
         """Outside flight: forget the buffered rows up to the newest sample."""
         self.rows.clear()
         if self.latest_ms is not None:
-            self.fused_ms = self.latest_ms
+            self.fused_ms = self.snap(self.latest_ms)
 
     # -- queries
     @property
