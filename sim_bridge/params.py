@@ -27,9 +27,10 @@ class ParamDef:
 PARAM_DEFS: tuple[ParamDef, ...] = (
     ParamDef("COM_OF_LOSS_T", 1.0, MAV_PARAM_TYPE_REAL32, 0.0, 60.0,
              "offboard setpoint loss timeout [s]"),
-    ParamDef("COM_OBL_RC_ACT", 4, MAV_PARAM_TYPE_INT32, 0, 7,
+    ParamDef("COM_OBL_RC_ACT", 0, MAV_PARAM_TYPE_INT32, 0, 7,
              "offboard loss action: 0 Position 1 Altitude 2 Manual 3 Return 4 Land 5 Hold "
-             "6 Terminate 7 Disarm (0-2 fall back to Hold without RC, 3 lands here)"),
+             "6 Terminate 7 Disarm (PX4's default 0; without RC, 0-2 enter that mode and descend "
+             "and land as PX4 does; 3 lands here)"),
     ParamDef("COM_DISARM_LAND", 2.0, MAV_PARAM_TYPE_REAL32, -1.0, 20.0,
              "disarm after landing [s], -1 never"),
     ParamDef("COM_DISARM_PRFLT", 10.0, MAV_PARAM_TYPE_REAL32, -1.0, 60.0,
@@ -44,6 +45,9 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     ParamDef("SIM_THR_MAX_N", 8.0, MAV_PARAM_TYPE_REAL32, 0.1, 100.0, "motor thrust at control 1 [N]"),
     ParamDef("SIM_FAIL_SLOW", 0.5, MAV_PARAM_TYPE_REAL32, 0.0, 1.0,
              "loss of effectiveness applied by INJECT_FAILURE type SLOW"),
+    ParamDef("SIM_BOOT_S", 0.0, MAV_PARAM_TYPE_REAL32, 0.0, 120.0,
+             "not ready to arm for this long after boot: system_status UNINIT, arming refused, no "
+             "ATTITUDE/ATTITUDE_QUATERNION/GLOBAL_POSITION_INT (PX4 SITL SIH: about 35 s)"),
     ParamDef("MC_RATE_K", 20.0, MAV_PARAM_TYPE_REAL32, 0.1, 200.0,
              "simulator rate controller bandwidth [1/s]"),
     ParamDef("MC_ATT_K", 6.0, MAV_PARAM_TYPE_REAL32, 0.1, 50.0,

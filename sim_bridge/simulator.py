@@ -421,8 +421,15 @@ class Simulator:
         if any(not math.isfinite(x) for x in p[:used]):
             result = DENIED  # a NaN/inf in a parameter the command needs
             self.counters["invalid_commands"] += 1
+        elif cmd == 400 and p[0] not in (0.0, 1.0):
+            # PX4: "Unsupported ARM_DISARM param" and no COMMAND_ACK (param1 = 2 must not arm)
+            self.counters["unsupported_arm_param"] += 1
+            log.info("ARM_DISARM param1 %r: unsupported, not answered (as PX4)", p[0])
+            return
         elif cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            result = v.arm(now, p[0] > 0.5, force=_int(p[1]) == 21196, sensors_ok=self._sensors_ok())
+            # force (21196) only forces a disarm: for an arm over MAVLink PX4 still runs its checks
+            result = v.arm(now, p[0] == 1.0, force=_int(p[1]) == 21196 and p[0] == 0.0,
+                           sensors_ok=self._sensors_ok())
         elif cmd == 176:  # MAV_CMD_DO_SET_MODE
             result = v.set_mode(now, p[0], p[1], p[2])
         elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
@@ -456,6 +463,9 @@ class Simulator:
             if cmd == 176 or self.offboard_owner is None:
                 self._claim_offboard(sender)
         self._check_owner()
+        if follow is not None and cmd in (512, 520):
+            link.send(follow)  # PX4 sends a requested message before its COMMAND_ACK
+            follow = None
         self._ack(link, msg, result)
         if follow is not None:
             link.send(follow)

@@ -71,7 +71,7 @@ class Measured:
         if self.att_ok:
             phi, theta, psi = y[0], y[2], y[4]
             p, q, r = euler_to_body_rates(phi, theta, y[1], y[3], y[5])
-            self.roll, self.pitch, self.yaw = float(phi), float(-theta), float(wrap_pi(-psi))
+            self.roll, self.pitch, self.yaw = float(wrap_pi(phi)), float(wrap_pi(-theta)), float(wrap_pi(-psi))
             self.rates = (float(p), float(-q), float(-r))
             self.q = euler_to_quaternion(self.roll, self.pitch, self.yaw)
             self.R = _rot_frd_to_ned(self.roll, self.pitch, self.yaw)
@@ -101,6 +101,8 @@ class TelemetryBuilder:
     def build(self, name: str, s: Snapshot, m: Measured, vehicle, prearm_ok: bool):
         t_ms = (s.now_us // 1000) & 0xFFFFFFFF
         mav = self.mav
+        if getattr(vehicle, "booting", False) and name in ("ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT"):
+            return None  # PX4 streams these only once its estimator has settled
         if name == "HEARTBEAT":
             return mav.heartbeat_encode(S.MAV_TYPE_HEXAROTOR, S.MAV_AUTOPILOT_PX4, vehicle.base_mode,
                                         vehicle.custom_mode, vehicle.system_status)
@@ -129,10 +131,10 @@ class TelemetryBuilder:
         if name == "ODOMETRY":
             if not (m.att_ok and m.pos_ok):
                 return None
-            vb = m.R.T @ np.array(m.vel)
             nan21 = [float("nan")] + [0.0] * 20
-            return mav.odometry_encode(s.now_us, S.MAV_FRAME_LOCAL_NED, S.MAV_FRAME_BODY_FRD, *m.pos,
-                                       [float(v) for v in m.q], *[float(v) for v in vb], *m.rates,
+            # PX4 v1.15: velocity in the local NED frame, child_frame_id MAV_FRAME_LOCAL_NED
+            return mav.odometry_encode(s.now_us, S.MAV_FRAME_LOCAL_NED, S.MAV_FRAME_LOCAL_NED, *m.pos,
+                                       [float(v) for v in m.q], *[float(v) for v in m.vel], *m.rates,
                                        nan21, nan21, 0, S.MAV_ESTIMATOR_TYPE_NAIVE, 100)
         if name == "HIGHRES_IMU":
             if not m.att_ok:

@@ -150,7 +150,22 @@ class Client:
     def command(self, cmd: int, *params, target=(1, 1), timeout: float = 2.0):
         p = list(params) + [0.0] * (7 - len(params))
         self.send(self.mav.command_long_encode(target[0], target[1], cmd, 0, *p))
-        return self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == cmd)
+        if cmd not in (512, 520):
+            return self.recv("COMMAND_ACK", timeout, cond=lambda m: m.command == cmd)
+        # REQUEST_MESSAGE: the ACK, leaving what came before it queued: PX4 sends the requested
+        # message before its COMMAND_ACK, so a client that drops everything up to the ACK loses it
+        t_end = time.monotonic() + timeout
+        seen = 0
+        while True:
+            for i in range(seen, len(self.queue)):
+                m = self.queue[i]
+                if m.get_type() == "COMMAND_ACK" and m.command == cmd:
+                    return self.queue.pop(i)
+            seen = len(self.queue)
+            left = t_end - time.monotonic()
+            if left <= 0:
+                return None
+            self._pump(min(left, 0.05))
 
     def actuators(self, controls, target=(1, 1), group: int = 0) -> None:
         c = list(controls) + [0.0] * (8 - len(controls))

@@ -9,9 +9,12 @@ PX4 rules emulated (``commander``):
   less than 0.5 s old.
 - In OFFBOARD, no setpoint for ``COM_OF_LOSS_T`` -> leave offboard and apply ``COM_OBL_RC_ACT``
   (failsafe: system_status CRITICAL while it lasts). Without RC, 0/1/2 (Position/Altitude/
-  Manual) become Hold; 3 (Return) is flown as Land here.
+  Manual; PX4's default is 0) enter that mode, which descends and lands (PX4's RC-loss
+  behaviour); 3 (Return) is flown as Land here.
 - Land: descend, then disarm after ``COM_DISARM_LAND`` on the ground. Armed but never taken off:
-  disarm after ``COM_DISARM_PRFLT``.
+  disarm after ``COM_DISARM_PRFLT``, in every mode (OFFBOARD with setpoints streaming too).
+- Not ready to arm for ``SIM_BOOT_S`` after boot (system_status UNINIT, as PX4 until its
+  pre-flight checks pass); disarmed in OFFBOARD without a setpoint stream: UNINIT too.
 - Modes that need an RC (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED) are refused: no RC here.
 """
 from __future__ import annotations
@@ -59,6 +62,8 @@ class Vehicle:
     armed_at_us: int = 0
     taken_off: bool = False
     ground_since_us: int | None = None
+    booting: bool = False  # within SIM_BOOT_S of boot: pre-flight checks not passed yet
+    offboard_signal: bool = False  # a setpoint younger than 0.5 s at the last update
     events: list[tuple[int, str]] = field(default_factory=list)
 
     # ------------------------------------------------------------------ queries
@@ -74,7 +79,11 @@ class Vehicle:
     def system_status(self) -> int:
         if self.armed and self.failsafe:
             return pm.CRITICAL
-        return pm.ACTIVE if self.armed else pm.STANDBY
+        if self.armed:
+            return pm.ACTIVE
+        if self.booting or (self.main == pm.Main.OFFBOARD and not self.offboard_signal):
+            return pm.UNINIT  # PX4: pre-flight checks failing (not armable)
+        return pm.STANDBY
 
     @property
     def mode_name(self) -> str:
@@ -84,7 +93,7 @@ class Vehicle:
     def landed_state(self) -> int:
         if self.landed:
             return LANDED_ON_GROUND
-        if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND:
+        if self.armed and ((self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND) or self.main in RC_MODES):
             return LANDED_LANDING
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
             return LANDED_TAKEOFF
@@ -102,6 +111,8 @@ class Vehicle:
         if self.main == pm.Main.OFFBOARD:
             return Output.OFFBOARD
         if self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL):
+            return Output.LAND
+        if self.main in RC_MODES:  # entered by the offboard-loss failsafe: without RC, PX4 descends
             return Output.LAND
         if self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
             return Output.TAKEOFF
@@ -160,6 +171,8 @@ class Vehicle:
         if not on_ground and self.armed:
             self.taken_off = True
         p = self.params
+        self.booting = now_us < p["SIM_BOOT_S"] * 1e6
+        self.offboard_signal = self.setpoints_fresh(now_us)
         if self.main == pm.Main.OFFBOARD:
             last = self.last_setpoint_us if self.last_setpoint_us is not None else -10**12
             if now_us - last > p["COM_OF_LOSS_T"] * 1e6:
@@ -173,13 +186,13 @@ class Vehicle:
             if self.ground_since_us is None:
                 self.ground_since_us = now_us
             on_ground_s = (now_us - self.ground_since_us) / 1e6
-            landing = self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL)
+            landing = (self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL)) or self.main in RC_MODES
             t_land = p["COM_DISARM_LAND"]
             if self.taken_off and t_land >= 0 and on_ground_s >= t_land and (landing or self.main != pm.Main.OFFBOARD):
                 self._disarm(now_us, "landed")
                 return
             t_pre = p["COM_DISARM_PRFLT"]
-            if (not self.taken_off and t_pre >= 0 and self.main != pm.Main.OFFBOARD
+            if (not self.taken_off and t_pre >= 0
                     and not (self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF)
                     and (now_us - self.armed_at_us) / 1e6 >= t_pre):
                 self._disarm(now_us, "not taken off (COM_DISARM_PRFLT)")
@@ -190,6 +203,8 @@ class Vehicle:
     def _prearm_failure(self, now_us: int, sensors_ok: bool) -> str | None:
         if not self.landed:
             return "not landed"
+        if self.booting:
+            return "pre-flight checks not passed yet (booting)"
         if not sensors_ok:
             return "sensors unhealthy"
         if self.main == pm.Main.OFFBOARD and not self.setpoints_fresh(now_us):
@@ -211,6 +226,8 @@ class Vehicle:
             self._disarm(now_us, "failsafe " + ("terminate" if act == 6 else "disarm"), force=True)
         elif act in (3, 4):
             self._switch(now_us, pm.Main.AUTO, pm.AutoSub.RTL if act == 3 else pm.AutoSub.LAND)
+        elif act in (0, 1, 2):  # Position / Altitude / Manual: without RC, PX4 descends and lands
+            self._switch(now_us, (pm.Main.POSCTL, pm.Main.ALTCTL, pm.Main.MANUAL)[act], 0)
         else:
             self._switch(now_us, pm.Main.AUTO, pm.AutoSub.LOITER)
 

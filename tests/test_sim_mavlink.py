@@ -17,6 +17,7 @@ from sim_bridge.testing import (HOVER_CONTROL, Client, SimThread, free_tcp_port,
                                 lockstep_flight)
 
 LAND = (4 << 16) | (6 << 24)
+POSCTL = 3 << 16
 OFFBOARD = 6 << 16
 
 
@@ -143,7 +144,8 @@ def test_failsafe_after_com_of_loss_t(udp_sim):
     assert cl.recv("PARAM_VALUE", 1.0) is not None
     att = lockstep_flight(cl, n_steps=80, climb=0.05)
     t_last_ms = att[-1][0]
-    hb = cl.recv("HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == LAND)
+    # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+    hb = cl.recv("HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == POSCTL)
     assert hb is not None and hb.system_status == 5 and hb.base_mode & 128  # CRITICAL, armed
     ev = [(t, e) for t, e in st.sim.vehicle.events if "failsafe" in e]
     assert ev and abs(ev[0][0] / 1000 - t_last_ms - 500) <= 20

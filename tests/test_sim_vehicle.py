@@ -66,7 +66,7 @@ def _flying_offboard(params=None):
 
 
 @pytest.mark.parametrize("act,mode,armed", [(4, "AUTO.LAND", True), (5, "AUTO.LOITER", True),
-                                            (0, "AUTO.LOITER", True), (7, "AUTO.LOITER", False),
+                                            (0, "POSCTL", True), (7, "AUTO.LOITER", False),
                                             (3, "AUTO.RTL", True)])
 def test_offboard_loss_applies_com_obl_rc_act(act, mode, armed):
     v = _flying_offboard({"COM_OBL_RC_ACT": act})
@@ -114,7 +114,7 @@ def test_scheduler_default_rates_and_interval_change():
 
 
 def test_int_params_are_bytewise_on_the_wire():
-    ps = ParamStore()
+    ps = ParamStore({"COM_OBL_RC_ACT": 4})  # PX4's default is 0, the same bytes in either encoding
     name, val, ptype, count, idx = ps.wire("COM_OBL_RC_ACT")
     assert ptype == MAV_PARAM_TYPE_INT32 and wire_to_value(val, ptype) == 4
     assert ps.set_from_wire("COM_OBL_RC_ACT", float_to_wire(5, MAV_PARAM_TYPE_INT32), MAV_PARAM_TYPE_INT32)

@@ -1,0 +1,168 @@
+"""Real PX4 SITL (v1.15.4, SIH) for the integration tests: find it, start one instance, stop it.
+
+The firmware is looked for in ``../shared/px4/v1.15.4`` relative to the repository root; a test
+that needs it skips, saying so, when it is not there. Each test module starts its own instance
+(its own ``PX4_INSTANCE``, so its own ports, lock and socket) in a fresh working directory, stops
+it by its process id (SIGTERM, which ``run.sh`` forwards to PX4) and removes the directory.
+
+PX4 SITL calls its modules through ``px4-<module>`` aliases next to the ``px4`` binary (in the
+build, symbolic links to it). In a copy of the firmware where those aliases became plain
+files (a copy that did not keep the links), the startup script cannot set a single parameter
+and PX4 starts without an airframe; the helper then runs the same binary and startup files from
+a private directory whose aliases are links again (``PX4Sitl.prepared``).
+
+Ports of instance N: PX4 listens for its onboard link on 14580 + N; from instance 10 on it sends
+to 14549 until a partner speaks, then to the first partner for as long as it runs. So a client
+listens on a port of its own and greets 127.0.0.1:14580 + N from it (``companion run --greet``),
+and every later client of the same instance uses that same port.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FIRMWARE = REPO.parent / "shared" / "px4" / "v1.15.4"
+
+
+def firmware_or_skip() -> Path:
+    if not (FIRMWARE / "run.sh").exists() or not (FIRMWARE / "bin" / "px4").exists():
+        pytest.skip(f"real PX4 v1.15.4 SITL not found: needs ../shared/px4/v1.15.4 (run.sh, bin/px4) "
+                    f"relative to the repository root ({FIRMWARE} does not have them)")
+    return FIRMWARE
+
+
+def _aliases_work(bin_dir: Path) -> bool:
+    p = bin_dir / "px4-param"
+    return p.exists() and os.access(p, os.X_OK)
+
+
+def _runnable_copy(fw: Path, into: Path) -> Path:
+    """``into`` with bin/ (the px4 binary and its aliases as links to it), etc -> the firmware's."""
+    b = into / "bin"
+    b.mkdir(parents=True)
+    shutil.copy2(fw / "bin" / "px4", b / "px4")
+    for f in (fw / "bin").iterdir():
+        if f.name == "px4":
+            continue
+        if f.is_symlink() or (f.stat().st_size < 16 and f.read_bytes().strip() == b"px4"):
+            (b / f.name).symlink_to("px4")
+        else:
+            shutil.copy2(f, b / f.name)
+    (into / "etc").symlink_to(fw / "etc")
+    shutil.copy2(fw / "run.sh", into / "run.sh")
+    return into
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+class PX4Sitl:
+    """One PX4 SITL SIH instance: ``start()``, ``stop()``, ``console_tail()``."""
+
+    def __init__(self, instance: int):
+        self.instance = instance
+        self.sysid = instance + 1
+        self.px4_port = 14580 + instance  # PX4's onboard link (local)
+        self.client_port = 14540 + instance  # where our clients listen (greeting PX4 from it)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f"px4-test-{instance}-"))
+        self.proc: subprocess.Popen | None = None
+        self.prepared = False
+        self.log_path = self.tmp / "console.log"
+
+    @property
+    def connect(self) -> str:
+        return f"udpin:0.0.0.0:{self.client_port}"
+
+    @property
+    def greet(self) -> str:
+        return f"127.0.0.1:{self.px4_port}"
+
+    def start(self) -> "PX4Sitl":
+        fw = firmware_or_skip()
+        if not _port_free(self.px4_port) or not _port_free(self.client_port):
+            pytest.skip(f"PX4 instance {self.instance}: UDP port {self.px4_port} or {self.client_port} is in use "
+                        "(another PX4 or client on this machine)")
+        root = fw
+        if not _aliases_work(fw / "bin"):
+            root = _runnable_copy(fw, self.tmp / "fw")
+            self.prepared = True
+        env = dict(os.environ, PX4_INSTANCE=str(self.instance), PX4_WORKDIR=str(self.tmp / "work"),
+                   PX4_KEEP_WORKDIR="1")
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(["nice", "-n", "5", str(root / "run.sh"), "sih"], env=env, stdout=self._log,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=self.tmp,
+                                     start_new_session=True)
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"PX4 exited at start (rc {self.proc.returncode}):\n{self.console_tail()}")
+            if b"Startup script returned successfully" in self.log_path.read_bytes():
+                return self
+            if b"Startup script returned with return value" in self.log_path.read_bytes():
+                self.stop()
+                raise AssertionError(f"PX4's startup script failed:\n{self.console_tail()}")
+            time.sleep(0.2)
+        raise AssertionError(f"PX4 did not finish its startup script within 30 s:\n{self.console_tail()}")
+
+    def console_tail(self, n: int = 40) -> str:
+        try:
+            lines = self.log_path.read_bytes().decode("utf-8", "replace").splitlines()
+        except OSError:
+            return "(no PX4 console log)"
+        return "\n".join(lines[-n:])
+
+    def param(self, name: str) -> str:
+        root = self.tmp / "fw" if self.prepared else FIRMWARE
+        r = subprocess.run([str(root / "bin" / "px4-param"), "--instance", str(self.instance), "show", name],
+                           capture_output=True, text=True, timeout=10, cwd=self.tmp)
+        return r.stdout
+
+    def stop(self) -> None:
+        """SIGTERM to the pid we started (run.sh forwards it to PX4), then SIGKILL to it and to its
+        children by pid if it does not end; the working directory is removed."""
+        p = self.proc
+        if p is not None and p.poll() is None:
+            children = []
+            try:
+                children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
+            except (OSError, ValueError):
+                pass
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                for pid in [p.pid, *children]:
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+                p.wait(5)
+        if getattr(self, "_log", None) is not None:
+            self._log.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def px4_fixture(instance: int):
+    """A module-scoped pytest fixture body: a started instance, stopped and removed afterwards."""
+    sitl = PX4Sitl(instance)
+    try:
+        sitl.start()
+    except BaseException:
+        sitl.stop()
+        raise
+    return sitl
