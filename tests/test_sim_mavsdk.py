@@ -61,7 +61,8 @@ def test_mavsdk_discovers_arms_flies_offboard_and_sees_failsafe():
             # stop the setpoint stream without a mode change: the plugin's 20 Hz sender goes away
             t_stop = time.monotonic()
             off.destroy()
-            _wait(lambda: tel.flight_mode() == FlightMode.LAND, 3.0, "failsafe LAND")
+            # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+            _wait(lambda: tel.flight_mode() == FlightMode.POSCTL, 3.0, "failsafe POSCTL")
             assert 0.8 <= time.monotonic() - t_stop <= 2.0  # COM_OF_LOSS_T = 1 s
             assert st.sim.vehicle.failsafe and tel.armed()
         finally:
