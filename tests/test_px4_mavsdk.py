@@ -3,7 +3,9 @@
 the module (boot to armable is paid once). Where PX4 differs from sim-bridge on purpose the test
 says so: v1.15 ignores SET_ACTUATOR_CONTROL_TARGET, so the offboard flight uses body rates; the
 offboard-loss failsafe is COM_OBL_RC_ACT 0 (Position, which without RC descends); the heartbeat
-comes at 1 Hz (a takeover is seen within a second). Skips when ../shared/px4/v1.15.4 is missing."""
+comes at 1 Hz (a takeover is seen within a second). The takeover test runs first: the failsafe
+test ends in PX4's own descent without RC, after which SIH's estimator may report a yaw error for
+a while (not armable). Skips when ../shared/px4/v1.15.4 is missing."""
 import socket
 import sys
 import time
@@ -57,51 +59,6 @@ def _wait(pred, timeout, what, px4):
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}\n--- PX4 console\n{px4.console_tail(20)}")
 
 
-def test_mavsdk_discovers_arms_flies_offboard_and_sees_failsafe(px4):
-    _greet(px4.client_port, px4.px4_port, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
-    m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
-    try:
-        m.add_any_connection(f"udpin://0.0.0.0:{px4.client_port}")
-        system = m.first_autopilot(10.0)
-        assert system is not None, f"no autopilot discovered\n{px4.console_tail(20)}"
-        assert system.autopilot_type().name == "PX4"
-        assert system.vehicle_type().name == "MULTICOPTER"  # SIH quad: MAV_TYPE_QUADROTOR
-        tel, act, off = Telemetry(system), Action(system), Offboard(system)
-        # PX4 is armable once its pre-flight checks pass (about 35-40 s after boot here)
-        _wait(lambda: tel.health_all_ok() and tel.health().is_armable, 90.0, "health OK and armable", px4)
-        assert tel.landed_state() == LandedState.ON_GROUND
-
-        counts = {"pos": 0, "att": 0}
-        tel.subscribe_position(lambda d, u: counts.__setitem__("pos", counts["pos"] + 1))
-        tel.subscribe_attitude_euler(lambda d, u: counts.__setitem__("att", counts["att"] + 1))
-        tel.set_rate_position(50.0)
-        c0, t0 = dict(counts), time.monotonic()
-        time.sleep(1.5)
-        dt = time.monotonic() - t0
-        assert (counts["att"] - c0["att"]) / dt >= 70  # ATTITUDE at PX4's default ~100 Hz (a busy host: a few % less)
-        assert (counts["pos"] - c0["pos"]) / dt >= 35  # GLOBAL_POSITION_INT at 50 Hz
-
-        act.arm()
-        _wait(tel.armed, 3.0, "armed", px4)
-        # v1.15 ignores SET_ACTUATOR_CONTROL_TARGET: body rates + thrust (SIH hovers at 0.49)
-        off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.6))
-        off.start()
-        _wait(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 3.0, "OFFBOARD", px4)
-        _wait(lambda: tel.position().relative_altitude_m > 0.5, 6.0, "climb", px4)
-        off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.5))
-
-        # stop the setpoint stream without a mode change: PX4 leaves OFFBOARD after COM_OF_LOSS_T
-        t_stop = time.monotonic()
-        off.destroy()
-        _wait(lambda: tel.flight_mode() != FlightMode.OFFBOARD, 4.0, "offboard-loss failsafe", px4)
-        assert 0.8 <= time.monotonic() - t_stop <= 3.0  # COM_OF_LOSS_T = 1 s (+ the 1 Hz heartbeat)
-        assert tel.armed()
-        act.land()
-        _wait(lambda: not tel.armed(), 60.0, "landed and disarmed", px4)
-    finally:
-        m.destroy()
-
-
 def test_gcs_takeover_with_mavsdk(px4, tmp_path):
     """A MAVSDK ground station on PX4's GCS link while the companion flies: Hold, the companion
     stops commanding and waits, the ground station lands, PX4 disarms, the companion exits 20."""
@@ -140,5 +97,50 @@ def test_gcs_takeover_with_mavsdk(px4, tmp_path):
                 break
             last_sp = msg._timestamp
         assert last_sp <= ev["takeover"]["wall"] + 0.01  # no setpoint after the companion saw the takeover
+    finally:
+        m.destroy()
+
+
+def test_mavsdk_discovers_arms_flies_offboard_and_sees_failsafe(px4):
+    _greet(px4.client_port, px4.px4_port, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+    try:
+        m.add_any_connection(f"udpin://0.0.0.0:{px4.client_port}")
+        system = m.first_autopilot(10.0)
+        assert system is not None, f"no autopilot discovered\n{px4.console_tail(20)}"
+        assert system.autopilot_type().name == "PX4"
+        assert system.vehicle_type().name == "MULTICOPTER"  # SIH quad: MAV_TYPE_QUADROTOR
+        tel, act, off = Telemetry(system), Action(system), Offboard(system)
+        # PX4 is armable once its pre-flight checks pass (about 35-40 s after boot here)
+        _wait(lambda: tel.health_all_ok() and tel.health().is_armable, 90.0, "health OK and armable", px4)
+        _wait(lambda: tel.landed_state() == LandedState.ON_GROUND, 5.0, "landed state ON_GROUND", px4)
+
+        counts = {"pos": 0, "att": 0}
+        tel.subscribe_position(lambda d, u: counts.__setitem__("pos", counts["pos"] + 1))
+        tel.subscribe_attitude_euler(lambda d, u: counts.__setitem__("att", counts["att"] + 1))
+        tel.set_rate_position(50.0)
+        c0, t0 = dict(counts), time.monotonic()
+        time.sleep(1.5)
+        dt = time.monotonic() - t0
+        assert (counts["att"] - c0["att"]) / dt >= 70  # ATTITUDE at PX4's default ~100 Hz (a busy host: a few % less)
+        assert (counts["pos"] - c0["pos"]) / dt >= 35  # GLOBAL_POSITION_INT at 50 Hz
+
+        act.arm()
+        _wait(tel.armed, 3.0, "armed", px4)
+        # v1.15 ignores SET_ACTUATOR_CONTROL_TARGET: body rates + thrust (SIH hovers at 0.49)
+        off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.6))
+        off.start()
+        _wait(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 3.0, "OFFBOARD", px4)
+        _wait(lambda: tel.position().relative_altitude_m > 0.5, 6.0, "climb", px4)
+        off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.5))
+
+        # stop the setpoint stream without a mode change: PX4 leaves OFFBOARD after COM_OF_LOSS_T
+        t_stop = time.monotonic()
+        off.destroy()
+        _wait(lambda: tel.flight_mode() != FlightMode.OFFBOARD, 4.0, "offboard-loss failsafe", px4)
+        assert 0.8 <= time.monotonic() - t_stop <= 3.0  # COM_OF_LOSS_T = 1 s (+ the 1 Hz heartbeat)
+        assert tel.armed()
+        act.land()
+        _wait(lambda: not tel.armed(), 60.0, "landed and disarmed", px4)
     finally:
         m.destroy()
