@@ -13,7 +13,7 @@ gcs:                       # ground-station link ("normal" stream profile)
   profile: normal
 params:
   COM_OF_LOSS_T: 1.0
-  COM_OBL_RC_ACT: 4        # Land
+  COM_OBL_RC_ACT: 0        # PX4's default: Position (without RC: descends and lands); 4 = Land
 stream_rates_hz: {}        # e.g. {ATTITUDE: 250}
 home: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
 security:                  # MAVLink 2 signing + sender allowlist (docs/reliability.md)

@@ -15,6 +15,7 @@ from sim_bridge.testing import Client
 
 TIMEOUT = 90
 LAND_MODE = (4 << 16) | (6 << 24)
+FAILSAFE_MODE = 3 << 16  # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
 
 
 class Rig:
@@ -96,7 +97,7 @@ def test_link_lost_stops_sending_and_autopilot_lands(tmp_path):
         s = r.summary()
         assert rc == 23 and s["end"] == "LINK_LOST", s
         r.gcs.drain()
-        assert r.wait_mode(LAND_MODE, 10) is not None, "simulator did not enter its LAND failsafe"
+        assert r.wait_mode(FAILSAFE_MODE, 10) is not None, "simulator did not enter its offboard-loss failsafe"
 
 
 def test_sigterm_lands_and_flushes_logs(tmp_path):
@@ -121,16 +122,16 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
         r.comp.wait(5)
         t_kill = time.monotonic()
         r.gcs.drain()
-        land = r.wait_mode(LAND_MODE, 10)
+        land = r.wait_mode(FAILSAFE_MODE, 10)
         land_s = time.monotonic() - t_kill
-        assert land is not None, "simulator did not enter its LAND failsafe"
+        assert land is not None, "simulator did not enter its offboard-loss failsafe"
         assert time.monotonic() - t_kill < 1.0 + 2.0  # COM_OF_LOSS_T = 1 s (+ heartbeat period, load)
         # Usually landed and disarmed 4-15 s after the kill. The NMPC's yaw limit cycle (+-1.3 rad,
         # found late in this session; see the README's known limitations) can leave the vehicle
         # spinning at the kill, and the simulator's own Land controller (no yaw-last
         # desaturation) then climbs before it descends at MPC_LAND_SPEED: seen at 13.9 m, 30 s
         # after the kill, still descending. The property is that it lands: wait 60 s.
-        down = r.wait_mode(LAND_MODE, 60, armed=False)
+        down = r.wait_mode(FAILSAFE_MODE, 60, armed=False)
         print(f"LAND after {land_s:.2f} s, landed and disarmed after {time.monotonic() - t_kill:.2f} s")
         if down is None:
             hb = r.gcs.recv("HEARTBEAT", 2.0, cond=lambda m: m.get_srcComponent() == 1)

@@ -386,7 +386,11 @@ class MeasurementAssembler:
         for t in sorted(self.rows):
             r = self.rows[t]
             due = False
-            if self.pos is not None:  # on the position stream's grid
+            if self.pos is not None and self.grid_ms is not None and self.clock_check:
+                # real time on the grid: PX4's position intervals vary (16-24 ms at 50 Hz), so a
+                # position is due from one grid step before the nominal interval has passed
+                due = t - self.snap(self.pos.time_boot_ms) >= self.pos_interval_ms - self.grid_ms - 0.5
+            elif self.pos is not None:  # on the position stream's grid
                 k = (t - self.snap(self.pos.time_boot_ms)) / self.pos_interval_ms
                 due = abs(k - round(k)) * self.pos_interval_ms < 0.5
             complete = math.isfinite(r[0]) and (math.isfinite(r[6]) or not due)
