@@ -37,6 +37,7 @@ import time
 from collections import Counter
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import ScenarioConfig, VehicleConfig
 from companion.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
@@ -48,7 +49,7 @@ from sim_bridge.physics import FaultSchedule, Plant
 from sim_bridge.settings import SimBridgeConfig
 from sim_bridge.streams import STREAMS, StreamScheduler
 from sim_bridge.telemetry import Home, Snapshot, TelemetryBuilder
-from sim_bridge.vehicle import ACCEPTED, DENIED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
+from sim_bridge.vehicle import ACCEPTED, DENIED, FAILED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -434,7 +435,9 @@ class Simulator:
             result = v.set_mode(now, p[0], p[1], p[2])
         elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
             ok = self.schedulers[id(link)].set_interval(int(p[0]), p[1], now)
-            result = ACCEPTED if ok else DENIED
+            # PX4: an id it does not know -> FAILED; sim-bridge says DENIED for a message it knows
+            # but does not stream (PX4 would start streaming it)
+            result = ACCEPTED if ok else (DENIED if int(p[0]) in mavlink.mavlink_map else FAILED)
         elif cmd == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
             iv = self.schedulers[id(link)].get_interval_us(int(p[0]))
             result = ACCEPTED

@@ -5,8 +5,9 @@ unit-tested without sockets or sleeps. The shell (:mod:`sim_bridge.simulator`) f
 setpoint arrivals, commands and the landed state, and asks it what the motors should do.
 
 PX4 rules emulated (``commander``):
-- OFFBOARD can be entered, and the vehicle armed in it, only while setpoints arrive: the last one
-  less than 0.5 s old.
+- OFFBOARD (as PX4 >= 1.14): accepted at any time while disarmed (the vehicle is then not armable,
+  system_status UNINIT, until setpoints arrive); armed, and arming in it, need a setpoint younger
+  than ``COM_OF_LOSS_T``. Disarmed, a stream that stops leaves the mode as it is.
 - In OFFBOARD, no setpoint for ``COM_OF_LOSS_T`` -> leave offboard and apply ``COM_OBL_RC_ACT``
   (failsafe: system_status CRITICAL while it lasts). Without RC, 0/1/2 (Position/Altitude/
   Manual; PX4's default is 0) enter that mode, which descends and lands (PX4's RC-loss
@@ -30,7 +31,6 @@ log = logging.getLogger(__name__)
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 FORCE_MAGIC = 21196
-OFFBOARD_FRESH_US = 500_000
 
 # MAV_LANDED_STATE
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
@@ -93,14 +93,16 @@ class Vehicle:
     def landed_state(self) -> int:
         if self.landed:
             return LANDED_ON_GROUND
-        if self.armed and ((self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND) or self.main in RC_MODES):
-            return LANDED_LANDING
+        if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND:
+            return LANDED_LANDING  # (PX4 reports IN_AIR during its RC-less Position descent)
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
             return LANDED_TAKEOFF
         return LANDED_IN_AIR
 
     def setpoints_fresh(self, now_us: int) -> bool:
-        return self.last_setpoint_us is not None and now_us - self.last_setpoint_us < OFFBOARD_FRESH_US
+        """A setpoint younger than COM_OF_LOSS_T (PX4's offboard signal)."""
+        return (self.last_setpoint_us is not None
+                and now_us - self.last_setpoint_us < self.params["COM_OF_LOSS_T"] * 1e6)
 
     def prearm_ok(self, now_us: int, sensors_ok: bool = True) -> bool:
         return self._prearm_failure(now_us, sensors_ok) is None
@@ -158,7 +160,7 @@ class Vehicle:
         elif main_m in RC_MODES:
             self._event(now_us, f"mode {main_m.name} refused: no RC")
             return TEMPORARILY_REJECTED
-        elif main_m == pm.Main.OFFBOARD and not self.setpoints_fresh(now_us):
+        elif main_m == pm.Main.OFFBOARD and self.armed and not self.setpoints_fresh(now_us):
             self._event(now_us, "OFFBOARD refused: no setpoint stream")
             return TEMPORARILY_REJECTED
         self._switch(now_us, int(main_m), sub_i if main_m == pm.Main.AUTO else 0)
@@ -173,7 +175,7 @@ class Vehicle:
         p = self.params
         self.booting = now_us < p["SIM_BOOT_S"] * 1e6
         self.offboard_signal = self.setpoints_fresh(now_us)
-        if self.main == pm.Main.OFFBOARD:
+        if self.main == pm.Main.OFFBOARD and self.armed:
             last = self.last_setpoint_us if self.last_setpoint_us is not None else -10**12
             if now_us - last > p["COM_OF_LOSS_T"] * 1e6:
                 self._offboard_lost(now_us)

@@ -68,13 +68,17 @@ def test_ack_results_and_modes(udp_sim):
     assert st.sim.counters["other_target"] == 2 and not st.sim.vehicle.armed
 
 
-def test_offboard_refused_without_a_setpoint_stream(udp_sim):
+def test_offboard_disarmed_without_a_setpoint_stream_is_not_armable(udp_sim):
+    """As PX4 v1.15.4: OFFBOARD accepted while disarmed, then UNINIT and arming refused until a
+    setpoint stream arrives."""
     st, cl = udp_sim
-    ack = cl.command(176, 1, 6, 0)
-    assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-    cl.actuators([0.0] * 6)
     assert cl.command(176, 1, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
-    assert cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD) is not None
+    hb = cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD)
+    assert hb is not None and hb.system_status == 0
+    assert cl.command(400, 1).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    cl.actuators([0.0] * 6)
+    assert cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD and m.system_status == 3) is not None
+    assert cl.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
 
 
 def test_request_message_and_timesync(udp_sim):
@@ -112,7 +116,8 @@ def test_message_interval_change_measured_on_the_wire(udp_sim):
     assert count("LOCAL_POSITION_NED") == 0
     assert cl.command(511, 32, 0).result == 0  # back to the default
     assert 29 <= count("LOCAL_POSITION_NED") <= 32
-    assert cl.command(511, 99999, 1000).result == mavlink.MAV_RESULT_DENIED
+    assert cl.command(511, 99999, 1000).result == mavlink.MAV_RESULT_FAILED  # an unknown id, as PX4
+    assert cl.command(511, 26, 1e5).result == mavlink.MAV_RESULT_DENIED  # SCALED_IMU: known, not streamed here
 
 
 def test_param_protocol(udp_sim):

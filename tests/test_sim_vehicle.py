@@ -27,20 +27,30 @@ def test_boot_state_is_hold_disarmed_standby():
     assert v.system_status == pm.STANDBY and v.output() is Output.OFF
 
 
-def test_offboard_needs_a_fresh_setpoint():
+def test_offboard_entry_as_px4():
+    """PX4 v1.15.4 (measured): OFFBOARD is accepted while disarmed, without setpoints, and the
+    vehicle is then not armable (UNINIT); armed, OFFBOARD needs a setpoint younger than
+    COM_OF_LOSS_T (0.9 s old accepted, 1.3 s refused)."""
     v = Vehicle()
-    assert v.set_mode(0, 1, 6, 0) == TEMPORARILY_REJECTED
-    v.on_setpoint(1 * S)
-    assert v.set_mode(int(1.6 * S), 1, 6, 0) == TEMPORARILY_REJECTED  # 0.6 s old
-    assert v.set_mode(int(1.4 * S), 1, 6, 0) == ACCEPTED
-    assert v.custom_mode == 393216
+    assert v.set_mode(0, 1, 6, 0) == ACCEPTED and v.custom_mode == 393216
+    v.update(10_000, on_ground=True)
+    assert v.system_status == pm.UNINIT and v.arm(10_000, True) == TEMPORARILY_REJECTED
+    v.update(5 * S, on_ground=True)
+    assert v.main == pm.Main.OFFBOARD  # disarmed: no offboard-loss failsafe
+    v.on_setpoint(5 * S)
+    v.update(5 * S, on_ground=True)
+    assert v.system_status == pm.STANDBY and v.arm(5 * S, True) == ACCEPTED
+    assert v.set_mode(5 * S, 1, 4, 3) == ACCEPTED  # Hold, armed
+    assert v.set_mode(int(5.9 * S), 1, 6, 0) == ACCEPTED  # 0.9 s old
+    assert v.set_mode(int(5.9 * S), 1, 4, 3) == ACCEPTED
+    assert v.set_mode(int(6.3 * S), 1, 6, 0) == TEMPORARILY_REJECTED  # 1.3 s old
 
 
 def test_arming_in_offboard_needs_setpoints_and_disarm_in_air_is_refused():
     v = Vehicle()
     v.on_setpoint(0)
     assert v.set_mode(0, 1, 6, 0) == ACCEPTED
-    assert v.arm(int(0.7 * S), True) == TEMPORARILY_REJECTED
+    assert v.arm(int(1.1 * S), True) == TEMPORARILY_REJECTED  # older than COM_OF_LOSS_T
     v.on_setpoint(S)
     assert v.arm(S, True) == ACCEPTED and v.system_status == pm.ACTIVE
     v.update(S + 10_000, on_ground=False)
@@ -79,7 +89,7 @@ def test_offboard_loss_applies_com_obl_rc_act(act, mode, armed):
 
 
 def test_failsafe_land_disarms_after_com_disarm_land():
-    v = _flying_offboard({"COM_OF_LOSS_T": 0.5})
+    v = _flying_offboard({"COM_OF_LOSS_T": 0.5, "COM_OBL_RC_ACT": 4})
     v.update(int(0.6 * S), on_ground=False)
     assert v.output() is Output.LAND and v.landed_state == 4
     v.update(3 * S, on_ground=True)
