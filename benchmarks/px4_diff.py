@@ -151,8 +151,10 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     o["heartbeat.base_mode (disarmed)"] = hb.base_mode if hb else None
     o["heartbeat.mode at start"] = mode_name(hb.custom_mode) if hb else None
     o["heartbeat.system_status at start"] = hb.system_status if hb else None
-    o["heartbeat.rate_hz"] = round(len(hbs) / 3.0, 1)
-    # the default onboard streams
+    # readiness (PX4: system_status UNINIT until the pre-flight checks pass)
+    ready = p.wait_hb(lambda h: h.system_status == 3, 90.0)
+    o["ready (system_status 3) after_s"] = round(time.monotonic() - t0, 0) if ready else "never (90 s)"
+    # the default onboard streams, once ready (PX4 sends no ATTITUDE before its estimator settles)
     i = p.mark()
     p.pump(3.0)
     c = Counter(m.get_type() for _, m in p.since(i))
@@ -163,9 +165,9 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     o["streams.unknown to pymavlink (EVENT etc.)"] = sum(v for k, v in c.items() if k.startswith("UNKNOWN")) > 0
     od = [m for _, m in p.since(i, {"ODOMETRY"})]
     o["ODOMETRY.child_frame_id"] = od[-1].child_frame_id if od else None
-    # readiness (PX4: system_status UNINIT until the pre-flight checks pass)
-    ready = p.wait_hb(lambda h: h.system_status == 3, 90.0)
-    o["ready (system_status 3) after_s"] = round(time.monotonic() - t0, 0) if ready else "never (90 s)"
+    i = p.mark()
+    p.pump(4.0)
+    o["heartbeat_hz"] = round(len(p.since(i, {"HEARTBEAT"})) / 4.0, 1)
     # SET_MESSAGE_INTERVAL
     o["SET_MESSAGE_INTERVAL HEARTBEAT 10 Hz"] = res(p.command(511, 0, 1e5)[0])
     r, _ = p.command(511, 30, 40000)
@@ -247,7 +249,8 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     t_arm = time.monotonic()
     o["OFFBOARD with a rates stream (disarmed)"] = res(r1)
     o["ARM in OFFBOARD with a rates stream"] = res(r2)
-    dis = p.wait_hb(lambda h: not h.base_mode & 128, 14.0, setpoint_thrust=0.0) if r2 == 0 else None
+    armed = p.wait_hb(lambda h: h.base_mode & 128, 2.0, setpoint_thrust=0.0) if r2 == 0 else None
+    dis = p.wait_hb(lambda h: not h.base_mode & 128, 14.0, setpoint_thrust=0.0) if armed else None
     o["  disarmed on the ground in OFFBOARD after_s"] = round(time.monotonic() - t_arm, 0) if dis else "not within 14 s"
     # a flight: arm, climb on body-rate setpoints, then stop them (offboard loss)
     p.stream_rates(0.0, 0.5)
