@@ -309,8 +309,13 @@ def compare(sim: dict, px4: dict) -> list[tuple[str, object, object, bool]]:
     for k in list(dict.fromkeys([*sim, *px4])):
         a, b = sim.get(k), px4.get(k)
         same = a == b
-        if isinstance(a, float) and isinstance(b, float) and k.endswith("_hz"):
+        num = isinstance(a, (int, float)) and isinstance(b, (int, float))
+        if num and k.endswith("_hz"):
             same = abs(a - b) <= 0.15 * max(abs(a), abs(b), 1.0)
+        elif num and k.endswith("after_s") and not k.startswith("ready"):
+            same = abs(a - b) <= 1.5  # seen through a 1 Hz heartbeat
+        elif k.endswith("landed_state sequence") and a and b:
+            same = a[-1] == b[-1] and set(a) <= {2, 4, 1} and set(b) <= {2, 4, 1}  # when 2 ends is timing
         rows.append((k, a, b, same))
     return rows
 
