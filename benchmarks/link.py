@@ -122,7 +122,8 @@ def _modes(gt) -> list[str]:
 
 
 def _landed(gt) -> bool:
-    """The simulator's own failsafe landed the vehicle: AUTO.LAND seen, now disarmed on the ground."""
+    """The simulator's own failsafe landed the vehicle: AUTO.LAND (or the RC-less Position /
+    Altitude / Manual descent of COM_OBL_RC_ACT 0-2, PX4's default 0) seen, now disarmed on the ground."""
     try:
         with open(gt, "rb") as f:
             f.seek(0, 2)
@@ -130,7 +131,7 @@ def _landed(gt) -> bool:
             tail = f.read().decode(errors="replace").splitlines()[-2:]
         with open(gt) as f:
             head = f.readline().strip().split(",")
-        seen_land = "AUTO.LAND" in _modes(gt)
+        seen_land = bool({"AUTO.LAND", "POSCTL", "ALTCTL", "MANUAL"} & set(_modes(gt)))
         r = dict(zip(head, tail[-1].split(",")))
         return seen_land and r.get("armed") == "0" and float(r.get("z", "1")) < 0.05
     except (OSError, ValueError, IndexError):

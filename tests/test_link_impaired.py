@@ -56,4 +56,5 @@ def test_outage_beyond_com_of_loss_t_simulator_lands(tmp_path):
     assert r["exit_code"] == 23 and r["end"] == "LINK_LOST", r
     assert "stale" in r["events"] and "link_lost" in r["events"]
     modes = r["sim_modes"]
-    assert modes[-1] == "AUTO.LAND" and "OFFBOARD" in modes and r["sim_landed_disarmed"], modes
+    # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+    assert modes[-1] == "POSCTL" and "OFFBOARD" in modes and r["sim_landed_disarmed"], modes
