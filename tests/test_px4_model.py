@@ -85,3 +85,19 @@ def test_nmpc_gradient_with_drag_matches_central_differences(quad, rng):
     # the C API path solves the same problem with the drag (its parameter block carries it)
     res = mpc.solve(x0, u_prev, theta, ref)
     assert res.usable and res.u.shape == (4,) and np.all(np.isfinite(res.u))
+
+
+@pytest.mark.parametrize("kind", ["ekf", "aekf"])
+def test_estimators_take_four_motors(quad, kind):
+    from companion.experiments.flight import make_estimator
+
+    est, cfg = make_estimator(kind, quad)
+    x0 = np.zeros(NX)
+    x0[10] = 1.0
+    est.reset(x0)
+    u = quad.hover_thrust()
+    y = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    for _ in range(20):
+        x, th = est.step(y, u)
+    assert x.shape == (NX,) and th.shape == (4,) and np.all(np.isfinite(x)) and np.all(np.isfinite(th))
+    assert abs(x[10] - 1.0) < 0.05
