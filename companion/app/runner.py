@@ -218,6 +218,7 @@ class Companion:
         self._last_report_ms = -math.inf
         self._last_hb = -math.inf
         self._landed_since = None
+        self._ground_z = 0.0
         self._hold_since = None
         self._cmd: Command | None = None
         self._offboard_unready_at = None
@@ -633,6 +634,7 @@ class Companion:
         self.pipe.trajectory = self.plan
         x0 = x0.copy()
         x0[[7, 9, 11]] = 0.0  # on the ground
+        self._ground_z = float(x0[10])  # the autopilot's local frame need not start at the ground
         self.pipe.reset(x0, t=0.0)
         self.phase = "flying"
         self.event("takeoff", f"armed: taking off, mission {self.scn.name} {self.duration:.0f} s from "
@@ -816,9 +818,16 @@ class Companion:
         if self.plan.phase(self.t) not in ("land", "landed"):
             return None
         z = self.meas.latest_state()
-        low = z is not None and z[10] < s.landed_z_m
-        on_ground = (low and abs(z[11]) < 0.3) or (
-            self.ap.landed_state == LANDED_ON_GROUND and z is not None and z[10] < 0.3)  # and not in the air
+        h = None if z is None else z[10] - self._ground_z  # height over the takeoff point
+        low = h is not None and h < s.landed_z_m
+        # resting on the ground whatever the height says: past the landing reference's end (it is
+        # below the ground), not moving vertically while the command stays well under the hover
+        # thrust (PX4's EKF2 height can drift a metre over a SITL flight: the ground is then not
+        # where the takeoff was, and PX4's land detector waits for the thrust to drop)
+        resting = (self.plan.phase(self.t) == "landed" and z is not None and abs(z[11]) < 0.3
+                   and float(np.mean(self.last_u)) < 0.85 * self.model.weight / self.n)
+        on_ground = (low and abs(z[11]) < 0.3) or resting or (
+            self.ap.landed_state == LANDED_ON_GROUND and h is not None and h < 0.3)  # and not in the air
         if not on_ground:
             self._landed_since = None
             if self.t > self.plan.t_end + 15.0:
