@@ -37,6 +37,7 @@ import time
 from collections import Counter
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import ScenarioConfig, VehicleConfig
 from companion.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
@@ -48,7 +49,7 @@ from sim_bridge.physics import FaultSchedule, Plant
 from sim_bridge.settings import SimBridgeConfig
 from sim_bridge.streams import STREAMS, StreamScheduler
 from sim_bridge.telemetry import Home, Snapshot, TelemetryBuilder
-from sim_bridge.vehicle import ACCEPTED, DENIED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
+from sim_bridge.vehicle import ACCEPTED, DENIED, FAILED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -424,13 +425,22 @@ class Simulator:
         if any(not math.isfinite(x) for x in p[:used]):
             result = DENIED  # a NaN/inf in a parameter the command needs
             self.counters["invalid_commands"] += 1
+        elif cmd == 400 and p[0] not in (0.0, 1.0):
+            # PX4: "Unsupported ARM_DISARM param" and no COMMAND_ACK (param1 = 2 must not arm)
+            self.counters["unsupported_arm_param"] += 1
+            log.info("ARM_DISARM param1 %r: unsupported, not answered (as PX4)", p[0])
+            return
         elif cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            result = v.arm(now, p[0] > 0.5, force=_int(p[1]) == 21196, sensors_ok=self._sensors_ok())
+            # force (21196) only forces a disarm: for an arm over MAVLink PX4 still runs its checks
+            result = v.arm(now, p[0] == 1.0, force=_int(p[1]) == 21196 and p[0] == 0.0,
+                           sensors_ok=self._sensors_ok())
         elif cmd == 176:  # MAV_CMD_DO_SET_MODE
             result = v.set_mode(now, p[0], p[1], p[2])
         elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
             ok = self.schedulers[id(link)].set_interval(int(p[0]), p[1], now)
-            result = ACCEPTED if ok else DENIED
+            # PX4: an id it does not know -> FAILED; sim-bridge says DENIED for a message it knows
+            # but does not stream (PX4 would start streaming it)
+            result = ACCEPTED if ok else (DENIED if int(p[0]) in mavlink.mavlink_map else FAILED)
         elif cmd == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
             iv = self.schedulers[id(link)].get_interval_us(int(p[0]))
             result = ACCEPTED
@@ -459,6 +469,9 @@ class Simulator:
             if cmd == 176 or self.offboard_owner is None:
                 self._claim_offboard(sender)
         self._check_owner()
+        if follow is not None and cmd in (512, 520):
+            link.send(follow)  # PX4 sends a requested message before its COMMAND_ACK
+            follow = None
         self._ack(link, msg, result)
         if follow is not None:
             link.send(follow)

@@ -5,13 +5,17 @@ unit-tested without sockets or sleeps. The shell (:mod:`sim_bridge.simulator`) f
 setpoint arrivals, commands and the landed state, and asks it what the motors should do.
 
 PX4 rules emulated (``commander``):
-- OFFBOARD can be entered, and the vehicle armed in it, only while setpoints arrive: the last one
-  less than 0.5 s old.
+- OFFBOARD (as PX4 >= 1.14): accepted at any time while disarmed (the vehicle is then not armable,
+  system_status UNINIT, until setpoints arrive); armed, and arming in it, need a setpoint younger
+  than ``COM_OF_LOSS_T``. Disarmed, a stream that stops leaves the mode as it is.
 - In OFFBOARD, no setpoint for ``COM_OF_LOSS_T`` -> leave offboard and apply ``COM_OBL_RC_ACT``
   (failsafe: system_status CRITICAL while it lasts). Without RC, 0/1/2 (Position/Altitude/
-  Manual) become Hold; 3 (Return) is flown as Land here.
+  Manual; PX4's default is 0) enter that mode, which descends and lands (PX4's RC-loss
+  behaviour); 3 (Return) is flown as Land here.
 - Land: descend, then disarm after ``COM_DISARM_LAND`` on the ground. Armed but never taken off:
-  disarm after ``COM_DISARM_PRFLT``.
+  disarm after ``COM_DISARM_PRFLT``, in every mode (OFFBOARD with setpoints streaming too).
+- Not ready to arm for ``SIM_BOOT_S`` after boot (system_status UNINIT, as PX4 until its
+  pre-flight checks pass); disarmed in OFFBOARD without a setpoint stream: UNINIT too.
 - Modes that need an RC (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED) are refused: no RC here.
 """
 from __future__ import annotations
@@ -27,7 +31,6 @@ log = logging.getLogger(__name__)
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 FORCE_MAGIC = 21196
-OFFBOARD_FRESH_US = 500_000
 
 # MAV_LANDED_STATE
 LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
@@ -59,6 +62,8 @@ class Vehicle:
     armed_at_us: int = 0
     taken_off: bool = False
     ground_since_us: int | None = None
+    booting: bool = False  # within SIM_BOOT_S of boot: pre-flight checks not passed yet
+    offboard_signal: bool = False  # a setpoint younger than 0.5 s at the last update
     events: list[tuple[int, str]] = field(default_factory=list)
 
     # ------------------------------------------------------------------ queries
@@ -74,7 +79,11 @@ class Vehicle:
     def system_status(self) -> int:
         if self.armed and self.failsafe:
             return pm.CRITICAL
-        return pm.ACTIVE if self.armed else pm.STANDBY
+        if self.armed:
+            return pm.ACTIVE
+        if self.booting or (self.main == pm.Main.OFFBOARD and not self.offboard_signal):
+            return pm.UNINIT  # PX4: pre-flight checks failing (not armable)
+        return pm.STANDBY
 
     @property
     def mode_name(self) -> str:
@@ -85,13 +94,15 @@ class Vehicle:
         if self.landed:
             return LANDED_ON_GROUND
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND:
-            return LANDED_LANDING
+            return LANDED_LANDING  # (PX4 reports IN_AIR during its RC-less Position descent)
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
             return LANDED_TAKEOFF
         return LANDED_IN_AIR
 
     def setpoints_fresh(self, now_us: int) -> bool:
-        return self.last_setpoint_us is not None and now_us - self.last_setpoint_us < OFFBOARD_FRESH_US
+        """A setpoint younger than COM_OF_LOSS_T (PX4's offboard signal)."""
+        return (self.last_setpoint_us is not None
+                and now_us - self.last_setpoint_us < self.params["COM_OF_LOSS_T"] * 1e6)
 
     def prearm_ok(self, now_us: int, sensors_ok: bool = True) -> bool:
         return self._prearm_failure(now_us, sensors_ok) is None
@@ -102,6 +113,8 @@ class Vehicle:
         if self.main == pm.Main.OFFBOARD:
             return Output.OFFBOARD
         if self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL):
+            return Output.LAND
+        if self.main in RC_MODES:  # entered by the offboard-loss failsafe: without RC, PX4 descends
             return Output.LAND
         if self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
             return Output.TAKEOFF
@@ -147,7 +160,7 @@ class Vehicle:
         elif main_m in RC_MODES:
             self._event(now_us, f"mode {main_m.name} refused: no RC")
             return TEMPORARILY_REJECTED
-        elif main_m == pm.Main.OFFBOARD and not self.setpoints_fresh(now_us):
+        elif main_m == pm.Main.OFFBOARD and self.armed and not self.setpoints_fresh(now_us):
             self._event(now_us, "OFFBOARD refused: no setpoint stream")
             return TEMPORARILY_REJECTED
         self._switch(now_us, int(main_m), sub_i if main_m == pm.Main.AUTO else 0)
@@ -160,7 +173,9 @@ class Vehicle:
         if not on_ground and self.armed:
             self.taken_off = True
         p = self.params
-        if self.main == pm.Main.OFFBOARD:
+        self.booting = now_us < p["SIM_BOOT_S"] * 1e6
+        self.offboard_signal = self.setpoints_fresh(now_us)
+        if self.main == pm.Main.OFFBOARD and self.armed:
             last = self.last_setpoint_us if self.last_setpoint_us is not None else -10**12
             if now_us - last > p["COM_OF_LOSS_T"] * 1e6:
                 self._offboard_lost(now_us)
@@ -173,13 +188,13 @@ class Vehicle:
             if self.ground_since_us is None:
                 self.ground_since_us = now_us
             on_ground_s = (now_us - self.ground_since_us) / 1e6
-            landing = self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL)
+            landing = (self.main == pm.Main.AUTO and self.sub in (pm.AutoSub.LAND, pm.AutoSub.RTL)) or self.main in RC_MODES
             t_land = p["COM_DISARM_LAND"]
             if self.taken_off and t_land >= 0 and on_ground_s >= t_land and (landing or self.main != pm.Main.OFFBOARD):
                 self._disarm(now_us, "landed")
                 return
             t_pre = p["COM_DISARM_PRFLT"]
-            if (not self.taken_off and t_pre >= 0 and self.main != pm.Main.OFFBOARD
+            if (not self.taken_off and t_pre >= 0
                     and not (self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF)
                     and (now_us - self.armed_at_us) / 1e6 >= t_pre):
                 self._disarm(now_us, "not taken off (COM_DISARM_PRFLT)")
@@ -190,6 +205,8 @@ class Vehicle:
     def _prearm_failure(self, now_us: int, sensors_ok: bool) -> str | None:
         if not self.landed:
             return "not landed"
+        if self.booting:
+            return "pre-flight checks not passed yet (booting)"
         if not sensors_ok:
             return "sensors unhealthy"
         if self.main == pm.Main.OFFBOARD and not self.setpoints_fresh(now_us):
@@ -211,6 +228,8 @@ class Vehicle:
             self._disarm(now_us, "failsafe " + ("terminate" if act == 6 else "disarm"), force=True)
         elif act in (3, 4):
             self._switch(now_us, pm.Main.AUTO, pm.AutoSub.RTL if act == 3 else pm.AutoSub.LAND)
+        elif act in (0, 1, 2):  # Position / Altitude / Manual: without RC, PX4 descends and lands
+            self._switch(now_us, (pm.Main.POSCTL, pm.Main.ALTCTL, pm.Main.MANUAL)[act], 0)
         else:
             self._switch(now_us, pm.Main.AUTO, pm.AutoSub.LOITER)
 

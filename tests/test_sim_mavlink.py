@@ -17,6 +17,7 @@ from sim_bridge.testing import (HOVER_CONTROL, Client, SimThread, free_tcp_port,
                                 lockstep_flight)
 
 LAND = (4 << 16) | (6 << 24)
+POSCTL = 3 << 16
 OFFBOARD = 6 << 16
 
 
@@ -67,13 +68,17 @@ def test_ack_results_and_modes(udp_sim):
     assert st.sim.counters["other_target"] == 2 and not st.sim.vehicle.armed
 
 
-def test_offboard_refused_without_a_setpoint_stream(udp_sim):
+def test_offboard_disarmed_without_a_setpoint_stream_is_not_armable(udp_sim):
+    """As PX4 v1.15.4: OFFBOARD accepted while disarmed, then UNINIT and arming refused until a
+    setpoint stream arrives."""
     st, cl = udp_sim
-    ack = cl.command(176, 1, 6, 0)
-    assert ack.result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-    cl.actuators([0.0] * 6)
     assert cl.command(176, 1, 6, 0).result == mavlink.MAV_RESULT_ACCEPTED
-    assert cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD) is not None
+    hb = cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD)
+    assert hb is not None and hb.system_status == 0
+    assert cl.command(400, 1).result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    cl.actuators([0.0] * 6)
+    assert cl.recv("HEARTBEAT", 2.0, cond=lambda m: m.custom_mode == OFFBOARD and m.system_status == 3) is not None
+    assert cl.command(400, 1).result == mavlink.MAV_RESULT_ACCEPTED
 
 
 def test_request_message_and_timesync(udp_sim):
@@ -111,7 +116,8 @@ def test_message_interval_change_measured_on_the_wire(udp_sim):
     assert count("LOCAL_POSITION_NED") == 0
     assert cl.command(511, 32, 0).result == 0  # back to the default
     assert 29 <= count("LOCAL_POSITION_NED") <= 32
-    assert cl.command(511, 99999, 1000).result == mavlink.MAV_RESULT_DENIED
+    assert cl.command(511, 99999, 1000).result == mavlink.MAV_RESULT_FAILED  # an unknown id, as PX4
+    assert cl.command(511, 26, 1e5).result == mavlink.MAV_RESULT_DENIED  # SCALED_IMU: known, not streamed here
 
 
 def test_param_protocol(udp_sim):
@@ -143,7 +149,8 @@ def test_failsafe_after_com_of_loss_t(udp_sim):
     assert cl.recv("PARAM_VALUE", 1.0) is not None
     att = lockstep_flight(cl, n_steps=80, climb=0.05)
     t_last_ms = att[-1][0]
-    hb = cl.recv("HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == LAND)
+    # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+    hb = cl.recv("HEARTBEAT", 4.0, cond=lambda m: m.custom_mode == POSCTL)
     assert hb is not None and hb.system_status == 5 and hb.base_mode & 128  # CRITICAL, armed
     ev = [(t, e) for t, e in st.sim.vehicle.events if "failsafe" in e]
     assert ev and abs(ev[0][0] / 1000 - t_last_ms - 500) <= 20
