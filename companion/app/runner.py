@@ -214,6 +214,8 @@ class Companion:
         self._hb_kind = None  # (MAV_TYPE, MAV_AUTOPILOT) of the autopilot's first heartbeat
         self.first_setpoint_boot_ms = None
         self._fault_reported = np.zeros(self.n, bool)
+        self._alerts_active: set[str] = set()
+        self._isolations_reported = 0
         self._last_anomaly_text = -math.inf
         self._last_report_ms = -math.inf
         self._last_hb = -math.inf
@@ -858,6 +860,19 @@ class Companion:
             self.event("motor_fault", f"motor {i + 1} fault estimate {th[i]:.2f}", severity=SEV.MAV_SEVERITY_WARNING,
                        motor=int(i + 1), theta=float(th[i]))
         self._fault_reported = (self._fault_reported & (th > 0.8 * rep.fault_threshold)) | hi
+        # the controller's alerts, each reported when it appears (and again after it cleared)
+        from companion.core.pipeline import FTCPipeline
+
+        for a in set(out.alerts) - self._alerts_active:
+            self.event("controller_alert", FTCPipeline.ALERTS[a], severity=SEV.MAV_SEVERITY_CRITICAL
+                       if a != "theta_out_of_range" else SEV.MAV_SEVERITY_WARNING, alert=a)
+        self._alerts_active = set(out.alerts)
+        if len(self.pipe.isolations) < self._isolations_reported:  # the pipeline was reset
+            self._isolations_reported = 0
+        for t_iso, iso in self.pipe.isolations[self._isolations_reported:]:
+            self.event("motor_isolated", f"motor {iso.motor + 1} loss isolated: {iso.theta_after:.2f}",
+                       severity=SEV.MAV_SEVERITY_WARNING, motor=iso.motor + 1, theta=iso.theta_after, t_fault=t_iso)
+        self._isolations_reported = len(self.pipe.isolations)
         flags = out.flags & np.isfinite(y)  # a missing row is not an anomaly
         if flags.any() and self.ap_ms - self._last_anomaly_text >= rep.anomaly_statustext_s * 1000.0:
             from companion.core.model import MEAS_NAMES
