@@ -6,7 +6,9 @@ Flight time t = 0 is the moment the companion starts flying (armed on the ground
     [t_settle, t_mission)  hold the mission's start point (the estimator and the NMPC settle)
     [t_mission, t_land)    the scenario reference, its own time tau = t - t_mission
     [t_land, t_end)        straight down from the mission's last point at the landing speed, to
-                           ``land_below_m`` under the ground (the vehicle settles on its legs)
+                           ``land_below_m`` under the ground, the height of ``p0`` (the vehicle
+                           settles on its legs; an autopilot's local frame need not have its
+                           origin on the ground: PX4 SITL's was 1.8 m above it after one boot)
     [t_end, ...)           held there
 
 Vectorised over t like every :class:`~companion.core.trajectories.Trajectory`.
@@ -36,7 +38,7 @@ class FlightPlan(Trajectory):
         self.t_takeoff = max(takeoff_min_s, dist / takeoff_speed_mps)
         self.t_mission = self.t_takeoff + settle_s
         self.t_land = self.t_mission + self.duration
-        self.z_final = -abs(land_below_m)
+        self.z_final = float(self.p0[2]) - abs(land_below_m)
         self.land_speed = land_speed_mps
         self.t_end = self.t_land + max(0.0, self.end[3] - self.z_final) / land_speed_mps
 
