@@ -59,7 +59,8 @@ def casadi_solver(model, cfg):
     import casadi as ca
 
     n, N, dt = model.n_motors, cfg.horizon_np, model.dt
-    m, g, jxx, jyy, jzz = (float(v) for v in model.params)
+    m, g, jxx, jyy, jzz = (float(v) for v in model.params[:5])
+    kv = float(model.params[5]) if len(model.params) > 5 else 0.0  # linear drag [N per m/s]
     A = ca.DM(model.A)
     u = ca.SX.sym("u", n)
     x0 = ca.SX.sym("x0", 12)
@@ -85,9 +86,9 @@ def casadi_solver(model, cfg):
             phid, thd * psid * (jyy - jzz) / jxx + w[1] / jxx,
             thd, phid * psid * (jzz - jxx) / jyy + w[2] / jyy,
             psid, phid * thd * (jxx - jyy) / jzz + w[3] / jzz,
-            x[7], (ca.cos(phi) * ca.sin(th) * ca.cos(psi) + ca.sin(phi) * ca.sin(psi)) * T / m,
-            x[9], (ca.cos(phi) * ca.sin(th) * ca.sin(psi) - ca.sin(phi) * ca.cos(psi)) * T / m,
-            x[11], ca.cos(phi) * ca.cos(th) * T / m - g)
+            x[7], (ca.cos(phi) * ca.sin(th) * ca.cos(psi) + ca.sin(phi) * ca.sin(psi)) * T / m - kv * x[7] / m,
+            x[9], (ca.cos(phi) * ca.sin(th) * ca.sin(psi) - ca.sin(phi) * ca.cos(psi)) * T / m - kv * x[9] / m,
+            x[11], ca.cos(phi) * ca.cos(th) * T / m - g - kv * x[11] / m)
         x = x + dt * f
         e = ca.vertcat(x[4], x[6], x[8], x[10]) - ref[i, :].T
         J += 0.5 * (q[0] * e[0] ** 2 + q[1] * e[1] ** 2 + q[2] * e[2] ** 2 + q[3] * e[3] ** 2)
