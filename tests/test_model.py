@@ -105,3 +105,22 @@ def test_fault_removes_thrust(model):
     u = np.full(6, 4.0)
     a = model.f(hover_state(), u, np.ones(6))
     assert np.isclose(a[11], -9.81)
+
+
+def test_hover_allocation_agrees_with_bounded_least_squares(model):
+    """The clamping solver of Model.hover_allocation says 'can still hover' exactly when scipy's
+    bounded least squares does, over random fault vectors, and is exact where the vehicle hovers."""
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(7)
+    w = np.array([model.weight, 0.0, 0.0, 0.0])
+    cases = [np.zeros(6), np.r_[1.0, np.zeros(5)], np.full(6, 0.7), np.r_[1.0, 1.0, np.zeros(4)]]
+    for th in cases + [rng.uniform(0, 1, 6) for _ in range(200)]:
+        u, gap = model.hover_allocation(th)
+        assert np.all((u >= model.u_min) & (u <= model.u_max))
+        Ae = model.A * (1.0 - th)
+        ref = lsq_linear(Ae, w, bounds=(model.u_min, model.u_max), method="bvls")
+        gap_ref = np.linalg.norm(Ae @ ref.x - w)
+        tol = 1e-3 * model.weight
+        assert (gap > tol) == (gap_ref > tol), (th, gap, gap_ref)
+        assert gap >= gap_ref - 1e-9

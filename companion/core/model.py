@@ -106,17 +106,34 @@ class Model:
         return np.clip(eff, self.u_min, self.u_max)
 
     def hover_allocation(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """The commands within the thrust bounds whose effective wrench (with the fault theta)
-        comes closest to hovering, [m g, 0, 0, 0], and the distance left [N, N m]: 0 when the
-        vehicle can still hover, > 0 when the faults have taken it past what it can fly (bounded
-        least squares; a non-finite theta counts as healthy)."""
-        from scipy.optimize import lsq_linear
+        """Commands within the thrust bounds whose effective wrench (with the fault theta) comes
+        closest to hovering, [m g, 0, 0, 0], and the distance left [N, N m]: 0 while the vehicle
+        can still hover, > 0 when the faults have taken it past what it can fly (a non-finite
+        theta counts as healthy).
 
+        Bounded least squares by clamping: the minimum-norm solution over the free motors, the motor
+        furthest out of its bounds fixed at the bound, repeated (at most n times). Exact whenever
+        the minimum-norm command is within the bounds (every healthy or single-motor case here),
+        otherwise it can only overstate the distance. (scipy's bounded least squares costs the
+        live companion 21 MB of resident memory to import, for one alert.)"""
         th = np.zeros(self.n_motors) if theta is None else np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 1.0)
         Ae = self.A * (1.0 - th)
         w = np.array([self.weight, 0.0, 0.0, 0.0])
-        sol = lsq_linear(Ae, w, bounds=(self.u_min, self.u_max), method="bvls")
-        return sol.x, float(np.linalg.norm(Ae @ sol.x - w))
+        u = np.zeros(self.n_motors)
+        free = np.ones(self.n_motors, bool)
+        for _ in range(self.n_motors):
+            rest = w - Ae[:, ~free] @ u[~free]
+            u[free] = np.linalg.lstsq(Ae[:, free], rest, rcond=None)[0]
+            out = np.maximum(u - self.u_max, self.u_min - u) * free
+            if out.max() <= 1e-12:
+                break
+            k = int(np.argmax(out))
+            u[k] = self.u_max if u[k] > self.u_max else self.u_min
+            free[k] = False
+            if not free.any():
+                break
+        u = np.clip(u, self.u_min, self.u_max)
+        return u, float(np.linalg.norm(Ae @ u - w))
 
     def f(self, x: np.ndarray, u: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """Continuous dynamics dX/dt."""

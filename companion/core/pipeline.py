@@ -136,7 +136,6 @@ class FTCPipeline:
         x[10] = 1.0
         y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
         copy.deepcopy(self.detector).screen(y, self.r_nominal)
-        self.model.hover_allocation()  # loads the bounded least-squares solver
         if self.estimator is not None:
             est = copy.deepcopy(self.estimator)
             est.reset(x)
