@@ -136,6 +136,9 @@ class FTCPipeline:
         x[10] = 1.0
         y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
         copy.deepcopy(self.detector).screen(y, self.r_nominal)
+        self.model.step(x, self.u_prev)  # predicted_state(): the live loop's first command uses it
+        # (measured: with model.py's numba cache cold, the first live step stalled 1.05 s
+        # compiling it and the companion declared the link lost)
         if self.estimator is not None:
             est = copy.deepcopy(self.estimator)
             est.reset(x)
