@@ -56,5 +56,7 @@ wrap_yaw: true        # psi innovation taken modulo 2 pi
 # loss, at most 35 % of the torque left unexplained by the best motor (a true one-motor loss leaves
 # 0-10 %; a direction between two rotors, 30 deg off each, leaves 50 %: several motors, not
 # isolated), 0.5 s hold-off after an isolation, 1 s after a restart.
+# A window whose rates bend by more than 10 sigma of a second difference between samples holds a
+# spike, not a fault.
 isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.35,
-            holdoff_s: 0.5, warmup_s: 1.0}
+            holdoff_s: 0.5, warmup_s: 1.0, spike_sigmas: 10.0}

@@ -82,6 +82,7 @@ class IsolationConfig(_Frozen):
     max_misfit: float = Field(0.35, gt=0.0, le=1.0)
     holdoff_s: NonNegFloat = 0.5
     warmup_s: NonNegFloat = 1.0
+    spike_sigmas: PosFloat = 10.0
 
 
 class EstimatorConfig(_Frozen):

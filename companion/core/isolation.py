@@ -26,7 +26,11 @@ single fault: nothing is declared and the AEKF alone goes on). The detection nam
 its new fault level theta_i' = 1 - (1 - theta_i)(1 - delta); the pipeline hands that to the
 estimator as its new starting point (:meth:`companion.core.estimation.AEKF.seed_fault`).
 
-Symmetric faults (all motors alike, Fig. 3) move no torque and are never isolated here.
+Symmetric faults (all motors alike, Fig. 3) move no torque and are never isolated here. A
+window whose rates bend between samples by more than ``spike_sigmas`` times the noise of a second
+difference holds a spike, not a fault, and is not fitted (measured: 2-sigma rate spikes of the
+sensor-fault flights were otherwise isolated as motor faults 23 times in 100 s, and the flights
+that followed flipped).
 Pure: arrays in, a detection out.
 """
 from __future__ import annotations
@@ -55,8 +59,12 @@ class Isolation:
 class OnsetIsolator:
     """The single-fault hypothesis bank (see the module docstring); one :meth:`step` per period."""
 
-    def __init__(self, model: Model, cfg):
+    def __init__(self, model: Model, cfg, rate_sigma=(0.01, 0.01)):
         self.model, self.cfg = model, cfg
+        # a window whose rate sequence jumps by more than this between samples (second difference)
+        # holds a spike, not a fault: an onset bends the sequence by a dt at most (0.24 rad/s for a
+        # stopped hover rotor of this vehicle), a 2-sigma spike of 0.4 rad/s bends it by 0.8
+        self.max_bend = cfg.spike_sigmas * np.sqrt(6.0) * np.asarray(rate_sigma, float)
         self.n = model.n_motors
         self.window = int(cfg.window_steps)
         self.J = np.array([model.params[2], model.params[3]])
@@ -108,6 +116,8 @@ class OnsetIsolator:
         # rates minus the model's integrated acceleration: the slope of what is left is the
         # acceleration the model does not explain
         d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
+        if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
+            return None  # a spike (a sensor fault the detector let through), not a torque
         rho = self.J * (self._slope @ d)
         mag = float(np.hypot(*rho))
         if mag < c.threshold_nm:

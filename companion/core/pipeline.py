@@ -122,7 +122,7 @@ class FTCPipeline:
         self.n_late_rows = 0  # rows not newer than the estimate (dropped by observe)
         self._nan_row = np.full(NY, np.nan)
         iso = getattr(getattr(self.estimator, "cfg", None), "isolation", None)
-        self.isolator = OnsetIsolator(self.model, iso) if (iso is not None and iso.enabled
+        self.isolator = OnsetIsolator(self.model, iso, np.sqrt(self.r_nominal[[1, 3]])) if (iso is not None and iso.enabled
                                                            and getattr(self.estimator, "adaptive", False)) else None
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
@@ -203,7 +203,7 @@ class FTCPipeline:
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
-        self._isolate(self.t_est, np.where(flags, np.nan, y) if k == 1 else self._nan_row, x_prev, u_j)
+        self._isolate(self.t_est, y if (k == 1 and not flags.any()) else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
 
@@ -261,7 +261,7 @@ class FTCPipeline:
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
-            self._isolate(t, np.where(flags, np.nan, y), x_prev, self.u_applied)
+            self._isolate(t, self._nan_row if flags.any() else y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t
         return self._plan(t, self.x_hat, flags, budget_ms)
