@@ -203,7 +203,7 @@ class FTCPipeline:
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
-        self._isolate(self.t_est, y if (k == 1 and not flags.any()) else self._nan_row, x_prev, u_j)
+        self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
 
@@ -261,7 +261,7 @@ class FTCPipeline:
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
-            self._isolate(t, self._nan_row if flags.any() else y, x_prev, self.u_applied)
+            self._isolate(t, y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t
         return self._plan(t, self.x_hat, flags, budget_ms)

@@ -1,4 +1,4 @@
-# A hover at 1.5 m for the live companion: motor 1 loses half its thrust 3 s into the mission
+# A hover at 1.5 m for the live companion: motor 1 loses 30 % of its thrust 3 s into the mission
 # (scenario time counts from the simulator's first step), nominal sensor noise. The companion
 # isolates it and keeps hovering; the isolation reaches the ground station as a STATUSTEXT.
 name: app_motor_fault
@@ -8,4 +8,4 @@ reference: {type: hover, position_m: [0.0, 0.0, 1.5]}
 plant:
   sensor_noise: {angle_rad: 0.003, rate_radps: 0.01, position_m: 0.01}
 actuator_faults:
-  - {t_s: 9.0, theta: [0.5, 0.0, 0.0, 0.0, 0.0, 0.0]}
+  - {t_s: 9.0, theta: [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]}
