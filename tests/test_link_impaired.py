@@ -21,21 +21,18 @@ def clean(tmp_path_factory):
 def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     """10 % loss both ways, then 10 % loss with 20 ms jitter on top (uniform +-20 ms, clipped at
     0): the companion flies the lemniscate to the end (no failsafe, no fallback) with the RMSE
-    within 4.5x the clean link's. The target is 2x, which the earlier controller met (1.14x); the
-    current defaults miss it (measured on this 6 s flight: 10 % loss 2.5-3.5x, with 20 ms jitter
-    2.8x; README, Known limitations), so the bound here holds the degradation where it is measured
-    until the cause is fixed. The jittered samples are fused at their own time stamps
-    (docs/companion.md); figures from longer flights in docs/reliability.md."""
+    within 2x the clean link's. The jittered samples are fused at their own time
+    stamps (docs/companion.md); figures from longer flights in docs/reliability.md."""
     assert clean["end"] == "COMPLETED", clean
     loss = bench.fly_impaired(0.10, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "loss")
     assert loss["end"] == "COMPLETED" and loss["fallbacks"] == 0, loss
-    assert loss["rmse_mission_m"] <= 4.5 * clean["rmse_mission_m"], (loss["rmse_mission_m"], clean["rmse_mission_m"])
+    assert loss["rmse_mission_m"] <= 2.0 * clean["rmse_mission_m"], (loss["rmse_mission_m"], clean["rmse_mission_m"])
     assert sum(v["dropped_loss"] for k, v in loss["proxy"].items() if isinstance(v, dict) and "dropped_loss" in v) > 100
     jit = bench.fly_impaired(0.10, 20.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path / "jitter")
     assert jit["end"] == "COMPLETED" and jit["fallbacks"] == 0, jit
     print(f"RMSE clean {clean['rmse_mission_m']:.3f}, 10 % loss {loss['rmse_mission_m']:.3f}, "
           f"+ 20 ms jitter {jit['rmse_mission_m']:.3f} m")
-    assert jit["rmse_mission_m"] <= 4.5 * clean["rmse_mission_m"], (jit["rmse_mission_m"], clean["rmse_mission_m"])
+    assert jit["rmse_mission_m"] <= 2.0 * clean["rmse_mission_m"]
     assert jit["late_rows"] is not None and jit["fusion_lag_ms"] > 5.0  # the lag followed the jitter
 
 

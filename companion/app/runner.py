@@ -524,6 +524,18 @@ class Companion:
         cfg = self.cfg
         if self.clock == "auto":
             self._probe_clock()
+        if self.clock == "realtime" and self.pipe.isolator is not None:
+            # The onset isolator fits rates sampled on the control grid; a real-time link's samples
+            # are not (stamps 4-12 ms apart, late and lost ones), and there the fault estimate moves
+            # with lost samples, which triggers the excitation burst. Measured on a healthy 6 s
+            # lemniscate over a 10 % lossy link (+ 20 ms jitter): with both, 2.5-3.5x the clean
+            # RMSE and, jittered, false isolations and the estimator failsafe; isolator off alone
+            # 4.7x; both off 0.98x (1.33x), the earlier controller's figures.
+            self.pipe.isolator = None
+            ex = self.pipe.excite.cfg
+            self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
+            self.event("isolation", "real-time clock: single-motor onset isolation and the excitation burst off "
+                       "(the samples are off the control grid)")
         self.event("sequence", f"streaming idle setpoints ({cfg.output}, clock {self.clock})")
         self.phase = "prestream"
         prestream_until = None
