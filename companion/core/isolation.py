@@ -92,7 +92,7 @@ class OnsetIsolator:
         r = np.asarray(y, float)[list(RATE_ROWS)]
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(u_applied)) and np.all(np.isfinite(x_prev))
                 and np.all(np.isfinite(theta_hat))):
-            self._rows.clear()  # a gap (or a flagged sample) breaks the slope fit, not the hold-off
+            self._rows.clear()  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
         self._rows.append((r, np.array([x_prev[1], x_prev[3], x_prev[5]]), np.array(u_applied, float),
                            np.array(theta_hat, float)))

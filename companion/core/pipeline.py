@@ -208,7 +208,8 @@ class FTCPipeline:
         return True
 
     def _isolate(self, t: float, y: np.ndarray, x_prev: np.ndarray, u: np.ndarray) -> None:
-        """The onset isolator on this step's rates (flagged or missing rows break its window); a
+        """The onset isolator on this step's raw rates (missing rows break its window; spikes are its
+        own check, since the detector also flags the onset of a real fault); a
         single-motor isolation restarts the estimator's adaptive law from it."""
         if self.isolator is None:
             return
