@@ -524,8 +524,7 @@ class NMPC:
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
         params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
-        Wn = self._Wn
-        null_projector(A, omt, c.w_allocation, Wn)
+        Wn = self._null_weight(theta)
         X, W = self._X, self._W
         best = [math.inf, None]
         neval = [0]
