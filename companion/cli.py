@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--anomaly", default="none", choices=["none", "esn", "lpf"])
     f.add_argument("--seed", type=int, default=None)
     f.add_argument("--no-plots", action="store_true")
+    _plant_arg(f)
 
     fs = esub.add_parser("fault-sweep", help="paper III-A / Fig. 3: symmetric fault sweep, EKF vs AEKF")
     fs.add_argument("--out", required=True)
@@ -57,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     fs.add_argument("--estimators", type=_words, default=["ekf", "aekf"])
     fs.add_argument("--controller", default=None)
     fs.add_argument("--scenario", default="fault_sweep")
+    fs.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
+    _plant_arg(fs)
     _campaign_args(fs)
 
     asy = esub.add_parser("asymmetric", help="paper III-B / Fig. 4: the eq. (15) asymmetric faults")
@@ -65,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     asy.add_argument("--controller", default=None)
     asy.add_argument("--scenario", default="asymmetric")
     asy.add_argument("--duration", type=float, default=None, help="shorten the flight [s]")
+    _plant_arg(asy)
     _campaign_args(asy)
 
     ms = esub.add_parser("motor-sweep", help="one motor (or opposite pair) at a time: max_tolerated per motor, "
@@ -81,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--controller", default=None, help="NMPC preset (default: the scenario's)")
     ms.add_argument("--cascade-config", default="cascade.yaml", help="gains of the px4-cascade controller")
     ms.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
+    _plant_arg(ms)
     _campaign_args(ms)
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
@@ -99,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         m.register(target)
     return p
+
+
+def _plant_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--plant", default=None, metavar="NAME",
+                   help="what flies: paper (the controller's own equations, the paper's figures), matched or "
+                        "realistic (the rotor-level plant's presets, configs/plants/) or a preset file "
+                        "(default: the scenario's plant.preset, paper unless it says otherwise)")
 
 
 def _campaign_args(p: argparse.ArgumentParser) -> None:
@@ -138,7 +150,7 @@ def _dispatch(args) -> int:
                 reference=args.reference, controllers=args.controllers, estimators=args.estimators,
                 anomaly=args.anomaly, controller=args.controller, cascade_config=args.cascade_config,
                 workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
-                duration_s=args.duration)
+                duration_s=args.duration, plant=args.plant)
         except ValueError as err:
             if isinstance(err, ConfigError):
                 raise
@@ -153,11 +165,12 @@ def _dispatch(args) -> int:
         from companion.experiments import campaigns
 
         common = dict(workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
-                      controller=args.controller, scenario=args.scenario, trials=args.trials)
+                      controller=args.controller, scenario=args.scenario, trials=args.trials,
+                      duration_s=args.duration, plant=args.plant)
         if args.experiment == "fault-sweep":
             s = campaigns.fault_sweep(args.out, levels=args.levels, estimators=tuple(args.estimators), **common)
         else:
-            s = campaigns.asymmetric(args.out, duration_s=args.duration, **common)
+            s = campaigns.asymmetric(args.out, **common)
         print(json.dumps(s, indent=2))
         print(f"results in {args.out}")
         return 0
@@ -174,7 +187,7 @@ def _flight(args) -> int:
     ctrl = load_controller(args.controller or scn.controller)
     cascade = load_cascade(args.cascade_config) if args.controller_kind == "px4-cascade" else None
     res = fly(scn, ctrl, estimator=args.estimator, anomaly=args.anomaly, seed=args.seed,
-              controller_kind=args.controller_kind, cascade=cascade)
+              controller_kind=args.controller_kind, cascade=cascade, plant=args.plant)
     out = save_flight(res, args.out, plots=not args.no_plots)
     print(json.dumps(res.summary, indent=2))
     print(f"results in {out}")

@@ -225,6 +225,9 @@ class SensorFault(_Frozen):
 
 
 class PlantConfig(_Frozen):
+    # Which plant flies (sim_bridge.plants): "paper" (the controller's own equations,
+    # sim_bridge/physics.py) or a rotor-level plant preset (configs/plants: matched, realistic)
+    preset: str = Field("paper", min_length=1)
     substeps: int = Field(4, ge=1, le=100)
     motor_tau_s: NonNegFloat = 0.0
     ground_friction: NonNegFloat = 0.5

@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="random seed (default: the scenario's, else 0)")
     p.add_argument("--vehicle", help="vehicle YAML (default hexacopter.yaml)")
     p.add_argument("--scenario", help="scenario YAML: actuator fault schedule and sensor faults")
+    p.add_argument("--plant", help="what flies: paper (the controller's own equations), matched, realistic or a "
+                   "plant preset file (default: the scenario's plant.preset, else paper)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
     p.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
                    help="default stream rate, e.g. ATTITUDE=250 (0 = off)")
@@ -111,7 +113,8 @@ def _pairs(items, what):
 def make_simulator(args) -> Simulator:
     base = load_settings(args.config)
     over: dict = {"clock": args.clock, "dt_s": args.dt, "lockstep_fallback_s": args.fallback,
-                  "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario}
+                  "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario,
+                  "plant": args.plant}
     if args.link or args.bind is not None:
         over["onboard"] = LinkConfig(url=args.link or base.onboard.url,
                                      bind_port=args.bind if args.bind is not None else

@@ -1,7 +1,9 @@
-"""The plant: what the simulated vehicle really does. The only plant in the project.
+"""The ``paper`` plant: the controller's own equations (the paper's eq. 1), integrated finely.
 
-Used by the MAVLink simulator and by the in-process experiments, so the two can be compared flight
-for flight. It is a separate object from the controller's :class:`companion.core.model.Model`: by
+Kept beside the rotor-level plant (``sim_bridge.plant``) because the paper's figures were flown on
+it and the rotor plant's ``matched`` preset is not the same vehicle: a true rigid body, it differs
+from eq. (1)'s Euler's equations applied to Euler-angle rates at second order in the motion
+(docs/plant.md). ``sim_bridge.plants.make_plant`` chooses between them. It is a separate object from the controller's :class:`companion.core.model.Model`: by
 default it has the same equations, but it integrates them with RK4 sub-steps, has ground contact
 (cannot sink below z = 0, slides with friction when on the ground), per-motor fault schedules,
 optional first-order motor lag and seeded sensor noise. The controller never reads its internals;
@@ -14,71 +16,11 @@ import math
 import numpy as np
 from numba import njit
 
-from companion.config import FaultStep, PlantConfig, SensorFault, VehicleConfig
-from companion.core.model import MEAS_IDX, MEAS_NAMES, NX, NY, allocation_matrix, rk4_substeps
+from companion.config import PlantConfig, SensorFault, VehicleConfig
+from companion.core.model import MEAS_IDX, NX, NY, allocation_matrix, rk4_substeps
+from sim_bridge.plant.faults import FaultSchedule, SensorFaults
 
-
-class FaultSchedule:
-    """Piecewise-constant actuator faults: theta(t) of the last step with t_s <= t (else zero)."""
-
-    def __init__(self, steps: list[FaultStep] | None, n_motors: int):
-        self.n = n_motors
-        self.times = np.array([s.t_s for s in steps or []], dtype=float)
-        self.values = np.zeros((len(self.times), n_motors))
-        for k, s in enumerate(steps or []):
-            if len(s.theta) != n_motors:
-                raise ValueError(f"actuator_faults[{k}].theta has {len(s.theta)} entries, the vehicle "
-                                 f"has {n_motors} motors")
-            self.values[k] = s.theta
-        self.extra = np.zeros(n_motors)  # injected at run time (MAV_CMD_INJECT_FAILURE)
-
-    @classmethod
-    def constant(cls, theta, n_motors: int, t0: float = 0.0) -> "FaultSchedule":
-        return cls([FaultStep(t_s=t0, theta=list(np.broadcast_to(theta, (n_motors,))))], n_motors)
-
-    def __call__(self, t: float) -> np.ndarray:
-        k = int(np.searchsorted(self.times, t + 1e-12, side="right")) - 1
-        base = self.values[k] if k >= 0 else np.zeros(self.n)
-        return np.maximum(base, self.extra)
-
-    def change_times(self) -> list[float]:
-        return [float(t) for t in self.times]
-
-
-class SensorFaults:
-    """Applies :class:`SensorFault` entries to a measurement; also says which samples it corrupted
-    (the ground truth for detection scores)."""
-
-    def __init__(self, faults: list[SensorFault] | None, seed: int = 0):
-        self.faults = list(faults or [])
-        self.idx = [MEAS_NAMES.index(f.channel) for f in self.faults]
-        self.rng = np.random.default_rng(seed + 7919)
-        self.frozen: dict[int, float] = {}
-
-    def apply(self, y: np.ndarray, t: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Return (corrupted y, bool mask of corrupted channels) for sample k at time t."""
-        y = y.copy()
-        mask = np.zeros(NY, dtype=bool)
-        for j, (f, i) in enumerate(zip(self.faults, self.idx)):
-            if not (f.t_start_s <= t < f.t_end_s):
-                continue
-            if f.kind == "spike":
-                if k % f.period_samples == 0:
-                    y[i] += f.beta * f.sigma
-                    mask[i] = True
-            elif f.kind == "bias":
-                y[i] += f.value
-                mask[i] = True
-            elif f.kind == "noise":
-                y[i] += f.value * self.rng.standard_normal()
-                mask[i] = True
-            elif f.kind == "freeze":
-                y[i] = self.frozen.setdefault(j, y[i])
-                mask[i] = True
-            elif f.kind == "dropout":
-                y[i] = np.nan
-                mask[i] = True
-        return y, mask
+__all__ = ["FaultSchedule", "Plant", "SensorFaults"]
 
 
 @njit(cache=True)

@@ -50,6 +50,9 @@ class SimBridgeConfig(_Frozen):
     seed: int | None = None
     vehicle: str = "hexacopter.yaml"
     scenario: str | None = None
+    # what flies (sim_bridge.plants): paper, matched, realistic or a preset file; None: the
+    # scenario's plant.preset (paper without a scenario)
+    plant: str | None = None
     onboard: LinkConfig = LinkConfig(url="udpout:127.0.0.1:14540", bind_port=14580)
     gcs: LinkConfig | None = LinkConfig(url="udpout:127.0.0.1:14550", bind_port=18570, profile="normal")
     extra_links: list[LinkConfig] = []

@@ -1,6 +1,7 @@
 """The simulator shell: plant + vehicle state machine + links, on a lockstep or real-time clock.
 
-:class:`Simulator` owns the plant (:class:`sim_bridge.physics.Plant`), the PX4-like
+:class:`Simulator` owns the plant (``sim_bridge.plants.make_plant``: ``paper``, ``matched`` or
+``realistic``), the PX4-like
 :class:`~sim_bridge.vehicle.Vehicle`, the :class:`~sim_bridge.control.FlightController` and one
 :class:`~sim_bridge.link.Link` (with its own stream scheduler) per connection. ``handle()`` and
 ``step()`` do no socket I/O of their own beyond ``link.send``, so tests can drive them with fake
@@ -45,7 +46,8 @@ from companion.core.model import STATE_NAMES
 from sim_bridge import control as ctl
 from sim_bridge.link import COMPID, SYSID, Link
 from sim_bridge.params import ParamStore
-from sim_bridge.physics import FaultSchedule, Plant
+from sim_bridge.plant.faults import FaultSchedule
+from sim_bridge.plants import make_plant, resolve as resolve_plant
 from sim_bridge.settings import SimBridgeConfig
 from sim_bridge.streams import STREAMS, StreamScheduler
 from sim_bridge.telemetry import Home, Snapshot, TelemetryBuilder
@@ -115,8 +117,9 @@ class Simulator:
         x0 = np.zeros(12)
         if scenario is not None:
             x0[4] = scenario.initial.yaw_rad  # on the ground at home, heading from the scenario
-        self.plant = Plant(vehicle_cfg, scenario.plant if scenario else None, faults, seed, x0,
-                           scenario.sensor_faults if scenario else None)
+        self.plant_name = resolve_plant(settings.plant, scenario.plant if scenario else None)
+        self.plant = make_plant(self.plant_name, vehicle_cfg, scenario.plant if scenario else None, faults, seed,
+                                x0, scenario.sensor_faults if scenario else None)
         self.vehicle = Vehicle(self.params)
         self.fc = ctl.FlightController(vehicle_cfg, self.params)
         self.home = Home(settings.home.lat_deg, settings.home.lon_deg, settings.home.alt_m)

@@ -23,7 +23,7 @@ SETTLE_TOL = 0.02
 # ----------------------------------------------------------------------------- tasks
 def flight_task(spec: dict) -> dict:
     """One flight from a picklable spec (runs in a worker process)."""
-    from sim_bridge.physics import FaultSchedule
+    from sim_bridge.plant.faults import FaultSchedule
     from companion.experiments.flight import fly
 
     scn = load_scenario(spec["scenario"])
@@ -42,7 +42,7 @@ def flight_task(spec: dict) -> dict:
 
         cascade = load_cascade(spec.get("cascade_config", "cascade.yaml"))
     res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
-              seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade)
+              seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
     out = {"summary": res.summary}
     a = res.arrays
     stride = spec.get("stride", 0)
@@ -86,8 +86,10 @@ def max_tolerated(levels, ok) -> float | None:
 # ----------------------------------------------------------------------------- Fig. 3
 def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf", "aekf"),
                 scenario: str = "fault_sweep", controller: str | None = None, workers=None,
-                scheduler=None, progress=True, duration_s: float | None = None) -> dict:
-    """Symmetric fault on all motors at 5 s, 25 s lemniscate, ``trials`` noise seeds per level."""
+                scheduler=None, progress=True, duration_s: float | None = None, plant: str | None = None) -> dict:
+    """Symmetric fault on all motors at 5 s, 25 s lemniscate, ``trials`` noise seeds per level, on
+    ``plant`` (default: the scenario's ``plant.preset``)."""
+    plant = plant_of(scenario, plant)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     levels = [round(v, 4) for v in (levels if levels is not None else np.arange(0, 0.705, 0.01))]
@@ -98,7 +100,7 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
                 keep_traj = tr == 0 and any(abs(lv - L) < 1e-9 for L in TRAJ_LEVELS)
                 specs.append({"scenario": scenario, "controller": controller, "estimator": e, "level": lv,
                               "seed": 1000 + tr, "stride": 5 if keep_traj else 0, "keep": ("x", "ref"),
-                              "duration_s": duration_s})
+                              "duration_s": duration_s, "plant": plant})
     t0 = time.perf_counter()
     res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
                     desc="fault sweep")
@@ -118,7 +120,7 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
             arrays[f"traj_{spec['estimator']}_{spec['level']:.2f}"] = r["x"][:, [6, 8, 10]]
             arrays[f"ref_{spec['estimator']}_{spec['level']:.2f}"] = r["ref"][:, 1:]
     ok = recovered(flipped, final_err)
-    summary = {"kind": "fault-sweep", "levels": levels, "trials": trials, "estimators": list(estimators),
+    summary = {"kind": "fault-sweep", "plant": plant, "levels": levels, "trials": trials, "estimators": list(estimators),
                "rule": RULE, "wall_s": wall, "flights": len(specs),
                "flights_per_minute": len(specs) / wall * 60}
     for e, name in enumerate(estimators):
@@ -132,18 +134,27 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
     np.savez_compressed(out / "arrays.npz", levels=np.array(levels), rmse=rmse, flipped=flipped,
                         final_error=final_err, estimators=np.array(estimators), **arrays)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, estimators, levels=levels, trials=trials, duration_s=duration_s)
+    _record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s)
     plot_fault_sweep(out)
     return summary
 
 
-def _record_config(out: Path, scenario: str, controller: str | None, estimators, **extra) -> None:
+def plant_of(scenario: str, plant: str | None) -> str:
+    """The plant a campaign flies: ``plant``, else the scenario's ``plant.preset``."""
+    from sim_bridge.plants import resolve
+
+    return resolve(plant, load_scenario(scenario).plant)
+
+
+def _record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
     """Write the exact configuration a campaign ran with (``config.json``)."""
     from companion.core.estimation import load_estimator_config
+    from sim_bridge.plants import controller_vehicle
 
     scn = load_scenario(scenario)
-    cfg = {"scenario": dump(scn), "controller": dump(load_controller(controller or scn.controller)),
-           "vehicle": dump(load_vehicle(scn.vehicle)),
+    cfg = {"scenario": dump(scn), "plant": plant,
+           "controller": dump(load_controller(controller or scn.controller)),
+           "vehicle": dump(controller_vehicle(plant, load_vehicle(scn.vehicle))),
            "estimators": {e: dump(load_estimator_config(kind=e)) for e in estimators}, **extra}
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
 
@@ -200,12 +211,14 @@ def plot_fault_sweep(d: str | Path) -> list[Path]:
 # ----------------------------------------------------------------------------- Fig. 4
 def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", controller: str | None = None,
                estimator: str = "aekf", workers=None, scheduler=None, progress=True,
-               duration_s: float | None = None) -> dict:
+               duration_s: float | None = None, plant: str | None = None) -> dict:
     """The eq. (15) fault schedule over 100 s; each motor's estimate against the truth."""
+    plant = plant_of(scenario, plant)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     specs = [{"scenario": scenario, "controller": controller, "estimator": estimator, "seed": 2000 + tr,
-              "stride": 1, "keep": ("t", "theta", "theta_hat"), "duration_s": duration_s} for tr in range(trials)]
+              "stride": 1, "keep": ("t", "theta", "theta_hat"), "duration_s": duration_s, "plant": plant}
+             for tr in range(trials)]
     t0 = time.perf_counter()
     res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
                     desc="asymmetric")
@@ -221,7 +234,7 @@ def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", c
     worst = [[None if any(p[c][i] is None for p in per_trial) else max(p[c][i] for p in per_trial)
               for i in range(theta.shape[1])] for c in range(len(changes))]
     settled = settled_error(t, est, theta, changes, float(t[-1]))
-    summary = {"kind": "asymmetric", "trials": trials, "changes_s": changes, "tolerance": SETTLE_TOL,
+    summary = {"kind": "asymmetric", "plant": plant, "trials": trials, "changes_s": changes, "tolerance": SETTLE_TOL,
                "convergence_s": conv_mean, "convergence_s_worst_trial": worst,
                "max_abs_error_settled": max(settled), "max_abs_error_settled_per_segment": settled,
                "crashed_trials": int(sum(r["summary"]["crashed"] for r in res)),
@@ -233,7 +246,7 @@ def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", c
                        "fault segment."}
     np.savez_compressed(out / "arrays.npz", t=t, theta=theta, theta_hat=est, changes=np.array(changes))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, [estimator], trials=trials, duration_s=duration_s)
+    _record_config(out, scenario, controller, [estimator], plant, trials=trials, duration_s=duration_s)
     plot_asymmetric(out)
     return summary
 

@@ -1,4 +1,5 @@
-"""In-process closed-loop flight: plant (sim_bridge.physics) + the Algorithm 1 pipeline.
+"""In-process closed-loop flight: a plant (``sim_bridge.plants``: ``paper``, ``matched``, ``realistic``)
++ the Algorithm 1 pipeline.
 
 ``fly`` returns arrays keyed by name and a summary; ``save_flight`` writes them (arrays first, so
 ``companion plot DIR`` can redraw the figures without flying again).
@@ -20,7 +21,8 @@ from companion.core.cascade import CascadeConfig
 from companion.experiments.controllers import make_controller
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
-from sim_bridge.physics import FaultSchedule, Plant
+from sim_bridge.plant.faults import FaultSchedule
+from sim_bridge.plants import controller_vehicle, make_plant, resolve as resolve_plant
 
 FLIP_RAD = math.pi / 2  # |roll| or |pitch| beyond 90 deg: the vehicle has flipped
 
@@ -68,7 +70,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
         estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
         faults: FaultSchedule | None = None, stop_on_flip: bool = True,
         wall_clock_budget: bool = False, controller_kind: str = "nmpc",
-        cascade: CascadeConfig | None = None) -> FlightResult:
+        cascade: CascadeConfig | None = None, plant: str | None = None) -> FlightResult:
     """Fly a scenario in simulated time.
 
     ``controller_kind`` is ``nmpc`` (the preset ``controller``) or ``px4-cascade`` (the PX4-style
@@ -78,15 +80,20 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     By default the NMPC runs without its wall-clock time guard (bounded by ``max_eval`` only), so
     a flight is a pure function of its config and seed, whatever the machine's load; set
     ``wall_clock_budget`` to apply the controller's real-time budget as the live app does.
+
+    ``plant`` (default: the scenario's ``plant.preset``) chooses what flies: ``paper`` (the
+    controller's own equations) or a rotor-level preset; for a preset the controller's model is the
+    preset's belief of the vehicle (``sim_bridge.plants.controller_vehicle``).
     """
-    vehicle = vehicle or load_vehicle(scn.vehicle)
+    plant_name = resolve_plant(plant, scn.plant)
+    vehicle = controller_vehicle(plant_name, vehicle or load_vehicle(scn.vehicle))
     controller = controller or load_controller(scn.controller)
     seed = scn.seed if seed is None else seed
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
-    plant = Plant(vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
+    plant = make_plant(plant_name, vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
     est, est_cfg = make_estimator(estimator, model)
     solver = make_controller(controller_kind, model, controller, cascade)
     pipe = FTCPipeline(model, solver, traj, est, make_detector(anomaly),
@@ -131,9 +138,9 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     wall = time.perf_counter() - wall0
     arrays = {k: v[:k_end] for k, v in rec.items()}
     summary = summarize(arrays, crashed, wall, faults)
-    summary.update(scenario=scn.name, estimator=estimator, anomaly=anomaly, seed=seed,
+    summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
                    controller=solver.cfg.preset, controller_kind=controller_kind, fallbacks=pipe.n_fallback)
-    cfg = {"scenario": dump(scn), "controller_kind": controller_kind,
+    cfg = {"scenario": dump(scn), "plant": plant_name, "controller_kind": controller_kind,
            "controller": dump(solver.cascade_cfg) if controller_kind == "px4-cascade" else dump(controller),
            "vehicle": dump(vehicle), "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
     return FlightResult(arrays, summary, cfg)

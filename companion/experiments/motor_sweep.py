@@ -82,7 +82,7 @@ def groups_of(motors, pairs: bool) -> list[tuple[int, ...]]:
 
 
 def make_specs(controllers, estimators, groups, levels, trials, scenario, controller, anomaly, duration_s,
-               cascade_config="cascade.yaml", t_fault=5.0) -> list[dict]:
+               cascade_config="cascade.yaml", t_fault=5.0, plant: str | None = None) -> list[dict]:
     specs = []
     for c in controllers:
         for e in estimators:
@@ -96,7 +96,7 @@ def make_specs(controllers, estimators, groups, levels, trials, scenario, contro
                                       "cascade_config": cascade_config, "estimator": e,
                                       "anomaly": "none" if e == "truth" else anomaly, "theta": theta,
                                       "t_fault": t_fault, "seed": SEED0 + tr, "duration_s": duration_s,
-                                      "group": label(g), "level": float(lv)})
+                                      "group": label(g), "level": float(lv), "plant": plant})
     return specs
 
 
@@ -148,8 +148,9 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
                 trials: int = 3, reference: str = "hover", controllers=("nmpc", "px4-cascade"),
                 estimators=("aekf",), anomaly: str = "esn", controller: str | None = None,
                 cascade_config: str = "cascade.yaml", workers=None, scheduler=None, progress=True,
-                duration_s: float | None = None) -> dict:
-    """Fly the grid (locally or on Dask), save arrays and summary, draw the figures."""
+                duration_s: float | None = None, plant: str | None = None) -> dict:
+    """Fly the grid (locally or on Dask) on ``plant`` (default: the scenario's ``plant.preset``),
+    save arrays and summary, draw the figures."""
     motors = list(motors)
     levels = [round(float(v), 4) for v in (levels if levels is not None else DEFAULT_LEVELS)]
     controllers, estimators = list(controllers), list(estimators)
@@ -164,15 +165,16 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
     out.mkdir(parents=True, exist_ok=True)
     groups = groups_of(motors, pairs)
     scenario = REFERENCES[reference]
+    plant = plant_of(scenario, plant)
     specs = make_specs(controllers, estimators, groups, levels, trials, scenario, controller, anomaly, duration_s,
-                       cascade_config)
+                       cascade_config, plant=plant)
     t0 = time.perf_counter()
     results = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
                         desc="motor sweep")
     wall = time.perf_counter() - t0
     arrays = collect(specs, results, controllers, estimators, groups, levels, trials)
     labels = [label(g) for g in groups]
-    summary = {"kind": "motor-sweep", "reference": reference, "scenario": scenario, "levels": levels,
+    summary = {"kind": "motor-sweep", "plant": plant, "reference": reference, "scenario": scenario, "levels": levels,
                "trials": trials, "seeds": [SEED0 + t for t in range(trials)], "controllers": controllers,
                "estimators": estimators, "groups": labels, "anomaly": anomaly, "fault_start_s": 5.0,
                "rule": RULE, "results": summarize(arrays, controllers, estimators, groups, levels),
@@ -182,7 +184,7 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
                         estimators=np.array(estimators), groups=np.array(labels),
                         **{k: v for k, v in arrays.items() if k != "done"})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, estimators, levels=levels, trials=trials, duration_s=duration_s,
+    _record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s,
                    motors=[int(m) for m in motors], pairs=pairs, controllers=controllers, anomaly=anomaly,
                    cascade=dump(cascade) if cascade is not None else None)
     plot_motor_sweep(out)

@@ -32,10 +32,12 @@ import numpy as np
 
 from companion.config import PlantConfig
 from sim_bridge.plant.config import PlantSetup, load_preset
+from sim_bridge.plant.faults import NY, FaultSchedule, SensorFaults
+
+__all__ = ["FaultSchedule", "Plant", "SensorFaults", "core_from_ned"]
 from sim_bridge.plant.multirotor import RotorPlant
 
-NX, NY = 12, 9
-MEAS_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
+NX = 12
 _COS_MIN = 1e-6
 
 
@@ -67,71 +69,6 @@ def core_from_ned(roll, pitch, yaw, rates_frd, pos_ned, vel_ned, psi_ref=None) -
     phid, thetad, psid = body_to_euler_rates(phi, theta, p, q, r)
     return np.array([phi, phid, theta, thetad, psi, psid, pos_ned[0], vel_ned[0], -pos_ned[1], -vel_ned[1],
                      -pos_ned[2], -vel_ned[2]])
-
-
-class FaultSchedule:
-    """Piecewise-constant actuator faults: theta(t) of the last step with t_s <= t, else zero;
-    ``extra`` holds faults injected at run time (the larger of the two applies)."""
-
-    def __init__(self, steps, n_motors: int):
-        steps = list(steps or [])
-        self.n = n_motors
-        self.times = np.array([s.t_s for s in steps], dtype=float)
-        self.values = np.zeros((len(steps), n_motors))
-        for k, s in enumerate(steps):
-            if len(s.theta) != n_motors:
-                raise ValueError(f"actuator_faults[{k}].theta has {len(s.theta)} entries, the vehicle "
-                                 f"has {n_motors} motors")
-            self.values[k] = s.theta
-        self.extra = np.zeros(n_motors)
-
-    @classmethod
-    def constant(cls, theta, n_motors: int, t0: float = 0.0) -> "FaultSchedule":
-        fs = cls(None, n_motors)
-        fs.times = np.array([float(t0)])
-        fs.values = np.broadcast_to(np.asarray(theta, float), (n_motors,)).reshape(1, n_motors).copy()
-        return fs
-
-    def __call__(self, t: float) -> np.ndarray:
-        k = int(np.searchsorted(self.times, t + 1e-12, side="right")) - 1
-        base = self.values[k] if k >= 0 else np.zeros(self.n)
-        return np.maximum(base, self.extra)
-
-    def change_times(self) -> list[float]:
-        return [float(t) for t in self.times]
-
-
-class SensorFaults:
-    """Scenario sensor faults on the 9 measurements (``spike``, ``bias``, ``noise``, ``freeze``,
-    ``dropout``) and the mask of the channels each sample corrupted."""
-
-    def __init__(self, faults, seed: int = 0):
-        self.faults = list(faults or [])
-        self.idx = [MEAS_NAMES.index(f.channel) for f in self.faults]
-        self.rng = np.random.default_rng(seed + 7919)
-        self.frozen: dict[int, float] = {}
-
-    def apply(self, y: np.ndarray, t: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-        y = y.copy()
-        mask = np.zeros(NY, dtype=bool)
-        for j, (f, i) in enumerate(zip(self.faults, self.idx)):
-            if not (f.t_start_s <= t < f.t_end_s):
-                continue
-            hit = True
-            if f.kind == "spike":
-                hit = k % f.period_samples == 0
-                if hit:
-                    y[i] += f.beta * f.sigma
-            elif f.kind == "bias":
-                y[i] += f.value
-            elif f.kind == "noise":
-                y[i] += f.value * self.rng.standard_normal()
-            elif f.kind == "freeze":
-                y[i] = self.frozen.setdefault(j, y[i])
-            elif f.kind == "dropout":
-                y[i] = np.nan
-            mask[i] = mask[i] or hit
-        return y, mask
 
 
 class Plant:
