@@ -53,6 +53,20 @@ def controller_vehicle(plant: str, vehicle: VehicleConfig) -> VehicleConfig:
                                        "gravity_mps2", "thrust_min_n", "thrust_max_n", "rotors")})
 
 
+def known_latency(plant: str) -> tuple[float, float]:
+    """(sensor delay [s], motor time constant [s]) the controller knows of ``plant``: the
+    preset's largest sensor delay (the autopilot's measured telemetry delay) and the believed
+    rotor time constant; (0, 0) on ``paper``."""
+    if plant == PAPER:
+        return 0.0, 0.0
+    from sim_bridge.plant.config import controller_belief
+
+    setup = _setup(plant)
+    sens = setup.preset.sensors
+    delay = max(getattr(sens, ch).delay_s for ch in ("attitude", "gyro", "position", "velocity"))
+    return float(delay), float(controller_belief(setup).motor_time_constant_s)
+
+
 def make_plant(plant: str, vehicle: VehicleConfig, cfg: PlantConfig | None = None, faults=None,
                seed: int = 0, x0=None, sensor_faults=None):
     """The plant object (``step``, ``measure``, ``state``, ``theta``, ``t``, ``on_ground``,
@@ -66,4 +80,4 @@ def make_plant(plant: str, vehicle: VehicleConfig, cfg: PlantConfig | None = Non
     return Plant(vehicle, cfg, faults, seed=seed, x0=x0, sensor_faults=sensor_faults, preset=_setup(plant))
 
 
-__all__ = ["PAPER", "plant_names", "resolve", "controller_vehicle", "make_plant"]
+__all__ = ["PAPER", "plant_names", "resolve", "controller_vehicle", "known_latency", "make_plant"]

@@ -85,6 +85,19 @@ class IsolationConfig(_Frozen):
     spike_sigmas: PosFloat = 10.0
 
 
+class DisturbanceConfig(_Frozen):
+    """An external acceleration (world frame, z up) estimated with the faults by the same
+    adaptive law, and used by the NMPC's prediction: a steady wind, drag or mass error then leaves
+    no steady position error (docs/estimation.md, "Offset-free flight")."""
+
+    enabled: bool = False
+    # parameter scale [m/s^2 per unit]: the adaptive law's prior on the disturbance relative to a
+    # motor fault (S is shared); larger lets the disturbance take what thrust alone cannot tell
+    # from a uniform fault
+    scale_mps2: PosFloat = 10.0
+    max_mps2: PosFloat = 5.0  # bound of each axis
+
+
 class EstimatorConfig(_Frozen):
     """State/fault estimator settings (``configs/estimator.yaml`` documents every default)."""
 
@@ -102,6 +115,15 @@ class EstimatorConfig(_Frozen):
     p_max_trace: PosFloat = 1e8
     wrap_yaw: bool = True
     isolation: IsolationConfig = IsolationConfig()
+    disturbance: DisturbanceConfig = DisturbanceConfig()
+    # latency: the measurement is this many control steps old when it is fused (the autopilot's
+    # sensor and telemetry delay); the estimate handed out is predicted to the present with the
+    # commands applied since, then a further ``command_delay_steps`` (the command's transport
+    # delay) so the NMPC plans from the state at the instant its command acts
+    measurement_delay_steps: int = Field(0, ge=0, le=50)
+    command_delay_steps: int = Field(0, ge=0, le=50)
+    # first-order motor lag the estimator assumes between command and thrust [s] (0: none)
+    motor_time_constant_s: NonNegFloat = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> "EstimatorConfig":
@@ -215,13 +237,23 @@ def _clip_eig(S, s_min, s_max):
 def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
                  th_lo, th_hi, wrap, p_max_trace,
                  x_new, th_new, P_new, S_new, Ups_new,
-                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out):
+                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale):
     """One predict + update. Reads (x, th, P, S, Ups), writes the *_new buffers and the logs.
+
+    ``th`` holds the n motor faults and, when it is longer (n + 3), the disturbance parameters:
+    an external acceleration d_scale * th[n:n+3] [m/s^2] in the world frame (z up), estimated by
+    the same adaptive law (Phi's extra columns: dt d_scale on the velocity rows). ``p`` then has
+    nine entries; entries 6..8 are overwritten with that acceleration. ``th_lo``/``th_hi`` are
+    per-parameter bounds.
 
     Returns 0 ok, 1 no measurement row used, 3 diverged (the *_new buffers are then garbage).
     """
     n = u.shape[0]
-    # ---- predict: x- = f_d(x, u, theta), P- = F P F' + Q
+    npar = th.shape[0]
+    # ---- predict: x- = f_d(x, u, theta) (+ dt d), P- = F P F' + Q
+    if npar > n:
+        for k in range(3):
+            p[6 + k] = d_scale * th[n + k]
     ueff = np.empty(n)
     for j in range(n):
         ueff[j] = (1.0 - th[j]) * u[j]
@@ -229,8 +261,14 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
     euler_step(x, w, p, dt, x_prior)
     Fd = np.empty((NX, NX))
     Bd = np.empty((NX, n))
-    Ed = np.empty((NX, n))
-    discrete_jacobians(x, u, th, A, p, dt, Fd, Bd, Ed)
+    Em = np.empty((NX, n))
+    discrete_jacobians(x, u, th[:n], A, p, dt, Fd, Bd, Em)
+    Ed = np.zeros((NX, npar))
+    Ed[:, :n] = Em
+    if npar > n:
+        Ed[7, n] = dt * d_scale
+        Ed[9, n + 1] = dt * d_scale
+        Ed[11, n + 2] = dt * d_scale
     FP = Fd @ P
     for i in range(NX):
         for j in range(NX):
@@ -268,7 +306,7 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
         if adapt:
             FU = Fd @ Ups
             for i in range(NX):
-                for j in range(n):
+                for j in range(npar):
                     Ups_new[i, j] = FU[i, j] + Ed[i, j]
         else:
             Ups_new[:, :] = Ups
@@ -316,14 +354,14 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             # ---- M = F Ups + Phi ; Omega = C M ; Ups = (I - K C) M
             M = Fd @ Ups
             for i in range(NX):
-                for j in range(n):
+                for j in range(npar):
                     M[i, j] += Ed[i, j]
-            Om = np.empty((m, n))
+            Om = np.empty((m, npar))
             for a in range(m):
-                for j in range(n):
+                for j in range(npar):
                     Om[a, j] = M[MEAS_IDX[rows[a]], j]
             for i in range(NX):
-                for j in range(n):
+                for j in range(npar):
                     t = M[i, j]
                     for a in range(m):
                         t -= Kt[a, i] * Om[a, j]
@@ -334,7 +372,7 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             for a in range(m):
                 for b in range(m):
                     t = lam * Sig[a, b]
-                    for j in range(n):
+                    for j in range(npar):
                         t += OS[a, j] * Om[b, j]
                     Li[a, b] = t
             _symmetrise(Li)
@@ -342,25 +380,25 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             if not _chol(Li, m, L2):
                 return 3
             Gt = OS.copy()  # m x n -> Gamma'
-            _chol_solve(L2, m, Gt, n)
+            _chol_solve(L2, m, Gt, npar)
             # ---- S = [(I - G Om) S (I - G Om)' + lam G Sigma G'] / lam
-            IGO = np.eye(n)
-            for i in range(n):
-                for j in range(n):
+            IGO = np.eye(npar)
+            for i in range(npar):
+                for j in range(npar):
                     for a in range(m):
                         IGO[i, j] -= Gt[a, i] * Om[a, j]
             TS = IGO @ S
-            GS = np.empty((n, m))  # Gamma Sigma
-            for i in range(n):
+            GS = np.empty((npar, m))  # Gamma Sigma
+            for i in range(npar):
                 for b in range(m):
                     t = 0.0
                     for a in range(m):
                         t += Gt[a, i] * Sig[a, b]
                     GS[i, b] = t
-            for i in range(n):
-                for j in range(n):
+            for i in range(npar):
+                for j in range(npar):
                     t = 0.0
-                    for k in range(n):
+                    for k in range(npar):
                         t += TS[i, k] * IGO[j, k]
                     g = 0.0
                     for b in range(m):
@@ -369,17 +407,17 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             _symmetrise(S_new)
             _clip_eig(S_new, s_min, s_max)
             # ---- theta += Gamma e ; x+ += Ups Gamma e
-            ge = np.empty(n)
-            for j in range(n):
+            ge = np.empty(npar)
+            for j in range(npar):
                 t = 0.0
                 for a in range(m):
                     t += Gt[a, j] * ev[a]
                     Gamma_out[j, rows[a]] = Gt[a, j]
                 ge[j] = t
-                th_new[j] = min(max(th[j] + t, th_lo), th_hi)
+                th_new[j] = min(max(th[j] + t, th_lo[j]), th_hi[j])
             for i in range(NX):
                 t = 0.0
-                for j in range(n):
+                for j in range(npar):
                     t += Ups_new[i, j] * ge[j]
                 x_new[i] += t
         else:
@@ -396,7 +434,7 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             return 3
     if not (tr < p_max_trace):
         return 3
-    for j in range(n):
+    for j in range(npar):
         if not math.isfinite(th_new[j]) or not (S_new[j, j] > 0.0) or not math.isfinite(S_new[j, j]):
             return 3
     return status
@@ -426,7 +464,20 @@ class AEKF:
         self.Q = np.diag(np.asarray(cfg.q_diag, float))
         self.R_diag = np.asarray(cfg.r_diag, float)
         self._A = np.ascontiguousarray(model.A, dtype=float)
-        self._p = np.ascontiguousarray(model.params, dtype=float)
+        self._p = np.zeros(9)  # the model's parameters; [6:9] the disturbance (the kernel writes it)
+        self._p[:len(model.params)] = model.params
+        dc = cfg.disturbance
+        self.n_dist = 3 if (dc.enabled and self.adaptive) else 0
+        self._d_scale = float(dc.scale_mps2)
+        npar = model.n_motors + self.n_dist
+        self._lo = np.full(npar, float(cfg.theta_internal[0]))
+        self._hi = np.full(npar, float(cfg.theta_internal[1]))
+        self._lo[model.n_motors:] = -dc.max_mps2 / dc.scale_mps2
+        self._hi[model.n_motors:] = dc.max_mps2 / dc.scale_mps2
+        self._delay = int(cfg.measurement_delay_steps)
+        self._lead = int(cfg.command_delay_steps)
+        tau = cfg.motor_time_constant_s
+        self._alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-model.dt / tau)
         self._dt = float(model.dt)
         self._lam = float(cfg.forgetting)
         self._clip_lo, self._clip_hi = map(float, cfg.clip)
@@ -434,14 +485,14 @@ class AEKF:
         n = self.n
         # Two buffer sets, swapped after an accepted step (no copies on the hot path).
         self._buf = [
-            dict(x=np.zeros(NX), th=np.zeros(n), P=np.eye(NX), S=np.eye(n), Ups=np.zeros((NX, n)))
+            dict(x=np.zeros(NX), th=np.zeros(npar), P=np.eye(NX), S=np.eye(npar), Ups=np.zeros((NX, npar)))
             for _ in range(2)]
         self.x_prior = np.zeros(NX)
         self.P_prior = np.eye(NX)
         self.innovation = np.full(NY, np.nan)
         self.innovation_cov = np.full((NY, NY), np.nan)
         self.K = np.zeros((NX, NY))
-        self.Gamma = np.zeros((n, NY))
+        self.Gamma = np.zeros((npar, NY))
         self.used = np.zeros(NY, dtype=bool)
         self._use = np.zeros(NY, dtype=np.bool_)
         self.reset(np.zeros(NX))
@@ -462,12 +513,20 @@ class AEKF:
     @property
     def theta_internal(self) -> np.ndarray:
         """The unclipped internal estimate (box ``cfg.theta_internal``)."""
-        return self._buf[0]["th"]
+        return self._buf[0]["th"][:self.n]
 
     @property
     def theta(self) -> np.ndarray:
         """Fault estimate for the controller, clipped to ``cfg.clip`` ([0, 1])."""
-        return np.clip(self._buf[0]["th"], self._clip_lo, self._clip_hi)
+        return np.clip(self._buf[0]["th"][:self.n], self._clip_lo, self._clip_hi)
+
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """The estimated external acceleration [m/s^2], world frame z up (None when not estimated);
+        times the believed mass it is the force."""
+        if not self.n_dist:
+            return None
+        return self._d_scale * self._buf[0]["th"][self.n:]
 
     @property
     def S(self) -> np.ndarray:
@@ -495,10 +554,14 @@ class AEKF:
             th0 = np.zeros(self.n) if theta0 is None else th0
         b = self._buf[0]
         b["x"][:] = x0
-        b["th"][:] = th0
+        b["th"][:] = 0.0
+        b["th"][:self.n] = th0
         b["P"][:, :] = np.diag(np.asarray(cfg.p0_diag, float))
-        b["S"][:, :] = cfg.s0 * np.eye(self.n)
+        b["S"][:, :] = cfg.s0 * np.eye(len(b["th"]))
         b["Ups"][:, :] = 0.0
+        self._x_out = x0.copy()  # the estimate handed out (predicted over the latency)
+        self._u_hist = [self.model.hover_thrust()] * (self._delay + 1)  # commands, oldest first
+        self._u_eff = self.model.hover_thrust()  # thrust after the assumed motor lag
         self.x_prior[:] = x0
         self.P_prior[:, :] = b["P"]
         self._u_last = self.model.hover_thrust()
@@ -522,9 +585,12 @@ class AEKF:
         if not self.adaptive:
             return
         b = self._buf[0]
-        b["th"][:] = np.clip(th, self._th_lo, self._th_hi)
-        b["Ups"][:, :] = 0.0
-        b["S"][:, :] = self.cfg.s0 * np.eye(self.n)
+        n = self.n
+        b["th"][:n] = np.clip(th, self._th_lo, self._th_hi)
+        b["Ups"][:, :n] = 0.0
+        b["S"][:n, :] = 0.0  # the motor block restarts; the disturbance keeps its own
+        b["S"][:, :n] = 0.0
+        b["S"][:n, :n] = self.cfg.s0 * np.eye(n)
 
     # -- the step -------------------------------------------------------------------
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,
@@ -538,7 +604,7 @@ class AEKF:
         """
         if not self._healthy:
             self.status = Status.DIVERGED
-            return self.x.copy(), self.theta
+            return self._x_out.copy(), self.theta
         y = np.asarray(y, dtype=float)
         u = np.asarray(u, dtype=float)
         if y.shape != (NY,):
@@ -564,14 +630,20 @@ class AEKF:
             self.n_bad_input += 1
         else:
             self._u_last = u.copy()
+        # the thrust that acted: the command through the assumed motor lag
+        self._u_eff = self._u_eff + self._alpha * (u - self._u_eff)
+        hist = self._u_hist
+        hist.append(self._u_eff.copy())
+        del hist[0]
+        u = hist[0]  # with a measurement delay the filter runs that many steps behind
         cur, new = self._buf
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
-                          self.cfg.s_max, self._th_lo, self._th_hi, self.cfg.wrap_yaw,
+                          self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
                           self.cfg.p_max_trace,
                           new["x"], new["th"], new["P"], new["S"], new["Ups"],
                           self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
-                          self.K, self.Gamma)
+                          self.K, self.Gamma, self._d_scale)
         self.k += 1
         self.n_rejected_rows += int(NY - use.sum())
         self.used = use.copy()
@@ -581,7 +653,28 @@ class AEKF:
         else:
             self._buf.reverse()
             self.status = Status.BAD_INPUT if bad_u else Status(st)
-        return self.x.copy(), self.theta
+            self._x_out = self._predict_out()
+        return self._x_out.copy(), self.theta
+
+    def _predict_out(self) -> np.ndarray:
+        """The filter's estimate (at the measurement's time) predicted over the latency: the
+        measurement delay with the thrusts that acted since, then the command delay with the
+        newest (the command in flight); the estimate itself without latency."""
+        k = self._delay + self._lead
+        x = self.x
+        if k == 0:
+            return x.copy()
+        b = self._buf[0]
+        th = np.clip(b["th"][:self.n], self._clip_lo, self._clip_hi)
+        w = np.empty(4)
+        out = np.empty(NX)
+        x = x.copy()
+        for j in range(k):
+            u = self._u_hist[min(1 + j, self._delay)]
+            np.dot(self._A, (1.0 - th) * u, out=w)
+            euler_step(x, w, self._p, self._dt, out)
+            x, out = out, x
+        return x
 
 
 class EKF(AEKF):

@@ -179,8 +179,12 @@ def dyn_consts(p):
     kernels multiply instead of divide."""
     m, g, jxx, jyy, jzz = p[0], p[1], p[2], p[3], p[4]
     kd = p[5] / m if p.shape[0] > 5 else 0.0
+    # p[6:9] (optional): an external acceleration [m/s^2] in the world frame (z up), the
+    # estimator's disturbance (wind, drag, a mass the model does not know); constant in the state,
+    # so no Jacobian or adjoint changes
+    dx, dy, dz = (p[6], p[7], p[8]) if p.shape[0] > 8 else (0.0, 0.0, 0.0)
     return (1.0 / m, g, 1.0 / jxx, 1.0 / jyy, 1.0 / jzz, (jyy - jzz) / jxx, (jzz - jxx) / jyy,
-            (jxx - jyy) / jzz, kd)
+            (jxx - jyy) / jzz, kd, dx, dy, dz)
 
 
 @njit(cache=True)
@@ -202,9 +206,10 @@ def lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c):
 
 @njit(cache=True)
 def lin_acc_drag(sphi, cphi, sth, cth, spsi, cpsi, T, vx, vy, vz, c):
-    """:func:`lin_acc` with the linear drag -kv v / m of velocity (vx, vy, vz) (c[8] = kv / m)."""
+    """:func:`lin_acc` with the linear drag -kv v / m of velocity (vx, vy, vz) (c[8] = kv / m) and
+    the external acceleration c[9:12]."""
     ax, ay, az = lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c)
-    return ax - c[8] * vx, ay - c[8] * vy, az - c[8] * vz
+    return ax - c[8] * vx + c[9], ay - c[8] * vy + c[10], az - c[8] * vz + c[11]
 
 
 @njit(cache=True)

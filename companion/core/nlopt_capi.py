@@ -124,7 +124,7 @@ def objective(nv, xp, gp, dp):
                          _seg(dp, D, BEST_Z, nz), _seg(dp, D, STATS, 2), nc,
                          _seg(dp, D, X0, 12), _seg(dp, D, U_PREV, n),
                          _seg(dp, D, OMT, n), _seg2(dp, D, REF, npred, 4),
-                         _seg(dp, D, P, 6), _seg2(dp, D, A, 4, n), D[6],
+                         _seg(dp, D, P, 9), _seg2(dp, D, A, 4, n), D[6],
                          _seg(dp, D, Q, 4), D[7], D[8], _seg(dp, D, SB, 5), D[9], D[10],
                          D[11], D[5] != 0.0, _seg2(dp, D, WN, n, n), _seg2(dp, D, X, npred + 1, 12),
                          _seg2(dp, D, W, nc, 4))
@@ -184,7 +184,7 @@ class SlsqpEpigraph:
         self._lib = _lib()
         self.nv = nz + 1
         self.m = 2 * nz + n
-        sizes = {"x0": 12, "u_prev": n, "omt": n, "ref": npred * 4, "p": 6, "A": 4 * n, "q": 4, "sb": 5,
+        sizes = {"x0": 12, "u_prev": n, "omt": n, "ref": npred * 4, "p": 9, "A": 4 * n, "q": 4, "sb": 5,
                  "M": nz * nz, "z0": nz, "lb": nz, "ub": nz, "h": 2 * nz, "zbuf": self.nv, "g": nz,
                  "best_z": nz, "stats": 2, "X": (npred + 1) * 12, "W": nc * 4, "cgrad": self.m * self.nv,
                  "Wn": n * n}

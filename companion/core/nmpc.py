@@ -385,6 +385,7 @@ class NMPC:
         self._W = np.empty((c.horizon_nc, 4))
         self._g = np.empty(self.nz)
         self._Wn = np.zeros((self.n, self.n))
+        self._pd = np.zeros(9)  # parameters + disturbance (_params)
         self.lb = np.full(self.nz, m.u_min)
         self.ub = np.full(self.nz, m.u_max)
         self._z = np.tile(m.hover_thrust(), c.horizon_nc)
@@ -415,6 +416,15 @@ class NMPC:
     def __setstate__(self, state):
         self.__dict__.update(state)
 
+    def _params(self, disturbance) -> np.ndarray:
+        """The model's parameters with the disturbance acceleration in entries 6..8
+        (:func:`companion.core.model.dyn_consts`); zero when none is given or it is not finite."""
+        pd = self._pd
+        pd[:len(self.model.params)] = self.model.params
+        d = None if disturbance is None else np.asarray(disturbance, float)
+        pd[6:9] = d if d is not None and d.shape == (3,) and np.all(np.isfinite(d)) else 0.0
+        return pd
+
     def _c_problem(self):
         """The :class:`companion.core.nlopt_capi.SlsqpEpigraph` of this controller."""
         if self._capi is None:
@@ -425,7 +435,8 @@ class NMPC:
                 self.nz, c.horizon_nc, self.n, c.horizon_np, horizon_soft=c.state_constraint == "horizon",
                 dt=m.dt, r=c.r_rate, rho=c.rho, du_step=self.du_step, w_s=c.w_state_soft, w_c=c.w_rate_soft,
                 ftol_rel=c.ftol_rel, xtol_rel=c.xtol_rel, max_eval=c.max_eval)
-            for name, val in (("p", m.params), ("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb),
+            P.v["p"][:len(m.params)] = m.params  # [6:9]: the disturbance, written per solve
+            for name, val in (("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb),
                               ("ub", self.ub)):
                 P.v[name][...] = val
             self._capi = P
@@ -498,8 +509,13 @@ class NMPC:
         return self.model.hover_thrust(theta)
 
     # ------------------------------------------------------------------ solve
-    def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None) -> NMPCResult:
+    def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None,
+              disturbance=None) -> NMPCResult:
         """One SLSQP solve from the shifted previous solution.
+
+        ``disturbance`` (3,): an external acceleration [m/s^2] in the world frame (z up) held along
+        the horizon (the estimator's disturbance: wind, drag, a mass error), so the plan cancels it
+        and a steady one leaves no steady position error; None or non-finite: none.
 
         Never raises on bad numbers and never returns a non-finite or out-of-range ``u``: invalid
         inputs or a failed solve give the fallback (hover trim corrected by ``theta``).
@@ -522,7 +538,7 @@ class NMPC:
         if bad:
             names = [nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference")) if bad >> bit & 1]
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
-        params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
+        params, A, dt, q, sb = self._params(disturbance), self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
         Wn = self._null_weight(theta)
         X, W = self._X, self._W
@@ -561,6 +577,7 @@ class NMPC:
             start = np.zeros(nz + 1)
             start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
             if self.nlopt_api == "c":
+                self._c_problem().v["p"][6:9] = params[6:9]
                 status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
             else:
                 h = np.concatenate([self.ub - z0, z0 - self.lb])

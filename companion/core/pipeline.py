@@ -294,7 +294,8 @@ class FTCPipeline:
     def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
-        res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms)
+        res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms,
+                              disturbance=getattr(self.estimator, "disturbance", None))
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)

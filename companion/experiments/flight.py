@@ -34,12 +34,37 @@ class FlightResult:
     config: dict
 
 
-def make_estimator(kind: str, model: Model, cfg=None):
-    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf)."""
+def make_estimator(kind: str, model: Model, cfg=None, plant: str | None = None):
+    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf).
+
+    On a rotor-level plant (``plant`` a preset, not ``paper``) the estimator is the offset-free
+    one: configs/estimator.yaml with :func:`offset_free` applied (disturbance estimated, the
+    preset's known sensor delay and believed motor lag compensated, onset isolation off)."""
     from companion.core.estimation import load_estimator_config, make_estimator as make
 
-    cfg = cfg or load_estimator_config(kind=kind)
+    cfg = cfg or load_estimator_config(kind=kind, **offset_free(plant, model.dt))
     return make(model, cfg), cfg
+
+
+def offset_free(plant: str | None, dt: float) -> dict:
+    """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
+    external acceleration estimated with the faults and fed to the NMPC's prediction, the
+    measurement delay and motor time constant the controller knows of the vehicle, and the onset
+    isolator off (it models the command as acting at once; with the 30 ms motor lag of the
+    realistic preset it isolated healthy motors and the vehicle flipped: docs/estimation.md). None
+    on ``paper`` (or no plant): the paper's figures fly the estimator as configured."""
+    from sim_bridge.plants import PAPER, known_latency
+
+    if plant is None or plant == PAPER:
+        return {}
+    from companion.core.estimation import load_estimator_config
+
+    delay_s, tau_s = known_latency(plant)
+    base = load_estimator_config()
+    return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
+            "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
+            "isolation": {**base.isolation.model_dump(), "enabled": False}}
+
 
 
 def make_detector(kind: str):
@@ -94,7 +119,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     x0 = initial_state(scn, traj)
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
     plant = make_plant(plant_name, vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
-    est, est_cfg = make_estimator(estimator, model)
+    est, est_cfg = make_estimator(estimator, model, plant=plant_name)
     solver = make_controller(controller_kind, model, controller, cascade)
     pipe = FTCPipeline(model, solver, traj, est, make_detector(anomaly),
                        r_nominal=np.array(est_cfg.r_diag))

@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import dump
-from companion.experiments.campaigns import RULE, _list, _record_config, flight_task, max_tolerated, recovered
+from companion.experiments.campaigns import (RULE, _list, _record_config, flight_task, max_tolerated, plant_of,
+                                            recovered)
 from companion.experiments.controllers import CONTROLLER_KINDS
 from companion.experiments.runner import run_tasks
 
