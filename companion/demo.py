@@ -27,6 +27,9 @@ def register(sub) -> None:
     d.add_argument("--duration", type=float, default=80.0,
                    help="mission length [s] (default 80: all three fault steps of eq. 15; the scenario has 100)")
     d.add_argument("--output", choices=["motors", "rates"], default="motors")
+    d.add_argument("--plant", default="realistic",
+                   help="what sim-bridge flies: realistic (default: drag, wind, mass and thrust error, motor lag, "
+                        "sensor bias and delay), matched, paper (the controller's own equations) or a preset file")
     d.add_argument("--in-process", action="store_true", help="the in-process loop (no MAVLink), true state fed back")
     d.set_defaults(func=main)
 
@@ -42,7 +45,7 @@ def _in_process(args) -> int:
     from companion.experiments.flight import fly, save_flight
 
     scn = load_scenario("lemniscate")
-    res = fly(scn)
+    res = fly(scn, plant=args.plant)
     out = save_flight(res, Path(args.out))
     s = res.summary
     print(f"lemniscate {s['duration_s']:.0f} s, NMPC preset '{s['controller']}', true state fed back (in-process)")
@@ -102,6 +105,7 @@ def _live(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     scn = load_scenario(args.scenario)
+    scn = scn.model_copy(update={"plant": scn.plant.model_copy(update={"preset": args.plant})})
     port = free_udp_port()
     base = load_companion_config()
     seq = base.sequence.model_dump() | {"duration_s": min(args.duration, scn.duration_s)}
@@ -113,11 +117,12 @@ def _live(args) -> int:
 
     old = signal.signal(signal.SIGTERM, on_term)
     gt_path = out / "ground_truth.csv"
-    print(f"demo: sim-bridge (lockstep, scenario {scn.name}) <-UDP 127.0.0.1:{port}-> companion "
+    print(f"demo: sim-bridge (lockstep, scenario {scn.name}, plant {args.plant}) <-UDP 127.0.0.1:{port}-> companion "
           f"(output {args.output}), mission {seq['duration_s']:.0f} s; logs in {out}", flush=True)
     try:
         with SimProcess(f"udpout:127.0.0.1:{port}", f"{scn.name}.yaml", ground_truth=gt_path,
-                        log_path=out / "sim-bridge.log", extra=["--tlog", str(out / "sim.tlog")]):
+                        log_path=out / "sim-bridge.log",
+                        extra=["--tlog", str(out / "sim.tlog"), "--plant", args.plant]):
             comp = Companion(cfg, scn, out)
             end = comp.run()
     finally:

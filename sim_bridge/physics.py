@@ -81,6 +81,8 @@ class Plant:
     def theta(self) -> np.ndarray:
         return self.faults(self.t)
 
+    theta_effective = theta  # the controller's own equations: the injected loss is the loss
+
     def step(self, u_cmd: np.ndarray, dt: float) -> np.ndarray:
         """Hold the motor commands for dt seconds. Commands are clipped to the motor range."""
         u = np.asarray(u_cmd, dtype=float)

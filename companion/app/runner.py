@@ -171,7 +171,7 @@ class Companion:
         self.ctrl = controller or load_controller(scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
-        est, self.est_cfg = make_estimator(self.est_kind, self.model)
+        est, self.est_cfg = make_estimator(self.est_kind, self.model, plant=scenario.plant.preset)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         if inject_nan_at is not None:
             est = _NanAfter(est, inject_nan_at, lambda: self.t)

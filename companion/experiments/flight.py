@@ -139,13 +139,13 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     for k in range(n):
         t = k * dt
         y = plant.measure()
-        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta, budget_ms=budget)
+        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta_effective, budget_ms=budget)
         rec["t"][k] = t
         rec["x"][k] = plant.state
         rec["x_hat"][k] = out.x_hat
         rec["ref"][k] = traj.sample(t)
         rec["u"][k] = out.u
-        rec["theta"][k] = plant.theta
+        rec["theta"][k] = plant.theta_effective  # the loss relative to the controller's belief
         rec["theta_hat"][k] = out.theta_hat
         rec["y"][k] = y
         rec["flags"][k] = out.flags

@@ -136,6 +136,16 @@ class Plant:
     def theta(self) -> np.ndarray:
         return self.faults(self.t)
 
+    @property
+    def theta_effective(self) -> np.ndarray:
+        """Each motor's loss of thrust relative to what the controller believes, the truth a fault
+        estimate is scored against: 1 - (1 - theta) k_T,true / k_T,believed (the vehicle's
+        ``mismatch.thrust_coefficient``). A thrust-coefficient mismatch is a uniform loss of
+        effectiveness at every command, the same physics as a fault; equal to ``theta`` on a
+        matched vehicle. (For a ``speed_limit`` fault, the loss at full command.)"""
+        f = self.setup.vehicle.mismatch.thrust_coefficient
+        return 1.0 - (1.0 - self.theta) * f
+
     def _apply_fault(self) -> None:
         th = self.faults(self.t)
         if not np.array_equal(th, self._theta_applied):
