@@ -96,6 +96,12 @@ class DisturbanceConfig(_Frozen):
     # from a uniform fault
     scale_mps2: PosFloat = 10.0
     max_mps2: PosFloat = 5.0  # bound of each axis
+    # the motor faults are held (only the disturbance adapts) for this long after a reset: the
+    # take-over transient of a vehicle that is not its model (mass, wind) is a disturbance
+    fault_warmup_s: NonNegFloat = 1.0
+    # the disturbance handed to the NMPC is the estimate through a first-order low-pass of this time
+    # constant [s] (0: raw): the raw estimate swings by several m/s^2 in a take-over transient
+    output_time_constant_s: NonNegFloat = 0.5
 
 
 class EstimatorConfig(_Frozen):
@@ -476,6 +482,8 @@ class AEKF:
         self._hi[model.n_motors:] = dc.max_mps2 / dc.scale_mps2
         self._delay = int(cfg.measurement_delay_steps)
         self._lead = int(cfg.command_delay_steps)
+        td = dc.output_time_constant_s
+        self._d_alpha = 1.0 if td <= 0 else 1.0 - math.exp(-model.dt / td)
         tau = cfg.motor_time_constant_s
         self._alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-model.dt / tau)
         self._dt = float(model.dt)
@@ -526,6 +534,13 @@ class AEKF:
         times the believed mass it is the force."""
         if not self.n_dist:
             return None
+        return self._d_out.copy()
+
+    @property
+    def disturbance_raw(self) -> np.ndarray | None:
+        """The adaptive law's own disturbance estimate [m/s^2] (before the output low-pass)."""
+        if not self.n_dist:
+            return None
         return self._d_scale * self._buf[0]["th"][self.n:]
 
     @property
@@ -562,6 +577,8 @@ class AEKF:
         self._x_out = x0.copy()  # the estimate handed out (predicted over the latency)
         self._u_hist = [self.model.hover_thrust()] * (self._delay + 1)  # commands, oldest first
         self._u_eff = self.model.hover_thrust()  # thrust after the assumed motor lag
+        self._warm_steps = int(round(cfg.disturbance.fault_warmup_s / self.model.dt)) if self.n_dist else 0
+        self._d_out = np.zeros(3)
         self.x_prior[:] = x0
         self.P_prior[:, :] = b["P"]
         self._u_last = self.model.hover_thrust()
@@ -637,6 +654,8 @@ class AEKF:
         del hist[0]
         u = hist[0]  # with a measurement delay the filter runs that many steps behind
         cur, new = self._buf
+        if self.n_dist and self._warm_steps:
+            self._hold_faults(cur)
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
                           self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
@@ -654,7 +673,21 @@ class AEKF:
             self._buf.reverse()
             self.status = Status.BAD_INPUT if bad_u else Status(st)
             self._x_out = self._predict_out()
+            if self.n_dist:
+                self._d_out += self._d_alpha * (self.disturbance_raw - self._d_out)
         return self._x_out.copy(), self.theta
+
+    def _hold_faults(self, b) -> None:
+        """During the fault warm-up: the motor block of S at s_min (the law leaves theta where it
+        is, the disturbance adapts); at its end S's motor block restarts at s0."""
+        n = self.n
+        self._warm_steps -= 1
+        s = self.cfg.s_min if self._warm_steps > 0 else self.cfg.s0
+        b["S"][:n, :] = 0.0
+        b["S"][:, :n] = 0.0
+        b["S"][:n, :n] = s * np.eye(n)
+        if self._warm_steps == 0:
+            b["Ups"][:, :n] = 0.0
 
     def _predict_out(self) -> np.ndarray:
         """The filter's estimate (at the measurement's time) predicted over the latency: the
