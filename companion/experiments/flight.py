@@ -184,6 +184,7 @@ def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None 
         "crashed": bool(crashed),
         "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(a["x"][:, [0, 2]])))) if len(t) else math.nan,
         "final_error_m": float(np.mean(dist[last])) if len(t) else math.nan,
+        "mean_error_after_2s_m": float(np.mean(dist[t >= 2.0])) if np.any(t >= 2.0) else math.nan,
         "solve_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
                      "max": float(np.max(solve))},
         "wall_s": float(wall),
