@@ -134,6 +134,9 @@ class NMPCConfig(_Frozen):
     nlopt_api: Literal["c", "python"] = Field(
         "c", description="drive NLopt through its C API with compiled callbacks (c) or its Python API")
     excitation: ExcitationConfig = ExcitationConfig()
+    q_psi_rotor_lost: NonNegFloat = Field(
+        0.0, description="yaw tracking weight once a rotor is declared lost: a hexacopter on the rotors left "
+        "cannot hold yaw and attitude together, so yaw is given up (0) or only weakly asked for")
     max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6

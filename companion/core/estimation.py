@@ -83,6 +83,12 @@ class IsolationConfig(_Frozen):
     holdoff_s: NonNegFloat = 0.5
     warmup_s: NonNegFloat = 1.0
     spike_sigmas: PosFloat = 10.0
+    stopped_theta: float = Field(0.75, gt=0.0, le=1.0, description=(
+        "an isolation at or above this loss is a stopped rotor: the pipeline declares it lost, pins its "
+        "command and gives up yaw"))
+    stopped_confirm_s: NonNegFloat = Field(0.05, description=(
+        "the adaptive law's estimate of a motor held at or above stopped_theta this long also declares it "
+        "lost (a loss first isolated at a lower level, while the onset window still held healthy samples)"))
 
 
 class EstimatorConfig(_Frozen):

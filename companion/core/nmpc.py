@@ -393,6 +393,7 @@ class NMPC:
         self._pre = None
         self._pre_theta = np.zeros(self.n)
         self._capi = None  # nlopt_capi.SlsqpEpigraph, built at the first solve (not copied)
+        self.lost = np.zeros(self.n, dtype=bool)  # rotors declared lost (set_lost)
         self.n_bound_resolves = 0  # C API: solves repeated with the thrust-bound rows
         self.nlopt_api = "python"
         if c.nlopt_api == "c" and c.precondition:
@@ -431,9 +432,28 @@ class NMPC:
             self._capi = P
         return self._capi
 
+    def set_lost(self, lost) -> None:
+        """Reconfigure for the rotors ``lost`` (bool per motor): their thrusts pinned at the lower
+        bound, and yaw given up (its weight ``q_psi_rotor_lost``) while any rotor is lost, since a
+        hexacopter with alternating spins cannot hold yaw and attitude on the rotors left (the
+        remaining allocation couples yaw to roll or pitch: docs/rotor_loss.md). All False restores
+        the configured problem."""
+        lost = np.asarray(lost, dtype=bool)
+        if lost.shape != (self.n,):
+            raise ValueError(f"lost must be {self.n} booleans (one per motor), got shape {lost.shape}")
+        self.lost = lost.copy()
+        m = self.model
+        self.ub[:] = np.tile(np.where(lost, m.u_min, m.u_max), self.cfg.horizon_nc)
+        self.q[0] = self.cfg.q_psi_rotor_lost if lost.any() else self.cfg.q_tracking[0]
+        self._z = np.minimum(self._z, self.ub)
+        self._pre = None  # the Hessian changes with the yaw weight
+        if self._capi is not None:
+            self._capi.v["q"][...] = self.q
+            self._capi.v["ub"][...] = self.ub
+
     def reset(self, u0: np.ndarray | None = None) -> None:
         u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
-        self._z = np.tile(np.clip(u, self.model.u_min, self.model.u_max), self.cfg.horizon_nc)
+        self._z = np.minimum(np.tile(np.clip(u, self.model.u_min, self.model.u_max), self.cfg.horizon_nc), self.ub)
 
     # ------------------------------------------------------------------ cost evaluation
     def cost(self, z, x0, u_prev, theta, ref, grad=None) -> float:
@@ -495,6 +515,9 @@ class NMPC:
         return self._pre
 
     def fallback(self, theta) -> np.ndarray:
+        if self.lost.any():  # the hover allocation on the rotors left
+            th = np.where(self.lost, 1.0, np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 0.95))
+            return np.where(self.lost, self.model.u_min, self.model.hover_allocation(th)[0])
         return self.model.hover_thrust(theta)
 
     # ------------------------------------------------------------------ solve
@@ -522,6 +545,8 @@ class NMPC:
         if bad:
             names = [nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference")) if bad >> bit & 1]
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
+        if self.lost.any():  # the warm start inside the pinned bounds
+            z0 = np.minimum(z0, self.ub)
         params, A, dt, q, sb = self.model.params, self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
         Wn = self._null_weight(theta)

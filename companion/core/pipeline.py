@@ -25,7 +25,7 @@ import numpy as np
 from companion.core.isolation import Isolation, OnsetIsolator
 from companion.core.model import Model, NY
 from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
-from companion.core.trajectories import Trajectory
+from companion.core.trajectories import HoldThenLand, Trajectory
 
 
 MAX_GAP_STEPS = 200  # observe() predicts through at most this many steps (the command log holds 256)
@@ -86,6 +86,21 @@ class PassThrough:
         return flags, r_diag
 
 
+@dataclass(frozen=True)
+class RotorLossPolicy:
+    """What the pipeline does once a rotor is declared lost (a stopped rotor isolated at onset, see
+    :mod:`companion.core.isolation`): the NMPC flies on the rotors left with yaw given up
+    (:meth:`companion.core.nmpc.NMPC.set_lost`) and, with ``hold``, the reference becomes a hold
+    of the position estimated at the detection (a mission is not flown on five rotors), the
+    landing commanded ``land_after_s`` later (None: when :meth:`FTCPipeline.land` is called)
+    at ``land_speed_mps`` down to ``z_ground``."""
+
+    hold: bool = True
+    land_after_s: float | None = 5.0
+    land_speed_mps: float = 0.5
+    z_ground: float = 0.0
+
+
 @dataclass
 class StepOutput:
     u: np.ndarray
@@ -104,6 +119,7 @@ class FTCPipeline:
     estimator: Estimator | None = None  # None: the caller passes the true state (``truth`` runs)
     detector: Detector = field(default_factory=PassThrough)
     r_nominal: np.ndarray | None = None
+    rotor_loss: RotorLossPolicy = field(default_factory=RotorLossPolicy)
 
     def __post_init__(self):
         n = self.model.n_motors
@@ -125,6 +141,13 @@ class FTCPipeline:
         self.isolator = OnsetIsolator(self.model, iso, np.sqrt(self.r_nominal[[1, 3]])) if (iso is not None and iso.enabled
                                                            and getattr(self.estimator, "adaptive", False)) else None
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
+        self.lost = np.zeros(n, dtype=bool)  # rotors declared lost
+        self.rotor_losses: list[tuple[float, int]] = []  # (time, motor index) of each declaration
+        self._trajectory0 = self.trajectory
+        iso_cfg = getattr(self.isolator, "cfg", None)
+        self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
+        self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
+        self._stopped_count = np.zeros(n, dtype=np.int64)
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
@@ -160,6 +183,12 @@ class FTCPipeline:
         if self.isolator is not None:
             self.isolator.reset(warmup=True)
             self.isolations.clear()
+        self.lost[:] = False
+        self._stopped_count[:] = 0
+        self.rotor_losses.clear()
+        self.trajectory = self._trajectory0
+        if hasattr(self.nmpc, "set_lost"):
+            self.nmpc.set_lost(self.lost)
 
     # ------------------------------------------------------------------ asynchronous measurements
     def _u_at(self, t: float) -> np.ndarray:
@@ -207,6 +236,18 @@ class FTCPipeline:
         self.flags = flags
         return True
 
+    def _confirm_stopped(self, t: float) -> None:
+        """A motor whose estimated loss has stayed at or above ``stopped_theta`` for
+        ``stopped_confirm_s`` is declared lost (the adaptive law finishing what an onset isolation
+        at a lower level started)."""
+        if self.isolator is None:
+            return
+        hi = (self.theta_hat >= self.stopped_theta) & ~self.lost
+        self._stopped_count = np.where(hi, self._stopped_count + 1, 0)
+        ready = np.flatnonzero(self._stopped_count >= self._confirm_steps)
+        if ready.size:
+            self.declare_lost(t, ready)
+
     def _isolate(self, t: float, y: np.ndarray, x_prev: np.ndarray, u: np.ndarray) -> None:
         """The onset isolator on this step's raw rates (missing rows break its window; spikes are its
         own check, since the detector also flags the onset of a real fault); a
@@ -215,12 +256,46 @@ class FTCPipeline:
             return
         iso = self.isolator.step(y, x_prev, u, self.theta_hat)
         if iso is None:
+            self._confirm_stopped(t)
             return
         th = iso.theta0.copy()
         th[iso.motor] = iso.theta_after
+        th[self.lost] = 1.0
         self.estimator.seed_fault(th)
         self.theta_hat = np.clip(th, 0.0, 1.0)
         self.isolations.append((t, iso))
+        if iso.theta_after >= self.stopped_theta:
+            self.declare_lost(t, [iso.motor])
+
+    def declare_lost(self, t: float, motors) -> None:
+        """Rotors ``motors`` (0-based) are lost from time t: their fault is 1 for the estimator
+        and the NMPC, their commands pinned at the lower bound, yaw given up, and the reference
+        switched by :attr:`rotor_loss` (the first loss only)."""
+        new = [int(m) for m in motors if not self.lost[int(m)]]
+        if not new:
+            return
+        self.lost[new] = True
+        self.rotor_losses.extend((t, m) for m in new)
+        th = np.where(self.lost, 1.0, np.nan_to_num(self.theta_hat, nan=0.0))
+        if self.estimator is not None:
+            self.estimator.seed_fault(th)
+        self.theta_hat = th
+        if hasattr(self.nmpc, "set_lost"):
+            self.nmpc.set_lost(self.lost)
+        pol = self.rotor_loss
+        if pol.hold and not isinstance(self.trajectory, HoldThenLand):
+            x = self.x_hat
+            self.trajectory = HoldThenLand(self.trajectory, t, [x[4], x[6], x[8], x[10]], pol.land_speed_mps,
+                                           pol.z_ground)
+            if pol.land_after_s is not None:
+                self.trajectory.land(t + pol.land_after_s)
+
+    def land(self, t: float) -> bool:
+        """Command the landing of a rotor-loss hold at time t; False when there is no such hold."""
+        if isinstance(self.trajectory, HoldThenLand):
+            self.trajectory.land(t)
+            return True
+        return False
 
     def predicted_state(self, t: float) -> np.ndarray:
         """The estimate predicted from its time to t with the model, the fault estimate and the
@@ -255,6 +330,9 @@ class FTCPipeline:
                 raise ValueError("a pipeline without an estimator needs x_true (truth run)")
             self.x_hat = np.asarray(x_true, float)
             self.theta_hat = np.zeros(self.model.n_motors) if theta_true is None else np.asarray(theta_true, float)
+            stopped = np.flatnonzero((self.theta_hat >= 0.99) & ~self.lost)
+            if stopped.size:  # the true fault: a stopped rotor is known at once
+                self.declare_lost(t, stopped)
         else:
             y = np.asarray(y, float)
             flags, r_diag = self.detector.screen(y, self.r_nominal)
@@ -273,10 +351,11 @@ class FTCPipeline:
     #: flies the best it can within the bounds).
     ALERTS = {"theta_out_of_range": "fault estimate outside [0, 1] (clipped)",
               "theta_nonfinite": "fault estimate not finite: fallback thrusts",
-              "no_hover_margin": "the estimated motor faults leave no thrust that can hover"}
+              "no_hover_margin": "the estimated motor faults leave no thrust that can hover",
+              "rotor_lost": "a rotor is lost: flying on the rest, yaw given up"}
 
     def _alerts(self) -> tuple[str, ...]:
-        out = []
+        out = ["rotor_lost"] if self.lost.any() else []
         th_int = getattr(self.estimator, "theta_internal", None)
         if th_int is not None and np.all(np.isfinite(th_int)) and (th_int.min() < -0.05 or th_int.max() > 1.05):
             out.append("theta_out_of_range")
@@ -294,13 +373,21 @@ class FTCPipeline:
     def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
+        if self.lost.any():  # yaw given up: asked only not to move from where it is
+            ref = np.array(ref, float)
+            ref[:, 0] = x0[4]
         res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms)
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
         move = u
-        if res.usable:
+        if res.usable and not self.lost.any():
+            # no excitation on five rotors: the opposite rotor sits at its lower bound, so a clipped
+            # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s)
             u = np.clip(u + self.excite(t, self.theta_hat), self.model.u_min, self.model.u_max)
+        if self.lost.any():
+            u = np.where(self.lost, self.model.u_min, u)
+            move = np.where(self.lost, self.model.u_min, move)
         # What the motors get is what the estimator is told. The reference of the NMPC's
         # input-rate terms is the applied command (``rate_reference: applied``; measured: the
         # NMPC's own move instead halved the excitation reaching the estimator, settled errors
@@ -315,4 +402,4 @@ class FTCPipeline:
         return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts())
 
 
-__all__ = ["FTCPipeline", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]
+__all__ = ["FTCPipeline", "RotorLossPolicy", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]

@@ -60,6 +60,42 @@ class Waypoints(Trajectory):
         return np.stack([np.interp(t, self.t, self.p[:, k]) for k in range(4)], axis=-1)
 
 
+class HoldThenLand(Trajectory):
+    """The reference after a rotor is lost: hold ``point`` [psi, x, y, z] from t0; from ``t_land``
+    (None: not yet commanded, see :meth:`land`) straight down at ``speed`` to ``z_ground``; before
+    t0 the reference it replaced."""
+
+    def __init__(self, before: Trajectory, t0: float, point, speed: float = 0.5, z_ground: float = 0.0):
+        if not speed > 0:
+            raise ValueError(f"landing speed must be positive, got {speed!r}")
+        self.before, self.t0 = before, float(t0)
+        self.point = np.asarray(point, float).copy()
+        self.speed, self.z_ground = float(speed), float(z_ground)
+        self.t_land: float | None = None
+
+    def land(self, t: float) -> None:
+        """Command the landing at time t (once; a later call keeps the first)."""
+        if self.t_land is None:
+            self.t_land = max(float(t), self.t0)
+
+    @property
+    def t_touchdown(self) -> float | None:
+        """When the reference reaches the ground (None until the landing is commanded)."""
+        if self.t_land is None:
+            return None
+        return self.t_land + max(0.0, self.point[3] - self.z_ground) / self.speed
+
+    def sample(self, t):
+        t = np.asarray(t, float)
+        out = np.broadcast_to(self.point, t.shape + (4,)).copy()
+        if self.t_land is not None:
+            out[..., 3] = np.maximum(self.point[3] - self.speed * np.maximum(t - self.t_land, 0.0), self.z_ground)
+        early = t < self.t0
+        if np.any(early):
+            out[early] = self.before.sample(t[early])
+        return out
+
+
 def make_trajectory(cfg) -> Trajectory:
     kinds = {"lemniscate": Lemniscate, "hover": Hover, "waypoints": Waypoints}
     return kinds[cfg.type](cfg)
