@@ -83,6 +83,21 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
     _campaign_args(ms)
 
+    rl = esub.add_parser("rotor-loss", help="a whole rotor (or an opposite pair) stops at 5 s: detection, "
+                                            "isolation, flight on the rest, landing")
+    rl.add_argument("--out", required=True)
+    rl.add_argument("--rotors", type=_ints, default=[1, 2, 3, 4, 5, 6], help="comma-separated rotors 1..6 (PX4 order)")
+    rl.add_argument("--pairs", action="store_true", help="also the opposite pairs 1+2, 3+4, 5+6 stopped together")
+    rl.add_argument("--reference", default="hover", choices=["hover", "lemniscate"])
+    rl.add_argument("--plant", default="matched", choices=["matched", "realistic"])
+    rl.add_argument("--trials", type=int, default=3, help="noise seeds per rotor (2000, 2001, ...)")
+    rl.add_argument("--healthy", type=float, default=0.0, metavar="S",
+                    help="also fly S seconds of healthy flights and count false declarations")
+    rl.add_argument("--estimator", default="aekf", choices=["aekf"], help="the estimator that names the rotor")
+    rl.add_argument("--anomaly", default="esn", choices=["none", "esn", "lpf"], help="detector in front of it")
+    rl.add_argument("--land-after", type=float, default=5.0, help="land this long after the detection [s]")
+    _campaign_args(rl)
+
     pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
     pl.add_argument("dir")
 
@@ -147,6 +162,22 @@ def _dispatch(args) -> int:
         print(json.dumps({"max_tolerated": {c: {e: {g: r["max_tolerated"] for g, r in v.items()}
                                                 for e, v in est.items()} for c, est in s["results"].items()}},
                          indent=2))
+        print(f"results in {args.out}")
+        return 0
+    if args.cmd == "experiment" and args.experiment == "rotor-loss":
+        from companion.experiments import rotor_loss
+
+        try:
+            s = rotor_loss.rotor_loss(args.out, rotors=args.rotors, pairs=args.pairs, reference=args.reference,
+                                      plant=args.plant, trials=args.trials, healthy_s=args.healthy,
+                                      estimator=args.estimator, anomaly=args.anomaly, land_after_s=args.land_after,
+                                      workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+        except ValueError as err:
+            if isinstance(err, ConfigError):
+                raise
+            print(f"companion experiment rotor-loss: error: {err}", file=sys.stderr)
+            return 2
+        print(json.dumps(s["aggregate"], indent=2))
         print(f"results in {args.out}")
         return 0
     if args.cmd == "experiment" and args.experiment in ("fault-sweep", "asymmetric"):

@@ -88,7 +88,8 @@ def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
     out = pipe.step(0.01, x_true=x, theta_true=np.full(6, 0.7))
     assert "no_hover_margin" in out.alerts
     assert np.all(np.isfinite(out.u)) and np.all((out.u >= 0) & (out.u <= 8))
-    assert pipe.step(0.02, x_true=x, theta_true=np.array([1.0, 0, 0, 0, 0, 0])).alerts == ()
+    # a stopped rotor (the true fault) is declared lost at once: it still hovers on the others
+    assert pipe.step(0.02, x_true=x, theta_true=np.array([1.0, 0, 0, 0, 0, 0])).alerts == ("rotor_lost",)
     out = pipe.step(0.03, x_true=x, theta_true=np.full(6, np.nan))
     assert "theta_nonfinite" in out.alerts and np.all(np.isfinite(out.u))
-    assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin"}
+    assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin", "rotor_lost"}

@@ -24,7 +24,7 @@ import numpy as np
 from companion.core.model import MEAS_NAMES, STATE_NAMES
 
 PHASE_CODES = {"ground": 0, "takeoff": 1, "settle": 2, "mission": 3, "land": 4, "landed": 5,
-               "hold": 6, "handed_back": 7}
+               "hold": 6, "handed_back": 7, "rotor_loss": 8}
 
 
 def columns(n_motors: int) -> list[str]:

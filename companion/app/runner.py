@@ -52,8 +52,8 @@ from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOIT
 from companion.config import NMPCConfig, ScenarioConfig, dump, load_controller, load_vehicle
 from companion.core.model import Model
 from companion.core.nmpc import NMPC
-from companion.core.pipeline import FTCPipeline
-from companion.core.trajectories import make_trajectory
+from companion.core.pipeline import FTCPipeline, RotorLossPolicy
+from companion.core.trajectories import HoldThenLand, make_trajectory
 from companion.security import Allowlist, LinkPolicy, load_key
 
 log = logging.getLogger("companion.app")
@@ -216,6 +216,7 @@ class Companion:
         self._fault_reported = np.zeros(self.n, bool)
         self._alerts_active: set[str] = set()
         self._isolations_reported = 0
+        self._losses_reported = 0
         self._last_anomaly_text = -math.inf
         self._last_report_ms = -math.inf
         self._last_hb = -math.inf
@@ -646,6 +647,9 @@ class Companion:
                                takeoff_speed_mps=s.takeoff_speed_mps, takeoff_min_s=s.takeoff_min_s,
                                settle_s=s.settle_s, land_speed_mps=s.land_speed_mps, land_below_m=s.land_below_m)
         self.pipe.trajectory = self.plan
+        # a rotor declared lost: hold on the rotors left, then land as the plan would
+        self.pipe.rotor_loss = RotorLossPolicy(hold=True, land_after_s=self.cfg.failsafe.rotor_loss_land_after_s,
+                                               land_speed_mps=s.land_speed_mps, z_ground=self.plan.z_final)
         x0 = x0.copy()
         x0[[7, 9, 11]] = 0.0  # on the ground
         self._ground_z = float(x0[10])  # the autopilot's local frame need not start at the ground
@@ -818,7 +822,7 @@ class Companion:
                 continue
             ok = np.isfinite(row)
             y[ok] = row[ok]
-            if ok[6] and self.plan is not None and self.plan.phase(t) == "mission":
+            if ok[6] and self.plan is not None and self._flight_phase(t) == "mission":
                 e = row[6:9] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
                 self._err2 += float(e @ e)
                 self._err_n += 1
@@ -827,9 +831,23 @@ class Companion:
             self.age_ms.add(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
         return y
 
+    def _flight_phase(self, t: float) -> str:
+        """The plan's phase, or the rotor-loss reference's once a rotor was declared lost."""
+        tr = self.pipe.trajectory
+        if isinstance(tr, HoldThenLand) and t >= tr.t0:
+            return tr.phase(t)
+        return self.plan.phase(t)
+
+    def _t_end(self) -> float:
+        """When the landing reference reaches its end (the rotor-loss landing's, if any)."""
+        tr = self.pipe.trajectory
+        if isinstance(tr, HoldThenLand) and tr.t_touchdown is not None:
+            return tr.t_touchdown
+        return self.plan.t_end
+
     def _landing_check(self, y) -> End | None:
         s = self.cfg.sequence
-        if self.plan.phase(self.t) not in ("land", "landed"):
+        if self._flight_phase(self.t) not in ("land", "landed"):
             return None
         z = self.meas.latest_state()
         h = None if z is None else z[10] - self._ground_z  # height over the takeoff point
@@ -838,13 +856,13 @@ class Companion:
         # below the ground), not moving vertically while the command stays well under the hover
         # thrust (PX4's EKF2 height can drift a metre over a SITL flight: the ground is then not
         # where the takeoff was, and PX4's land detector waits for the thrust to drop)
-        resting = (self.plan.phase(self.t) == "landed" and z is not None and abs(z[11]) < 0.3
+        resting = (self._flight_phase(self.t) == "landed" and z is not None and abs(z[11]) < 0.3
                    and float(np.mean(self.last_u)) < 0.85 * self.model.weight / self.n)
         on_ground = (low and abs(z[11]) < 0.3) or resting or (
             self.ap.landed_state == LANDED_ON_GROUND and h is not None and h < 0.3)  # and not in the air
         if not on_ground:
             self._landed_since = None
-            if self.t > self.plan.t_end + 15.0:
+            if self.t > self._t_end() + 15.0:
                 self.event("landing_timeout", "not on the ground 15 s after the landing reference ended: AUTO.LAND",
                            severity=SEV.MAV_SEVERITY_WARNING)
                 self._command_land(End.COMPLETED, self.last_u)
@@ -881,10 +899,18 @@ class Companion:
         self._alerts_active = set(out.alerts)
         if len(self.pipe.isolations) < self._isolations_reported:  # the pipeline was reset
             self._isolations_reported = 0
+        if len(self.pipe.rotor_losses) < self._losses_reported:
+            self._losses_reported = 0
         for t_iso, iso in self.pipe.isolations[self._isolations_reported:]:
             self.event("motor_isolated", f"motor {iso.motor + 1} loss isolated: {iso.theta_after:.2f}",
                        severity=SEV.MAV_SEVERITY_WARNING, motor=iso.motor + 1, theta=iso.theta_after, t_fault=t_iso)
         self._isolations_reported = len(self.pipe.isolations)
+        for t_loss, m in self.pipe.rotor_losses[self._losses_reported:]:
+            left = self.n - int(self.pipe.lost.sum())
+            self.event("rotor_lost", f"rotor {m + 1} lost: flying on {left} rotors, yaw given up, holding; "
+                       f"landing in {self.cfg.failsafe.rotor_loss_land_after_s:.0f} s",
+                       severity=SEV.MAV_SEVERITY_CRITICAL, motor=m + 1, t_detect=t_loss, mode="rotor_loss")
+        self._losses_reported = len(self.pipe.rotor_losses)
         flags = out.flags & np.isfinite(y)  # a missing row is not an anomaly
         if flags.any() and self.ap_ms - self._last_anomaly_text >= rep.anomaly_statustext_s * 1000.0:
             from companion.core.model import MEAS_NAMES
@@ -914,8 +940,8 @@ class Companion:
         else:
             xh, th, flags, status, solve = np.full(12, np.nan), np.full(n, np.nan), 0, -1, math.nan
         u = self.last_u if u_sent is None else u_sent
-        ref = self.plan.sample(self.t) if self.plan is not None else np.full(4, np.nan)
-        code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self.plan.phase(self.t), 0)
+        ref = self.pipe.trajectory.sample(self.t) if self.plan is not None else np.full(4, np.nan)
+        code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self._flight_phase(self.t), 0)
         self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
                         *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
                         int(miss), int(fallback)])

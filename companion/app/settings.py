@@ -48,6 +48,8 @@ class Failsafe(_Frozen):
     on_signal: Literal["land", "hold"] = "land"
     max_position_error_m: PosFloat = 5.0
     max_tilt_deg: PosFloat = Field(70.0, le=89.0)
+    # a rotor declared lost: hold the position for this long on the rotors left, then land
+    rotor_loss_land_after_s: NonNegFloat = 5.0
 
 
 class RatesSettings(_Frozen):

@@ -143,7 +143,6 @@ class FTCPipeline:
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
         self.lost = np.zeros(n, dtype=bool)  # rotors declared lost
         self.rotor_losses: list[tuple[float, int]] = []  # (time, motor index) of each declaration
-        self._trajectory0 = self.trajectory
         iso_cfg = getattr(self.isolator, "cfg", None)
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
@@ -186,7 +185,8 @@ class FTCPipeline:
         self.lost[:] = False
         self._stopped_count[:] = 0
         self.rotor_losses.clear()
-        self.trajectory = self._trajectory0
+        if isinstance(self.trajectory, HoldThenLand):  # back to the reference the loss replaced
+            self.trajectory = self.trajectory.before
         if hasattr(self.nmpc, "set_lost"):
             self.nmpc.set_lost(self.lost)
 
@@ -231,7 +231,7 @@ class FTCPipeline:
             u_j = self._u_at(self.t_est + j * dt)
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
-        self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+        self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
@@ -239,10 +239,17 @@ class FTCPipeline:
     def _confirm_stopped(self, t: float) -> None:
         """A motor whose estimated loss has stayed at or above ``stopped_theta`` for
         ``stopped_confirm_s`` is declared lost (the adaptive law finishing what an onset isolation
-        at a lower level started)."""
-        if self.isolator is None:
+        at a lower level started, or alone where the isolator is off)."""
+        if not getattr(self.estimator, "adaptive", False):
             return
-        hi = (self.theta_hat >= self.stopped_theta) & ~self.lost
+        th = np.nan_to_num(self.theta_hat, nan=0.0)
+        hi = (th >= self.stopped_theta) & ~self.lost
+        # a rotor stops alone (or with its opposite partner): with the other estimates high too the
+        # filter has lost the vehicle, not a rotor (measured on a plant with unmodelled delay and
+        # drag: every estimate above 0.75 before any fault)
+        others = ~hi & ~self.lost
+        if hi.any() and (hi.sum() > 2 or np.any(th[others] >= 0.5 * self.stopped_theta)):
+            hi[:] = False
         self._stopped_count = np.where(hi, self._stopped_count + 1, 0)
         ready = np.flatnonzero(self._stopped_count >= self._confirm_steps)
         if ready.size:
@@ -253,6 +260,7 @@ class FTCPipeline:
         own check, since the detector also flags the onset of a real fault); a
         single-motor isolation restarts the estimator's adaptive law from it."""
         if self.isolator is None:
+            self._confirm_stopped(t)
             return
         iso = self.isolator.step(y, x_prev, u, self.theta_hat)
         if iso is None:
@@ -273,6 +281,12 @@ class FTCPipeline:
         switched by :attr:`rotor_loss` (the first loss only)."""
         new = [int(m) for m in motors if not self.lost[int(m)]]
         if not new:
+            return
+        trial = self.lost.copy()
+        trial[new] = True
+        if self.model.hover_allocation(trial.astype(float))[1] > 1e-3 * self.model.weight:
+            # the rotors left could not hover: not a loss to fly through (the no_hover_margin
+            # alert and the failsafes speak for it); the estimate is not trusted that far
             return
         self.lost[new] = True
         self.rotor_losses.extend((t, m) for m in new)
@@ -339,7 +353,7 @@ class FTCPipeline:
             self.n_anomalies += int(flags.any())
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
-            self.x_hat, self.theta_hat = x, np.clip(th, 0.0, 1.0)
+            self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
             self._isolate(t, y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t

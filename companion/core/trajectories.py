@@ -85,6 +85,12 @@ class HoldThenLand(Trajectory):
             return None
         return self.t_land + max(0.0, self.point[3] - self.z_ground) / self.speed
 
+    def phase(self, t: float) -> str:
+        """``rotor_loss`` while holding, ``land`` while the reference descends, ``landed`` after."""
+        if self.t_land is None or t < self.t_land:
+            return "rotor_loss"
+        return "land" if t < self.t_touchdown else "landed"
+
     def sample(self, t):
         t = np.asarray(t, float)
         out = np.broadcast_to(self.point, t.shape + (4,)).copy()

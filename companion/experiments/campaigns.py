@@ -304,6 +304,10 @@ def redraw(kind: str, d: Path) -> list[Path]:
         from companion.experiments import motor_sweep
 
         return motor_sweep.plot_motor_sweep(d)
+    if kind == "rotor-loss":
+        from companion.experiments import rotor_loss
+
+        return rotor_loss.plot(d)
     from companion.experiments import anomaly_exp  # the sensor experiments draw their own
 
     return anomaly_exp.redraw(kind, d)

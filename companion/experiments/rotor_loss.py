@@ -233,7 +233,7 @@ def rotor_loss(out, rotors=(1, 2, 3, 4, 5, 6), pairs: bool = False, reference: s
     results = run_tasks(fly_rotor_loss, specs, workers=workers, scheduler=scheduler, progress=progress,
                         desc="rotor-loss flights")
     flights = [r["summary"] for r in results]
-    summary = {"config": dict(base, rotors=list(rotors), pairs=pairs, trials=trials, healthy_s=healthy_s,
+    summary = {"kind": "rotor-loss", "config": dict(base, rotors=list(rotors), pairs=pairs, trials=trials, healthy_s=healthy_s,
                               controller=dump(load_controller(load_scenario(REFERENCES[reference]).controller))),
                "flights": flights, "aggregate": aggregate(flights), "wall_s": time.perf_counter() - t0}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
