@@ -32,6 +32,9 @@ presets:
     # A rate bound a motor can follow: at the paper's 4 N/s the NMPC could not answer the roll
     # torque of one weak motor (it flipped at 0.3 on motor 1 even with the true state).
     du_max_n_per_s: 20.0
+    # Once a rotor is lost, yaw is given up: its reference becomes the present yaw, so this weight
+    # only asks the plan not to spin the vehicle up (the rotors left cannot hold yaw and roll or
+    # pitch apart: docs/rotor_loss.md).
     q_psi_rotor_lost: 5.0
     # Fault identifiability: a 0.2 N multi-sine floor, 0.8 N for 4 s after the fault estimate
     # moves (README, "Beyond the paper").
