@@ -120,8 +120,9 @@ def test_bad_arguments_are_refused_by_name(args, msg):
         validate_args(**kw)
 
 
-def test_live_rotor_stopped_by_inject_failure_is_declared_and_landed(tmp_path):
-    """Lockstep over UDP: the ground-station link stops rotor 4 with MAV_CMD_INJECT_FAILURE 7 s
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_live_rotor_stopped_by_inject_failure_is_declared_and_landed(tmp_path, clock):
+    """Lockstep or real time over UDP: the ground-station link stops rotor 4 with MAV_CMD_INJECT_FAILURE 7 s
     after arming; the companion reports it lost (event and STATUSTEXT), flies the rest in its
     rotor-loss mode (the log's phase), lands and disarms."""
     from companion.app.logs import PHASE_CODES, read_log
@@ -151,11 +152,11 @@ def test_live_rotor_stopped_by_inject_failure_is_declared_and_landed(tmp_path):
         m.close()
 
     th = threading.Thread(target=operator, daemon=True)
-    with SimProcess(f"udpout:127.0.0.1:{port}", "app_rotor_loss.yaml", gcs_port=gcs,
+    with SimProcess(f"udpout:127.0.0.1:{port}", "app_rotor_loss.yaml", clock=clock, gcs_port=gcs,
                     log_path=tmp_path / "sim.log"):
         th.start()
-        with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_rotor_loss", out, "--clock",
-                                             "lockstep"), log_path=tmp_path / "companion.log") as c:
+        with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_rotor_loss", out, "--clock", clock),
+                              log_path=tmp_path / "companion.log") as c:
             rc = c.wait(180)
         stop.set()
         th.join(5)

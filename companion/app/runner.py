@@ -532,11 +532,16 @@ class Companion:
             # lemniscate over a 10 % lossy link (+ 20 ms jitter): with both, 2.5-3.5x the clean
             # RMSE and, jittered, false isolations and the estimator failsafe; isolator off alone
             # 4.7x; both off 0.98x (1.33x), the earlier controller's figures.
-            self.pipe.isolator = None
+            # A stopped rotor is another matter: its torque (0.5-0.7 N m at hover) is far beyond what
+            # the off-grid samples fake, and without the isolator the adaptive law spreads it over
+            # several motors (measured: rotor 4 stopped, rotors 3 and 4 declared lost, then a flip).
+            # So the isolator stays, for stopped rotors only.
+            iso = self.pipe.isolator
+            iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta)})
             ex = self.pipe.excite.cfg
             self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
-            self.event("isolation", "real-time clock: single-motor onset isolation and the excitation burst off "
-                       "(the samples are off the control grid)")
+            self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "
+                       "off (the samples are off the control grid)")
         self.event("sequence", f"streaming idle setpoints ({cfg.output}, clock {self.clock})")
         self.phase = "prestream"
         prestream_until = None
