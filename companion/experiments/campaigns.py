@@ -179,6 +179,9 @@ def plot_fault_sweep(d: str | Path) -> list[Path]:
         ax.fill_between(levels, m - s, m + s, alpha=0.25)
     ax.set_xlabel("symmetric fault level theta")
     ax.set_ylabel("position RMSE [m] (eq. 14)")
+    plant = _plant_of_result(d)
+    if plant:
+        ax.set_title(f"plant: {plant}", fontsize=9)
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -282,6 +285,14 @@ def settled_error(t, est, truth, changes, t_end: float, window: float = 5.0) -> 
     return res
 
 
+def _plant_of_result(d: Path) -> str | None:
+    """The plant a saved campaign flew (its summary.json), None for older results."""
+    try:
+        return json.loads((Path(d) / "summary.json").read_text()).get("plant")
+    except (OSError, ValueError):
+        return None
+
+
 def plot_asymmetric(d: str | Path) -> list[Path]:
     import matplotlib
 
@@ -301,6 +312,9 @@ def plot_asymmetric(d: str | Path) -> list[Path]:
         ax.set_ylim(-0.05, 0.35)
         ax.grid(alpha=0.3)
     axs[0].legend(ncol=2, fontsize=8)
+    plant = _plant_of_result(d)
+    if plant:
+        axs[0].set_title(f"plant: {plant}", fontsize=9)
     axs[-1].set_xlabel("time [s]")
     fig.tight_layout()
     p = d / "fig4_fault_estimates.png"
