@@ -102,12 +102,13 @@ class DisturbanceConfig(_Frozen):
     # from a uniform fault
     scale_mps2: PosFloat = 10.0
     max_mps2: PosFloat = 5.0  # bound of each axis
-    # the motor faults are held (only the disturbance adapts) for this long after a reset: the
-    # take-over transient of a vehicle that is not its model (mass, wind) is a disturbance
-    fault_warmup_s: NonNegFloat = 1.0
+    # the motor faults can be held (only the disturbance adapts) for this long after a reset
+    # (0: not held; measured on the realistic preset: 1 s cost 0.03 m of lemniscate RMSE and, with
+    # the 0.2 s low-pass below, flipped seed 1000 of the sweep, which flies without it)
+    fault_warmup_s: NonNegFloat = 0.0
     # the disturbance handed to the NMPC is the estimate through a first-order low-pass of this time
     # constant [s] (0: raw): the raw estimate swings by several m/s^2 in a take-over transient
-    output_time_constant_s: NonNegFloat = 0.5
+    output_time_constant_s: NonNegFloat = 0.2
 
 
 class EstimatorConfig(_Frozen):
