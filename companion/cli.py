@@ -30,7 +30,12 @@ def _words(s: str) -> list[str]:
     return [v.strip() for v in s.split(",") if v.strip()]
 
 
-def build_parser() -> argparse.ArgumentParser:
+FLIGHT_COMMANDS = ("run", "warmup")  # what a companion board runs: their parser imports no experiment code
+
+
+def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
+    """The command line; ``flight_only``: without the experiment subcommands that live with their
+    own code (their parsers import the experiment modules, which ``companion run`` does not need)."""
     p = argparse.ArgumentParser(prog="companion", description=__doc__)
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -89,8 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     # Subcommands that live with their own code: each module has register(subparsers).
     import importlib
 
-    for mod, target in (("companion.demo", sub), ("companion.app.cli", sub),
-                        ("companion.experiments.anomaly_cli", esub)):
+    mods = [("companion.demo", sub), ("companion.app.cli", sub)]
+    if not flight_only:
+        mods.append(("companion.experiments.anomaly_cli", esub))
+    for mod, target in mods:
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as err:
@@ -108,7 +115,8 @@ def _campaign_args(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
+    args = build_parser(flight_only=bool(words) and words[0] in FLIGHT_COMMANDS).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -1,14 +1,17 @@
-"""``companion run``: fly a scenario on a live autopilot (or the bundled simulator) over MAVLink."""
+"""``companion run``: fly a scenario on a live autopilot (or the bundled simulator) over MAVLink;
+``companion warmup``: compile its kernels ahead of the first flight."""
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 
 def register(sub) -> None:
     r = sub.add_parser("run", help="fly a scenario on a live autopilot over MAVLink (offboard)",
-                       description=__doc__ + "\n\nExit status: 0 completed; 10 no heartbeat; 11 streams "
+                       description="Fly a scenario on a live autopilot (or the bundled simulator) over MAVLink."
+                       "\n\nExit status: 0 completed; 10 no heartbeat; 11 streams "
                        "missing; 12 OFFBOARD refused; 13 arming refused; 14 not ready to arm; 15 setpoint type "
                        "ignored by the autopilot; 20 pilot took over; 21 stale "
                        "telemetry failsafe; 22 estimator failsafe; 23 link lost; 24 signal; 25 disarmed "
@@ -31,6 +34,9 @@ def register(sub) -> None:
     r.add_argument("--clock", choices=["lockstep", "realtime", "auto"], default=None)
     r.add_argument("--rate", type=float, default=None, dest="rate_hz", help="control loop rate [Hz] (default 100)")
     r.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority (0 = off; needs privilege)")
+    r.add_argument("--pin", default=None, metavar="CPU[,CPU]",
+                   help="run on these CPU cores only (os.sched_setaffinity), e.g. 1; with --rt-priority: "
+                        "docs/performance.md")
     r.add_argument("--duration", type=float, default=None, help="fly this much of the scenario [s]")
     r.add_argument("--estimator", choices=["ekf", "aekf"], default=None)
     r.add_argument("--anomaly", choices=["esn", "lpf", "none"], default=None)
@@ -47,6 +53,25 @@ def register(sub) -> None:
     r.add_argument("--debug-inject-nan-at", type=float, default=None, metavar="T",
                    help="testing: the estimator's output turns NaN at flight time T (exercises the failsafe)")
     r.set_defaults(func=main)
+
+    w = sub.add_parser("warmup", help="compile the flight's kernels into numba's cache (at install or first start)",
+                       description="Compile every kernel a live flight uses (each estimator, detector and "
+                       "output) and write them to numba's cache, so that the first `companion run` loads "
+                       "them instead of compiling. The cache is next to the package when that is writable, "
+                       "else under the user's cache directory (~/.cache/numba), or NUMBA_CACHE_DIR when set "
+                       "(set it for `companion run` too). Prints what it did as JSON.")
+    w.add_argument("--controller", action="append", default=None, metavar="PRESET",
+                   help="NMPC preset(s) to warm (default: the shipped scenarios' preset)")
+    w.set_defaults(func=warmup_main)
+
+
+def warmup_main(args: argparse.Namespace) -> int:
+    from companion.app.warmup import process_age_s, warm_all
+
+    res = warm_all(args.controller)
+    res["process_s"] = round(process_age_s(), 3)
+    print(json.dumps(res, indent=2))
+    return 0
 
 
 def main(args: argparse.Namespace) -> int:
@@ -68,6 +93,17 @@ def main(args: argparse.Namespace) -> int:
         sec.update(signing_key_file=args.signing_key_file, signing_key_env=args.signing_key_env)
     if args.allow:
         sec["allow"] = [*sec["allow"], *args.allow]
+    if args.pin is not None:
+        try:
+            over["cpus"] = sorted({int(v) for v in args.pin.split(",") if v.strip()})
+        except ValueError:
+            print(f"companion run: --pin {args.pin!r}: expected CPU numbers, e.g. 1 or 0,1", file=sys.stderr)
+            return 2
+        bad = [c for c in over["cpus"] if c < 0 or c >= (os.cpu_count() or 1)]
+        if bad or not over["cpus"]:
+            print(f"companion run: --pin {args.pin!r}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}",
+                  file=sys.stderr)
+            return 2
     if args.greet is not None:
         over["greet"] = args.greet
     if args.target is not None:
@@ -91,7 +127,7 @@ def main(args: argparse.Namespace) -> int:
     s = comp.result
     brief = {k: s.get(k) for k in ("end", "exit_code", "text", "flight_s", "rmse_mission_m", "ticks",
                                    "deadline_misses", "deadline_miss_rate", "fallbacks", "solve_ms", "latency_ms",
-                                   "security")}
+                                   "security", "startup")}
     print(json.dumps(brief, indent=2, default=str))
     print(f"logs in {out} (signals.csv, events.jsonl, link.tlog, summary.json)", file=sys.stderr)
     return end.code

@@ -445,25 +445,31 @@ class Link:
         return n
 
     def dispatch(self, m) -> None:
+        """The raw message to every ``on_any`` handler, then its typed form to the handlers of its
+        type (converted once, only when someone listens; no closure or list made per message)."""
         t = m.get_type()
-        fns = list(self.any_handlers)
+        if self.any_handlers:
+            for fn in tuple(self.any_handlers):  # a handler may remove itself
+                self._call(fn, m, t)
         typed = self.handlers.get(t)
-        if typed:
-            conv = TYPED.get(t)
-            try:
-                obj = conv(m) if conv is not None else m
-            except Exception:  # a field pymavlink could not decode
-                self.counters["handler_errors"] += 1
-                log.exception("cannot convert %s", t)
-                obj = None
-            if obj is not None:
-                fns += [lambda _m, fn=fn: fn(obj) for fn in typed]
-        for fn in fns:
-            try:
-                fn(m)
-            except Exception:  # one bad handler must not stop the others or the loop
-                self.counters["handler_errors"] += 1
-                log.exception("handler error on %s", t)
+        if not typed:
+            return
+        conv = TYPED.get(t)
+        try:
+            obj = conv(m) if conv is not None else m
+        except Exception:  # a field pymavlink could not decode
+            self.counters["handler_errors"] += 1
+            log.exception("cannot convert %s", t)
+            return
+        for fn in tuple(typed):
+            self._call(fn, obj, t)
+
+    def _call(self, fn, arg, t: str) -> None:
+        try:
+            fn(arg)
+        except Exception:  # one bad handler must not stop the others or the loop
+            self.counters["handler_errors"] += 1
+            log.exception("handler error on %s", t)
 
     def _reset_parser(self) -> None:
         self.mav.buf = bytearray()

@@ -35,6 +35,12 @@ def columns(n_motors: int) -> list[str]:
 
 
 class SignalLog:
+    """``write`` only queues the row's values (a control step pays for no formatting);
+    :meth:`drain` formats and writes the queued rows, and flushes every ``flush_s``. The live loop
+    drains while it waits for the next trigger (in real time there are at least half a period of
+    idle after each step), so the file is at most one period behind the queue and one ``flush_s``
+    behind on disk. Values are formatted as before (floats ``%.7g``)."""
+
     def __init__(self, path, n_motors: int, flush_s: float = 0.2):
         self.path = Path(path)
         self.f = open(self.path, "w", newline="")
@@ -45,10 +51,22 @@ class SignalLog:
         self.flush_s = flush_s
         self._last = time.monotonic()
         self.rows = 0
+        self._queue: list = []
 
     def write(self, values) -> None:
-        self.w.writerow([f"{v:.7g}" if isinstance(v, float) else v for v in values])
+        self._queue.append(values)
         self.rows += 1
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    def drain(self) -> None:
+        """Format and write the queued rows; flush when ``flush_s`` has passed since the last flush."""
+        q = self._queue
+        if q and not self.f.closed:
+            self._queue = []
+            self.w.writerows([f"{v:.7g}" if isinstance(v, float) else v for v in row] for row in q)
         now = time.monotonic()
         if now - self._last >= self.flush_s:
             self.flush()
@@ -56,10 +74,14 @@ class SignalLog:
 
     def flush(self) -> None:
         if not self.f.closed:
+            if self._queue:
+                q, self._queue = self._queue, []
+                self.w.writerows([f"{v:.7g}" if isinstance(v, float) else v for v in row] for row in q)
             self.f.flush()
 
     def close(self) -> None:
         if not self.f.closed:
+            self.flush()
             self.f.close()
 
 

@@ -23,7 +23,9 @@ ATT_IGNORE_ATTITUDE = 128
 
 def thrust_to_control(f_n, curve: ThrustCurve) -> np.ndarray:
     """Inverse thrust curve: control c in [0, 1] giving thrust F [N] (clipped, NaN -> 0)."""
-    f = np.nan_to_num(np.asarray(f_n, float), nan=curve.min_n, posinf=curve.max_n, neginf=curve.min_n)
+    f = np.asarray(f_n, float)
+    if not np.isfinite(f).all():  # (nan_to_num costs more than the rest of the step's encoding)
+        f = np.nan_to_num(f, nan=curve.min_n, posinf=curve.max_n, neginf=curve.min_n)
     r = np.clip((f - curve.min_n) / (curve.max_n - curve.min_n), 0.0, 1.0)
     k = curve.k
     if k < 1e-9:

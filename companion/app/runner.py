@@ -49,10 +49,12 @@ from companion.app.plan import FlightPlan
 from companion.app.settings import STREAM_IDS, CompanionConfig
 from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOITER_SUB, AutopilotState,
                                      MeasurementAssembler)
+from companion.app.warmup import process_age_s, warm_up
 from companion.config import NMPCConfig, ScenarioConfig, dump, load_controller, load_vehicle
-from companion.core.model import Model
+from companion.core.estimation import load_estimator_config, make_estimator
+from companion.core.model import MEAS_NAMES, Model
 from companion.core.nmpc import NMPC
-from companion.core.pipeline import FTCPipeline
+from companion.core.pipeline import FTCPipeline, PassThrough
 from companion.core.trajectories import make_trajectory
 from companion.security import Allowlist, LinkPolicy, load_key
 
@@ -63,6 +65,7 @@ ACCEPTED = 0
 STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
 LOCKSTEP_WAIT_S = 0.02
 SEV = mavlink
+_FLAG_BITS = 1 << np.arange(9)  # anomaly flags (9 channels) -> one integer in the log
 OFFBOARD_SIGNAL_WAIT_S = 2.5  # OFFBOARD shown, but system_status UNINIT this long: the setpoints are ignored
 
 
@@ -122,6 +125,15 @@ class _NanAfter:
         return x, th
 
 
+def _make_detector(kind: str):
+    """The anomaly detector ``kind`` (esn | lpf: the shipped trained file; none: pass-through)."""
+    if kind == "none":
+        return PassThrough()
+    from companion.core import anomaly
+
+    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
+
+
 class Command:
     """A COMMAND_LONG in flight: re-sent after ``timeout`` without ACK, ``retries`` times."""
 
@@ -156,8 +168,6 @@ class Command:
 class Companion:
     def __init__(self, cfg: CompanionConfig, scenario: ScenarioConfig, out_dir, *,
                  controller: NMPCConfig | None = None, transport=None, inject_nan_at: float | None = None):
-        from companion.experiments.flight import make_detector, make_estimator
-
         self.cfg = cfg
         self.scn = scenario
         sec = cfg.security
@@ -171,14 +181,15 @@ class Companion:
         self.ctrl = controller or load_controller(scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
-        est, self.est_cfg = make_estimator(self.est_kind, self.model)
+        self.est_cfg = load_estimator_config(kind=self.est_kind)
+        est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         if inject_nan_at is not None:
             est = _NanAfter(est, inject_nan_at, lambda: self.t)
         self.est = est
         self.mission = make_trajectory(scenario.reference)
         self.duration = cfg.sequence.duration_s or scenario.duration_s
-        self.pipe = FTCPipeline(self.model, self.nmpc, self.mission, est, make_detector(cfg.anomaly),
+        self.pipe = FTCPipeline(self.model, self.nmpc, self.mission, est, _make_detector(cfg.anomaly),
                                 r_nominal=np.array(self.est_cfg.r_diag))
         self.transport = transport
         self.n = self.model.n_motors
@@ -229,6 +240,7 @@ class Companion:
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
+        self.startup: dict[str, float] = {"constructed_s": round(process_age_s(), 3)}
 
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
@@ -290,6 +302,7 @@ class Companion:
         self.link.on("LOCAL_POSITION_NED", lambda m: self.meas.on_position(m, self.link.rx_time))
         self.ap.on_heartbeat(hb, now())
         self._hb_kind = (hb.type, hb.autopilot)
+        self._startup_mark("heartbeat_s")
         self.event("heartbeat", f"autopilot {tgt[0]}/{tgt[1]} type {hb.type} autopilot {hb.autopilot} mode {self.ap.mode}")
         self.out_enc = make_output(cfg.output, self.link, tgt, cfg.thrust_curve, self.n)
         if cfg.output == "rates":
@@ -402,6 +415,7 @@ class Companion:
             if want > 0 and r < cfg.stream_min_fraction * want:
                 self.event("stream_slow", f"{k} at {r:.0f} Hz, asked {want:.0f} Hz", rates=rates,
                            severity=SEV.MAV_SEVERITY_WARNING)
+        self._startup_mark("streams_s")
         self.event("streams", "telemetry arriving", rates={k: round(v, 1) for k, v in rates.items()})
         return None
 
@@ -421,6 +435,8 @@ class Companion:
             base = self.last_tick if self.last_tick is not None else now - self.period
             earliest = base + 0.5 * self.period
             deadline = base + 1.2 * self.period
+        # the last step's log rows are written here, between steps, not inside one
+        self.sig.drain()
         while True:
             now = time.monotonic()
             if self.meas.new_attitude and now >= earliest:
@@ -492,6 +508,16 @@ class Companion:
 
     # ------------------------------------------------------------------ run
     def _realtime_priority(self) -> None:
+        """CPU pinning (``cpus``) and SCHED_FIFO (``rt_priority``) where the OS allows them; what
+        was refused is said, and the flight goes on at normal priority (docs/performance.md)."""
+        cpus = self.cfg.cpus
+        if cpus:
+            try:
+                os.sched_setaffinity(0, set(cpus))
+                self.event("affinity", f"pinned to CPU {','.join(map(str, sorted(cpus)))}")
+            except (OSError, AttributeError, ValueError) as err:
+                self.event("affinity", f"pinning to CPU {cpus} refused ({err}): running on any core",
+                           severity=SEV.MAV_SEVERITY_WARNING)
         prio = self.cfg.rt_priority
         if prio <= 0:
             return
@@ -499,10 +525,27 @@ class Companion:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
             self.event("priority", f"SCHED_FIFO priority {prio}")
         except (OSError, AttributeError) as err:
-            self.event("priority", f"SCHED_FIFO priority {prio} refused ({err}): normal priority")
+            self.event("priority", f"SCHED_FIFO priority {prio} refused ({err}): normal priority "
+                       "(needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least the priority; docs/performance.md)",
+                       severity=SEV.MAV_SEVERITY_WARNING)
+
+    def _warm_up(self) -> None:
+        """Every kernel of a live step compiled (or loaded from numba's cache) before connecting,
+        on throwaway objects: no control period pays for it. Start-up figures go to the events and
+        ``summary.json: startup`` (seconds since the process started)."""
+        t_warm = warm_up(self.model, self.ctrl, self.est_kind, self.cfg.anomaly, self.pipe.r_nominal)
+        self.startup["warmup_s"] = round(t_warm, 3)
+        self._startup_mark("kernels_ready_s")
+        self.event("kernels_ready", f"compiled kernels ready {self.startup['kernels_ready_s']:.2f} s after start "
+                   f"(warm-up {t_warm:.2f} s)", **self.startup)
+
+    def _startup_mark(self, name: str) -> None:
+        if name not in self.startup:
+            self.startup[name] = round(process_age_s(), 3)
 
     def run(self) -> End:
         self._realtime_priority()
+        self._warm_up()
         old = {}
         if threading.current_thread() is threading.main_thread():
             for s in (signal.SIGINT, signal.SIGTERM):
@@ -566,6 +609,9 @@ class Companion:
                 if prestream_until is None:
                     prestream_until = self.ap_ms + cfg.sequence.prestream_s * 1000
                 elif self.ap_ms >= prestream_until and ready:
+                    self._startup_mark("ready_to_arm_s")
+                    self.event("ready_to_arm", f"ready to arm {self.startup['ready_to_arm_s']:.2f} s after start: "
+                               "commanding OFFBOARD", startup=dict(self.startup))
                     self._cmd = Command(self.link, tgt, self.ap, CMD_SET_MODE, [1, 6, 0], cfg.command_timeout_s,
                                         cfg.command_retries)
                     self.phase = "offboard_wait"
@@ -873,8 +919,6 @@ class Companion:
                        motor=int(i + 1), theta=float(th[i]))
         self._fault_reported = (self._fault_reported & (th > 0.8 * rep.fault_threshold)) | hi
         # the controller's alerts, each reported when it appears (and again after it cleared)
-        from companion.core.pipeline import FTCPipeline
-
         for a in set(out.alerts) - self._alerts_active:
             self.event("controller_alert", FTCPipeline.ALERTS[a], severity=SEV.MAV_SEVERITY_CRITICAL
                        if a != "theta_out_of_range" else SEV.MAV_SEVERITY_WARNING, alert=a)
@@ -887,8 +931,6 @@ class Companion:
         self._isolations_reported = len(self.pipe.isolations)
         flags = out.flags & np.isfinite(y)  # a missing row is not an anomaly
         if flags.any() and self.ap_ms - self._last_anomaly_text >= rep.anomaly_statustext_s * 1000.0:
-            from companion.core.model import MEAS_NAMES
-
             self._last_anomaly_text = self.ap_ms
             names = ",".join(MEAS_NAMES[i] for i in np.flatnonzero(flags))
             self.event("anomaly", f"sensor anomaly on {names}", severity=SEV.MAV_SEVERITY_NOTICE)
@@ -904,7 +946,7 @@ class Companion:
         self.latency_ms.add(lat)
         n = self.n
         if out is not None:
-            xh, th, flags = out.x_hat, out.theta_hat, int(np.dot(out.flags.astype(int), 1 << np.arange(9)))
+            xh, th, flags = out.x_hat, out.theta_hat, int(np.dot(out.flags.astype(int), _FLAG_BITS))
             status, solve = STATUS_CODES[out.result.status.value], out.result.solve_ms
             self.solve_ms.add(solve)
             self._theta_last = th
@@ -940,7 +982,7 @@ class Companion:
              "anomaly": self.cfg.anomaly,
              "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),
                           "unsigned_heartbeats_ignored": self.unsigned_heartbeats},
-             "health": self.health.summary()}
+             "health": self.health.summary(), "startup": dict(self.startup)}
         if self.plan is not None:
             s["plan"] = {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land, "t_end": self.plan.t_end}
         # mission RMSE (paper eq. 14, measured position vs reference over the mission phase), kept

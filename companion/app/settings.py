@@ -116,6 +116,8 @@ class CompanionConfig(_Frozen):
     clock: Literal["lockstep", "realtime", "auto"] = "auto"
     rate_hz: PosFloat = Field(100.0, le=1000.0)
     rt_priority: int = Field(0, ge=0, le=99)
+    # the CPU cores the process may run on (os.sched_setaffinity; empty: all). docs/performance.md
+    cpus: list[int] = Field(default_factory=list)
     estimator: Literal["ekf", "aekf"] = "aekf"
     anomaly: Literal["esn", "lpf", "none"] = "esn"
     sysid: int = Field(1, ge=1, le=255)
