@@ -42,10 +42,32 @@ class FlightPlan(Trajectory):
         self.land_speed = land_speed_mps
         self.t_end = self.t_land + max(0.0, self.end[3] - self.z_final) / land_speed_mps
 
+        self._offsets: dict[tuple[float, int], np.ndarray] = {}
+
+    def horizon(self, t0: float, dt: float, n: int, preview: bool) -> np.ndarray:
+        """As :meth:`Trajectory.horizon`, with the horizon's time offsets made once (same numbers)."""
+        if not preview:
+            return super().horizon(t0, dt, n, preview)
+        offs = self._offsets.get((dt, n))
+        if offs is None:
+            offs = self._offsets[(dt, n)] = dt * np.arange(1, n + 1)
+        return self.sample(t0 + offs)
+
     def sample(self, t) -> np.ndarray:
         t = np.asarray(t, float)
         scalar = t.ndim == 0
         t = np.atleast_1d(t)
+        # the control loop samples one phase at a time (a horizon, a log row): compute only that
+        # phase, with the same element-wise operations as the general case below
+        if t.size:
+            lo, hi = (t[0], t[0]) if t.size == 1 else (t.min(), t.max())
+            if self.t_mission <= lo and hi < self.t_land:
+                out = np.asarray(self.mission.sample(t - self.t_mission), float)
+                return out[0] if scalar else out
+            if self.t_takeoff <= lo and hi < self.t_mission:
+                out = np.empty(t.shape + (4,))
+                out[:] = self.start
+                return out[0] if scalar else out
         out = np.empty(t.shape + (4,))
         # takeoff
         s = np.clip(t / self.t_takeoff, 0.0, 1.0)

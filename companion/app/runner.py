@@ -29,6 +29,7 @@ SIGINT/SIGTERM -> AUTO.LAND (or AUTO.LOITER, ``on_signal: hold``), flush the log
 from __future__ import annotations
 
 import enum
+import gc
 import json
 import logging
 import math
@@ -546,6 +547,11 @@ class Companion:
     def run(self) -> End:
         self._realtime_priority()
         self._warm_up()
+        # The objects made so far (modules, configs, numba's types: ~140 000) live for the whole
+        # run; frozen, the cyclic garbage collector no longer walks them (measured: a full
+        # collection 101 ms, a generation-1 one 0.47 ms, both ~0 after the freeze). Unfrozen at the end.
+        gc.collect()
+        gc.freeze()
         old = {}
         if threading.current_thread() is threading.main_thread():
             for s in (signal.SIGINT, signal.SIGTERM):
@@ -561,6 +567,7 @@ class Companion:
             self._finish(end)
             for s, h in old.items():
                 signal.signal(s, h)
+            gc.unfreeze()
         return end
 
     def _loop(self) -> End:
@@ -822,9 +829,9 @@ class Companion:
         elif self.est is not None and not getattr(self.est, "healthy", True):
             why = "estimator diverged (covariance)"
         else:
-            ym = self.meas.latest_state()
-            if ym is not None and np.linalg.norm(xh[[6, 8, 10]] - ym[[6, 8, 10]]) > fs.max_position_error_m:
-                why = f"estimate {np.linalg.norm(xh[[6, 8, 10]] - ym[[6, 8, 10]]):.1f} m from the measured position"
+            pm = self.meas.latest_position()
+            if pm is not None and np.linalg.norm(xh[[6, 8, 10]] - pm) > fs.max_position_error_m:
+                why = f"estimate {np.linalg.norm(xh[[6, 8, 10]] - pm):.1f} m from the measured position"
             elif max(abs(xh[0]), abs(xh[2])) > math.radians(fs.max_tilt_deg):
                 why = f"estimated tilt beyond {fs.max_tilt_deg:.0f} deg"
         if why is not None:

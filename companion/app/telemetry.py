@@ -453,6 +453,14 @@ class MeasurementAssembler:
             y[6:9] = ned_to_core([pos.x, pos.y, pos.z])
         return y, att_new, pos_new
 
+    def latest_position(self) -> np.ndarray | None:
+        """[x, y, z] of the latest samples in the core frame (``latest_state()[[6, 8, 10]]``
+        without the attitude's trigonometry; None when either stream has not been heard)."""
+        if self.att is None or self.pos is None:
+            return None
+        p = self.pos
+        return np.asarray(ned_to_core([p.x, p.y, p.z]), float)
+
     def latest_state(self) -> np.ndarray | None:
         """A 12-state from the latest samples (velocities from LOCAL_POSITION_NED), for a reset."""
         if self.att is None or self.pos is None:
