@@ -72,13 +72,13 @@ def main(argv=None) -> int:
                           "--output", a.output]
             if a.rt_priority:
                 comp_extra += ["--rt-priority", str(max(1, a.rt_priority - 10))]
-            if a.pin is not None:
-                comp_extra += ["--pin", str(a.pin)]
             peak = hwm = 0.0
             with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=sim_extra) as sim:
                 if a.pin is not None and others:
                     os.sched_setaffinity(sim.proc.pid, {others[0]})
                 with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, *comp_extra)) as c:
+                    if a.pin is not None:  # from outside, as taskset does (`companion run --pin` does it from inside)
+                        os.sched_setaffinity(c.proc.pid, {a.pin})
                     t_end = time.monotonic() + a.duration + 60
                     while c.proc.poll() is None and time.monotonic() < t_end:
                         r = status_mb(c.proc.pid)

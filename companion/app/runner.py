@@ -277,7 +277,8 @@ class Companion:
                          tlog_path=self.out / "link.tlog", policy=self.policy, greet=cfg.greet)
         key = self.policy.key
         self.event("connecting", f"{cfg.connect}", signing=self.policy.signing,
-                   key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist))
+                   key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist),
+                   startup=dict(self.startup))
         tgt = (cfg.target.sysid, cfg.target.compid)
         self._t_connect = time.monotonic()
         t_end = time.monotonic() + cfg.heartbeat_timeout_s
@@ -537,8 +538,7 @@ class Companion:
         t_warm = warm_up(self.model, self.ctrl, self.est_kind, self.cfg.anomaly, self.pipe.r_nominal)
         self.startup["warmup_s"] = round(t_warm, 3)
         self._startup_mark("kernels_ready_s")
-        self.event("kernels_ready", f"compiled kernels ready {self.startup['kernels_ready_s']:.2f} s after start "
-                   f"(warm-up {t_warm:.2f} s)", **self.startup)
+        log.info("compiled kernels ready %.2f s after start (warm-up %.2f s)", self.startup["kernels_ready_s"], t_warm)
 
     def _startup_mark(self, name: str) -> None:
         if name not in self.startup:

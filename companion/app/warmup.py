@@ -18,6 +18,7 @@ the start-up figures.
 """
 from __future__ import annotations
 
+import math
 import os
 import time
 from pathlib import Path
@@ -75,12 +76,12 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     pipe.reset(x0, t=0.0)
     for t, y in _hover_rows(model):
         pipe.observe(t, y)
-        pipe.command(t + 0.5 * model.dt, budget_ms=None)
+        pipe.command(t + 0.5 * model.dt, budget_ms=math.inf)
     # a start far from the reference drives SLSQP against the thrust bounds (its second pass)
     far = x0.copy()
     far[10] = -5.0
     pipe.nmpc.solve(far, model.hover_thrust(), np.zeros(model.n_motors), traj.horizon(
-        0.0, model.dt, controller.horizon_np, controller.reference_preview), None)
+        0.0, model.dt, controller.horizon_np, controller.reference_preview), math.inf)
     pipe.nmpc.fallback(np.zeros(model.n_motors))
     return time.perf_counter() - t0
 
