@@ -14,8 +14,10 @@ not counted) in lockstep, it measures:
   ``companion run`` (it loads the kernels), then a second one.
 
 Each run's figures come from its ``summary.json: startup`` (seconds since the process started):
-``kernels_ready_s`` (imports, configs and the kernel warm-up done), ``warmup_s`` (of that, the
-kernels' compile or cache load), ``ready_to_arm_s`` (connected, streams checked, the idle
+``init_s`` (imports and configs done), ``constructed_s`` (model, NMPC, estimator, detector built:
+with a cold cache most of the compilation happens here), ``kernels_ready_s`` (and the warm-up of
+every remaining kernel done; ``warmup_s`` is that last part), ``compile_or_load_s`` (=
+``kernels_ready_s - init_s``: what the kernels cost this run), ``ready_to_arm_s`` (connected, streams checked, the idle
 setpoint stream done and the autopilot ready: the moment OFFBOARD is commanded).
 
     python benchmarks/coldstart.py --json [--keep DIR]
@@ -112,7 +114,10 @@ def fly(bindir: Path, env: dict, cwd: Path, out: Path, sim_env: dict) -> dict:
             sim.kill()
             sim.wait(5)
     s = json.loads((out / "summary.json").read_text())
-    return {"exit_code": r.returncode, "end": s["end"], "wall_s": round(wall, 2), **s.get("startup", {})}
+    st = s.get("startup", {})
+    if "init_s" in st and "kernels_ready_s" in st:
+        st["compile_or_load_s"] = round(st["kernels_ready_s"] - st["init_s"], 3)
+    return {"exit_code": r.returncode, "end": s["end"], "wall_s": round(wall, 2), **st}
 
 
 def main(argv=None) -> int:
@@ -149,7 +154,7 @@ def main(argv=None) -> int:
         res["load_average"] = os.getloadavg()
         first = res["with_warmup"]["first_run"]
         res["targets"] = {"first_run_ready_to_arm_le_10s": first.get("ready_to_arm_s", 99) <= 10.0,
-                          "first_run_compile_le_5s": first.get("warmup_s", 99) <= 5.0,
+                          "first_run_compile_le_5s": first.get("compile_or_load_s", 99) <= 5.0,
                           "warm_start_kernels_ready_le_2s": res["with_warmup"]["second_run"].get("kernels_ready_s", 99) <= 2.0}
     finally:
         if not a.keep:

@@ -169,6 +169,8 @@ class Command:
 class Companion:
     def __init__(self, cfg: CompanionConfig, scenario: ScenarioConfig, out_dir, *,
                  controller: NMPCConfig | None = None, transport=None, inject_nan_at: float | None = None):
+        t_init = round(process_age_s(), 3)  # imports and configs done: what follows builds (and, with a
+        # cold numba cache, compiles) the model, NMPC, estimator and detector
         self.cfg = cfg
         self.scn = scenario
         sec = cfg.security
@@ -241,7 +243,7 @@ class Companion:
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
-        self.startup: dict[str, float] = {"constructed_s": round(process_age_s(), 3)}
+        self.startup: dict[str, float] = {"init_s": t_init, "constructed_s": round(process_age_s(), 3)}
 
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
