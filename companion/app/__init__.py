@@ -6,6 +6,7 @@
 - :mod:`.plan`      -- the flight plan as one trajectory: takeoff, settle, mission, landing
 - :mod:`.outputs`   -- motor (SET_ACTUATOR_CONTROL_TARGET) and body-rate (SET_ATTITUDE_TARGET) outputs
 - :mod:`.runner`    -- the flight sequence, the fixed-rate loop, deadlines and failsafes
-- :mod:`.logs`      -- the signal log (CSV, flushed), events (JSON lines), ``plot_log``
-- :mod:`.cli`       -- ``companion run``
+- :mod:`.logs`      -- the signal log (CSV, written between steps, flushed), events (JSON lines), ``plot_log``
+- :mod:`.warmup`    -- kernels compiled or loaded before connecting, ``companion warmup``, start-up times
+- :mod:`.cli`       -- ``companion run``, ``companion warmup``
 """
