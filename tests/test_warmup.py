@@ -154,3 +154,12 @@ def test_pin_bad_input_is_a_clear_error(pin, tmp_path):
 
 def test_process_age():
     assert 0.0 < process_age_s() < 24 * 3600
+
+
+def test_cpus_setting_is_validated():
+    from companion.app.settings import load_companion_config
+    from companion.config import ConfigError
+
+    assert load_companion_config(None, cpus=[0]).cpus == [0]
+    with pytest.raises(ConfigError, match="cpus"):
+        load_companion_config(None, cpus=[-1])

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
@@ -117,7 +117,7 @@ class CompanionConfig(_Frozen):
     rate_hz: PosFloat = Field(100.0, le=1000.0)
     rt_priority: int = Field(0, ge=0, le=99)
     # the CPU cores the process may run on (os.sched_setaffinity; empty: all). docs/performance.md
-    cpus: list[int] = Field(default_factory=list)
+    cpus: list[Annotated[int, Field(ge=0, le=1023)]] = Field(default_factory=list)
     estimator: Literal["ekf", "aekf"] = "aekf"
     anomaly: Literal["esn", "lpf", "none"] = "esn"
     sysid: int = Field(1, ge=1, le=255)
