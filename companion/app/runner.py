@@ -547,8 +547,8 @@ class Companion:
             self.startup[name] = round(process_age_s(), 3)
 
     def run(self) -> End:
+        self._warm_up()  # before SCHED_FIFO: a cold cache's compilation must not starve the core
         self._realtime_priority()
-        self._warm_up()
         # The objects made so far (modules, configs, numba's types: ~140 000) live for the whole
         # run; frozen, the cyclic garbage collector no longer walks them (measured: a full
         # collection 101 ms, a generation-1 one 0.47 ms, both ~0 after the freeze). Unfrozen at the end.
