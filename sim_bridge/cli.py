@@ -91,6 +91,29 @@ def build_parser() -> argparse.ArgumentParser:
                    help="open loop: stream a recorded PX4 flight log's attitude and position instead of the "
                         "simulated plant (setpoints are received and logged, not flown; sim_bridge/replay.py)")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
+    g = p.add_argument_group("PX4's simulator (--px4-sim): real PX4 flies the rotor-level plant (docs/sim_bridge.md)")
+    g.add_argument("--px4-sim", action="store_true",
+                   help="be PX4's external simulator (simulator_mavlink: HIL_SENSOR, HIL_GPS, HIL_STATE_QUATERNION "
+                        "out, HIL_ACTUATOR_CONTROLS in) instead of a PX4-like vehicle")
+    g.add_argument("--instance", type=int, default=0, metavar="N",
+                   help="PX4 SITL instance: listen on TCP 4560+N (default 0)")
+    g.add_argument("--px4-link", metavar="URL",
+                   help="tcpin:HOST:PORT (default tcpin:127.0.0.1:4560+N) or a serial device /dev/...,BAUD (HITL)")
+    g.add_argument("--plant", default="realistic", metavar="PRESET",
+                   help="plant preset (configs/plants: matched, realistic; or a path; default realistic)")
+    g.add_argument("--px4-realtime", action="store_true",
+                   help="step on the wall clock and hold PX4's newest command (PX4 built without lockstep, HITL)")
+    g.add_argument("--speed", type=float, metavar="X",
+                   help="lockstep: run at X times real time (default 1, so a real-time companion keeps up; "
+                        "0 = as fast as PX4 answers)")
+    g.add_argument("--fast-boot", type=float, metavar="S",
+                   help="lockstep: as fast as PX4 answers until plant time S (PX4's boot and estimator settling)")
+    g.add_argument("--motor-map", metavar="I,I,...",
+                   help="plant rotor (1-based) driven by each PX4 output, e.g. 1,2,3,4,5,6 (the default)")
+    g.add_argument("--home", metavar="LAT,LON,ALT", help="home location (default 47.397742,8.545594,488)")
+    g.add_argument("--mag", metavar="DECL,INCL,GAUSS",
+                   help="Earth field at home: declination and inclination [deg], strength [gauss] "
+                        "(default 3.3,63.15,0.482: PX4's model at the default home)")
     p.add_argument("-v", "--verbose", action="count", default=0, help="-v info, -vv debug")
     return p
 
@@ -182,6 +205,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.px4_sim:
+        from sim_bridge.px4sim import main as px4sim_main
+
+        return px4sim_main(args)
     try:
         sim = make_simulator(args)
     except (ConfigError, LinkError) as err:

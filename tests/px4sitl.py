@@ -30,14 +30,16 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-FIRMWARE = REPO.parent / "shared" / "px4" / "v1.15.4"
+PX4_ROOT = REPO.parent / "shared" / "px4"
+FIRMWARE = PX4_ROOT / "v1.15.4"
 
 
-def firmware_or_skip() -> Path:
-    if not (FIRMWARE / "run.sh").exists() or not (FIRMWARE / "bin" / "px4").exists():
-        pytest.skip(f"real PX4 v1.15.4 SITL not found: needs ../shared/px4/v1.15.4 (run.sh, bin/px4) "
-                    f"relative to the repository root ({FIRMWARE} does not have them)")
-    return FIRMWARE
+def firmware_or_skip(fw: Path = FIRMWARE, bin_dir: str = "bin") -> Path:
+    if not (fw / "run.sh").exists() or not (fw / bin_dir / "px4").exists():
+        rel = fw.relative_to(PX4_ROOT.parent.parent) if fw.is_relative_to(PX4_ROOT.parent.parent) else fw
+        pytest.skip(f"real PX4 SITL not found: needs ../{rel} (run.sh, {bin_dir}/px4) "
+                    f"relative to the repository root ({fw} does not have them)")
+    return fw
 
 
 def _aliases_work(bin_dir: Path) -> bool:
@@ -45,12 +47,12 @@ def _aliases_work(bin_dir: Path) -> bool:
     return p.exists() and os.access(p, os.X_OK)
 
 
-def _runnable_copy(fw: Path, into: Path) -> Path:
+def _runnable_copy(fw: Path, into: Path, bin_dir: str = "bin") -> Path:
     """``into`` with bin/ (the px4 binary and its aliases as links to it), etc -> the firmware's."""
-    b = into / "bin"
+    b = into / bin_dir
     b.mkdir(parents=True)
-    shutil.copy2(fw / "bin" / "px4", b / "px4")
-    for f in (fw / "bin").iterdir():
+    shutil.copy2(fw / bin_dir / "px4", b / "px4")
+    for f in (fw / bin_dir).iterdir():
         if f.name == "px4":
             continue
         if f.is_symlink() or (f.stat().st_size < 16 and f.read_bytes().strip() == b"px4"):
@@ -72,9 +74,16 @@ def _port_free(port: int) -> bool:
 
 
 class PX4Sitl:
-    """One PX4 SITL SIH instance: ``start()``, ``stop()``, ``console_tail()``."""
+    """One PX4 SITL instance: ``start()``, ``stop()``, ``console_tail()``.
 
-    def __init__(self, instance: int):
+    ``mode`` is run.sh's (``sih``: PX4's own physics; ``hexa`` / ``ext``: an external simulator,
+    which must be listening on TCP 4560 + instance first, see sim-bridge --px4-sim); ``firmware``
+    and ``bin_dir`` pick the build (v1.13.3 without lockstep: ``bin-nolockstep``, run.sh's
+    PX4_FLAVOUR); ``params`` are set with px4-param once the startup script is through."""
+
+    def __init__(self, instance: int, mode: str = "sih", firmware: Path = FIRMWARE, bin_dir: str = "bin",
+                 env: dict | None = None):
+        self.mode, self.firmware, self.bin_dir, self.extra_env = mode, firmware, bin_dir, dict(env or {})
         self.instance = instance
         self.sysid = instance + 1
         self.px4_port = 14580 + instance  # PX4's onboard link (local)
@@ -93,21 +102,22 @@ class PX4Sitl:
         return f"127.0.0.1:{self.px4_port}"
 
     def start(self) -> "PX4Sitl":
-        fw = firmware_or_skip()
+        fw = firmware_or_skip(self.firmware, self.bin_dir)
         if not _port_free(self.px4_port) or not _port_free(self.client_port):
             pytest.skip(f"PX4 instance {self.instance}: UDP port {self.px4_port} or {self.client_port} is in use "
                         "(another PX4 or client on this machine)")
         root = fw
-        if not _aliases_work(fw / "bin"):
-            root = _runnable_copy(fw, self.tmp / "fw")
+        if not _aliases_work(fw / self.bin_dir):
+            root = _runnable_copy(fw, self.tmp / "fw", self.bin_dir)
             self.prepared = True
+        self.root = root
         env = dict(os.environ, PX4_INSTANCE=str(self.instance), PX4_WORKDIR=str(self.tmp / "work"),
-                   PX4_KEEP_WORKDIR="1")
+                   PX4_KEEP_WORKDIR="1", **self.extra_env)
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(["nice", "-n", "5", str(root / "run.sh"), "sih"], env=env, stdout=self._log,
+        self.proc = subprocess.Popen(["nice", "-n", "5", str(root / "run.sh"), self.mode], env=env, stdout=self._log,
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=self.tmp,
                                      start_new_session=True)
-        t_end = time.monotonic() + 30
+        t_end = time.monotonic() + 60
         while time.monotonic() < t_end:
             if self.proc.poll() is not None:
                 raise AssertionError(f"PX4 exited at start (rc {self.proc.returncode}):\n{self.console_tail()}")
@@ -117,7 +127,7 @@ class PX4Sitl:
                 self.stop()
                 raise AssertionError(f"PX4's startup script failed:\n{self.console_tail()}")
             time.sleep(0.2)
-        raise AssertionError(f"PX4 did not finish its startup script within 30 s:\n{self.console_tail()}")
+        raise AssertionError(f"PX4 did not finish its startup script within 60 s:\n{self.console_tail()}")
 
     def console_tail(self, n: int = 40) -> str:
         try:
@@ -126,11 +136,18 @@ class PX4Sitl:
             return "(no PX4 console log)"
         return "\n".join(lines[-n:])
 
+    def module(self, *args: str, timeout: float = 10) -> str:
+        """Run a PX4 module command on this instance (``px4-<module> --instance N ...``); its output."""
+        root = self.tmp / "fw" if self.prepared else self.firmware
+        r = subprocess.run([str(root / self.bin_dir / f"px4-{args[0]}"), "--instance", str(self.instance), *args[1:]],
+                           capture_output=True, text=True, timeout=timeout, cwd=self.tmp)
+        return r.stdout + r.stderr
+
     def param(self, name: str) -> str:
-        root = self.tmp / "fw" if self.prepared else FIRMWARE
-        r = subprocess.run([str(root / "bin" / "px4-param"), "--instance", str(self.instance), "show", name],
-                           capture_output=True, text=True, timeout=10, cwd=self.tmp)
-        return r.stdout
+        return self.module("param", "show", name)
+
+    def set_param(self, name: str, value) -> str:
+        return self.module("param", "set", name, str(value))
 
     def stop(self) -> None:
         """SIGTERM to the pid we started (run.sh forwards it to PX4), then SIGKILL to it and to its
@@ -157,9 +174,9 @@ class PX4Sitl:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def px4_fixture(instance: int):
+def px4_fixture(instance: int, **kw):
     """A module-scoped pytest fixture body: a started instance, stopped and removed afterwards."""
-    sitl = PX4Sitl(instance)
+    sitl = PX4Sitl(instance, **kw)
     try:
         sitl.start()
     except BaseException:
