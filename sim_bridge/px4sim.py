@@ -32,8 +32,9 @@ declination, inclination and strength are settings, with the defaults for the de
 (PX4 SITL's usual Zurich home), read back from the running firmware (docs/sim_bridge.md).
 
 Faults: the scenario's ``actuator_faults`` (per-motor theta, the plant's ``fault_kind``), with their
-times counted from PX4's first arming (PX4 takes tens of seconds to boot in lockstep, so a time
-from the start would not say when in the flight a fault comes).
+times counted from PX4's arming (PX4 takes a while to boot, so a time from the start would not say
+when in the flight a fault comes); every arming starts the schedule again from healthy motors, so
+each flight on one PX4 sees the same faults.
 """
 from __future__ import annotations
 
@@ -256,6 +257,7 @@ class PX4Sim:
         self.cmd = np.zeros(n)
         self.armed = False
         self.t_armed: float | None = None
+        self.arm_count = 0
         self.faults = sorted(settings.faults, key=lambda f: f[0])
         self._fault_k = 0
         self.t_us = 0
@@ -305,8 +307,7 @@ class PX4Sim:
             armed = bool(m.mode & ARMED_FLAG)
             if armed and not self.armed:
                 log.info("PX4 armed at t=%.3f s", self.plant.t)
-                if self.t_armed is None:
-                    self.t_armed = self.plant.t
+                self._new_flight()
             elif self.armed and not armed:
                 log.info("PX4 disarmed at t=%.3f s", self.plant.t)
             self.armed = armed
@@ -365,6 +366,15 @@ class PX4Sim:
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((s.home_alt_m - pos[2]) * 1000))
 
     # ------------------------------------------------------------------ loop
+    def _new_flight(self) -> None:
+        """An arming: the fault schedule starts again from healthy motors (one schedule per flight)."""
+        self.t_armed = self.plant.t
+        self.arm_count += 1
+        self._fault_k = 0
+        if np.any(self._theta):
+            self._theta = np.zeros(self.plant.n)
+            self.plant.set_fault(self._theta)
+
     def _faults_now(self) -> None:
         if self.t_armed is None:
             return

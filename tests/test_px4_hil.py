@@ -1,0 +1,220 @@
+"""Real PX4 v1.15.4 (SITL, airframe 6011 Hexa X, its own EKF2) flying sim-bridge's rotor-level plant.
+
+``sim-bridge --px4-sim`` is PX4's simulator (HIL_SENSOR / HIL_GPS / HIL_STATE_QUATERNION out,
+HIL_ACTUATOR_CONTROLS in, lockstep, paced at real time after a fast boot) with the ``realistic``
+plant preset (configs/vehicles/hexa_x.yaml: +10 % mass, -5 % thrust, 30 ms motor lag, drag; 3 m/s
+wind with Dryden turbulence; sensor noise, bias and delay). The companion flies it over PX4's
+onboard link with ``--output rates``:
+
+- takeoff, settle, a 12 s lemniscate with a 30 % thrust loss on motor 1 injected in the plant
+  (about 7 s into the lemniscate), landing, disarm: position RMSE on the plant's ground truth within
+  0.5 m, and the vehicle stays up through the fault;
+- the companion killed (SIGKILL) in flight: PX4's own offboard-loss failsafe brings the vehicle
+  down and disarms it (what it decided is printed from its console).
+
+One PX4 and one simulator for the module (instance 31). Skips when ../shared/px4/v1.15.4 (relative
+to the repository root) is not there.
+"""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from companion.app.logs import PHASE_CODES, read_events, read_log
+from tests.px4sitl import REPO, PX4Sitl, firmware_or_skip
+
+pytestmark = pytest.mark.px4
+
+INSTANCE = 31
+RMSE_BOUND_M = 0.5
+FAST_BOOT_S = 30.0  # plant seconds run as fast as PX4 answers: its boot and EKF2's settling
+
+
+def read_truth(path) -> dict[str, np.ndarray]:
+    with open(path) as fh:
+        r = csv.reader(fh)
+        head = next(r)
+        rows = [[float(v) for v in row] for row in r if len(row) == len(head)]
+    a = np.array(rows, float).reshape(-1, len(head))
+    return {k: a[:, i] for i, k in enumerate(head)}
+
+
+class Stack:
+    """sim-bridge --px4-sim and PX4 on top of it, both started here and stopped by pid."""
+
+    def __init__(self, tmp):
+        self.tmp = tmp
+        self.truth_path = tmp / "truth.csv"
+        self.sim_log = tmp / "px4sim.log"
+        self.sim = None
+        self.px4 = PX4Sitl(INSTANCE, mode="hexa")
+
+    def start(self):
+        firmware_or_skip()
+        args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--instance", str(INSTANCE), "--plant", "realistic",
+                "--scenario", "px4_hil_lemniscate", "--ground-truth", str(self.truth_path), "--fast-boot",
+                str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"]
+        self._sim_fh = open(self.sim_log, "w")
+        self.sim = subprocess.Popen(args, cwd=REPO, stdout=self._sim_fh, stderr=subprocess.STDOUT)
+        t_end = time.monotonic() + 60
+        while b"waiting for PX4" not in self.sim_log.read_bytes():
+            if self.sim.poll() is not None or time.monotonic() > t_end:
+                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
+            time.sleep(0.1)
+        self.px4.start()
+        return self
+
+    def truth(self):
+        return read_truth(self.truth_path)
+
+    def seen(self) -> str:
+        sim = self.sim_log.read_text()[-1500:] if self.sim_log.exists() else ""
+        return f"--- px4sim log (tail)\n{sim}\n--- PX4 console (tail)\n{self.px4.console_tail(30)}"
+
+    def stop(self):
+        self.px4.stop()
+        if self.sim is not None and self.sim.poll() is None:
+            self.sim.send_signal(signal.SIGTERM)
+            try:
+                self.sim.wait(15)
+            except subprocess.TimeoutExpired:
+                self.sim.kill()
+                self.sim.wait(5)
+        if getattr(self, "_sim_fh", None):
+            self._sim_fh.close()
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    s = Stack(tmp_path_factory.mktemp("hil"))
+    try:
+        s.start()
+    except BaseException:
+        s.stop()
+        raise
+    yield s
+    s.stop()
+
+
+def companion_args(stack, out, *extra):
+    px4 = stack.px4
+    return [sys.executable, "-m", "companion", "run", "--config", "configs/companion_px4_hil.yaml",
+            "--scenario", "px4_hil_lemniscate", "--output", "rates", "--connect", px4.connect, "--greet", px4.greet,
+            "--target", f"{px4.sysid}:1", "--out", str(out), *extra]
+
+
+def truth_on_log(truth, a):
+    """The plant's true position (core frame: x north, y west, z up) at each log row's autopilot
+    time, shifted into PX4's local frame by the offset seen on the ground before arming."""
+    t_ms = truth["time_usec"] / 1000.0
+    tn = np.interp(a["t_boot_ms"], t_ms, truth["pN"])
+    te = np.interp(a["t_boot_ms"], t_ms, truth["pE"])
+    td = np.interp(a["t_boot_ms"], t_ms, truth["pD"])
+    xyz = np.column_stack([tn, -te, -td])
+    meas = np.column_stack([a["y_x"], a["y_y"], a["y_z"]])
+    ground = (td > -0.02) & np.all(np.isfinite(meas), axis=1)  # still on the ground: EKF2's origin vs ours
+    offset = np.mean((meas - xyz)[ground], axis=0) if ground.any() else np.zeros(3)
+    return xyz + offset, offset
+
+
+def test_companion_flies_px4_on_our_plant_through_a_motor_loss(stack, tmp_path):
+    out = tmp_path / "flight"
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run(["nice", "-n", "5", *companion_args(stack, out, "--duration", "12")], cwd=REPO,
+                           capture_output=True, text=True, timeout=300)
+        rc, text = p.returncode, p.stdout + p.stderr
+    except subprocess.TimeoutExpired as err:
+        rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
+    wall = time.monotonic() - t0
+    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
+    seen = (f"exit {rc}, end {s.get('end')}, wall {wall:.0f} s\n--- events\n" + "\n".join(events[-15:]) +
+            f"\n--- companion (tail)\n{text[-1500:]}\n{stack.seen()}")
+    assert rc == 0 and s.get("end") == "COMPLETED", seen
+    a = read_log(out)
+    truth = stack.truth()
+    xyz, offset = truth_on_log(truth, a)
+    mission = a["phase"] == PHASE_CODES["mission"]
+    assert mission.sum() > 500, seen
+    ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
+    err = np.linalg.norm(xyz - ref, axis=1)[mission]
+    rmse_truth = float(np.sqrt(np.mean(err ** 2)))
+    # the fault: applied in the plant during this flight, while airborne
+    faulted = truth["theta1"] > 0.29
+    assert faulted.any(), f"the 30 % loss on motor 1 was never applied in the plant\n{seen}"
+    t_fault = truth["t_s"][faulted][0]
+    after = faulted & (truth["t_s"] > t_fault + 0.5)
+    airborne_at_fault = -truth["pD"][faulted][0]
+    qw, qx, qy, qz = (truth[k] for k in ("qw", "qx", "qy", "qz"))
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
+    t_boot_fault = truth["time_usec"][faulted][0] / 1000.0
+    pre = mission & (a["t_boot_ms"] < t_boot_fault)
+    post = mission & (a["t_boot_ms"] >= t_boot_fault)
+    rmse_pre = float(np.sqrt(np.mean(np.linalg.norm(xyz - ref, axis=1)[pre] ** 2))) if pre.any() else float("nan")
+    rmse_post = float(np.sqrt(np.mean(np.linalg.norm(xyz - ref, axis=1)[post] ** 2))) if post.any() else float("nan")
+    figures = (f"lemniscate RMSE on ground truth {rmse_truth:.3f} m (before the fault {rmse_pre:.3f}, after "
+               f"{rmse_post:.3f}); on PX4's estimate {s.get('rmse_mission_m')}; local-frame offset "
+               f"{np.round(offset, 3).tolist()} m; fault at {airborne_at_fault:.2f} m up, max tilt after it "
+               f"{tilt[after].max():.1f} deg; wall {wall:.0f} s")
+    print(figures)
+    (tmp_path.parent / "hil_figures.txt").write_text(figures + "\n")
+    assert airborne_at_fault > 0.5, f"the fault came before takeoff\n{figures}\n{seen}"
+    assert tilt[after].max() < 45.0, f"{figures}\n{seen}"
+    assert rmse_truth <= RMSE_BOUND_M, f"{figures}\n{seen}"
+    assert truth["armed"][-1] == 0 and -truth["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{seen}"
+
+
+def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
+    out = tmp_path / "killed"
+    n_before = len(stack.truth()["t_s"])
+    comp = subprocess.Popen(["nice", "-n", "5", *companion_args(stack, out, "--duration", "20")], cwd=REPO,
+                            stdout=open(tmp_path / "companion.log", "w"), stderr=subprocess.STDOUT)
+    killed_at = None
+    try:
+        t_end = time.monotonic() + 240
+        while time.monotonic() < t_end and comp.poll() is None:
+            if "takeoff" in [e.get("event") for e in read_events(out)]:
+                time.sleep(8.0)  # takeoff (~2-3 s) and the 2 s settle hover: a few seconds into the lemniscate
+                break
+            time.sleep(0.2)
+        assert comp.poll() is None, (f"the companion ended (rc {comp.returncode}) before it could be killed in "
+                                     f"flight\n{(tmp_path / 'companion.log').read_text()[-1500:]}\n{stack.seen()}")
+        truth = stack.truth()
+        killed_at = truth["t_s"][-1]
+        alt_at_kill = -truth["pD"][-1]
+        os.kill(comp.pid, signal.SIGKILL)  # the pid we started: no signal handler, no landing command
+        comp.wait(10)
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+            comp.wait(10)
+    assert alt_at_kill > 0.5, f"not airborne when killed ({alt_at_kill:.2f} m)\n{stack.seen()}"
+    t_end = time.monotonic() + 90
+    landed = False
+    while time.monotonic() < t_end:
+        tr = stack.truth()
+        if tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1:
+            landed = True
+            break
+        time.sleep(0.5)
+    tr = stack.truth()
+    k = np.arange(len(tr["t_s"])) >= n_before
+    after = k & (tr["t_s"] >= killed_at)
+    t_disarm = tr["t_s"][after & (tr["armed"] == 0)]
+    console = stack.px4.log_path.read_text(errors="replace").splitlines()
+    decided = [ln for ln in console if any(w in ln for w in ("ailsafe", "Disarmed", "anding", "navigation mode",
+                                                             "Offboard", "offboard"))]
+    what = (f"killed at plant t {killed_at:.2f} s, {alt_at_kill:.2f} m up; "
+            f"disarmed {t_disarm[0] - killed_at:.1f} s later" if len(t_disarm) else "not disarmed") + \
+        "\nPX4 console:\n" + "\n".join(decided[-12:])
+    print(what)
+    (tmp_path.parent / "hil_failsafe.txt").write_text(what + "\n")
+    assert landed, f"PX4 did not land and disarm within 90 s after the companion was killed\n{what}\n{stack.seen()}"
+    assert np.max(np.abs(tr["pN"][after])) < 20 and np.max(np.abs(tr["pE"][after])) < 20, what
