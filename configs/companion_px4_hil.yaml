@@ -60,8 +60,10 @@ failsafe:
   max_position_error_m: 5.0
   max_tilt_deg: 70.0
 rates:
-  lead: 6.0                     # as on SIH: PX4's rate loop as a first-order lag of ~60 ms
-  delay_ms: 80                  # PX4's rate loop + the plant's 30 ms motor lag
+  lead: 10.0                    # 1 / (K dt): the Hexa X airframe's rate loop (MC_ROLLRATE_P 0.08) on this plant
+                                # is slower than SIH's (K ~ 10 1/s); lead 6 (SIH's) and 3 flipped the
+                                # vehicle, 10 and 12 flew (rates.delay_ms 80 and 100)
+  delay_ms: 80                  # PX4's rate loop + the plant's 30 ms motor lag (120 flew too)
   estimator: ekf                # PX4 allocates: per-motor fault estimates are not used here
 deadline:
   margin_ms: 3.0

@@ -101,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tcpin:HOST:PORT (default tcpin:127.0.0.1:4560+N) or a serial device /dev/...,BAUD (HITL)")
     g.add_argument("--plant", default="realistic", metavar="PRESET",
                    help="plant preset (configs/plants: matched, realistic; or a path; default realistic)")
+    g.add_argument("--wind", metavar="calm|N,E,D",
+                   help="replace the preset's wind: calm (none), or a mean wind in NED [m/s] (turbulence kept)")
     g.add_argument("--px4-realtime", action="store_true",
                    help="step on the wall clock and hold PX4's newest command (PX4 built without lockstep, HITL)")
     g.add_argument("--speed", type=float, metavar="X",

@@ -517,6 +517,26 @@ def settings_from_args(args, n_motors: int) -> HilSettings:
     return HilSettings(**kw)
 
 
+def with_wind(setup, text: str):
+    """The preset with its wind replaced: ``calm`` (none at all) or a mean ``N,E,D`` [m/s] (gusts and
+    turbulence kept)."""
+    import dataclasses
+
+    from companion.config import validate
+    from sim_bridge.plant.config import WindConfig
+
+    if text.strip().lower() == "calm":
+        wind = WindConfig()
+    else:
+        mean = _floats(text, 3, "--wind")
+        data = {**setup.preset.wind.model_dump(), "mean_ned_mps": mean}
+        try:
+            wind = validate(WindConfig, data, "--wind")
+        except ValueError as err:
+            raise PX4SimError(str(err)) from None
+    return dataclasses.replace(setup, preset=setup.preset.model_copy(update={"wind": wind}))
+
+
 def main(args) -> int:
     """``sim-bridge --px4-sim``: exit 0 when stopped or PX4 left cleanly at the end, 2 on bad options,
     3 when PX4 never connected or the link dropped (the message says which)."""
@@ -528,6 +548,8 @@ def main(args) -> int:
 
     try:
         setup = load_preset(args.plant)
+        if args.wind:
+            setup = with_wind(setup, args.wind)
         plant = RotorPlant(setup, seed=args.seed or 0)
         settings = settings_from_args(args, plant.n)
     except (ConfigError, ValueError, PX4SimError, OSError) as err:
