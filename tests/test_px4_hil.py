@@ -209,14 +209,28 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
             comp.kill()
             comp.wait(10)
     assert alt_at_kill > 0.5, f"not airborne when killed ({alt_at_kill:.2f} m)\n{stack.seen()}"
+    # PX4 keeps sending to the dead companion's port: listen there for its modes
+    from pymavlink import mavutil
+
+    from sim_bridge.px4_modes import decode_custom_mode, mode_name
+
+    mav = mavutil.mavlink_connection(stack.px4.connect, source_system=250)
+    modes = []
     t_end = time.monotonic() + 90
     landed = False
-    while time.monotonic() < t_end:
-        tr = stack.truth()
-        if tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1:
-            landed = True
-            break
-        time.sleep(0.5)
+    try:
+        while time.monotonic() < t_end:
+            m = mav.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if m is not None and m.get_srcSystem() == stack.px4.sysid:
+                name = mode_name(*decode_custom_mode(m.custom_mode)) + (" armed" if m.base_mode & 128 else "")
+                if not modes or modes[-1][1] != name:
+                    modes.append((round(stack.truth()["t_s"][-1] - killed_at, 1), name))
+            tr = stack.truth()
+            if tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1:
+                landed = True
+                break
+    finally:
+        mav.close()
     tr = stack.truth()
     k = np.arange(len(tr["t_s"])) >= n_before
     after = k & (tr["t_s"] >= killed_at)
@@ -226,7 +240,7 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
                                                              "Offboard", "offboard"))]
     what = (f"killed at plant t {killed_at:.2f} s, {alt_at_kill:.2f} m up; "
             f"disarmed {t_disarm[0] - killed_at:.1f} s later" if len(t_disarm) else "not disarmed") + \
-        "\nPX4 console:\n" + "\n".join(decided[-12:])
+        f"\nPX4 modes after the kill (s after it, mode): {modes}\nPX4 console:\n" + "\n".join(decided[-12:])
     print(what)
     (tmp_path.parent / "hil_failsafe.txt").write_text(what + "\n")
     assert landed, f"PX4 did not land and disarm within 90 s after the companion was killed\n{what}\n{stack.seen()}"
