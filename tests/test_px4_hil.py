@@ -224,7 +224,7 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
             if m is not None and m.get_srcSystem() == stack.px4.sysid:
                 name = mode_name(*decode_custom_mode(m.custom_mode)) + (" armed" if m.base_mode & 128 else "")
                 if not modes or modes[-1][1] != name:
-                    modes.append((round(stack.truth()["t_s"][-1] - killed_at, 1), name))
+                    modes.append((round(float(stack.truth()["t_s"][-1] - killed_at), 1), name))
             tr = stack.truth()
             if tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1:
                 landed = True
@@ -245,3 +245,82 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
     (tmp_path.parent / "hil_failsafe.txt").write_text(what + "\n")
     assert landed, f"PX4 did not land and disarm within 90 s after the companion was killed\n{what}\n{stack.seen()}"
     assert np.max(np.abs(tr["pN"][after])) < 20 and np.max(np.abs(tr["pE"][after])) < 20, what
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-motor setpoints on the real firmware: PX4 v1.13.3 built without lockstep honours
+# SET_ACTUATOR_CONTROL_TARGET in OFFBOARD, into its mixer's group-0 inputs; a six-motor
+# pass-through mixer (docs/px4.md) makes those inputs the motors. sim-bridge --px4-sim in real time.
+
+V113_INSTANCE = 32
+PASS6_MIXER = "".join(f"M: 1\nS: 0 {i}  20000  20000 -10000 -10000  10000\n" for i in range(6))  # 0..1 -> -1..1
+
+
+@pytest.fixture(scope="module")
+def v113(tmp_path_factory):
+    from tests.px4sitl import PX4_ROOT
+
+    fw = PX4_ROOT / "v1.13.3"
+    firmware_or_skip(fw, "bin-nolockstep")
+    tmp = tmp_path_factory.mktemp("v113")
+    s = Stack(tmp)
+    s.px4 = PX4Sitl(V113_INSTANCE, mode="hexa", firmware=fw, bin_dir="bin-nolockstep",
+                    env={"PX4_FLAVOUR": "nolockstep"})
+    args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--px4-realtime", "--instance", str(V113_INSTANCE),
+            "--plant", "realistic", "--wind", "calm", "--ground-truth", str(s.truth_path), "-v"]
+    try:
+        s._sim_fh = open(s.sim_log, "w")
+        s.sim = subprocess.Popen(args, cwd=REPO, stdout=s._sim_fh, stderr=subprocess.STDOUT)
+        t_end = time.monotonic() + 60
+        while b"waiting for PX4" not in s.sim_log.read_bytes():
+            if s.sim.poll() is not None or time.monotonic() > t_end:
+                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{s.sim_log.read_text()}")
+            time.sleep(0.1)
+        s.px4.start()
+        for name, value in (("NAV_RCL_ACT", 0), ("COM_RCL_EXCEPT", 4), ("COM_DISARM_PRFLT", -1)):  # no RC
+            s.px4.set_param(name, value)
+        mix = tmp / "pass6.main.mix"
+        mix.write_text(PASS6_MIXER)
+        s.mixer_answer = s.px4.module("mixer", "load", "/dev/pwm_output0", str(mix))
+    except BaseException:
+        s.stop()
+        raise
+    yield s
+    s.stop()
+
+
+def test_motors_output_drives_each_motor_on_px4_v113(v113, tmp_path):
+    out = tmp_path / "motors"
+    px4 = v113.px4
+    args = [sys.executable, "-m", "companion", "run", "--config", "configs/companion_px4_hil_v113.yaml",
+            "--scenario", "px4_hil_hover", "--output", "motors", "--connect", px4.connect, "--greet", px4.greet,
+            "--target", f"{px4.sysid}:1", "--out", str(out), "--duration", "6"]
+    try:
+        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=240)
+        rc, text = p.returncode, p.stdout + p.stderr
+    except subprocess.TimeoutExpired as err:
+        rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
+    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    events = [e.get("event") for e in read_events(out)]
+    seen = (f"exit {rc}, end {s.get('end')}, mixer load answered {v113.mixer_answer!r}\nevents {events}\n"
+            f"--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
+    assert "offboard" in events and "takeoff" in events, seen
+    tr = v113.truth()
+    a = read_log(out)
+    u = np.column_stack([a[f"u{i}"] for i in range(1, 7)]) / 7.6  # the companion's thrusts as controls
+    u = u[np.all(np.isfinite(u), axis=1)]
+    c = np.column_stack([tr[f"c{i}"] for i in range(1, 7)])
+    t_arm = tr["t_s"][tr["armed"] > 0][0] if (tr["armed"] > 0).any() else np.inf
+    # the first 2.5 s after arming: the companion's takeoff for certain (after its failsafe hands
+    # over, PX4's own controllers' roll/pitch/yaw/thrust go through the same pass-through mixer)
+    c = c[(tr["armed"] > 0) & (tr["t_s"] < t_arm + 2.5) & (c.max(axis=1) > 0.05)]
+    assert len(c) > 100 and len(u) > 100, seen
+    # pass-through: every motor command the plant got is one of the companion's vectors, motor by motor
+    gap = np.array([np.abs(u - ci).max(axis=1).min() for ci in c[:: max(1, len(c) // 400)]])
+    alt = -tr["pD"][tr["armed"] > 0]
+    outcome = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
+               f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; max altitude {alt.max():.2f} m")
+    print(outcome)
+    (tmp_path.parent / "v113_figures.txt").write_text(outcome + "\n")
+    assert np.percentile(gap, 95) < 0.01, f"{outcome}\n{seen}"
+    assert alt.max() > 0.5, f"{outcome}\n{seen}"
