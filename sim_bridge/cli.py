@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plant preset (configs/plants: matched, realistic; or a path; default realistic)")
     g.add_argument("--wind", metavar="calm|N,E,D",
                    help="replace the preset's wind: calm (none), or a mean wind in NED [m/s] (turbulence kept)")
+    g.add_argument("--px4-connect-timeout", type=float, default=120.0, metavar="S",
+                   help="give up when PX4 has not connected within S seconds (default 120)")
     g.add_argument("--px4-realtime", action="store_true",
                    help="step on the wall clock and hold PX4's newest command (PX4 built without lockstep, HITL)")
     g.add_argument("--speed", type=float, metavar="X",

@@ -485,7 +485,8 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 def settings_from_args(args, n_motors: int) -> HilSettings:
     from companion.config import load_scenario
 
-    kw: dict = {"lockstep": not args.px4_realtime, "seed": args.seed or 0}
+    kw: dict = {"lockstep": not args.px4_realtime, "seed": args.seed or 0,
+                "connect_timeout_s": getattr(args, "px4_connect_timeout", 120.0)}
     if args.home:
         kw["home_lat_deg"], kw["home_lon_deg"], kw["home_alt_m"] = _floats(args.home, 3, "--home")
     if args.mag:
