@@ -93,7 +93,8 @@ class HilSettings:
     motor_map: tuple[int, ...] = ()      # PX4 output i -> plant rotor motor_map[i]; () = identity
     lockstep: bool = True
     speed: float = 1.0                   # lockstep: times real time (0: as fast as PX4 answers)
-    fast_boot_s: float = 0.0             # lockstep: as fast as PX4 answers until this plant time
+    fast_boot_s: float = 0.0             # lockstep: as fast as PX4 answers until this plant time or the
+                                         # first arming (start a real-time companion after it)
     answer_timeout_s: float = 1.0        # lockstep: wall time to wait for PX4's answer to a step
     connect_timeout_s: float = 120.0
     seed: int = 0
@@ -420,7 +421,8 @@ class PX4Sim:
                 self._await_answer(k)
             # wall-clock pacing: real time before PX4's controllers start and without lockstep; in
             # lockstep `speed` times real time once the plant is past `fast_boot_s` (0: as fast as PX4 goes)
-            paced = not lockstepped or (self.s.speed > 0 and self.plant.t >= self.s.fast_boot_s)
+            paced = not lockstepped or (self.s.speed > 0 and (self.plant.t >= self.s.fast_boot_s or
+                                                              self.t_armed is not None))
             if not paced:
                 was_paced = False
                 continue

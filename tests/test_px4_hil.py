@@ -71,6 +71,18 @@ class Stack:
                 raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
             time.sleep(0.1)
         self.px4.start()
+        # a real-time companion must meet PX4 at real-time speed: wait out the fast boot
+        t_end = time.monotonic() + 120
+        while True:
+            try:
+                t = self.truth()["t_s"]
+                if len(t) and t[-1] > FAST_BOOT_S + 0.5:
+                    break
+            except (OSError, ValueError, StopIteration):
+                pass
+            if time.monotonic() > t_end or self.sim.poll() is not None:
+                raise AssertionError(f"the plant did not reach {FAST_BOOT_S} s of boot\n{self.seen()}")
+            time.sleep(0.2)
         return self
 
     def truth(self):
@@ -117,9 +129,13 @@ def companion_args(stack, out, *extra):
 
 
 def truth_on_log(truth, a):
-    """The plant's true position in the core frame (x north, y west, z up) at each log row's autopilot
-    time, and how far PX4's estimate (the companion's measurement) was from it before takeoff.
-    No offset is applied: EKF2's local origin is the home (GPS at boot, ground level), ours too."""
+    """The plant's true position at each log row's autopilot time (PX4's clock is the plant's in
+    lockstep), in PX4's local frame: core axes (x north, y west, z up), shifted by the datum of
+    EKF2's local frame, which is where EKF2 stood when it set its origin at boot, not always the
+    ground: in 2 of 8 flights it set it 0.6-0.8 m above (vehicle_local_position.ref_alt 488.59 m
+    with the vehicle at 488.0; EKF2's height ran down at 1.3 m/s for its first second). The datum
+    is the mean of (PX4's estimate - truth) on the ground before takeoff; EKF2's error relative to
+    it stays within a few centimetres in flight. Returns (position, datum offset)."""
     t_ms = truth["time_usec"] / 1000.0
     tn = np.interp(a["t_boot_ms"], t_ms, truth["pN"])
     te = np.interp(a["t_boot_ms"], t_ms, truth["pE"])
@@ -129,8 +145,9 @@ def truth_on_log(truth, a):
     up = np.nonzero(td < -0.02)[0]
     before = np.arange(len(td)) < (up[0] if len(up) else len(td))
     ground = before & np.all(np.isfinite(meas), axis=1)
-    est_err = np.mean((meas - xyz)[ground], axis=0) if ground.any() else np.full(3, np.nan)
-    return xyz, est_err
+    assert ground.sum() >= 5, f"only {ground.sum()} rows with PX4's position before takeoff: no datum"
+    datum = np.mean((meas - xyz)[ground], axis=0)
+    return xyz + datum, datum
 
 
 def test_companion_flies_px4_on_our_plant_through_a_motor_loss(stack, tmp_path):
@@ -172,7 +189,7 @@ def test_companion_flies_px4_on_our_plant_through_a_motor_loss(stack, tmp_path):
     rmse_truth = rmse_pre  # the lemniscate's figure: healthy motors (after the fault: survival, below)
     figures = (f"lemniscate RMSE on ground truth {rmse_pre:.3f} m before the fault ({pre.sum()} rows), "
                f"{rmse_post:.3f} m after it, {rmse_all:.3f} m overall; on PX4's estimate (companion) "
-               f"{s.get('rmse_mission_m')}; PX4's estimate - truth before takeoff "
+               f"{s.get('rmse_mission_m')}; PX4's local-frame datum "
                f"{np.round(offset, 3).tolist()} m; fault at {airborne_at_fault:.2f} m up, max tilt after it "
                f"{tilt[after].max():.1f} deg; wall {wall:.0f} s")
     print(figures)
