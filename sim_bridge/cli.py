@@ -75,8 +75,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="random seed (default: the scenario's, else 0)")
     p.add_argument("--vehicle", help="vehicle YAML (default hexacopter.yaml)")
     p.add_argument("--scenario", help="scenario YAML: actuator fault schedule and sensor faults")
-    p.add_argument("--plant", help="what flies: paper (the controller's own equations), matched, realistic or a "
-                   "plant preset file (default: the scenario's plant.preset, else paper)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
     p.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
                    help="default stream rate, e.g. ATTITUDE=250 (0 = off)")
@@ -101,8 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PX4 SITL instance: listen on TCP 4560+N (default 0)")
     g.add_argument("--px4-link", metavar="URL",
                    help="tcpin:HOST:PORT (default tcpin:127.0.0.1:4560+N) or a serial device /dev/...,BAUD (HITL)")
-    g.add_argument("--plant", default="realistic", metavar="PRESET",
-                   help="plant preset (configs/plants: matched, realistic; or a path; default realistic)")
+    g.add_argument("--plant", default=None, metavar="NAME",
+                   help="what flies: a plant preset (configs/plants: matched, realistic; or a path) or, without "
+                        "--px4-sim, also paper (the controller's own equations); default: with --px4-sim "
+                        "realistic, else the scenario's plant.preset (paper without one)")
     g.add_argument("--wind", metavar="calm|N,E,D",
                    help="replace the preset's wind: calm (none), or a mean wind in NED [m/s] (turbulence kept)")
     g.add_argument("--px4-connect-timeout", type=float, default=120.0, metavar="S",
@@ -215,6 +215,7 @@ def main(argv=None) -> int:
     if args.px4_sim:
         from sim_bridge.px4sim import main as px4sim_main
 
+        args.plant = args.plant or "realistic"
         return px4sim_main(args)
     try:
         sim = make_simulator(args)
