@@ -99,8 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PX4 SITL instance: listen on TCP 4560+N (default 0)")
     g.add_argument("--px4-link", metavar="URL",
                    help="tcpin:HOST:PORT (default tcpin:127.0.0.1:4560+N) or a serial device /dev/...,BAUD (HITL)")
-    g.add_argument("--plant", default="realistic", metavar="PRESET",
-                   help="plant preset (configs/plants: matched, realistic; or a path; default realistic)")
+    g.add_argument("--plant", default=None, metavar="NAME",
+                   help="what flies: a plant preset (configs/plants: matched, realistic; or a path) or, without "
+                        "--px4-sim, also paper (the controller's own equations); default: with --px4-sim "
+                        "realistic, else the scenario's plant.preset (paper without one)")
     g.add_argument("--wind", metavar="calm|N,E,D",
                    help="replace the preset's wind: calm (none), or a mean wind in NED [m/s] (turbulence kept)")
     g.add_argument("--px4-connect-timeout", type=float, default=120.0, metavar="S",
@@ -138,7 +140,8 @@ def _pairs(items, what):
 def make_simulator(args) -> Simulator:
     base = load_settings(args.config)
     over: dict = {"clock": args.clock, "dt_s": args.dt, "lockstep_fallback_s": args.fallback,
-                  "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario}
+                  "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario,
+                  "plant": args.plant}
     if args.link or args.bind is not None:
         over["onboard"] = LinkConfig(url=args.link or base.onboard.url,
                                      bind_port=args.bind if args.bind is not None else
@@ -212,6 +215,7 @@ def main(argv=None) -> int:
     if args.px4_sim:
         from sim_bridge.px4sim import main as px4sim_main
 
+        args.plant = args.plant or "realistic"
         return px4sim_main(args)
     try:
         sim = make_simulator(args)

@@ -184,7 +184,12 @@ class Companion:
         self.ctrl = controller or load_controller(scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
-        self.est_cfg = load_estimator_config(kind=self.est_kind)
+        over = {}
+        if scenario.plant.preset != "paper":  # a simulated rotor-level plant: the offset-free estimator
+            from companion.experiments.flight import offset_free
+
+            over = offset_free(scenario.plant.preset, self.model.dt)
+        self.est_cfg = load_estimator_config(kind=self.est_kind, **over)
         est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         if inject_nan_at is not None:

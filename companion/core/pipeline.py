@@ -390,7 +390,8 @@ class FTCPipeline:
         if self.lost.any():  # yaw given up: asked only not to move from where it is
             ref = np.array(ref, float)
             ref[:, 0] = x0[4]
-        res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms)
+        res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms,
+                              disturbance=getattr(self.estimator, "disturbance", None))
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)

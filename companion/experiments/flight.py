@@ -1,4 +1,5 @@
-"""In-process closed-loop flight: plant (sim_bridge.physics) + the Algorithm 1 pipeline.
+"""In-process closed-loop flight: a plant (``sim_bridge.plants``: ``paper``, ``matched``, ``realistic``)
++ the Algorithm 1 pipeline.
 
 ``fly`` returns arrays keyed by name and a summary; ``save_flight`` writes them (arrays first, so
 ``companion plot DIR`` can redraw the figures without flying again).
@@ -20,7 +21,8 @@ from companion.core.cascade import CascadeConfig
 from companion.experiments.controllers import make_controller
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
-from sim_bridge.physics import FaultSchedule, Plant
+from sim_bridge.plant.faults import FaultSchedule
+from sim_bridge.plants import controller_vehicle, make_plant, resolve as resolve_plant
 
 FLIP_RAD = math.pi / 2  # |roll| or |pitch| beyond 90 deg: the vehicle has flipped
 
@@ -32,12 +34,37 @@ class FlightResult:
     config: dict
 
 
-def make_estimator(kind: str, model: Model, cfg=None):
-    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf)."""
+def make_estimator(kind: str, model: Model, cfg=None, plant: str | None = None):
+    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf).
+
+    On a rotor-level plant (``plant`` a preset, not ``paper``) the estimator is the offset-free
+    one: configs/estimator.yaml with :func:`offset_free` applied (disturbance estimated, the
+    preset's known sensor delay and believed motor lag compensated, onset isolation off)."""
     from companion.core.estimation import load_estimator_config, make_estimator as make
 
-    cfg = cfg or load_estimator_config(kind=kind)
+    cfg = cfg or load_estimator_config(kind=kind, **offset_free(plant, model.dt))
     return make(model, cfg), cfg
+
+
+def offset_free(plant: str | None, dt: float) -> dict:
+    """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
+    external acceleration estimated with the faults and fed to the NMPC's prediction, the
+    measurement delay and motor time constant the controller knows of the vehicle, and the onset
+    isolator off (it models the command as acting at once; with the 30 ms motor lag of the
+    realistic preset it isolated healthy motors and the vehicle flipped: docs/estimation.md). None
+    on ``paper`` (or no plant): the paper's figures fly the estimator as configured."""
+    from sim_bridge.plants import PAPER, known_latency
+
+    if plant is None or plant == PAPER:
+        return {}
+    from companion.core.estimation import load_estimator_config
+
+    delay_s, tau_s = known_latency(plant)
+    base = load_estimator_config()
+    return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
+            "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
+            "isolation": {**base.isolation.model_dump(), "enabled": False}}
+
 
 
 def make_detector(kind: str):
@@ -68,7 +95,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
         estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
         faults: FaultSchedule | None = None, stop_on_flip: bool = True,
         wall_clock_budget: bool = False, controller_kind: str = "nmpc",
-        cascade: CascadeConfig | None = None) -> FlightResult:
+        cascade: CascadeConfig | None = None, plant: str | None = None) -> FlightResult:
     """Fly a scenario in simulated time.
 
     ``controller_kind`` is ``nmpc`` (the preset ``controller``) or ``px4-cascade`` (the PX4-style
@@ -78,16 +105,21 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     By default the NMPC runs without its wall-clock time guard (bounded by ``max_eval`` only), so
     a flight is a pure function of its config and seed, whatever the machine's load; set
     ``wall_clock_budget`` to apply the controller's real-time budget as the live app does.
+
+    ``plant`` (default: the scenario's ``plant.preset``) chooses what flies: ``paper`` (the
+    controller's own equations) or a rotor-level preset; for a preset the controller's model is the
+    preset's belief of the vehicle (``sim_bridge.plants.controller_vehicle``).
     """
-    vehicle = vehicle or load_vehicle(scn.vehicle)
+    plant_name = resolve_plant(plant, scn.plant)
+    vehicle = controller_vehicle(plant_name, vehicle or load_vehicle(scn.vehicle))
     controller = controller or load_controller(scn.controller)
     seed = scn.seed if seed is None else seed
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
-    plant = Plant(vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
-    est, est_cfg = make_estimator(estimator, model)
+    plant = make_plant(plant_name, vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
+    est, est_cfg = make_estimator(estimator, model, plant=plant_name)
     solver = make_controller(controller_kind, model, controller, cascade)
     pipe = FTCPipeline(model, solver, traj, est, make_detector(anomaly),
                        r_nominal=np.array(est_cfg.r_diag))
@@ -107,13 +139,13 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     for k in range(n):
         t = k * dt
         y = plant.measure()
-        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta, budget_ms=budget)
+        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta_effective, budget_ms=budget)
         rec["t"][k] = t
         rec["x"][k] = plant.state
         rec["x_hat"][k] = out.x_hat
         rec["ref"][k] = traj.sample(t)
         rec["u"][k] = out.u
-        rec["theta"][k] = plant.theta
+        rec["theta"][k] = plant.theta_effective  # the loss relative to the controller's belief
         rec["theta_hat"][k] = out.theta_hat
         rec["y"][k] = y
         rec["flags"][k] = out.flags
@@ -131,9 +163,9 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     wall = time.perf_counter() - wall0
     arrays = {k: v[:k_end] for k, v in rec.items()}
     summary = summarize(arrays, crashed, wall, faults)
-    summary.update(scenario=scn.name, estimator=estimator, anomaly=anomaly, seed=seed,
+    summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
                    controller=solver.cfg.preset, controller_kind=controller_kind, fallbacks=pipe.n_fallback)
-    cfg = {"scenario": dump(scn), "controller_kind": controller_kind,
+    cfg = {"scenario": dump(scn), "plant": plant_name, "controller_kind": controller_kind,
            "controller": dump(solver.cascade_cfg) if controller_kind == "px4-cascade" else dump(controller),
            "vehicle": dump(vehicle), "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
     return FlightResult(arrays, summary, cfg)
@@ -152,6 +184,7 @@ def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None 
         "crashed": bool(crashed),
         "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(a["x"][:, [0, 2]])))) if len(t) else math.nan,
         "final_error_m": float(np.mean(dist[last])) if len(t) else math.nan,
+        "mean_error_after_2s_m": float(np.mean(dist[t >= 2.0])) if np.any(t >= 2.0) else math.nan,
         "solve_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
                      "max": float(np.max(solve))},
         "wall_s": float(wall),
