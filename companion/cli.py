@@ -99,7 +99,7 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     rl.add_argument("--rotors", type=_ints, default=[1, 2, 3, 4, 5, 6], help="comma-separated rotors 1..6 (PX4 order)")
     rl.add_argument("--pairs", action="store_true", help="also the opposite pairs 1+2, 3+4, 5+6 stopped together")
     rl.add_argument("--reference", default="hover", choices=["hover", "lemniscate"])
-    rl.add_argument("--plant", default="matched", choices=["matched", "realistic"])
+    _plant_arg(rl)
     rl.add_argument("--trials", type=int, default=3, help="noise seeds per rotor (2000, 2001, ...)")
     rl.add_argument("--healthy", type=float, default=0.0, metavar="S",
                     help="also fly S seconds of healthy flights and count false declarations")
@@ -189,7 +189,7 @@ def _dispatch(args) -> int:
 
         try:
             s = rotor_loss.rotor_loss(args.out, rotors=args.rotors, pairs=args.pairs, reference=args.reference,
-                                      plant=args.plant, trials=args.trials, healthy_s=args.healthy,
+                                      plant=args.plant or "paper", trials=args.trials, healthy_s=args.healthy,
                                       estimator=args.estimator, anomaly=args.anomaly, land_after_s=args.land_after,
                                       workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
         except ValueError as err:

@@ -85,9 +85,9 @@ def test_a_loss_that_leaves_no_hover_is_not_declared():
 
 @pytest.mark.parametrize("rotors,reference", [([3], "hover"), ([6], "lemniscate"), ([1, 2], "hover")])
 def test_stopped_rotor_is_isolated_survived_and_landed(rotors, reference):
-    """Matched plant, AEKF behind the ESN detector: the rotor stops at 5 s; it is named (only it)
+    """The paper's plant, AEKF behind the ESN detector: the rotor stops at 5 s; it is named (only it)
     within 0.5 s, the vehicle holds within 1 m from 3 s after and lands upright below 1 m/s."""
-    s = fly_rotor_loss({"reference": reference, "plant": "matched", "rotors": rotors, "seed": 2001})["summary"]
+    s = fly_rotor_loss({"reference": reference, "plant": "paper", "rotors": rotors, "seed": 2001})["summary"]
     seen = {k: s[k] for k in ("declarations", "detection_s", "survived", "max_hold_error_m", "touchdown_speed_mps",
                               "touchdown_tilt_deg", "max_yaw_excursion_rad")}
     assert s["survived"] and s["isolation_correct"] and s["false_declarations"] == 0, seen
@@ -99,7 +99,7 @@ def test_stopped_rotor_is_isolated_survived_and_landed(rotors, reference):
 
 
 def test_healthy_flight_declares_nothing():
-    s = fly_rotor_loss({"reference": "lemniscate", "plant": "matched", "rotors": [], "seed": 2150})["summary"]
+    s = fly_rotor_loss({"reference": "lemniscate", "plant": "paper", "rotors": [], "seed": 2150})["summary"]
     assert s["survived"] and s["declarations"] == [] and s["false_declarations"] == 0, s
     agg = aggregate([s])
     assert agg["healthy"]["flights"] == 1 and agg["healthy"]["flight_s"] == pytest.approx(25.0)
@@ -114,7 +114,7 @@ def test_healthy_flight_declares_nothing():
     (dict(healthy_s=float("nan")), "--healthy"),
 ])
 def test_bad_arguments_are_refused_by_name(args, msg):
-    kw = dict(rotors=[1], trials=1, reference="hover", plant="matched", healthy_s=0.0)
+    kw = dict(rotors=[1], trials=1, reference="hover", plant="paper", healthy_s=0.0)
     kw.update(args)
     with pytest.raises(ValueError, match=msg):
         validate_args(**kw)

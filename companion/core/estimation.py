@@ -595,14 +595,18 @@ class AEKF:
         self.n_rejected_rows = 0
         self.n_bad_input = 0
 
-    def seed_fault(self, theta: np.ndarray) -> None:
+    def seed_fault(self, theta: np.ndarray, hold_s: float = 0.0) -> None:
         """Restart the adaptive law from the fault estimate ``theta`` (a single-motor isolation at
         onset): the internal estimate set, Zhang's Upsilon cleared (its history described the old
         fault), S back to its initial value so the law can refine the new estimate and learn what
         else changed; the state and its covariance are kept. (Measured alternatives: S kept for
         every motor slowed the eq. (15) convergence to 4.6 s in the worst trial; S kept for the
         isolated motor only, with the fit confirmed over half a window, flipped 12 of 54 single-motor
-        hover flights at 0.5-0.8 against 1 of 54.)"""
+        hover flights at 0.5-0.8 against 1 of 54.)
+
+        ``hold_s``: the motor faults are then held at ``theta`` for that long (only the disturbance,
+        if estimated, adapts), as after a reset; for a stopped rotor, whose sudden loss the law would
+        otherwise spread over the rotors left while the vehicle recovers (docs/rotor_loss.md)."""
         th = np.asarray(theta, float)
         if th.shape != (self.n,) or not np.all(np.isfinite(th)):
             raise ValueError(f"theta must be {self.n} finite numbers, got {theta!r}")
@@ -615,6 +619,19 @@ class AEKF:
         b["S"][:n, :] = 0.0  # the motor block restarts; the disturbance keeps its own
         b["S"][:, :n] = 0.0
         b["S"][:n, :n] = self.cfg.s0 * np.eye(n)
+        self._warm_steps = max(0, int(round(hold_s / self.model.dt)))
+
+    def seed_disturbance(self, d: np.ndarray) -> None:
+        """Set the disturbance estimate (and what the NMPC is handed) to ``d`` [m/s^2, world, z
+        up]: after a stopped rotor is named, the disturbance it was taken for in the meantime is
+        given back (the loss is now in the fault). No-op without a disturbance estimate."""
+        if not self.n_dist:
+            return
+        d = np.asarray(d, float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"disturbance must be 3 finite numbers, got {d!r}")
+        self._buf[0]["th"][self.n:] = d / self._d_scale
+        self._d_out = d.copy()
 
     # -- the step -------------------------------------------------------------------
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,
@@ -661,7 +678,7 @@ class AEKF:
         del hist[0]
         u = hist[0]  # with a measurement delay the filter runs that many steps behind
         cur, new = self._buf
-        if self.n_dist and self._warm_steps:
+        if self._warm_steps:
             self._hold_faults(cur)
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,

@@ -96,6 +96,8 @@ class RotorLossPolicy:
     at ``land_speed_mps`` down to ``z_ground``."""
 
     hold: bool = True
+    hold_faults_s: float = 0.0  # 2 s measured worse on the paper plant: 2 of 18 hover flights declared a second rotor
+    onset_s: float = 0.3  # the disturbance estimate is restored to its value this long before a declaration
     land_after_s: float | None = 5.0
     land_speed_mps: float = 0.5
     z_ground: float = 0.0
@@ -147,6 +149,9 @@ class FTCPipeline:
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
         self._stopped_count = np.zeros(n, dtype=np.int64)
+        # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
+        # there once the rotor is named
+        self._dist_log: deque = deque(maxlen=64)
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
@@ -184,6 +189,7 @@ class FTCPipeline:
             self.isolations.clear()
         self.lost[:] = False
         self._stopped_count[:] = 0
+        self._dist_log.clear()
         self.rotor_losses.clear()
         if isinstance(self.trajectory, HoldThenLand):  # back to the reference the loss replaced
             self.trajectory = self.trajectory.before
@@ -240,7 +246,11 @@ class FTCPipeline:
         """A motor whose estimated loss has stayed at or above ``stopped_theta`` for
         ``stopped_confirm_s`` is declared lost (the adaptive law finishing what an onset isolation
         at a lower level started, or alone where the isolator is off)."""
-        if not getattr(self.estimator, "adaptive", False):
+        if not getattr(self.estimator, "adaptive", False) or self.lost.any():
+            # after a declaration the estimates of the rotors left are not evidence of a loss: the
+            # rotor opposite a lost one idles (its estimate is unobservable) and the vehicle flies
+            # far from the trim the estimates were tuned at (measured on the realistic plant: a
+            # healthy rotor declared lost 0.1-1.1 s after the true one, then a flip)
             return
         th = np.nan_to_num(self.theta_hat, nan=0.0)
         hi = (th >= self.stopped_theta) & ~self.lost
@@ -255,10 +265,16 @@ class FTCPipeline:
         if ready.size:
             self.declare_lost(t, ready)
 
+    def _log_disturbance(self, t: float) -> None:
+        d = getattr(self.estimator, "disturbance", None)
+        if d is not None:
+            self._dist_log.append((t, np.array(d, float)))
+
     def _isolate(self, t: float, y: np.ndarray, x_prev: np.ndarray, u: np.ndarray) -> None:
         """The onset isolator on this step's raw rates (missing rows break its window; spikes are its
         own check, since the detector also flags the onset of a real fault); a
         single-motor isolation restarts the estimator's adaptive law from it."""
+        self._log_disturbance(t)
         if self.isolator is None:
             self._confirm_stopped(t)
             return
@@ -292,7 +308,11 @@ class FTCPipeline:
         self.rotor_losses.extend((t, m) for m in new)
         th = np.where(self.lost, 1.0, np.nan_to_num(self.theta_hat, nan=0.0))
         if self.estimator is not None:
-            self.estimator.seed_fault(th)
+            self.estimator.seed_fault(th, hold_s=self.rotor_loss.hold_faults_s)
+            onset = t - self.rotor_loss.onset_s
+            before = [d for td, d in self._dist_log if td <= onset]
+            if before and hasattr(self.estimator, "seed_disturbance"):
+                self.estimator.seed_disturbance(before[-1])
         self.theta_hat = th
         if hasattr(self.nmpc, "set_lost"):
             self.nmpc.set_lost(self.lost)

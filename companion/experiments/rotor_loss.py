@@ -20,10 +20,11 @@ excursion from the fault to the landing command, the touchdown speed and tilt, l
 seconds of healthy flights (seeds after the faulted ones) and counts every declaration: the
 false-alarm rate.
 
-Plants: ``matched`` (the controller's own equations, :mod:`sim_bridge.physics`) or ``realistic``
-(the independent rotor-level plant with drag, motor lag, wind, model error and sensor delay,
-:mod:`sim_bridge.plant`, preset ``configs/plants/realistic.yaml``; the controller keeps its own
-vehicle file, so the mismatch is real).
+Plants (:mod:`sim_bridge.plants`): ``paper`` (the controller's own equations,
+:mod:`sim_bridge.physics`), ``matched`` (the rotor-level rigid body as the controller believes it)
+or ``realistic`` (with drag, motor lag, wind, model error and sensor delay the controller does not
+know of, ``configs/plants/realistic.yaml``); on a rotor-level plant the estimator is the
+offset-free one (:func:`companion.experiments.flight.offset_free`).
 """
 from __future__ import annotations
 
@@ -43,7 +44,10 @@ from companion.experiments.runner import run_tasks
 N_MOTORS = 6
 OPPOSITE_PAIRS = ((1, 2), (3, 4), (5, 6))
 REFERENCES = {"hover": "motor_sweep_hover", "lemniscate": "fault_sweep"}
-PLANTS = ("matched", "realistic")
+def plants() -> list[str]:
+    from sim_bridge.plants import plant_names
+
+    return plant_names()
 SEED0 = 2000
 FLIP_RAD = math.pi / 2
 UPRIGHT_DEG = 30.0
@@ -52,31 +56,18 @@ HOLD_AFTER_S = 3.0  # position held from this long after the fault
 LAND_BELOW_M = 0.15  # the landing reference ends this far under the ground, as the live companion's does
 
 
-def _plant(kind: str, vehicle, scn, theta, t_fault: float, seed: int, x0):
-    from companion.config import FaultStep
-
-    steps = [FaultStep(t_s=t_fault, theta=list(theta))] if any(theta) else []
-    if kind == "matched":
-        from sim_bridge.physics import FaultSchedule, Plant
-
-        return Plant(vehicle, scn.plant, FaultSchedule(steps, vehicle.n_motors), seed=seed, x0=x0,
-                     sensor_faults=scn.sensor_faults)
-    if kind == "realistic":
-        from sim_bridge.plant.adapter import FaultSchedule, Plant
-
-        return Plant(vehicle, scn.plant, FaultSchedule(steps, vehicle.n_motors), seed=seed, x0=x0,
-                     sensor_faults=scn.sensor_faults, preset="realistic")
-    raise ValueError(f"--plant: unknown plant {kind!r} (expected {', '.join(PLANTS)})")
-
-
 def fly_rotor_loss(spec: dict) -> dict:
     """One flight from a picklable spec: ``reference``, ``plant``, ``rotors`` (1-based, may be
     empty: a healthy flight), ``seed``, ``t_fault``, ``land_after_s``, ``estimator``, ``anomaly``,
     ``duration_s`` (None: the scenario's, at least until the touchdown), ``keep`` (record arrays)."""
+    from companion.config import FaultStep
     from companion.experiments.flight import initial_state, make_detector, make_estimator
+    from sim_bridge.plant.faults import FaultSchedule
+    from sim_bridge.plants import controller_vehicle, make_plant
 
     scn = load_scenario(REFERENCES[spec["reference"]])
-    vehicle = load_vehicle(scn.vehicle)
+    plant_name = spec.get("plant", "paper")
+    vehicle = controller_vehicle(plant_name, load_vehicle(scn.vehicle))
     ctrl = load_controller(scn.controller)
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
@@ -85,10 +76,12 @@ def fly_rotor_loss(spec: dict) -> dict:
     rotors = [int(r) for r in spec.get("rotors", ())]
     theta = np.zeros(vehicle.n_motors)
     theta[[r - 1 for r in rotors]] = 1.0
-    plant = _plant(spec.get("plant", "matched"), vehicle, scn, theta, t_fault, int(spec["seed"]), x0)
+    steps = [FaultStep(t_s=t_fault, theta=list(theta))] if rotors else []
+    plant = make_plant(plant_name, vehicle, scn.plant, FaultSchedule(steps, vehicle.n_motors), seed=int(spec["seed"]),
+                       x0=x0, sensor_faults=scn.sensor_faults)
     from companion.core.nmpc import NMPC
 
-    est, est_cfg = make_estimator(spec.get("estimator", "aekf"), model)
+    est, est_cfg = make_estimator(spec.get("estimator", "aekf"), model, plant=plant_name)
     land_after = float(spec.get("land_after_s", 5.0))
     pipe = FTCPipeline(model, NMPC(model, ctrl), traj, est, make_detector(spec.get("anomaly", "esn")),
                        r_nominal=np.array(est_cfg.r_diag),
@@ -149,7 +142,7 @@ def fly_rotor_loss(spec: dict) -> dict:
     a = {key: v[:k_end] for key, v in rec.items()}
     losses = [(float(tt), int(m) + 1) for tt, m in pipe.rotor_losses]
     summary = _summarize(a, rotors, t_fault, losses, flipped, touchdown, t_land_cmd, plant)
-    summary.update(reference=spec["reference"], plant=spec.get("plant", "matched"), seed=int(spec["seed"]),
+    summary.update(reference=spec["reference"], plant=plant_name, seed=int(spec["seed"]),
                    rotors=rotors, estimator=spec.get("estimator", "aekf"), anomaly=spec.get("anomaly", "esn"),
                    n_isolations=len(pipe.isolations), wall_s=time.perf_counter() - wall0,
                    duration_s=float(a["t"][-1] + dt) if len(a["t"]) else 0.0)
@@ -205,14 +198,14 @@ def validate_args(rotors, trials, reference, plant, healthy_s, n_motors: int = N
         raise ValueError(f"--trials: need at least one trial, got {trials!r}")
     if reference not in REFERENCES:
         raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
-    if plant not in PLANTS:
-        raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(PLANTS)})")
+    if plant not in plants() and not Path(str(plant)).is_file():
+        raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(plants())} or a preset file)")
     if not (isinstance(healthy_s, (int, float)) and math.isfinite(healthy_s) and healthy_s >= 0):
         raise ValueError(f"--healthy: seconds of healthy flight must be >= 0, got {healthy_s!r}")
 
 
 def rotor_loss(out, rotors=(1, 2, 3, 4, 5, 6), pairs: bool = False, reference: str = "hover",
-               plant: str = "matched", trials: int = 3, healthy_s: float = 0.0, estimator: str = "aekf",
+               plant: str = "paper", trials: int = 3, healthy_s: float = 0.0, estimator: str = "aekf",
                anomaly: str = "esn", land_after_s: float = 5.0, workers=None, scheduler=None,
                progress: bool = True, plots: bool = True) -> dict:
     """The rotor-loss campaign; writes ``summary.json`` (per flight and aggregated) and the figures."""
