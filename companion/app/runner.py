@@ -189,6 +189,12 @@ class Companion:
             from companion.experiments.flight import offset_free
 
             over = offset_free(scenario.plant.preset, self.model.dt)
+            # The live flight starts on the ground: the spin-up and lift-off transient is not a motor
+            # fault, so the faults are held for the first second (only the disturbance adapts).
+            # Measured with the realistic demo: without the hold the estimates left [0, 1] within
+            # 0.1 s of takeoff and the vehicle tipped past 70 deg at 1.2 s; with it 0.380 m.
+            over["disturbance"] = {**over["disturbance"],
+                                   "fault_warmup_s": max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)}
         self.est_cfg = load_estimator_config(kind=self.est_kind, **over)
         est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
