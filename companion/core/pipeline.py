@@ -253,12 +253,11 @@ class FTCPipeline:
             # healthy rotor declared lost 0.1-1.1 s after the true one, then a flip)
             return
         th = np.nan_to_num(self.theta_hat, nan=0.0)
-        hi = (th >= self.stopped_theta) & ~self.lost
+        hi = th >= self.stopped_theta
         # a rotor stops alone (or with its opposite partner): with the other estimates high too the
         # filter has lost the vehicle, not a rotor (measured on a plant with unmodelled delay and
         # drag: every estimate above 0.75 before any fault)
-        others = ~hi & ~self.lost
-        if hi.any() and (hi.sum() > 2 or np.any(th[others] >= 0.5 * self.stopped_theta)):
+        if hi.any() and (hi.sum() > 2 or np.any(th[~hi] >= 0.5 * self.stopped_theta)):
             hi[:] = False
         self._stopped_count = np.where(hi, self._stopped_count + 1, 0)
         ready = np.flatnonzero(self._stopped_count >= self._confirm_steps)
@@ -317,12 +316,18 @@ class FTCPipeline:
         if hasattr(self.nmpc, "set_lost"):
             self.nmpc.set_lost(self.lost)
         pol = self.rotor_loss
-        if pol.hold and not isinstance(self.trajectory, HoldThenLand):
-            x = self.x_hat
-            self.trajectory = HoldThenLand(self.trajectory, t, [x[4], x[6], x[8], x[10]], pol.land_speed_mps,
-                                           pol.z_ground)
+        if pol.hold:
+            self.hold(t)
             if pol.land_after_s is not None:
                 self.trajectory.land(t + pol.land_after_s)
+
+    def hold(self, t: float) -> None:
+        """From time t, hold the position estimated now (then land on :meth:`land`), as after a
+        rotor loss; a hold already in place is kept."""
+        if not isinstance(self.trajectory, HoldThenLand):
+            x, pol = self.x_hat, self.rotor_loss
+            self.trajectory = HoldThenLand(self.trajectory, t, [x[4], x[6], x[8], x[10]], pol.land_speed_mps,
+                                           pol.z_ground)
 
     def land(self, t: float) -> bool:
         """Command the landing of a rotor-loss hold at time t; False when there is no such hold."""

@@ -44,10 +44,7 @@ from companion.experiments.runner import run_tasks
 N_MOTORS = 6
 OPPOSITE_PAIRS = ((1, 2), (3, 4), (5, 6))
 REFERENCES = {"hover": "motor_sweep_hover", "lemniscate": "fault_sweep"}
-def plants() -> list[str]:
-    from sim_bridge.plants import plant_names
 
-    return plant_names()
 SEED0 = 2000
 FLIP_RAD = math.pi / 2
 UPRIGHT_DEG = 30.0
@@ -105,10 +102,7 @@ def fly_rotor_loss(spec: dict) -> dict:
         t = k * dt
         if t_land_cmd is None and rotors and not pipe.lost.any() and t >= t_fault + land_after:
             # nothing declared: command the landing anyway (the autopilot's or the pilot's)
-            from companion.core.trajectories import HoldThenLand
-
-            xh = pipe.x_hat
-            pipe.trajectory = HoldThenLand(pipe.trajectory, t, [xh[4], xh[6], xh[8], xh[10]], 0.5, -LAND_BELOW_M)
+            pipe.hold(t)
             pipe.land(t)
         tl = getattr(pipe.trajectory, "t_land", None)
         if tl is not None and t_land_cmd is None:
@@ -198,8 +192,10 @@ def validate_args(rotors, trials, reference, plant, healthy_s, n_motors: int = N
         raise ValueError(f"--trials: need at least one trial, got {trials!r}")
     if reference not in REFERENCES:
         raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
-    if plant not in plants() and not Path(str(plant)).is_file():
-        raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(plants())} or a preset file)")
+    from sim_bridge.plants import plant_names
+
+    if plant not in plant_names() and not Path(str(plant)).is_file():
+        raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(plant_names())} or a preset file)")
     if not (isinstance(healthy_s, (int, float)) and math.isfinite(healthy_s) and healthy_s >= 0):
         raise ValueError(f"--healthy: seconds of healthy flight must be >= 0, got {healthy_s!r}")
 
