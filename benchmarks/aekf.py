@@ -20,14 +20,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from companion.config import FaultStep, PlantConfig, SensorNoise, load_vehicle  # noqa: E402
-from companion.core.estimation import AEKF, load_estimator_config  # noqa: E402
+from companion.base.config import FaultStep, PlantConfig, SensorNoise, load  # noqa: E402
+from companion.core.estimation import AEKF  # noqa: E402
 from companion.core.model import Model  # noqa: E402
 from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
 
 
 def record(n: int, seed: int = 0):
-    veh = load_vehicle()
+    veh = load("vehicle")
     model = Model.from_config(veh)
     theta = np.array([0.10, 0.05, 0.20, 0.15, 0.10, 0.07])
     x0 = np.zeros(12)
@@ -69,7 +69,7 @@ def _hold(model, x, theta_true, z_ref, A_pinv):
 
 def convergence(amp: float, kind: str, seed: int, t_fault=2.0, t_end=12.0, tol=0.02, **cfg_over):
     """Time from a step fault (healthy -> TH1) until max |theta_hat - theta| <= tol for good."""
-    veh = load_vehicle()
+    veh = load("vehicle")
     model = Model.from_config(veh)
     th1 = [0.10, 0.05, 0.20, 0.15, 0.10, 0.07]
     sched = FaultSchedule([FaultStep(t_s=t_fault, theta=th1)], 6)
@@ -77,7 +77,7 @@ def convergence(amp: float, kind: str, seed: int, t_fault=2.0, t_end=12.0, tol=0
     x0 = np.zeros(12)
     x0[10] = 10.0
     plant = Plant(veh, pc, sched, seed=seed, x0=x0)
-    est = AEKF(model, load_estimator_config(**cfg_over))
+    est = AEKF(model, load("estimator", **cfg_over))
     est.reset(x0)
     A_pinv = np.linalg.pinv(model.A)
     N = np.linalg.svd(model.A)[2][4:].T  # 6 x 2 null-space basis of the allocation
@@ -125,7 +125,7 @@ def main(argv=None):
                     help="also measure open-loop theta convergence after a step fault")
     a = ap.parse_args(argv)
     model, x0, Y, U = record(a.steps + 200)
-    cfg = load_estimator_config()
+    cfg = load("estimator")
     out = {"benchmark": "estimator_step", "dt_s": model.dt,
            "ekf": time_filter(model, cfg, False, x0, Y, U),
            "aekf": time_filter(model, cfg, True, x0, Y, U),

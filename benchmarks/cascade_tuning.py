@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from companion.config import PlantConfig, load_controller, load_scenario, load_vehicle  # noqa: E402
-from companion.core.cascade import PX4Cascade, load_cascade  # noqa: E402
+from companion.base.config import PlantConfig, load  # noqa: E402
+from companion.core.cascade import PX4Cascade  # noqa: E402
 from companion.core.model import Model  # noqa: E402
 from companion.experiments.flight import fly  # noqa: E402
 from sim_bridge.physics import Plant  # noqa: E402
@@ -77,8 +77,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="cascade.yaml")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    vehicle = load_vehicle()
-    model, cfg = Model.from_config(vehicle), load_cascade(args.config)
+    vehicle = load("vehicle")
+    model, cfg = Model.from_config(vehicle), load("cascade", args.config)
     res = {"config": args.config, "steps": []}
     for kind, axis, amp, sec in STEPS:
         r = {"loop": kind, "axis": AXES[kind][axis], "step": amp, **step(model, vehicle, cfg, kind, axis, amp, sec)}
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         if not args.json:
             print(f"{kind:8s} {r['axis']:10s} step {amp:.3g}: rise {r['rise_ms']} ms, overshoot {r['overshoot_pct']} %, "
                   f"within 5 % from {r['settle_5pct_s']} s, end {r['final_ratio']}")
-    lem = fly(load_scenario("lemniscate"), load_controller("default"), estimator="truth",
+    lem = fly(load("scenario", "lemniscate"), load("controller", "default"), estimator="truth",
               controller_kind="px4-cascade", cascade=cfg).summary
     res["lemniscate_truth"] = {"rmse_xyz_m": lem["rmse_xyz_m"], "max_tilt_deg": lem["max_tilt_deg"],
                                "crashed": lem["crashed"]}

@@ -62,7 +62,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     except ImportError as err:
         raise TargetNotAvailable(f"--target companion: companion.app cannot be imported ({err}); use --target sim") from None
     from companion.app.logs import read_events
-    from companion.security import generate_key_file
+    from companion.base.security import generate_key_file
     from sim_bridge.testing import Client
 
     comp_port, gcs_port = _free_port(), _free_port()

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from companion.config import load_controller, load_scenario, load_vehicle  # noqa: E402
+from companion.base.config import load  # noqa: E402
 from companion.core.model import Model  # noqa: E402
 from companion.core.nmpc import NMPC  # noqa: E402
 from companion.core.trajectories import make_trajectory  # noqa: E402
@@ -36,7 +36,7 @@ from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
 
 
 def record_flight(model, cfg, vehicle, n_steps, fault=0.0):
-    scn = load_scenario("lemniscate")
+    scn = load("scenario", "lemniscate")
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
     plant = Plant(vehicle, scn.plant, FaultSchedule.constant(fault, 6, 5.0), x0=x0)
@@ -120,9 +120,9 @@ def main(argv=None) -> int:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     except (AttributeError, OSError):
         pass
-    vehicle = load_vehicle()
+    vehicle = load("vehicle")
     model = Model.from_config(vehicle)
-    cfg = load_controller(args.preset)
+    cfg = load("controller", args.preset)
     record_flight(model, cfg, vehicle, 20)  # JIT warm-up
     w0 = time.perf_counter()
     probs, times = record_flight(model, cfg, vehicle, args.steps)

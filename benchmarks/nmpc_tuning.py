@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import sys
+from companion.base.config import load
 from concurrent.futures import ProcessPoolExecutor
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -34,15 +35,15 @@ VARIANTS = {
 
 def run(args):
     name, kw, level = args
-    from companion.config import ExcitationConfig, NMPCConfig, dump, load_controller, load_scenario
+    from companion.base.config import ExcitationConfig, NMPCConfig, dump
     from companion.experiments.flight import fly
     from sim_bridge.physics import FaultSchedule
 
     kw = dict(kw)
-    base = dump(load_controller(kw.pop("preset")))
+    base = dump(load("controller", kw.pop("preset")))
     base.update(kw)
     base["excitation"] = dump(ExcitationConfig())  # truth runs: no estimator to excite
-    res = fly(load_scenario("lemniscate"), NMPCConfig(**base), faults=FaultSchedule.constant(level, 6, 5.0))
+    res = fly(load("scenario", "lemniscate"), NMPCConfig(**base), faults=FaultSchedule.constant(level, 6, 5.0))
     s = res.summary
     return name, level, {"rmse_xyz_m": round(s["rmse_xyz_m"], 4), "crashed": s["crashed"],
                          "solve_ms_median": round(s["solve_ms"]["median"], 3),

@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from companion.config import load_scenario, load_vehicle  # noqa: E402
+from companion.base.config import load  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from sim_bridge.link import Link  # noqa: E402
 from sim_bridge.settings import LinkConfig, SimBridgeConfig  # noqa: E402
@@ -56,7 +56,7 @@ def lockstep(steps: int) -> dict:
                                onboard=LinkConfig(url="null"))
     tr = NullTransport()
     link = Link("onboard", "null", transport=tr, datagram=True)
-    sim = Simulator(settings, load_vehicle(), load_scenario("sim_faults.yaml"), [link])
+    sim = Simulator(settings, load("vehicle"), load("scenario", "sim_faults.yaml"), [link])
     peer = mavlink.MAVLink(None, 255, 190)
     sim.vehicle.on_setpoint(0)
     sim.vehicle.set_mode(0, 1, 6, 0)
@@ -81,7 +81,7 @@ def lockstep(steps: int) -> dict:
 def realtime(seconds: float, priority: int = 0) -> dict:
     port = free_udp_port()
     settings = SimBridgeConfig(clock="realtime", gcs=None, onboard=LinkConfig(url=f"udpout:127.0.0.1:{port}"))
-    sim = Simulator(settings, load_vehicle(), None, [Link("onboard", settings.onboard.url)])
+    sim = Simulator(settings, load("vehicle"), None, [Link("onboard", settings.onboard.url)])
     fifo = False
     if priority > 0:
         fifo = try_realtime_priority(priority)
@@ -97,11 +97,11 @@ def realtime(seconds: float, priority: int = 0) -> dict:
 
 
 def plant_speed(steps: int) -> dict:
-    from sim_bridge.plant import RotorPlant, load_preset
+    from sim_bridge.plant import RotorPlant
     from sim_bridge.plant.adapter import Plant as AdapterPlant
     from sim_bridge.plant.config import Gust, PlantSetup
 
-    base = load_preset("realistic")
+    base = load("plant", "realistic")
     wind = base.preset.wind.model_copy(update={"gusts": [
         Gust(t_start_s=1.0, duration_s=2.0, amplitude_ned_mps=[2.0, 1.0, 0.5])]})
     setup = PlantSetup(base.preset.model_copy(update={"battery": True, "wind": wind}), base.vehicle, None, None)
@@ -121,7 +121,7 @@ def plant_speed(steps: int) -> dict:
     pl.set_state(position_ned=(0.0, 0.0, -100.0))
     c = pl.hover_command() + 0.01 * np.random.default_rng(0).standard_normal((steps + 200, pl.n))
     el = seconds(pl.step, pl.sense, c)
-    veh = load_vehicle()
+    veh = load("vehicle")
     x0 = np.zeros(12)
     x0[10] = 100.0
     ad = AdapterPlant(veh, None, None, 1, x0, None, preset=setup)

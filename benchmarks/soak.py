@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from companion.config import load_controller, load_scenario, load_vehicle  # noqa: E402
+from companion.base.config import load  # noqa: E402
 from companion.core.model import Model  # noqa: E402
 from companion.core.nmpc import NMPC  # noqa: E402
 from companion.core.pipeline import FTCPipeline  # noqa: E402
@@ -46,10 +46,10 @@ DRIFT_LIMIT = 1.5
 
 def soak(scenario: str = "soak", sim_hours: float = 1.0, block_s: float = 600.0, estimator: str = "aekf",
          anomaly: str = "none", check_every: int = 100, warmup_s: float = 60.0, progress=None) -> dict:
-    scn = load_scenario(scenario)
+    scn = load("scenario", scenario)
     duration = sim_hours * 3600.0
-    vehicle = load_vehicle(scn.vehicle)
-    controller = load_controller(scn.controller)
+    vehicle = load("vehicle", scn.vehicle)
+    controller = load("controller", scn.controller)
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)

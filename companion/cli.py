@@ -7,7 +7,7 @@ import logging
 import sys
 
 
-from companion.config import ConfigError
+from companion.base.config import ConfigError, load
 
 log = logging.getLogger("companion")
 
@@ -217,14 +217,14 @@ def _dispatch(args) -> int:
 
 
 def _flight(args) -> int:
-    from companion.config import load_controller, load_scenario
+    
     from companion.experiments.flight import fly, save_flight
 
-    from companion.core.cascade import load_cascade
+    
 
-    scn = load_scenario(args.scenario)
-    ctrl = load_controller(args.controller or scn.controller)
-    cascade = load_cascade(args.cascade_config) if args.controller_kind == "px4-cascade" else None
+    scn = load("scenario", args.scenario)
+    ctrl = load("controller", args.controller or scn.controller)
+    cascade = load("cascade", args.cascade_config) if args.controller_kind == "px4-cascade" else None
     res = fly(scn, ctrl, estimator=args.estimator, anomaly=args.anomaly, seed=args.seed,
               controller_kind=args.controller_kind, cascade=cascade, plant=args.plant)
     out = save_flight(res, args.out, plots=not args.no_plots)

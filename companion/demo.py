@@ -17,6 +17,7 @@ import signal
 import sys
 from pathlib import Path
 
+from companion.base.config import load
 import numpy as np
 
 
@@ -41,10 +42,10 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _in_process(args) -> int:
-    from companion.config import load_scenario
+    
     from companion.experiments.flight import fly, save_flight
 
-    scn = load_scenario("lemniscate")
+    scn = load("scenario", "lemniscate")
     res = fly(scn, plant=args.plant)
     out = save_flight(res, Path(args.out))
     s = res.summary
@@ -98,18 +99,18 @@ def truth_metrics(log: dict, gt: dict, first_setpoint_boot_ms: float, n_motors: 
 def _live(args) -> int:
     from companion.app.logs import plot_log, read_log
     from companion.app.runner import Companion
-    from companion.app.settings import load_companion_config
+    
     from companion.app.testing import SimProcess, free_udp_port
-    from companion.config import load_scenario
+    
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scn = load_scenario(args.scenario)
+    scn = load("scenario", args.scenario)
     scn = scn.model_copy(update={"plant": scn.plant.model_copy(update={"preset": args.plant})})
     port = free_udp_port()
-    base = load_companion_config()
+    base = load("companion")
     seq = base.sequence.model_dump() | {"duration_s": min(args.duration, scn.duration_s)}
-    cfg = load_companion_config(connect=f"udpin:127.0.0.1:{port}", clock="lockstep", output=args.output,
+    cfg = load("companion", connect=f"udpin:127.0.0.1:{port}", clock="lockstep", output=args.output,
                                 sequence=seq)
 
     def on_term(signum, frame):

@@ -3,5 +3,5 @@
 This folder holds data, not code: vehicle, controller, estimator, anomaly-detector, companion and
 simulator settings, the scenarios and the shipped trained detectors. The build maps it into the
 ``companion`` package, so a wheel install reads the same files with :mod:`importlib.resources`
-(:func:`companion.config.resolve`); a user's own files are given by path.
+(:func:`companion.base.config.resolve`); a user's own files are given by path.
 """

@@ -7,11 +7,11 @@ import logging
 import signal
 import sys
 
-from companion.config import ConfigError, load_scenario, load_vehicle
-from companion.security import SigningKeyError
+from companion.base.config import ConfigError, load
+from companion.base.security import SigningKeyError
 from sim_bridge.link import Link, LinkError, Tlog
 from sim_bridge.params import PARAM_DEFS
-from sim_bridge.settings import LinkConfig, load_settings
+from sim_bridge.settings import LinkConfig
 from sim_bridge.simulator import Simulator, try_realtime_priority
 
 log = logging.getLogger("sim_bridge")
@@ -44,7 +44,7 @@ who may command (docs/reliability.md):
   --signing-key-file F / --signing-key-env VAR   MAVLink 2 signing on every link: outgoing frames
              signed, incoming frames without a valid signature dropped and counted, except
              HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION (as PX4). The key file holds 64 hex
-             digits or 32 raw bytes and must be mode 0600 (python -m companion.security gen F).
+             digits or 32 raw bytes and must be mode 0600 (python -m companion.base.security gen F).
   --allow SYS:COMP   listen only to these senders (repeatable, * = any).
   In OFFBOARD only the sender that took offboard control may send setpoints; others are counted
   (foreign_setpoints) and ignored. Counters: --stats-json FILE at exit, and the log.
@@ -138,7 +138,7 @@ def _pairs(items, what):
 
 
 def make_simulator(args) -> Simulator:
-    base = load_settings(args.config)
+    base = load("sim_bridge", args.config)
     over: dict = {"clock": args.clock, "dt_s": args.dt, "lockstep_fallback_s": args.fallback,
                   "seed": args.seed, "vehicle": args.vehicle, "scenario": args.scenario,
                   "plant": args.plant}
@@ -170,14 +170,14 @@ def make_simulator(args) -> Simulator:
     data.update({k: (v.model_dump() if hasattr(v, "model_dump") else
                      [x.model_dump() for x in v] if isinstance(v, list) else v)
                  for k, v in over.items() if v is not None or k == "gcs"})
-    from companion.config import validate
+    from companion.base.config import validate
     from sim_bridge.settings import SimBridgeConfig
     try:
         settings = validate(SimBridgeConfig, data, args.config or "sim-bridge options")
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    vehicle = load_vehicle(settings.vehicle)
-    scenario = load_scenario(settings.scenario) if settings.scenario else None
+    vehicle = load("vehicle", settings.vehicle)
+    scenario = load("scenario", settings.scenario) if settings.scenario else None
     tlog = Tlog(args.tlog) if args.tlog else None
     links = []
     bind0 = lambda b: None if b is None or b == 0 else b  # noqa: E731

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config import VehicleConfig
+from companion.base.config import VehicleConfig
 from companion.core.frames import euler_to_body_rates, quaternion_to_euler
 from companion.core.model import allocation_matrix
 from sim_bridge.params import ParamStore

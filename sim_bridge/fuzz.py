@@ -48,6 +48,8 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.net import free_udp_port
+
 F32_MAX = 3.4028234e38
 BAD_FLOATS = (math.nan, math.inf, -math.inf, F32_MAX, -F32_MAX, 1e30, -1e30)
 ODD_FLOATS = BAD_FLOATS + (0.0, -0.0, 1e-45, -1e-45, 1.0, -1.0)
@@ -379,19 +381,13 @@ class FuzzSender:
 
 
 # ---------------------------------------------------------------------- campaign vs the simulator
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_sim_campaign(frames: int = 20_000, seed: int = 0, rate: float = 5000.0, alt_m: float = 2.0,
                      signing: bool = False, max_wall_s: float = 1800.0, weights=None, log=None) -> dict:
     """Fuzz a simulator process while a pilot hovers it; see the module docstring."""
     from sim_bridge.testing import HoverPilot
 
     say = log or (lambda *a: None)
-    pilot_port, sim_port = _free_port(), _free_port()
+    pilot_port, sim_port = free_udp_port(), free_udp_port()
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_"))
     stats_path, err_path = tmp / "sim_stats.json", tmp / "sim_stderr.txt"
     key = None
@@ -399,7 +395,7 @@ def run_sim_campaign(frames: int = 20_000, seed: int = 0, rate: float = 5000.0, 
            "--link", f"udpout:127.0.0.1:{pilot_port}", "--bind", str(sim_port), "--stats-json", str(stats_path),
            "--duration", str(max_wall_s + 120)]
     if signing:
-        from companion.security import generate_key_file, load_key_file
+        from companion.base.security import generate_key_file, load_key_file
 
         kf = tmp / "fuzz.key"
         generate_key_file(kf)

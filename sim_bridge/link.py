@@ -7,7 +7,7 @@ Only the byte transport of pymavlink's ``mavfile`` is used; parsing and packing 
 :class:`pymavlink.dialects.v20.common.MAVLink` owned by the link (MAVLink 2, sysid 1, compid 1),
 so no global dialect setting of :mod:`pymavlink.mavutil` is touched.
 
-A :class:`companion.security.LinkPolicy` (``set_policy``) adds MAVLink 2 signing (outgoing frames
+A :class:`companion.base.security.LinkPolicy` (``set_policy``) adds MAVLink 2 signing (outgoing frames
 signed; incoming ones without a valid signature dropped and counted as ``rejected_signature``,
 except HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE, COLLISION) and a sender allowlist
 (``rejected_sender``); rejections are logged, rate-limited.
@@ -21,8 +21,8 @@ from collections import Counter
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.security import LinkPolicy, is_signature_rejection
-from companion.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
+from companion.base.security import LinkPolicy, is_signature_rejection
+from companion.base.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class Link:
             self.set_policy(policy)
 
     def set_policy(self, policy: LinkPolicy, link_id: int = 0) -> None:
-        """MAVLink 2 signing and/or a sender allowlist on this link (see companion.security)."""
+        """MAVLink 2 signing and/or a sender allowlist on this link (see companion.base.security)."""
         policy.name = self.name
         self.policy = policy.attach(self.mav, link_id)
 

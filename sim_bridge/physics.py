@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-from companion.config import PlantConfig, SensorFault, VehicleConfig
+from companion.base.config import PlantConfig, SensorFault, VehicleConfig
 from companion.core.model import MEAS_IDX, NX, NY, allocation_matrix, rk4_substeps
 from sim_bridge.plant.faults import FaultSchedule, SensorFaults
 

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from companion.config import ConfigError, PlantConfig, VehicleConfig
+from companion.base.config import ConfigError, load, PlantConfig, VehicleConfig
 
 PAPER = "paper"
 
 
 def plant_names() -> list[str]:
     """The plant names the command lines offer: ``paper`` and the shipped presets."""
-    from sim_bridge.plant.config import CONFIG_DIR
+    from companion.base.config import CONFIG_DIR
 
     return [PAPER] + sorted(p.stem for p in (CONFIG_DIR / "plants").glob("*.yaml"))
 
@@ -29,10 +29,10 @@ def resolve(plant: str | None, cfg: PlantConfig | None = None) -> str:
 
 
 def _setup(name: str):
-    from sim_bridge.plant.config import load_preset
+    
 
     try:
-        return load_preset(name)
+        return load("plant", name)
     except ConfigError as err:
         raise ConfigError(f"plant {name!r} (key plant.preset of a scenario, or --plant): expected '{PAPER}', "
                           f"one of {plant_names()[1:]} or a plant preset file ({err})") from None

@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.config import load
 from sim_bridge.plant import RotorPlant
 
 log = logging.getLogger("sim_bridge.px4sim")
@@ -485,7 +486,7 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 
 
 def settings_from_args(args, n_motors: int) -> HilSettings:
-    from companion.config import load_scenario
+    
 
     kw: dict = {"lockstep": not args.px4_realtime, "seed": args.seed or 0,
                 "connect_timeout_s": getattr(args, "px4_connect_timeout", 120.0)}
@@ -509,7 +510,7 @@ def settings_from_args(args, n_motors: int) -> HilSettings:
             raise PX4SimError(f"--motor-map {args.motor_map!r}: must name each of the {n_motors} rotors once (1-based)")
         kw["motor_map"] = tuple(m)
     if args.scenario:
-        sc = load_scenario(args.scenario)
+        sc = load("scenario", args.scenario)
         kw["faults"] = [(f.t_s, list(f.theta)) for f in sc.actuator_faults]
         for _, th in kw["faults"]:
             if len(th) != n_motors:
@@ -525,7 +526,7 @@ def with_wind(setup, text: str):
     turbulence kept)."""
     import dataclasses
 
-    from companion.config import validate
+    from companion.base.config import validate
     from sim_bridge.plant.config import WindConfig
 
     if text.strip().lower() == "calm":
@@ -546,11 +547,11 @@ def main(args) -> int:
     import signal
     import sys
 
-    from companion.config import ConfigError
-    from sim_bridge.plant import load_preset
+    from companion.base.config import ConfigError
+    
 
     try:
-        setup = load_preset(args.plant)
+        setup = load("plant", args.plant)
         if args.wind:
             setup = with_wind(setup, args.wind)
         plant = RotorPlant(setup, seed=args.seed or 0)

@@ -1,31 +1,29 @@
 """Simulator settings: validated, frozen, from ``configs/sim_bridge.yaml`` and the command line."""
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
 
-from companion.config import CONFIG_DIR, ConfigError, FiniteFloat, PosFloat, _Frozen, read_yaml, validate
+from companion.base.config import FiniteFloat, PosFloat, Frozen
 from sim_bridge.params import PARAM_DEFS
 from sim_bridge.streams import STREAMS
 
-DEFAULT_FILE = CONFIG_DIR / "sim_bridge.yaml"
 
 
-class LinkConfig(_Frozen):
+class LinkConfig(Frozen):
     url: str = Field(description="pymavlink connection string")
     bind_port: int | None = Field(None, ge=0, le=65535, description="local UDP port for udpout:")
     profile: Literal["onboard", "normal"] = "onboard"
 
 
-class HomeConfig(_Frozen):
+class HomeConfig(Frozen):
     lat_deg: FiniteFloat = Field(47.397742, ge=-90, le=90)
     lon_deg: FiniteFloat = Field(8.545594, ge=-180, le=180)
     alt_m: FiniteFloat = 488.0
 
 
-class SecurityConfig(_Frozen):
+class SecurityConfig(Frozen):
     """MAVLink 2 signing (key from a file or an environment variable, never in this file) and a
     sender allowlist for every link."""
 
@@ -35,14 +33,14 @@ class SecurityConfig(_Frozen):
     allow: list[str] = Field([], description="senders listened to, SYS:COMP (* = any); empty = all")
 
     def model_post_init(self, _ctx) -> None:
-        from companion.security import Allowlist
+        from companion.base.security import Allowlist
 
         if self.signing_key_file and self.signing_key_env:
             raise ValueError("security: give signing_key_file or signing_key_env, not both")
         Allowlist.parse(self.allow)
 
 
-class SimBridgeConfig(_Frozen):
+class SimBridgeConfig(Frozen):
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dt_s: PosFloat = Field(0.01, le=0.1)
     lockstep_fallback_s: PosFloat = Field(0.05, le=5.0, description="wall time without setpoints before "
@@ -71,19 +69,3 @@ class SimBridgeConfig(_Frozen):
                 raise ValueError(f"stream_rates_hz: unknown stream {k!r} (have {sorted(STREAMS)})")
 
 
-def load_settings(path: str | Path | None = None, **overrides) -> SimBridgeConfig:
-    """Settings from YAML (default ``configs/sim_bridge.yaml`` if present), then overrides."""
-    data: dict = {}
-    src = "<defaults>"
-    p = Path(path) if path is not None else DEFAULT_FILE
-    if path is not None or p.exists():
-        raw = read_yaml(p)
-        if raw is not None and not isinstance(raw, dict):
-            raise ConfigError(f"{p}: expected a mapping at the top level")
-        data = dict(raw or {})
-        src = str(p)
-    data.update({k: v for k, v in overrides.items() if v is not None})
-    try:
-        return validate(SimBridgeConfig, data, src)
-    except ValueError as err:
-        raise ConfigError(str(err)) from None

@@ -17,7 +17,7 @@ Clocks (``now_us`` is the vehicle's boot clock, ``plant.t`` the scenario time):
 - realtime: the plant steps every ``dt`` on the wall clock, commands are held between arrivals.
 
 Who may command (``settings.security``): MAVLink 2 signing and a sender allowlist on every link
-(:mod:`companion.security`; rejected frames never reach :meth:`handle`). Offboard ownership: on
+(:mod:`companion.base.security`; rejected frames never reach :meth:`handle`). Offboard ownership: on
 entering OFFBOARD the sender of the mode command takes offboard control if it has streamed
 setpoints itself in the last 0.5 s, else the sender of the latest setpoint does; while in
 OFFBOARD, setpoints of any other sender are ignored (counted ``foreign_setpoints``; they neither
@@ -40,8 +40,8 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.config import ScenarioConfig, VehicleConfig
-from companion.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
+from companion.base.config import ScenarioConfig, VehicleConfig
+from companion.base.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
 from companion.core.model import STATE_NAMES
 from sim_bridge import control as ctl
 from sim_bridge.link import COMPID, SYSID, Link

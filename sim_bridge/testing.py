@@ -8,30 +8,21 @@ from __future__ import annotations
 
 import os
 import select
-import socket
 import threading
 import time
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.config import load_scenario, load_vehicle
-from companion.security import SigningGuard, setup_signing
+
+from companion.base.config import load
+from companion.base.security import SigningGuard, setup_signing
+from companion.base.net import free_tcp_port, free_udp_port  # noqa: F401 (re-exported for the tests)
 from sim_bridge.link import Link
 from sim_bridge.settings import LinkConfig, SecurityConfig, SimBridgeConfig
 from sim_bridge.simulator import Simulator
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SimThread:
@@ -45,8 +36,8 @@ class SimThread:
                                    stream_rates_hz=rates or {}, lockstep_fallback_s=fallback_s,
                                    security=SecurityConfig(**(security or {})))
         links = [Link("onboard", link_url)] + [Link(f"extra{i}", u) for i, u in enumerate(extra_urls)]
-        self.sim = Simulator(settings, load_vehicle(settings.vehicle),
-                             load_scenario(scenario) if scenario else None, links, ground_truth)
+        self.sim = Simulator(settings, load("vehicle", settings.vehicle),
+                             load("scenario", scenario) if scenario else None, links, ground_truth)
         self.thread = threading.Thread(target=self.sim.run, daemon=True)
 
     def __enter__(self) -> "SimThread":

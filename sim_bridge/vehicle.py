@@ -24,7 +24,7 @@ import logging
 from dataclasses import dataclass, field
 from enum import Enum
 
-from sim_bridge import px4_modes as pm
+from companion.base import px4 as pm
 from sim_bridge.params import ParamStore
 
 log = logging.getLogger(__name__)

@@ -1,13 +1,14 @@
 import numpy as np
 import pytest
 
-from companion.config import load_controller, load_vehicle
+
+from companion.base.config import load
 from companion.core.model import Model
 
 
 @pytest.fixture(scope="session")
 def vehicle():
-    return load_vehicle()
+    return load("vehicle")
 
 
 @pytest.fixture(scope="session")
@@ -17,7 +18,7 @@ def model(vehicle):
 
 @pytest.fixture(scope="session")
 def ctrl_default():
-    return load_controller("default")
+    return load("controller", "default")
 
 
 @pytest.fixture

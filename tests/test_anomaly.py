@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, validate
+from companion.base.config import ConfigError, load, validate
 from companion.core import anomaly as an
 from companion.core.anomaly import (GROUPS, NORM, AnomalyConfig, AnomalyFileError, Detector, EsnPredictor,
                                     MovingAveragePredictor, make_reservoirs, mcc, nrmse, spectral_radius)
@@ -48,7 +48,7 @@ def test_defaults_are_table_one():
     assert (c.n_reservoir, c.win_scale, c.win_density, c.wres_density) == (50, 0.4, 0.1, 0.1)
     assert (c.spectral_radius, c.leak_rate, c.reservoir_bias, c.rls_forgetting) == (0.99, 0.1, 0.001, 0.9999995)
     assert c.lpf_window == 10 and c.flagged_variance == 1e4
-    assert an.load_config() == c, "configs/anomaly.yaml must hold the defaults"
+    assert load("anomaly") == c, "configs/anomaly.yaml must hold the defaults"
 
 
 def test_config_errors_name_the_key():
@@ -361,7 +361,7 @@ def test_load_errors_are_clear(tmp_path, trained):
 # --------------------------------------------------------------------------- pipeline hooks
 def test_make_detector_and_screen(tmp_path, trained, Y):
     det = an.make_detector("lpf")
-    assert det.cfg.method == "lpf" and det.cfg.k_sigma == an.load_config().k_sigma
+    assert det.cfg.method == "lpf" and det.cfg.k_sigma == load("anomaly").k_sigma
     with pytest.raises(ValueError, match="esn, lpf or none"):
         an.make_detector("kalman")
     p = trained["esn"].save(tmp_path / "esn.npz")

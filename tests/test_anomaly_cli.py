@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
+from companion.base.config import load
 import pytest
 
 from companion import cli
@@ -83,7 +85,7 @@ def test_make_detector_loads_the_shipped_file():
     for det in (an.make_detector("esn"), flight.make_detector("esn")):
         np.testing.assert_array_equal(det.predictor.Wout, ref.predictor.Wout)
         np.testing.assert_array_equal(det.spread0, ref.spread0)
-        assert det.cfg == an.load_config()  # the file's network, today's detection settings
+        assert det.cfg == load("anomaly")  # the file's network, today's detection settings
     lpf = flight.make_detector("lpf")
     assert lpf.cfg.method == "lpf" and np.all(lpf.spread0 > 0)
     assert an.make_detector("esn", path=False).predictor.n_trained == 0  # explicitly untrained

@@ -8,9 +8,9 @@ from pymavlink import mavutil
 
 from companion.app.logs import PHASE_CODES, read_log
 from companion.app.plan import FlightPlan
-from companion.app.settings import load_companion_config
+
 from companion.app.testing import CompanionProcess, PtyPair, SimProcess, companion_args, free_udp_port
-from companion.config import InitialState, ScenarioConfig, WaypointsRef, load_scenario
+from companion.base.config import InitialState, load, ScenarioConfig, WaypointsRef
 from companion.core.trajectories import make_trajectory
 from companion.experiments.flight import fly
 
@@ -63,8 +63,8 @@ def test_lockstep_udp_flight_matches_in_process_flight(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert rc == 0, s
     assert s["end"] == "COMPLETED" and s["fallbacks"] == 0
-    cfg = load_companion_config().sequence
-    scn = load_scenario("app_lemniscate")
+    cfg = load("companion").sequence
+    scn = load("scenario", "app_lemniscate")
     plan = FlightPlan(make_trajectory(scn.reference), scn.duration_s, [0.0, 0.0, 0.0], 0.0,
                       takeoff_speed_mps=cfg.takeoff_speed_mps, takeoff_min_s=cfg.takeoff_min_s, settle_s=cfg.settle_s,
                       land_speed_mps=cfg.land_speed_mps, land_below_m=cfg.land_below_m)

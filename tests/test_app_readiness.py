@@ -5,7 +5,7 @@ it exits 11 naming the missing stream and what the autopilot reports."""
 import yaml
 
 from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port, read_events
-from companion.config import CONFIG_DIR
+from companion.base.config import CONFIG_DIR
 
 TIMEOUT = 120
 

@@ -10,9 +10,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.app.link import Attitude, Link, LocalPosition
 from companion.app.outputs import RatesOutput, control_to_thrust, thrust_to_control
 from companion.app.plan import FlightPlan
-from companion.app.settings import CompanionConfig, ThrustCurve, load_companion_config
+from companion.app.settings import CompanionConfig, ThrustCurve
 from companion.app.telemetry import MeasurementAssembler
-from companion.config import ConfigError, LemniscateRef
+from companion.base.config import ConfigError, LemniscateRef, load
 from companion.core.frames import px4_from_state
 from companion.core.trajectories import Lemniscate
 
@@ -128,14 +128,14 @@ def test_rates_output_lead_and_limits():
 
 
 def test_config_validation_names_the_key(tmp_path):
-    assert load_companion_config().compid == 191
+    assert load("companion").compid == 191
     f = tmp_path / "c.yaml"
     f.write_text("streams_hz: {ATTITUDE: -1}\n")
     with pytest.raises(ConfigError, match="streams_hz"):
-        load_companion_config(f)
+        load("companion", f)
     f.write_text("output: servo\n")
     with pytest.raises(ConfigError, match="output"):
-        load_companion_config(f)
+        load("companion", f)
     assert CompanionConfig().period_s == 0.01
 
 

@@ -4,15 +4,15 @@ import json
 import numpy as np
 import pytest
 
-from companion.config import ExcitationConfig, load_controller, load_scenario
+from companion.base.config import ExcitationConfig, load
 from companion.experiments import campaigns
 from companion.experiments.flight import fly
 from sim_bridge.physics import FaultSchedule
 
 
 def test_aekf_closed_loop_learns_a_constant_fault():
-    scn = load_scenario("fault_sweep").model_copy(update={"duration_s": 15.0})
-    res = fly(scn, load_controller("default"), estimator="aekf", seed=1,
+    scn = load("scenario", "fault_sweep").model_copy(update={"duration_s": 15.0})
+    res = fly(scn, load("controller", "default"), estimator="aekf", seed=1,
               faults=FaultSchedule.constant(0.3, 6, 5.0))
     a = res.arrays
     assert not res.summary["crashed"]
@@ -23,9 +23,9 @@ def test_aekf_closed_loop_learns_a_constant_fault():
 
 
 def test_ekf_and_aekf_agree_without_fault():
-    scn = load_scenario("fault_sweep").model_copy(update={"duration_s": 8.0, "actuator_faults": []})
+    scn = load("scenario", "fault_sweep").model_copy(update={"duration_s": 8.0, "actuator_faults": []})
     # same controller for both, without the fault-triggered excitation (the EKF never triggers it)
-    ctrl = load_controller("default").model_copy(update={"excitation": ExcitationConfig()})
+    ctrl = load("controller", "default").model_copy(update={"excitation": ExcitationConfig()})
     e = fly(scn, ctrl, estimator="ekf", seed=3, faults=FaultSchedule(None, 6))
     a = fly(scn, ctrl, estimator="aekf", seed=3, faults=FaultSchedule(None, 6))
     assert abs(e.summary["rmse_xyz_m"] - a.summary["rmse_xyz_m"]) < 0.05

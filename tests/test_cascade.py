@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, PlantConfig, load_controller, load_scenario, resolve
-from companion.core.cascade import Allocator, CascadeStatus, PX4Cascade, load_cascade
+from companion.base.config import ConfigError, load, PlantConfig, resolve
+from companion.core.cascade import Allocator, CascadeStatus, PX4Cascade
 from companion.core.nmpc import SolveStatus
 from companion.experiments.controllers import CascadeSolver, make_controller
 from companion.experiments.flight import fly
@@ -14,7 +14,7 @@ from sim_bridge.physics import Plant
 
 @pytest.fixture(scope="module")
 def cfg():
-    return load_cascade()
+    return load("cascade")
 
 
 def _hover_state(z=2.0):
@@ -143,7 +143,7 @@ def test_the_cascade_is_fault_unaware(model, cfg):
 
 
 def test_the_px4_defaults_file_holds_px4s_defaults():
-    d = load_cascade("cascade_px4_defaults.yaml")
+    d = load("cascade", "cascade_px4_defaults.yaml")
     p, a, r = d.position, d.attitude, d.rate
     assert (p.mpc_xy_p, p.mpc_xy_vel_p_acc, p.mpc_xy_vel_i_acc, p.mpc_xy_vel_d_acc) == (0.95, 1.8, 0.4, 0.2)
     assert (p.mpc_z_p, p.mpc_z_vel_p_acc, p.mpc_z_vel_i_acc, p.mpc_z_vel_d_acc) == (1.0, 4.0, 2.0, 0.0)
@@ -152,7 +152,7 @@ def test_the_px4_defaults_file_holds_px4s_defaults():
     assert (r.mc_pitchrate_p, r.mc_pitchrate_i, r.mc_pitchrate_d) == (0.15, 0.2, 0.003)
     assert (r.mc_yawrate_p, r.mc_yawrate_i, r.mc_rr_int_lim) == (0.2, 0.1, 0.3)
     # the tuned set differs only where docs/baseline.md says it does
-    t = load_cascade()
+    t = load("cascade")
     assert t.position == d.position and t.allocation == d.allocation
     assert (t.attitude.mc_roll_p, t.attitude.mc_pitch_p, t.attitude.mc_yaw_p) == (10.0, 10.0, 2.8)
     changed = {k for k, v in t.rate.model_dump().items() if v != getattr(d.rate, k)}
@@ -160,16 +160,16 @@ def test_the_px4_defaults_file_holds_px4s_defaults():
 
 
 def test_config_errors_name_the_file_and_the_key(tmp_path):
-    good = load_cascade()
+    good = load("cascade")
     assert good.rate.mc_rollrate_p > 0
     text = resolve("cascade.yaml").read_text()
     bad = tmp_path / "bad.yaml"
     bad.write_text(text.replace("mc_roll_p:", "mc_rol_p:"))
     with pytest.raises(ConfigError, match=r"bad.yaml.*attitude.mc_rol_p.*unknown key"):
-        load_cascade(bad)
+        load("cascade", bad)
     bad.write_text(text.replace("mpc_thr_min: 0.12", "mpc_thr_min: 1.5"))
     with pytest.raises(ConfigError, match=r"position.mpc_thr_min"):
-        load_cascade(bad)
+        load("cascade", bad)
     with pytest.raises(ValueError, match="unknown controller kind 'pid'"):
         make_controller("pid", None)
 
@@ -178,8 +178,8 @@ def test_lemniscate_with_the_true_state(cfg):
     # Measured: RMSE 0.250 m, max tilt 15 deg (the NMPC on the same flight: 0.25 m). The bound
     # leaves 20 % for numerical differences between machines and small gain changes; a cascade
     # that lags the moving reference (without feedforward: measured 1.66 m) or oscillates fails it.
-    scn = load_scenario("lemniscate")
-    res = fly(scn, load_controller("default"), estimator="truth", controller_kind="px4-cascade", cascade=cfg)
+    scn = load("scenario", "lemniscate")
+    res = fly(scn, load("controller", "default"), estimator="truth", controller_kind="px4-cascade", cascade=cfg)
     s = res.summary
     assert not s["crashed"] and s["fallbacks"] == 0
     assert s["rmse_xyz_m"] < 0.30
@@ -201,7 +201,7 @@ def test_flight_cli_selects_the_cascade(tmp_path, capsys):
     assert s["controller_kind"] == "px4-cascade" and s["estimator"] == "aekf" and not s["crashed"]
     assert s["final_error_m"] < 0.05
     rec = json.loads((out / "config.json").read_text())
-    assert rec["controller_kind"] == "px4-cascade" and rec["controller"]["rate"]["mc_rollrate_p"] == load_cascade().rate.mc_rollrate_p
+    assert rec["controller_kind"] == "px4-cascade" and rec["controller"]["rate"]["mc_rollrate_p"] == load("cascade").rate.mc_rollrate_p
     bad = tmp_path / "bad.yaml"
     bad.write_text("position: {}\n")
     assert main(["experiment", "flight", "--scenario", "hover", "--controller-kind", "px4-cascade",

@@ -1,23 +1,23 @@
 """Config loading: wrong keys, types and ranges fail at load with the file and key named."""
 import pytest
 
-from companion.config import (ConfigError, ScenarioConfig, VehicleConfig, load_controller, load_scenario,
-                              load_vehicle, read_yaml, validate)
+from companion.base.config import load
+from companion.base.config import (ConfigError, ScenarioConfig, VehicleConfig, read_yaml, validate)
 
 
 def test_shipped_configs_load():
-    v = load_vehicle()
+    v = load("vehicle")
     assert v.n_motors == 6 and v.mass_kg == 1.5 and v.dt_s == 0.01
     for name in ("lemniscate", "hover", "waypoints", "asymmetric"):
-        load_scenario(name)
+        load("scenario", name)
     for preset in ("paper", "default"):
-        c = load_controller(preset)
+        c = load("controller", preset)
         assert c.horizon_np == 100 and c.horizon_nc == 1
-    assert load_controller("paper").state_constraint == "first"
+    assert load("controller", "paper").state_constraint == "first"
 
 
 def test_unknown_key_named(tmp_path):
-    d = read_yaml(load_vehicle.__defaults__[0] if False else "configs/hexacopter.yaml")
+    d = read_yaml("configs/hexacopter.yaml")
     d["mass"] = 2.0
     with pytest.raises(ConfigError, match=r"veh.yaml: key 'mass': unknown key"):
         validate(VehicleConfig, d, "veh.yaml")
@@ -43,9 +43,9 @@ def test_bad_yaml_and_missing_file(tmp_path):
     p = tmp_path / "s.yaml"
     p.write_text("name: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
-        load_scenario(p)
-    with pytest.raises(ConfigError, match="no such config file"):
-        load_scenario(tmp_path / "nope.yaml")
+        load("scenario", p)
+    with pytest.raises(ConfigError, match="no such scenario file"):
+        load("scenario", tmp_path / "nope.yaml")
 
 
 def test_scenario_checks():
@@ -61,10 +61,10 @@ def test_scenario_checks():
 
 def test_controller_preset_errors():
     with pytest.raises(ConfigError, match="no such preset"):
-        load_controller("nonexistent")
+        load("controller", "nonexistent")
 
 
 def test_horizon_consistency():
-    from companion.config import NMPCConfig
+    from companion.base.config import NMPCConfig
     with pytest.raises(Exception, match="horizon_nc"):
         NMPCConfig(horizon_np=5, horizon_nc=10)

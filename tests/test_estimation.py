@@ -9,15 +9,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, FaultStep, PlantConfig, SensorNoise, load_vehicle
-from companion.core.estimation import (AEKF, EKF, EstimatorConfig, Status, load_estimator_config,
-                                       make_estimator)
+from companion.base.config import ConfigError, FaultStep, load, PlantConfig, SensorNoise
+from companion.core.estimation import (AEKF, EKF, EstimatorConfig, Status, make_estimator)
 from companion.core.model import MEAS_IDX, Model
 from sim_bridge.physics import FaultSchedule, Plant
 
-VEH = load_vehicle()
+VEH = load("vehicle")
 MODEL = Model.from_config(VEH)
-CFG = load_estimator_config()
+CFG = load("estimator")
 NOISE = PlantConfig(sensor_noise=SensorNoise(angle_rad=0.002, rate_radps=0.005, position_m=0.01))
 A_PINV = np.linalg.pinv(MODEL.A)
 FREQ = np.array([1.3, 1.7, 2.3, 2.9, 3.1, 3.7])
@@ -58,7 +57,7 @@ def fly(ests, sched, n, amp=0.3, seed=1, z0=10.0, hook=None):
 
 
 def aekf(**over):
-    return AEKF(MODEL, load_estimator_config(**over) if over else CFG)
+    return AEKF(MODEL, load("estimator", **over) if over else CFG)
 
 
 # ----------------------------------------------------------------------------- convergence
@@ -314,7 +313,7 @@ def test_without_cap_S_winds_up():
 
 def test_config_validation():
     with pytest.raises(ConfigError):
-        from companion.config import validate
+        from companion.base.config import validate
         validate(EstimatorConfig, {**CFG.model_dump(), "bogus": 1}, "estimator.yaml")
     with pytest.raises(ValueError):
         EstimatorConfig.model_validate({**CFG.model_dump(), "s0": 5.0})

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.config import load_vehicle
+
+from companion.base.config import load
 from sim_bridge import control as ctl
 from sim_bridge.fuzz import ACTIONABLE, FuzzGenerator, run_sim_campaign
 from sim_bridge.link import Link
@@ -80,7 +81,7 @@ def test_20k_frames_in_process_change_nothing():
     """Through the simulator's own parser and handlers: no handler error, no state change."""
     settings = SimBridgeConfig(onboard=LinkConfig(url="udpout:127.0.0.1:9"), gcs=None)
     link = Link("onboard", "fake", transport=_Null(), datagram=True)
-    sim = Simulator(settings, load_vehicle(settings.vehicle), None, [link])
+    sim = Simulator(settings, load("vehicle", settings.vehicle), None, [link])
     g = FuzzGenerator(2024)
     for _, d in g.frames(20_000):
         for m in link.feed(d):

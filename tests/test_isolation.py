@@ -3,7 +3,7 @@ roll and pitch torque the model does not explain, and keeps quiet on what is not
 import numpy as np
 import pytest
 
-from companion.config import FaultStep, PlantConfig, SensorNoise
+from companion.base.config import FaultStep, load, PlantConfig, SensorNoise
 from companion.core.estimation import IsolationConfig
 from companion.core.isolation import OnsetIsolator
 from companion.core.model import MEAS_IDX
@@ -74,13 +74,13 @@ def test_gaps_and_non_finite_input_are_not_detections(model):
 def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
     """The pipeline reports a fault estimate outside [0, 1] and faults past what the vehicle can fly
     (0.7 on every motor: 6 x 8 x 0.3 = 14.4 N < m g); one lost rotor still hovers on the others."""
-    from companion.config import load_controller
+    
     from companion.core.nmpc import NMPC
     from companion.core.pipeline import FTCPipeline
     from companion.core.trajectories import Hover
-    from companion.config import HoverRef
+    from companion.base.config import HoverRef
 
-    pipe = FTCPipeline(model, NMPC(model, load_controller("default")), Hover(HoverRef(type="hover")))
+    pipe = FTCPipeline(model, NMPC(model, load("controller", "default")), Hover(HoverRef(type="hover")))
     x = np.zeros(12)
     x[10] = 1.0
     pipe.reset(x)

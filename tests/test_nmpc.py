@@ -4,13 +4,13 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import NMPCConfig, dump, load_controller, load_scenario
+from companion.base.config import dump, load, NMPCConfig
 from companion.core.nmpc import NMPC, SolveStatus
 from companion.experiments.flight import fly
 
 
 def _cfg(**kw):
-    base = dump(load_controller("default"))
+    base = dump(load("controller", "default"))
     base.update(kw)
     return NMPCConfig(**base)
 
@@ -85,8 +85,8 @@ def test_time_budget_is_respected(model):
 
 
 def test_step_response_settles(model):
-    scn = load_scenario("hover")  # from 1 m to a 2 m hover
-    res = fly(scn, load_controller("default"))
+    scn = load("scenario", "hover")  # from 1 m to a 2 m hover
+    res = fly(scn, load("controller", "default"))
     a = res.arrays
     z = a["x"][:, 10]
     assert not res.summary["crashed"]
@@ -96,7 +96,7 @@ def test_step_response_settles(model):
 
 
 def test_closed_loop_lemniscate(model):
-    res = fly(load_scenario("lemniscate"), load_controller("default"))
+    res = fly(load("scenario", "lemniscate"), load("controller", "default"))
     s = res.summary
     assert not s["crashed"]
     assert s["rmse_xyz_m"] <= 0.3
@@ -125,7 +125,7 @@ def _problems(model, rng, n=12):
 @pytest.mark.parametrize("preset", ["default", "paper"])
 def test_c_api_and_python_api_solve_the_same_problem(model, rng, preset):
     """The compiled-callback path drives the same NLopt SLSQP on the same functions: same optima."""
-    base = dump(load_controller(preset))
+    base = dump(load("controller", preset))
     c_mpc = NMPC(model, NMPCConfig(**base))
     py_mpc = NMPC(model, NMPCConfig(**(base | {"nlopt_api": "python"})))
     assert c_mpc.nlopt_api == "c" and py_mpc.nlopt_api == "python"
@@ -221,9 +221,9 @@ def test_default_preset_hovers_without_chatter(model):
     """With the true state in hover the commands stay near the trim and do not chatter: the NMPC's
     rate terms reference its own move, so the designed excitation is all that moves the motors
     (measured with the applied command as the rate reference: 0.5 N std and motors 0.8 N apart)."""
-    scn = load_scenario("hover")
-    r = fly(scn, load_controller("default"), estimator="truth")
+    scn = load("scenario", "hover")
+    r = fly(scn, load("controller", "default"), estimator="truth")
     u = r.arrays["u"][r.arrays["t"] >= 2.0]
-    amp = load_controller("default").excitation.amplitude_n
+    amp = load("controller", "default").excitation.amplitude_n
     assert u.std(axis=0).max() < amp, f"per-motor std {u.std(axis=0)} (excitation amplitude {amp} N)"
     assert np.abs(u.mean(axis=0) - model.hover_thrust()).max() < 0.05, f"mean commands {u.mean(axis=0)}"

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.config import ConfigError, load_controller, load_scenario, load_vehicle
-from companion.core.estimation import load_estimator_config, make_estimator
+from companion.base.config import ConfigError, load
+from companion.core.estimation import make_estimator
 from companion.core.model import MEAS_IDX, Model
 from companion.core.nmpc import NMPC
 
-VEH = load_vehicle()
+VEH = load("vehicle")
 MODEL = Model.from_config(VEH)
 A_PINV = np.linalg.pinv(MODEL.A)
 
@@ -30,7 +30,7 @@ def _hover_thrust_sum(nmpc, d, api):
 
 @pytest.mark.parametrize("api", ["c", "python"])
 def test_nmpc_cancels_a_downward_disturbance(api):
-    nmpc = NMPC(MODEL, load_controller("default"))
+    nmpc = NMPC(MODEL, load("controller", "default"))
     if api == "c" and nmpc.nlopt_api != "c":
         pytest.skip("NLopt's C API not available")
     base, _ = _hover_thrust_sum(nmpc, None, api)
@@ -76,8 +76,8 @@ def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3):
 
 
 def _cfg(**kw):
-    base = load_estimator_config()
-    return load_estimator_config(disturbance={**base.disturbance.model_dump(), "enabled": True},
+    base = load("estimator")
+    return load("estimator", disturbance={**base.disturbance.model_dump(), "enabled": True},
                                  isolation={**base.isolation.model_dump(), "enabled": False}, **kw)
 
 
@@ -90,7 +90,7 @@ def test_aekf_estimates_a_steady_external_acceleration_not_a_fault():
 
 
 def test_disturbance_off_by_default_and_for_the_ekf():
-    assert make_estimator(MODEL, load_estimator_config()).disturbance is None
+    assert make_estimator(MODEL, load("estimator")).disturbance is None
     ekf_cfg = _cfg(kind="ekf")
     assert make_estimator(MODEL, ekf_cfg).disturbance is None
 
@@ -108,7 +108,7 @@ def test_measurement_delay_is_predicted_out():
 def test_plant_switch_records_the_plant_and_refuses_an_unknown_one():
     from companion.experiments.flight import fly
 
-    scn = load_scenario("hover").model_copy(update={"duration_s": 0.3})
+    scn = load("scenario", "hover").model_copy(update={"duration_s": 0.3})
     res = fly(scn, plant="realistic", estimator="aekf")
     assert res.summary["plant"] == "realistic" and res.config["plant"] == "realistic"
     assert res.summary["crashed"] is False
@@ -122,5 +122,5 @@ def test_plant_switch_records_the_plant_and_refuses_an_unknown_one():
 def test_scenario_key_chooses_the_plant():
     from companion.experiments.flight import fly
 
-    scn = load_scenario("hover_realistic").model_copy(update={"duration_s": 0.2})
+    scn = load("scenario", "hover_realistic").model_copy(update={"duration_s": 0.2})
     assert fly(scn).summary["plant"] == "realistic"

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from companion.config import FaultStep, PlantConfig, SensorFault, SensorNoise
+from companion.base.config import FaultStep, PlantConfig, SensorFault, SensorNoise
 from sim_bridge.physics import FaultSchedule, Plant
 
 

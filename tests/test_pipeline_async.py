@@ -5,7 +5,8 @@ import copy
 import numpy as np
 import pytest
 
-from companion.config import load_controller, load_scenario
+
+from companion.base.config import load
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
@@ -14,20 +15,20 @@ from sim_bridge.physics import FaultSchedule, Plant
 
 
 def _setup(model, seed=3):
-    scn = load_scenario("lemniscate")
+    scn = load("scenario", "lemniscate")
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
     plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.2, 6, 1.0), seed=seed, x0=x0)
     est, est_cfg = make_estimator("aekf", model)
-    pipe = FTCPipeline(model, NMPC(model, load_controller("default")), traj, est, make_detector("none"),
+    pipe = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, make_detector("none"),
                        r_nominal=np.array(est_cfg.r_diag))
     return plant, pipe, x0
 
 
 def model_vehicle():
-    from companion.config import load_vehicle
+    
 
-    return load_vehicle()
+    return load("vehicle")
 
 
 def test_observe_then_command_is_step(model):

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from companion.config import FaultStep, PlantConfig, SensorFault, SensorNoise
+from companion.base.config import FaultStep, load, PlantConfig, SensorFault, SensorNoise
 from companion.core.model import MEAS_IDX
 from sim_bridge import physics
 from sim_bridge.plant import adapter
@@ -72,9 +72,9 @@ def test_measure_is_the_state_on_the_matched_preset(vehicle, model):
 
 
 def test_sensor_delay_and_bias_reach_the_measurement(vehicle, model):
-    from sim_bridge.plant.config import PlantSetup, SensorChannel, SensorsConfig, load_preset
+    from sim_bridge.plant.config import PlantSetup, SensorChannel, SensorsConfig
 
-    base = load_preset("realistic")
+    base = load("plant", "realistic")
     sens = SensorsConfig(position=SensorChannel(bias=[0.0, 0.0, 0.03], delay_s=0.02),
                          attitude=SensorChannel(delay_s=0.02), gyro=SensorChannel(delay_s=0.02))
     setup = PlantSetup(base.preset.model_copy(update={"sensors": sens}), base.vehicle, None, None)

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from companion.config import ConfigError
-from sim_bridge.plant import controller_belief, load_preset, load_vehicle_truth
+from companion.base.config import ConfigError, load
+from sim_bridge.plant import controller_belief
 
 VEH = Path(__file__).resolve().parent.parent / "configs" / "vehicles"
 
@@ -24,18 +24,18 @@ def vehicle_data(name="hexa_x.yaml"):
 
 @pytest.mark.parametrize("name", ["hexa_x", "hexa_x_paper", "quad_x"])
 def test_shipped_vehicles_load(name):
-    v = load_vehicle_truth(name)
+    v = load("vehicle_truth", name)
     assert len(v.rotors) in (4, 6)
 
 
 @pytest.mark.parametrize("name", ["matched", "realistic"])
 def test_shipped_presets_load(name):
-    s = load_preset(name)
+    s = load("plant", name)
     assert s.preset.name == name and s.vehicle_path.exists()
 
 
 def test_realistic_belief_is_the_paper_vehicle():
-    s = load_preset("realistic")
+    s = load("plant", "realistic")
     b = controller_belief(s)
     v = s.vehicle
     assert v.mass_kg == pytest.approx(1.1 * b.vehicle.mass_kg)
@@ -53,7 +53,7 @@ def test_realistic_belief_is_the_paper_vehicle():
 def test_belief_refuses_tilted_rotors(tmp_path):
     d = vehicle_data()
     d["rotors"][0]["axis"] = [0.0, 0.2, -1.0]
-    v = load_vehicle_truth(write(tmp_path, "tilted.yaml", d))
+    v = load("vehicle_truth", write(tmp_path, "tilted.yaml", d))
     with pytest.raises(ConfigError, match="axis straight up"):
         controller_belief(v)
 
@@ -90,7 +90,7 @@ def fails_naming(loader, path, key, expected):
 def test_bad_vehicle_fails_on_load(tmp_path, edit, key, expected):
     d = vehicle_data()
     edit(d)
-    fails_naming(load_vehicle_truth, write(tmp_path, "bad.yaml", d), key, expected)
+    fails_naming(lambda p: load("vehicle_truth", p), write(tmp_path, "bad.yaml", d), key, expected)
 
 
 def preset_data():
@@ -126,7 +126,7 @@ BAD_PRESETS = [
 def test_bad_preset_fails_on_load(tmp_path, edit, key, expected):
     d = preset_data()
     edit(d)
-    fails_naming(load_preset, write(tmp_path, "bad_preset.yaml", d), key, expected)
+    fails_naming(lambda p: load("plant", p), write(tmp_path, "bad_preset.yaml", d), key, expected)
 
 
 def test_preset_with_a_bad_vehicle_names_both(tmp_path):
@@ -135,22 +135,22 @@ def test_preset_with_a_bad_vehicle_names_both(tmp_path):
     write(tmp_path, "broken.yaml", d)
     p = write(tmp_path, "p.yaml", {"name": "p", "vehicle": "broken.yaml"})
     with pytest.raises(ConfigError) as e:
-        load_preset(p)
+        load("plant", p)
     msg = str(e.value)
     assert str(p) in msg and "key 'vehicle'" in msg and "broken.yaml" in msg and "mass_kg" in msg
 
 
 def test_missing_files_are_named():
     with pytest.raises(ConfigError, match="no such plant file"):
-        load_preset("no_such_preset")
+        load("plant", "no_such_preset")
     with pytest.raises(ConfigError, match="no such vehicle file"):
-        load_vehicle_truth("no_such_vehicle")
+        load("vehicle_truth", "no_such_vehicle")
 
 
 def test_dryden_parameters_follow_the_spec():
     from sim_bridge.plant.wind import dryden_parameters
 
-    t = load_preset("realistic").preset.wind.turbulence
+    t = load("plant", "realistic").preset.wind.turbulence
     p = dryden_parameters(t, 3.0)
     h = t.altitude_m / 0.3048
     assert p["L_w_m"] == pytest.approx(h * 0.3048)

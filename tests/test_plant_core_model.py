@@ -20,9 +20,10 @@ imports nothing from the core).
 import numpy as np
 import pytest
 
+from companion.base.config import load
 from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core
 from companion.core.model import Model, rk4_substeps
-from sim_bridge.plant import RotorPlant, load_preset
+from sim_bridge.plant import RotorPlant
 
 DT, T_END = 0.01, 5.0
 
@@ -56,7 +57,7 @@ def manoeuvre(model: Model, amp: float, axes=(1, 1, 1)):
 
 def fly(man, substeps: int, model: Model):
     u_seq, rates0 = man
-    setup = load_preset("matched")
+    setup = load("plant", "matched")
     setup = type(setup)(setup.preset.model_copy(update={"substeps": substeps}), setup.vehicle, None, None)
     pl = RotorPlant(setup)
     # at zero attitude the core's Euler-angle rates are FLU body rates; FRD flips q and r
@@ -108,7 +109,7 @@ def flights(model):
 def test_matched_belief_is_the_controllers_vehicle(vehicle):
     from sim_bridge.plant import controller_belief
 
-    b = controller_belief(load_preset("matched")).vehicle
+    b = controller_belief(load("plant", "matched")).vehicle
     assert b.mass_kg == vehicle.mass_kg and b.arm_length_m == vehicle.arm_length_m
     assert b.inertia == vehicle.inertia and b.rotors == vehicle.rotors
     assert b.thrust_max_n == pytest.approx(vehicle.thrust_max_n, rel=1e-12)

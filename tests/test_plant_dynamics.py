@@ -5,16 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.plant import RotorPlant, load_preset, load_vehicle_truth
-from sim_bridge.plant.config import (Gust, PlantPreset, PlantSetup, SensorChannel, SensorsConfig, Turbulence,
-                                     WindConfig)
+from companion.base.config import load
+from sim_bridge.plant import RotorPlant
+from sim_bridge.plant.config import (Gust, PlantPreset, PlantSetup, SensorChannel, SensorsConfig, Turbulence, WindConfig)
 from sim_bridge.plant.wind import DrydenTurbulence, gust_value
 
 DT = 0.01
 
 
 def setup(vehicle="hexa_x_paper", **preset):
-    v = load_vehicle_truth(vehicle)
+    v = load("vehicle_truth", vehicle)
     return PlantSetup(PlantPreset(name="t", vehicle=vehicle, **preset), v, None, None)
 
 
@@ -36,7 +36,7 @@ def test_hover_is_an_equilibrium(vehicle):
 
 
 def test_matched_thrust_is_linear_in_the_command():
-    pl = RotorPlant(load_preset("matched"))
+    pl = RotorPlant(load("plant", "matched"))
     c = np.linspace(0, 1, 6)
     pl.set_state(position_ned=(0, 0, -5), rotor_speeds=pl.esc_speed(c))
     assert np.allclose(pl.rotor_thrusts(), 8.0 * c, atol=1e-12)
@@ -180,15 +180,15 @@ def test_sensor_delay_bias_and_noise():
 
 
 def test_realistic_sensors_report_a_biased_attitude():
-    pl = airborne(RotorPlant(load_preset("realistic"), seed=2))
+    pl = airborne(RotorPlant(load("plant", "realistic"), seed=2))
     att = np.array([pl.sense()["attitude"] for _ in range(3000)])
-    bias = load_preset("realistic").preset.sensors.attitude.bias
+    bias = load("plant", "realistic").preset.sensors.attitude.bias
     assert np.allclose(att.mean(axis=0), bias, atol=3e-4)
 
 
 # ----------------------------------------------------------------------------- battery
 def test_battery_sag_lowers_the_rotor_speed_over_a_flight():
-    s = load_preset("realistic")
+    s = load("plant", "realistic")
     pre = s.preset.model_copy(update={"battery": True, "wind": WindConfig()})
     pl = airborne(RotorPlant(PlantSetup(pre, s.vehicle, None, None)), alt=500.0)
     c = pl.hover_command()
@@ -263,7 +263,7 @@ def test_gust_in_the_plant():
 
 # ----------------------------------------------------------------------------- determinism
 def run(seed, n=300):
-    pl = airborne(RotorPlant(load_preset("realistic"), seed=seed))
+    pl = airborne(RotorPlant(load("plant", "realistic"), seed=seed))
     rng = np.random.default_rng(0)
     c0 = pl.hover_command()
     out = []

@@ -39,7 +39,8 @@ rotorpy_mr = pytest.importorskip("rotorpy.vehicles.multirotor")
 from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from sim_bridge.plant import RotorPlant, load_vehicle_truth  # noqa: E402
+from companion.base.config import load
+from sim_bridge.plant import RotorPlant  # noqa: E402
 from sim_bridge.plant.config import PlantPreset, PlantSetup, WindConfig  # noqa: E402
 
 M = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -64,7 +65,7 @@ class MultirotorN(rotorpy_mr.Multirotor):
 
 
 def vehicle(name, drag, lag):
-    v = load_vehicle_truth(name)
+    v = load("vehicle_truth", name)
     rotor = v.rotor.model_copy(update={
         "time_constant_s": 0.03 if lag else 0.0,
         "drag_coefficient_n_per_radps_mps": 8.06e-5 if drag else 0.0,

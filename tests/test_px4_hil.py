@@ -229,7 +229,7 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
     # PX4 keeps sending to the dead companion's port: listen there for its modes
     from pymavlink import mavutil
 
-    from sim_bridge.px4_modes import decode_custom_mode, mode_name
+    from companion.base.px4 import decode_custom_mode, mode_name
 
     mav = mavutil.mavlink_connection(stack.px4.connect, source_system=250)
     modes = []

@@ -4,14 +4,14 @@ NMPC gradient (no firmware needed)."""
 import numpy as np
 import pytest
 
-from companion.config import NMPCConfig, dump, load_controller, load_vehicle
+from companion.base.config import dump, load, NMPCConfig
 from companion.core.model import NX, Model, deriv, jac_w, jac_x, vjp
 from companion.core.nmpc import NMPC
 
 
 @pytest.fixture(scope="module")
 def quad():
-    return Model.from_config(load_vehicle("vehicles/px4_sih_quad.yaml"))
+    return Model.from_config(load("vehicle", "vehicles/px4_sih_quad.yaml"))
 
 
 def _num_jac(fun, x, eps=1e-6):
@@ -65,7 +65,7 @@ def test_jacobians_with_drag_match_central_differences(quad, rng):
 
 
 def test_nmpc_gradient_with_drag_matches_central_differences(quad, rng):
-    mpc = NMPC(quad, NMPCConfig(**dump(load_controller("default"))))
+    mpc = NMPC(quad, NMPCConfig(**dump(load("controller", "default"))))
     x0 = np.zeros(12)
     x0[[0, 1, 2, 3, 5, 7, 9, 11]] = rng.normal(0, 0.3, 8)
     x0[10] = 1.0

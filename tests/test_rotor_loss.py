@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pymavlink import mavutil
 
-from companion.config import HoverRef, load_controller, load_vehicle
+from companion.base.config import HoverRef, load
 from companion.core.model import Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline
@@ -33,8 +33,8 @@ def test_hold_then_land_holds_descends_and_keeps_the_past():
 
 @pytest.mark.parametrize("api", ["c", "python"])
 def test_nmpc_pins_a_lost_rotor_and_restores(api):
-    model = Model.from_config(load_vehicle())
-    nmpc = NMPC(model, load_controller("default").model_copy(update={"nlopt_api": api}))
+    model = Model.from_config(load("vehicle"))
+    nmpc = NMPC(model, load("controller", "default").model_copy(update={"nlopt_api": api}))
     x = np.zeros(12)
     x[10] = 2.0
     ref = np.array([0.0, 0.0, 0.0, 2.0])
@@ -59,13 +59,13 @@ def test_nmpc_pins_a_lost_rotor_and_restores(api):
 
 def _pipeline():
     from companion.experiments.flight import make_detector, make_estimator
-    from companion.config import load_scenario
+    
     from companion.core.trajectories import make_trajectory
 
-    scn = load_scenario("motor_sweep_hover")
-    model = Model.from_config(load_vehicle(scn.vehicle))
+    scn = load("scenario", "motor_sweep_hover")
+    model = Model.from_config(load("vehicle", scn.vehicle))
     est, cfg = make_estimator("aekf", model)
-    return model, FTCPipeline(model, NMPC(model, load_controller(scn.controller)), make_trajectory(scn.reference),
+    return model, FTCPipeline(model, NMPC(model, load("controller", scn.controller)), make_trajectory(scn.reference),
                               est, make_detector("none"), r_nominal=np.array(cfg.r_diag))
 
 

@@ -1,4 +1,4 @@
-"""companion.security: key loading, signing on pymavlink MAVLink objects, allowlists."""
+"""companion.base.security: key loading, signing on pymavlink MAVLink objects, allowlists."""
 import logging
 import os
 import struct
@@ -6,7 +6,7 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion import security as sec
+from companion.base import security as sec
 
 
 class _Buf:
@@ -66,11 +66,11 @@ def test_key_file_modes_env_and_generate(tmp_path, monkeypatch, caplog):
     os.chmod(p, 0o644)
     with pytest.raises(sec.SigningKeyError, match="chmod 600"):
         sec.load_key_file(p)
-    with caplog.at_level(logging.INFO, logger="companion.security"):
+    with caplog.at_level(logging.INFO, logger="companion.base.security"):
         assert sec.load_key_file(p, allow_insecure=True) == KEY
     assert "accessible by group/others" in caplog.text
     os.chmod(p, 0o600)
-    with caplog.at_level(logging.DEBUG, logger="companion.security"):
+    with caplog.at_level(logging.DEBUG, logger="companion.base.security"):
         assert sec.load_key(file=p) == KEY
     assert KEY.hex() not in caplog.text
     with pytest.raises(sec.SigningKeyError, match="no such key file"):
@@ -210,7 +210,7 @@ def test_link_policy(caplog):
     rogue = mavlink.MAVLink(_Buf(), 255, 190)  # spoofs the companion's ids, has no key
     for m in (good, other, rogue):
         m.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
-    with caplog.at_level(logging.WARNING, logger="companion.security"):
+    with caplog.at_level(logging.WARNING, logger="companion.base.security"):
         res = [pol.accept(m) for src in (good, other, rogue) for m in _feed(rx, src.file.frames)]
     assert res == [True, False, False]
     st = pol.stats()

@@ -14,6 +14,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.config import load
 from companion.app.logs import read_log
 from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port
 from sim_bridge.testing import Client
@@ -188,20 +189,20 @@ def test_bad_key_file_refused(tmp_path):
 
 
 def test_config_security_validation():
-    from companion.app.settings import load_companion_config
-    from companion.config import ConfigError
+    
+    from companion.base.config import ConfigError
 
-    cfg = load_companion_config(security={"signing_key_env": "MY_KEY", "allow": ["1:1", "1:*"]})
+    cfg = load("companion", security={"signing_key_env": "MY_KEY", "allow": ["1:1", "1:*"]})
     assert cfg.security.signing_key_env == "MY_KEY"
     with pytest.raises((ConfigError, ValueError)):
-        load_companion_config(security={"allow": ["1:300"]})
+        load("companion", security={"allow": ["1:300"]})
 
 
 def test_link_policy_filters_and_counts():
     """In-process: the companion's Link with a LinkPolicy rejects unsigned / wrong-key frames
     except heartbeats, drops senders off the allowlist, and answers only the confirmed peer."""
     from companion.app.link import Link
-    from companion.security import Allowlist, LinkPolicy
+    from companion.base.security import Allowlist, LinkPolicy
 
     class T:
         datagram = True
@@ -228,7 +229,7 @@ def test_link_policy_filters_and_counts():
     def frames(key, sysid=1, compid=1):
         mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         if key is not None:
-            from companion.security import setup_signing
+            from companion.base.security import setup_signing
             setup_signing(mav, key)
         return [mav.heartbeat_encode(2, 12, 0, 0, 3).pack(mav),
                 mav.attitude_encode(1, 0, 0, 0, 0, 0, 0).pack(mav)]

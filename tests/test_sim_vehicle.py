@@ -4,9 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.config import load_vehicle
+
+from companion.base.config import load
 from sim_bridge import control as ctl
-from sim_bridge import px4_modes as pm
+from companion.base import px4 as pm
 from sim_bridge.params import MAV_PARAM_TYPE_INT32, ParamStore, float_to_wire, wire_to_value
 from sim_bridge.streams import StreamScheduler
 from sim_bridge.vehicle import ACCEPTED, DENIED, TEMPORARILY_REJECTED, Output, Vehicle
@@ -159,7 +160,7 @@ def test_bad_attitude_setpoints_rejected():
 
 
 def test_allocation_gives_hover_and_rate_controller_torques_the_right_way():
-    veh = load_vehicle()
+    veh = load("vehicle")
     fc = ctl.FlightController(veh, ParamStore())
     W = veh.mass_kg * veh.gravity_mps2
     u = fc.allocate(W, np.zeros(3))

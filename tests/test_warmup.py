@@ -19,11 +19,12 @@ import sys
 import numpy as np
 import pytest
 
+from companion.base.config import load
 from companion.app.logs import SignalLog, read_log
 from companion.app.plan import FlightPlan
 from companion.app.warmup import numba_dispatchers, process_age_s, warm_up
-from companion.config import load_controller, load_scenario, load_vehicle
-from companion.core.estimation import load_estimator_config, make_estimator
+
+from companion.core.estimation import make_estimator
 from companion.core.model import Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline
@@ -35,16 +36,16 @@ def _signatures() -> dict[str, int]:
 
 
 def test_warm_up_leaves_nothing_to_compile_in_flight():
-    scn = load_scenario("app_hover")
-    model = Model.from_config(load_vehicle(scn.vehicle))
-    ctrl = load_controller(scn.controller)
+    scn = load("scenario", "app_hover")
+    model = Model.from_config(load("vehicle", scn.vehicle))
+    ctrl = load("controller", scn.controller)
     warm_up(model, ctrl, "aekf", "esn")
     before = _signatures()
     assert sum(before.values()) > 0
     # a flight's own pipeline, as the runner builds it, stepping through observe/command
     from companion.app.runner import _make_detector
 
-    cfg = load_estimator_config(kind="aekf")
+    cfg = load("estimator", kind="aekf")
     pipe = FTCPipeline(model, NMPC(model, ctrl), make_trajectory(scn.reference), make_estimator(model, cfg),
                        _make_detector("esn"), r_nominal=np.array(cfg.r_diag))
     x0 = np.zeros(12)
@@ -59,12 +60,12 @@ def test_warm_up_leaves_nothing_to_compile_in_flight():
 
 
 def test_warm_up_does_not_touch_the_flight_objects():
-    scn = load_scenario("app_hover")
-    model = Model.from_config(load_vehicle(scn.vehicle))
-    ctrl = load_controller(scn.controller)
+    scn = load("scenario", "app_hover")
+    model = Model.from_config(load("vehicle", scn.vehicle))
+    ctrl = load("controller", scn.controller)
 
     def fly(warm: bool) -> np.ndarray:
-        cfg = load_estimator_config(kind="aekf")
+        cfg = load("estimator", kind="aekf")
         pipe = FTCPipeline(model, NMPC(model, ctrl), make_trajectory(scn.reference), make_estimator(model, cfg),
                            r_nominal=np.array(cfg.r_diag))
         if warm:
@@ -122,7 +123,7 @@ def _general_sample(plan: FlightPlan, t) -> np.ndarray:
 
 @pytest.mark.parametrize("scenario", ["lemniscate", "hover", "waypoints"])
 def test_flight_plan_fast_path_is_the_general_path(scenario):
-    plan = FlightPlan(make_trajectory(load_scenario(scenario).reference), 12.0, [0.3, -0.2, 0.05], 0.4)
+    plan = FlightPlan(make_trajectory(load("scenario", scenario).reference), 12.0, [0.3, -0.2, 0.05], 0.4)
     dt, n = 0.01, 100
     for t0 in np.arange(-0.5, plan.t_end + 2.0, 0.01):
         assert np.array_equal(plan.horizon(t0, dt, n, True), _general_sample(plan, t0 + dt * np.arange(1, n + 1)))
@@ -157,9 +158,9 @@ def test_process_age():
 
 
 def test_cpus_setting_is_validated():
-    from companion.app.settings import load_companion_config
-    from companion.config import ConfigError
+    
+    from companion.base.config import ConfigError
 
-    assert load_companion_config(None, cpus=[0]).cpus == [0]
+    assert load("companion", None, cpus=[0]).cpus == [0]
     with pytest.raises(ConfigError, match="cpus"):
-        load_companion_config(None, cpus=[-1])
+        load("companion", None, cpus=[-1])

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import sysconfig
@@ -21,13 +20,9 @@ from pathlib import Path
 
 import pytest
 
+from companion.base.net import free_udp_port
+
 REPO = Path(__file__).resolve().parent.parent
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +56,7 @@ def installed(tmp_path_factory):
     env["PATH"] = f"{env_dir / 'bin'}{os.pathsep}{env.get('PATH', '')}"
     work = root / "work"
     work.mkdir()
-    where = subprocess.run([str(py), "-c", "import companion, companion.config as c; print(companion.__file__); "
+    where = subprocess.run([str(py), "-c", "import companion, companion.base.config as c; print(companion.__file__); "
                             "print(c.CONFIG_DIR)"], capture_output=True, text=True, cwd=work, env=env)
     assert where.returncode == 0, where.stderr
     assert str(REPO) not in where.stdout, f"the installed package resolves into the checkout: {where.stdout}"
@@ -80,7 +75,7 @@ def test_wheel_flies_in_process(installed):
 
 def test_wheel_companion_run_against_sim_bridge(installed):
     bindir, env, work = installed
-    port = _free_udp_port()
+    port = free_udp_port()
     out = work / "run"
     sim = subprocess.Popen([str(bindir / "sim-bridge"), "--link", f"udpout:127.0.0.1:{port}", "--bind", "0",
                             "--no-gcs", "--clock", "lockstep"], cwd=work, env=env, stdout=subprocess.DEVNULL,

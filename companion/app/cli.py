@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from companion.base.config import load
 import sys
 
 
@@ -45,7 +46,7 @@ def register(sub) -> None:
                    help="SIGINT/SIGTERM: command AUTO.LAND (default) or AUTO.LOITER (hand back)")
     r.add_argument("--out", default=None, help="log directory (default from the config: out/companion)")
     r.add_argument("--signing-key-file", default=None, metavar="FILE",
-                   help="MAVLink 2 signing key file (64 hex digits, mode 0600; python -m companion.security gen FILE)")
+                   help="MAVLink 2 signing key file (64 hex digits, mode 0600; python -m companion.base.security gen FILE)")
     r.add_argument("--signing-key-env", default=None, metavar="VAR",
                    help="environment variable holding the signing key (64 hex digits)")
     r.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
@@ -76,10 +77,10 @@ def warmup_main(args: argparse.Namespace) -> int:
 
 def main(args: argparse.Namespace) -> int:
     from companion.app.runner import Companion
-    from companion.app.settings import load_companion_config
-    from companion.config import load_controller, load_scenario
+    
+    
 
-    base = load_companion_config(args.config)
+    base = load("companion", args.config)
     over = dict(connect=args.connect, output=args.output, clock=args.clock, rate_hz=args.rate_hz,
                 estimator=args.estimator, anomaly=args.anomaly, rt_priority=args.rt_priority)
     seq = base.sequence.model_dump()
@@ -112,11 +113,11 @@ def main(args: argparse.Namespace) -> int:
             print(f"companion run: --target {args.target!r}: expected SYS:COMP, e.g. 21:1", file=sys.stderr)
             return 2
         over["target"] = {"sysid": int(sys_), "compid": int(comp)}
-    cfg = load_companion_config(args.config, sequence=seq, failsafe=fs, security=sec, **over)
-    scn = load_scenario(args.scenario)
-    ctrl = load_controller(args.controller) if args.controller else None
+    cfg = load("companion", args.config, sequence=seq, failsafe=fs, security=sec, **over)
+    scn = load("scenario", args.scenario)
+    ctrl = load("controller", args.controller) if args.controller else None
     out = args.out or cfg.log.dir
-    from companion.security import SigningKeyError
+    from companion.base.security import SigningKeyError
 
     try:
         comp = Companion(cfg, scn, out, controller=ctrl, inject_nan_at=args.debug_inject_nan_at)

@@ -10,7 +10,7 @@ Layers, each replaceable (the fuzzer, the impairment proxy and signing wrap them
   signing is ``link.mav.setup_signing(...)``), parses what the transport delivers, writes every
   packet both ways to a ``.tlog``, and hands each message to the handlers registered for its type
   as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal;
-- a :class:`companion.security.LinkPolicy` (``policy=``) signs the link and filters senders.
+- a :class:`companion.base.security.LinkPolicy` (``policy=``) signs the link and filters senders.
 
 Non-blocking: :meth:`Link.poll` waits at most ``timeout`` for input (``select``), reads what is
 there and dispatches it in the caller's thread, so the control loop owns the timing (no reader
@@ -31,8 +31,8 @@ from typing import Callable
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.security import is_signature_rejection
-from companion.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
+from companion.base.security import is_signature_rejection
+from companion.base.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -308,7 +308,7 @@ class Link:
 
     # -- who may command
     def set_policy(self, policy) -> None:
-        """Signing and a sender allowlist (:class:`companion.security.LinkPolicy`): outgoing frames
+        """Signing and a sender allowlist (:class:`companion.base.security.LinkPolicy`): outgoing frames
         signed, incoming frames without a valid signature dropped and counted (HEARTBEAT, RADIO_STATUS,
         ADSB_VEHICLE, COLLISION accepted unsigned, as PX4), senders not on the allowlist dropped and
         counted. With signing on, only signed messages count as the link being alive

@@ -48,16 +48,15 @@ from companion.app.logs import PHASE_CODES, EventLog, SignalLog
 from companion.app.outputs import make_output
 from companion.app.plan import FlightPlan
 from companion.app.settings import STREAM_IDS, CompanionConfig
-from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOITER_SUB, AutopilotState,
-                                     MeasurementAssembler)
+from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOITER_SUB, AutopilotState, MeasurementAssembler)
 from companion.app.warmup import process_age_s, warm_up
-from companion.config import NMPCConfig, ScenarioConfig, dump, load_controller, load_vehicle
-from companion.core.estimation import load_estimator_config, make_estimator
+from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
+from companion.core.estimation import make_estimator
 from companion.core.model import MEAS_NAMES, Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, PassThrough, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
-from companion.security import Allowlist, LinkPolicy, load_key
+from companion.base.security import Allowlist, LinkPolicy, load_key
 
 log = logging.getLogger("companion.app")
 
@@ -179,9 +178,9 @@ class Companion:
                                  name="autopilot", logger=log)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        vehicle = load_vehicle(scenario.vehicle)
+        vehicle = load("vehicle", scenario.vehicle)
         self.model = Model.from_config(vehicle)
-        self.ctrl = controller or load_controller(scenario.controller)
+        self.ctrl = controller or load("controller", scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
         over = {}
@@ -195,7 +194,7 @@ class Companion:
             # 0.1 s of takeoff and the vehicle tipped past 70 deg at 1.2 s; with it 0.380 m.
             over["disturbance"] = {**over["disturbance"],
                                    "fault_warmup_s": max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)}
-        self.est_cfg = load_estimator_config(kind=self.est_kind, **over)
+        self.est_cfg = load("estimator", kind=self.est_kind, **over)
         est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
         if inject_nan_at is not None:

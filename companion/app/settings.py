@@ -1,12 +1,11 @@
 """``configs/companion.yaml`` as a frozen, validated config (:class:`CompanionConfig`)."""
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from companion.config import ConfigError, NonNegFloat, PosFloat, _Frozen, load, resolve, validate
+from companion.base.config import ConfigError, NonNegFloat, PosFloat, Frozen
 
 STREAM_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31,
               "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33, "HIGHRES_IMU": 105,
@@ -14,12 +13,12 @@ STREAM_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERN
               "BATTERY_STATUS": 147}
 
 
-class Target(_Frozen):
+class Target(Frozen):
     sysid: int = Field(1, ge=1, le=255)
     compid: int = Field(1, ge=0, le=255)
 
 
-class ThrustCurve(_Frozen):
+class ThrustCurve(Frozen):
     """PX4's THR_MDL_FAC thrust model: F = min + (max - min) ((1 - k) c + k c^2), c in [0, 1]."""
 
     min_n: NonNegFloat = 0.0
@@ -27,7 +26,7 @@ class ThrustCurve(_Frozen):
     k: float = Field(0.0, ge=0.0, le=1.0)
 
 
-class Sequence(_Frozen):
+class Sequence(Frozen):
     prestream_s: NonNegFloat = 0.5
     idle_control: float = Field(0.0, ge=0.0, le=0.3)
     takeoff_speed_mps: PosFloat = 0.5
@@ -40,7 +39,7 @@ class Sequence(_Frozen):
     duration_s: PosFloat | None = None
 
 
-class Failsafe(_Frozen):
+class Failsafe(Frozen):
     stale_s: PosFloat = 0.1
     hold_s: NonNegFloat = 0.5
     link_lost_s: PosFloat = 1.0
@@ -52,7 +51,7 @@ class Failsafe(_Frozen):
     rotor_loss_land_after_s: NonNegFloat = 5.0
 
 
-class RatesSettings(_Frozen):
+class RatesSettings(Frozen):
     """``--output rates``: the autopilot's rate loop, so the rate setpoint reproduces the NMPC's
     torques (sim-bridge: MC_RATE_K = 20 1/s at dt 0.01 s -> lead 5)."""
 
@@ -67,24 +66,24 @@ class RatesSettings(_Frozen):
     estimator: Literal["ekf", "aekf"] = "ekf"
 
 
-class Deadline(_Frozen):
+class Deadline(Frozen):
     margin_ms: NonNegFloat = 3.0
 
 
-class Report(_Frozen):
+class Report(Frozen):
     fault_hz: PosFloat = 5.0
     fault_threshold: float = Field(0.1, gt=0.0, le=1.0)
     anomaly_statustext_s: PosFloat = 1.0
 
 
-class LogSettings(_Frozen):
+class LogSettings(Frozen):
     dir: str = "out/companion"
     flush_s: PosFloat = 0.2
     health_s: PosFloat = 60.0  # a ``health`` record (RSS, solve times, covariances) per this much flight time
     cov_check_every: int = Field(100, ge=1)  # estimator covariance check period [control steps]
 
 
-class Security(_Frozen):
+class Security(Frozen):
     """MAVLink 2 signing and the sender allowlist (docs/reliability.md). The key itself is never
     here: a file path (mode 0600) or the name of an environment variable."""
 
@@ -95,13 +94,13 @@ class Security(_Frozen):
     @field_validator("allow")
     @classmethod
     def _entries(cls, v: list[str]) -> list[str]:
-        from companion.security import Allowlist
+        from companion.base.security import Allowlist
 
         Allowlist.parse(v)  # raises ValueError with the bad entry
         return v
 
 
-class TelemetrySettings(_Frozen):
+class TelemetrySettings(Frozen):
     """Fusion of time-stamped samples in real time (lockstep fuses every row at once)."""
 
     fusion_lag_min_ms: NonNegFloat = 2.0  # an incomplete row waits at least this long
@@ -109,7 +108,7 @@ class TelemetrySettings(_Frozen):
     fusion_lag_margin_ms: NonNegFloat = 1.0  # added to the link's 95th-percentile delay spread
 
 
-class CompanionConfig(_Frozen):
+class CompanionConfig(Frozen):
     connect: str = "udpin:0.0.0.0:14540"
     # udpin only: HOST:PORT to write to until the autopilot is heard from (PX4 SITL instance N >= 10
     # sends its onboard link to 14549 until a partner greets its local port 127.0.0.1:14580+N)
@@ -179,14 +178,4 @@ class CompanionConfig(_Frozen):
         return 1.0 / self.rate_hz
 
 
-def load_companion_config(path: str | Path | None = None, **overrides) -> CompanionConfig:
-    """Load ``configs/companion.yaml`` (or ``path``); keyword overrides replace top-level keys."""
-    p = resolve(path or "companion.yaml")
-    cfg = load(CompanionConfig, p)
-    over = {k: v for k, v in overrides.items() if v is not None}
-    if over:
-        cfg = validate(CompanionConfig, cfg.model_dump() | over, f"{p} (with overrides {sorted(over)})")
-    return cfg
-
-
-__all__ = ["CompanionConfig", "load_companion_config", "ConfigError", "STREAM_IDS"]
+__all__ = ["CompanionConfig", "ConfigError", "STREAM_IDS"]

@@ -23,6 +23,7 @@ import os
 import time
 from pathlib import Path
 
+from companion.base.config import load
 import numpy as np
 
 _T_IMPORT = time.monotonic()
@@ -58,14 +59,14 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     """Run the kernels of a live step (detector screen, estimator predict/update, model step,
     NMPC solve with and without the thrust-bound rows, hover-margin check) on objects of their
     own; returns the seconds it took (compilation or cache loading)."""
-    from companion.core.estimation import load_estimator_config, make_estimator
+    from companion.core.estimation import make_estimator
     from companion.core.nmpc import NMPC
     from companion.core.pipeline import FTCPipeline, PassThrough
     from companion.core.trajectories import make_trajectory
-    from companion.config import HoverRef
+    from companion.base.config import HoverRef
 
     t0 = time.perf_counter()
-    cfg = load_estimator_config(kind=estimator)
+    cfg = load("estimator", kind=estimator)
     est = make_estimator(model, cfg)
     det = PassThrough() if anomaly == "none" else _detector(anomaly)
     traj = mission if mission is not None else make_trajectory(HoverRef(type="hover"))
@@ -122,16 +123,16 @@ def cache_dirs() -> list[str]:
 def warm_all(controller_presets=None) -> dict:
     """``companion warmup``: every estimator (aekf, ekf) and detector (esn, lpf, none) on the
     shipped vehicle and controller presets; returns what it did and where the cache is."""
-    from companion.config import load_controller, load_scenario, load_vehicle
+    
     from companion.core.model import Model
 
     t0 = time.perf_counter()
-    scn = load_scenario("hover")
-    model = Model.from_config(load_vehicle(scn.vehicle))
+    scn = load("scenario", "hover")
+    model = Model.from_config(load("vehicle", scn.vehicle))
     presets = controller_presets or [scn.controller]
     runs = []
     for preset in presets:
-        ctrl = load_controller(preset)
+        ctrl = load("controller", preset)
         for est in ("aekf", "ekf"):
             for det in ("esn", "lpf", "none"):
                 runs.append({"controller": ctrl.preset, "estimator": est, "anomaly": det,

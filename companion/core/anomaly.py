@@ -64,13 +64,13 @@ import json
 import logging
 import math
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 from numba import njit
 from pydantic import Field
 
-from companion.config import CONFIG_DIR, ConfigError, _Frozen, load as _load_cfg, resolve
+from companion.base.config import CONFIG_DIR, ConfigError, Frozen, load
 from companion.core.model import MEAS_NAMES
 
 NY = 9
@@ -86,7 +86,7 @@ _log = logging.getLogger(__name__)
 assert MEAS_NAMES == ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
 
 
-class AnomalyConfig(_Frozen):
+class AnomalyConfig(Frozen):
     """Anomaly detector settings; defaults are the paper's Table I and our detection rule."""
 
     method: Literal["esn", "lpf", "none"] = "esn"
@@ -118,10 +118,6 @@ class AnomalyConfig(_Frozen):
     @property
     def n_features(self) -> int:
         return self.n_reservoir + 1 + (3 if self.readout_input else 0)
-
-
-def load_config(name: str | Path = "anomaly.yaml") -> AnomalyConfig:
-    return _load_cfg(AnomalyConfig, resolve(name))
 
 
 class AnomalyFileError(ValueError):
@@ -744,7 +740,7 @@ def make_detector(kind: str = "esn", cfg: AnomalyConfig | None = None, path: str
     samples (nothing but NaN/inf is flagged during the warm-up, RLS runs after the washout)."""
     if kind not in ("esn", "lpf", "none"):
         raise ValueError(f"anomaly detector kind must be esn, lpf or none, got {kind!r}")
-    cfg = validate_cfg((cfg or load_config()).model_dump() | {"method": kind})
+    cfg = validate_cfg((cfg or load("anomaly")).model_dump() | {"method": kind})
     if path is True:
         raise ValueError("path must be a file, None (the shipped default) or False (untrained)")
     if path is False:
@@ -775,7 +771,7 @@ def _finish(det: Detector, r_nominal) -> Detector:
 
 
 def validate_cfg(data: dict, src: str = "<anomaly config>") -> AnomalyConfig:
-    from companion.config import validate
+    from companion.base.config import validate
 
     return validate(AnomalyConfig, data, src)
 
@@ -815,5 +811,5 @@ def nrmse(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 __all__ = ["AnomalyConfig", "AnomalyFileError", "Detector", "EsnPredictor", "MovingAveragePredictor",
-           "GROUPS", "NORM", "FORMAT_VERSION", "DETECTOR_DIR", "default_detector_path", "load_config", "make_detector", "make_predictor", "make_reservoirs",
+           "GROUPS", "NORM", "FORMAT_VERSION", "DETECTOR_DIR", "default_detector_path", "make_detector", "make_predictor", "make_reservoirs",
            "spectral_radius", "normalise", "confusion", "mcc", "nrmse", "ConfigError"]

@@ -30,12 +30,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from companion.config import NonNegFloat, PosFloat, _Frozen, read_yaml, resolve, validate
+from companion.base.config import NonNegFloat, PosFloat, Frozen
 from companion.core.model import Model
 
 
@@ -44,7 +43,7 @@ _Gain = NonNegFloat
 _Pos = PosFloat
 
 
-class PositionGains(_Frozen):
+class PositionGains(Frozen):
     """PX4 mc_pos_control (names lower-cased; units in the comments of configs/cascade.yaml)."""
 
     mpc_xy_p: _Pos
@@ -71,7 +70,7 @@ class PositionGains(_Frozen):
         return self
 
 
-class AttitudeGains(_Frozen):
+class AttitudeGains(Frozen):
     """PX4 mc_att_control: rad/s of rate setpoint per rad of attitude error, rate limits."""
 
     mc_roll_p: _Pos
@@ -82,7 +81,7 @@ class AttitudeGains(_Frozen):
     mc_yawrate_max_degps: _Pos
 
 
-class RateGains(_Frozen):
+class RateGains(Frozen):
     """PX4 mc_rate_control: normalised torque per rad/s (P), per rad (I), per rad/s^2 (D)."""
 
     mc_rollrate_p: _Gain
@@ -101,25 +100,18 @@ class RateGains(_Frozen):
     mc_yaw_tq_cutoff_hz: _Gain = 0.0  # low-pass of the yaw torque setpoint; 0: off
 
 
-class AllocationConfig(_Frozen):
+class AllocationConfig(Frozen):
     """PX4's sequential desaturation: extra headroom above u_max granted to yaw (fraction of the range)."""
 
     yaw_headroom: float = Field(0.15, ge=0.0, le=1.0, allow_inf_nan=False)
 
 
-class CascadeConfig(_Frozen):
+class CascadeConfig(Frozen):
     name: str = "px4-cascade"
     position: PositionGains
     attitude: AttitudeGains
     rate: RateGains
     allocation: AllocationConfig = AllocationConfig()
-
-
-def load_cascade(path: str | Path = "cascade.yaml") -> CascadeConfig:
-    """The cascade's gains from ``configs/cascade.yaml`` (or a user's file): a wrong key or value
-    fails with the file and the dotted key."""
-    p = resolve(path)
-    return validate(CascadeConfig, read_yaml(p), str(p))
 
 
 # --------------------------------------------------------------------------- allocation
@@ -382,4 +374,4 @@ class PX4Cascade:
                              wrench=np.full(4, np.nan), attitude_sp=nan3, rate_sp=nan3, message=msg)
 
 
-__all__ = ["PX4Cascade", "CascadeConfig", "CascadeOutput", "CascadeStatus", "Allocator", "load_cascade"]
+__all__ = ["PX4Cascade", "CascadeConfig", "CascadeOutput", "CascadeStatus", "Allocator"]

@@ -56,23 +56,22 @@ from __future__ import annotations
 
 import enum
 import math
-from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 from numba import njit
 from pydantic import Field, model_validator
 
-from companion.config import FiniteFloat, NonNegFloat, PosFloat, _Frozen, load, resolve
+from companion.base.config import FiniteFloat, NonNegFloat, PosFloat, Frozen
 from companion.core.model import MEAS_IDX, NX, NY, Model, discrete_jacobians, euler_step
 
-__all__ = ["EstimatorConfig", "Status", "AEKF", "EKF", "make_estimator", "load_estimator_config"]
+__all__ = ["EstimatorConfig", "Status", "AEKF", "EKF", "make_estimator"]
 
 PSI_ROW = 4  # row of psi in y
 
 
 # ----------------------------------------------------------------------------- config
-class IsolationConfig(_Frozen):
+class IsolationConfig(Frozen):
     """Single-motor isolation at fault onset (:mod:`companion.core.isolation`)."""
 
     enabled: bool = False
@@ -91,7 +90,7 @@ class IsolationConfig(_Frozen):
         "lost (a loss first isolated at a lower level, while the onset window still held healthy samples)"))
 
 
-class DisturbanceConfig(_Frozen):
+class DisturbanceConfig(Frozen):
     """An external acceleration (world frame, z up) estimated with the faults by the same
     adaptive law, and used by the NMPC's prediction: a steady wind, drag or mass error then leaves
     no steady position error (docs/estimation.md, "Offset-free flight")."""
@@ -111,7 +110,7 @@ class DisturbanceConfig(_Frozen):
     output_time_constant_s: NonNegFloat = 0.2
 
 
-class EstimatorConfig(_Frozen):
+class EstimatorConfig(Frozen):
     """State/fault estimator settings (``configs/estimator.yaml`` documents every default)."""
 
     kind: Literal["truth", "ekf", "aekf"] = "aekf"
@@ -149,14 +148,6 @@ class EstimatorConfig(_Frozen):
         if self.s0 > self.s_max:
             raise ValueError(f"s0 ({self.s0}) must not exceed s_max ({self.s_max})")
         return self
-
-
-def load_estimator_config(path: str | Path = "estimator.yaml", **overrides) -> EstimatorConfig:
-    """Load ``configs/estimator.yaml`` (or a given file); keyword overrides are validated too."""
-    cfg = load(EstimatorConfig, resolve(path))
-    if overrides:
-        cfg = EstimatorConfig.model_validate({**cfg.model_dump(), **overrides})
-    return cfg
 
 
 class Status(enum.IntEnum):

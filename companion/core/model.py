@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from companion.config import VehicleConfig
+from companion.base.config import VehicleConfig
 
 NX = 12
 NY = 9

@@ -29,7 +29,7 @@ import nlopt
 import numpy as np
 from numba import njit
 
-from companion.config import NMPCConfig, deg
+from companion.base.config import NMPCConfig, deg
 from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc_drag, trig, vjp_c
 
 _SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd

@@ -5,7 +5,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from companion.config import HoverRef, LemniscateRef, WaypointsRef
+from companion.base.config import HoverRef, LemniscateRef, WaypointsRef
 
 
 class Trajectory(ABC):

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import load_vehicle
-from companion.core.estimation import AEKF, load_estimator_config
+
+from companion.base.config import load
+from companion.core.estimation import AEKF
 from companion.core.model import Model
 from companion.sources.ulog import FlightLog, ULogError, zero_order_hold
 
@@ -69,7 +70,7 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
     """The open-loop run. Returns ``{"summary": {...}, arrays...}`` (arrays prefixed ``est_``)."""
     if log.motors is None:
         raise ULogError(f"{log.path}: the estimator needs the motor outputs (actuator_outputs); load with motors=True")
-    veh = load_vehicle(vehicle or DEFAULT_VEHICLE)
+    veh = load("vehicle", vehicle or DEFAULT_VEHICLE)
     n = veh.n_motors
     if log.motors.values.shape[1] < n:
         raise ULogError(f"{log.path}: actuator_outputs has {log.motors.values.shape[1]} outputs, "
@@ -82,7 +83,7 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
     thrust = pwm_to_thrust(pwm, curve)
     idx = np.searchsorted(log.motors.t_s, log.t, side="right") - 1
     u = np.where(idx[:, None] >= 0, thrust[np.clip(idx, 0, None)], 0.0)
-    est = AEKF(model, load_estimator_config(kind="aekf"))
+    est = AEKF(model, load("estimator", kind="aekf"))
     y = log.y
     first = [np.flatnonzero(np.isfinite(y[:, c]))[0] for c in range(9)]
     x0 = np.zeros(12)

@@ -42,8 +42,8 @@ from typing import Mapping
 
 import numpy as np
 
-from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
-                                    mcc, nrmse)
+from companion.base.config import load
+from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY, mcc, nrmse)
 from companion.core.model import MEAS_NAMES
 from companion.sources.ulog import zero_order_hold
 
@@ -345,19 +345,19 @@ TRAINING_FLIGHTS = (("lemniscate", 101, 60.0), ("asymmetric", 102, 100.0), ("way
 
 
 def flight_noise():
-    from companion.config import load_scenario
+    
 
-    return load_scenario(NOISE_SCENARIO).plant.sensor_noise
+    return load("scenario", NOISE_SCENARIO).plant.sensor_noise
 
 
 def noisy_flight_task(spec: dict) -> dict:
     """One in-process flight (picklable spec: ``scenario``, ``seed``, optional ``duration_s``,
     ``estimator`` (aekf), ``anomaly`` (none), ``sensor_noise`` (dict; default that of
     :data:`NOISE_SCENARIO`), ``keep`` (array names to return)). Returns ``{"summary", <keep>...}``."""
-    from companion.config import load_scenario
+    
     from companion.experiments.flight import fly
 
-    scn = load_scenario(spec["scenario"])
+    scn = load("scenario", spec["scenario"])
     noise = spec.get("sensor_noise") or flight_noise().model_dump()
     upd = {"plant": scn.plant.model_copy(update={"sensor_noise": type(scn.plant.sensor_noise)(**noise)})}
     if spec.get("duration_s"):
@@ -374,12 +374,12 @@ def noisy_flight_task(spec: dict) -> dict:
 def training_flights(flights=TRAINING_FLIGHTS, workers=None, scheduler=None, progress=True,
                      duration_scale: float = 1.0) -> list[np.ndarray]:
     """Fly the training flights (through the campaign runner); their (T, 9) measurements."""
-    from companion.config import load_scenario
+    
     from companion.experiments.runner import run_tasks
 
     specs = []
     for name, seed, dur in flights:
-        d = dur if dur is not None else load_scenario(name).duration_s
+        d = dur if dur is not None else load("scenario", name).duration_s
         specs.append({"scenario": name, "seed": seed, "duration_s": d * duration_scale, "keep": ("y",)})
     res = run_tasks(noisy_flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
                     desc="training flights")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import dump, load_controller, load_scenario, load_vehicle
+from companion.base.config import dump, load
 from companion.experiments.runner import run_tasks
 
 RECOVERY_M = 0.5  # mean position error over the last 5 s at most this: recovered
@@ -26,10 +26,10 @@ def flight_task(spec: dict) -> dict:
     from sim_bridge.plant.faults import FaultSchedule
     from companion.experiments.flight import fly
 
-    scn = load_scenario(spec["scenario"])
+    scn = load("scenario", spec["scenario"])
     if spec.get("duration_s"):
         scn = scn.model_copy(update={"duration_s": spec["duration_s"]})
-    ctrl = load_controller(spec.get("controller") or scn.controller)
+    ctrl = load("controller", spec.get("controller") or scn.controller)
     faults = None
     if "theta" in spec:  # per-motor levels
         faults = FaultSchedule.constant(spec["theta"], len(spec["theta"]), spec.get("t_fault", 5.0))
@@ -38,9 +38,9 @@ def flight_task(spec: dict) -> dict:
     kind = spec.get("controller_kind", "nmpc")
     cascade = None
     if kind == "px4-cascade":
-        from companion.core.cascade import load_cascade
+        
 
-        cascade = load_cascade(spec.get("cascade_config", "cascade.yaml"))
+        cascade = load("cascade", spec.get("cascade_config", "cascade.yaml"))
     res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
               seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
     out = {"summary": res.summary}
@@ -143,19 +143,19 @@ def plant_of(scenario: str, plant: str | None) -> str:
     """The plant a campaign flies: ``plant``, else the scenario's ``plant.preset``."""
     from sim_bridge.plants import resolve
 
-    return resolve(plant, load_scenario(scenario).plant)
+    return resolve(plant, load("scenario", scenario).plant)
 
 
 def _record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
     """Write the exact configuration a campaign ran with (``config.json``)."""
-    from companion.core.estimation import load_estimator_config
+    
     from sim_bridge.plants import controller_vehicle
 
-    scn = load_scenario(scenario)
+    scn = load("scenario", scenario)
     cfg = {"scenario": dump(scn), "plant": plant,
-           "controller": dump(load_controller(controller or scn.controller)),
-           "vehicle": dump(controller_vehicle(plant, load_vehicle(scn.vehicle))),
-           "estimators": {e: dump(load_estimator_config(kind=e)) for e in estimators}, **extra}
+           "controller": dump(load("controller", controller or scn.controller)),
+           "vehicle": dump(controller_vehicle(plant, load("vehicle", scn.vehicle))),
+           "estimators": {e: dump(load("estimator", kind=e)) for e in estimators}, **extra}
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
 
 
@@ -230,7 +230,7 @@ def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", c
     t = res[0]["t"][:n]
     theta = res[0]["theta"][:n]
     est = np.stack([r["theta_hat"][:n] for r in res])  # trials x time x motors
-    scn = load_scenario(scenario)
+    scn = load("scenario", scenario)
     changes = [s.t_s for s in scn.actuator_faults if s.t_s < t[-1]]
     conv_mean = convergence(t, est.mean(axis=0), theta, changes)
     per_trial = [convergence(t, e, theta, changes) for e in est]

@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from companion.config import NMPCConfig
-from companion.core.cascade import CascadeConfig, CascadeStatus, PX4Cascade, load_cascade
+from companion.base.config import load, NMPCConfig
+from companion.core.cascade import CascadeConfig, CascadeStatus, PX4Cascade
 from companion.core.model import Model
 from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
 
@@ -32,7 +32,7 @@ class CascadeSolver:
 
     def __init__(self, model: Model, cfg: CascadeConfig | None = None):
         self.model = model
-        self.cascade_cfg = cfg or load_cascade()
+        self.cascade_cfg = cfg or load("cascade")
         self.cascade = PX4Cascade(model, self.cascade_cfg)
         # What the pipeline reads of an NMPC config: a 3-step previewed reference, no excitation.
         self.cfg = NMPCConfig(preset=self.cascade_cfg.name, horizon_np=3, horizon_nc=1, reference_preview=True)

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.core.anomaly import AnomalyConfig, load_config, make_detector
+from companion.base.config import load
+from companion.core.anomaly import AnomalyConfig, make_detector
 from companion.core.model import MEAS_NAMES
 from companion.experiments import anomaly_exp as ax
 from companion.sources import ulog as ul
@@ -98,7 +99,7 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
         vehicle: str | None = None) -> dict:
     """The experiment (module docstring); returns the summary (also in ``out/summary.json``)."""
     out = Path(out)
-    cfg = cfg or load_config()
+    cfg = cfg or load("anomaly")
     log = ul.load(ulog_path, min_duration_s=min_duration_s(cfg), motors=estimator)
     signals, masks, held = log_signals(log)
     levels = np.round(np.arange(0, 51) * 0.01, 10) if levels is None else np.asarray(levels, float)

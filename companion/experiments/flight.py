@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import NMPCConfig, ScenarioConfig, VehicleConfig, dump, load_controller, load_vehicle
+from companion.base.config import dump, load, NMPCConfig, ScenarioConfig, VehicleConfig
 from companion.core.model import MEAS_IDX, STATE_NAMES, Model
 from companion.core.cascade import CascadeConfig
 from companion.experiments.controllers import make_controller
@@ -40,9 +40,9 @@ def make_estimator(kind: str, model: Model, cfg=None, plant: str | None = None):
     On a rotor-level plant (``plant`` a preset, not ``paper``) the estimator is the offset-free
     one: configs/estimator.yaml with :func:`offset_free` applied (disturbance estimated, the
     preset's known sensor delay and believed motor lag compensated, onset isolation off)."""
-    from companion.core.estimation import load_estimator_config, make_estimator as make
+    from companion.core.estimation import make_estimator as make
 
-    cfg = cfg or load_estimator_config(kind=kind, **offset_free(plant, model.dt))
+    cfg = cfg or load("estimator", kind=kind, **offset_free(plant, model.dt))
     return make(model, cfg), cfg
 
 
@@ -57,10 +57,10 @@ def offset_free(plant: str | None, dt: float) -> dict:
 
     if plant is None or plant == PAPER:
         return {}
-    from companion.core.estimation import load_estimator_config
+    
 
     delay_s, tau_s = known_latency(plant)
-    base = load_estimator_config()
+    base = load("estimator")
     return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
             "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
             "isolation": {**base.isolation.model_dump(), "enabled": False}}
@@ -111,8 +111,8 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     preset's belief of the vehicle (``sim_bridge.plants.controller_vehicle``).
     """
     plant_name = resolve_plant(plant, scn.plant)
-    vehicle = controller_vehicle(plant_name, vehicle or load_vehicle(scn.vehicle))
-    controller = controller or load_controller(scn.controller)
+    vehicle = controller_vehicle(plant_name, vehicle or load("vehicle", scn.vehicle))
+    controller = controller or load("controller", scn.controller)
     seed = scn.seed if seed is None else seed
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)

@@ -26,9 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import dump
-from companion.experiments.campaigns import (RULE, _list, _record_config, flight_task, max_tolerated, plant_of,
-                                            recovered)
+from companion.base.config import dump, load
+from companion.experiments.campaigns import (RULE, _list, _record_config, flight_task, max_tolerated, plant_of, recovered)
 from companion.experiments.controllers import CONTROLLER_KINDS
 from companion.experiments.runner import run_tasks
 
@@ -159,9 +158,9 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
     if anomaly not in ("none", "esn", "lpf"):
         raise ValueError(f"--anomaly: unknown detector {anomaly!r} (expected none, esn, lpf)")
     levels = sorted(levels)
-    from companion.core.cascade import load_cascade
+    
 
-    cascade = load_cascade(cascade_config) if "px4-cascade" in controllers else None  # fail before flying
+    cascade = load("cascade", cascade_config) if "px4-cascade" in controllers else None  # fail before flying
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = groups_of(motors, pairs)

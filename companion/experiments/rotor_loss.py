@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.config import dump, load_controller, load_scenario, load_vehicle
+from companion.base.config import dump, load
 from companion.core.model import Model
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import make_trajectory
@@ -57,15 +57,15 @@ def fly_rotor_loss(spec: dict) -> dict:
     """One flight from a picklable spec: ``reference``, ``plant``, ``rotors`` (1-based, may be
     empty: a healthy flight), ``seed``, ``t_fault``, ``land_after_s``, ``estimator``, ``anomaly``,
     ``duration_s`` (None: the scenario's, at least until the touchdown), ``keep`` (record arrays)."""
-    from companion.config import FaultStep
+    from companion.base.config import FaultStep
     from companion.experiments.flight import initial_state, make_detector, make_estimator
     from sim_bridge.plant.faults import FaultSchedule
     from sim_bridge.plants import controller_vehicle, make_plant
 
-    scn = load_scenario(REFERENCES[spec["reference"]])
+    scn = load("scenario", REFERENCES[spec["reference"]])
     plant_name = spec.get("plant", "paper")
-    vehicle = controller_vehicle(plant_name, load_vehicle(scn.vehicle))
-    ctrl = load_controller(scn.controller)
+    vehicle = controller_vehicle(plant_name, load("vehicle", scn.vehicle))
+    ctrl = load("controller", scn.controller)
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
@@ -215,7 +215,7 @@ def rotor_loss(out, rotors=(1, 2, 3, 4, 5, 6), pairs: bool = False, reference: s
              for tr in range(trials)]
     n_healthy = 0
     if healthy_s > 0:
-        dur = load_scenario(REFERENCES[reference]).duration_s
+        dur = load("scenario", REFERENCES[reference]).duration_s
         n_healthy = int(math.ceil(healthy_s / dur))
         specs += [dict(base, rotors=[], seed=SEED0 + 100 + i, keep=(i == 0), stride=2) for i in range(n_healthy)]
     t0 = time.perf_counter()
@@ -223,7 +223,7 @@ def rotor_loss(out, rotors=(1, 2, 3, 4, 5, 6), pairs: bool = False, reference: s
                         desc="rotor-loss flights")
     flights = [r["summary"] for r in results]
     summary = {"kind": "rotor-loss", "config": dict(base, rotors=list(rotors), pairs=pairs, trials=trials, healthy_s=healthy_s,
-                              controller=dump(load_controller(load_scenario(REFERENCES[reference]).controller))),
+                              controller=dump(load("controller", load("scenario", REFERENCES[reference]).controller))),
                "flights": flights, "aggregate": aggregate(flights), "wall_s": time.perf_counter() - t0}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     arrays = {}

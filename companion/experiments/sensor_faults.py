@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.base.config import load
 from companion.core.anomaly import confusion, mcc
 from companion.experiments.runner import run_tasks
 
@@ -36,10 +37,10 @@ SETTLED_WINDOW_S = 5.0
 
 def sensor_fault_task(spec: dict) -> dict:
     """One flight of the scenario with ``spec["anomaly"]`` gating (picklable; runs in a worker)."""
-    from companion.config import load_scenario
+    
     from companion.experiments.flight import fly
 
-    scn = load_scenario(spec["scenario"])
+    scn = load("scenario", spec["scenario"])
     if spec.get("duration_s"):
         scn = scn.model_copy(update={"duration_s": float(spec["duration_s"])})
     res = fly(scn, estimator="aekf", anomaly=spec["anomaly"], seed=spec["seed"])

@@ -13,14 +13,13 @@ Independent of the controller's model (nothing here imports ``companion.core``):
 
 Quick use::
 
-    from sim_bridge.plant import RotorPlant, load_preset, controller_belief
-    setup = load_preset("realistic")
+    from companion.base.config import load
+    from sim_bridge.plant import RotorPlant, controller_belief
+    setup = load("plant", "realistic")
     plant = RotorPlant(setup, seed=1)
-    belief = controller_belief(setup)          # belief.vehicle is a companion.config.VehicleConfig
+    belief = controller_belief(setup)          # belief.vehicle is a companion.base.config.VehicleConfig
 """
-from sim_bridge.plant.config import (Belief, PlantPreset, PlantSetup, VehicleTruth, controller_belief,
-                                     load_preset, load_vehicle_truth)
+from sim_bridge.plant.config import (Belief, PlantPreset, PlantSetup, VehicleTruth, controller_belief)
 from sim_bridge.plant.multirotor import RotorPlant
 
-__all__ = ["Belief", "PlantPreset", "PlantSetup", "VehicleTruth", "RotorPlant", "controller_belief",
-           "load_preset", "load_vehicle_truth"]
+__all__ = ["Belief", "PlantPreset", "PlantSetup", "VehicleTruth", "RotorPlant", "controller_belief"]

@@ -30,8 +30,8 @@ import math
 
 import numpy as np
 
-from companion.config import PlantConfig
-from sim_bridge.plant.config import PlantSetup, load_preset
+from companion.base.config import load, PlantConfig
+from sim_bridge.plant.config import PlantSetup
 from sim_bridge.plant.faults import NY, FaultSchedule, SensorFaults
 
 __all__ = ["FaultSchedule", "Plant", "SensorFaults", "core_from_ned"]
@@ -74,7 +74,7 @@ def core_from_ned(roll, pitch, yaw, rates_frd, pos_ned, vel_ned, psi_ref=None) -
 class Plant:
     """:class:`sim_bridge.physics.Plant`'s interface on the rotor-level plant.
 
-    ``vehicle`` is the controller's :class:`companion.config.VehicleConfig` (its thrust range
+    ``vehicle`` is the controller's :class:`companion.base.config.VehicleConfig` (its thrust range
     scales the commands; its motor count must match the plant's). ``cfg`` keys set explicitly in
     a scenario override the preset: ``substeps``, ``ground_friction`` and, if positive,
     ``motor_tau_s`` (the rotor time constant). ``preset``: a preset name, path or loaded
@@ -85,7 +85,7 @@ class Plant:
                  preset: str | PlantSetup = "matched"):
         self.vehicle = vehicle
         self.cfg = cfg or PlantConfig()
-        setup = preset if isinstance(preset, PlantSetup) else load_preset(preset)
+        setup = preset if isinstance(preset, PlantSetup) else load("plant", preset)
         setup = self._override(setup, self.cfg)
         self.setup = setup
         self.n = vehicle.n_motors

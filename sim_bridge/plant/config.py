@@ -8,7 +8,7 @@ Two kinds of file, in two folders, because they vary independently:
 - ``configs/plants/*.yaml``: a plant preset (:class:`PlantPreset`): which vehicle file flies, in
   which wind, with which sensors, which fault model and how finely it is integrated.
 
-Every model is frozen with unknown keys refused; errors go through :func:`companion.config.validate`
+Every model is frozen with unknown keys refused; errors go through :func:`companion.base.config.validate`
 so they name the file, the dotted key and what was expected, like every other config here.
 
 Units are in the key names. Geometry follows PX4: body FRD (x forward, y right, z down), rotor
@@ -24,7 +24,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from companion.config import ConfigError, VehicleConfig, _Frozen, read_yaml, validate
+from companion.base.config import ConfigError, Frozen, read_yaml, resolve, validate, VehicleConfig
 
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -33,12 +33,11 @@ Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 NonNegVec3 = Annotated[list[NonNegFloat], Field(min_length=3, max_length=3)]
 Factor = Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)]
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent.parent / "configs"
 FT = 0.3048  # metres per foot (MIL-F-8785C states its scale lengths in feet)
 
 
 # --------------------------------------------------------------------------- vehicle
-class RotorPlacement(_Frozen):
+class RotorPlacement(Frozen):
     """One rotor: hub position in body FRD normalised by the arm length (PX4's convention), spin
     seen from above, and the thrust axis (unit vector in FRD; default straight up, [0, 0, -1])."""
 
@@ -55,7 +54,7 @@ class RotorPlacement(_Frozen):
         return self
 
 
-class RotorModel(_Frozen):
+class RotorModel(Frozen):
     """Rotor, propeller and motor coefficients, the same for every rotor of the airframe."""
 
     thrust_coefficient_n_per_radps2: PosFloat  # k_T: thrust = k_T w^2
@@ -79,7 +78,7 @@ class RotorModel(_Frozen):
         return self
 
 
-class EscMap(_Frozen):
+class EscMap(Frozen):
     """Normalised command c in [0, 1] to a rotor-speed setpoint, PX4's thrust model inverted:
 
         w_sp = sqrt(w_min^2 + (w_max^2 - w_min^2) ((1 - k) c + k c^2)) * V / V_full
@@ -91,7 +90,7 @@ class EscMap(_Frozen):
     thrust_model_factor: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.0
 
 
-class BodyDrag(_Frozen):
+class BodyDrag(Frozen):
     """Airframe drag at the centre of mass, body axes: -lin * v - quad * |v| * v (per axis), v the
     airspeed in FRD."""
 
@@ -99,7 +98,7 @@ class BodyDrag(_Frozen):
     quadratic_n_per_mps2: NonNegVec3 = [0.0, 0.0, 0.0]
 
 
-class Inertia(_Frozen):
+class Inertia(Frozen):
     jxx_kgm2: PosFloat
     jyy_kgm2: PosFloat
     jzz_kgm2: PosFloat
@@ -124,7 +123,7 @@ class Inertia(_Frozen):
         return self
 
 
-class Battery(_Frozen):
+class Battery(Frozen):
     """Lithium-polymer pack: open-circuit voltage linear in the state of charge, a series
     resistance, current from the rotors' shaft power over an efficiency. Lowers the ESC's speed
     scale V / V_full over a flight."""
@@ -145,7 +144,7 @@ class Battery(_Frozen):
         return self
 
 
-class Mismatch(_Frozen):
+class Mismatch(Frozen):
     """How the real vehicle differs from the controller's belief, each as a factor truth / belief
     (mass 1.10: the vehicle is 10 % heavier than the controller thinks)."""
 
@@ -159,7 +158,7 @@ class Mismatch(_Frozen):
     motor_time_constant: Factor = 1.0
 
 
-class VehicleTruth(_Frozen):
+class VehicleTruth(Frozen):
     name: str
     mass_kg: PosFloat
     gravity_mps2: PosFloat = 9.81
@@ -225,7 +224,7 @@ def hover_feasible(v: VehicleTruth) -> tuple[bool, str]:
 
 
 # --------------------------------------------------------------------------- environment
-class Gust(_Frozen):
+class Gust(Frozen):
     """A discrete 1-cosine gust in NED. ``pulse``: (A/2)(1 - cos(2 pi tau / T)) for tau in [0, T],
     back to zero after; ``step``: MIL-F-8785C's half-wave (A/2)(1 - cos(pi tau / T)) rising to A
     in T and holding A."""
@@ -242,7 +241,7 @@ class Gust(_Frozen):
         return self
 
 
-class Turbulence(_Frozen):
+class Turbulence(Frozen):
     """Dryden turbulence, MIL-F-8785C low-altitude form (valid 10 ft <= h <= 1000 ft):
 
         L_w = h,  L_u = L_v = h / (0.177 + 0.000823 h)^1.2   (h, L in feet)
@@ -259,7 +258,7 @@ class Turbulence(_Frozen):
     advection_speed_mps: float | None = Field(None, gt=0.0, le=50.0, allow_inf_nan=False)
 
 
-class WindConfig(_Frozen):
+class WindConfig(Frozen):
     mean_ned_mps: Vec3 = [0.0, 0.0, 0.0]
     gusts: list[Gust] = []
     turbulence: Turbulence | None = None
@@ -276,7 +275,7 @@ class WindConfig(_Frozen):
         return self
 
 
-class SensorChannel(_Frozen):
+class SensorChannel(Frozen):
     """One sensor group: white noise (std per axis), a constant bias (per axis) and a pure delay."""
 
     noise_std: NonNegVec3 = [0.0, 0.0, 0.0]
@@ -284,7 +283,7 @@ class SensorChannel(_Frozen):
     delay_s: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False)
 
 
-class SensorsConfig(_Frozen):
+class SensorsConfig(Frozen):
     """Attitude [rad] (roll, pitch, yaw of FRD in NED), gyro [rad/s] (FRD), accelerometer [m/s^2]
     (specific force, FRD), position [m] and velocity [m/s] (NED)."""
 
@@ -295,7 +294,7 @@ class SensorsConfig(_Frozen):
     velocity: SensorChannel = SensorChannel()
 
 
-class PlantPreset(_Frozen):
+class PlantPreset(Frozen):
     name: str
     vehicle: str  # a file in configs/vehicles (or a path)
     fault_kind: Literal["thrust_coefficient", "speed_limit"] = "thrust_coefficient"
@@ -316,39 +315,22 @@ class PlantSetup:
     vehicle_path: Path | None
 
 
-def _resolve(name: str | Path, subdir: str) -> Path:
-    p = Path(name)
-    if p.exists():
-        return p
-    for cand in (CONFIG_DIR / subdir / p, (CONFIG_DIR / subdir / p).with_suffix(".yaml")):
-        if cand.exists():
-            return cand
-    raise ConfigError(f"{name}: no such {subdir[:-1]} file (looked in . and {CONFIG_DIR / subdir})")
-
-
-def load_vehicle_truth(name: str | Path) -> VehicleTruth:
-    """A vehicle file by path or by name in ``configs/vehicles``."""
-    path = _resolve(name, "vehicles")
-    return validate(VehicleTruth, read_yaml(path), str(path))
-
-
-def load_preset(name: str | Path = "matched") -> PlantSetup:
-    """A plant preset by path or by name in ``configs/plants`` (``matched``, ``realistic``), with
-    the vehicle file it names (looked up next to the preset first, then in ``configs/vehicles``)."""
-    path = _resolve(name, "plants")
-    preset = validate(PlantPreset, read_yaml(path), str(path))
+def with_vehicle(preset: "PlantPreset", path: Path) -> PlantSetup:
+    """A validated preset completed with the vehicle file it names (looked up next to the preset
+    first, then among the shipped vehicles): what ``load("plant", name)`` returns."""
     local = path.parent / preset.vehicle
     try:
-        vehicle = load_vehicle_truth(local if local.exists() else preset.vehicle)
+        vpath = resolve(local if local.exists() else preset.vehicle, "vehicles", "vehicle")
+        vehicle = validate(VehicleTruth, read_yaml(vpath), str(vpath))
     except ConfigError as err:
         raise ConfigError(f"{path}: key 'vehicle': {err}") from None
-    return PlantSetup(preset, vehicle, path, _resolve(local if local.exists() else preset.vehicle, "vehicles"))
+    return PlantSetup(preset, vehicle, path, vpath)
 
 
 # --------------------------------------------------------------------------- belief
 @dataclass(frozen=True)
 class Belief:
-    """What the controller believes about the vehicle: a :class:`companion.config.VehicleConfig`
+    """What the controller believes about the vehicle: a :class:`companion.base.config.VehicleConfig`
     (mass, inertia, arm, thrust range, yaw moment per newton, rotor layout) and the motor time
     constant it assumes."""
 

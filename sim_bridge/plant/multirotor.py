@@ -17,8 +17,9 @@ import math
 
 import numpy as np
 
+from companion.base.config import load
 from sim_bridge.plant import dynamics as D
-from sim_bridge.plant.config import PlantSetup, load_preset, wrench_matrix
+from sim_bridge.plant.config import PlantSetup, wrench_matrix
 from sim_bridge.plant.sensors import SensorBlock
 from sim_bridge.plant.wind import Wind
 
@@ -94,7 +95,7 @@ class RotorPlant:
 
     @classmethod
     def from_preset(cls, name: str = "matched", seed: int = 0) -> "RotorPlant":
-        return cls(load_preset(name), seed)
+        return cls(load("plant", name), seed)
 
     # ------------------------------------------------------------------ set-up
     def hover_speeds(self) -> np.ndarray:

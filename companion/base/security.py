@@ -10,7 +10,7 @@ Keys
     key is refused (MAVLink reads it as "signing off"). A key file that group or others can
     access (``mode & 0o077``) is refused with :class:`SigningKeyError`, as ssh does with private
     keys (``chmod 600 FILE``); ``allow_insecure=True`` turns that into a warning.
-    ``python -m companion.security gen FILE`` writes a new random key file with mode 0600.
+    ``python -m companion.base.security gen FILE`` writes a new random key file with mode 0600.
 
 Signing (:func:`setup_signing`, or :class:`LinkPolicy` which also holds an allowlist)
     Outgoing frames are signed; incoming frames must carry a good signature except HEARTBEAT,
@@ -445,7 +445,7 @@ class LinkPolicy:
 def main(argv=None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m companion.security",
+    p = argparse.ArgumentParser(prog="python -m companion.base.security",
                                 description="MAVLink 2 signing keys: generate a key file, show a fingerprint")
     sub = p.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("gen", help="write a new random key (64 hex digits, mode 0600) to a new file")
@@ -460,7 +460,7 @@ def main(argv=None) -> int:
         else:
             key = load_key(a.file, a.env or (None if a.file else DEFAULT_KEY_ENV))
     except (SigningKeyError, OSError) as err:
-        print(f"companion.security: {err}", file=sys.stderr)
+        print(f"companion.base.security: {err}", file=sys.stderr)
         return 2
     print(key.fingerprint)
     return 0

@@ -10,8 +10,10 @@ to the core's z-up frame (see :mod:`companion.core.model`).
 """
 from __future__ import annotations
 
+import importlib
 import json
 import math
+from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
@@ -28,7 +30,7 @@ class ConfigError(ValueError):
     """A configuration file or value is wrong; the message says where and what was expected."""
 
 
-class _Frozen(BaseModel):
+class Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
 
@@ -39,7 +41,7 @@ Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 
 
 # --------------------------------------------------------------------------- vehicle
-class Rotor(_Frozen):
+class Rotor(Frozen):
     """One rotor in PX4's convention: body x forward, y right, normalised by the arm length."""
 
     x: FiniteFloat = Field(ge=-1.5, le=1.5)
@@ -47,13 +49,13 @@ class Rotor(_Frozen):
     spin: Literal["cw", "ccw"]
 
 
-class Inertia(_Frozen):
+class Inertia(Frozen):
     jxx_kgm2: PosFloat
     jyy_kgm2: PosFloat
     jzz_kgm2: PosFloat
 
 
-class VehicleConfig(_Frozen):
+class VehicleConfig(Frozen):
     """Airframe and actuator parameters (paper Table I by default)."""
 
     name: str = "hexa_x"
@@ -85,7 +87,7 @@ class VehicleConfig(_Frozen):
 
 
 # --------------------------------------------------------------------------- controller
-class ExcitationConfig(_Frozen):
+class ExcitationConfig(Frozen):
     """Persistent excitation for fault identifiability (ours; not in the paper).
 
     Six motor faults act on the vehicle through four channels (thrust, three torques): at a steady
@@ -105,7 +107,7 @@ class ExcitationConfig(_Frozen):
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
 
 
-class NMPCConfig(_Frozen):
+class NMPCConfig(Frozen):
     """Nonlinear MPC of paper eq. (7)-(10); weights and rho are ours (the paper gives none)."""
 
     preset: str = "default"
@@ -150,7 +152,7 @@ class NMPCConfig(_Frozen):
 
 
 # --------------------------------------------------------------------------- scenarios
-class LemniscateRef(_Frozen):
+class LemniscateRef(Frozen):
     """Gerono lemniscate of paper eq. (13): x = a sin(w t), y = a sin(w t) cos(w t), z = z0 + c t."""
 
     type: Literal["lemniscate"]
@@ -161,19 +163,19 @@ class LemniscateRef(_Frozen):
     yaw_rad: FiniteFloat = 0.0
 
 
-class HoverRef(_Frozen):
+class HoverRef(Frozen):
     type: Literal["hover"]
     position_m: Vec3 = [0.0, 0.0, 1.0]
     yaw_rad: FiniteFloat = 0.0
 
 
-class Waypoint(_Frozen):
+class Waypoint(Frozen):
     t_s: NonNegFloat
     position_m: Vec3
     yaw_rad: FiniteFloat = 0.0
 
 
-class WaypointsRef(_Frozen):
+class WaypointsRef(Frozen):
     """Piecewise-linear interpolation between timed waypoints; holds the last one."""
 
     type: Literal["waypoints"]
@@ -191,14 +193,14 @@ class WaypointsRef(_Frozen):
 Reference = Annotated[Union[LemniscateRef, HoverRef, WaypointsRef], Field(discriminator="type")]
 
 
-class FaultStep(_Frozen):
+class FaultStep(Frozen):
     """From ``t_s`` on, motor i delivers (1 - theta[i]) of its commanded thrust."""
 
     t_s: NonNegFloat
     theta: list[Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]]
 
 
-class SensorNoise(_Frozen):
+class SensorNoise(Frozen):
     """Standard deviations of the measurement noise, per group of channels."""
 
     angle_rad: NonNegFloat = 0.0
@@ -209,7 +211,7 @@ class SensorNoise(_Frozen):
 MeasChannel = Literal["phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z"]
 
 
-class SensorFault(_Frozen):
+class SensorFault(Frozen):
     """A fault on one measurement channel (names as in the paper's Y: angles, angle rates, x y z).
 
     ``spike``: add ``beta * sigma`` every ``period_samples`` samples (paper eq. 17);
@@ -227,7 +229,7 @@ class SensorFault(_Frozen):
     value: FiniteFloat = 0.0
 
 
-class PlantConfig(_Frozen):
+class PlantConfig(Frozen):
     # Which plant flies (sim_bridge.plants): "paper" (the controller's own equations,
     # sim_bridge/physics.py) or a rotor-level plant preset (configs/plants: matched, realistic)
     preset: str = Field("paper", min_length=1)
@@ -237,13 +239,13 @@ class PlantConfig(_Frozen):
     sensor_noise: SensorNoise = SensorNoise()
 
 
-class InitialState(_Frozen):
+class InitialState(Frozen):
     position_m: Vec3 | None = None  # None: the reference's position at t = 0
     yaw_rad: FiniteFloat = 0.0
     on_ground: bool = False
 
 
-class ScenarioConfig(_Frozen):
+class ScenarioConfig(Frozen):
     name: str
     duration_s: PosFloat = Field(le=36000)
     seed: int = 0
@@ -303,11 +305,12 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
 
 
-def load(model: type[M], path: str | Path) -> M:
+def load_file(model: type[M], path: str | Path) -> M:
+    """One YAML file validated as ``model`` (no lookup among the shipped files)."""
     return validate(model, read_yaml(path), str(path))
 
 
-def resolve(name: str | Path, subdir: str = "") -> Path:
+def resolve(name: str | Path, subdir: str = "", what: str = "config") -> Path:
     """A config given by path (a user's own file), or by bare name among the shipped configs in
     ``<subdir>`` (:data:`CONFIG_DIR`)."""
     p = Path(name)
@@ -318,20 +321,88 @@ def resolve(name: str | Path, subdir: str = "") -> Path:
         return cand
     if cand.with_suffix(".yaml").exists():
         return cand.with_suffix(".yaml")
-    raise ConfigError(f"{name}: no such config file (looked in . and {CONFIG_DIR / subdir})")
+    raise ConfigError(f"{name}: no such {what} file (looked in . and {CONFIG_DIR / subdir})")
 
 
-def load_vehicle(name: str | Path = "hexacopter.yaml") -> VehicleConfig:
-    return load(VehicleConfig, resolve(name))
+@dataclass(frozen=True)
+class Kind:
+    """One kind of config file: its schema (``module:Class``, imported when first loaded, so the
+    live app never imports the simulator's schemas), where its shipped files are, which one is
+    loaded when no name is given, and an optional ``module:function`` that completes the validated
+    object (a plant preset reads the vehicle file it names)."""
+
+    schema: str
+    subdir: str = ""
+    default: str | None = None
+    presets: str | None = None   # the named sections ``presets.<name>`` of this one shipped file
+    complete: str | None = None
+    label: str = ""              # what an error message calls a file of this kind (default: the kind)
 
 
-def load_scenario(name: str | Path) -> ScenarioConfig:
-    return load(ScenarioConfig, resolve(name, "scenarios"))
+#: Every kind of config file. A schema lives with the code that reads it; this table is the one
+#: place that says how each is found and loaded.
+KINDS: dict[str, Kind] = {
+    "vehicle": Kind("companion.base.config:VehicleConfig", default="hexacopter.yaml"),
+    "scenario": Kind("companion.base.config:ScenarioConfig", subdir="scenarios"),
+    "controller": Kind("companion.base.config:NMPCConfig", default="default", presets="controller.yaml"),
+    "estimator": Kind("companion.core.estimation:EstimatorConfig", default="estimator.yaml"),
+    "anomaly": Kind("companion.core.anomaly:AnomalyConfig", default="anomaly.yaml"),
+    "cascade": Kind("companion.core.cascade:CascadeConfig", default="cascade.yaml"),
+    "companion": Kind("companion.app.settings:CompanionConfig", default="companion.yaml"),
+    "sim_bridge": Kind("sim_bridge.settings:SimBridgeConfig", default="sim_bridge.yaml"),
+    "vehicle_truth": Kind("sim_bridge.plant.config:VehicleTruth", subdir="vehicles", label="vehicle"),
+    "plant": Kind("sim_bridge.plant.config:PlantPreset", subdir="plants", default="matched",
+                  complete="sim_bridge.plant.config:with_vehicle"),
+}
 
 
-def load_controller(preset: str = "default", path: str | Path = "controller.yaml") -> NMPCConfig:
-    """A named preset from ``configs/controller.yaml`` (sections ``presets.<name>``)."""
-    p = resolve(path)
+def _attr(ref: str):
+    mod, _, name = ref.partition(":")
+    return getattr(importlib.import_module(mod), name)
+
+
+def load(kind: str, name: str | Path | None = None, /, **overrides: Any):
+    """The one config loader: a file of ``kind`` (see :data:`KINDS`) by path or by shipped name,
+    validated against its schema; keyword ``overrides`` replace top-level keys (``None`` means
+    not given) and are validated with the file.
+
+    ``load("vehicle")``, ``load("scenario", "hover")``, ``load("controller", "default")`` (a preset
+    of ``controller.yaml``), ``load("estimator", kind="aekf")``, ``load("plant", "realistic")``.
+    A wrong kind, a missing file, an unknown key or a bad value raises :class:`ConfigError` with
+    the file and the dotted key.
+    """
+    try:
+        k = KINDS[kind]
+    except KeyError:
+        raise ConfigError(f"no config kind {kind!r} (have {sorted(KINDS)})") from None
+    if name is None:
+        if k.default is None:
+            raise ConfigError(f"a {kind} config needs a name or a path (shipped ones are in {CONFIG_DIR / k.subdir})")
+        name = k.default
+    model = _attr(k.schema)
+    if k.presets is not None:
+        data, src, path = _preset(str(name), k)
+    else:
+        path = resolve(name, k.subdir, k.label or kind)
+        data, src = read_yaml(path), str(path)
+    over = {key: v for key, v in overrides.items() if v is not None}
+    if over:
+        if data is not None and not isinstance(data, dict):
+            raise ConfigError(f"{src}: expected a mapping at the top level")
+        data = dict(data or {}) | over
+        src = f"{src} (with overrides {sorted(over)})"
+    cfg = validate(model, data, src)
+    return _attr(k.complete)(cfg, path) if k.complete else cfg
+
+
+def _preset(name: str, k: Kind) -> tuple[dict, str, Path]:
+    """Section ``presets.<preset>`` of a presets file: ``name`` is a preset of the shipped file,
+    or ``FILE.yaml`` (its ``default`` preset) or ``FILE.yaml:PRESET`` for a user's own file."""
+    file, preset = k.presets, name
+    if name.endswith(".yaml") or ".yaml:" in name:
+        file, _, preset = name.partition(".yaml")
+        file, preset = file + ".yaml", preset.removeprefix(":") or "default"
+    p = resolve(file, k.subdir, "controller")
     data = read_yaml(p)
     if not isinstance(data, dict) or not isinstance(data.get("presets"), dict):
         raise ConfigError(f"{p}: expected a top-level 'presets' mapping")
@@ -343,7 +414,7 @@ def load_controller(preset: str = "default", path: str | Path = "controller.yaml
         raise ConfigError(f"{p}: key 'presets.{preset}': no such preset (have {sorted(presets)})")
     body = dict(presets[preset] or {})
     body.setdefault("preset", preset)
-    return validate(NMPCConfig, body, f"{p} [presets.{preset}]")
+    return body, f"{p} [presets.{preset}]", p
 
 
 def dump(obj: BaseModel) -> dict:
