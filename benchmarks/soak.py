@@ -4,7 +4,7 @@
     python benchmarks/soak.py --json --sim-hours 0.05   # a 3-minute smoke run
 
 The loop is :func:`companion.experiments.flight.fly`'s, built from the same parts (``Plant``,
-``FTCPipeline``, ``make_estimator``, ``make_detector``), but it records no per-step arrays (an hour
+``FTCPipeline``, ``estimator_for``, ``detector_for``), but it records no per-step arrays (an hour
 is 360,000 steps): it keeps running statistics per block (default 10 simulated minutes) instead:
 
 - resident memory (``VmRSS`` of ``/proc/self/status``) at the end of every block; the baseline is
@@ -36,7 +36,8 @@ from companion.core.model import Model  # noqa: E402
 from companion.core.nmpc import NMPC  # noqa: E402
 from companion.core.pipeline import FTCPipeline  # noqa: E402
 from companion.core.trajectories import make_trajectory  # noqa: E402
-from companion.experiments.flight import FLIP_RAD, initial_state, make_detector, make_estimator  # noqa: E402
+from companion.assemble import detector_for, estimator_for  # noqa: E402
+from companion.experiments.flight import FLIP_RAD, initial_state  # noqa: E402
 from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
 from companion.app.health import cov_health, rss_mb  # noqa: E402
 
@@ -55,8 +56,8 @@ def soak(scenario: str = "soak", sim_hours: float = 1.0, block_s: float = 600.0,
     x0 = initial_state(scn, traj)
     faults = FaultSchedule(scn.actuator_faults, vehicle.n_motors)
     plant = Plant(vehicle, scn.plant, faults, seed=scn.seed, x0=x0, sensor_faults=scn.sensor_faults)
-    est, est_cfg = make_estimator(estimator, model)
-    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, make_detector(anomaly),
+    est, est_cfg = estimator_for(estimator, model)
+    pipe = FTCPipeline(model, NMPC(model, controller), traj, est, detector_for(anomaly),
                        r_nominal=np.array(est_cfg.r_diag))
     pipe.reset(x0)
     dt = model.dt

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
-from companion.base.config import load
 import pytest
 
 from companion import cli
+from companion.assemble import detector_for
+from companion.base.config import load
 from companion.core import anomaly as an
 from companion.experiments import anomaly_exp as ex
 
@@ -76,17 +76,15 @@ def test_sensor_faults_through_the_runner(tmp_path):
 
 
 def test_make_detector_loads_the_shipped_file():
-    from companion.experiments import flight
-
     path = an.default_detector_path("esn")
     assert path.exists() and path.stat().st_size < 200_000
     ref = an.Detector.load(path)
     assert ref.predictor.n_trained > 10_000 and np.all(ref.spread0 > 0)
-    for det in (an.make_detector("esn"), flight.make_detector("esn")):
+    for det in (an.make_detector("esn"), detector_for("esn")):
         np.testing.assert_array_equal(det.predictor.Wout, ref.predictor.Wout)
         np.testing.assert_array_equal(det.spread0, ref.spread0)
         assert det.cfg == load("anomaly")  # the file's network, today's detection settings
-    lpf = flight.make_detector("lpf")
+    lpf = detector_for("lpf")
     assert lpf.cfg.method == "lpf" and np.all(lpf.spread0 > 0)
     assert an.make_detector("esn", path=False).predictor.n_trained == 0  # explicitly untrained
 

@@ -10,7 +10,8 @@ from companion.base.config import load
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
-from companion.experiments.flight import initial_state, make_detector, make_estimator
+from companion.assemble import detector_for, estimator_for
+from companion.experiments.flight import initial_state
 from sim_bridge.physics import FaultSchedule, Plant
 
 
@@ -19,8 +20,8 @@ def _setup(model, seed=3):
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
     plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.2, 6, 1.0), seed=seed, x0=x0)
-    est, est_cfg = make_estimator("aekf", model)
-    pipe = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, make_detector("none"),
+    est, est_cfg = estimator_for("aekf", model)
+    pipe = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, detector_for("none"),
                        r_nominal=np.array(est_cfg.r_diag))
     return plant, pipe, x0
 

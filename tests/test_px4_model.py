@@ -89,9 +89,9 @@ def test_nmpc_gradient_with_drag_matches_central_differences(quad, rng):
 
 @pytest.mark.parametrize("kind", ["ekf", "aekf"])
 def test_estimators_take_four_motors(quad, kind):
-    from companion.experiments.flight import make_estimator
+    from companion.assemble import estimator_for
 
-    est, cfg = make_estimator(kind, quad)
+    est, cfg = estimator_for(kind, quad)
     x0 = np.zeros(NX)
     x0[10] = 1.0
     est.reset(x0)

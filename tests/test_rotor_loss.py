@@ -58,15 +58,15 @@ def test_nmpc_pins_a_lost_rotor_and_restores(api):
 
 
 def _pipeline():
-    from companion.experiments.flight import make_detector, make_estimator
+    from companion.assemble import detector_for, estimator_for
     
     from companion.core.trajectories import make_trajectory
 
     scn = load("scenario", "motor_sweep_hover")
     model = Model.from_config(load("vehicle", scn.vehicle))
-    est, cfg = make_estimator("aekf", model)
+    est, cfg = estimator_for("aekf", model)
     return model, FTCPipeline(model, NMPC(model, load("controller", scn.controller)), make_trajectory(scn.reference),
-                              est, make_detector("none"), r_nominal=np.array(cfg.r_diag))
+                              est, detector_for("none"), r_nominal=np.array(cfg.r_diag))
 
 
 def test_a_loss_that_leaves_no_hover_is_not_declared():

@@ -43,11 +43,11 @@ def test_warm_up_leaves_nothing_to_compile_in_flight():
     before = _signatures()
     assert sum(before.values()) > 0
     # a flight's own pipeline, as the runner builds it, stepping through observe/command
-    from companion.app.runner import _make_detector
+    from companion.assemble import detector_for
 
     cfg = load("estimator", kind="aekf")
     pipe = FTCPipeline(model, NMPC(model, ctrl), make_trajectory(scn.reference), make_estimator(model, cfg),
-                       _make_detector("esn"), r_nominal=np.array(cfg.r_diag))
+                       detector_for("esn"), r_nominal=np.array(cfg.r_diag))
     x0 = np.zeros(12)
     x0[10] = 1.0
     pipe.reset(x0, t=0.0)

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.assemble import detector_for, offset_free
 from companion.app.health import HealthMonitor, RunningStats
 from companion.app.link import Link
 from companion.app.logs import PHASE_CODES, EventLog, SignalLog
@@ -54,7 +55,7 @@ from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
 from companion.core.estimation import make_estimator
 from companion.core.model import MEAS_NAMES, Model
 from companion.core.nmpc import NMPC
-from companion.core.pipeline import FTCPipeline, PassThrough, RotorLossPolicy
+from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
 from companion.base.security import Allowlist, LinkPolicy, load_key
 
@@ -125,15 +126,6 @@ class _NanAfter:
         return x, th
 
 
-def _make_detector(kind: str):
-    """The anomaly detector ``kind`` (esn | lpf: the shipped trained file; none: pass-through)."""
-    if kind == "none":
-        return PassThrough()
-    from companion.core import anomaly
-
-    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
-
-
 class Command:
     """A COMMAND_LONG in flight: re-sent after ``timeout`` without ACK, ``retries`` times."""
 
@@ -185,8 +177,6 @@ class Companion:
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
         over = {}
         if scenario.plant.preset != "paper":  # a simulated rotor-level plant: the offset-free estimator
-            from companion.experiments.flight import offset_free
-
             over = offset_free(scenario.plant.preset, self.model.dt)
             # The live flight starts on the ground: the spin-up and lift-off transient is not a motor
             # fault, so the faults are held for the first second (only the disturbance adapts).
@@ -202,7 +192,7 @@ class Companion:
         self.est = est
         self.mission = make_trajectory(scenario.reference)
         self.duration = cfg.sequence.duration_s or scenario.duration_s
-        self.pipe = FTCPipeline(self.model, self.nmpc, self.mission, est, _make_detector(cfg.anomaly),
+        self.pipe = FTCPipeline(self.model, self.nmpc, self.mission, est, detector_for(cfg.anomaly),
                                 r_nominal=np.array(self.est_cfg.r_diag))
         self.transport = transport
         self.n = self.model.n_motors

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.base.config import dump, load, NMPCConfig, ScenarioConfig, VehicleConfig
+from companion.assemble import detector_for, estimator_for
+from companion.base.config import NMPCConfig, ScenarioConfig, VehicleConfig, dump, load
 from companion.core.model import MEAS_IDX, STATE_NAMES, Model
 from companion.core.cascade import CascadeConfig
 from companion.experiments.controllers import make_controller
@@ -32,52 +33,6 @@ class FlightResult:
     arrays: dict[str, np.ndarray]
     summary: dict
     config: dict
-
-
-def make_estimator(kind: str, model: Model, cfg=None, plant: str | None = None):
-    """(estimator or None for truth runs, its config) for ``kind`` (truth | ekf | aekf).
-
-    On a rotor-level plant (``plant`` a preset, not ``paper``) the estimator is the offset-free
-    one: configs/estimator.yaml with :func:`offset_free` applied (disturbance estimated, the
-    preset's known sensor delay and believed motor lag compensated, onset isolation off)."""
-    from companion.core.estimation import make_estimator as make
-
-    cfg = cfg or load("estimator", kind=kind, **offset_free(plant, model.dt))
-    return make(model, cfg), cfg
-
-
-def offset_free(plant: str | None, dt: float) -> dict:
-    """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
-    external acceleration estimated with the faults and fed to the NMPC's prediction, the
-    measurement delay and motor time constant the controller knows of the vehicle, and the onset
-    isolator off (it models the command as acting at once; with the 30 ms motor lag of the
-    realistic preset it isolated healthy motors and the vehicle flipped: docs/estimation.md). None
-    on ``paper`` (or no plant): the paper's figures fly the estimator as configured."""
-    from sim_bridge.plants import PAPER, known_latency
-
-    if plant is None or plant == PAPER:
-        return {}
-    
-
-    delay_s, tau_s = known_latency(plant)
-    base = load("estimator")
-    return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
-            "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
-            "isolation": {**base.isolation.model_dump(), "enabled": False}}
-
-
-
-def make_detector(kind: str):
-    """The pipeline's anomaly detector for ``kind`` (none | esn | lpf). esn / lpf start from the
-    shipped trained file ``configs/detectors/<kind>_default.npz`` (``companion experiment
-    train-detector`` regenerates it) with the settings of configs/anomaly.yaml."""
-    if kind == "none":
-        from companion.core.pipeline import PassThrough
-
-        return PassThrough()
-    from companion.core import anomaly
-
-    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
 
 
 def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
@@ -119,9 +74,9 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     x0 = initial_state(scn, traj)
     faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
     plant = make_plant(plant_name, vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
-    est, est_cfg = make_estimator(estimator, model, plant=plant_name)
+    est, est_cfg = estimator_for(estimator, model, plant=plant_name)
     solver = make_controller(controller_kind, model, controller, cascade)
-    pipe = FTCPipeline(model, solver, traj, est, make_detector(anomaly),
+    pipe = FTCPipeline(model, solver, traj, est, detector_for(anomaly),
                        r_nominal=np.array(est_cfg.r_diag))
     pipe.reset(x0)
     dt = model.dt

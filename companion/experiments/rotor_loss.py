@@ -24,7 +24,7 @@ Plants (:mod:`sim_bridge.plants`): ``paper`` (the controller's own equations,
 :mod:`sim_bridge.physics`), ``matched`` (the rotor-level rigid body as the controller believes it)
 or ``realistic`` (with drag, motor lag, wind, model error and sensor delay the controller does not
 know of, ``configs/plants/realistic.yaml``); on a rotor-level plant the estimator is the
-offset-free one (:func:`companion.experiments.flight.offset_free`).
+offset-free one (:func:`companion.assemble.offset_free`).
 """
 from __future__ import annotations
 
@@ -58,7 +58,8 @@ def fly_rotor_loss(spec: dict) -> dict:
     empty: a healthy flight), ``seed``, ``t_fault``, ``land_after_s``, ``estimator``, ``anomaly``,
     ``duration_s`` (None: the scenario's, at least until the touchdown), ``keep`` (record arrays)."""
     from companion.base.config import FaultStep
-    from companion.experiments.flight import initial_state, make_detector, make_estimator
+    from companion.assemble import detector_for, estimator_for
+    from companion.experiments.flight import initial_state
     from sim_bridge.plant.faults import FaultSchedule
     from sim_bridge.plants import controller_vehicle, make_plant
 
@@ -78,9 +79,9 @@ def fly_rotor_loss(spec: dict) -> dict:
                        x0=x0, sensor_faults=scn.sensor_faults)
     from companion.core.nmpc import NMPC
 
-    est, est_cfg = make_estimator(spec.get("estimator", "aekf"), model, plant=plant_name)
+    est, est_cfg = estimator_for(spec.get("estimator", "aekf"), model, plant=plant_name)
     land_after = float(spec.get("land_after_s", 5.0))
-    pipe = FTCPipeline(model, NMPC(model, ctrl), traj, est, make_detector(spec.get("anomaly", "esn")),
+    pipe = FTCPipeline(model, NMPC(model, ctrl), traj, est, detector_for(spec.get("anomaly", "esn")),
                        r_nominal=np.array(est_cfg.r_diag),
                        rotor_loss=RotorLossPolicy(hold=True, land_after_s=land_after, z_ground=-LAND_BELOW_M))
     pipe.reset(x0)
