@@ -18,7 +18,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from companion.experiments.campaigns import fault_sweep  # noqa: E402
-from companion.experiments.runner import default_workers  # noqa: E402
+from companion.experiments.execution import default_workers  # noqa: E402
 
 
 def main(argv=None) -> int:

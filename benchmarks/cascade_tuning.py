@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from companion.base.config import PlantConfig, load  # noqa: E402
 from companion.core.cascade import PX4Cascade  # noqa: E402
-from companion.core.model import Model  # noqa: E402
+from companion.core.model import ATT_IDX, NX, PHI, POS_IDX, PZ, RATE_IDX, THETA, VEL_IDX, Model  # noqa: E402
 from companion.experiments.flight import fly  # noqa: E402
 from sim_bridge.physics import Plant  # noqa: E402
 
@@ -45,8 +45,8 @@ def metrics(t, y, target) -> dict:
 
 
 def step(model, vehicle, cfg, kind, axis, amp, seconds) -> dict:
-    x0 = np.zeros(12)
-    x0[10] = 10.0
+    x0 = np.zeros(NX)
+    x0[PZ] = 10.0
     plant, c = Plant(vehicle, PlantConfig(), x0=x0), PX4Cascade(model, cfg)
     n = int(round(seconds / model.dt))
     t, ys = np.arange(1, n + 1) * model.dt, []
@@ -54,21 +54,21 @@ def step(model, vehicle, cfg, kind, axis, amp, seconds) -> dict:
         x = plant.state
         sp = np.zeros(3)
         sp[axis] = amp
-        hover = model.weight / (math.cos(x[0]) * math.cos(x[2]))
+        hover = model.weight / (math.cos(x[PHI]) * math.cos(x[THETA]))
         if kind == "rate":
             out = c.rate_step(x, sp, hover)
         elif kind == "attitude":
             out = c.attitude_step(x, sp, hover)
         elif kind == "velocity":
-            F = c._thrust_vector(x[[7, 9, 11]], sp, np.zeros(3))
+            F = c._thrust_vector(x[VEL_IDX], sp, np.zeros(3))
             phi, theta, T = c.attitude_from_thrust(F, 0.0)
             out = c.attitude_step(x, np.array([phi, theta, 0.0]), T)
         else:
             out = c.update(x, np.array([0.0, 0.0, 10.0]) + sp, 0.0)
         plant.step(out.u, model.dt)
         s = plant.state
-        ys.append({"rate": s[[1, 3, 5]], "attitude": s[[0, 2, 4]], "velocity": s[[7, 9, 11]],
-                   "position": s[[6, 8, 10]] - [0, 0, 10.0]}[kind][axis])
+        ys.append({"rate": s[RATE_IDX], "attitude": s[ATT_IDX], "velocity": s[VEL_IDX],
+                   "position": s[POS_IDX] - [0, 0, 10.0]}[kind][axis])
     return metrics(t, ys, amp)
 
 

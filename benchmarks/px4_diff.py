@@ -33,16 +33,19 @@ from pymavlink.dialects.v20 import common as mavlink
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-OFFBOARD = 6 << 16
+from companion.base import px4  # noqa: E402
+
 RESULT = {e: v.name.removeprefix("MAV_RESULT_") for e, v in mavlink.enums["MAV_RESULT"].items()}
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param1: param2/3 are PX4's main/sub mode
+ARM, SET_MODE = mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE
+INTERVAL, REQUEST = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE
+FORCE = 21196  # ARM_DISARM param2: PX4's "force" (arm or disarm whatever the checks say)
+LANDED = (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_IN_AIR, mavlink.MAV_LANDED_STATE_LANDING)
 
 
 def mode_name(custom_mode: int) -> str:
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    names = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-    if main == 4:
-        return "AUTO." + {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}.get(sub, str(sub))
-    return names.get(main, str(main))
+    return px4.mode_name(*px4.decode_custom_mode(custom_mode))
 
 
 class Peer:
@@ -62,7 +65,7 @@ class Peer:
                 if peer.dest is not None:
                     peer.sock.sendto(b, peer.dest)
 
-        self.mav = mavlink.MAVLink(_W(), 245, 191)  # a companion's ids (MAV_COMP_ID_ONBOARD_COMPUTER)
+        self.mav = mavlink.MAVLink(_W(), 245, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)  # a companion's ids
         self.mav.robust_parsing = True
         self.log: list[tuple[float, object]] = []  # (monotonic, message)
         self.hb = None
@@ -73,7 +76,8 @@ class Peer:
         while True:
             now = time.monotonic()
             if now - self._last_hb >= 1.0:
-                self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                        mavlink.MAV_STATE_ACTIVE)
                 self._last_hb = now
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -113,7 +117,9 @@ class Peer:
         return None, [x.get_type() for _, x in self.since(i)]
 
     def rates_sp(self, thrust: float) -> None:
-        self.mav.set_attitude_target_send(0, self.target[0], self.target[1], 128, [1, 0, 0, 0], 0, 0, 0, thrust)
+        self.mav.set_attitude_target_send(0, self.target[0], self.target[1],
+                                          mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1, 0, 0, 0], 0, 0, 0,
+                                          thrust)
 
     def stream_rates(self, thrust: float, dur: float, hz: float = 50.0) -> None:
         t_end = time.monotonic() + dur
@@ -152,7 +158,7 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     o["heartbeat.mode at start"] = mode_name(hb.custom_mode) if hb else None
     o["heartbeat.system_status at start"] = hb.system_status if hb else None
     # readiness (PX4: system_status UNINIT until the pre-flight checks pass)
-    ready = p.wait_hb(lambda h: h.system_status == 3, 90.0)
+    ready = p.wait_hb(lambda h: h.system_status == mavlink.MAV_STATE_STANDBY, 90.0)
     o["ready (system_status 3) after_s"] = round(time.monotonic() - t0, 0) if ready else "never (90 s)"
     # the default onboard streams, once ready (PX4 sends no ATTITUDE before its estimator settles)
     i = p.mark()
@@ -169,29 +175,29 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     p.pump(4.0)
     o["heartbeat_hz"] = round(len(p.since(i, {"HEARTBEAT"})) / 4.0, 1)
     # SET_MESSAGE_INTERVAL
-    o["SET_MESSAGE_INTERVAL HEARTBEAT 10 Hz"] = res(p.command(511, 0, 1e5)[0])
-    r, _ = p.command(511, 30, 40000)
+    o["SET_MESSAGE_INTERVAL HEARTBEAT 10 Hz"] = res(p.command(INTERVAL, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1e5)[0])
+    r, _ = p.command(INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 40000)
     i = p.mark()
     p.pump(2.0)
     o["SET_MESSAGE_INTERVAL ATTITUDE 25 Hz"] = res(r)
     o["  ATTITUDE measured_hz"] = round(len(p.since(i, {"ATTITUDE"})) / 2.0, 0)
-    o["SET_MESSAGE_INTERVAL ATTITUDE default (0)"] = res(p.command(511, 30, 0)[0])
-    o["SET_MESSAGE_INTERVAL unknown id 9999"] = res(p.command(511, 9999, 1e5)[0])
-    r, _ = p.command(511, 26, 1e5)  # SCALED_IMU, not a default stream of either
+    o["SET_MESSAGE_INTERVAL ATTITUDE default (0)"] = res(p.command(INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)[0])
+    o["SET_MESSAGE_INTERVAL unknown id 9999"] = res(p.command(INTERVAL, 9999, 1e5)[0])
+    r, _ = p.command(INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU, 1e5)  # not a default stream of either
     i = p.mark()
     p.pump(1.0)
     o["SET_MESSAGE_INTERVAL SCALED_IMU 10 Hz"] = res(r)
     o["  SCALED_IMU arrives"] = len(p.since(i, {"SCALED_IMU"})) > 0
-    p.command(511, 26, -1)
+    p.command(INTERVAL, mavlink.MAVLINK_MSG_ID_SCALED_IMU, -1)
     # REQUEST_MESSAGE: which comes first
-    for mid, name in ((148, "AUTOPILOT_VERSION"), (242, "HOME_POSITION")):
-        r, seen = p.command(512, mid)
+    for name in ("AUTOPILOT_VERSION", "HOME_POSITION"):
+        r, seen = p.command(REQUEST, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
         got = name in seen
         o[f"REQUEST_MESSAGE {name}"] = res(r)
         o[f"  {name} before its ACK"] = got
         if not got:
             p.pump(0.3)
-    o["REQUEST_MESSAGE unknown id 12345"] = res(p.command(512, 12345)[0])
+    o["REQUEST_MESSAGE unknown id 12345"] = res(p.command(REQUEST, 12345)[0])
     o["unknown command 31010"] = res(p.command(31010)[0])
     # parameters
     for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_DISARM_PRFLT", "NO_SUCH_PARAM"):
@@ -209,65 +215,66 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
                 val = struct.unpack("<i", struct.pack("<f", v.param_value))[0]
             o[f"param {name}"] = f"{val:g} (type {v.param_type})"
     # arming: param1 = 2, no setpoints, forced in AUTO.LAND
-    r, _ = p.command(400, 2)
+    r, _ = p.command(ARM, 2)
     p.pump(1.0)
     o["ARM_DISARM param1=2"] = res(r)
-    o["  armed after param1=2"] = bool(p.hb.base_mode & 128)
-    if p.hb.base_mode & 128:
-        p.command(400, 0, 21196)
+    o["  armed after param1=2"] = bool(p.hb.base_mode & ARMED)
+    if p.hb.base_mode & ARMED:
+        p.command(ARM, 0, FORCE)
         p.pump(1.0)
-    o["NAV_TAKEOFF disarmed"] = res(p.command(22, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"))[0])
+    o["NAV_TAKEOFF disarmed"] = res(p.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"))[0])
     p.pump(1.0)
-    o["DO_SET_MODE AUTO.LAND disarmed"] = res(p.command(176, 1, 4, 6)[0])
+    o["DO_SET_MODE AUTO.LAND disarmed"] = res(p.command(SET_MODE, CUSTOM, px4.Main.AUTO, px4.AutoSub.LAND)[0])
     p.pump(1.2)
-    r, _ = p.command(400, 1, 21196)
+    r, _ = p.command(ARM, 1, FORCE)
     p.pump(1.2)
     o["forced ARM (21196) in AUTO.LAND"] = res(r)
-    o["  armed after forced arm"] = bool(p.hb.base_mode & 128)
-    if p.hb.base_mode & 128:
-        p.command(400, 0, 21196)
+    o["  armed after forced arm"] = bool(p.hb.base_mode & ARMED)
+    if p.hb.base_mode & ARMED:
+        p.command(ARM, 0, FORCE)
         p.pump(1.0)
-    p.command(176, 1, 4, 3)  # Hold
+    p.command(SET_MODE, CUSTOM, px4.Main.AUTO, px4.AutoSub.LOITER)  # Hold
     p.pump(1.5)
     # OFFBOARD disarmed without setpoints
-    r, _ = p.command(176, 1, 6, 0)
+    r, _ = p.command(SET_MODE, CUSTOM, px4.Main.OFFBOARD, 0)
     p.pump(1.5)
     o["DO_SET_MODE OFFBOARD disarmed, no setpoints"] = res(r)
     o["  mode / system_status after"] = f"{mode_name(p.hb.custom_mode)} / {p.hb.system_status}"
-    o["ARM in OFFBOARD without setpoints"] = res(p.command(400, 1)[0])
+    o["ARM in OFFBOARD without setpoints"] = res(p.command(ARM, 1)[0])
     p.pump(1.2)
-    if p.hb.base_mode & 128:  # armed (in Hold, where the refused OFFBOARD left it)
-        p.command(400, 0)
+    if p.hb.base_mode & ARMED:  # armed (in Hold, where the refused OFFBOARD left it)
+        p.command(ARM, 0)
         p.pump(1.2)
-    p.command(176, 1, 4, 3)
+    p.command(SET_MODE, CUSTOM, px4.Main.AUTO, px4.AutoSub.LOITER)
     p.pump(1.5)
     # armed in OFFBOARD on the ground: COM_DISARM_PRFLT (10 s) with setpoints streaming
     p.stream_rates(0.0, 1.0)
-    r1, _ = p.command(176, 1, 6, 0)
+    r1, _ = p.command(SET_MODE, CUSTOM, px4.Main.OFFBOARD, 0)
     p.stream_rates(0.0, 0.3)
-    r2, _ = p.command(400, 1)
+    r2, _ = p.command(ARM, 1)
     t_arm = time.monotonic()
     o["OFFBOARD with a rates stream (disarmed)"] = res(r1)
     o["ARM in OFFBOARD with a rates stream"] = res(r2)
-    armed = p.wait_hb(lambda h: h.base_mode & 128, 2.0, setpoint_thrust=0.0) if r2 == 0 else None
-    dis = p.wait_hb(lambda h: not h.base_mode & 128, 14.0, setpoint_thrust=0.0) if armed else None
+    armed = p.wait_hb(lambda h: h.base_mode & ARMED, 2.0, setpoint_thrust=0.0) \
+        if r2 == mavlink.MAV_RESULT_ACCEPTED else None
+    dis = p.wait_hb(lambda h: not h.base_mode & ARMED, 14.0, setpoint_thrust=0.0) if armed else None
     o["  disarmed on the ground in OFFBOARD after_s"] = round(time.monotonic() - t_arm, 0) if dis else "not within 14 s"
     # a flight: arm, climb on body-rate setpoints, then stop them (offboard loss)
     p.stream_rates(0.0, 0.5)
-    p.command(176, 1, 6, 0)
+    p.command(SET_MODE, CUSTOM, px4.Main.OFFBOARD, 0)
     p.stream_rates(0.0, 0.2)
-    r, _ = p.command(400, 1)
+    r, _ = p.command(ARM, 1)
     o["ARM for the flight"] = res(r)
     p.stream_rates(climb_thrust, 1.5)
     p.stream_rates(hover_thrust, 0.5)
     t_stop = time.monotonic()
-    left = p.wait_hb(lambda h: h.custom_mode & 0xFF0000 != OFFBOARD, 5.0)
+    left = p.wait_hb(lambda h: px4.decode_custom_mode(h.custom_mode)[0] != px4.Main.OFFBOARD, 5.0)
     o["offboard loss: left OFFBOARD after_s"] = round(time.monotonic() - t_stop, 1) if left else "not within 5 s"
     o["  mode / system_status in the failsafe"] = f"{mode_name(left.custom_mode)} / {left.system_status}" if left else None
     # land and watch the landed states
     i = p.mark()
-    o["NAV_LAND in the air"] = res(p.command(21)[0])
-    dis = p.wait_hb(lambda h: not h.base_mode & 128, 60.0)
+    o["NAV_LAND in the air"] = res(p.command(mavlink.MAV_CMD_NAV_LAND)[0])
+    dis = p.wait_hb(lambda h: not h.base_mode & ARMED, 60.0)
     ls = [m.landed_state for _, m in p.since(i, {"EXTENDED_SYS_STATE"})]
     seq = [x for k, x in enumerate(ls) if k == 0 or ls[k - 1] != x]
     o["  landed_state sequence"] = seq
@@ -315,7 +322,7 @@ def compare(sim: dict, px4: dict) -> list[tuple[str, object, object, bool]]:
         elif num and k.endswith("after_s") and not k.startswith("ready"):
             same = abs(a - b) <= 1.5  # seen through a 1 Hz heartbeat
         elif k.endswith("landed_state sequence") and a and b:
-            same = a[-1] == b[-1] and set(a) <= {2, 4, 1} and set(b) <= {2, 4, 1}  # when 2 ends is timing
+            same = a[-1] == b[-1] and set(a) <= set(LANDED) and set(b) <= set(LANDED)  # when IN_AIR ends is timing
         rows.append((k, a, b, same))
     return rows
 

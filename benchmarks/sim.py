@@ -28,6 +28,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.base.config import load  # noqa: E402
+from companion.base import px4  # noqa: E402
+from companion.core.model import NX, PZ  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from sim_bridge.link import Link  # noqa: E402
 from sim_bridge.settings import LinkConfig, SimBridgeConfig  # noqa: E402
@@ -59,7 +61,7 @@ def lockstep(steps: int) -> dict:
     sim = Simulator(settings, load("vehicle"), load("scenario", "sim_faults.yaml"), [link])
     peer = mavlink.MAVLink(None, 255, 190)
     sim.vehicle.on_setpoint(0)
-    sim.vehicle.set_mode(0, 1, 6, 0)
+    sim.vehicle.set_mode(0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, px4.Main.OFFBOARD, 0)
     sim.vehicle.arm(0, True)
     msg = peer.set_actuator_control_target_encode(0, 0, 1, 1, [HOVER_CONTROL + 0.01] * 6 + [0, 0])
     msg = peer.decode(bytearray(msg.pack(peer)))  # as received
@@ -122,8 +124,8 @@ def plant_speed(steps: int) -> dict:
     c = pl.hover_command() + 0.01 * np.random.default_rng(0).standard_normal((steps + 200, pl.n))
     el = seconds(pl.step, pl.sense, c)
     veh = load("vehicle")
-    x0 = np.zeros(12)
-    x0[10] = 100.0
+    x0 = np.zeros(NX)
+    x0[PZ] = 100.0
     ad = AdapterPlant(veh, None, None, 1, x0, None, preset=setup)
     u = veh.mass_kg * veh.gravity_mps2 / veh.n_motors * 1.1 + 0.05 * np.random.default_rng(1).standard_normal(
         (steps + 200, veh.n_motors))

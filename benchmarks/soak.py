@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.base.config import load  # noqa: E402
-from companion.core.model import Model  # noqa: E402
+from companion.core.model import PHI, PX, PY, PZ, THETA, Model  # noqa: E402
 from companion.core.nmpc import NMPC  # noqa: E402
 from companion.core.pipeline import FTCPipeline  # noqa: E402
 from companion.core.trajectories import make_trajectory  # noqa: E402
@@ -86,7 +86,7 @@ def soak(scenario: str = "soak", sim_hours: float = 1.0, block_s: float = 600.0,
         solve[kb] = out.result.solve_ms
         r = traj.sample(t)
         s = plant.state
-        err2 += (s[6] - r[1]) ** 2 + (s[8] - r[2]) ** 2 + (s[10] - r[3]) ** 2
+        err2 += (s[PX] - r[1]) ** 2 + (s[PY] - r[2]) ** 2 + (s[PZ] - r[3]) ** 2
         plant.step(out.u, dt)
         kb += 1
         if est is not None and (k % check_every == 0 or k == n - 1):
@@ -103,7 +103,7 @@ def soak(scenario: str = "soak", sim_hours: float = 1.0, block_s: float = 600.0,
         if k + 1 == warm_k:
             rss_base = rss_mb()
         s = plant.state
-        if not np.all(np.isfinite(s)) or abs(s[0]) > FLIP_RAD or abs(s[2]) > FLIP_RAD:
+        if not np.all(np.isfinite(s)) or abs(s[PHI]) > FLIP_RAD or abs(s[THETA]) > FLIP_RAD:
             crashed = True
         if kb == per_block or k == n - 1 or crashed:
             sb = solve[:kb]

@@ -1,11 +1,15 @@
-"""Command line: ``companion experiment ...``, ``companion plot DIR``, ``companion demo``."""
+"""Command line: ``companion experiment ...``, ``companion plot DIR``, ``companion demo``.
+
+The experiments' arguments are parsed here and handed to the experiment functions
+(:mod:`companion.experiments`), which know nothing of the command line.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import logging
 import sys
-
+from pathlib import Path
 
 from companion.base.config import ConfigError, load
 
@@ -34,9 +38,9 @@ FLIGHT_COMMANDS = ("run", "warmup")  # what a companion board runs: their parser
 
 
 def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
-    """The command line; ``flight_only``: without the experiment subcommands that live with their
-    own code (their parsers import the experiment modules, which ``companion run`` does not need)."""
-    p = argparse.ArgumentParser(prog="companion", description=__doc__)
+    """The command line; ``flight_only``: without the anomaly experiments' subcommands (their
+    defaults come from :mod:`companion.experiments.anomaly_exp`, which ``companion run`` does not need)."""
+    p = argparse.ArgumentParser(prog="companion", description=__doc__.split("\n\n")[0])
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="cmd", required=True)
 
@@ -108,16 +112,16 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     rl.add_argument("--land-after", type=float, default=5.0, help="land this long after the detection [s]")
     _campaign_args(rl)
 
+    if not flight_only:
+        _anomaly_experiments(esub)
+
     pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
     pl.add_argument("dir")
 
     # Subcommands that live with their own code: each module has register(subparsers).
     import importlib
 
-    mods = [("companion.demo", sub), ("companion.app.cli", sub)]
-    if not flight_only:
-        mods.append(("companion.experiments.anomaly_cli", esub))
-    for mod, target in mods:
+    for mod, target in (("companion.demo", sub), ("companion.app.cli", sub)):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as err:
@@ -141,6 +145,139 @@ def _campaign_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
+# ------------------------------------------------------------------ the anomaly experiments (Fig. 5, Fig. 6)
+def _signal_args(p: argparse.ArgumentParser) -> None:
+    from companion.experiments.anomaly_exp import SIGNAL_FLIGHT
+
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--seed", type=int, default=0, help="noise / reservoir seed")
+    p.add_argument("--flight-seed", type=int, default=SIGNAL_FLIGHT["seed"],
+                   help="seed of the lemniscate flight the signals come from")
+    p.add_argument("--duration", type=float, default=SIGNAL_FLIGHT["duration_s"],
+                   help="length of that flight [s] (first half trains, second half tests)")
+    p.add_argument("--scheduler", default=None, help="fly it on a Dask scheduler tcp://HOST:PORT (default: local)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _anomaly_experiments(esub) -> None:
+    """``companion experiment esn-noise | anomaly-mcc | esn-real | sensor-faults | train-detector``.
+    Every one saves its arrays and ``summary.json`` (with ``kind``) first and then draws its
+    figures, so ``companion plot DIR`` redraws them without recomputing."""
+    p = esub.add_parser("esn-noise", help="paper III-C / Fig. 5: ESN vs moving average under white noise")
+    _signal_args(p)
+    p.add_argument("--levels", type=_floats, default=None, help="noise levels as fractions (default 0..1 step 0.01)")
+    p.add_argument("--repeats", type=int, default=5)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--adapt", dest="adapt", action="store_const", const=True, default=None,
+                      help="keep RLS-training the ESN during the test (the detector's configured default)")
+    mode.add_argument("--frozen", dest="adapt", action="store_const", const=False,
+                      help="freeze the trained readout during the test")
+    p.set_defaults(func=_esn_noise)
+
+    p = esub.add_parser("anomaly-mcc", help="paper III-D / Fig. 6: spike-detection MCC heatmaps")
+    _signal_args(p)
+    p.add_argument("--periods", type=_ints, default=None, help="spike periods [samples] (default 10..100 step 10)")
+    p.add_argument("--betas", type=_floats, default=None, help="spike amplitudes [sigma] (default 1..10)")
+    p.add_argument("--noise-level", type=float, default=0.0, help="extra white noise, fraction of the signal range")
+    p.set_defaults(func=_anomaly_mcc)
+
+    p = esub.add_parser("esn-real", help="the ESN detector (and with --estimator the AEKF) on a real PX4 log (ULog)")
+    p.add_argument("--ulog", required=True, help="PX4 flight log (.ulg)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--levels", type=_floats, default=None, help="added noise levels as fractions (default 0..0.5 step 0.01)")
+    p.add_argument("--trials", type=int, default=5, help="noise repeats per level")
+    p.add_argument("--periods", type=_ints, default=None, help="spike periods [samples] (default 10..100 step 10)")
+    p.add_argument("--betas", type=_floats, default=None, help="spike amplitudes [sigma] (default 1..10)")
+    p.add_argument("--seed", type=int, default=0, help="noise / reservoir seed")
+    p.add_argument("--estimator", action="store_true",
+                   help="also run the AEKF open loop on the log's attitude, position and motor outputs")
+    p.add_argument("--vehicle", default=None, help="vehicle YAML for --estimator (default configs/vehicles/auav_x21_quad.yaml)")
+    p.set_defaults(func=_esn_real)
+
+    p = esub.add_parser("sensor-faults", help="eq. (15) faults + measurement spikes: AEKF with vs without ESN gating")
+    p.add_argument("--out", required=True)
+    p.add_argument("--trials", type=int, default=5, help="noise seeds per method")
+    p.add_argument("--methods", type=_words, default=["esn", "none"], help="comma-separated: esn, lpf, none")
+    p.add_argument("--scenario", default="sensor_faults")
+    p.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
+    _campaign_args(p)
+    p.set_defaults(func=_sensor_faults)
+
+    p = esub.add_parser("train-detector", help="train the anomaly detector on simulated flights and save it")
+    p.add_argument("--out", default=None, help="output .npz (default: configs/detectors/<kind>_default.npz)")
+    p.add_argument("--kind", default="esn", choices=["esn", "lpf"])
+    p.add_argument("--duration-scale", type=float, default=1.0, help="shorten the training flights (tests)")
+    _campaign_args(p)
+    p.set_defaults(func=_train_detector)
+
+
+def _signal_flight(args) -> dict:
+    return {"seed": args.flight_seed, "duration_s": args.duration, "scheduler": args.scheduler,
+            "progress": not args.no_progress}
+
+
+def _brief(res: dict, keys) -> str:
+    return json.dumps({k: res[k] for k in keys if k in res}, indent=2)
+
+
+def _esn_noise(args) -> int:
+    from companion.experiments import anomaly_exp as ex
+
+    res = ex.run_esn_noise(args.out, flight=_signal_flight(args),
+                           noise_levels=args.levels, repeats=args.repeats, seed=args.seed, adapt=args.adapt)
+    print(_brief(res, ("kind", "esn_below_lpf_fraction", "target_roll_and_y_below_everywhere")))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _anomaly_mcc(args) -> int:
+    from companion.experiments import anomaly_exp as ex
+
+    res = ex.run_anomaly_mcc(args.out, flight=_signal_flight(args),
+                             periods=args.periods, betas=args.betas, seed=args.seed,
+                             noise_level=args.noise_level)
+    print(_brief(res, ("kind", "esn_ge_lpf_fraction", "esn_ge_lpf_fraction_per_signal", "mean_mcc",
+                       "target_esn_ge_lpf_in_70pct")))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _esn_real(args) -> int:
+    from companion.experiments import esn_real
+    from companion.sources.ulog import ULogError
+
+    try:
+        res = esn_real.run(args.ulog, args.out, levels=args.levels, trials=args.trials, periods=args.periods,
+                           betas=args.betas, seed=args.seed, estimator=args.estimator, vehicle=args.vehicle)
+    except ULogError as err:
+        print(f"companion experiment esn-real: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"kind": res["kind"], "targets": res["targets"],
+                      **({"estimator": res["estimator"].get("finding")} if "estimator" in res else {})}, indent=2))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _sensor_faults(args) -> int:
+    from companion.experiments import sensor_faults as sf
+
+    res = sf.run(args.out, trials=args.trials, methods=tuple(args.methods), scenario=args.scenario,
+                 duration_s=args.duration, workers=args.workers, scheduler=args.scheduler,
+                 progress=not args.no_progress)
+    print(_brief(res, ["kind", *res["methods"], "fault_error_ratio_none_over", "target_esn_halves_fault_error"]))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _train_detector(args) -> int:
+    from companion.experiments import anomaly_exp as ex
+
+    res = ex.train_detector(args.out, kind=args.kind, workers=args.workers, scheduler=args.scheduler,
+                            progress=not args.no_progress, duration_scale=args.duration_scale)
+    print(json.dumps(res, indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     words = [a for a in (sys.argv[1:] if argv is None else argv) if not a.startswith("-")]
     args = build_parser(flight_only=bool(words) and words[0] in FLIGHT_COMMANDS).parse_args(argv)
@@ -157,11 +294,7 @@ def _dispatch(args) -> int:
     if getattr(args, "func", None) is not None:
         return args.func(args)
     if args.cmd == "plot":
-        from companion.experiments.plots import redraw
-
-        for path in redraw(args.dir):
-            print(path)
-        return 0
+        return _plot(args.dir)
     if args.cmd == "experiment" and args.experiment == "flight":
         return _flight(args)
     if args.cmd == "experiment" and args.experiment == "motor-sweep":
@@ -216,11 +349,29 @@ def _dispatch(args) -> int:
     raise SystemExit(f"unknown command {args}")
 
 
-def _flight(args) -> int:
-    
-    from companion.experiments.flight import fly, save_flight
+def _plot(path: str) -> int:
+    """``companion plot DIR``: an experiment's result directory (its registered figures), or a live
+    flight's log (``companion run``'s signals.csv)."""
+    p = Path(path)
+    if p.is_file():
+        from companion.app.logs import plot_log
 
-    
+        paths = plot_log(p)
+    else:
+        from companion.experiments.figures import redraw
+
+        try:
+            paths = redraw(p)
+        except ValueError as err:
+            print(f"companion plot: {err}", file=sys.stderr)
+            return 2
+    for out in paths:
+        print(out)
+    return 0
+
+
+def _flight(args) -> int:
+    from companion.experiments.flight import fly, save_flight
 
     scn = load("scenario", args.scenario)
     ctrl = load("controller", args.controller or scn.controller)

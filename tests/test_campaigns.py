@@ -65,7 +65,7 @@ def test_short_asymmetric_run(tmp_path):
     assert s["crashed_trials"] == 0
     assert len(s["convergence_s"]) == 1 and len(s["convergence_s"][0]) == 6  # one change before 20 s
     assert (tmp_path / "fig4_fault_estimates.png").exists()
-    from companion.experiments.plots import redraw
+    from companion.experiments.figures import redraw
     assert redraw(tmp_path)[0].name == "fig4_fault_estimates.png"
 
 

@@ -108,7 +108,7 @@ def test_tiny_grid_end_to_end(tmp_path):
     assert s["results"]["px4-cascade"]["truth"]["1"]["max_tolerated"] == 0.6
     rec = json.loads((out / "config.json").read_text())
     assert rec["cascade"]["rate"]["mc_rollrate_p"] > 0 and rec["motors"] == [1]
-    from companion.experiments.plots import redraw
+    from companion.experiments.figures import redraw
 
     names = sorted(p.name for p in redraw(out))
     assert names == ["motor_sweep_heatmap.png", "motor_sweep_rmse.png"]

@@ -23,14 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-
 from companion.base.config import load
 from companion.core.estimation import AEKF
-from companion.core.model import Model
+from companion.core.model import MEAS_IDX, NX, NY, PZ, VZ, Y_POS, Model
+from companion.experiments.figures import pyplot
 from companion.sources.ulog import FlightLog, ULogError, zero_order_hold
 
 DEFAULT_VEHICLE = "vehicles/auav_x21_quad.yaml"
 SETTLE_S = 5.0
+YZ = int(Y_POS[2])  # the measured altitude's row of y
 FAULT_REPORT = 0.1  # a theta estimate above this on a healthy vehicle is a false fault report
 
 
@@ -85,12 +86,12 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
     u = np.where(idx[:, None] >= 0, thrust[np.clip(idx, 0, None)], 0.0)
     est = AEKF(model, load("estimator", kind="aekf"))
     y = log.y
-    first = [np.flatnonzero(np.isfinite(y[:, c]))[0] for c in range(9)]
-    x0 = np.zeros(12)
-    x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]] = [y[f, c] for c, f in enumerate(first)]
+    first = [np.flatnonzero(np.isfinite(y[:, c]))[0] for c in range(NY)]
+    x0 = np.zeros(NX)
+    x0[MEAS_IDX] = [y[f, c] for c, f in enumerate(first)]
     est.reset(x0)
     T = y.shape[0]
-    xs, ths = np.empty((T, 12)), np.empty((T, n))
+    xs, ths = np.empty((T, NX)), np.empty((T, n))
     healthy_until = None
     for k in range(T):
         x, th = est.step(y[k], u[k - 1] if k else u[0])
@@ -100,8 +101,8 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
     after = log.t >= settle_s
     pwm_lo = curve["pwm_min"]
     spinning = float(np.mean(np.any(pwm > pwm_lo, axis=1)))
-    z = y[np.isfinite(y[:, 8]), 8]
-    z_err = xs[:, 10] - zero_order_hold(np.nan_to_num(y[:, [8]]), np.isfinite(y[:, [8]]))[:, 0]
+    z = y[np.isfinite(y[:, YZ]), YZ]
+    z_err = xs[:, PZ] - zero_order_hold(np.nan_to_num(y[:, [YZ]]), np.isfinite(y[:, [YZ]]))[:, 0]
     summary = {
         "vehicle": veh.name, "vehicle_yaml": str(vehicle or DEFAULT_VEHICLE), "thrust_curve": curve,
         "settle_s": settle_s,
@@ -115,7 +116,7 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
         "z_measured_range_m": [float(z.min()), float(z.max())] if z.size else None,
         "z_estimate_minus_measured_max_abs_m": float(np.nanmax(np.abs(z_err))),
         "z_estimate_minus_measured_median_m": float(np.nanmedian(z_err)),
-        "zd_estimate_median_mps": float(np.median(xs[:, 11])),
+        "zd_estimate_median_mps": float(np.median(xs[:, VZ])),
     }
     fault = summary["theta_clipped_max_after_settle"]
     reports = fault is not None and max(fault) > FAULT_REPORT
@@ -133,10 +134,8 @@ def run(log: FlightLog, vehicle: str | None = None, settle_s: float = SETTLE_S) 
 
 
 def plot(d: str | Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """The open loop's fault estimates, thrusts and altitude (drawn into an ``esn-real`` result)."""
+    plt = pyplot()
     d = Path(d)
     with np.load(d / "arrays.npz") as z:
         t, th, u, x, y = z["est_t"], z["est_theta"], z["est_u"], z["est_x"], z["y"]
@@ -147,9 +146,9 @@ def plot(d: str | Path) -> Path:
     axes[0].set_ylabel("theta estimate (internal)")
     axes[0].legend(ncol=4, fontsize=7)
     axes[1].set_ylabel("thrust from the log [N]")
-    k = np.isfinite(y[:, 8])
-    axes[2].plot(t[k], y[k, 8], ".", ms=2, label="z measured")
-    axes[2].plot(t, x[:, 10], lw=0.8, label="z estimate")
+    k = np.isfinite(y[:, YZ])
+    axes[2].plot(t[k], y[k, YZ], ".", ms=2, label="z measured")
+    axes[2].plot(t, x[:, PZ], lw=0.8, label="z estimate")
     axes[2].set_ylabel("z [m]")
     axes[2].legend(fontsize=7)
     axes[-1].set_xlabel("time [s]")

@@ -44,11 +44,13 @@ import numpy as np
 
 from companion.base.config import load
 from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY, mcc, nrmse)
-from companion.core.model import MEAS_NAMES
+from companion.core.model import MEAS_NAMES, Y_ATT, Y_POS, Y_RATE
+from companion.experiments.execution import run_tasks
+from companion.experiments.figures import pyplot, register
 from companion.sources.ulog import zero_order_hold
 
 SIGNALS = ("roll", "roll_rate", "y")
-CHANNEL = {"roll": 0, "roll_rate": 1, "y": 7}  # index in MEAS_NAMES
+CHANNEL = {"roll": int(Y_ATT[0]), "roll_rate": int(Y_RATE[0]), "y": int(Y_POS[1])}  # rows of y (MEAS_NAMES)
 LABELS = {"roll": "roll angle", "roll_rate": "roll rate", "y": "y position"}
 METHODS = ("esn", "lpf")
 
@@ -258,10 +260,7 @@ def _read(res_or_path) -> dict:
 
 def plot_noise(res_or_path, png: str | Path, key: str = "nrmse") -> Path:
     """Fig. 5: NRMSE against noise level, one panel per signal, ESN and moving average."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     res = _read(res_or_path)
     noise = 100 * np.asarray(res["noise"])
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), constrained_layout=True)
@@ -283,10 +282,7 @@ def plot_noise(res_or_path, png: str | Path, key: str = "nrmse") -> Path:
 def plot_mcc(res_or_path, png: str | Path) -> Path:
     """Fig. 6: MCC heatmaps, rows ESN / moving average, columns roll, roll rate, y;
     horizontal axis beta, vertical axis spike period."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     res = _read(res_or_path)
     periods, betas = res["periods"], res["betas"]
     fig, axes = plt.subplots(2, 3, figsize=(12, 7), constrained_layout=True)
@@ -311,25 +307,27 @@ def plot_mcc(res_or_path, png: str | Path) -> Path:
     return Path(png)
 
 
-def redraw(kind: str, d: str | Path) -> list[Path]:
-    """Redraw the figure of a result directory holding ``summary.json`` (``esn-noise`` -> Fig. 5,
-    ``anomaly-mcc`` -> Fig. 6, ``sensor-faults`` -> fault estimates and errors, ``esn-real`` ->
-    Fig. 5 and Fig. 6 of a real log and its signals with their flags)."""
+@register("esn-noise")
+def plot_esn_noise(d: str | Path) -> list[Path]:
+    """Fig. 5 of an ``esn-noise`` result directory, from its ``summary.json``."""
     d = Path(d)
-    src = d / "summary.json"
-    if kind == "esn-noise":
-        return [plot_noise(src, d / "fig5_esn_noise.png")]
-    if kind == "anomaly-mcc":
-        return [plot_mcc(src, d / "fig6_anomaly_mcc.png")]
-    if kind == "sensor-faults":
-        from companion.experiments import sensor_faults
+    return [plot_noise(d / "summary.json", d / "fig5_esn_noise.png")]
 
-        return sensor_faults.plot(d)
-    if kind == "esn-real":
-        from companion.experiments import esn_real
 
-        return esn_real.plot(d)
-    raise ValueError(f"no anomaly figure for experiment kind {kind!r}")
+@register("anomaly-mcc")
+def plot_anomaly_mcc(d: str | Path) -> list[Path]:
+    """Fig. 6 of an ``anomaly-mcc`` result directory, from its ``summary.json``."""
+    d = Path(d)
+    return [plot_mcc(d / "summary.json", d / "fig6_anomaly_mcc.png")]
+
+
+def redraw(kind: str, d: str | Path) -> list[Path]:
+    """The figure of this module's result kinds (``esn-noise`` -> Fig. 5, ``anomaly-mcc`` ->
+    Fig. 6); ``companion plot DIR`` (:func:`companion.experiments.figures.redraw`) draws every kind."""
+    drawers = {"esn-noise": plot_esn_noise, "anomaly-mcc": plot_anomaly_mcc}
+    if kind not in drawers:
+        raise ValueError(f"no anomaly figure for experiment kind {kind!r} (expected {', '.join(drawers)})")
+    return drawers[kind](d)
 
 
 # --------------------------------------------------------------------------- simulated flights
@@ -345,8 +343,6 @@ TRAINING_FLIGHTS = (("lemniscate", 101, 60.0), ("asymmetric", 102, 100.0), ("way
 
 
 def flight_noise():
-    
-
     return load("scenario", NOISE_SCENARIO).plant.sensor_noise
 
 
@@ -354,7 +350,6 @@ def noisy_flight_task(spec: dict) -> dict:
     """One in-process flight (picklable spec: ``scenario``, ``seed``, optional ``duration_s``,
     ``estimator`` (aekf), ``anomaly`` (none), ``sensor_noise`` (dict; default that of
     :data:`NOISE_SCENARIO`), ``keep`` (array names to return)). Returns ``{"summary", <keep>...}``."""
-    
     from companion.experiments.flight import fly
 
     scn = load("scenario", spec["scenario"])
@@ -374,9 +369,6 @@ def noisy_flight_task(spec: dict) -> dict:
 def training_flights(flights=TRAINING_FLIGHTS, workers=None, scheduler=None, progress=True,
                      duration_scale: float = 1.0) -> list[np.ndarray]:
     """Fly the training flights (through the campaign runner); their (T, 9) measurements."""
-    
-    from companion.experiments.runner import run_tasks
-
     specs = []
     for name, seed, dur in flights:
         d = dur if dur is not None else load("scenario", name).duration_s
@@ -420,8 +412,6 @@ def flight_signals(duration_s: float = SIGNAL_FLIGHT["duration_s"], seed: int = 
     """Roll, roll rate and y measured on a simulated lemniscate flight (AEKF-based MPC, sensor
     noise of :data:`NOISE_SCENARIO`), flown through the campaign runner (in-process, or on the
     Dask ``scheduler``). Returns (signals, description)."""
-    from companion.experiments.runner import run_tasks
-
     spec = {"scenario": scenario, "seed": seed, "duration_s": duration_s, "keep": ("t", "y")}
     (r,) = run_tasks(noisy_flight_task, [spec], workers=1, scheduler=scheduler, progress=progress,
                      desc="signal flight")
@@ -456,7 +446,7 @@ def run_esn_noise(out: str | Path, signals=None, flight: dict | None = None, **k
            "esn_below_lpf_fraction": below,
            "target_roll_and_y_below_everywhere": bool(below["roll"] == 1.0 and below["y"] == 1.0)}
     save_json(res, out / "summary.json")
-    redraw("esn-noise", out)
+    plot_esn_noise(out)
     return res
 
 
@@ -475,5 +465,5 @@ def run_anomaly_mcc(out: str | Path, signals=None, flight: dict | None = None, *
            "esn_ge_lpf_fraction_per_signal": per, "mean_mcc": means,
            "target_esn_ge_lpf_in_70pct": bool(frac >= 0.7)}
     save_json(res, out / "summary.json")
-    redraw("anomaly-mcc", out)
+    plot_anomaly_mcc(out)
     return res

@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from companion.base.config import dump, load
-from companion.experiments.runner import run_tasks
+from companion.core.model import POS_IDX
+from companion.experiments.execution import run_tasks
+from companion.experiments.figures import pyplot, register
 
 RECOVERY_M = 0.5  # mean position error over the last 5 s at most this: recovered
 TRAJ_LEVELS = (0.0, 0.05, 0.10, 0.40)  # the paper's Fig. 3 right-hand panels
@@ -36,11 +38,7 @@ def flight_task(spec: dict) -> dict:
     elif "level" in spec:  # the same level on every motor
         faults = FaultSchedule.constant(spec["level"], 6, spec.get("t_fault", 5.0))
     kind = spec.get("controller_kind", "nmpc")
-    cascade = None
-    if kind == "px4-cascade":
-        
-
-        cascade = load("cascade", spec.get("cascade_config", "cascade.yaml"))
+    cascade = load("cascade", spec.get("cascade_config", "cascade.yaml")) if kind == "px4-cascade" else None
     res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
               seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
     out = {"summary": res.summary}
@@ -117,7 +115,7 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
         flipped[e, lv, tr] = s["crashed"]
         final_err[e, lv, tr] = s["final_error_m"]
         if "x" in r:
-            arrays[f"traj_{spec['estimator']}_{spec['level']:.2f}"] = r["x"][:, [6, 8, 10]]
+            arrays[f"traj_{spec['estimator']}_{spec['level']:.2f}"] = r["x"][:, POS_IDX]
             arrays[f"ref_{spec['estimator']}_{spec['level']:.2f}"] = r["ref"][:, 1:]
     ok = recovered(flipped, final_err)
     summary = {"kind": "fault-sweep", "plant": plant, "levels": levels, "trials": trials, "estimators": list(estimators),
@@ -148,7 +146,6 @@ def plant_of(scenario: str, plant: str | None) -> str:
 
 def _record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
     """Write the exact configuration a campaign ran with (``config.json``)."""
-    
     from sim_bridge.plants import controller_vehicle
 
     scn = load("scenario", scenario)
@@ -163,12 +160,9 @@ def _list(a) -> list:
     return [None if not np.isfinite(v) else float(v) for v in a]
 
 
+@register("fault-sweep")
 def plot_fault_sweep(d: str | Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     d = Path(d)
     z = np.load(d / "arrays.npz")
     levels, rmse, ests = z["levels"], z["rmse"], [str(e) for e in z["estimators"]]
@@ -293,12 +287,9 @@ def _plant_of_result(d: Path) -> str | None:
         return None
 
 
+@register("asymmetric")
 def plot_asymmetric(d: str | Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     d = Path(d)
     z = np.load(d / "arrays.npz")
     t, theta, est = z["t"], z["theta"], z["theta_hat"]
@@ -322,19 +313,3 @@ def plot_asymmetric(d: str | Path) -> list[Path]:
     plt.close(fig)
     return [p]
 
-
-def redraw(kind: str, d: Path) -> list[Path]:
-    drawers = {"fault-sweep": plot_fault_sweep, "asymmetric": plot_asymmetric}
-    if kind in drawers:
-        return drawers[kind](d)
-    if kind == "motor-sweep":
-        from companion.experiments import motor_sweep
-
-        return motor_sweep.plot_motor_sweep(d)
-    if kind == "rotor-loss":
-        from companion.experiments import rotor_loss
-
-        return rotor_loss.plot(d)
-    from companion.experiments import anomaly_exp  # the sensor experiments draw their own
-
-    return anomaly_exp.redraw(kind, d)

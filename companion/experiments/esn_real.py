@@ -37,8 +37,9 @@ import numpy as np
 
 from companion.base.config import load
 from companion.core.anomaly import AnomalyConfig, make_detector
-from companion.core.model import MEAS_NAMES
-from companion.experiments import anomaly_exp as ax
+from companion.core.model import MEAS_NAMES, NY
+from companion.experiments import aekf_real, anomaly_exp as ax
+from companion.experiments.figures import pyplot, register
 from companion.sources import ulog as ul
 
 FALSE_ALARM_TARGET = 0.005
@@ -53,7 +54,7 @@ def min_duration_s(cfg: AnomalyConfig, dt: float = ul.DT) -> float:
 def log_signals(log: ul.FlightLog) -> tuple[dict, dict, np.ndarray]:
     """(signals, fresh masks) for the Fig. 5 / Fig. 6 functions and the held (T, 9) input."""
     fresh = log.fresh
-    missing = [MEAS_NAMES[c] for c in range(9) if not fresh[:, c].any()]
+    missing = [MEAS_NAMES[c] for c in range(NY) if not fresh[:, c].any()]
     if missing:
         raise ul.ULogError(f"{log.path}: channel(s) {', '.join(missing)} have no sample in the common span")
     held = ul.zero_order_hold(np.nan_to_num(log.y), fresh)
@@ -105,8 +106,6 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
     levels = np.round(np.arange(0, 51) * 0.01, 10) if levels is None else np.asarray(levels, float)
     est = None
     if estimator:  # first: a wrong vehicle file fails before the long part
-        from companion.experiments import aekf_real
-
         est = aekf_real.run(log, vehicle=vehicle)
     out.mkdir(parents=True, exist_ok=True)
     fig5 = ax.esn_noise(signals, noise_levels=levels, repeats=trials, seed=seed, cfg=cfg, train_frac=TRAIN_FRAC,
@@ -161,6 +160,7 @@ def run(ulog_path: str | Path, out: str | Path, levels=None, trials: int = 5, pe
 
 
 # --------------------------------------------------------------------------- figures
+@register("esn-real")
 def plot(d: str | Path) -> list[Path]:
     """Fig. 5 and Fig. 6 of the real log (the anomaly_exp drawers on the saved summary), the real
     signals with the detector's flags, and the estimator's fault estimates when it ran."""
@@ -170,17 +170,12 @@ def plot(d: str | Path) -> list[Path]:
              ax.plot_mcc(summary["fig6"], d / "fig6_anomaly_mcc_real.png"),
              plot_flags(d)]
     if "estimator" in summary:
-        from companion.experiments import aekf_real
-
         paths.append(aekf_real.plot(d))
     return paths
 
 
 def plot_flags(d: Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     with np.load(d / "arrays.npz") as z:
         t, y, fresh, n, flags = z["t"], z["y"], z["fresh"], int(z["n_train"]), z["flags_test"]
     units = {"roll": "rad", "roll_rate": "rad/s", "y": "m"}

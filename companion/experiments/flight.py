@@ -2,7 +2,8 @@
 + the Algorithm 1 pipeline.
 
 ``fly`` returns arrays keyed by name and a summary; ``save_flight`` writes them (arrays first, so
-``companion plot DIR`` can redraw the figures without flying again).
+``companion plot DIR`` can redraw the figures without flying again); ``plot_flight`` draws them
+(the figures of result kind ``flight``).
 """
 from __future__ import annotations
 
@@ -17,11 +18,12 @@ import numpy as np
 
 from companion.assemble import detector_for, estimator_for
 from companion.base.config import NMPCConfig, ScenarioConfig, VehicleConfig, dump, load
-from companion.core.model import MEAS_IDX, STATE_NAMES, Model
 from companion.core.cascade import CascadeConfig
-from companion.experiments.controllers import make_controller
+from companion.core.model import MEAS_IDX, NX, NY, PHI, POS_IDX, PSI, PX, PY, PZ, STATE_NAMES, THETA, Model
 from companion.core.pipeline import FTCPipeline
 from companion.core.trajectories import make_trajectory
+from companion.experiments.controllers import make_controller
+from companion.experiments.figures import pyplot, register
 from sim_bridge.plant.faults import FaultSchedule
 from sim_bridge.plants import controller_vehicle, make_plant, resolve as resolve_plant
 
@@ -36,13 +38,13 @@ class FlightResult:
 
 
 def initial_state(scn: ScenarioConfig, traj) -> np.ndarray:
-    x0 = np.zeros(12)
+    x0 = np.zeros(NX)
     ref0 = traj.sample(0.0)
     pos = scn.initial.position_m if scn.initial.position_m is not None else ref0[1:]
-    x0[[6, 8, 10]] = pos
+    x0[POS_IDX] = pos
     if scn.initial.on_ground:
-        x0[10] = 0.0
-    x0[4] = scn.initial.yaw_rad
+        x0[PZ] = 0.0
+    x0[PSI] = scn.initial.yaw_rad
     return x0
 
 
@@ -83,8 +85,8 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     n = int(round(scn.duration_s / dt))
     nm = model.n_motors
     rec = {k: np.full((n,) + s, np.nan) for k, s in [
-        ("t", ()), ("x", (12,)), ("x_hat", (12,)), ("ref", (4,)), ("u", (nm,)), ("theta", (nm,)),
-        ("theta_hat", (nm,)), ("y", (9,)), ("flags", (9,)), ("true_anomaly", (9,)), ("solve_ms", ()),
+        ("t", ()), ("x", (NX,)), ("x_hat", (NX,)), ("ref", (4,)), ("u", (nm,)), ("theta", (nm,)),
+        ("theta_hat", (nm,)), ("y", (NY,)), ("flags", (NY,)), ("true_anomaly", (NY,)), ("solve_ms", ()),
         ("n_eval", ()), ("status", ())]}
     status_code = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
     crashed = False
@@ -110,7 +112,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
         rec["status"][k] = status_code[out.result.status.value]
         plant.step(out.u, dt)
         s = plant.state
-        if not np.all(np.isfinite(s)) or abs(s[0]) > FLIP_RAD or abs(s[2]) > FLIP_RAD:
+        if not np.all(np.isfinite(s)) or abs(s[PHI]) > FLIP_RAD or abs(s[THETA]) > FLIP_RAD:
             crashed = True
             if stop_on_flip:
                 k_end = k + 1
@@ -127,7 +129,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
 
 
 def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None = None) -> dict:
-    err = a["x"][:, [6, 8, 10]] - a["ref"][:, 1:]
+    err = a["x"][:, POS_IDX] - a["ref"][:, 1:]
     dist = np.sqrt((err ** 2).sum(axis=1))
     t = a["t"]
     rmse = float(np.sqrt(np.mean((err ** 2).sum(axis=1)))) if len(t) else math.nan  # eq. (14)
@@ -137,7 +139,7 @@ def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None 
         "rmse_xyz_m": rmse,
         "duration_s": float(t[-1] + (t[1] - t[0])) if len(t) > 1 else 0.0,
         "crashed": bool(crashed),
-        "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(a["x"][:, [0, 2]])))) if len(t) else math.nan,
+        "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(a["x"][:, [PHI, THETA]])))) if len(t) else math.nan,
         "final_error_m": float(np.mean(dist[last])) if len(t) else math.nan,
         "mean_error_after_2s_m": float(np.mean(dist[t >= 2.0])) if np.any(t >= 2.0) else math.nan,
         "solve_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
@@ -161,9 +163,7 @@ def save_flight(res: FlightResult, out: str | Path, plots: bool = True) -> Path:
     (out / "config.json").write_text(json.dumps(res.config, indent=2))
     write_csv(res.arrays, out / "flight.csv")
     if plots:
-        from companion.experiments import plots as P
-
-        P.plot_flight(out)
+        plot_flight(out)
     return out
 
 
@@ -181,4 +181,53 @@ def write_csv(a: dict, path: Path) -> None:
             w.writerow([f"{v:.6g}" for v in row])
 
 
-__all__ = ["fly", "save_flight", "FlightResult", "summarize", "MEAS_IDX"]
+# ------------------------------------------------------------------------- figures
+@register("flight")
+def plot_flight(d: str | Path) -> list[Path]:
+    """3D trajectory against the reference, position errors, motor thrusts (and fault estimates)."""
+    plt = pyplot()
+    d = Path(d)
+    with np.load(d / "arrays.npz") as z:
+        a = {k: z[k] for k in z.files}
+    t, x, ref, u = a["t"], a["x"], a["ref"], a["u"]
+    paths = []
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(ref[:, 1], ref[:, 2], ref[:, 3], "k--", lw=1, label="reference")
+    ax.plot(x[:, PX], x[:, PY], x[:, PZ], "C0", lw=1.5, label="flown")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend()
+    paths.append(_save(plt, fig, d / "trajectory3d.png"))
+
+    fig, axs = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for i, (k, name) in enumerate(((PX, "x"), (PY, "y"), (PZ, "z"))):
+        axs[i].plot(t, x[:, k] - ref[:, i + 1])
+        axs[i].set_ylabel(f"{name} error [m]")
+        axs[i].grid(alpha=0.3)
+    axs[-1].set_xlabel("time [s]")
+    paths.append(_save(plt, fig, d / "position_error.png"))
+
+    fig, axs = plt.subplots(2, 1, sharex=True, figsize=(7, 6))
+    for i in range(u.shape[1]):
+        axs[0].plot(t, u[:, i], lw=0.8, label=f"F{i + 1}")
+    axs[0].set_ylabel("thrust command [N]")
+    axs[0].legend(ncol=6, fontsize=7)
+    for i in range(u.shape[1]):
+        axs[1].plot(t, a["theta"][:, i], f"C{i}--", lw=0.8)
+        axs[1].plot(t, a["theta_hat"][:, i], f"C{i}", lw=0.8)
+    axs[1].set_ylabel("fault: true (--), estimate")
+    axs[1].set_xlabel("time [s]")
+    paths.append(_save(plt, fig, d / "motors.png"))
+    return paths
+
+
+def _save(plt, fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["fly", "save_flight", "plot_flight", "FlightResult", "summarize", "MEAS_IDX"]

@@ -29,7 +29,8 @@ import numpy as np
 from companion.base.config import dump, load
 from companion.experiments.campaigns import (RULE, _list, _record_config, flight_task, max_tolerated, plant_of, recovered)
 from companion.experiments.controllers import CONTROLLER_KINDS
-from companion.experiments.runner import run_tasks
+from companion.experiments.execution import run_tasks
+from companion.experiments.figures import pyplot, register
 
 N_MOTORS = 6
 OPPOSITE_PAIRS = ((1, 2), (3, 4), (5, 6))  # PX4 Hexa X: each pair sits on opposite arms
@@ -158,8 +159,6 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
     if anomaly not in ("none", "esn", "lpf"):
         raise ValueError(f"--anomaly: unknown detector {anomaly!r} (expected none, esn, lpf)")
     levels = sorted(levels)
-    
-
     cascade = load("cascade", cascade_config) if "px4-cascade" in controllers else None  # fail before flying
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -192,15 +191,13 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
 
 
 # ----------------------------------------------------------------------------- figures
+@register("motor-sweep")
 def plot_motor_sweep(d: str | Path) -> list[Path]:
     """Heat maps (motor x level: mean error over the last 5 s over the trials, a flipped trial
     counted as 10 m; levels not tolerated crossed) and RMSE curves per motor."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
 
+    plt = pyplot()
     d = Path(d)
     with np.load(d / "arrays.npz") as z:
         a = {k: z[k] for k in z.files}

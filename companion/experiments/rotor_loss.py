@@ -36,17 +36,18 @@ from pathlib import Path
 import numpy as np
 
 from companion.base.config import dump, load
-from companion.core.model import Model
+from companion.core.model import NX, PHI, POS_IDX, PSI, PSID, PX, PY, PZ, THETA, VZ, Model
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import make_trajectory
-from companion.experiments.runner import run_tasks
+from companion.experiments.execution import run_tasks
+from companion.experiments.figures import pyplot, register
+from companion.experiments.flight import FLIP_RAD, initial_state
 
 N_MOTORS = 6
 OPPOSITE_PAIRS = ((1, 2), (3, 4), (5, 6))
 REFERENCES = {"hover": "motor_sweep_hover", "lemniscate": "fault_sweep"}
 
 SEED0 = 2000
-FLIP_RAD = math.pi / 2
 UPRIGHT_DEG = 30.0
 TOUCHDOWN_MPS = 1.0
 HOLD_AFTER_S = 3.0  # position held from this long after the fault
@@ -59,7 +60,6 @@ def fly_rotor_loss(spec: dict) -> dict:
     ``duration_s`` (None: the scenario's, at least until the touchdown), ``keep`` (record arrays)."""
     from companion.base.config import FaultStep
     from companion.assemble import detector_for, estimator_for
-    from companion.experiments.flight import initial_state
     from sim_bridge.plant.faults import FaultSchedule
     from sim_bridge.plants import controller_vehicle, make_plant
 
@@ -91,7 +91,7 @@ def fly_rotor_loss(spec: dict) -> dict:
     t_max = max(duration, t_fault + land_after + 8.0) if rotors else duration
     n = int(round(t_max / dt))
     nm = vehicle.n_motors
-    rec = {"t": np.full(n, np.nan), "x": np.full((n, 12), np.nan), "u": np.full((n, nm), np.nan),
+    rec = {"t": np.full(n, np.nan), "x": np.full((n, NX), np.nan), "u": np.full((n, nm), np.nan),
            "theta_hat": np.full((n, nm), np.nan), "lost": np.zeros((n, nm), bool), "ref": np.full((n, 4), np.nan)}
     flipped = False
     t_land_cmd = None
@@ -121,15 +121,15 @@ def fly_rotor_loss(spec: dict) -> dict:
         rec["theta_hat"][k] = pipe.theta_hat
         rec["lost"][k] = pipe.lost
         rec["ref"][k] = pipe.trajectory.sample(t)
-        zd_before = float(s[11])
+        zd_before = float(s[VZ])
         plant.step(u, dt)
         s = plant.state
-        if not np.all(np.isfinite(s)) or abs(s[0]) > FLIP_RAD or abs(s[2]) > FLIP_RAD:
+        if not np.all(np.isfinite(s)) or abs(s[PHI]) > FLIP_RAD or abs(s[THETA]) > FLIP_RAD:
             flipped = True
             k_end = k + 1
             break
         if t_land_cmd is not None and t >= t_land_cmd and touchdown is None and plant.on_ground:
-            touchdown = (t + dt, -zd_before, float(np.degrees(max(abs(s[0]), abs(s[2])))))  # speed as it met the ground
+            touchdown = (t + dt, -zd_before, float(np.degrees(max(abs(s[PHI]), abs(s[THETA])))))  # speed as it met the ground
             cut = True
         if touchdown is not None and t >= touchdown[0] + 1.0:
             k_end = k + 1
@@ -159,16 +159,16 @@ def _summarize(a, rotors, t_fault, losses, flipped, touchdown, t_land_cmd, plant
          "detection_s": (after[0][0] - t_fault) if (after and rotors) else None,
          "isolation_correct": (declared == sorted(rotors)) if rotors else (not declared),
          "survived": not flipped,
-         "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(x[:, [0, 2]])))) if len(t) else math.nan}
+         "max_tilt_deg": float(np.degrees(np.nanmax(np.abs(x[:, [PHI, THETA]])))) if len(t) else math.nan}
     t_end_hold = t_land_cmd if t_land_cmd is not None else (t[-1] if len(t) else 0.0)
     hold = (t >= t_fault + HOLD_AFTER_S) & (t < t_end_hold)
-    err = np.linalg.norm(x[:, [6, 8, 10]] - a["ref"][:, 1:], axis=1)
+    err = np.linalg.norm(x[:, POS_IDX] - a["ref"][:, 1:], axis=1)
     s["max_hold_error_m"] = float(err[hold].max()) if hold.any() else None
     steady = (t >= t_end_hold - 2.0) & (t < t_end_hold) & (t >= t_fault)
-    s["steady_yaw_rate_radps"] = float(np.mean(x[steady, 5])) if steady.any() else None
+    s["steady_yaw_rate_radps"] = float(np.mean(x[steady, PSID])) if steady.any() else None
     k0 = int(np.searchsorted(t, t_fault))
     span = (t >= t_fault) & (t < t_end_hold)
-    s["max_yaw_excursion_rad"] = float(np.max(np.abs(x[span, 4] - x[min(k0, len(t) - 1), 4]))) if span.any() else None
+    s["max_yaw_excursion_rad"] = float(np.max(np.abs(x[span, PSI] - x[min(k0, len(t) - 1), PSI]))) if span.any() else None
     if not rotors:
         e = err[t >= 2.0]
         s["rmse_m"] = float(np.sqrt(np.mean(e ** 2))) if e.size else None
@@ -272,13 +272,10 @@ def aggregate(flights: list[dict]) -> dict:
     return agg
 
 
+@register("rotor-loss")
 def plot(out) -> list[Path]:
     """Per recorded flight: trajectory, yaw rate, motor commands, detector output."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out = Path(out)
     data = np.load(out / "arrays.npz")
     tags = sorted({k.split("/")[0] for k in data.files})
@@ -288,14 +285,14 @@ def plot(out) -> list[Path]:
         th, ref = data[f"{tag}/theta_hat"], data[f"{tag}/ref"]
         lost = data[f"{tag}/lost"]
         fig, axs = plt.subplots(4, 1, sharex=True, figsize=(8, 9))
-        for i, (k, name) in enumerate(((6, "x"), (8, "y"), (10, "z"))):
+        for i, (k, name) in enumerate(((PX, "x"), (PY, "y"), (PZ, "z"))):
             axs[0].plot(t, x[:, k], label=name, color=f"C{i}")
             axs[0].plot(t, ref[:, i + 1], "--", color=f"C{i}", lw=0.8)
         axs[0].set_ylabel("position [m]")
         axs[0].legend(loc="upper right", ncol=3)
-        axs[1].plot(t, x[:, 5], label="yaw rate")
-        axs[1].plot(t, x[:, 0], lw=0.6, label="roll [rad]")
-        axs[1].plot(t, x[:, 2], lw=0.6, label="pitch [rad]")
+        axs[1].plot(t, x[:, PSID], label="yaw rate")
+        axs[1].plot(t, x[:, PHI], lw=0.6, label="roll [rad]")
+        axs[1].plot(t, x[:, THETA], lw=0.6, label="pitch [rad]")
         axs[1].set_ylabel("[rad/s], [rad]")
         axs[1].legend(loc="upper right", ncol=3)
         for i in range(u.shape[1]):

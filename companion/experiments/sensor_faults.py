@@ -28,7 +28,8 @@ import numpy as np
 
 from companion.base.config import load
 from companion.core.anomaly import confusion, mcc
-from companion.experiments.runner import run_tasks
+from companion.experiments.execution import run_tasks
+from companion.experiments.figures import pyplot, register
 
 SCENARIO = "sensor_faults"
 SEED0 = 3000
@@ -37,7 +38,6 @@ SETTLED_WINDOW_S = 5.0
 
 def sensor_fault_task(spec: dict) -> dict:
     """One flight of the scenario with ``spec["anomaly"]`` gating (picklable; runs in a worker)."""
-    
     from companion.experiments.flight import fly
 
     scn = load("scenario", spec["scenario"])
@@ -122,14 +122,11 @@ def run(out: str | Path, trials: int = 5, methods=("esn", "none"), scenario: str
 LABEL = {"esn": "AEKF + ESN gating", "lpf": "AEKF + moving-average gating", "none": "AEKF, no gating"}
 
 
+@register("sensor-faults")
 def plot(d: str | Path) -> list[Path]:
     """Fault estimates (mean over seeds) of every method against the truth, one panel per motor,
     and the per-seed fault-estimate error and position RMSE."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     d = Path(d)
     with np.load(d / "arrays.npz") as z:
         t, theta, est = z["t"], z["theta"], z["theta_hat"]

@@ -1,4 +1,4 @@
-"""One campaign runner: independent tasks on local worker processes, or on a Dask cluster.
+"""Campaign execution: independent tasks on local worker processes, or on a Dask cluster.
 
 A task is a picklable ``(function, spec)``; every flight is seeded by its spec, so the results
 are identical whichever way the campaign ran (and in whatever order tasks finish: results come
