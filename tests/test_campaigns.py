@@ -79,3 +79,21 @@ def test_convergence_rule():
     assert campaigns.convergence(t, est, truth, [2.0]) == [[None]]
     est[t >= 9.5] = 0.1
     assert campaigns.convergence(t, est, truth, [2.0]) == [[1.5]]
+
+
+def test_every_result_kind_has_its_registered_figures(tmp_path, capsys):
+    """companion plot DIR finds the drawer of every kind an experiment writes, and refuses a kind
+    nobody draws (or a path that is no result directory) with a message that names it."""
+    from companion import cli
+    from companion.experiments import figures
+
+    assert set(figures.kinds()) == {"flight", "fault-sweep", "asymmetric", "motor-sweep", "rotor-loss",
+                                    "esn-noise", "anomaly-mcc", "sensor-faults", "esn-real"}
+    (tmp_path / "summary.json").write_text(json.dumps({"kind": "no-such-kind"}))
+    with pytest.raises(ValueError, match="no-such-kind"):
+        figures.redraw(tmp_path)
+    assert cli.main(["plot", str(tmp_path)]) == 2
+    assert "no figures for result kind 'no-such-kind'" in capsys.readouterr().err
+    assert cli.main(["plot", str(tmp_path / "absent")]) == 2
+    with pytest.raises(ValueError, match="drawn by .*plot_fault_sweep already"):
+        figures.register("fault-sweep")(lambda d: [])

@@ -42,10 +42,7 @@ from companion.core.trajectories import make_trajectory
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
 from companion.experiments.flight import FLIP_RAD, initial_state
-
-N_MOTORS = 6
-OPPOSITE_PAIRS = ((1, 2), (3, 4), (5, 6))
-REFERENCES = {"hover": "motor_sweep_hover", "lemniscate": "fault_sweep"}
+from companion.experiments.motor_sweep import N_MOTORS, REFERENCES, groups_of
 
 SEED0 = 2000
 UPRIGHT_DEG = 30.0
@@ -209,7 +206,7 @@ def rotor_loss(out, rotors=(1, 2, 3, 4, 5, 6), pairs: bool = False, reference: s
     validate_args(rotors, trials, reference, plant, healthy_s)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    groups = [(int(r),) for r in rotors] + (list(OPPOSITE_PAIRS) if pairs else [])
+    groups = groups_of(rotors, pairs)
     base = {"reference": reference, "plant": plant, "estimator": estimator, "anomaly": anomaly,
             "land_after_s": land_after_s, "t_fault": 5.0}
     specs = [dict(base, rotors=list(g), seed=SEED0 + tr, keep=(tr == 0), stride=2) for g in groups
