@@ -43,10 +43,12 @@ from typing import Mapping
 import numpy as np
 
 from companion.base.config import load
-from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY, mcc, nrmse)
+from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
+                                    default_detector_path, make_detector, mcc, nrmse)
 from companion.core.model import MEAS_NAMES, Y_ATT, Y_POS, Y_RATE
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
+from companion.experiments.flight import fly
 from companion.sources.ulog import zero_order_hold
 
 SIGNALS = ("roll", "roll_rate", "y")
@@ -350,8 +352,6 @@ def noisy_flight_task(spec: dict) -> dict:
     """One in-process flight (picklable spec: ``scenario``, ``seed``, optional ``duration_s``,
     ``estimator`` (aekf), ``anomaly`` (none), ``sensor_noise`` (dict; default that of
     :data:`NOISE_SCENARIO`), ``keep`` (array names to return)). Returns ``{"summary", <keep>...}``."""
-    from companion.experiments.flight import fly
-
     scn = load("scenario", spec["scenario"])
     noise = spec.get("sensor_noise") or flight_noise().model_dump()
     upd = {"plant": scn.plant.model_copy(update={"sensor_noise": type(scn.plant.sensor_noise)(**noise)})}
@@ -386,13 +386,11 @@ def train_detector(out: str | Path | None = None, kind: str = "esn", cfg: Anomal
                    duration_scale: float = 1.0) -> dict:
     """Train a detector of ``kind`` on simulated flights and save it to ``out`` (default: the
     shipped file, ``configs/detectors/<kind>_default.npz``). Returns a summary (JSON-ready)."""
-    from companion.core import anomaly as an
-
-    out = Path(out) if out is not None else an.default_detector_path(kind)
+    out = Path(out) if out is not None else default_detector_path(kind)
     out.parent.mkdir(parents=True, exist_ok=True)
     Ys = training_flights(flights, workers=workers, scheduler=scheduler, progress=progress,
                           duration_scale=duration_scale)
-    det = an.make_detector(kind, cfg=cfg, path=False).train(Ys)
+    det = make_detector(kind, cfg=cfg, path=False).train(Ys)
     det.save(out)
     return {"kind": "train-detector", "detector": kind, "path": str(out),
             "flights": [{"scenario": n, "seed": s, "samples": int(y.shape[0])} for (n, s, _), y in zip(flights, Ys)],

@@ -16,6 +16,9 @@ from companion.base.config import dump, load
 from companion.core.model import POS_IDX
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
+from companion.experiments.flight import fly
+from sim_bridge.plant.faults import FaultSchedule
+from sim_bridge.plants import controller_vehicle, resolve as resolve_plant
 
 RECOVERY_M = 0.5  # mean position error over the last 5 s at most this: recovered
 TRAJ_LEVELS = (0.0, 0.05, 0.10, 0.40)  # the paper's Fig. 3 right-hand panels
@@ -25,9 +28,6 @@ SETTLE_TOL = 0.02
 # ----------------------------------------------------------------------------- tasks
 def flight_task(spec: dict) -> dict:
     """One flight from a picklable spec (runs in a worker process)."""
-    from sim_bridge.plant.faults import FaultSchedule
-    from companion.experiments.flight import fly
-
     scn = load("scenario", spec["scenario"])
     if spec.get("duration_s"):
         scn = scn.model_copy(update={"duration_s": spec["duration_s"]})
@@ -139,15 +139,11 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
 
 def plant_of(scenario: str, plant: str | None) -> str:
     """The plant a campaign flies: ``plant``, else the scenario's ``plant.preset``."""
-    from sim_bridge.plants import resolve
-
-    return resolve(plant, load("scenario", scenario).plant)
+    return resolve_plant(plant, load("scenario", scenario).plant)
 
 
 def _record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
     """Write the exact configuration a campaign ran with (``config.json``)."""
-    from sim_bridge.plants import controller_vehicle
-
     scn = load("scenario", scenario)
     cfg = {"scenario": dump(scn), "plant": plant,
            "controller": dump(load("controller", controller or scn.controller)),

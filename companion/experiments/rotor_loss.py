@@ -35,14 +35,18 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.base.config import dump, load
+from companion.assemble import detector_for, estimator_for
+from companion.base.config import FaultStep, dump, load
 from companion.core.model import NX, PHI, POS_IDX, PSI, PSID, PX, PY, PZ, THETA, VZ, Model
+from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import make_trajectory
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
 from companion.experiments.flight import FLIP_RAD, initial_state
 from companion.experiments.motor_sweep import N_MOTORS, REFERENCES, groups_of
+from sim_bridge.plant.faults import FaultSchedule
+from sim_bridge.plants import controller_vehicle, make_plant, plant_names
 
 SEED0 = 2000
 UPRIGHT_DEG = 30.0
@@ -55,11 +59,6 @@ def fly_rotor_loss(spec: dict) -> dict:
     """One flight from a picklable spec: ``reference``, ``plant``, ``rotors`` (1-based, may be
     empty: a healthy flight), ``seed``, ``t_fault``, ``land_after_s``, ``estimator``, ``anomaly``,
     ``duration_s`` (None: the scenario's, at least until the touchdown), ``keep`` (record arrays)."""
-    from companion.base.config import FaultStep
-    from companion.assemble import detector_for, estimator_for
-    from sim_bridge.plant.faults import FaultSchedule
-    from sim_bridge.plants import controller_vehicle, make_plant
-
     scn = load("scenario", REFERENCES[spec["reference"]])
     plant_name = spec.get("plant", "paper")
     vehicle = controller_vehicle(plant_name, load("vehicle", scn.vehicle))
@@ -74,8 +73,6 @@ def fly_rotor_loss(spec: dict) -> dict:
     steps = [FaultStep(t_s=t_fault, theta=list(theta))] if rotors else []
     plant = make_plant(plant_name, vehicle, scn.plant, FaultSchedule(steps, vehicle.n_motors), seed=int(spec["seed"]),
                        x0=x0, sensor_faults=scn.sensor_faults)
-    from companion.core.nmpc import NMPC
-
     est, est_cfg = estimator_for(spec.get("estimator", "aekf"), model, plant=plant_name)
     land_after = float(spec.get("land_after_s", 5.0))
     pipe = FTCPipeline(model, NMPC(model, ctrl), traj, est, detector_for(spec.get("anomaly", "esn")),
@@ -190,8 +187,6 @@ def validate_args(rotors, trials, reference, plant, healthy_s, n_motors: int = N
         raise ValueError(f"--trials: need at least one trial, got {trials!r}")
     if reference not in REFERENCES:
         raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
-    from sim_bridge.plants import plant_names
-
     if plant not in plant_names() and not Path(str(plant)).is_file():
         raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(plant_names())} or a preset file)")
     if not (isinstance(healthy_s, (int, float)) and math.isfinite(healthy_s) and healthy_s >= 0):

@@ -30,6 +30,7 @@ from companion.base.config import load
 from companion.core.anomaly import confusion, mcc
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
+from companion.experiments.flight import fly
 
 SCENARIO = "sensor_faults"
 SEED0 = 3000
@@ -38,8 +39,6 @@ SETTLED_WINDOW_S = 5.0
 
 def sensor_fault_task(spec: dict) -> dict:
     """One flight of the scenario with ``spec["anomaly"]`` gating (picklable; runs in a worker)."""
-    from companion.experiments.flight import fly
-
     scn = load("scenario", spec["scenario"])
     if spec.get("duration_s"):
         scn = scn.model_copy(update={"duration_s": float(spec["duration_s"])})
