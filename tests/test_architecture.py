@@ -121,7 +121,6 @@ def test_every_module_has_a_layer():
     assert not unplaced, f"modules outside every layer of docs/architecture.md (give them one): {unplaced}"
 
 
-@PENDING
 def test_dependency_rule():
     mods = modules()
     known = set(mods)
