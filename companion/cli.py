@@ -59,6 +59,7 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=None)
     f.add_argument("--no-plots", action="store_true")
     _plant_arg(f)
+    f.set_defaults(func=_flight)
 
     fs = esub.add_parser("fault-sweep", help="paper III-A / Fig. 3: symmetric fault sweep, EKF vs AEKF")
     fs.add_argument("--out", required=True)
@@ -70,6 +71,7 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     fs.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
     _plant_arg(fs)
     _campaign_args(fs)
+    fs.set_defaults(func=_fault_sweep)
 
     asy = esub.add_parser("asymmetric", help="paper III-B / Fig. 4: the eq. (15) asymmetric faults")
     asy.add_argument("--out", required=True)
@@ -79,6 +81,7 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     asy.add_argument("--duration", type=float, default=None, help="shorten the flight [s]")
     _plant_arg(asy)
     _campaign_args(asy)
+    asy.set_defaults(func=_asymmetric)
 
     ms = esub.add_parser("motor-sweep", help="one motor (or opposite pair) at a time: max_tolerated per motor, "
                                              "for each controller and estimator")
@@ -96,6 +99,7 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     ms.add_argument("--duration", type=float, default=None, help="shorten the flights [s]")
     _plant_arg(ms)
     _campaign_args(ms)
+    ms.set_defaults(func=_motor_sweep)
 
     rl = esub.add_parser("rotor-loss", help="a whole rotor (or an opposite pair) stops at 5 s: detection, "
                                             "isolation, flight on the rest, landing")
@@ -111,12 +115,14 @@ def build_parser(flight_only: bool = False) -> argparse.ArgumentParser:
     rl.add_argument("--anomaly", default="esn", choices=["none", "esn", "lpf"], help="detector in front of it")
     rl.add_argument("--land-after", type=float, default=5.0, help="land this long after the detection [s]")
     _campaign_args(rl)
+    rl.set_defaults(func=_rotor_loss)
 
     if not flight_only:
         _anomaly_experiments(esub)
 
     pl = sub.add_parser("plot", help="redraw the figures of a result directory (or a flight log) from saved data")
     pl.add_argument("dir")
+    pl.set_defaults(func=_plot)
 
     # Subcommands that live with their own code: each module has register(subparsers).
     import importlib
@@ -291,68 +297,78 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args) -> int:
-    if getattr(args, "func", None) is not None:
-        return args.func(args)
-    if args.cmd == "plot":
-        return _plot(args.dir)
-    if args.cmd == "experiment" and args.experiment == "flight":
-        return _flight(args)
-    if args.cmd == "experiment" and args.experiment == "motor-sweep":
-        from companion.experiments import motor_sweep
+    return args.func(args)  # every subcommand's parser names its handler
 
-        try:
-            s = motor_sweep.motor_sweep(
-                args.out, motors=args.motors, pairs=args.pairs, levels=args.levels, trials=args.trials,
-                reference=args.reference, controllers=args.controllers, estimators=args.estimators,
-                anomaly=args.anomaly, controller=args.controller, cascade_config=args.cascade_config,
-                workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+
+# ------------------------------------------------------------------ handlers of the experiments
+def _motor_sweep(args) -> int:
+    from companion.experiments import motor_sweep
+
+    try:
+        s = motor_sweep.motor_sweep(
+            args.out, motors=args.motors, pairs=args.pairs, levels=args.levels, trials=args.trials,
+            reference=args.reference, controllers=args.controllers, estimators=args.estimators,
+            anomaly=args.anomaly, controller=args.controller, cascade_config=args.cascade_config,
+            workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+            duration_s=args.duration, plant=args.plant)
+    except ValueError as err:
+        if isinstance(err, ConfigError):
+            raise
+        print(f"companion experiment motor-sweep: error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps({"max_tolerated": {c: {e: {g: r["max_tolerated"] for g, r in v.items()}
+                                            for e, v in est.items()} for c, est in s["results"].items()}},
+                     indent=2))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _rotor_loss(args) -> int:
+    from companion.experiments import rotor_loss
+
+    try:
+        s = rotor_loss.rotor_loss(args.out, rotors=args.rotors, pairs=args.pairs, reference=args.reference,
+                                  plant=args.plant or "paper", trials=args.trials, healthy_s=args.healthy,
+                                  estimator=args.estimator, anomaly=args.anomaly, land_after_s=args.land_after,
+                                  workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
+    except ValueError as err:
+        if isinstance(err, ConfigError):
+            raise
+        print(f"companion experiment rotor-loss: error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(s["aggregate"], indent=2))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _fig3_fig4_args(args) -> dict:
+    return dict(workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
+                controller=args.controller, scenario=args.scenario, trials=args.trials,
                 duration_s=args.duration, plant=args.plant)
-        except ValueError as err:
-            if isinstance(err, ConfigError):
-                raise
-            print(f"companion experiment motor-sweep: error: {err}", file=sys.stderr)
-            return 2
-        print(json.dumps({"max_tolerated": {c: {e: {g: r["max_tolerated"] for g, r in v.items()}
-                                                for e, v in est.items()} for c, est in s["results"].items()}},
-                         indent=2))
-        print(f"results in {args.out}")
-        return 0
-    if args.cmd == "experiment" and args.experiment == "rotor-loss":
-        from companion.experiments import rotor_loss
-
-        try:
-            s = rotor_loss.rotor_loss(args.out, rotors=args.rotors, pairs=args.pairs, reference=args.reference,
-                                      plant=args.plant or "paper", trials=args.trials, healthy_s=args.healthy,
-                                      estimator=args.estimator, anomaly=args.anomaly, land_after_s=args.land_after,
-                                      workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress)
-        except ValueError as err:
-            if isinstance(err, ConfigError):
-                raise
-            print(f"companion experiment rotor-loss: error: {err}", file=sys.stderr)
-            return 2
-        print(json.dumps(s["aggregate"], indent=2))
-        print(f"results in {args.out}")
-        return 0
-    if args.cmd == "experiment" and args.experiment in ("fault-sweep", "asymmetric"):
-        from companion.experiments import campaigns
-
-        common = dict(workers=args.workers, scheduler=args.scheduler, progress=not args.no_progress,
-                      controller=args.controller, scenario=args.scenario, trials=args.trials,
-                      duration_s=args.duration, plant=args.plant)
-        if args.experiment == "fault-sweep":
-            s = campaigns.fault_sweep(args.out, levels=args.levels, estimators=tuple(args.estimators), **common)
-        else:
-            s = campaigns.asymmetric(args.out, **common)
-        print(json.dumps(s, indent=2))
-        print(f"results in {args.out}")
-        return 0
-    raise SystemExit(f"unknown command {args}")
 
 
-def _plot(path: str) -> int:
+def _fault_sweep(args) -> int:
+    from companion.experiments import campaigns
+
+    s = campaigns.fault_sweep(args.out, levels=args.levels, estimators=tuple(args.estimators), **_fig3_fig4_args(args))
+    print(json.dumps(s, indent=2))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _asymmetric(args) -> int:
+    from companion.experiments import campaigns
+
+    s = campaigns.asymmetric(args.out, **_fig3_fig4_args(args))
+    print(json.dumps(s, indent=2))
+    print(f"results in {args.out}")
+    return 0
+
+
+def _plot(args) -> int:
     """``companion plot DIR``: an experiment's result directory (its registered figures), or a live
     flight's log (``companion run``'s signals.csv)."""
-    p = Path(path)
+    p = Path(args.dir)
     if p.is_file():
         from companion.app.logs import plot_log
 

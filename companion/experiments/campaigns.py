@@ -124,15 +124,15 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
     for e, name in enumerate(estimators):
         max_tol = max_tolerated(levels, ok[e])
         with np.errstate(invalid="ignore"):
-            summary[name] = {"rmse_mean": _list(np.nanmean(rmse[e], axis=1)),
-                             "rmse_std": _list(np.nanstd(rmse[e], axis=1)),
+            summary[name] = {"rmse_mean": finite_or_none(np.nanmean(rmse[e], axis=1)),
+                             "rmse_std": finite_or_none(np.nanstd(rmse[e], axis=1)),
                              "max_tolerated": max_tol,
                              "flipped_trials": [int(v) for v in flipped[e].sum(axis=1)],
                              "recovered_trials": [int(v) for v in ok[e].sum(axis=1)]}
     np.savez_compressed(out / "arrays.npz", levels=np.array(levels), rmse=rmse, flipped=flipped,
                         final_error=final_err, estimators=np.array(estimators), **arrays)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s)
+    record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s)
     plot_fault_sweep(out)
     return summary
 
@@ -142,7 +142,7 @@ def plant_of(scenario: str, plant: str | None) -> str:
     return resolve_plant(plant, load("scenario", scenario).plant)
 
 
-def _record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
+def record_config(out: Path, scenario: str, controller: str | None, estimators, plant: str, **extra) -> None:
     """Write the exact configuration a campaign ran with (``config.json``)."""
     scn = load("scenario", scenario)
     cfg = {"scenario": dump(scn), "plant": plant,
@@ -152,7 +152,7 @@ def _record_config(out: Path, scenario: str, controller: str | None, estimators,
     (out / "config.json").write_text(json.dumps(cfg, indent=2))
 
 
-def _list(a) -> list:
+def finite_or_none(a) -> list:
     return [None if not np.isfinite(v) else float(v) for v in a]
 
 
@@ -239,7 +239,7 @@ def asymmetric(out: str | Path, trials: int = 5, scenario: str = "asymmetric", c
                        "fault segment."}
     np.savez_compressed(out / "arrays.npz", t=t, theta=theta, theta_hat=est, changes=np.array(changes))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, [estimator], plant, trials=trials, duration_s=duration_s)
+    record_config(out, scenario, controller, [estimator], plant, trials=trials, duration_s=duration_s)
     plot_asymmetric(out)
     return summary
 

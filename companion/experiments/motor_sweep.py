@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.base.config import dump, load
-from companion.experiments.campaigns import (RULE, _list, _record_config, flight_task, max_tolerated, plant_of, recovered)
+from companion.experiments.campaigns import (RULE, finite_or_none, record_config, flight_task, max_tolerated, plant_of, recovered)
 from companion.experiments.controllers import CONTROLLER_KINDS
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
@@ -135,10 +135,10 @@ def summarize(arrays: dict, controllers, estimators, groups, levels) -> dict:
                 with np.errstate(invalid="ignore"):
                     res[c][e][label(g)] = {
                         "max_tolerated": max_tolerated(levels, ok[ci, ei, gi]),
-                        "rmse_mean": _list(np.nanmean(rm, axis=1)),
-                        "rmse_std": _list(np.nanstd(rm, axis=1)),
-                        "final_error_mean": _list(np.nanmean(fe, axis=1)),
-                        "max_tilt_deg_max": _list(np.nanmax(arrays["max_tilt_deg"][ci, ei, gi], axis=1)),
+                        "rmse_mean": finite_or_none(np.nanmean(rm, axis=1)),
+                        "rmse_std": finite_or_none(np.nanstd(rm, axis=1)),
+                        "final_error_mean": finite_or_none(np.nanmean(fe, axis=1)),
+                        "max_tilt_deg_max": finite_or_none(np.nanmax(arrays["max_tilt_deg"][ci, ei, gi], axis=1)),
                         "flipped_trials": [int(v) for v in arrays["flipped"][ci, ei, gi].sum(axis=1)],
                         "recovered_trials": [int(v) for v in ok[ci, ei, gi].sum(axis=1)],
                     }
@@ -183,7 +183,7 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
                         estimators=np.array(estimators), groups=np.array(labels),
                         **{k: v for k, v in arrays.items() if k != "done"})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    _record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s,
+    record_config(out, scenario, controller, estimators, plant, levels=levels, trials=trials, duration_s=duration_s,
                    motors=[int(m) for m in motors], pairs=pairs, controllers=controllers, anomaly=anomaly,
                    cascade=dump(cascade) if cascade is not None else None)
     plot_motor_sweep(out)
