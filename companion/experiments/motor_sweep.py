@@ -44,16 +44,33 @@ def label(group: tuple[int, ...]) -> str:
     return "+".join(str(m) for m in group)
 
 
+def check_rotor_numbers(values, flag: str, noun: str, n_motors: int = N_MOTORS) -> None:
+    """Every one of ``values`` a rotor number 1..n_motors (PX4 order), none twice (``flag`` and
+    ``noun`` name them in the message: ``--motors``, ``motor``)."""
+    values = list(values)
+    for m in values:
+        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= n_motors:
+            raise ValueError(f"{flag}: {noun} {m!r} is out of range: {noun}s are numbered 1..{n_motors} (PX4 order)")
+    if len(set(values)) != len(values):
+        raise ValueError(f"{flag}: {noun} listed twice in {values}")
+
+
+def check_trials(trials) -> None:
+    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:
+        raise ValueError(f"--trials: need at least one trial, got {trials!r}")
+
+
+def check_reference(reference) -> None:
+    if reference not in REFERENCES:
+        raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
+
+
 def validate_grid(motors, levels, trials, controllers, estimators, reference, n_motors: int = N_MOTORS) -> None:
     """Refuse a grid that cannot be flown, saying which argument and value is wrong."""
     motors = list(motors)
     if not motors:
         raise ValueError("--motors: give at least one motor")
-    for m in motors:
-        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or not 1 <= m <= n_motors:
-            raise ValueError(f"--motors: motor {m!r} is out of range: motors are numbered 1..{n_motors} (PX4 order)")
-    if len(set(motors)) != len(motors):
-        raise ValueError(f"--motors: motor listed twice in {motors}")
+    check_rotor_numbers(motors, "--motors", "motor", n_motors)
     levels = list(levels)
     if not levels:
         raise ValueError("--levels: give at least one level")
@@ -62,8 +79,7 @@ def validate_grid(motors, levels, trials, controllers, estimators, reference, n_
             raise ValueError(f"--levels: level {lv!r} is outside [0, 1] (loss of effectiveness of a motor)")
     if len(set(levels)) != len(levels):
         raise ValueError(f"--levels: level listed twice in {levels}")
-    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:
-        raise ValueError(f"--trials: need at least one trial, got {trials!r}")
+    check_trials(trials)
     for c in controllers:
         if c not in CONTROLLER_KINDS:
             raise ValueError(f"--controllers: unknown controller {c!r} (expected {', '.join(CONTROLLER_KINDS)})")
@@ -74,8 +90,7 @@ def validate_grid(motors, levels, trials, controllers, estimators, reference, n_
             raise ValueError(f"--estimators: unknown estimator {e!r} (expected {', '.join(ESTIMATORS)})")
     if not estimators:
         raise ValueError("--estimators: give at least one estimator")
-    if reference not in REFERENCES:
-        raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
+    check_reference(reference)
 
 
 def groups_of(motors, pairs: bool) -> list[tuple[int, ...]]:

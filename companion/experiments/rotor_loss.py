@@ -44,7 +44,8 @@ from companion.core.trajectories import make_trajectory
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
 from companion.experiments.flight import FLIP_RAD, initial_state
-from companion.experiments.motor_sweep import N_MOTORS, REFERENCES, groups_of
+from companion.experiments.motor_sweep import (N_MOTORS, REFERENCES, check_reference, check_rotor_numbers, check_trials,
+                                               groups_of)
 from sim_bridge.plant.faults import FaultSchedule
 from sim_bridge.plants import controller_vehicle, make_plant, plant_names
 
@@ -177,16 +178,9 @@ def _summarize(a, rotors, t_fault, losses, flipped, touchdown, t_land_cmd, plant
 
 
 def validate_args(rotors, trials, reference, plant, healthy_s, n_motors: int = N_MOTORS) -> None:
-    rotors = list(rotors)
-    for r in rotors:
-        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 1 <= r <= n_motors:
-            raise ValueError(f"--rotors: rotor {r!r} is out of range: rotors are numbered 1..{n_motors} (PX4 order)")
-    if len(set(rotors)) != len(rotors):
-        raise ValueError(f"--rotors: rotor listed twice in {rotors}")
-    if isinstance(trials, bool) or not isinstance(trials, (int, np.integer)) or trials < 1:
-        raise ValueError(f"--trials: need at least one trial, got {trials!r}")
-    if reference not in REFERENCES:
-        raise ValueError(f"--reference: unknown reference {reference!r} (expected {', '.join(REFERENCES)})")
+    check_rotor_numbers(rotors, "--rotors", "rotor", n_motors)
+    check_trials(trials)
+    check_reference(reference)
     if plant not in plant_names() and not Path(str(plant)).is_file():
         raise ValueError(f"--plant: unknown plant {plant!r} (expected {', '.join(plant_names())} or a preset file)")
     if not (isinstance(healthy_s, (int, float)) and math.isfinite(healthy_s) and healthy_s >= 0):
