@@ -1,7 +1,7 @@
 """Long MAVLink fuzz campaign: ``python benchmarks/fuzz.py --frames 1000000 --json``.
 
 ``--target sim`` (default): the bundled simulator runs as a process (real-time clock); a hover
-pilot (sim_bridge.testing.HoverPilot) flies it to 2 m in OFFBOARD; the fuzz stream
+pilot (sim_bridge.pilot.HoverPilot) flies it to 2 m in OFFBOARD; the fuzz stream
 (sim_bridge.fuzz.FuzzGenerator, profile ``to_autopilot``: frames impersonate the companion,
 255/190) goes to the simulator's port from another socket. Printed: frames sent, crashes, hangs,
 whether the flight continued, loop rate (ATTITUDE rate seen by the pilot; nominal 100 Hz),
@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from sim_bridge.fuzz import FuzzGenerator, FuzzSender, _free_port, run_sim_campaign  # noqa: E402
-from companion.app.testing import stop_process  # noqa: E402
+from sim_bridge.process import stop_process  # noqa: E402
 
 
 class TargetNotAvailable(RuntimeError):
@@ -63,7 +63,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
         raise TargetNotAvailable(f"--target companion: companion.app cannot be imported ({err}); use --target sim") from None
     from companion.app.logs import read_events
     from companion.base.security import generate_key_file
-    from sim_bridge.testing import Client
+    from sim_bridge.peer import Client
 
     comp_port, gcs_port = _free_port(), _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_companion_"))

@@ -41,7 +41,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from companion.app.logs import read_events  # noqa: E402
-from companion.app.testing import free_udp_port, stop_process  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.process import stop_process  # noqa: E402
 from sim_bridge.impair import ImpairProxy, Impairment  # noqa: E402
 
 LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)

@@ -27,7 +27,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port, stop_process  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.process import SimProcess, stop_process  # noqa: E402
+from tests.harness.processes import CompanionProcess, companion_args  # noqa: E402
 
 HOG = "import os, sys\nos.sched_setaffinity(0, {int(sys.argv[1])})\nwhile True:\n    pass\n"
 

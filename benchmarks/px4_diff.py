@@ -278,7 +278,8 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
 
 
 def run_sim() -> dict:
-    from companion.app.testing import SimProcess, free_udp_port
+    from companion.base.net import free_udp_port
+    from sim_bridge.process import SimProcess
 
     port = free_udp_port()
     with SimProcess(f"udpout:127.0.0.1:{port}", None, clock="realtime"):
@@ -290,7 +291,7 @@ def run_sim() -> dict:
 
 
 def run_px4(instance: int) -> dict:
-    from tests.px4sitl import PX4Sitl
+    from tests.harness.px4sitl import PX4Sitl
 
     sitl = PX4Sitl(instance)
     try:

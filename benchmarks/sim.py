@@ -29,10 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.base.config import load  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-from sim_bridge.link import Link  # noqa: E402
+from sim_bridge.link import VehicleLink  # noqa: E402
 from sim_bridge.settings import LinkConfig, SimBridgeConfig  # noqa: E402
 from sim_bridge.simulator import Simulator, try_realtime_priority  # noqa: E402
-from sim_bridge.testing import HOVER_CONTROL, free_udp_port  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.pilot import HOVER_CONTROL  # noqa: E402
 
 
 class NullTransport:
@@ -55,7 +56,7 @@ def lockstep(steps: int) -> dict:
     settings = SimBridgeConfig(clock="lockstep", gcs=None, scenario="sim_faults.yaml",
                                onboard=LinkConfig(url="null"))
     tr = NullTransport()
-    link = Link("onboard", "null", transport=tr, datagram=True)
+    link = VehicleLink("onboard", "null", transport=tr, datagram=True)
     sim = Simulator(settings, load("vehicle"), load("scenario", "sim_faults.yaml"), [link])
     peer = mavlink.MAVLink(None, 255, 190)
     sim.vehicle.on_setpoint(0)
@@ -81,7 +82,7 @@ def lockstep(steps: int) -> dict:
 def realtime(seconds: float, priority: int = 0) -> dict:
     port = free_udp_port()
     settings = SimBridgeConfig(clock="realtime", gcs=None, onboard=LinkConfig(url=f"udpout:127.0.0.1:{port}"))
-    sim = Simulator(settings, load("vehicle"), None, [Link("onboard", settings.onboard.url)])
+    sim = Simulator(settings, load("vehicle"), None, [VehicleLink("onboard", settings.onboard.url)])
     fifo = False
     if priority > 0:
         fifo = try_realtime_priority(priority)

@@ -40,7 +40,8 @@ sys.path.insert(0, str(REPO))
 
 from companion.app.health import rss_mb  # noqa: E402
 from companion.app.logs import read_events  # noqa: E402
-from companion.app.testing import free_udp_port, stop_process  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.process import stop_process  # noqa: E402
 
 MEM_LIMIT_MB = 20.0
 DRIFT_LIMIT = 1.5

@@ -100,7 +100,8 @@ def _live(args) -> int:
     from companion.app.logs import plot_log, read_log
     from companion.app.runner import Companion
     
-    from companion.app.testing import SimProcess, free_udp_port
+    from companion.base.net import free_udp_port
+    from sim_bridge.process import SimProcess
     
 
     out = Path(args.out)

@@ -9,7 +9,7 @@ import sys
 
 from companion.base.config import ConfigError, load
 from companion.base.security import SigningKeyError
-from sim_bridge.link import Link, LinkError, Tlog
+from sim_bridge.link import LinkError, Tlog, VehicleLink
 from sim_bridge.params import PARAM_DEFS
 from sim_bridge.settings import LinkConfig
 from sim_bridge.simulator import Simulator, try_realtime_priority
@@ -184,7 +184,7 @@ def make_simulator(args) -> Simulator:
     specs = [("onboard", settings.onboard)] + ([("gcs", settings.gcs)] if settings.gcs else []) + \
             [(f"extra{i}", lc) for i, lc in enumerate(settings.extra_links)]
     for name, lc in specs:
-        links.append(Link(name, lc.url, bind0(lc.bind_port), lc.profile, tlog))
+        links.append(VehicleLink(name, lc.url, bind0(lc.bind_port), lc.profile, tlog))
     try:
         sim = Simulator(settings, vehicle, scenario, links, ground_truth_path=args.ground_truth)
     except SigningKeyError as err:

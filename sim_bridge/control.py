@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.base.config import VehicleConfig
+from companion.base.layout import PHI, PHID, POS_IDX, PSI, PSID, PX, PY, THETA, THETAD, VEL_IDX
 from companion.core.frames import euler_to_body_rates, quaternion_to_euler
 from companion.core.model import allocation_matrix
 from sim_bridge.params import ParamStore
@@ -20,8 +23,12 @@ from sim_bridge.params import ParamStore
 MAX_RATE_RADPS = 20.0  # |body rate| setpoints beyond this are rejected as out of range
 MAX_TILT_RAD = math.radians(25.0)
 # SET_ATTITUDE_TARGET type_mask bits
-ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE = 1, 2, 4
-ATT_IGNORE_THRUST, ATT_IGNORE_ATTITUDE = 64, 128
+ATT_IGNORE_ROLL_RATE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+ATT_IGNORE_PITCH_RATE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+ATT_IGNORE_YAW_RATE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+ATT_IGNORE_RATES = ATT_IGNORE_ROLL_RATE | ATT_IGNORE_PITCH_RATE | ATT_IGNORE_YAW_RATE
+ATT_IGNORE_THRUST = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+ATT_IGNORE_ATTITUDE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 
 
 class SetpointError(ValueError):
@@ -65,13 +72,14 @@ def parse_attitude_target(type_mask: int, q, rates, thrust: float) -> AttitudeSe
         raise SetpointError("attitude target without thrust is not supported")
     if not math.isfinite(thrust) or not 0.0 <= thrust <= 1.0:
         raise SetpointError(f"thrust {thrust!r} not in [0, 1]")
-    rates_ignored = (type_mask & 7) == 7
+    rates_ignored = (type_mask & ATT_IGNORE_RATES) == ATT_IGNORE_RATES
     att_ignored = bool(type_mask & ATT_IGNORE_ATTITUDE)
     if rates_ignored and att_ignored:
         raise SetpointError("attitude target ignores both attitude and rates")
     r = None
     if not rates_ignored:
-        r = np.array([0.0 if type_mask & (1 << i) else float(rates[i]) for i in range(3)])
+        r = np.array([0.0 if type_mask & bit else float(rates[i])
+                      for i, bit in enumerate((ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE))])
         if not np.all(np.isfinite(r)) or np.any(np.abs(r) > MAX_RATE_RADPS):
             raise SetpointError(f"body rates not finite or beyond {MAX_RATE_RADPS} rad/s: {list(r)}")
     e = None
@@ -104,7 +112,7 @@ class FlightController:
         return np.clip(u, self.v.thrust_min_n, self.v.thrust_max_n)
 
     def body_rates_flu(self, X: np.ndarray) -> np.ndarray:
-        return np.array(euler_to_body_rates(X[0], X[2], X[1], X[3], X[5]))
+        return np.array(euler_to_body_rates(X[PHI], X[THETA], X[PHID], X[THETAD], X[PSID]))
 
     def rate_control(self, X: np.ndarray, w_des_flu: np.ndarray, T: float) -> np.ndarray:
         w = self.body_rates_flu(X)
@@ -116,8 +124,9 @@ class FlightController:
                        ff_flu: np.ndarray | None = None) -> np.ndarray:
         """Desired FLU body rates from a P law on core-frame Euler angles."""
         k = self.params["MC_ATT_K"]
-        e_psi = (psi_d - X[4] + math.pi) % (2 * math.pi) - math.pi
-        rates = np.array(euler_to_body_rates(X[0], X[2], k * (phi_d - X[0]), k * (theta_d - X[2]), k * e_psi))
+        e_psi = (psi_d - X[PSI] + math.pi) % (2 * math.pi) - math.pi
+        rates = np.array(euler_to_body_rates(X[PHI], X[THETA], k * (phi_d - X[PHI]), k * (theta_d - X[THETA]),
+                                              k * e_psi))
         return rates if ff_flu is None else rates + ff_flu
 
     def collective(self, thrust_norm: float) -> float:
@@ -139,20 +148,22 @@ class FlightController:
 
     # -- internal modes (Hold, Land, Takeoff)
     def capture_hold(self, X: np.ndarray, z: float | None = None) -> None:
-        self.hold_pos = np.array([X[6], X[8], X[10] if z is None else z])
-        self.hold_yaw = float(X[4])
+        self.hold_pos = X[POS_IDX].copy()
+        if z is not None:
+            self.hold_pos[2] = z
+        self.hold_yaw = float(X[PSI])
 
     def velocity_control(self, X: np.ndarray, v_des: np.ndarray) -> np.ndarray:
         """Core-frame velocity setpoint -> tilt and thrust -> rates -> motors."""
-        v = np.array([X[7], X[9], X[11]])
+        v = X[VEL_IDX]
         a = 2.0 * (v_des - v)
         a[2] += self.g
         a[2] = max(a[2], 0.3 * self.g)
-        c, s = math.cos(X[4]), math.sin(X[4])
+        c, s = math.cos(X[PSI]), math.sin(X[PSI])
         ax_h, ay_h = c * a[0] + s * a[1], -s * a[0] + c * a[1]
         theta_d = max(-MAX_TILT_RAD, min(MAX_TILT_RAD, math.atan2(ax_h, a[2])))
         phi_d = max(-MAX_TILT_RAD, min(MAX_TILT_RAD, -math.atan2(ay_h, a[2])))
-        T = self.m * a[2] / max(math.cos(X[0]) * math.cos(X[2]), 0.5)
+        T = self.m * a[2] / max(math.cos(X[PHI]) * math.cos(X[THETA]), 0.5)
         T = min(T, 0.9 * self.n * self.v.thrust_max_n)
         w = self.attitude_rates(X, phi_d, theta_d, self.hold_yaw)
         return self.rate_control(X, w, T)
@@ -160,14 +171,14 @@ class FlightController:
     def hold(self, X: np.ndarray) -> np.ndarray:
         if self.hold_pos is None:
             self.capture_hold(X)
-        e = self.hold_pos - np.array([X[6], X[8], X[10]])
+        e = self.hold_pos - X[POS_IDX]
         v_des = np.clip(1.0 * e, -2.0, 2.0)
         return self.velocity_control(X, v_des)
 
     def land(self, X: np.ndarray) -> np.ndarray:
         if self.hold_pos is None:
             self.capture_hold(X)
-        e = self.hold_pos[:2] - np.array([X[6], X[8]])
+        e = self.hold_pos[:2] - X[[PX, PY]]
         v_des = np.array([*np.clip(e, -1.0, 1.0), -self.params["MPC_LAND_SPEED"]])
         return self.velocity_control(X, v_des)
 

@@ -24,7 +24,7 @@ reach the deepest handlers of the simulator; ``to_companion`` impersonates the a
 
 Harness: :class:`FuzzSender` paces datagrams to ``(host, port)`` (floods unpaced), bounded in count
 and wall time. :func:`run_sim_campaign` starts the simulator as a process (real time), flies it with
-a :class:`~sim_bridge.testing.HoverPilot` to a 2 m hover, injects the fuzz stream into the
+a :class:`~sim_bridge.pilot.HoverPilot` to a 2 m hover, injects the fuzz stream into the
 simulator's port from another socket, and reports frames sent, crashes (the process died),
 hangs (heartbeat gap > 2.5 s or no ATTITUDE for 1 s), whether the flight continued (armed,
 OFFBOARD, no failsafe, within 1 m of the hover point at the end), the telemetry rate the pilot saw
@@ -49,6 +49,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.base.net import free_udp_port
+from sim_bridge.simulator import HANDLED_COMMANDS, PARAMS_READ
 
 F32_MAX = 3.4028234e38
 BAD_FLOATS = (math.nan, math.inf, -math.inf, F32_MAX, -F32_MAX, 1e30, -1e30)
@@ -66,9 +67,6 @@ ACTIONABLE = {"COMMAND_LONG", "COMMAND_INT", "SET_ACTUATOR_CONTROL_TARGET", "SET
               "SET_POSITION_TARGET_GLOBAL_INT", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "MISSION_ITEM",
               "MISSION_ITEM_INT", "MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
               "FILE_TRANSFER_PROTOCOL", "SET_GPS_GLOBAL_ORIGIN", "SET_HOME_POSITION", "PARAM_REQUEST_LIST"}
-# commands the simulator acts on, with the parameters it reads (a NaN there makes it DENIED)
-CHECKED_COMMANDS = {400: 1, 176: 3, 511: 2, 510: 1, 512: 1, 420: 3}
-HANDLED_COMMANDS = {21, 22, 176, 400, 420, 510, 511, 512, 520}
 TELEMETRY = ("ATTITUDE", "LOCAL_POSITION_NED", "ODOMETRY", "HIGHRES_IMU", "ATTITUDE_QUATERNION",
              "GLOBAL_POSITION_INT", "HEARTBEAT", "COMMAND_ACK", "SYS_STATUS", "EXTENDED_SYS_STATE",
              "TIMESYNC", "ALTITUDE", "BATTERY_STATUS", "HOME_POSITION", "PARAM_VALUE")
@@ -196,15 +194,15 @@ class FuzzGenerator:
                     q[r.randrange(4)] = self._bad()
             else:
                 thrust = r.random()
-                mask = r.choice((0, 128))  # rates used (and attitude or not)
+                mask = r.choice((0, mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE))  # rates used (and attitude or not)
                 rates[r.randrange(3)] = self._bad(BAD_FLOATS + (25.0, -25.0))
             msg = self.mav.set_attitude_target_encode(r.randrange(2 ** 32), ts, tc, mask, q, *rates, thrust)
             nonfinite = not all(map(math.isfinite, [*q, *rates, thrust]))
         elif k < 0.85:  # COMMAND_LONG / COMMAND_INT with a non-finite parameter it needs
             if r.random() < 0.7:
-                cmd = r.choice(list(CHECKED_COMMANDS))
+                cmd = r.choice(list(PARAMS_READ))
                 p = [self._value("float", True) for _ in range(7)]
-                p[r.randrange(CHECKED_COMMANDS[cmd])] = r.choice((math.nan, math.inf, -math.inf))
+                p[r.randrange(PARAMS_READ[cmd])] = r.choice((math.nan, math.inf, -math.inf))
             else:
                 cmd = r.randrange(65536)
                 while cmd in HANDLED_COMMANDS:
@@ -384,7 +382,7 @@ class FuzzSender:
 def run_sim_campaign(frames: int = 20_000, seed: int = 0, rate: float = 5000.0, alt_m: float = 2.0,
                      signing: bool = False, max_wall_s: float = 1800.0, weights=None, log=None) -> dict:
     """Fuzz a simulator process while a pilot hovers it; see the module docstring."""
-    from sim_bridge.testing import HoverPilot
+    from sim_bridge.pilot import HoverPilot
 
     say = log or (lambda *a: None)
     pilot_port, sim_port = free_udp_port(), free_udp_port()

@@ -1,4 +1,4 @@
-"""One MAVLink link: a pymavlink transport, its own parser and encoder, counters and a tlog.
+"""The vehicle's end of one MAVLink link: a pymavlink transport, its own parser and encoder, counters and a tlog.
 
 Connection strings are pymavlink's: ``udpout:HOST:PORT`` (send there; with ``bind_port`` the
 socket is bound first, as PX4 SITL binds 14580 and sends to 14540), ``udpin:HOST:PORT``,
@@ -53,7 +53,7 @@ def open_transport(spec: str, bind_port: int | None = None):
     raise LinkError(f"unsupported connection string {spec!r} (udpout:, udpin:, tcp:, tcpin:, /dev/...,baud)")
 
 
-class Link:
+class VehicleLink:
     """Bytes in -> messages out (with bad frames counted), messages in -> bytes out."""
 
     def __init__(self, name: str, spec: str, bind_port: int | None = None, profile: str = "onboard",

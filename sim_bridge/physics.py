@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from companion.base.config import PlantConfig, SensorFault, VehicleConfig
-from companion.core.model import MEAS_IDX, NX, NY, allocation_matrix, rk4_substeps
+from companion.core.model import MEAS_IDX, NX, NY, PZ, VX, VY, VZ, allocation_matrix, rk4_substeps
 from sim_bridge.plant.faults import FaultSchedule, SensorFaults
 
 __all__ = ["FaultSchedule", "Plant", "SensorFaults"]
@@ -26,7 +26,7 @@ __all__ = ["FaultSchedule", "Plant", "SensorFaults"]
 @njit(cache=True)
 def _advance(x, u_act, u_cmd, omt, A, p, h, n, alpha, mu, u_min, u_max):
     """n sub-steps: motor lag, RK4, ground contact. Updates x and u_act in place."""
-    out = np.empty(12)
+    out = np.empty(NX)
     g = p[1]
     for _ in range(n):
         for i in range(u_act.shape[0]):
@@ -35,16 +35,16 @@ def _advance(x, u_act, u_cmd, omt, A, p, h, n, alpha, mu, u_min, u_max):
         w = A @ (omt * u_act)
         rk4_substeps(x, w, p, h, 1, out)
         x[:] = out
-        if x[10] <= 0.0:
-            x[10] = 0.0
-            if x[11] < 0.0:
-                x[11] = 0.0
+        if x[PZ] <= 0.0:
+            x[PZ] = 0.0
+            if x[VZ] < 0.0:
+                x[VZ] = 0.0
             # Coulomb friction on the ground plane: slow horizontal speed by mu g h.
-            v = math.sqrt(x[7] * x[7] + x[9] * x[9])
+            v = math.sqrt(x[VX] * x[VX] + x[VY] * x[VY])
             if v > 0.0:
                 s = max(v - mu * g * h, 0.0) / v
-                x[7] *= s
-                x[9] *= s
+                x[VX] *= s
+                x[VY] *= s
 
 
 class Plant:
@@ -66,7 +66,7 @@ class Plant:
             raise ValueError(f"initial state must be 12 finite numbers, got {x0!r}")
         self.t = 0.0
         hover = vehicle.mass_kg * vehicle.gravity_mps2 / self.n
-        self.u_act = np.full(self.n, hover if self.state[10] > 0 else 0.0)
+        self.u_act = np.full(self.n, hover if self.state[PZ] > 0 else 0.0)
         sn = self.cfg.sensor_noise
         self.noise_std = np.array([sn.angle_rad, sn.rate_radps] * 3 + [sn.position_m] * 3)
         # Compile (or load from numba's cache) the integrator now, on scratch copies: a first
@@ -112,4 +112,4 @@ class Plant:
 
     @property
     def on_ground(self) -> bool:
-        return bool(self.state[10] <= 0.0)
+        return bool(self.state[PZ] <= 0.0)

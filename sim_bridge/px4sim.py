@@ -54,11 +54,12 @@ from sim_bridge.plant import RotorPlant
 log = logging.getLogger("sim_bridge.px4sim")
 
 # HIL_SENSOR fields_updated bits (MAVLink HIL_SENSOR_UPDATED_FLAGS, as PX4's SensorSource reads them)
-ACCEL = 0b111
-GYRO = 0b111 << 3
-MAG = 0b111 << 6
-BARO = (1 << 9) | (1 << 11) | (1 << 12)  # abs_pressure, pressure_alt, temperature
-ARMED_FLAG = 128
+_M = mavlink
+ACCEL = _M.HIL_SENSOR_UPDATED_XACC | _M.HIL_SENSOR_UPDATED_YACC | _M.HIL_SENSOR_UPDATED_ZACC
+GYRO = _M.HIL_SENSOR_UPDATED_XGYRO | _M.HIL_SENSOR_UPDATED_YGYRO | _M.HIL_SENSOR_UPDATED_ZGYRO
+MAG = _M.HIL_SENSOR_UPDATED_XMAG | _M.HIL_SENSOR_UPDATED_YMAG | _M.HIL_SENSOR_UPDATED_ZMAG
+BARO = _M.HIL_SENSOR_UPDATED_ABS_PRESSURE | _M.HIL_SENSOR_UPDATED_PRESSURE_ALT | _M.HIL_SENSOR_UPDATED_TEMPERATURE
+ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # HIL_ACTUATOR_CONTROLS.mode
 LOCKSTEP_FLAG = 1
 R_EARTH = 6378137.0
 
@@ -349,7 +350,7 @@ class PX4Sim:
             v_h = math.hypot(vel[0], vel[1])
             cog = int(round(math.degrees(math.atan2(vel[1], vel[0])) % 360.0 * 100)) % 36000 if v_h > 0.2 else 65535
             self._send(self.mav.hil_gps_encode(
-                self.t_us, 3, lat, lon, a, int(s.gps_eph_m * 100), int(s.gps_epv_m * 100),
+                self.t_us, mavlink.GPS_FIX_TYPE_3D_FIX, lat, lon, a, int(s.gps_eph_m * 100), int(s.gps_epv_m * 100),
                 _u16(v_h * 100), _i16(vel[0] * 100), _i16(vel[1] * 100), _i16(vel[2] * 100), cog, s.satellites, 0, 0))
             self.stats["gps_sent"] += 1
         if k % self._every["state"] == 0:

@@ -32,15 +32,13 @@ import logging
 
 import numpy as np
 
+from companion.base.layout import MEAS_IDX, NX, NY, PZ, VEL_IDX, Y_ATT, Y_POS, Y_RATE
 from companion.sources import ulog as ul
 from sim_bridge.physics import FaultSchedule
 
 log = logging.getLogger(__name__)
 
-_ATT = [0, 1, 2, 3, 4, 5]
-_ANG = [0, 2, 4]
-_RATE = [1, 3, 5]
-_POS = [6, 7, 8]
+_ATT = np.concatenate([Y_ATT, Y_RATE])  # the rows of y an attitude sample gives: angles and rates
 
 
 class ReplayPlant:
@@ -51,8 +49,8 @@ class ReplayPlant:
         self.n = n_motors
         y = flight.y
         fresh = flight.fresh
-        self._att_fresh = fresh[:, 0]
-        self._pos_fresh = fresh[:, 6]
+        self._att_fresh = fresh[:, Y_ATT[0]]
+        self._pos_fresh = fresh[:, Y_POS[0]]
         self._held = ul.zero_order_hold(np.nan_to_num(y), fresh)
         T = y.shape[0]
         vel = np.zeros((T, 3))
@@ -65,7 +63,7 @@ class ReplayPlant:
         self.t = 0.0
         self.faults = FaultSchedule(None, n_motors)
         self.u_act = np.zeros(n_motors)
-        self.last_anomaly_mask = np.zeros(9, dtype=bool)
+        self.last_anomaly_mask = np.zeros(NY, dtype=bool)
         self.commands: list[tuple[float, np.ndarray]] = []
         self.ended = False
         self.started = False  # set by the first step: the log's own sample times from then on
@@ -81,7 +79,10 @@ class ReplayPlant:
 
     def _state(self, k: int) -> np.ndarray:
         h, v = self._held[k], self._vel[k]
-        return np.array([h[0], h[1], h[2], h[3], h[4], h[5], h[6], v[0], h[7], v[1], h[8], v[2]])
+        x = np.empty(NX)
+        x[MEAS_IDX] = h
+        x[VEL_IDX] = v
+        return x
 
     def step(self, u_cmd: np.ndarray, dt: float) -> np.ndarray:
         """Record the command (not flown) and move to the next slot of the log."""
@@ -102,7 +103,7 @@ class ReplayPlant:
 
     def measure(self) -> np.ndarray:
         """This slot's measurement: the log's samples where it has them, NaN elsewhere."""
-        y = np.full(9, np.nan)
+        y = np.full(NY, np.nan)
         if self.ended:
             return y
         k = self.k
@@ -111,7 +112,7 @@ class ReplayPlant:
         if self._att_fresh[k]:
             y[_ATT] = self._held[k, _ATT]
         if self._pos_fresh[k]:
-            y[_POS] = self._held[k, _POS]
+            y[Y_POS] = self._held[k, Y_POS]
         return y
 
     @property
@@ -129,7 +130,7 @@ class ReplayPlant:
 
     @property
     def on_ground(self) -> bool:
-        return bool(self.state[10] <= 0.0)
+        return bool(self.state[PZ] <= 0.0)
 
 
 def attach(sim, path) -> ReplayPlant:

@@ -3,7 +3,7 @@
 :class:`Simulator` owns the plant (``sim_bridge.plants.make_plant``: ``paper``, ``matched`` or
 ``realistic``), the PX4-like
 :class:`~sim_bridge.vehicle.Vehicle`, the :class:`~sim_bridge.control.FlightController` and one
-:class:`~sim_bridge.link.Link` (with its own stream scheduler) per connection. ``handle()`` and
+:class:`~sim_bridge.link.VehicleLink` (with its own stream scheduler) per connection. ``handle()`` and
 ``step()`` do no socket I/O of their own beyond ``link.send``, so tests can drive them with fake
 links; ``run()`` is the select loop.
 
@@ -40,27 +40,36 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base import px4 as pm
 from companion.base.config import ScenarioConfig, VehicleConfig
 from companion.base.security import Allowlist, LinkPolicy, RateLimitedLog, load_key
-from companion.core.model import STATE_NAMES
+from companion.base.layout import NX, PSI, PZ, STATE_NAMES, VZ
 from sim_bridge import control as ctl
-from sim_bridge.link import COMPID, SYSID, Link
+from sim_bridge.link import COMPID, SYSID, VehicleLink
 from sim_bridge.params import ParamStore
 from sim_bridge.plant.faults import FaultSchedule
 from sim_bridge.plants import make_plant, resolve as resolve_plant
 from sim_bridge.settings import SimBridgeConfig
 from sim_bridge.streams import STREAMS, StreamScheduler
 from sim_bridge.telemetry import Home, Snapshot, TelemetryBuilder
-from sim_bridge.vehicle import ACCEPTED, DENIED, FAILED, TEMPORARILY_REJECTED, UNSUPPORTED, Output, Vehicle
+from sim_bridge.vehicle import (ACCEPTED, DENIED, FAILED, FORCE_MAGIC, TEMPORARILY_REJECTED, UNSUPPORTED, Output,
+                                Vehicle)
 
 log = logging.getLogger(__name__)
 
-FAILURE_UNIT_SYSTEM_MOTOR = 101
-FAILURE_TYPE_OK, FAILURE_TYPE_OFF, FAILURE_TYPE_SLOW = 0, 1, 5
 PENDING_OFFBOARD_S = 0.2
 SPIN_S = 0.0003  # real-time loop: busy-wait this much before a deadline
 SETPOINT_TYPES = ("SET_ACTUATOR_CONTROL_TARGET", "SET_ATTITUDE_TARGET")
 MAX_SENDERS = 16  # setpoint senders remembered (for the offboard owner choice)
+# the commands acted on that read parameters, and how many leading ones (a NaN/inf there: DENIED)
+PARAMS_READ = {mavlink.MAV_CMD_COMPONENT_ARM_DISARM: 1, mavlink.MAV_CMD_DO_SET_MODE: 3,
+               mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: 2, mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: 1,
+               mavlink.MAV_CMD_REQUEST_MESSAGE: 1, mavlink.MAV_CMD_INJECT_FAILURE: 3}
+#: every command the simulator acts on (others: MAV_RESULT_UNSUPPORTED)
+HANDLED_COMMANDS = frozenset(PARAMS_READ) | {mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF,
+                                             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES}
+# the requests answered with a message: PX4 sends the message before its COMMAND_ACK
+REQUEST_COMMANDS = (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)
 IGNORED_TYPES = {"HEARTBEAT", "MANUAL_CONTROL", "SYSTEM_TIME", "REQUEST_DATA_STREAM", "RADIO_STATUS",
                  "COMMAND_ACK", "PING"}
 
@@ -101,7 +110,7 @@ class GroundTruth:
 
 class Simulator:
     def __init__(self, settings: SimBridgeConfig, vehicle_cfg: VehicleConfig,
-                 scenario: ScenarioConfig | None = None, links: list[Link] | None = None,
+                 scenario: ScenarioConfig | None = None, links: list[VehicleLink] | None = None,
                  ground_truth_path=None):
         self.settings = settings
         self.vcfg = vehicle_cfg
@@ -114,16 +123,16 @@ class Simulator:
                                   "SIM_THR_MAX_N": vehicle_cfg.thrust_max_n, **settings.params})
         n = vehicle_cfg.n_motors
         faults = FaultSchedule(scenario.actuator_faults if scenario else None, n)
-        x0 = np.zeros(12)
+        x0 = np.zeros(NX)
         if scenario is not None:
-            x0[4] = scenario.initial.yaw_rad  # on the ground at home, heading from the scenario
+            x0[PSI] = scenario.initial.yaw_rad  # on the ground at home, heading from the scenario
         self.plant_name = resolve_plant(settings.plant, scenario.plant if scenario else None)
         self.plant = make_plant(self.plant_name, vehicle_cfg, scenario.plant if scenario else None, faults, seed,
                                 x0, scenario.sensor_faults if scenario else None)
         self.vehicle = Vehicle(self.params)
         self.fc = ctl.FlightController(vehicle_cfg, self.params)
         self.home = Home(settings.home.lat_deg, settings.home.lon_deg, settings.home.alt_m)
-        self.links: list[Link] = []
+        self.links: list[VehicleLink] = []
         self.schedulers: dict[int, StreamScheduler] = {}
         self.builders: dict[int, TelemetryBuilder] = {}
         for link in links or []:
@@ -162,7 +171,7 @@ class Simulator:
             log.info("links secured: signing %s, allowlist %s", "on" if self._key is not None else "off",
                      ",".join(sec.allow) or "*")
 
-    def add_link(self, link: Link) -> None:
+    def add_link(self, link: VehicleLink) -> None:
         self.links.append(link)
         self.schedulers[id(link)] = StreamScheduler(link.profile, self.settings.stream_rates_hz)
         self.builders[id(link)] = TelemetryBuilder(link.mav, self.home if hasattr(self, "home") else Home(),
@@ -205,7 +214,7 @@ class Simulator:
     # ------------------------------------------------------------------ physics
     def _on_ground(self) -> bool:
         X = self.plant.state
-        return bool(X[10] <= 0.02 and abs(X[11]) < 0.5)
+        return bool(X[PZ] <= 0.02 and abs(X[VZ]) < 0.5)
 
     def _sensors_ok(self) -> bool:
         ok = getattr(self.plant, "sensors_ok", None)  # a replayed log reports its own (sim_bridge.replay)
@@ -246,7 +255,7 @@ class Simulator:
         self.steps += 1
         self.y = self.plant.measure()
         X = self.plant.state
-        at_alt = self.fc.hold_pos is not None and abs(X[10] - self.fc.hold_pos[2]) < 0.2
+        at_alt = self.fc.hold_pos is not None and abs(X[PZ] - self.fc.hold_pos[2]) < 0.2
         self.vehicle.update(self.now_us, self._on_ground(), at_takeoff_alt=at_alt)
         self._check_owner()
         if self.gt:
@@ -278,7 +287,7 @@ class Simulator:
             if due:
                 self._send_streams(link, due)
 
-    def _send_streams(self, link: Link, names) -> None:
+    def _send_streams(self, link: VehicleLink, names) -> None:
         b = self.builders[id(link)]
         if self._measured is None:
             self._measured = b.measured(self.snapshot)
@@ -291,7 +300,7 @@ class Simulator:
             link.send(msg)
 
     # ------------------------------------------------------------------ input
-    def handle(self, link: Link, msg) -> bool:
+    def handle(self, link: VehicleLink, msg) -> bool:
         """Act on one received message; True when it was a setpoint (lockstep steps on it)."""
         t = msg.get_type()
         try:
@@ -301,7 +310,7 @@ class Simulator:
                 try:
                     self._handle_command(link, msg)
                 except Exception:
-                    self._ack(link, msg, 4)  # MAV_RESULT_FAILED rather than a timeout
+                    self._ack(link, msg, FAILED)  # rather than a timeout
                     raise
             elif t.startswith("PARAM_"):
                 self._handle_param(link, msg)
@@ -340,7 +349,7 @@ class Simulator:
             return False
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         owner = self.offboard_owner
-        if owner is not None and sender != owner and self.vehicle.main == 6:
+        if owner is not None and sender != owner and self.vehicle.main == pm.Main.OFFBOARD:
             self.counters["foreign_setpoints"] += 1
             self._rlog(logging.WARNING, "foreign_sp", "ignored %s from %d/%d: offboard control belongs to %d/%d",
                        msg.get_type(), sender[0], sender[1], owner[0], owner[1])
@@ -370,7 +379,7 @@ class Simulator:
         self._remember(sender, sp)
         self.setpoint = sp
         self.vehicle.on_setpoint(self.now_us)
-        if self.offboard_owner is None and self.vehicle.main == 6:
+        if self.offboard_owner is None and self.vehicle.main == pm.Main.OFFBOARD:
             self._claim_offboard(sender)
         self.retry_pending()
         return True
@@ -402,17 +411,17 @@ class Simulator:
         self.offboard_owner = owner
 
     def _check_owner(self) -> None:
-        if self.offboard_owner is not None and self.vehicle.main != 6:
+        if self.offboard_owner is not None and self.vehicle.main != pm.Main.OFFBOARD:
             log.info("offboard control of %d/%d released (mode %s)", *self.offboard_owner,
                      self.vehicle.mode_name)
             self.offboard_owner = None
 
-    def _ack(self, link: Link, msg, result: int) -> None:
+    def _ack(self, link: VehicleLink, msg, result: int) -> None:
         self.counters[f"ack_{result}"] += 1
         link.send(link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
                                               msg.get_srcComponent()))
 
-    def _handle_command(self, link: Link, msg, retry: bool = False) -> None:
+    def _handle_command(self, link: VehicleLink, msg, retry: bool = False) -> None:
         if not self._for_us(msg):
             self.counters["other_target"] += 1
             return
@@ -424,40 +433,42 @@ class Simulator:
         cmd = msg.command
         v, now = self.vehicle, self.now_us
         follow = None
-        used = {400: 1, 176: 3, 511: 2, 510: 1, 512: 1, 420: 3}.get(cmd, 0)
+        used = PARAMS_READ.get(cmd, 0)
         if any(not math.isfinite(x) for x in p[:used]):
             result = DENIED  # a NaN/inf in a parameter the command needs
             self.counters["invalid_commands"] += 1
-        elif cmd == 400 and p[0] not in (0.0, 1.0):
+        elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and p[0] not in (0.0, 1.0):
             # PX4: "Unsupported ARM_DISARM param" and no COMMAND_ACK (param1 = 2 must not arm)
             self.counters["unsupported_arm_param"] += 1
             log.info("ARM_DISARM param1 %r: unsupported, not answered (as PX4)", p[0])
             return
-        elif cmd == 400:  # MAV_CMD_COMPONENT_ARM_DISARM
-            # force (21196) only forces a disarm: for an arm over MAVLink PX4 still runs its checks
-            result = v.arm(now, p[0] == 1.0, force=_int(p[1]) == 21196 and p[0] == 0.0,
+        elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            # force (FORCE_MAGIC) only forces a disarm: for an arm over MAVLink PX4 still runs its checks
+            result = v.arm(now, p[0] == 1.0, force=_int(p[1]) == FORCE_MAGIC and p[0] == 0.0,
                            sensors_ok=self._sensors_ok())
-        elif cmd == 176:  # MAV_CMD_DO_SET_MODE
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             result = v.set_mode(now, p[0], p[1], p[2])
-        elif cmd == 511:  # MAV_CMD_SET_MESSAGE_INTERVAL
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             ok = self.schedulers[id(link)].set_interval(int(p[0]), p[1], now)
             # PX4: an id it does not know -> FAILED; sim-bridge says DENIED for a message it knows
             # but does not stream (PX4 would start streaming it)
             result = ACCEPTED if ok else (DENIED if int(p[0]) in mavlink.mavlink_map else FAILED)
-        elif cmd == 510:  # MAV_CMD_GET_MESSAGE_INTERVAL
+        elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
             iv = self.schedulers[id(link)].get_interval_us(int(p[0]))
             result = ACCEPTED
             follow = link.mav.message_interval_encode(int(p[0]), iv)
-        elif cmd in (512, 520):  # MAV_CMD_REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES
-            mid = 148 if cmd == 520 else int(p[0])
+        elif cmd in REQUEST_COMMANDS:
+            mid = (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+                   else int(p[0]))
             follow = self._requested(link, mid)
             result = ACCEPTED if follow is not None else DENIED
-        elif cmd == 420:  # MAV_CMD_INJECT_FAILURE
+        elif cmd == mavlink.MAV_CMD_INJECT_FAILURE:
             result = self._inject_failure(p)
-        elif cmd == 21:  # MAV_CMD_NAV_LAND
-            result = v.set_mode(now, 1, 4, 6) if v.armed else TEMPORARILY_REJECTED
-        elif cmd == 22:  # MAV_CMD_NAV_TAKEOFF
-            result = v.set_mode(now, 1, 4, 2)
+        elif cmd == mavlink.MAV_CMD_NAV_LAND:
+            result = (v.set_mode(now, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, pm.Main.AUTO, pm.AutoSub.LAND)
+                      if v.armed else TEMPORARILY_REJECTED)
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            result = v.set_mode(now, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, pm.Main.AUTO, pm.AutoSub.TAKEOFF)
         else:
             result = UNSUPPORTED
             self.counters["unsupported_commands"] += 1
@@ -467,12 +478,13 @@ class Simulator:
             # client sent just before the command has been seen; hold the answer briefly.
             self._pending = (link, msg, time.monotonic() + PENDING_OFFBOARD_S)
             return
-        if result == ACCEPTED and self.vehicle.main == 6 and (cmd == 176 or (cmd == 400 and p[0] > 0.5)):
+        if result == ACCEPTED and self.vehicle.main == pm.Main.OFFBOARD and (
+                cmd == mavlink.MAV_CMD_DO_SET_MODE or (cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and p[0] > 0.5)):
             sender = (msg.get_srcSystem(), msg.get_srcComponent())
-            if cmd == 176 or self.offboard_owner is None:
+            if cmd == mavlink.MAV_CMD_DO_SET_MODE or self.offboard_owner is None:
                 self._claim_offboard(sender)
         self._check_owner()
-        if follow is not None and cmd in (512, 520):
+        if follow is not None and cmd in REQUEST_COMMANDS:
             link.send(follow)  # PX4 sends a requested message before its COMMAND_ACK
             follow = None
         self._ack(link, msg, result)
@@ -482,9 +494,10 @@ class Simulator:
     def _wants_offboard(self, cmd: int, p) -> bool:
         if self.vehicle.setpoints_fresh(self.now_us):
             return False
-        if cmd == 176:
-            return _int(p[1]) == 6
-        return cmd == 400 and p[0] > 0.5 and self.vehicle.main == 6
+        if cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            return _int(p[1]) == pm.Main.OFFBOARD
+        return (cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and p[0] > 0.5
+                and self.vehicle.main == pm.Main.OFFBOARD)
 
     def retry_pending(self, final: bool = False) -> None:
         """Re-evaluate a held offboard command once a setpoint arrived (or give up at its deadline)."""
@@ -495,11 +508,11 @@ class Simulator:
             self._pending = None
             self._handle_command(link, msg, retry=True)
 
-    def _requested(self, link: Link, mid: int):
+    def _requested(self, link: VehicleLink, mid: int):
         b = self.builders[id(link)]
-        if mid == 148:
+        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return b.autopilot_version()
-        if mid == 242:
+        if mid == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
             return b.home_position(self.now_us)
         for name, (sid, _, _) in STREAMS.items():
             if sid == mid:
@@ -514,12 +527,12 @@ class Simulator:
             return DENIED
         unit, ftype, inst = _int(p[0]), _int(p[1]), _int(p[2])
         n = self.vcfg.n_motors
-        if unit != FAILURE_UNIT_SYSTEM_MOTOR:
+        if unit != mavlink.FAILURE_UNIT_SYSTEM_MOTOR:
             return UNSUPPORTED
         if not 0 <= inst <= n:
             return DENIED
-        theta = {FAILURE_TYPE_OK: 0.0, FAILURE_TYPE_OFF: 1.0,
-                 FAILURE_TYPE_SLOW: self.params["SIM_FAIL_SLOW"]}.get(ftype)
+        theta = {mavlink.FAILURE_TYPE_OK: 0.0, mavlink.FAILURE_TYPE_OFF: 1.0,
+                 mavlink.FAILURE_TYPE_SLOW: self.params["SIM_FAIL_SLOW"]}.get(ftype)
         if theta is None:
             return UNSUPPORTED
         idx = range(n) if inst == 0 else [inst - 1]
@@ -529,7 +542,7 @@ class Simulator:
                  "all motors" if inst == 0 else f"motor {inst}", theta)
         return ACCEPTED
 
-    def _handle_param(self, link: Link, msg) -> None:
+    def _handle_param(self, link: VehicleLink, msg) -> None:
         t = msg.get_type()
         if t not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self.counters["ignored_messages"] += 1

@@ -6,21 +6,23 @@ interval > 0 in microseconds, 0 back to the default, -1 off.
 """
 from __future__ import annotations
 
+from pymavlink.dialects.v20 import common as mavlink
+
 # message name -> (id, onboard Hz, normal Hz)
 STREAMS: dict[str, tuple[int, float, float]] = {
-    "HEARTBEAT": (0, 1.0, 1.0),
-    "SYS_STATUS": (1, 5.0, 1.0),
-    "ATTITUDE": (30, 100.0, 15.0),
-    "ATTITUDE_QUATERNION": (31, 50.0, 10.0),
-    "LOCAL_POSITION_NED": (32, 30.0, 1.0),
-    "GLOBAL_POSITION_INT": (33, 50.0, 5.0),
-    "HIGHRES_IMU": (105, 50.0, 0.0),
-    "TIMESYNC": (111, 10.0, 0.0),
-    "ALTITUDE": (141, 10.0, 1.0),
-    "BATTERY_STATUS": (147, 0.5, 0.5),
-    "EXTENDED_SYS_STATE": (245, 5.0, 1.0),
-    "HOME_POSITION": (242, 0.5, 0.5),
-    "ODOMETRY": (331, 30.0, 0.0),
+    "HEARTBEAT": (mavlink.MAVLINK_MSG_ID_HEARTBEAT, 1.0, 1.0),
+    "SYS_STATUS": (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5.0, 1.0),
+    "ATTITUDE": (mavlink.MAVLINK_MSG_ID_ATTITUDE, 100.0, 15.0),
+    "ATTITUDE_QUATERNION": (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 50.0, 10.0),
+    "LOCAL_POSITION_NED": (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0, 1.0),
+    "GLOBAL_POSITION_INT": (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50.0, 5.0),
+    "HIGHRES_IMU": (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, 50.0, 0.0),
+    "TIMESYNC": (mavlink.MAVLINK_MSG_ID_TIMESYNC, 10.0, 0.0),
+    "ALTITUDE": (mavlink.MAVLINK_MSG_ID_ALTITUDE, 10.0, 1.0),
+    "BATTERY_STATUS": (mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, 0.5, 0.5),
+    "EXTENDED_SYS_STATE": (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, 1.0),
+    "HOME_POSITION": (mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0.5, 0.5),
+    "ODOMETRY": (mavlink.MAVLINK_MSG_ID_ODOMETRY, 30.0, 0.0),
 }
 ID_TO_NAME = {v[0]: k for k, v in STREAMS.items()}
 PROFILES = ("onboard", "normal")

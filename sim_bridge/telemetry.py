@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.layout import VX, VY, VZ, Y_ATT, Y_POS, Y_RATE
 from companion.core.frames import euler_to_body_rates, euler_to_quaternion, wrap_pi
 
 EARTH_R = 6378137.0
@@ -29,6 +30,8 @@ _OTHER_BITS = S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | S.MAV_SYS_STATUS_SENSOR_BA
 PREARM_BIT = S.MAV_SYS_STATUS_PREARM_CHECK
 ALL_SENSOR_BITS = _GYRO_BITS | _ATT_BITS | _POS_BITS | _OTHER_BITS | PREARM_BIT
 
+# HIGHRES_IMU fields_updated: every field, accelerometer to temperature
+IMU_ALL_FIELDS = sum(v for v in S.enums["HIGHRES_IMU_UPDATED_FLAGS"] if v > 0 and v & (v - 1) == 0)  # the single bits
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # v1.14.0 official
 CAPABILITIES = (S.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | S.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | S.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -65,19 +68,22 @@ class Measured:
 
     def __init__(self, s: Snapshot, gravity: float, mass: float):
         y, X = s.y, s.X
-        self.att_ok = bool(np.all(np.isfinite(y[0:6])))
-        self.pos_ok = bool(np.all(np.isfinite(y[6:9])))
-        self.gyro_ok = bool(np.all(np.isfinite(y[[0, 1, 2, 3, 5]])))
+        phi, theta, psi = y[Y_ATT]
+        phid, thetad, psid = y[Y_RATE]
+        self.att_ok = bool(np.all(np.isfinite(y[Y_ATT])) and np.all(np.isfinite(y[Y_RATE])))
+        self.pos_ok = bool(np.all(np.isfinite(y[Y_POS])))
+        # the body rates need roll and pitch and the three Euler rates, not the yaw
+        self.gyro_ok = bool(np.all(np.isfinite([phi, theta, phid, thetad, psid])))
         if self.att_ok:
-            phi, theta, psi = y[0], y[2], y[4]
-            p, q, r = euler_to_body_rates(phi, theta, y[1], y[3], y[5])
+            p, q, r = euler_to_body_rates(phi, theta, phid, thetad, psid)
             self.roll, self.pitch, self.yaw = float(wrap_pi(phi)), float(wrap_pi(-theta)), float(wrap_pi(-psi))
             self.rates = (float(p), float(-q), float(-r))
             self.q = euler_to_quaternion(self.roll, self.pitch, self.yaw)
             self.R = _rot_frd_to_ned(self.roll, self.pitch, self.yaw)
         if self.pos_ok:
-            self.pos = (float(y[6]), float(-y[7]), float(-y[8]))
-        self.vel = (float(X[7]), float(-X[9]), float(-X[11]))
+            n, w, u = y[Y_POS]  # z-up north, west, up -> NED
+            self.pos = (float(n), float(-w), float(-u))
+        self.vel = (float(X[VX]), float(-X[VY]), float(-X[VZ]))
         # Specific force in FRD: thrust along -z in the air, the ground's reaction when on it.
         if self.att_ok:
             if s.on_ground:
@@ -143,7 +149,7 @@ class TelemetryBuilder:
             press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
             mag = m.R.T @ np.array([0.21, 0.015, 0.42])
             return mav.highres_imu_encode(s.now_us, *m.acc, *m.rates, *[float(v) for v in mag], press, 0.0,
-                                          alt, 25.0, 0x1FFF, 0)
+                                          alt, 25.0, IMU_ALL_FIELDS, 0)
         if name == "ALTITUDE":
             if not m.pos_ok:
                 return None

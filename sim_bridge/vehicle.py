@@ -24,16 +24,20 @@ import logging
 from dataclasses import dataclass, field
 from enum import Enum
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from companion.base import px4 as pm
 from sim_bridge.params import ParamStore
 
 log = logging.getLogger(__name__)
 
-ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
-FORCE_MAGIC = 21196
-
-# MAV_LANDED_STATE
-LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+# MAV_RESULT of a command
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = mavlink.MAV_RESULT_DENIED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+FAILED = mavlink.MAV_RESULT_FAILED
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces a disarm (PX4's commander)
 
 RC_MODES = {pm.Main.MANUAL, pm.Main.ALTCTL, pm.Main.POSCTL, pm.Main.ACRO, pm.Main.STABILIZED}
 AUTO_SUBS = {pm.AutoSub.TAKEOFF, pm.AutoSub.LOITER, pm.AutoSub.LAND, pm.AutoSub.RTL}
@@ -78,12 +82,12 @@ class Vehicle:
     @property
     def system_status(self) -> int:
         if self.armed and self.failsafe:
-            return pm.CRITICAL
+            return mavlink.MAV_STATE_CRITICAL
         if self.armed:
-            return pm.ACTIVE
+            return mavlink.MAV_STATE_ACTIVE
         if self.booting or (self.main == pm.Main.OFFBOARD and not self.offboard_signal):
-            return pm.UNINIT  # PX4: pre-flight checks failing (not armable)
-        return pm.STANDBY
+            return mavlink.MAV_STATE_UNINIT  # PX4: pre-flight checks failing (not armable)
+        return mavlink.MAV_STATE_STANDBY
 
     @property
     def mode_name(self) -> str:
@@ -92,12 +96,12 @@ class Vehicle:
     @property
     def landed_state(self) -> int:
         if self.landed:
-            return LANDED_ON_GROUND
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.LAND:
-            return LANDED_LANDING  # (PX4 reports IN_AIR during its RC-less Position descent)
+            return mavlink.MAV_LANDED_STATE_LANDING  # (PX4 reports IN_AIR during its RC-less Position descent)
         if self.armed and self.main == pm.Main.AUTO and self.sub == pm.AutoSub.TAKEOFF:
-            return LANDED_TAKEOFF
-        return LANDED_IN_AIR
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        return mavlink.MAV_LANDED_STATE_IN_AIR
 
     def setpoints_fresh(self, now_us: int) -> bool:
         """A setpoint younger than COM_OF_LOSS_T (PX4's offboard signal)."""
@@ -145,7 +149,7 @@ class Vehicle:
         return ACCEPTED
 
     def set_mode(self, now_us: int, base: float, main: float, sub: float) -> int:
-        if not int(base) & pm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED
         try:
             main_m = pm.Main(int(main))

@@ -9,7 +9,9 @@ from pymavlink import mavutil
 from companion.app.logs import PHASE_CODES, read_log
 from companion.app.plan import FlightPlan
 
-from companion.app.testing import CompanionProcess, PtyPair, SimProcess, companion_args, free_udp_port
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, PtyPair, companion_args
 from companion.base.config import InitialState, load, ScenarioConfig, WaypointsRef
 from companion.core.trajectories import make_trajectory
 from companion.experiments.flight import fly

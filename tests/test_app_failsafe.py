@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from companion.app.logs import read_log
-from companion.app.testing import (CompanionProcess, SimProcess, companion_args, free_udp_port, has_event,
-                                   read_events, wait_for)
-from sim_bridge.testing import Client
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args, has_event, read_events, wait_for
+from sim_bridge.peer import Client
 
 TIMEOUT = 90
 LAND_MODE = (4 << 16) | (6 << 24)

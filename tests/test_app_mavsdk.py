@@ -11,7 +11,9 @@ from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port, read_events, wait_for  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.process import SimProcess  # noqa: E402
+from tests.harness.processes import CompanionProcess, companion_args, read_events, wait_for  # noqa: E402
 
 
 def test_gcs_takeover_with_mavsdk(tmp_path):

@@ -4,7 +4,9 @@ for system_status STANDBY, then flies; when the streams do not come within ``rea
 it exits 11 naming the missing stream and what the autopilot reports."""
 import yaml
 
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port, read_events
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args, read_events
 from companion.base.config import CONFIG_DIR
 
 TIMEOUT = 120

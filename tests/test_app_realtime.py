@@ -7,7 +7,9 @@ and on a loaded 2-core machine the OS scheduler, not the companion, sets the mis
 2.1 % at load average 8 without it)."""
 import json
 
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args
 
 
 def test_realtime_100hz_60s_deadlines(tmp_path):

@@ -10,7 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.base.config import load
 from sim_bridge import control as ctl
 from sim_bridge.fuzz import ACTIONABLE, FuzzGenerator, run_sim_campaign
-from sim_bridge.link import Link
+from sim_bridge.link import VehicleLink
 from sim_bridge.settings import LinkConfig, SimBridgeConfig
 from sim_bridge.simulator import Simulator
 
@@ -80,7 +80,7 @@ class _Null:
 def test_20k_frames_in_process_change_nothing():
     """Through the simulator's own parser and handlers: no handler error, no state change."""
     settings = SimBridgeConfig(onboard=LinkConfig(url="udpout:127.0.0.1:9"), gcs=None)
-    link = Link("onboard", "fake", transport=_Null(), datagram=True)
+    link = VehicleLink("onboard", "fake", transport=_Null(), datagram=True)
     sim = Simulator(settings, load("vehicle", settings.vehicle), None, [link])
     g = FuzzGenerator(2024)
     for _, d in g.frames(20_000):

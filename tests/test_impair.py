@@ -11,7 +11,7 @@ import time
 import pytest
 
 from sim_bridge.impair import Impairment, ImpairProxy
-from sim_bridge.testing import free_udp_port
+from companion.base.net import free_udp_port
 
 PKT = struct.Struct("<Id")
 

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from companion.app.logs import PHASE_CODES, read_events, read_log
-from tests.px4sitl import REPO, PX4Sitl, firmware_or_skip
+from tests.harness.px4sitl import REPO, PX4Sitl, firmware_or_skip
 
 pytestmark = pytest.mark.px4
 
@@ -275,7 +275,7 @@ PASS6_MIXER = "".join(f"M: 1\nS: 0 {i}  20000  20000 -10000 -10000  10000\n" for
 
 @pytest.fixture(scope="module")
 def v113(tmp_path_factory):
-    from tests.px4sitl import PX4_ROOT
+    from tests.harness.px4sitl import PX4_ROOT
 
     fw = PX4_ROOT / "v1.13.3"
     firmware_or_skip(fw, "bin-nolockstep")

@@ -20,8 +20,8 @@ from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa:
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from companion.app.testing import CompanionProcess, read_events, wait_for  # noqa: E402
-from tests.px4sitl import px4_fixture  # noqa: E402
+from tests.harness.processes import CompanionProcess, read_events, wait_for  # noqa: E402
+from tests.harness.px4sitl import px4_fixture  # noqa: E402
 
 pytestmark = pytest.mark.px4
 

@@ -13,8 +13,8 @@ import sys
 
 import pytest
 
-from companion.app.testing import read_events
-from tests.px4sitl import REPO, px4_fixture
+from tests.harness.processes import read_events
+from tests.harness.px4sitl import REPO, px4_fixture
 
 pytestmark = pytest.mark.px4
 

@@ -16,7 +16,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from tests.px4sitl import REPO
+from tests.harness.px4sitl import REPO
 
 PORT_INSTANCE = 41  # TCP 4601
 

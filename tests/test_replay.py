@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from companion.app.logs import read_log
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port, read_events
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args, read_events
 from companion.sources import ulog as ul
 from sim_bridge.replay import ReplayPlant
 

@@ -126,7 +126,9 @@ def test_live_rotor_stopped_by_inject_failure_is_declared_and_landed(tmp_path, c
     after arming; the companion reports it lost (event and STATUSTEXT), flies the rest in its
     rotor-loss mode (the log's phase), lands and disarms."""
     from companion.app.logs import PHASE_CODES, read_log
-    from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port
+    from companion.base.net import free_udp_port
+    from sim_bridge.process import SimProcess
+    from tests.harness.processes import CompanionProcess, companion_args
 
     port, gcs = free_udp_port(), free_udp_port()
     out = tmp_path / "live"

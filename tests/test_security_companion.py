@@ -16,8 +16,10 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.base.config import load
 from companion.app.logs import read_log
-from companion.app.testing import CompanionProcess, SimProcess, companion_args, free_udp_port
-from sim_bridge.testing import Client
+from companion.base.net import free_udp_port
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args
+from sim_bridge.peer import Client
 
 KEY = bytes(range(1, 33))
 WRONG = bytes(range(101, 133))

@@ -8,7 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from sim_bridge.testing import HOVER_CONTROL, Client, SimThread, free_udp_port, lockstep_flight
+from companion.base.net import free_udp_port
+from sim_bridge.peer import Client
+from sim_bridge.pilot import HOVER_CONTROL
+from tests.harness.sim import SimThread, lockstep_flight
 
 KEY = bytes(range(1, 33))
 OTHER = bytes(range(101, 133))

@@ -3,7 +3,9 @@ import math
 
 import numpy as np
 
-from sim_bridge.testing import Client, SimThread, free_udp_port, lockstep_flight
+from companion.base.net import free_udp_port
+from sim_bridge.peer import Client
+from tests.harness.sim import SimThread, lockstep_flight
 
 
 def _run(tmp_path, tag, scenario="sim_faults.yaml", n=400):

@@ -13,8 +13,10 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, float_to_wire
-from sim_bridge.testing import (HOVER_CONTROL, Client, SimThread, free_tcp_port, free_udp_port,
-                                lockstep_flight)
+from companion.base.net import free_tcp_port, free_udp_port
+from sim_bridge.peer import Client
+from sim_bridge.pilot import HOVER_CONTROL
+from tests.harness.sim import SimThread, lockstep_flight
 
 LAND = (4 << 16) | (6 << 24)
 POSCTL = 3 << 16

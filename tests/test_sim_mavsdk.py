@@ -9,7 +9,9 @@ from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.offboard import ActuatorControl, ActuatorControlGroup, Offboard  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
-from sim_bridge.testing import HOVER_CONTROL, SimThread, free_udp_port  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.pilot import HOVER_CONTROL  # noqa: E402
+from tests.harness.sim import SimThread  # noqa: E402
 
 
 def _wait(pred, timeout, what):

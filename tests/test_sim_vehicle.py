@@ -3,6 +3,7 @@ import math
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 
 from companion.base.config import load
@@ -25,7 +26,7 @@ def test_custom_mode_encoding_matches_px4():
 def test_boot_state_is_hold_disarmed_standby():
     v = Vehicle()
     assert (v.main, v.sub, v.armed) == (pm.Main.AUTO, pm.AutoSub.LOITER, False)
-    assert v.system_status == pm.STANDBY and v.output() is Output.OFF
+    assert v.system_status == mavlink.MAV_STATE_STANDBY and v.output() is Output.OFF
 
 
 def test_offboard_entry_as_px4():
@@ -35,12 +36,12 @@ def test_offboard_entry_as_px4():
     v = Vehicle()
     assert v.set_mode(0, 1, 6, 0) == ACCEPTED and v.custom_mode == 393216
     v.update(10_000, on_ground=True)
-    assert v.system_status == pm.UNINIT and v.arm(10_000, True) == TEMPORARILY_REJECTED
+    assert v.system_status == mavlink.MAV_STATE_UNINIT and v.arm(10_000, True) == TEMPORARILY_REJECTED
     v.update(5 * S, on_ground=True)
     assert v.main == pm.Main.OFFBOARD  # disarmed: no offboard-loss failsafe
     v.on_setpoint(5 * S)
     v.update(5 * S, on_ground=True)
-    assert v.system_status == pm.STANDBY and v.arm(5 * S, True) == ACCEPTED
+    assert v.system_status == mavlink.MAV_STATE_STANDBY and v.arm(5 * S, True) == ACCEPTED
     assert v.set_mode(5 * S, 1, 4, 3) == ACCEPTED  # Hold, armed
     assert v.set_mode(int(5.9 * S), 1, 6, 0) == ACCEPTED  # 0.9 s old
     assert v.set_mode(int(5.9 * S), 1, 4, 3) == ACCEPTED
@@ -53,7 +54,7 @@ def test_arming_in_offboard_needs_setpoints_and_disarm_in_air_is_refused():
     assert v.set_mode(0, 1, 6, 0) == ACCEPTED
     assert v.arm(int(1.1 * S), True) == TEMPORARILY_REJECTED  # older than COM_OF_LOSS_T
     v.on_setpoint(S)
-    assert v.arm(S, True) == ACCEPTED and v.system_status == pm.ACTIVE
+    assert v.arm(S, True) == ACCEPTED and v.system_status == mavlink.MAV_STATE_ACTIVE
     v.update(S + 10_000, on_ground=False)
     assert v.arm(S + 10_000, False) == TEMPORARILY_REJECTED
     assert v.arm(S + 10_000, False, force=True) == ACCEPTED
@@ -86,7 +87,7 @@ def test_offboard_loss_applies_com_obl_rc_act(act, mode, armed):
     v.update(int(1.01 * S), on_ground=False)
     assert (v.mode_name, v.armed) == (mode, armed)
     if armed:
-        assert v.system_status == pm.CRITICAL
+        assert v.system_status == mavlink.MAV_STATE_CRITICAL
 
 
 def test_failsafe_land_disarms_after_com_disarm_land():
@@ -96,7 +97,7 @@ def test_failsafe_land_disarms_after_com_disarm_land():
     v.update(3 * S, on_ground=True)
     assert v.armed
     v.update(int(5.01 * S), on_ground=True)
-    assert not v.armed and v.system_status == pm.STANDBY
+    assert not v.armed and v.system_status == mavlink.MAV_STATE_STANDBY
 
 
 def test_preflight_disarm_when_never_taken_off():

@@ -27,25 +27,10 @@ from numba import njit
 
 from companion.base.config import VehicleConfig
 
-NX = 12
-NY = 9
-# Rows of C (paper eq. 3): angles and angle rates, then x, y, z.
-#: Named state indices (the layout above): ``x[PZ]`` is the altitude, ``x[POS_IDX]`` the position.
-PHI, PHID, THETA, THETAD, PSI, PSID, PX, VX, PY, VY, PZ, VZ = range(NX)
-ATT_IDX = np.array([PHI, THETA, PSI], dtype=np.int64)      # roll, pitch, yaw [rad]
-RATE_IDX = np.array([PHID, THETAD, PSID], dtype=np.int64)  # their rates [rad/s]
-POS_IDX = np.array([PX, PY, PZ], dtype=np.int64)           # position [m], z up
-VEL_IDX = np.array([VX, VY, VZ], dtype=np.int64)           # velocity [m/s]
-#: The measured states, in the order of the measurement vector y (paper: attitude, rates, position).
-MEAS_IDX = np.array([PHI, PHID, THETA, THETAD, PSI, PSID, PX, PY, PZ], dtype=np.int64)
-#: Rows of y: attitude, rates and position (y[Y_POS] is the measured position).
-Y_ATT = np.array([0, 2, 4], dtype=np.int64)
-Y_RATE = np.array([1, 3, 5], dtype=np.int64)
-Y_POS = np.array([6, 7, 8], dtype=np.int64)
-# gamma = H X (paper eq. 6): psi, x, y, z.
-TRACK_IDX = np.array([PSI, PX, PY, PZ], dtype=np.int64)
-STATE_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "xd", "y", "yd", "z", "zd")
-MEAS_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
+# The state and measurement layout (paper eq. 1 and 3), shared with sim-bridge through the base.
+from companion.base.layout import (ATT_IDX, MEAS_IDX, MEAS_NAMES, NX, NY, PHI, PHID, POS_IDX, PSI,  # noqa: F401
+                                   PSID, PX, PY, PZ, RATE_IDX, STATE_NAMES, THETA, THETAD, TRACK_IDX, VEL_IDX,
+                                   VX, VY, VZ, Y_ATT, Y_POS, Y_RATE)
 
 
 def measurement_matrix() -> np.ndarray:

@@ -32,12 +32,12 @@ import numpy as np
 
 from companion.base.config import load, PlantConfig
 from sim_bridge.plant.config import PlantSetup
-from sim_bridge.plant.faults import NY, FaultSchedule, SensorFaults
+from companion.base.layout import MEAS_IDX, NX, NY, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ
+from sim_bridge.plant.faults import FaultSchedule, SensorFaults
 
 __all__ = ["FaultSchedule", "Plant", "SensorFaults", "core_from_ned"]
 from sim_bridge.plant.multirotor import RotorPlant
 
-NX = 12
 _COS_MIN = 1e-6
 
 
@@ -67,8 +67,11 @@ def core_from_ned(roll, pitch, yaw, rates_frd, pos_ned, vel_ned, psi_ref=None) -
     psi = -yaw if psi_ref is None else psi_ref + _wrap(-yaw - psi_ref)
     p, q, r = rates_frd[0], -rates_frd[1], -rates_frd[2]
     phid, thetad, psid = body_to_euler_rates(phi, theta, p, q, r)
-    return np.array([phi, phid, theta, thetad, psi, psid, pos_ned[0], vel_ned[0], -pos_ned[1], -vel_ned[1],
-                     -pos_ned[2], -vel_ned[2]])
+    x = np.empty(NX)
+    x[PHI], x[PHID], x[THETA], x[THETAD], x[PSI], x[PSID] = phi, phid, theta, thetad, psi, psid
+    x[PX], x[PY], x[PZ] = pos_ned[0], -pos_ned[1], -pos_ned[2]
+    x[VX], x[VY], x[VZ] = vel_ned[0], -vel_ned[1], -vel_ned[2]
+    return x
 
 
 class Plant:
@@ -99,10 +102,10 @@ class Plant:
         x = np.zeros(NX) if x0 is None else np.array(x0, dtype=float)
         if x.shape != (NX,) or not np.all(np.isfinite(x)):
             raise ValueError(f"initial state must be 12 finite numbers, got {x0!r}")
-        phi, theta, psi = x[0], x[2], x[4]
-        p, q, r = euler_to_body_rates(phi, theta, x[1], x[3], x[5])
-        airborne = x[10] > 0.0
-        self.plant.set_state(position_ned=(x[6], -x[8], -x[10]), velocity_ned=(x[7], -x[9], -x[11]),
+        phi, theta, psi = x[PHI], x[THETA], x[PSI]
+        p, q, r = euler_to_body_rates(phi, theta, x[PHID], x[THETAD], x[PSID])
+        airborne = x[PZ] > 0.0
+        self.plant.set_state(position_ned=(x[PX], -x[PY], -x[PZ]), velocity_ned=(x[VX], -x[VY], -x[VZ]),
                              euler=(phi, -theta, -psi), rates_frd=(p, -q, -r),
                              rotor_speeds=None if airborne else np.zeros(self.n))
         self.t = 0.0
@@ -156,7 +159,7 @@ class Plant:
         pl = self.plant
         roll, pitch, yaw = pl.euler
         self.state[:] = core_from_ned(roll, pitch, yaw, pl.s[10:13], pl.s[0:3], pl.s[3:6], self._psi)
-        self._psi = self.state[4]
+        self._psi = self.state[PSI]
 
     def step(self, u_cmd: np.ndarray, dt: float) -> np.ndarray:
         """Hold the motor thrust commands [N] for dt seconds (clipped to the controller's range)."""
@@ -175,8 +178,8 @@ class Plant:
         faults; which channels a fault touched is left in :attr:`last_anomaly_mask`."""
         s = self.plant.sensors.read(self.plant.t)
         roll, pitch, yaw = s[0], s[1], s[2]
-        x = core_from_ned(roll, pitch, yaw, s[3:6], s[9:12], s[12:15], self.state[4])
-        y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+        x = core_from_ned(roll, pitch, yaw, s[3:6], s[9:12], s[12:15], self.state[PSI])
+        y = x[MEAS_IDX]
         if np.any(self.noise_std > 0):
             y = y + self.noise_std * self.rng.standard_normal(NY)
         y, self.last_anomaly_mask = self.sensor_faults.apply(y, self.t, self.k)

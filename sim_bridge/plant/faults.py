@@ -2,14 +2,14 @@
 rotor-level plant behind ``sim_bridge.plant.adapter``).
 
 Nothing here imports ``companion.core``: the rotor-level plant stays independent of what the
-controller believes. The measurement layout is the paper's 9 outputs (eq. 3).
+controller believes. The measurement layout is the paper's 9 outputs (eq. 3), from
+:mod:`companion.base.layout`.
 """
 from __future__ import annotations
 
 import numpy as np
 
-NY = 9
-MEAS_NAMES = ("phi", "phid", "theta", "thetad", "psi", "psid", "x", "y", "z")
+from companion.base.layout import MEAS_NAMES, NY
 
 
 class FaultSchedule:

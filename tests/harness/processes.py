@@ -1,4 +1,4 @@
-"""Process helpers for the live-companion tests, the demo and the loop benchmark.
+"""Test harness: the live companion as a child process, its event log, a serial bench on ptys.
 
 Every wait is bounded; every child is killed on exit (``with`` blocks), whatever happened.
 """
@@ -8,68 +8,13 @@ import csv
 import os
 import pty
 import select
-import signal
-import socket
 import subprocess
-import sys
 import threading
 import time
 import tty
 from pathlib import Path
 
-PY = sys.executable
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def stop_process(p: subprocess.Popen, grace: float = 3.0) -> None:
-    """Terminate a child (SIGCONT first: a stopped child cannot act on SIGTERM), then kill it."""
-    if p.poll() is not None:
-        return
-    try:
-        p.send_signal(signal.SIGCONT)  # a stopped child cannot act on SIGTERM
-        p.terminate()
-        p.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(timeout=grace)
-    except ProcessLookupError:
-        pass
-
-
-class SimProcess:
-    """``sim-bridge`` as a child process: ``with SimProcess(link, ...) as sim: sim.proc``."""
-
-    def __init__(self, link: str, scenario: str | None = None, clock: str = "lockstep", gcs_port: int | None = None,
-                 ground_truth=None, log_path=None, extra=(), bind: int = 0):
-        self.args = [PY, "-m", "sim_bridge", "--link", link, "--clock", clock]
-        if link.startswith("udpout:"):
-            self.args += ["--bind", str(bind)]
-        if gcs_port is None:
-            self.args += ["--no-gcs"]
-        else:
-            self.args += ["--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0"]
-        if scenario:
-            self.args += ["--scenario", scenario]
-        if ground_truth:
-            self.args += ["--ground-truth", str(ground_truth)]
-        self.args += list(extra)
-        self.log_path = log_path
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> "SimProcess":
-        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None:
-            stop_process(self.proc)
+from sim_bridge.process import PY, stop_process
 
 
 def companion_args(connect: str, scenario: str, out, *extra) -> list[str]:

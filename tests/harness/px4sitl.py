@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PX4_ROOT = REPO.parent / "shared" / "px4"
 FIRMWARE = PX4_ROOT / "v1.15.4"
 
