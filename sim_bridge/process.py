@@ -27,7 +27,32 @@ def stop_process(p: subprocess.Popen, grace: float = 3.0) -> None:
         pass
 
 
-class SimProcess:
+class ChildProcess:
+    """A child process in its own session, its output to ``log_path`` (or nowhere), stopped on leaving
+    the ``with`` block whatever happened: ``with ChildProcess(args) as c: c.proc``."""
+
+    def __init__(self, args: list[str], log_path=None):
+        self.args, self.log_path = list(args), log_path
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self):
+        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        finally:
+            if out is not subprocess.DEVNULL:
+                out.close()  # the child holds its own copy
+        return self
+
+    def wait(self, timeout: float) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            stop_process(self.proc)
+
+
+class SimProcess(ChildProcess):
     """``sim-bridge`` as a child process: ``with SimProcess(link, ...) as sim: sim.proc``."""
 
     def __init__(self, link: str, scenario: str | None = None, clock: str = "lockstep", gcs_port: int | None = None,
@@ -44,15 +69,4 @@ class SimProcess:
         if ground_truth:
             self.args += ["--ground-truth", str(ground_truth)]
         self.args += list(extra)
-        self.log_path = log_path
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> "SimProcess":
-        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None:
-            stop_process(self.proc)
+        super().__init__(self.args, log_path)

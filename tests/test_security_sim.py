@@ -31,7 +31,7 @@ def _sim_port(st) -> int:
     return st.sim.links[0].conn.port.getsockname()[1]
 
 
-def _wait(cond, timeout=2.0):
+def _wait(cond, timeout=30.0):  # generous: ends as soon as cond holds
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         if cond():
@@ -59,7 +59,7 @@ def test_rogue_cannot_arm_change_mode_or_move_a_motor_when_signed(key_file):
     sec = {"signing_key_file": str(key_file)}
     try:
         with SimThread(f"udpout:127.0.0.1:{port}", security=sec) as st:
-            assert comp.recv("HEARTBEAT", 3.0) is not None
+            assert comp.recv("HEARTBEAT", 20.0) is not None
             rogue = Client(f"udpout:127.0.0.1:{_sim_port(st)}")
             # disarmed on the ground: nothing the rogue sends takes
             _rogue_attempts(rogue)
@@ -90,7 +90,7 @@ def test_unsigned_heartbeat_accepted_wrong_key_rejected(key_file):
     comp = Client(f"udpin:127.0.0.1:{port}", signing_key=KEY)
     try:
         with SimThread(f"udpout:127.0.0.1:{port}", security={"signing_key_file": str(key_file)}) as st:
-            hb = comp.recv("HEARTBEAT", 3.0)
+            hb = comp.recv("HEARTBEAT", 20.0)
             assert hb is not None and hb.get_signed()
             port_sim = _sim_port(st)
             plain = Client(f"udpout:127.0.0.1:{port_sim}", sysid=254, compid=1)
@@ -146,7 +146,7 @@ def test_allowlist_drops_other_senders():
     comp = Client(f"udpin:127.0.0.1:{port}")
     try:
         with SimThread(f"udpout:127.0.0.1:{port}", security={"allow": ["255:190"]}) as st:
-            assert comp.recv("HEARTBEAT", 3.0) is not None
+            assert comp.recv("HEARTBEAT", 20.0) is not None
             other = Client(f"udpout:127.0.0.1:{_sim_port(st)}", sysid=42, compid=1)
             other.command(MODE, 1, 4, 6, timeout=0.05)
             other.actuators([0.5] * 6)

@@ -5,7 +5,6 @@ import os
 import struct
 import subprocess
 import sys
-import time
 import tty
 
 import pytest
@@ -16,7 +15,10 @@ from sim_bridge.params import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, float
 from companion.base.net import free_tcp_port, free_udp_port
 from sim_bridge.peer import Client
 from sim_bridge.pilot import HOVER_CONTROL
+from tests.harness.processes import wait_for
 from tests.harness.sim import SimThread, lockstep_flight
+
+WAIT_S = 30.0  # generous: the machine may be loaded; every wait ends as soon as its condition holds
 
 LAND = (4 << 16) | (6 << 24)
 POSCTL = 3 << 16
@@ -29,7 +31,7 @@ def udp_sim(request):
     port = free_udp_port()
     cl = Client(f"udpin:127.0.0.1:{port}")
     with SimThread(f"udpout:127.0.0.1:{port}", **kw) as st:
-        assert cl.recv("HEARTBEAT", 3.0) is not None
+        assert cl.recv("HEARTBEAT", WAIT_S) is not None
         yield st, cl
     cl.close()
 
@@ -37,11 +39,20 @@ def udp_sim(request):
 def test_heartbeat_fields_and_rate(udp_sim):
     st, cl = udp_sim
     cl.drain()
-    h1 = cl.recv("HEARTBEAT", 2.0)
-    t1 = time.monotonic()
-    h2 = cl.recv("HEARTBEAT", 2.0)
-    dt = time.monotonic() - t1
-    assert 0.8 < dt < 1.2
+    # the rate on the vehicle's own clock: each heartbeat goes out in the same emit as a TIMESYNC
+    # (10 Hz, ts1 = boot time in ns), so two heartbeats 1 s apart are 1e9 ns apart there
+    heartbeats, boot_ns, after_hb = [], [], False
+    while len(boot_ns) < 2:
+        m = cl.recv({"HEARTBEAT", "TIMESYNC"}, WAIT_S)
+        assert m is not None, "no HEARTBEAT/TIMESYNC"
+        if m.get_type() == "HEARTBEAT":
+            heartbeats.append(m)
+            after_hb = True
+        elif after_hb and m.tc1 == 0:
+            boot_ns.append(m.ts1)
+            after_hb = False
+    assert boot_ns[1] - boot_ns[0] == 1_000_000_000, boot_ns
+    h1, h2 = heartbeats[:2]
     for h in (h1, h2):
         assert (h.type, h.autopilot) == (13, 12)
         assert h.get_srcSystem() == 1 and h.get_srcComponent() == 1
@@ -67,7 +78,7 @@ def test_ack_results_and_modes(udp_sim):
     # commands for another system or component are ignored, as PX4 does
     assert cl.command(400, 1, target=(2, 1), timeout=0.4) is None
     assert cl.command(400, 1, target=(1, 100), timeout=0.4) is None
-    assert st.sim.counters["other_target"] == 2 and not st.sim.vehicle.armed
+    assert wait_for(lambda: st.sim.counters["other_target"] == 2, WAIT_S) and not st.sim.vehicle.armed
 
 
 def test_offboard_disarmed_without_a_setpoint_stream_is_not_armable(udp_sim):
@@ -191,7 +202,8 @@ def test_bad_input_is_counted_and_ignored(udp_sim):
     cl.rates(float("nan"), 0, 0, 0.5)
     cl.rates(0, 0, 0, 7.0)
     cl.actuators([0.5] * 6, group=7)
-    time.sleep(0.2)
+    # the last of them (the group-7 setpoint) handled: the simulator reads its link in order
+    assert wait_for(lambda: st.sim.counters["rejected_setpoints"] == 6, WAIT_S), st.sim.stats()
     c = st.sim.stats()
     assert c["onboard.bad_frames"] + c["onboard.truncated_frames"] >= 3
     assert c["onboard.unknown_messages"] == 1
@@ -199,7 +211,7 @@ def test_bad_input_is_counted_and_ignored(udp_sim):
     assert st.sim.setpoint is None and all(map(math.isfinite, st.sim.plant.state))
     # still alive and answering
     assert cl.command(400, 1).result == 0
-    assert cl.recv("HEARTBEAT", 2.0) is not None
+    assert cl.recv("HEARTBEAT", WAIT_S) is not None
 
 
 def test_gcs_and_companion_at_once():
@@ -207,7 +219,7 @@ def test_gcs_and_companion_at_once():
     comp, gcs = Client(f"udpin:127.0.0.1:{p1}"), Client(f"udpin:127.0.0.1:{p2}", sysid=254, compid=191)
     try:
         with SimThread(f"udpout:127.0.0.1:{p1}", extra_urls=[f"udpout:127.0.0.1:{p2}"]) as st:
-            assert comp.recv("HEARTBEAT", 3.0) and gcs.recv("HEARTBEAT", 3.0)
+            assert comp.recv("HEARTBEAT", WAIT_S) and gcs.recv("HEARTBEAT", WAIT_S)
             gcs.heartbeat()
             comp.heartbeat()
             for _ in range(5):
@@ -252,7 +264,7 @@ def test_tcp_link():
         cl = Client(f"tcp:127.0.0.1:{port}")
         try:
             cl.heartbeat()
-            assert cl.recv("HEARTBEAT", 3.0) is not None
+            assert cl.recv("HEARTBEAT", WAIT_S) is not None
             assert cl.command(400, 1).result == 0
         finally:
             cl.close()

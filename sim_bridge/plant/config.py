@@ -98,7 +98,9 @@ class BodyDrag(Frozen):
     quadratic_n_per_mps2: NonNegVec3 = [0.0, 0.0, 0.0]
 
 
-class Inertia(Frozen):
+class InertiaTensor(Frozen):
+    """The full inertia tensor about the centre of mass, FRD body axes (products of inertia allowed)."""
+
     jxx_kgm2: PosFloat
     jyy_kgm2: PosFloat
     jzz_kgm2: PosFloat
@@ -112,7 +114,7 @@ class Inertia(Frozen):
                          [self.jxz_kgm2, self.jyz_kgm2, self.jzz_kgm2]])
 
     @model_validator(mode="after")
-    def _physical(self) -> "Inertia":
+    def _physical(self) -> "InertiaTensor":
         ev = np.linalg.eigvalsh(self.matrix())
         if ev[0] <= 0:
             raise ValueError(f"the inertia matrix must be positive definite (eigenvalues {ev.round(6).tolist()})")
@@ -163,7 +165,7 @@ class VehicleTruth(Frozen):
     mass_kg: PosFloat
     gravity_mps2: PosFloat = 9.81
     arm_length_m: PosFloat
-    inertia: Inertia
+    inertia: InertiaTensor
     rotor: RotorModel
     esc: EscMap = EscMap()
     rotors: list[RotorPlacement] = Field(min_length=1, max_length=16)

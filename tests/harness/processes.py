@@ -8,36 +8,20 @@ import csv
 import os
 import pty
 import select
-import subprocess
 import threading
 import time
 import tty
 from pathlib import Path
 
-from sim_bridge.process import PY, stop_process
+from sim_bridge.process import PY, ChildProcess
 
 
 def companion_args(connect: str, scenario: str, out, *extra) -> list[str]:
     return [PY, "-m", "companion", "run", "--connect", connect, "--scenario", scenario, "--out", str(out), *extra]
 
 
-class CompanionProcess:
-    def __init__(self, args: list[str], log_path=None):
-        self.args, self.log_path = args, log_path
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> "CompanionProcess":
-        out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
-        self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        return self
-
-    def wait(self, timeout: float) -> int:
-        return self.proc.wait(timeout=timeout)
-
-    def __exit__(self, *exc) -> None:
-        if self.proc is not None:
-            stop_process(self.proc)
+class CompanionProcess(ChildProcess):
+    """``companion run ...`` (see :func:`companion_args`) as a child process."""
 
 
 def wait_for(pred, timeout: float, step: float = 0.05) -> bool:
