@@ -15,6 +15,10 @@ from sim_bridge.peer import Client
 
 
 HOVER_CONTROL = 1.5 * 9.81 / 6 / 8.0  # default vehicle, linear 0..8 N curve
+# SET_ATTITUDE_TARGET type_mask: attitude and thrust used, body rates ignored
+RATES_IGNORED = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
 
 
 class HoverPilot:
@@ -113,10 +117,7 @@ class HoverPilot:
                 thrust = HOVER_CONTROL * 1.0 + 0.08 * (self.alt_ref - self.alt) - 0.12 * self.vup
                 thrust = min(0.6, max(0.1, thrust))
                 # level attitude, yaw 0, body rates ignored
-                rates_ignored = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-                                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                                 | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
-                cl.send(cl.mav.set_attitude_target_encode(0, 1, 1, rates_ignored, [1, 0, 0, 0], 0, 0, 0, thrust))
+                cl.send(cl.mav.set_attitude_target_encode(0, 1, 1, RATES_IGNORED, [1, 0, 0, 0], 0, 0, 0, thrust))
                 self.setpoints_sent += 1
             if now >= next_cmd and self.setpoints_sent >= 10:
                 next_cmd = now + 0.5
