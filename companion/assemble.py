@@ -4,7 +4,8 @@ in-process experiments choose an estimator and an anomaly detector, so both fly 
 - :func:`estimator_config`: ``configs/estimator.yaml`` for a kind, made offset-free on a
   rotor-level plant (:func:`offset_free`);
 - :func:`estimator_for`: that config and the estimator it builds;
-- :func:`detector_for`: the screening detector (``none``, or the shipped trained ``esn`` / ``lpf``).
+- :func:`detector_for`: the screening detector (``none``, or the shipped trained ``esn`` / ``lpf``,
+  read by :mod:`companion.detector_files`).
 """
 from __future__ import annotations
 
@@ -51,6 +52,6 @@ def detector_for(kind: str):
         from companion.core.pipeline import PassThrough
 
         return PassThrough()
-    from companion.core import anomaly
+    from companion.detector_files import default_detector_path, open_detector
 
-    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
+    return open_detector(kind, path=default_detector_path(kind))

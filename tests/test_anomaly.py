@@ -8,9 +8,11 @@ import pytest
 
 from companion.base.config import ConfigError, load, validate
 from companion.core import anomaly as an
+from companion.core.anomaly import kernels as kn
 from companion.core.anomaly import (GROUPS, NORM, AnomalyConfig, AnomalyFileError, Detector, EsnPredictor,
                                     MovingAveragePredictor, make_reservoirs, mcc, nrmse, spectral_radius)
 from companion.core.model import MEAS_NAMES
+from companion.detector_files import load_detector, open_detector, save_detector
 
 DT = 0.01
 
@@ -93,8 +95,8 @@ def test_echo_state_property():
     b = -a
     d0 = np.linalg.norm(a - b)
     for k in range(30000):
-        an._reservoir_update(a, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u[k])
-        an._reservoir_update(b, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u[k])
+        kn._reservoir_update(a, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u[k])
+        kn._reservoir_update(b, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u[k])
         if k == 999:
             d1000 = np.linalg.norm(a - b)
     d = np.linalg.norm(a - b)
@@ -106,10 +108,10 @@ def test_settle_is_the_fixed_point():
     Win, Wres = make_reservoirs(cfg)
     u = np.array([0.05, -0.02, 0.03])
     A = np.zeros(50)
-    an._settle(A, Win[0], Wres[0], cfg.reservoir_bias, u)
+    kn._settle(A, Win[0], Wres[0], cfg.reservoir_bias, u)
     np.testing.assert_allclose(A, np.tanh(Win[0] @ u + Wres[0] @ A + cfg.reservoir_bias), atol=1e-13)
     B = A.copy()
-    an._reservoir_update(B, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u)
+    kn._reservoir_update(B, Win[0], Wres[0], cfg.reservoir_bias, cfg.leak_rate, u)
     np.testing.assert_allclose(B, A, atol=1e-13)
 
 
@@ -123,7 +125,7 @@ def test_rls_learns_a_linear_map(lam):
     W = np.zeros((o, n))
     for _ in range(400):
         f = rng.normal(size=n)
-        an._rls_update(P, W, f, W_true @ f, lam)
+        kn._rls_update(P, W, f, W_true @ f, lam)
     np.testing.assert_allclose(W, W_true, atol=1e-6)
     np.testing.assert_allclose(P, P.T, rtol=0, atol=0)
 
@@ -138,7 +140,7 @@ def test_rls_matches_batch_least_squares_with_noise():
     P = np.eye(n) / 1e-3
     W = np.zeros((1, n))
     for k in range(300):
-        an._rls_update(P, W, X[k], t[k:k + 1], 1.0)
+        kn._rls_update(P, W, X[k], t[k:k + 1], 1.0)
     ridge = np.linalg.solve(X.T @ X + 1e-3 * np.eye(n), X.T @ t)
     np.testing.assert_allclose(W[0], ridge, atol=1e-8)
 
@@ -311,8 +313,8 @@ def test_mcc_and_nrmse_known_values():
 def test_save_load_round_trip(tmp_path, trained, Y):
     import copy
     det = copy.deepcopy(trained["esn"])
-    path = det.save(tmp_path / "esn.npz")
-    back = Detector.load(path)
+    path = save_detector(det, tmp_path / "esn.npz")
+    back = load_detector(path)
     assert back.cfg == det.cfg
     for k in ("Win", "Wres", "Wout", "P"):
         np.testing.assert_array_equal(getattr(back.predictor, k), getattr(det.predictor, k))
@@ -323,49 +325,73 @@ def test_save_load_round_trip(tmp_path, trained, Y):
     np.testing.assert_array_equal(f1, f2)
     np.testing.assert_array_equal(p1, p2)
     # lpf and a frozen-adaptation override
-    lp = trained["lpf"].save(tmp_path / "lpf.npz")
-    assert Detector.load(lp).predictor.kind == "lpf"
-    frozen = Detector.load(path, det.cfg.model_copy(update={"adapt": False, "k_sigma": 6.0}))
-    assert frozen.cfg.adapt is False and frozen._iprm[2] == 0
+    lp = save_detector(trained["lpf"], tmp_path / "lpf.npz")
+    assert load_detector(lp).predictor.kind == "lpf"
+    frozen = load_detector(path, det.cfg.model_copy(update={"adapt": False, "k_sigma": 6.0}))
+    assert frozen.cfg.adapt is False and frozen._iprm[kn.I_ADAPT] == 0
+
+
+def test_arrays_round_trip_without_a_file(trained, Y):
+    """The core's stored form is plain arrays; the file module only wraps them."""
+    det = trained["esn"]
+    back = Detector.from_arrays(det.to_arrays())
+    Yt, _ = spiky(Y[3000:3400], channel=0)
+    np.testing.assert_array_equal(back.run(Yt)[0], Detector.from_arrays(det.to_arrays()).run(Yt)[0])
+    arrays = {k: v for k, v in det.to_arrays().items() if k != "Win"}
+    with pytest.raises(AnomalyFileError, match="my source: missing array 'Win'"):
+        Detector.from_arrays(arrays, source="my source")
+
+
+def test_parameter_slots_follow_the_config():
+    cfg = AnomalyConfig(k_sigma=4.0, spread_rate=0.02, spread_floor=3e-5, rls_forgetting=0.99,
+                        warmup_samples=7, max_consecutive=3, adapt=False, readout_input=True,
+                        resync_samples=11, washout_samples=13)
+    prm, iprm = kn.pack_params(cfg)
+    assert prm.shape == (kn.N_PRM,) and iprm.shape == (kn.N_IPRM,) and iprm.dtype == np.int64
+    assert [prm[kn.P_K_SIGMA], prm[kn.P_SPREAD_RATE], prm[kn.P_SPREAD_FLOOR], prm[kn.P_RLS_FORGETTING]] == \
+        [4.0, 0.02, 3e-5, 0.99]
+    assert [iprm[kn.I_WARMUP], iprm[kn.I_MAX_CONSECUTIVE], iprm[kn.I_ADAPT], iprm[kn.I_USE_INPUT],
+            iprm[kn.I_RESYNC], iprm[kn.I_WASHOUT]] == [7, 3, 0, 1, 11, 13]
 
 
 def test_load_errors_are_clear(tmp_path, trained):
     det = trained["esn"]
-    path = det.save(tmp_path / "esn.npz")
+    path = save_detector(det, tmp_path / "esn.npz")
     with pytest.raises(AnomalyFileError, match="cannot read"):
-        Detector.load(tmp_path / "missing.npz")
+        load_detector(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(AnomalyFileError, match="junk.npz"):
-        Detector.load(tmp_path / "junk.npz")
+        load_detector(tmp_path / "junk.npz")
     z = dict(np.load(path))
     np.savez(tmp_path / "v99.npz", **{**z, "format_version": np.array(99)})
     with pytest.raises(AnomalyFileError, match="format version 99, this code reads version 1"):
-        Detector.load(tmp_path / "v99.npz")
+        load_detector(tmp_path / "v99.npz")
     np.savez(tmp_path / "shape.npz", **{**z, "Wout": np.zeros((3, 3, 7))})
     with pytest.raises(AnomalyFileError, match=r"'Wout' has shape \(3, 3, 7\), expected \(3, 3, 51\)"):
-        Detector.load(tmp_path / "shape.npz")
+        load_detector(tmp_path / "shape.npz")
     np.savez(tmp_path / "noP.npz", **{k: v for k, v in z.items() if k != "P"})
     with pytest.raises(AnomalyFileError, match="missing array 'P'"):
-        Detector.load(tmp_path / "noP.npz")
+        load_detector(tmp_path / "noP.npz")
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     with pytest.raises(AnomalyFileError, match="not an anomaly-detector file"):
-        Detector.load(tmp_path / "other.npz")
+        load_detector(tmp_path / "other.npz")
     with pytest.raises(AnomalyFileError, match="n_reservoir=50.*asks for 40"):
-        Detector.load(path, AnomalyConfig(n_reservoir=40))
+        load_detector(path, AnomalyConfig(n_reservoir=40))
     with pytest.raises(AnomalyFileError, match="leak_rate=0.1.*asks for 0.2"):
-        Detector.load(path, AnomalyConfig(leak_rate=0.2))
+        load_detector(path, AnomalyConfig(leak_rate=0.2))
     with pytest.raises(AnomalyFileError, match="method='esn'.*asks for 'lpf'"):
-        Detector.load(path, AnomalyConfig(method="lpf"))
+        load_detector(path, AnomalyConfig(method="lpf"))
 
 
 # --------------------------------------------------------------------------- pipeline hooks
 def test_make_detector_and_screen(tmp_path, trained, Y):
-    det = an.make_detector("lpf")
+    det = open_detector("lpf")
     assert det.cfg.method == "lpf" and det.cfg.k_sigma == load("anomaly").k_sigma
-    with pytest.raises(ValueError, match="esn, lpf or none"):
-        an.make_detector("kalman")
-    p = trained["esn"].save(tmp_path / "esn.npz")
-    d = an.make_detector("esn", path=p, r_nominal=np.full(9, 1e-3))
+    for make in (open_detector, an.make_detector):
+        with pytest.raises(ValueError, match="esn, lpf or none"):
+            make("kalman")
+    p = save_detector(trained["esn"], tmp_path / "esn.npz")
+    d = open_detector("esn", path=p, r_nominal=np.full(9, 1e-3))
     flags, r = d.screen(Y[3000], None)
     assert flags.dtype == bool and r.tolist() == [1e-3] * 9
     f2, r2 = d.screen(Y[3001], None)
@@ -375,7 +401,7 @@ def test_make_detector_and_screen(tmp_path, trained, Y):
 def test_untrained_esn_learns_during_warmup(Y):
     """Without training data the ESN RLS-trains online after the washout; after the warm-up it
     screens without false alarms and finds spikes."""
-    det = an.make_detector("esn", path=False)
+    det = an.make_detector("esn", load("anomaly"))
     assert det.predictor.n_trained == 0
     Yt, truth = spiky(Y[:3000], period=50, start=1000, channel=7)
     flags, _ = det.run(Yt)

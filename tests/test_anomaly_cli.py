@@ -11,6 +11,7 @@ from companion import cli
 from companion.assemble import detector_for
 from companion.base.config import load
 from companion.core import anomaly as an
+from companion.detector_files import default_detector_path, load_detector, open_detector
 from companion.experiments import anomaly_exp as ex
 
 
@@ -76,24 +77,24 @@ def test_sensor_faults_through_the_runner(tmp_path):
 
 
 def test_make_detector_loads_the_shipped_file():
-    path = an.default_detector_path("esn")
+    path = default_detector_path("esn")
     assert path.exists() and path.stat().st_size < 200_000
-    ref = an.Detector.load(path)
+    ref = load_detector(path)
     assert ref.predictor.n_trained > 10_000 and np.all(ref.spread0 > 0)
-    for det in (an.make_detector("esn"), detector_for("esn")):
+    for det in (open_detector("esn"), detector_for("esn")):
         np.testing.assert_array_equal(det.predictor.Wout, ref.predictor.Wout)
         np.testing.assert_array_equal(det.spread0, ref.spread0)
         assert det.cfg == load("anomaly")  # the file's network, today's detection settings
     lpf = detector_for("lpf")
     assert lpf.cfg.method == "lpf" and np.all(lpf.spread0 > 0)
-    assert an.make_detector("esn", path=False).predictor.n_trained == 0  # explicitly untrained
+    assert open_detector("esn", path=False).predictor.n_trained == 0  # explicitly untrained
 
 
 def test_train_detector_cli(tmp_path):
     out = tmp_path / "det.npz"
     assert _run(["experiment", "train-detector", "--out", str(out), "--duration-scale", "0.05",
                  "--workers", "1", "--no-progress"]) == 0
-    det = an.make_detector("esn", path=out)
+    det = open_detector("esn", path=out)
     assert det.predictor.n_trained > 0 and np.all(det.spread0 > 0)
     with pytest.raises(an.AnomalyFileError, match="method='esn'"):
-        an.make_detector("lpf", path=out)
+        open_detector("lpf", path=out)

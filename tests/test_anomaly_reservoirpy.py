@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.core import anomaly as an
+from companion.core.anomaly import kernels as kn
 from companion.core.anomaly import AnomalyConfig, make_reservoirs, normalise, nrmse
 from tests.test_anomaly import flight
 
@@ -41,7 +41,7 @@ def our_states(Win, Wres, U):
     A = np.zeros(Win.shape[0])
     S = np.empty((len(U), Win.shape[0]))
     for k in range(len(U)):
-        an._reservoir_update(A, Win, Wres, CFG.reservoir_bias, CFG.leak_rate, U[k])
+        kn._reservoir_update(A, Win, Wres, CFG.reservoir_bias, CFG.leak_rate, U[k])
         S[k] = A
     return S
 
@@ -50,7 +50,7 @@ def our_rls(X, U):
     P = np.eye(X.shape[1]) / CFG.rls_alpha
     W = np.zeros((3, X.shape[1]))
     for k in range(TRAIN.start, TRAIN.stop):
-        an._rls_update(P, W, X[k], U[k + 1].copy(), CFG.rls_forgetting)
+        kn._rls_update(P, W, X[k], U[k + 1].copy(), CFG.rls_forgetting)
     return W
 
 

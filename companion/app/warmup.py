@@ -61,14 +61,15 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     own; returns the seconds it took (compilation or cache loading)."""
     from companion.core.estimation import make_estimator
     from companion.core.nmpc import NMPC
-    from companion.core.pipeline import FTCPipeline, PassThrough
+    from companion.assemble import detector_for
+    from companion.core.pipeline import FTCPipeline
     from companion.core.trajectories import make_trajectory
     from companion.base.config import HoverRef
 
     t0 = time.perf_counter()
     cfg = load("estimator", kind=estimator)
     est = make_estimator(model, cfg)
-    det = PassThrough() if anomaly == "none" else _detector(anomaly)
+    det = detector_for(anomaly)
     traj = mission if mission is not None else make_trajectory(HoverRef(type="hover"))
     r = np.array(cfg.r_diag) if r_nominal is None else np.asarray(r_nominal, float)
     pipe = FTCPipeline(model, NMPC(model, controller), traj, est, det, r_nominal=r)
@@ -87,12 +88,6 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     return time.perf_counter() - t0
 
 
-def _detector(kind: str):
-    from companion.core import anomaly
-
-    return anomaly.make_detector(kind, path=anomaly.default_detector_path(kind))
-
-
 def numba_dispatchers() -> dict[str, object]:
     """Every numba dispatcher of the core modules the live loop imports, by ``module.name``."""
     import importlib
@@ -101,7 +96,7 @@ def numba_dispatchers() -> dict[str, object]:
 
     out = {}
     for mod in ("companion.core.model", "companion.core.nmpc", "companion.core.nlopt_capi",
-                "companion.core.estimation", "companion.core.anomaly"):
+                "companion.core.estimation", "companion.core.anomaly.kernels"):
         m = importlib.import_module(mod)
         for name, obj in vars(m).items():
             if isinstance(obj, CPUDispatcher) and obj.__module__ == mod:

@@ -346,7 +346,7 @@ KINDS: dict[str, Kind] = {
     "scenario": Kind("companion.base.config:ScenarioConfig", subdir="scenarios"),
     "controller": Kind("companion.base.config:NMPCConfig", default="default", presets="controller.yaml"),
     "estimator": Kind("companion.core.estimation:EstimatorConfig", default="estimator.yaml"),
-    "anomaly": Kind("companion.core.anomaly:AnomalyConfig", default="anomaly.yaml"),
+    "anomaly": Kind("companion.core.anomaly.config:AnomalyConfig", default="anomaly.yaml"),
     "cascade": Kind("companion.core.cascade:CascadeConfig", default="cascade.yaml"),
     "companion": Kind("companion.app.settings:CompanionConfig", default="companion.yaml"),
     "sim_bridge": Kind("sim_bridge.settings:SimBridgeConfig", default="sim_bridge.yaml"),

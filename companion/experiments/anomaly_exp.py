@@ -394,14 +394,14 @@ def train_detector(out: str | Path | None = None, kind: str = "esn", cfg: Anomal
                    duration_scale: float = 1.0) -> dict:
     """Train a detector of ``kind`` on simulated flights and save it to ``out`` (default: the
     shipped file, ``configs/detectors/<kind>_default.npz``). Returns a summary (JSON-ready)."""
-    from companion.core import anomaly as an
+    from companion.detector_files import default_detector_path, open_detector, save_detector
 
-    out = Path(out) if out is not None else an.default_detector_path(kind)
+    out = Path(out) if out is not None else default_detector_path(kind)
     out.parent.mkdir(parents=True, exist_ok=True)
     Ys = training_flights(flights, workers=workers, scheduler=scheduler, progress=progress,
                           duration_scale=duration_scale)
-    det = an.make_detector(kind, cfg=cfg, path=False).train(Ys)
-    det.save(out)
+    det = open_detector(kind, cfg=cfg, path=False).train(Ys)
+    save_detector(det, out)
     return {"kind": "train-detector", "detector": kind, "path": str(out),
             "flights": [{"scenario": n, "seed": s, "samples": int(y.shape[0])} for (n, s, _), y in zip(flights, Ys)],
             "sensor_noise": flight_noise().model_dump(), "duration_scale": duration_scale,

@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.base.config import load
-from companion.core.anomaly import AnomalyConfig, make_detector
+from companion.core.anomaly import AnomalyConfig
+from companion.detector_files import open_detector
 from companion.core.model import MEAS_NAMES
 from companion.experiments import anomaly_exp as ax
 from companion.sources import ulog as ul
@@ -69,7 +70,7 @@ def false_alarms(held: np.ndarray, fresh: np.ndarray, cfg: AnomalyConfig, train_
     Returns (per-channel summary, flags (T_test, 9))."""
     n = int(round(train_frac * held.shape[0]))
     train, test, ftest = held[:n], held[n:], fresh[n:]
-    det = make_detector("esn", cfg=cfg, path=None if shipped else False, train=None if shipped else train)
+    det = open_detector("esn", cfg=cfg, path=None if shipped else False, train=None if shipped else train)
     det.reset()
     flags, _ = det.run(test)
     skip = cfg.warmup_samples
