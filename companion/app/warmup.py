@@ -95,7 +95,7 @@ def numba_dispatchers() -> dict[str, object]:
     from numba.core.registry import CPUDispatcher
 
     out = {}
-    for mod in ("companion.core.model", "companion.core.nmpc", "companion.core.nlopt_capi",
+    for mod in ("companion.core.model", "companion.core.nmpc.kernels", "companion.core.nmpc.capi",
                 "companion.core.estimation", "companion.core.anomaly.kernels"):
         m = importlib.import_module(mod)
         for name, obj in vars(m).items():

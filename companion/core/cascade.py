@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from companion.base.config import NonNegFloat, PosFloat, Frozen
-from companion.core.model import Model
+from companion.core.model import ATT_IDX, NX, POS_IDX, RATE_IDX, VEL_IDX, Model
 
 
 # --------------------------------------------------------------------------- configuration
@@ -327,7 +327,7 @@ class PX4Cascade:
         except (TypeError, ValueError) as err:
             return self._invalid(f"unusable input: {err}")
         shapes = (x.shape, pos_sp.shape, vel_ff.shape, acc_ff.shape)
-        if shapes != ((12,), (3,), (3,), (3,)):
+        if shapes != ((NX,), (3,), (3,), (3,)):
             return self._invalid(f"mis-shaped input: state {x.shape}, position setpoint {pos_sp.shape}, "
                                  f"velocity feedforward {vel_ff.shape}, acceleration feedforward {acc_ff.shape}")
         bad = [name for name, v in (("state", x), ("position setpoint", pos_sp), ("velocity feedforward", vel_ff),
@@ -335,7 +335,7 @@ class PX4Cascade:
                if not np.all(np.isfinite(v))]
         if bad:
             return self._invalid("non-finite " + ", ".join(bad))
-        pos, vel = x[[6, 8, 10]], x[[7, 9, 11]]
+        pos, vel = x[POS_IDX], x[VEL_IDX]
         vel_sp = self._velocity_setpoint(pos, pos_sp, vel_ff)
         F = self._thrust_vector(vel, vel_sp, acc_ff)
         phi_sp, theta_sp, T = self.attitude_from_thrust(F, yaw_sp)
@@ -344,7 +344,7 @@ class PX4Cascade:
     def attitude_step(self, x: np.ndarray, att_sp: np.ndarray, thrust: float) -> CascadeOutput:
         """The inner loops alone: attitude setpoint [phi, theta, psi] and collective [N] to motors
         (what PX4's attitude controller does in stabilised flight; used by the tuning steps)."""
-        att = x[[0, 2, 4]]
+        att = x[ATT_IDX]
         e_att = np.array([att_sp[0] - att[0], att_sp[1] - att[1], _wrap(att_sp[2] - att[2])])
         rate_sp = np.clip(self.att_p * e_att, -self.rate_max, self.rate_max)
         out = self.rate_step(x, rate_sp, thrust)
@@ -353,7 +353,7 @@ class PX4Cascade:
 
     def rate_step(self, x: np.ndarray, rate_sp: np.ndarray, thrust: float) -> CascadeOutput:
         """The rate loop and allocation alone: body-rate setpoint [rad/s] and collective [N]."""
-        tn = self._rate_torque(x[[1, 3, 5]], np.asarray(rate_sp, float))
+        tn = self._rate_torque(x[RATE_IDX], np.asarray(rate_sp, float))
         wrench = np.array([thrust, *(tn * self.tau_max)])
         u = self.alloc.allocate(wrench)
         miss = wrench[1:] - (self.model.A @ u)[1:]

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.model import Model
+from companion.core.model import RATE_IDX, Y_RATE, Model
 
-RATE_ROWS = (1, 3)  # phid, thetad in the measurement y
+RATE_ROWS = (int(Y_RATE[0]), int(Y_RATE[1]))  # phid, thetad in the measurement y
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ class OnsetIsolator:
                 and np.all(np.isfinite(theta_hat))):
             self._rows.clear()  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
-        self._rows.append((r, np.array([x_prev[1], x_prev[3], x_prev[5]]), np.array(u_applied, float),
+        self._rows.append((r, np.asarray(x_prev)[RATE_IDX], np.array(u_applied, float),
                            np.array(theta_hat, float)))
         if len(self._rows) > self.window:
             del self._rows[0]

@@ -174,12 +174,12 @@ class Model:
 @njit(cache=True)
 def trig(x, out):
     """[sin phi, cos phi, sin theta, cos theta, sin psi, cos psi] of state x."""
-    out[0] = np.sin(x[0])
-    out[1] = np.cos(x[0])
-    out[2] = np.sin(x[2])
-    out[3] = np.cos(x[2])
-    out[4] = np.sin(x[4])
-    out[5] = np.cos(x[4])
+    out[0] = np.sin(x[PHI])
+    out[1] = np.cos(x[PHI])
+    out[2] = np.sin(x[THETA])
+    out[3] = np.cos(x[THETA])
+    out[4] = np.sin(x[PSI])
+    out[5] = np.cos(x[PSI])
 
 
 @njit(cache=True)
@@ -227,14 +227,14 @@ def lin_acc_drag(sphi, cphi, sth, cth, spsi, cpsi, T, vx, vy, vz, c):
 def deriv_t(x, w, p, tr, out):
     """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi], trig of x given."""
     c = dyn_consts(p)
-    out[0] = x[1]
-    out[2] = x[3]
-    out[4] = x[5]
-    out[1], out[3], out[5] = ang_acc(x[1], x[3], x[5], w[1], w[2], w[3], c)
-    out[6] = x[7]
-    out[8] = x[9]
-    out[10] = x[11]
-    out[7], out[9], out[11] = lin_acc_drag(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], x[7], x[9], x[11], c)
+    out[PHI] = x[PHID]
+    out[THETA] = x[THETAD]
+    out[PSI] = x[PSID]
+    out[PHID], out[THETAD], out[PSID] = ang_acc(x[PHID], x[THETAD], x[PSID], w[1], w[2], w[3], c)
+    out[PX] = x[VX]
+    out[PY] = x[VY]
+    out[PZ] = x[VZ]
+    out[VX], out[VY], out[VZ] = lin_acc_drag(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], x[VX], x[VY], x[VZ], c)
 
 
 @njit(cache=True)
@@ -247,9 +247,9 @@ def deriv(x, w, p, out):
 
 @njit(cache=True)
 def euler_step(x, w, p, dt, out):
-    d = np.empty(12)
+    d = np.empty(NX)
     deriv(x, w, p, d)
-    for i in range(12):
+    for i in range(NX):
         out[i] = x[i] + dt * d[i]
 
 
@@ -258,52 +258,52 @@ def jac_x(x, w, p, J):
     """J = d deriv / dX (12 x 12)."""
     m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
     T = w[0]
-    sphi, cphi = np.sin(x[0]), np.cos(x[0])
-    sth, cth = np.sin(x[2]), np.cos(x[2])
-    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    sphi, cphi = np.sin(x[PHI]), np.cos(x[PHI])
+    sth, cth = np.sin(x[THETA]), np.cos(x[THETA])
+    spsi, cpsi = np.sin(x[PSI]), np.cos(x[PSI])
     a1 = (jyy - jzz) / jxx
     a2 = (jzz - jxx) / jyy
     a3 = (jxx - jyy) / jzz
     J[:, :] = 0.0
-    J[0, 1] = 1.0
-    J[1, 3] = a1 * x[5]
-    J[1, 5] = a1 * x[3]
-    J[2, 3] = 1.0
-    J[3, 1] = a2 * x[5]
-    J[3, 5] = a2 * x[1]
-    J[4, 5] = 1.0
-    J[5, 1] = a3 * x[3]
-    J[5, 3] = a3 * x[1]
-    J[6, 7] = 1.0
+    J[PHI, PHID] = 1.0
+    J[PHID, THETAD] = a1 * x[PSID]
+    J[PHID, PSID] = a1 * x[THETAD]
+    J[THETA, THETAD] = 1.0
+    J[THETAD, PHID] = a2 * x[PSID]
+    J[THETAD, PSID] = a2 * x[PHID]
+    J[PSI, PSID] = 1.0
+    J[PSID, PHID] = a3 * x[THETAD]
+    J[PSID, THETAD] = a3 * x[PHID]
+    J[PX, VX] = 1.0
     tm = T / m
-    J[7, 0] = (-sphi * sth * cpsi + cphi * spsi) * tm
-    J[7, 2] = cphi * cth * cpsi * tm
-    J[7, 4] = (-cphi * sth * spsi + sphi * cpsi) * tm
-    J[8, 9] = 1.0
-    J[9, 0] = (-sphi * sth * spsi - cphi * cpsi) * tm
-    J[9, 2] = cphi * cth * spsi * tm
-    J[9, 4] = (cphi * sth * cpsi + sphi * spsi) * tm
-    J[10, 11] = 1.0
-    J[11, 0] = -sphi * cth * tm
-    J[11, 2] = -cphi * sth * tm
+    J[VX, PHI] = (-sphi * sth * cpsi + cphi * spsi) * tm
+    J[VX, THETA] = cphi * cth * cpsi * tm
+    J[VX, PSI] = (-cphi * sth * spsi + sphi * cpsi) * tm
+    J[PY, VY] = 1.0
+    J[VY, PHI] = (-sphi * sth * spsi - cphi * cpsi) * tm
+    J[VY, THETA] = cphi * cth * spsi * tm
+    J[VY, PSI] = (cphi * sth * cpsi + sphi * spsi) * tm
+    J[PZ, VZ] = 1.0
+    J[VZ, PHI] = -sphi * cth * tm
+    J[VZ, THETA] = -cphi * sth * tm
     if p.shape[0] > 5:  # linear drag
-        J[7, 7] = J[9, 9] = J[11, 11] = -p[5] / m
+        J[VX, VX] = J[VY, VY] = J[VZ, VZ] = -p[5] / m
 
 
 @njit(cache=True)
 def jac_w(x, p, J):
     """J = d deriv / dw (12 x 4), w = [T, tau_phi, tau_theta, tau_psi]."""
     m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
-    sphi, cphi = np.sin(x[0]), np.cos(x[0])
-    sth, cth = np.sin(x[2]), np.cos(x[2])
-    spsi, cpsi = np.sin(x[4]), np.cos(x[4])
+    sphi, cphi = np.sin(x[PHI]), np.cos(x[PHI])
+    sth, cth = np.sin(x[THETA]), np.cos(x[THETA])
+    spsi, cpsi = np.sin(x[PSI]), np.cos(x[PSI])
     J[:, :] = 0.0
-    J[1, 1] = 1.0 / jxx
-    J[3, 2] = 1.0 / jyy
-    J[5, 3] = 1.0 / jzz
-    J[7, 0] = (cphi * sth * cpsi + sphi * spsi) / m
-    J[9, 0] = (cphi * sth * spsi - sphi * cpsi) / m
-    J[11, 0] = cphi * cth / m
+    J[PHID, 1] = 1.0 / jxx
+    J[THETAD, 2] = 1.0 / jyy
+    J[PSID, 3] = 1.0 / jzz
+    J[VX, 0] = (cphi * sth * cpsi + sphi * spsi) / m
+    J[VY, 0] = (cphi * sth * spsi - sphi * cpsi) / m
+    J[VZ, 0] = cphi * cth / m
 
 
 @njit(cache=True)
@@ -319,24 +319,24 @@ def vjp_c(x, T, c, tr, lam, gx, gw):
     r7 = cphi * sth * cpsi + sphi * spsi
     r9 = cphi * sth * spsi - sphi * cpsi
     r11 = cphi * cth
-    l7, l9, l11 = lam[7], lam[9], lam[11]
-    gx[0] = tm * (l7 * (-sphi * sth * cpsi + cphi * spsi) + l9 * (-sphi * sth * spsi - cphi * cpsi)
+    l7, l9, l11 = lam[VX], lam[VY], lam[VZ]
+    gx[PHI] = tm * (l7 * (-sphi * sth * cpsi + cphi * spsi) + l9 * (-sphi * sth * spsi - cphi * cpsi)
                   - l11 * sphi * cth)
-    gx[1] = lam[0] + lam[3] * a2 * x[5] + lam[5] * a3 * x[3]
-    gx[2] = tm * (l7 * cphi * cth * cpsi + l9 * cphi * cth * spsi - l11 * cphi * sth)
-    gx[3] = lam[1] * a1 * x[5] + lam[2] + lam[5] * a3 * x[1]
-    gx[4] = tm * (l7 * (-cphi * sth * spsi + sphi * cpsi) + l9 * r7)
-    gx[5] = lam[1] * a1 * x[3] + lam[3] * a2 * x[1] + lam[4]
-    gx[6] = 0.0
-    gx[7] = lam[6] - c[8] * l7
-    gx[8] = 0.0
-    gx[9] = lam[8] - c[8] * l9
-    gx[10] = 0.0
-    gx[11] = lam[10] - c[8] * l11
+    gx[PHID] = lam[PHI] + lam[THETAD] * a2 * x[PSID] + lam[PSID] * a3 * x[THETAD]
+    gx[THETA] = tm * (l7 * cphi * cth * cpsi + l9 * cphi * cth * spsi - l11 * cphi * sth)
+    gx[THETAD] = lam[PHID] * a1 * x[PSID] + lam[THETA] + lam[PSID] * a3 * x[PHID]
+    gx[PSI] = tm * (l7 * (-cphi * sth * spsi + sphi * cpsi) + l9 * r7)
+    gx[PSID] = lam[PHID] * a1 * x[THETAD] + lam[THETAD] * a2 * x[PHID] + lam[PSI]
+    gx[PX] = 0.0
+    gx[VX] = lam[PX] - c[8] * l7
+    gx[PY] = 0.0
+    gx[VY] = lam[PY] - c[8] * l9
+    gx[PZ] = 0.0
+    gx[VZ] = lam[PZ] - c[8] * l11
     gw[0] = (l7 * r7 + l9 * r9 + l11 * r11) * im
-    gw[1] = lam[1] * ijxx
-    gw[2] = lam[3] * ijyy
-    gw[3] = lam[5] * ijzz
+    gw[1] = lam[PHID] * ijxx
+    gw[2] = lam[THETAD] * ijyy
+    gw[3] = lam[PSID] * ijzz
 
 
 @njit(cache=True)
@@ -359,13 +359,13 @@ def discrete_jacobians(x, u, theta, A, p, dt, Fd, Bd, Ed):
     n = u.shape[0]
     ueff = (1.0 - theta) * u
     w = A @ ueff
-    Jx = np.empty((12, 12))
+    Jx = np.empty((NX, NX))
     jac_x(x, w, p, Jx)
-    Jw = np.empty((12, 4))
+    Jw = np.empty((NX, 4))
     jac_w(x, p, Jw)
     JwA = Jw @ A
-    for i in range(12):
-        for j in range(12):
+    for i in range(NX):
+        for j in range(NX):
             Fd[i, j] = dt * Jx[i, j]
         Fd[i, i] += 1.0
         for j in range(n):
@@ -377,22 +377,22 @@ def discrete_jacobians(x, u, theta, A, p, dt, Fd, Bd, Ed):
 def rk4_substeps(x, w, p, h, n, out):
     """n classical RK4 steps of size h with the wrench w held (the plant's integrator)."""
     y = x.copy()
-    k1 = np.empty(12)
-    k2 = np.empty(12)
-    k3 = np.empty(12)
-    k4 = np.empty(12)
-    tmp = np.empty(12)
+    k1 = np.empty(NX)
+    k2 = np.empty(NX)
+    k3 = np.empty(NX)
+    k4 = np.empty(NX)
+    tmp = np.empty(NX)
     for _ in range(n):
         deriv(y, w, p, k1)
-        for i in range(12):
+        for i in range(NX):
             tmp[i] = y[i] + 0.5 * h * k1[i]
         deriv(tmp, w, p, k2)
-        for i in range(12):
+        for i in range(NX):
             tmp[i] = y[i] + 0.5 * h * k2[i]
         deriv(tmp, w, p, k3)
-        for i in range(12):
+        for i in range(NX):
             tmp[i] = y[i] + h * k3[i]
         deriv(tmp, w, p, k4)
-        for i in range(12):
+        for i in range(NX):
             y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     out[:] = y

@@ -22,8 +22,8 @@ from typing import Protocol
 
 import numpy as np
 
-from companion.core.isolation import Isolation, OnsetIsolator
-from companion.core.model import Model, NY
+from companion.core.isolation import RATE_ROWS, Isolation, OnsetIsolator
+from companion.core.model import MEAS_IDX, NX, NY, PSI, PZ, TRACK_IDX, Model
 from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
 from companion.core.trajectories import HoldThenLand, Trajectory
 
@@ -40,8 +40,10 @@ class Estimator(Protocol):
              ) -> tuple[np.ndarray, np.ndarray]: ...
 
 
-class Detector(Protocol):
-    """What the pipeline needs of an anomaly detector: per-channel flags and R diagonal."""
+class Screen(Protocol):
+    """What the pipeline needs of its measurement screen (the anomaly detector
+    :class:`companion.core.anomaly.Detector`, or :class:`PassThrough`): per-channel flags and the
+    R diagonal to use."""
 
     def screen(self, y: np.ndarray, r_diag: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -119,7 +121,7 @@ class FTCPipeline:
     nmpc: NMPC
     trajectory: Trajectory
     estimator: Estimator | None = None  # None: the caller passes the true state (``truth`` runs)
-    detector: Detector = field(default_factory=PassThrough)
+    detector: Screen = field(default_factory=PassThrough)
     r_nominal: np.ndarray | None = None
     rotor_loss: RotorLossPolicy = field(default_factory=RotorLossPolicy)
 
@@ -127,7 +129,7 @@ class FTCPipeline:
         n = self.model.n_motors
         self.u_prev = self.model.hover_thrust()
         self.theta_hat = np.zeros(n)
-        self.x_hat = np.zeros(12)
+        self.x_hat = np.zeros(NX)
         if self.r_nominal is None:
             self.r_nominal = np.full(NY, 1e-4)
         self.n_fallback = 0
@@ -140,7 +142,7 @@ class FTCPipeline:
         self.n_late_rows = 0  # rows not newer than the estimate (dropped by observe)
         self._nan_row = np.full(NY, np.nan)
         iso = getattr(getattr(self.estimator, "cfg", None), "isolation", None)
-        self.isolator = OnsetIsolator(self.model, iso, np.sqrt(self.r_nominal[[1, 3]])) if (iso is not None and iso.enabled
+        self.isolator = OnsetIsolator(self.model, iso, np.sqrt(self.r_nominal[list(RATE_ROWS)])) if (iso is not None and iso.enabled
                                                            and getattr(self.estimator, "adaptive", False)) else None
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
         self.lost = np.zeros(n, dtype=bool)  # rotors declared lost
@@ -159,9 +161,9 @@ class FTCPipeline:
     def _warm_up(self) -> None:
         """Run the detector and estimator kernels once on copies (JIT compile or cache load), so
         the first control period of a live flight does not stall; the originals are untouched."""
-        x = np.zeros(12)
-        x[10] = 1.0
-        y = x[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+        x = np.zeros(NX)
+        x[PZ] = 1.0
+        y = x[MEAS_IDX]
         copy.deepcopy(self.detector).screen(y, self.r_nominal)
         self.model.step(x, self.u_prev)  # predicted_state(): the live loop's first command uses it
         # (measured: with model.py's numba cache cold, the first live step stalled 1.05 s
@@ -326,7 +328,7 @@ class FTCPipeline:
         rotor loss; a hold already in place is kept."""
         if not isinstance(self.trajectory, HoldThenLand):
             x, pol = self.x_hat, self.rotor_loss
-            self.trajectory = HoldThenLand(self.trajectory, t, [x[4], x[6], x[8], x[10]], pol.land_speed_mps,
+            self.trajectory = HoldThenLand(self.trajectory, t, x[TRACK_IDX], pol.land_speed_mps,
                                            pol.z_ground)
 
     def land(self, t: float) -> bool:
@@ -414,7 +416,7 @@ class FTCPipeline:
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
         if self.lost.any():  # yaw given up: asked only not to move from where it is
             ref = np.array(ref, float)
-            ref[:, 0] = x0[4]
+            ref[:, 0] = x0[PSI]
         res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms,
                               disturbance=getattr(self.estimator, "disturbance", None))
         if not res.usable:
@@ -442,4 +444,4 @@ class FTCPipeline:
         return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts())
 
 
-__all__ = ["FTCPipeline", "RotorLossPolicy", "PassThrough", "StepOutput", "Estimator", "Detector", "SolveStatus"]
+__all__ = ["FTCPipeline", "RotorLossPolicy", "PassThrough", "StepOutput", "Estimator", "Screen", "SolveStatus"]

@@ -8,9 +8,10 @@ dispatch of some thirty arguments, about 25 us, three times the 8 us of the cost
 kernel itself. Here NLopt calls compiled code directly.
 
 The objective and the constraints are numba cfuncs. All their data lives in one float64 block
-whose address is NLopt's ``f_data``: a header (sizes, scalars, segment offsets) and then the
-segments in :data:`FIELDS`. :class:`SlsqpEpigraph` owns the block, exposes the segments as numpy
-views for the caller to fill before each solve, and owns the ``nlopt_opt`` handle.
+(:class:`companion.core.nmpc.layout.Block`) whose address is NLopt's ``f_data``; the callbacks
+view that memory as an array and call the kernels the Python path calls
+(:func:`companion.core.nmpc.kernels.block_objective`, ``block_constraints``).
+:class:`SlsqpEpigraph` owns the block and the ``nlopt_opt`` handles.
 
 If the C symbols are missing (a build of the ``nlopt`` package that does not export them),
 :func:`available` is False and the caller uses the Python API instead.
@@ -26,18 +27,13 @@ import numpy as np
 from numba import carray, cfunc, njit, types
 from numba.extending import intrinsic
 
-from companion.core.nmpc import epi_constraints, epi_objective
-
-# header: [size, nz, nc, n, npred, horizon_soft, dt, r, rho, du_step, w_s, w_c, offsets...]
-FIELDS = ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub", "h", "zbuf", "g",
-          "best_z", "stats", "X", "W", "cgrad", "Wn")
-(X0, U_PREV, OMT, REF, P, A, Q, SB, M, Z0, LB, UB, H, ZBUF, G, BEST_Z, STATS, X, W, CGRAD, WN) = range(len(FIELDS))
-_OFF = 12  # header index of the first segment offset
-_HDR = _OFF + len(FIELDS) + 1
+from companion.core.nmpc.kernels import block_constraints, block_objective, gradient_sink, jacobian_sink
+from companion.core.nmpc.layout import SLOT, Block
 
 LD_SLSQP = 40  # nlopt_algorithm enum (nlopt.LD_SLSQP)
 SUCCESS, STOPVAL, FTOL, XTOL, MAXEVAL, MAXTIME = 1, 2, 3, 4, 5, 6
 FAILURE, INVALID_ARGS, OUT_OF_MEMORY, ROUNDOFF_LIMITED, FORCED_STOP = -1, -2, -3, -4, -5
+_N = SLOT["n"]  # header slot of the motor count (more constraint rows than motors: the bound rows are in)
 
 
 @intrinsic
@@ -54,91 +50,27 @@ def _ptr(typingctx, addr):
 
 
 @njit(cache=True)
-def _seg(dp, D, k, n):
-    return carray(_ptr(dp + 8 * int(D[_OFF + k])), (n,))
+def _block(dp):
+    """The data block at address dp (its length is its first header slot)."""
+    return carray(_ptr(dp), (int(carray(_ptr(dp), (1,))[0]),))
 
-
-@njit(cache=True)
-def _seg2(dp, D, k, rows, cols):
-    return carray(_ptr(dp + 8 * int(D[_OFF + k])), (rows, cols))
-
-
-@njit(cache=True)
-def _put(D, k, a):
-    o = int(D[_OFF + k])
-    for i in range(a.shape[0]):
-        D[o + i] = a[i]
-
-
-@njit(cache=True)
-def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
-    """Writes one solve's data into the block: x0, u_prev, omt, ref, M (``Mp``), z0, the slacks
-    h = [ub - z0, z0 - lb], best_z = z0, the allocation weight Wn. Returns True when z0 is more
-    than ``margin`` inside every bound (the bound rows may then be left out)."""
-    nz = z0.shape[0]
-    _put(D, WN, Wn.ravel())
-    _put(D, X0, x0)
-    _put(D, U_PREV, u_prev)
-    _put(D, OMT, omt)
-    _put(D, REF, ref.ravel())
-    _put(D, M, Mp.ravel())
-    _put(D, Z0, z0)
-    _put(D, BEST_Z, z0)
-    o = int(D[_OFF + H])
-    clear = True
-    for i in range(nz):
-        D[o + i] = ub[i] - z0[i]
-        D[o + nz + i] = z0[i] - lb[i]
-        clear = clear and min(D[o + i], D[o + nz + i]) > margin
-    return clear
-
-
-@njit(cache=True)
-def inside(D, x, tol):
-    """Whether z0 + M v of the point x = [v, s] is within the bounds (slacks h) to ``tol``."""
-    nz = int(D[1])
-    om, oh = int(D[_OFF + M]), int(D[_OFF + H])
-    for i in range(nz):
-        dz = 0.0
-        for j in range(nz):
-            dz += D[om + i * nz + j] * x[j]
-        if dz > D[oh + i] + tol or -dz > D[oh + nz + i] + tol:
-            return False
-    return True
-
-
-@njit(cache=True)
-def _head(dp):
-    h = carray(_ptr(dp), (_HDR,))
-    return h, int(h[1]), int(h[2]), int(h[3]), int(h[4])
 
 @cfunc(types.float64(types.uint32, types.intp, types.intp, types.intp), cache=True)
 def objective(nv, xp, gp, dp):
-    D, nz, nc, n, npred = _head(dp)
-    vs = carray(_ptr(xp), (nv,))
+    D = _block(dp)
     want = gp != 0
-    grad = carray(_ptr(gp), (nv,)) if want else _seg(dp, D, ZBUF, nv)
-    return epi_objective(vs, grad, want, _seg2(dp, D, M, nz, nz), _seg(dp, D, Z0, nz),
-                         _seg(dp, D, LB, nz), _seg(dp, D, UB, nz),
-                         _seg(dp, D, ZBUF, nz), _seg(dp, D, G, nz),
-                         _seg(dp, D, BEST_Z, nz), _seg(dp, D, STATS, 2), nc,
-                         _seg(dp, D, X0, 12), _seg(dp, D, U_PREV, n),
-                         _seg(dp, D, OMT, n), _seg2(dp, D, REF, npred, 4),
-                         _seg(dp, D, P, 9), _seg2(dp, D, A, 4, n), D[6],
-                         _seg(dp, D, Q, 4), D[7], D[8], _seg(dp, D, SB, 5), D[9], D[10],
-                         D[11], D[5] != 0.0, _seg2(dp, D, WN, n, n), _seg2(dp, D, X, npred + 1, 12),
-                         _seg2(dp, D, W, nc, 4))
+    grad = carray(_ptr(gp), (nv,)) if want else gradient_sink(D, nv)
+    return block_objective(carray(_ptr(xp), (nv,)), grad, want, D)
+
 
 @cfunc(types.void(types.uint32, types.intp, types.uint32, types.intp, types.intp, types.intp),
        cache=True)
 def constraints(m, rp, nv, xp, gp, dp):
-    D, nz, nc, n, npred = _head(dp)
+    D = _block(dp)
     want = gp != 0
-    grad = carray(_ptr(gp), (m, nv)) if want else _seg2(dp, D, CGRAD, m, nv)
-    epi_constraints(carray(_ptr(rp), (m,)), carray(_ptr(xp), (nv,)), grad, want,
-                    _seg2(dp, D, M, nz, nz), _seg(dp, D, Z0, nz), _seg(dp, D, H, 2 * nz),
-                    _seg(dp, D, U_PREV, n), D[9], D[8], n, m > n)
-
+    res = carray(_ptr(rp), (m,))
+    grad = carray(_ptr(gp), (m, nv)) if want else jacobian_sink(D, m)
+    block_constraints(res, carray(_ptr(xp), (nv,)), grad, want, D, m > int(D[_N]))
 
 
 @lru_cache(maxsize=1)
@@ -169,12 +101,11 @@ def available() -> bool:
 
 
 class SlsqpEpigraph:
-    """The NMPC's preconditioned epigraph problem (see :func:`companion.core.nmpc.epi_objective`)
+    """The NMPC's preconditioned epigraph problem (see :func:`companion.core.nmpc.kernels.epi_objective`)
     as two ``nlopt_opt`` handles over one data block, built once per controller: one with the
     thrust bounds as linear constraints (2 nz + n rows) and one with the n epigraph rows only.
 
-    Fill :attr:`v` (``x0``, ``u_prev``, ``omt``, ``ref``, ``M``, ``z0``, ``h``) before each
-    :meth:`optimize`; the best iterate by the true cost is in ``v["best_z"]`` and ``v["stats"]``
+    Fill :attr:`v` (:func:`companion.core.nmpc.kernels.load`) before each :meth:`optimize`; the best iterate by the true cost is in ``v["best_z"]`` and ``v["stats"]``
     (``[cost, evaluations]``) afterwards, NLopt's final point in :attr:`x`.
     """
 
@@ -182,20 +113,10 @@ class SlsqpEpigraph:
                  rho: float, du_step: float, w_s: float, w_c: float, ftol_rel: float, xtol_rel: float,
                  max_eval: int, constraint_tol: float = 1e-8):
         self._lib = _lib()
-        self.nv = nz + 1
-        self.m = 2 * nz + n
-        sizes = {"x0": 12, "u_prev": n, "omt": n, "ref": npred * 4, "p": 9, "A": 4 * n, "q": 4, "sb": 5,
-                 "M": nz * nz, "z0": nz, "lb": nz, "ub": nz, "h": 2 * nz, "zbuf": self.nv, "g": nz,
-                 "best_z": nz, "stats": 2, "X": (npred + 1) * 12, "W": nc * 4, "cgrad": self.m * self.nv,
-                 "Wn": n * n}
-        offs = np.cumsum([_HDR] + [sizes[f] for f in FIELDS])
-        self.D = np.zeros(int(offs[-1]))
+        self.block = Block(nz, nc, n, npred, horizon_soft=horizon_soft, dt=dt, r=r, rho=rho, du_step=du_step,
+                           w_s=w_s, w_c=w_c)
+        self.D, self.v, self.nv, self.m = self.block.D, self.block.v, self.block.nv, self.block.m
         D = self.D
-        D[:_OFF] = [offs[-1], nz, nc, n, npred, float(horizon_soft), dt, r, rho, du_step, w_s, w_c]
-        D[_OFF:_OFF + len(offs)] = offs
-        shapes = {"ref": (npred, 4), "A": (4, n), "M": (nz, nz), "X": (npred + 1, 12), "W": (nc, 4),
-                  "cgrad": (self.m, self.nv), "Wn": (n, n)}
-        self.v = {f: D[offs[i]:offs[i + 1]].reshape(shapes.get(f, (-1,))) for i, f in enumerate(FIELDS)}
         self._tol = np.full(self.m, constraint_tol)
         self.x = np.zeros(self.nv)
         self._f = ctypes.c_double(0.0)

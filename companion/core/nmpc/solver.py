@@ -27,12 +27,13 @@ from enum import Enum
 
 import nlopt
 import numpy as np
-from numba import njit
 
 from companion.base.config import NMPCConfig, deg
-from companion.core.model import Model, ang_acc, deriv, dyn_consts, lin_acc_drag, trig, vjp_c
+from companion.core.model import NX, PZ, Model
+from companion.core.nmpc.kernels import (_finish, _prepare, _rate_soft_value, block_constraints, block_objective,
+                                         cost_grad, inside, load, null_projector)
+from companion.core.nmpc.layout import Block
 
-_SOFT_IDX = np.array([0, 2, 7, 9, 11], dtype=np.int64)  # phi, theta, xd, yd, zd
 _BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
 
 
@@ -66,295 +67,6 @@ class NMPCResult:
         return self.status in (SolveStatus.CONVERGED, SolveStatus.BUDGET)
 
 
-@njit(cache=True)
-def _softplus(z):
-    if z > 0:
-        return z + math.log1p(math.exp(-z))
-    return math.log1p(math.exp(z))
-
-
-@njit(cache=True)
-def _sigmoid(z):
-    if z >= 0:
-        return 1.0 / (1.0 + math.exp(-z))
-    e = math.exp(z)
-    return e / (1.0 + e)
-
-
-@njit(cache=True)
-def _softplus_sigmoid(z):
-    """(softplus(z), sigmoid(z)) with one exp: e = exp(-|z|), softplus = max(z, 0) + log1p(e).
-    For e < 1e-5, log1p(e) is its series e - e^2/2 + e^3/3 (next term e^4/4, below 2.5e-16 e)."""
-    e = math.exp(-abs(z))
-    lp = e * (1.0 - e * (0.5 - e / 3.0)) if e < 1e-5 else math.log1p(e)
-    if z >= 0:
-        return z + lp, 1.0 / (1.0 + e)
-    return lp, e / (1.0 + e)
-
-
-@njit(cache=True)
-def _euler_pairs(X, i, o, acc, dt):
-    """Euler step of three (value, rate) pairs X[., o:o+6] from row i to i+1, rates' derivatives acc."""
-    for j in range(3):
-        k = o + 2 * j
-        X[i + 1, k] = X[i, k] + dt * X[i, k + 1]
-        X[i + 1, k + 1] = X[i, k + 1] + dt * acc[j]
-
-
-@njit(cache=True)
-def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
-              horizon_soft, Wn, X, W, grad):
-    """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
-
-    ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``Wn`` (n x n) weighs the allocation
-    term 1/2 u_b' Wn u_b of every control block (:func:`null_projector`: the part of u that moves
-    no force or torque); ``X`` (Np+1 x 12) and ``W`` (nc x 4) are work arrays. Returns J.
-
-    The forward rollout is three passes, same Euler steps: the attitude subsystem (no trig), the
-    trig of every predicted attitude (independent calls, so they pipeline), the translational
-    subsystem. The state soft constraint's softplus/sigmoid are likewise batched before the
-    backward (adjoint) sweep, which is then pure arithmetic.
-    """
-    n = omt.shape[0]
-    npred = ref.shape[0]
-    c = dyn_consts(p)
-    # wrench of each control block
-    for b in range(nc):
-        for k in range(4):
-            acc = 0.0
-            for i in range(n):
-                acc += A[k, i] * omt[i] * z[b * n + i]
-            W[b, k] = acc
-    X[0, :] = x0
-    for i in range(npred):  # attitude and body rates
-        b = i if i < nc else nc - 1
-        _euler_pairs(X, i, 0, ang_acc(X[i, 1], X[i, 3], X[i, 5], W[b, 1], W[b, 2], W[b, 3], c), dt)
-    TR = np.empty((npred, 6))  # trig of X_0..X_{Np-1}, reused by the backward sweep
-    for i in range(npred):
-        trig(X[i], TR[i])
-    for i in range(npred):  # positions and velocities
-        b = i if i < nc else nc - 1
-        _euler_pairs(X, i, 6, lin_acc_drag(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0],
-                                           X[i, 7], X[i, 9], X[i, 11], c), dt)
-    J = 0.0
-    for g in range(nc * n):
-        grad[g] = 0.0
-    # input-rate terms
-    for b in range(nc):
-        for i in range(n):
-            prev = u_prev[i] if b == 0 else z[(b - 1) * n + i]
-            du = z[b * n + i] - prev
-            J += 0.5 * r * du * du
-            grad[b * n + i] += r * du
-            if b > 0:
-                grad[(b - 1) * n + i] -= r * du
-    # allocation: the null-space part of each block, 1/2 u' Wn u with Wn = w_a P_null
-    for b in range(nc):
-        o = b * n
-        for i in range(n):
-            acc = 0.0
-            for j in range(n):
-                acc += Wn[i, j] * z[o + j]
-            J += 0.5 * z[o + i] * acc
-            grad[o + i] += acc
-    # rate soft constraint on the first move (max-norm of softplus = softplus of the max)
-    cbest = -1e300
-    ib = 0
-    for i in range(n):
-        cc = abs(z[i] - u_prev[i]) / du_step - 1.0
-        if cc > cbest:
-            cbest = cc
-            ib = i
-    spv, sig = _softplus_sigmoid(rho * cbest)
-    J += w_c * spv / rho
-    grad[ib] += w_c * sig * (1.0 if z[ib] >= u_prev[ib] else -1.0) / du_step
-    # state soft constraint at X_i (i in S): ||softplus(rho c)/rho||_inf is the softplus of the
-    # largest c = |x_k| / sb_k - 1, since softplus is increasing: one exp per state.
-    last = npred if horizon_soft else 1
-    kk = np.empty(last + 1, dtype=np.int64)
-    gk = np.empty(last + 1)
-    for i in range(1, last + 1):
-        cb = -1e300
-        jb = 0
-        for j in range(5):
-            cj = abs(X[i, _SOFT_IDX[j]]) / sb[j] - 1.0
-            if cj > cb:
-                cb = cj
-                jb = j
-        kk[i] = jb
-        gk[i] = cb
-    for i in range(1, last + 1):
-        jb = kk[i]
-        spv, sig = _softplus_sigmoid(rho * gk[i])
-        J += w_s * spv / rho
-        gk[i] = w_s * sig * (1.0 if X[i, _SOFT_IDX[jb]] >= 0 else -1.0) / sb[jb]
-        kk[i] = _SOFT_IDX[jb]
-    # backward (adjoint) sweep; lam holds dJ/dX_i
-    lam = np.zeros(12)
-    gx = np.empty(12)
-    gw = np.empty(4)
-    for i in range(npred, 0, -1):
-        # stage cost at X_i: tracking
-        e0 = X[i, 4] - ref[i - 1, 0]
-        e1 = X[i, 6] - ref[i - 1, 1]
-        e2 = X[i, 8] - ref[i - 1, 2]
-        e3 = X[i, 10] - ref[i - 1, 3]
-        J += 0.5 * (q[0] * e0 * e0 + q[1] * e1 * e1 + q[2] * e2 * e2 + q[3] * e3 * e3)
-        lam[4] += q[0] * e0
-        lam[6] += q[1] * e1
-        lam[8] += q[2] * e2
-        lam[10] += q[3] * e3
-        if i <= last:
-            lam[kk[i]] += gk[i]
-        # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_b)
-        b = (i - 1) if (i - 1) < nc else nc - 1
-        vjp_c(X[i - 1], W[b, 0], c, TR[i - 1], lam, gx, gw)
-        for k in range(n):
-            gu = A[0, k] * gw[0] + A[1, k] * gw[1] + A[2, k] * gw[2] + A[3, k] * gw[3]
-            grad[b * n + k] += dt * omt[k] * gu
-        for k in range(12):
-            lam[k] += dt * gx[k]
-    return J
-
-
-@njit(cache=True)
-def _rate_soft_value(z, u_prev, du_step, rho, n):
-    """||softplus(rho c_c)/rho||_inf of the first move (softplus of the largest c_c)."""
-    cb = -1e300
-    for i in range(n):
-        c = abs(z[i] - u_prev[i]) / du_step - 1.0
-        if c > cb:
-            cb = c
-    return _softplus(rho * cb) / rho
-
-
-@njit(cache=True)
-def null_projector(A, omt, w, out):
-    """out = w (I - Ae' (Ae Ae')^-1 Ae), Ae = A diag(omt): w times the projector onto the thrusts
-    that the fault-aware allocation Ae maps to no force or torque. 1/2 u' out u is then w/2 times
-    the squared distance of u from the minimum-norm command giving the same wrench (Ae u)."""
-    n = omt.shape[0]
-    Ae = np.empty((4, n))
-    for k in range(4):
-        for i in range(n):
-            Ae[k, i] = A[k, i] * omt[i]
-    G = Ae @ Ae.T
-    tr = G[0, 0] + G[1, 1] + G[2, 2] + G[3, 3]
-    for k in range(4):
-        G[k, k] += 1e-12 * tr  # rank-deficient Ae (too many rotors lost): a pseudo-inverse limit
-    X = np.linalg.solve(G, Ae)
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(4):
-                acc += Ae[k, i] * X[k, j]
-            out[i, j] = w * ((1.0 if i == j else 0.0) - acc)
-
-
-@njit(cache=True)
-def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc, x0, u_prev, omt, ref,
-                  p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, Wn, X, W):
-    """Objective in the preconditioned epigraph variables vs = [v, s]: z = z0 + M v,
-    J = cost without the rate soft term + w_c s. Tracks the best iterate by the true cost in
-    best_z / stats[0]; stats[1] counts evaluations."""
-    nz = z0.shape[0]
-    for i in range(nz):
-        acc = z0[i]
-        for j in range(nz):
-            acc += M[i, j] * vs[j]
-        zbuf[i] = min(max(acc, lb[i]), ub[i])
-    J0 = cost_grad(zbuf, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, 0.0,
-                   horizon_soft, Wn, X, W, g)
-    stats[1] += 1.0
-    n = omt.shape[0]
-    j_true = J0 + w_c * _rate_soft_value(zbuf, u_prev, du_step, rho, n)
-    if j_true < stats[0] and math.isfinite(j_true):
-        stats[0] = j_true
-        best_z[:] = zbuf
-    if want_grad:
-        for j in range(nz):
-            acc = 0.0
-            for i in range(nz):
-                acc += M[i, j] * g[i]
-            grad[j] = acc
-        grad[nz] = w_c
-    return J0 + w_c * vs[nz]
-
-
-@njit(cache=True)
-def epi_constraints(res, vs, grad, want_grad, M, z0, h, u_prev, du_step, rho, n, bounds=True):
-    """Rows: with ``bounds``, z0 + M v <= ub and -(z0 + M v) <= -lb (as M v - h, 2 nz rows); then
-    the rate epigraph softplus(rho c_i)/rho - s <= 0 for each motor i of the first move (n rows)."""
-    nz = z0.shape[0]
-    s = vs[nz]
-    e0 = 2 * nz if bounds else 0
-    for i in range(nz):
-        if not bounds and i >= n:
-            break
-        dz = 0.0
-        for j in range(nz):
-            dz += M[i, j] * vs[j]
-        if bounds:
-            res[i] = dz - h[i]
-            res[nz + i] = -dz - h[nz + i]
-            if want_grad:
-                for j in range(nz):
-                    grad[i, j] = M[i, j]
-                    grad[nz + i, j] = -M[i, j]
-                grad[i, nz] = 0.0
-                grad[nz + i, nz] = 0.0
-        if i < n:
-            du = z0[i] + dz - u_prev[i]
-            cc = rho * (abs(du) / du_step - 1.0)
-            res[e0 + i] = _softplus(cc) / rho - s
-            if want_grad:
-                fac = _sigmoid(cc) * (1.0 if du >= 0 else -1.0) / du_step
-                for j in range(nz):
-                    grad[e0 + i, j] = fac * M[i, j]
-                grad[e0 + i, nz] = -1.0
-
-
-@njit(cache=True)
-def _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre):
-    """Checks and conditions one solve's inputs. Returns (bad, theta, u_prev, 1 - theta, z0,
-    max |theta - theta_pre|): bad
-    has bit 0..3 set for a non-finite state, u_prev, theta, reference; theta is clipped to
-    [0, 0.99], u_prev to the thrust bounds; z0 is the warm start (the last solution shifted by
-    one block, the last block repeated, within the bounds)."""
-    bad = 0
-    for k, a in enumerate((x0, u_prev, theta)):
-        for v in a:
-            if not math.isfinite(v):
-                bad |= 1 << k
-                break
-    for v in ref.ravel():
-        if not math.isfinite(v):
-            bad |= 8
-            break
-    th = np.minimum(np.maximum(theta, 0.0), 0.99)
-    up = np.minimum(np.maximum(u_prev, u_min), u_max)
-    nz = z_last.shape[0]
-    z0 = np.empty(nz)
-    for i in range(nz):
-        zi = z_last[i + n] if i + n < nz else z_last[i]
-        z0[i] = min(max(zi, u_min), u_max)
-    return bad, th, up, 1.0 - th, z0, np.max(np.abs(th - theta_pre))
-
-
-@njit(cache=True)
-def _finish(z, x0, omt, A, p, dt, u_min, u_max):
-    """(finite, z within the bounds, X_1 predicted for the first block: for body-rate outputs)."""
-    for v in z:
-        if not math.isfinite(v):
-            return False, z, x0
-    zc = np.minimum(np.maximum(z, u_min), u_max)
-    n = omt.shape[0]
-    w = A @ (omt * zc[:n])
-    d = np.empty(12)
-    deriv(x0, w, p, d)
-    return True, zc, x0 + dt * d
-
-
 def _status_of(code: int) -> tuple[SolveStatus, str]:
     """NLopt result code (the C enum; the Python API's constants are the same numbers)."""
     if code in (nlopt.SUCCESS, nlopt.STOPVAL_REACHED, nlopt.FTOL_REACHED, nlopt.XTOL_REACHED):
@@ -381,7 +93,7 @@ class NMPC:
         self.q = np.asarray(c.q_tracking, float)
         self.sb = np.array([deg(c.roll_max_deg), deg(c.pitch_max_deg), c.vx_max_mps, c.vy_max_mps, c.vz_max_mps])
         self.du_step = c.du_max_n_per_s * m.dt
-        self._X = np.empty((c.horizon_np + 1, 12))
+        self._X = np.empty((c.horizon_np + 1, NX))
         self._W = np.empty((c.horizon_nc, 4))
         self._g = np.empty(self.nz)
         self._Wn = np.zeros((self.n, self.n))
@@ -393,19 +105,20 @@ class NMPC:
         self.n_failed = 0
         self._pre = None
         self._pre_theta = np.zeros(self.n)
-        self._capi = None  # nlopt_capi.SlsqpEpigraph, built at the first solve (not copied)
+        self._capi = None  # capi.SlsqpEpigraph, built at the first solve (not copied)
+        self._block = None  # layout.Block of the Python-NLopt path, built at its first solve
         self.lost = np.zeros(self.n, dtype=bool)  # rotors declared lost (set_lost)
         self.n_bound_resolves = 0  # C API: solves repeated with the thrust-bound rows
         self.nlopt_api = "python"
         if c.nlopt_api == "c" and c.precondition:
-            from companion.core import nlopt_capi  # imports this module; compiles the callbacks
+            from companion.core.nmpc import capi  # compiles (or loads) the callbacks
 
-            if nlopt_capi.available():
+            if capi.available():
                 self.nlopt_api = "c"
         # Compile (or load from numba's cache) now, not in the first control period: one solve
         # (NLopt hands the objective a read-only array, a signature of its own).
         hover = self.model.hover_thrust()
-        self.solve(np.zeros(12), hover, np.zeros(self.n), np.zeros(4))
+        self.solve(np.zeros(NX), hover, np.zeros(self.n), np.zeros(4))
         self.reset()
         self.n_solves = 0
 
@@ -426,22 +139,38 @@ class NMPC:
         pd[6:9] = d if d is not None and d.shape == (3,) and np.all(np.isfinite(d)) else 0.0
         return pd
 
-    def _c_problem(self):
-        """The :class:`companion.core.nlopt_capi.SlsqpEpigraph` of this controller."""
-        if self._capi is None:
-            from companion.core import nlopt_capi
+    def _problem_sizes(self) -> dict:
+        """The data block's sizes and settings (:class:`companion.core.nmpc.layout.Block`)."""
+        c, m = self.cfg, self.model
+        return dict(nz=self.nz, nc=c.horizon_nc, n=self.n, npred=c.horizon_np,
+                    horizon_soft=c.state_constraint == "horizon", dt=m.dt, r=c.r_rate, rho=c.rho,
+                    du_step=self.du_step, w_s=c.w_state_soft, w_c=c.w_rate_soft)
 
-            c, m = self.cfg, self.model
-            P = nlopt_capi.SlsqpEpigraph(
-                self.nz, c.horizon_nc, self.n, c.horizon_np, horizon_soft=c.state_constraint == "horizon",
-                dt=m.dt, r=c.r_rate, rho=c.rho, du_step=self.du_step, w_s=c.w_state_soft, w_c=c.w_rate_soft,
-                ftol_rel=c.ftol_rel, xtol_rel=c.xtol_rel, max_eval=c.max_eval)
-            P.v["p"][:len(m.params)] = m.params  # [6:9]: the disturbance, written per solve
-            for name, val in (("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb),
-                              ("ub", self.ub)):
-                P.v[name][...] = val
+    def _fill_constants(self, v: dict) -> None:
+        """The segments of a data block that change only with the controller (:meth:`set_lost`)."""
+        m = self.model
+        v["p"][:len(m.params)] = m.params  # [6:9]: the disturbance, written per solve
+        for name, val in (("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb), ("ub", self.ub)):
+            v[name][...] = val
+
+    def _c_problem(self):
+        """The :class:`companion.core.nmpc.capi.SlsqpEpigraph` of this controller."""
+        if self._capi is None:
+            from companion.core.nmpc import capi
+
+            c = self.cfg
+            P = capi.SlsqpEpigraph(**self._problem_sizes(), ftol_rel=c.ftol_rel, xtol_rel=c.xtol_rel,
+                                   max_eval=c.max_eval)
+            self._fill_constants(P.v)
             self._capi = P
         return self._capi
+
+    def _python_block(self) -> Block:
+        """The data block of the Python-NLopt path."""
+        if self._block is None:
+            self._block = Block(**self._problem_sizes())
+            self._fill_constants(self._block.v)
+        return self._block
 
     def set_lost(self, lost) -> None:
         """Reconfigure for the rotors ``lost`` (bool per motor): their thrusts pinned at the lower
@@ -458,9 +187,9 @@ class NMPC:
         self.q[0] = self.cfg.q_psi_rotor_lost if lost.any() else self.cfg.q_tracking[0]
         self._z = np.minimum(self._z, self.ub)
         self._pre = None  # the Hessian changes with the yaw weight
-        if self._capi is not None:
-            self._capi.v["q"][...] = self.q
-            self._capi.v["ub"][...] = self.ub
+        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+            v["q"][...] = self.q
+            v["ub"][...] = self.ub
 
     def reset(self, u0: np.ndarray | None = None) -> None:
         u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
@@ -505,8 +234,8 @@ class NMPC:
         m, nz = self.model, self.nz
         u = m.hover_thrust(theta)
         z = np.tile(u, self.cfg.horizon_nc)
-        x = np.zeros(12)
-        x[10] = 1.0
+        x = np.zeros(NX)
+        x[PZ] = 1.0
         ref = np.array([0.0, 0.0, 0.0, 1.0])
         H = np.empty((nz, nz))
         gp, gm = np.empty(nz), np.empty(nz)
@@ -552,7 +281,7 @@ class NMPC:
             refa = self._ref_array(ref)
         except ValueError as err:
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, str(err))
-        if x0.shape != (12,) or u_prev.shape != (self.n,) or theta.shape != (self.n,):
+        if x0.shape != (NX,) or u_prev.shape != (self.n,) or theta.shape != (self.n,):
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0,
                               f"mis-shaped input: state {x0.shape}, u_prev {u_prev.shape}, theta {theta.shape}")
         c = self.cfg
@@ -605,23 +334,19 @@ class NMPC:
                 self._c_problem().v["p"][6:9] = params[6:9]
                 status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
             else:
-                h = np.concatenate([self.ub - z0, z0 - self.lb])
-                zbuf = np.empty(nz)
-                best_z = z0.copy()
-                stats = np.array([math.inf, 0.0])
-                lb, ub, g = self.lb, self.ub, self._g
+                B = self._python_block()
+                B.v["p"][6:9] = params[6:9]
+                load(B.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, 0.0, Wn)
+                best_z, stats = B.v["best_z"], B.v["stats"]
+                stats[:] = [math.inf, 0.0]
+                D, no_grad = B.D, B.v["cgrad"]
 
                 def fv(vs, grad):
-                    return epi_objective(vs, grad, grad.size > 0, M, z0, lb, ub, zbuf, g, best_z, stats,
-                                         c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                                         sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W)
-
-                no_grad = np.empty((2 * nz + n, nz + 1))
+                    return block_objective(vs, grad, grad.size > 0, D)
 
                 def cons(res, vs, grad):
                     want = grad.size > 0
-                    epi_constraints(res, vs, grad if want else no_grad, want, M, z0, h, u_prev, self.du_step,
-                                    c.rho, n)
+                    block_constraints(res, vs, grad if want else no_grad, want, D, True)
 
                 opt = nlopt.opt(nlopt.LD_SLSQP, nz + 1)
                 opt.set_min_objective(fv)
@@ -657,8 +382,6 @@ class NMPC:
         final point leaves the bounds (or the run fails), it is solved again with them, in the time
         that is left; if none is left the best iterate (always evaluated inside the bounds) stands.
         """
-        from companion.core.nlopt_capi import inside, load
-
         P = self._c_problem()
         v = P.v
         code = None
