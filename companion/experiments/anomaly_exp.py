@@ -43,9 +43,9 @@ from typing import Mapping
 import numpy as np
 
 from companion.base.config import load
-from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY,
-                                    default_detector_path, make_detector, mcc, nrmse)
+from companion.core.anomaly import (AnomalyConfig, Detector, EsnPredictor, MovingAveragePredictor, NY, mcc, nrmse)
 from companion.core.model import MEAS_NAMES, Y_ATT, Y_POS, Y_RATE
+from companion.detector_files import default_detector_path, open_detector, save_detector
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
 from companion.experiments.flight import fly
@@ -390,8 +390,8 @@ def train_detector(out: str | Path | None = None, kind: str = "esn", cfg: Anomal
     out.parent.mkdir(parents=True, exist_ok=True)
     Ys = training_flights(flights, workers=workers, scheduler=scheduler, progress=progress,
                           duration_scale=duration_scale)
-    det = make_detector(kind, cfg=cfg, path=False).train(Ys)
-    det.save(out)
+    det = open_detector(kind, cfg=cfg, path=False).train(Ys)
+    save_detector(det, out)
     return {"kind": "train-detector", "detector": kind, "path": str(out),
             "flights": [{"scenario": n, "seed": s, "samples": int(y.shape[0])} for (n, s, _), y in zip(flights, Ys)],
             "sensor_noise": flight_noise().model_dump(), "duration_scale": duration_scale,
