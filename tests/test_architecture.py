@@ -11,11 +11,6 @@ import ast
 import sys
 from pathlib import Path
 
-import pytest
-
-# TEMPORARY while the restructuring lands
-PENDING = pytest.mark.xfail(strict=True, reason="the experiments' cycle and the NMPC's two modules are being restructured")
-
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("companion", "sim_bridge")
 
@@ -132,7 +127,6 @@ def test_dependency_rule():
     assert not bad, "imports against the dependency rule (docs/architecture.md):\n  " + "\n  ".join(bad)
 
 
-@PENDING
 def test_no_import_cycles():
     """No cycle among modules, counting function-level imports too (a lazy import that closes a
     cycle only hides it). A package's ``__init__`` re-exporting its own submodules is not one."""
