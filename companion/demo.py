@@ -1,7 +1,7 @@
 """``companion demo``: the main demonstration (see README).
 
 By default the real thing: ``sim-bridge`` in lockstep as a child process, the live companion
-(:class:`companion.app.runner.Companion`, the same code as ``companion run``) against it over UDP
+(:class:`companion.app.session.Companion`, the same code as ``companion run``) against it over UDP
 loopback, the paper's lemniscate with the eq. (15) asymmetric motor faults (scenario
 ``asymmetric``, shortened with ``--duration``), takeoff from the ground, landing, disarm. The
 summary takes the truth from the simulator's ground-truth CSV: position RMSE over the mission,
@@ -98,7 +98,7 @@ def truth_metrics(log: dict, gt: dict, first_setpoint_boot_ms: float, n_motors: 
 
 def _live(args) -> int:
     from companion.app.logs import plot_log, read_log
-    from companion.app.runner import Companion
+    from companion.app.session import Companion
     
     from companion.app.testing import SimProcess, free_udp_port
     

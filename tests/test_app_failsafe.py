@@ -4,6 +4,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,19 +17,24 @@ from sim_bridge.testing import Client
 TIMEOUT = 90
 LAND_MODE = (4 << 16) | (6 << 24)
 FAILSAFE_MODE = 3 << 16  # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+NAN_COMPANION = Path(__file__).resolve().parent / "harness" / "nan_companion.py"
 
 
 class Rig:
     """Simulator (with a GCS link this test listens on) + companion, both child processes."""
 
-    def __init__(self, tmp_path, scenario, *extra):
+    def __init__(self, tmp_path, scenario, *extra, nan_at: float | None = None):
         self.port, self.gport = free_udp_port(), free_udp_port()
         self.out = tmp_path / "comp"
         self.gcs = Client(f"udpin:127.0.0.1:{self.gport}")
         self.sim = SimProcess(f"udpout:127.0.0.1:{self.port}", f"{scenario}.yaml", gcs_port=self.gport,
                               log_path=tmp_path / "sim.log")
-        self.comp = CompanionProcess(companion_args(f"udpin:127.0.0.1:{self.port}", scenario, self.out,
-                                                    "--clock", "lockstep", *extra), log_path=tmp_path / "comp.log")
+        args = companion_args(f"udpin:127.0.0.1:{self.port}", scenario, self.out, "--clock", "lockstep", *extra)
+        if nan_at is not None:  # the same companion run, its estimator's output NaN from flight time nan_at
+            py, dash_m, module, *rest = args
+            assert (dash_m, module) == ("-m", "companion"), args
+            args = [py, str(NAN_COMPANION), "--nan-at", str(nan_at), *rest]
+        self.comp = CompanionProcess(args, log_path=tmp_path / "comp.log")
 
     def __enter__(self):
         self.sim.__enter__()
@@ -70,8 +76,9 @@ def test_stale_telemetry_holds_then_lands(tmp_path):
 
 
 def test_estimator_nan_falls_back_and_lands(tmp_path):
-    """A NaN in the estimator's output (test hook) -> fallback hover trim, STATUSTEXT, AUTO.LAND."""
-    with Rig(tmp_path, "app_hover", "--debug-inject-nan-at", "4.0") as r:
+    """A NaN in the estimator's output (tests/harness/nan_companion.py) -> fallback hover trim,
+    STATUSTEXT, AUTO.LAND."""
+    with Rig(tmp_path, "app_hover", nan_at=4.0) as r:
         r.wait_flying()
         assert r.gcs is not None
         rc = r.comp.wait(TIMEOUT)

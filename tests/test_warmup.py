@@ -93,7 +93,7 @@ def test_warmup_command_reports_the_cache():
 
 
 def test_run_imports_flight_code_only():
-    code = ("import sys, companion.cli as c; c.build_parser(flight_only=True); import companion.app.runner; "
+    code = ("import sys, companion.cli as c; c.build_parser(flight_only=True); import companion.app.session; "
             "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('matplotlib', 'dask', 'distributed', 'tqdm', 'pyulog', 'mavsdk', 'sim_bridge', 'casadi') "
             "or m.startswith('companion.experiments') or m.startswith('companion.sources'))))")

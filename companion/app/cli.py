@@ -51,8 +51,6 @@ def register(sub) -> None:
                    help="environment variable holding the signing key (64 hex digits)")
     r.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
                    help="listen only to these senders (repeatable, * = any; default: the target autopilot)")
-    r.add_argument("--debug-inject-nan-at", type=float, default=None, metavar="T",
-                   help="testing: the estimator's output turns NaN at flight time T (exercises the failsafe)")
     r.set_defaults(func=main)
 
     w = sub.add_parser("warmup", help="compile the flight's kernels into numba's cache (at install or first start)",
@@ -76,9 +74,7 @@ def warmup_main(args: argparse.Namespace) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    from companion.app.runner import Companion
-    
-    
+    from companion.app.session import Companion
 
     base = load("companion", args.config)
     over = dict(connect=args.connect, output=args.output, clock=args.clock, rate_hz=args.rate_hz,
@@ -120,7 +116,7 @@ def main(args: argparse.Namespace) -> int:
     from companion.base.security import SigningKeyError
 
     try:
-        comp = Companion(cfg, scn, out, controller=ctrl, inject_nan_at=args.debug_inject_nan_at)
+        comp = Companion(cfg, scn, out, controller=ctrl)
     except SigningKeyError as err:
         print(f"companion run: signing key: {err}", file=sys.stderr)
         return 2

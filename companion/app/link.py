@@ -31,6 +31,7 @@ from typing import Callable
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.px4 import decode_custom_mode
 from companion.base.security import is_signature_rejection
 from companion.base.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
 
@@ -219,11 +220,13 @@ class Heartbeat:
 
     @property
     def main_mode(self) -> int:
-        return (self.custom_mode >> 16) & 0xFF
+        """PX4's main mode (:class:`companion.base.px4.Main`)."""
+        return decode_custom_mode(self.custom_mode)[0]
 
     @property
     def sub_mode(self) -> int:
-        return (self.custom_mode >> 24) & 0xFF
+        """PX4's sub mode (AUTO: :class:`companion.base.px4.AutoSub`)."""
+        return decode_custom_mode(self.custom_mode)[1]
 
 
 @dataclass(frozen=True)
@@ -288,7 +291,7 @@ class Link:
     dropped (``None`` accepts all, e.g. before the autopilot is known).
     """
 
-    def __init__(self, url: str | None = None, sysid: int = 1, compid: int = 191, transport=None,
+    def __init__(self, url: str | None = None, sysid: int = 1, compid: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, transport=None,
                  tlog_path=None, policy=None, greet: str | None = None):
         self.url = url
         self.transport = transport if transport is not None else open_transport(url, greet)

@@ -12,13 +12,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.core.frames import euler_to_body_rates
 from companion.app.settings import ThrustCurve
+from companion.core.model import PHI, PHID, PSID, THETA, THETAD
 
 MAX_RATE_RADPS = 6.0
-# type_mask: ignore the attitude quaternion (bit 7), use body rates and thrust
-ATT_IGNORE_ATTITUDE = 128
+# type_mask: ignore the attitude quaternion, use body rates and thrust
+ATT_IGNORE_ATTITUDE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 
 
 def thrust_to_control(f_n, curve: ThrustCurve) -> np.ndarray:
@@ -79,9 +81,10 @@ class RatesOutput:
         p = q = r = 0.0
         if predicted is not None and np.all(np.isfinite(predicted)):
             X = predicted
-            w1 = np.array(euler_to_body_rates(X[0], X[2], X[1], X[3], X[5]))  # FLU
+            w1 = np.array(euler_to_body_rates(X[PHI], X[THETA], X[PHID], X[THETAD], X[PSID]))  # FLU
             if x_now is not None and np.all(np.isfinite(x_now)):
-                w0 = np.array(euler_to_body_rates(x_now[0], x_now[2], x_now[1], x_now[3], x_now[5]))
+                w0 = np.array(euler_to_body_rates(x_now[PHI], x_now[THETA], x_now[PHID], x_now[THETAD],
+                                                 x_now[PSID]))
                 w1 = w0 + self.lead * (w1 - w0)
             p, q, r = w1[0], -w1[1], -w1[2]  # FRD
         rates = [min(max(v, -MAX_RATE_RADPS), MAX_RATE_RADPS) if math.isfinite(v) else 0.0 for v in (p, q, r)]

@@ -4,13 +4,14 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.base.config import ConfigError, NonNegFloat, PosFloat, Frozen
 
-STREAM_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31,
-              "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33, "HIGHRES_IMU": 105,
-              "ALTITUDE": 141, "EXTENDED_SYS_STATE": 245, "ODOMETRY": 331, "TIMESYNC": 111,
-              "BATTERY_STATUS": 147}
+#: the messages whose rate the config may set, with their message ids (SET_MESSAGE_INTERVAL param 1)
+STREAM_IDS = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
+    "HEARTBEAT", "SYS_STATUS", "ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
+    "HIGHRES_IMU", "ALTITUDE", "EXTENDED_SYS_STATE", "ODOMETRY", "TIMESYNC", "BATTERY_STATUS")}
 
 
 class Target(Frozen):
@@ -122,7 +123,7 @@ class CompanionConfig(Frozen):
     estimator: Literal["ekf", "aekf"] = "aekf"
     anomaly: Literal["esn", "lpf", "none"] = "esn"
     sysid: int = Field(1, ge=1, le=255)
-    compid: int = Field(191, ge=1, le=255)
+    compid: int = Field(mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, ge=1, le=255)
     target: Target = Target()
     heartbeat_timeout_s: PosFloat = 10.0
     streams_timeout_s: PosFloat = 5.0

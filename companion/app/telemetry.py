@@ -26,14 +26,16 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, unwrap_to
 from companion.app.link import Attitude, CommandAck, ExtendedSysState, Heartbeat, LocalPosition
+from companion.base.px4 import Main, mode_name
+from companion.core.model import NX, NY, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ, Y_ATT, Y_POS
 
-MAV_STATE_UNINIT, MAV_STATE_BOOT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 0, 1, 3, 4
 STATE_NAMES = {e: v.name.removeprefix("MAV_STATE_") for e, v in mavlink.enums["MAV_STATE"].items()}
 SENSOR_ENUM = mavlink.enums["MAV_SYS_STATUS_SENSOR"]
 PREARM_BIT = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-OFFBOARD_MAIN = 6
-AUTO_MAIN, LOITER_SUB, LAND_SUB = 4, 3, 6
-LANDED_ON_GROUND = 1
+# rows of the 9-channel measurement (companion.core.model: Y_ATT, Y_RATE, Y_POS) as the two samples
+# fill them: ATTITUDE the angles and rates, LOCAL_POSITION_NED the position (slices: no copies)
+ATT_ROWS = slice(int(Y_ATT[0]), int(Y_POS[0]))
+POS_ROWS = slice(int(Y_POS[0]), NY)
 
 
 @dataclass
@@ -59,7 +61,7 @@ class AutopilotState:
         """Ready to arm as the autopilot says it: HEARTBEAT system_status STANDBY (PX4 reports
         UNINIT until its preflight checks pass) or already ACTIVE."""
         hb = self.heartbeat
-        return hb is not None and hb.system_status in (MAV_STATE_STANDBY, MAV_STATE_ACTIVE)
+        return hb is not None and hb.system_status in (mavlink.MAV_STATE_STANDBY, mavlink.MAV_STATE_ACTIVE)
 
     def unhealthy(self) -> list[str]:
         """Names of the SYS_STATUS sensors present and enabled but not healthy, and PX4's pre-arm
@@ -104,18 +106,12 @@ class AutopilotState:
 
     @property
     def offboard(self) -> bool:
-        return self.heartbeat is not None and self.heartbeat.main_mode == OFFBOARD_MAIN
+        return self.heartbeat is not None and self.heartbeat.main_mode == Main.OFFBOARD
 
     @property
     def mode(self) -> str:
         hb = self.heartbeat
-        if hb is None:
-            return "?"
-        names = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-        if hb.main_mode == AUTO_MAIN:
-            return "AUTO." + {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL",
-                              6: "LAND"}.get(hb.sub_mode, str(hb.sub_mode))
-        return names.get(hb.main_mode, str(hb.main_mode))
+        return "?" if hb is None else mode_name(hb.main_mode, hb.sub_mode)
 
 
 class MeasurementAssembler:
@@ -246,7 +242,7 @@ class MeasurementAssembler:
         if r is None:
             if len(self.rows) >= 200:  # nobody is taking rows (not flying): keep the newest
                 del self.rows[min(self.rows)]
-            r = self.rows[t_ms] = np.full(9, np.nan)
+            r = self.rows[t_ms] = np.full(NY, np.nan)
         return r
 
     def _attitude_channels(self, a: Attitude, keep_yaw: bool = True) -> tuple:
@@ -260,15 +256,15 @@ class MeasurementAssembler:
 
     def _row_attitude(self, a: Attitude) -> None:
         r = self._row(a.time_boot_ms)
-        if r is None or math.isfinite(r[0]):
+        if r is None or math.isfinite(r[ATT_ROWS.start]):
             return
-        r[0:6] = self._attitude_channels(a)
+        r[ATT_ROWS] = self._attitude_channels(a)
 
     def _row_position(self, p: LocalPosition) -> None:
         r = self._row(p.time_boot_ms)
-        if r is None or math.isfinite(r[6]):
+        if r is None or math.isfinite(r[POS_ROWS.start]):
             return
-        r[6:9] = ned_to_core([p.x, p.y, p.z])
+        r[POS_ROWS] = ned_to_core([p.x, p.y, p.z])
 
     def _offset_at(self, now_ms: float) -> float:
         """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""
@@ -393,7 +389,7 @@ class MeasurementAssembler:
             elif self.pos is not None:  # on the position stream's grid
                 k = (t - self.snap(self.pos.time_boot_ms)) / self.pos_interval_ms
                 due = abs(k - round(k)) * self.pos_interval_ms < 0.5
-            complete = math.isfinite(r[0]) and (math.isfinite(r[6]) or not due)
+            complete = math.isfinite(r[ATT_ROWS.start]) and (math.isfinite(r[POS_ROWS.start]) or not due)
             if not (complete or t <= now_ms - lag_ms):
                 break
             out.append((t, self.rows.pop(t)))
@@ -444,17 +440,17 @@ class MeasurementAssembler:
 
     def take(self) -> tuple[np.ndarray, bool, bool]:
         """(y9, attitude fresh, position fresh) for this step; each sample is used once."""
-        y = np.full(9, np.nan)
+        y = np.full(NY, np.nan)
         att, pos = self.att, self.pos
         att_new, pos_new = self.mark_used()
         if att_new:
-            y[0:6] = self._attitude_channels(att)
+            y[ATT_ROWS] = self._attitude_channels(att)
         if pos_new:
-            y[6:9] = ned_to_core([pos.x, pos.y, pos.z])
+            y[POS_ROWS] = ned_to_core([pos.x, pos.y, pos.z])
         return y, att_new, pos_new
 
     def latest_position(self) -> np.ndarray | None:
-        """[x, y, z] of the latest samples in the core frame (``latest_state()[[6, 8, 10]]``
+        """[x, y, z] of the latest samples in the core frame (``latest_state()[POS_IDX]``
         without the attitude's trigonometry; None when either stream has not been heard)."""
         if self.att is None or self.pos is None:
             return None
@@ -466,11 +462,11 @@ class MeasurementAssembler:
         if self.att is None or self.pos is None:
             return None
         a, p = self.att, self.pos
-        phi, phid, theta, thetad, psi, psid = self._attitude_channels(a, keep_yaw=False)
-        x, y, z = ned_to_core([p.x, p.y, p.z])
-        vx, vy, vz = ned_to_core([p.vx, p.vy, p.vz])
-        X = np.array([phi, phid, theta, thetad, psi, psid, x, vx, y, vy, z, vz])
+        X = np.empty(NX)
+        X[PHI], X[PHID], X[THETA], X[THETAD], X[PSI], X[PSID] = self._attitude_channels(a, keep_yaw=False)
+        X[PX], X[PY], X[PZ] = ned_to_core([p.x, p.y, p.z])
+        X[VX], X[VY], X[VZ] = ned_to_core([p.vx, p.vy, p.vz])
         return X if np.all(np.isfinite(X)) else None
 
 
-__all__ = ["AutopilotState", "MeasurementAssembler", "OFFBOARD_MAIN", "AUTO_MAIN", "LOITER_SUB", "LAND_SUB"]
+__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS"]

@@ -1,38 +1,47 @@
 """PX4's flight-mode numbers and how PX4 encodes them in HEARTBEAT (pure, no I/O).
 
 ``custom_mode = main << 16 | sub << 24``; ``base_mode`` always has CUSTOM_MODE_ENABLED (1) and
-SAFETY_ARMED (128) when armed. Numbers as in PX4's ``px4_custom_mode.h``.
+SAFETY_ARMED (128) when armed. Numbers as in PX4's ``px4_custom_mode.h``, read from pymavlink's
+``mavutil`` (its ``PX4_CUSTOM_*``).
 """
 from __future__ import annotations
 
 from enum import IntEnum
 
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+
+def _px4(name: str) -> int:
+    return getattr(mavutil, f"PX4_CUSTOM_{name}")
+
 
 class Main(IntEnum):
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
+    MANUAL = _px4("MAIN_MODE_MANUAL")
+    ALTCTL = _px4("MAIN_MODE_ALTCTL")
+    POSCTL = _px4("MAIN_MODE_POSCTL")
+    AUTO = _px4("MAIN_MODE_AUTO")
+    ACRO = _px4("MAIN_MODE_ACRO")
+    OFFBOARD = _px4("MAIN_MODE_OFFBOARD")
+    STABILIZED = _px4("MAIN_MODE_STABILIZED")
 
 
 class AutoSub(IntEnum):
     NONE = 0
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
+    READY = _px4("SUB_MODE_AUTO_READY")
+    TAKEOFF = _px4("SUB_MODE_AUTO_TAKEOFF")
+    LOITER = _px4("SUB_MODE_AUTO_LOITER")
+    MISSION = _px4("SUB_MODE_AUTO_MISSION")
+    RTL = _px4("SUB_MODE_AUTO_RTL")
+    LAND = _px4("SUB_MODE_AUTO_LAND")
 
 
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 # MAV_STATE
-UNINIT, STANDBY, ACTIVE, CRITICAL = 0, 3, 4, 5
+UNINIT, STANDBY, ACTIVE, CRITICAL = (mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_STANDBY, mavlink.MAV_STATE_ACTIVE,
+                                     mavlink.MAV_STATE_CRITICAL)
 
 
 def custom_mode(main: int, sub: int = 0) -> int:

@@ -1,9 +1,11 @@
-"""The live companion: flight sequence, fixed-rate loop, deadlines, failsafes, reports.
+"""The live companion's I/O shell: the link, the fixed-rate loop, and the pure parts wired together.
 
 One thread. Each control step is triggered by a new ATTITUDE sample (the autopilot's clock) or,
 when none comes, by a wall-clock backstop; the step assembles the measurement (fresh rows only),
 runs the pure :class:`~companion.core.pipeline.FTCPipeline` with the time budget the period leaves,
-sends the setpoint and logs the row.
+sends the setpoint and logs the row. What to do next is decided by pure code: the flight sequence
+by :mod:`companion.app.sequence`, the failsafes by :mod:`companion.app.failsafe`; the reports to
+the ground are :mod:`companion.app.reports`', the logs :mod:`companion.app.logs`'.
 
 Clocks (``--clock``):
 - ``realtime``: a step at most every period on the wall clock: on the ATTITUDE that arrives at
@@ -19,16 +21,9 @@ Clocks (``--clock``):
 
 Flight sequence: idle setpoints (``prestream_s``) -> OFFBOARD -> arm -> takeoff, settle, mission,
 landing by the NMPC along :class:`~companion.app.plan.FlightPlan` -> motors idle -> disarm.
-
-Failsafes: telemetry older than ``stale_s`` -> hold the last command ``hold_s``, then AUTO.LAND;
-nothing received for ``link_lost_s`` -> stop sending (the autopilot's offboard-loss failsafe takes
-over); the autopilot leaves OFFBOARD -> stop commanding at once and wait; a non-finite, unhealthy
-or implausible estimate -> fallback (hover trim corrected by the fault estimate), report, AUTO.LAND;
-SIGINT/SIGTERM -> AUTO.LAND (or AUTO.LOITER, ``on_signal: hold``), flush the logs, exit.
 """
 from __future__ import annotations
 
-import enum
 import gc
 import json
 import logging
@@ -42,124 +37,45 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.assemble import detector_for, offset_free
+from companion.app import failsafe
+from companion.app.commands import CMD_ARM, CMD_SET_INTERVAL, CMD_SET_MODE, Command, result_name
 from companion.app.health import HealthMonitor, RunningStats
 from companion.app.link import Link
 from companion.app.logs import PHASE_CODES, EventLog, SignalLog
 from companion.app.outputs import make_output
 from companion.app.plan import FlightPlan
+from companion.app.reports import Reporter
+from companion.app.sequence import (ACCEPTED, FLIGHT_PHASES, Act, End, Inputs, Phase, advance, autoland,
+                                    touched_down)
 from companion.app.settings import STREAM_IDS, CompanionConfig
-from companion.app.telemetry import (AUTO_MAIN, LAND_SUB, LANDED_ON_GROUND, LOITER_SUB, AutopilotState, MeasurementAssembler)
+from companion.app.telemetry import POS_ROWS, AutopilotState, MeasurementAssembler
 from companion.app.warmup import process_age_s, warm_up
+from companion.assemble import detector_for, offset_free
 from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
+from companion.base.px4 import AutoSub, Main
+from companion.base.security import Allowlist, LinkPolicy, load_key
 from companion.core.estimation import make_estimator
-from companion.core.model import MEAS_NAMES, Model
+from companion.core.model import NX, NY, POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
-from companion.base.security import Allowlist, LinkPolicy, load_key
 
 log = logging.getLogger("companion.app")
 
-CMD_ARM, CMD_SET_MODE, CMD_SET_INTERVAL = 400, 176, 511
-ACCEPTED = 0
 STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
 LOCKSTEP_WAIT_S = 0.02
 SEV = mavlink
-_FLAG_BITS = 1 << np.arange(9)  # anomaly flags (9 channels) -> one integer in the log
-OFFBOARD_SIGNAL_WAIT_S = 2.5  # OFFBOARD shown, but system_status UNINIT this long: the setpoints are ignored
-
-
-def result_name(r) -> str:
-    """MAV_RESULT as its name (-1: no COMMAND_ACK after the retries)."""
-    if r is None or r < 0:
-        return "no COMMAND_ACK"
-    e = mavlink.enums["MAV_RESULT"].get(int(r))
-    return e.name.removeprefix("MAV_RESULT_") if e is not None else f"result {r}"
-
-
-class End(enum.Enum):
-    """How a run ended: (exit code, sentence)."""
-
-    COMPLETED = (0, "flight completed: landed and disarmed")
-    NO_HEARTBEAT = (10, "no heartbeat from the autopilot")
-    STREAMS_MISSING = (11, "the telemetry the estimator needs does not arrive")
-    OFFBOARD_REFUSED = (12, "the autopilot refused OFFBOARD")
-    ARM_REFUSED = (13, "the autopilot refused to arm")
-    NOT_READY = (14, "the autopilot did not become ready to arm (its pre-flight checks did not pass)")
-    SETPOINT_IGNORED = (15, "the autopilot does not take the chosen setpoint type: OFFBOARD cannot be entered or kept")
-    PILOT_TAKEOVER = (20, "the autopilot left OFFBOARD (pilot took over): stopped commanding")
-    FAILSAFE_STALE = (21, "telemetry stale: held the last command, then commanded AUTO.LAND")
-    FAILSAFE_ESTIMATOR = (22, "estimator failed: fallback, then commanded AUTO.LAND")
-    LINK_LOST = (23, "link lost: stopped sending, the autopilot's offboard-loss failsafe takes over")
-    INTERRUPTED = (24, "interrupted by a signal: landing/hold commanded, logs flushed")
-    DISARMED = (25, "the autopilot disarmed during the flight")
-    ERROR = (30, "internal error: stopped sending")
-
-    @property
-    def code(self) -> int:
-        return self.value[0]
-
-    @property
-    def text(self) -> str:
-        return self.value[1]
-
-
-class _NanAfter:
-    """Test hook (``--debug-inject-nan-at T``): an estimator whose output turns NaN at flight time T."""
-
-    def __init__(self, est, t_nan: float, clock):
-        self.est, self.t_nan, self.clock = est, t_nan, clock
-
-    def __getattr__(self, k):
-        if k == "est":  # not yet set (copy/pickle build the object without __init__)
-            raise AttributeError(k)
-        return getattr(self.est, k)
-
-    def reset(self, x0, theta0=None):
-        self.est.reset(x0) if theta0 is None else self.est.reset(x0, theta0)
-
-    def step(self, y, u, r_diag=None):
-        x, th = self.est.step(y, u, r_diag)
-        if self.clock() >= self.t_nan:
-            return np.full_like(x, np.nan), th
-        return x, th
-
-
-class Command:
-    """A COMMAND_LONG in flight: re-sent after ``timeout`` without ACK, ``retries`` times."""
-
-    def __init__(self, link, target, ap: AutopilotState, cmd: int, params, timeout: float, retries: int):
-        self.link, self.target, self.ap, self.cmd, self.params = link, target, ap, cmd, params
-        self.timeout, self.retries = timeout, retries
-        self.tries = 0
-        self.sent_at = -math.inf
-        self.result = None
-        ap.acks.pop(cmd, None)
-        self.poll()
-
-    def poll(self):
-        """None while waiting; the MAV_RESULT once acknowledged; -1 when retries ran out."""
-        if self.result is not None:
-            return self.result
-        ack = self.ap.acks.get(self.cmd)
-        if ack is not None and ack[1] >= self.sent_at:
-            self.result = ack[0]
-            return self.result
-        now = time.monotonic()
-        if now - self.sent_at >= self.timeout:
-            if self.tries > self.retries:
-                self.result = -1
-                return -1
-            self.link.command_long(self.target, self.cmd, *self.params)
-            self.tries += 1
-            self.sent_at = now
-        return None
+_FLAG_BITS = 1 << np.arange(NY)  # anomaly flags (one per measurement channel) -> one integer in the log
+MODE_FLAGS = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param 1: PX4 reads param 2, 3
+LAND_FLAGS = MODE_FLAGS | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 class Companion:
+    """One live flight: ``Companion(cfg, scenario, out_dir).run()`` -> :class:`End`; the summary
+    in ``result`` (and ``summary.json``)."""
+
     def __init__(self, cfg: CompanionConfig, scenario: ScenarioConfig, out_dir, *,
-                 controller: NMPCConfig | None = None, transport=None, inject_nan_at: float | None = None):
+                 controller: NMPCConfig | None = None, transport=None):
         t_init = round(process_age_s(), 3)  # imports and configs done: what follows builds (and, with a
         # cold numba cache, compiles) the model, NMPC, estimator and detector
         self.cfg = cfg
@@ -187,8 +103,6 @@ class Companion:
         self.est_cfg = load("estimator", kind=self.est_kind, **over)
         est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)
-        if inject_nan_at is not None:
-            est = _NanAfter(est, inject_nan_at, lambda: self.t)
         self.est = est
         self.mission = make_trajectory(scenario.reference)
         self.duration = cfg.sequence.duration_s or scenario.duration_s
@@ -206,7 +120,7 @@ class Companion:
         self.clock = cfg.clock
         # the autopilot clock follows the wall only in real time (a lockstep clock runs at any pace)
         self.meas.clock_check = self.clock == "realtime"
-        self.phase = "connect"
+        self.phase = Phase.CONNECT
         self.t0_ms = None
         self.ap_ms = 0.0
         self.plan: FlightPlan | None = None
@@ -227,18 +141,15 @@ class Companion:
         self.unsigned_heartbeats = 0
         self._hb_kind = None  # (MAV_TYPE, MAV_AUTOPILOT) of the autopilot's first heartbeat
         self.first_setpoint_boot_ms = None
-        self._fault_reported = np.zeros(self.n, bool)
-        self._alerts_active: set[str] = set()
-        self._isolations_reported = 0
-        self._losses_reported = 0
-        self._last_anomaly_text = -math.inf
-        self._last_report_ms = -math.inf
+        self.reports = Reporter(None, self.event, cfg, self.n)  # its link once connected
         self._last_hb = -math.inf
         self._landed_since = None
         self._ground_z = 0.0
         self._hold_since = None
         self._cmd: Command | None = None
         self._offboard_unready_at = None
+        self._takeover_at: float | None = None
+        self._prestream_until: float | None = None
         self._waiting_ready = False
         self._t_connect = time.monotonic()
         self._end_after_ack: End | None = None
@@ -278,6 +189,7 @@ class Companion:
         cfg = self.cfg
         self.link = Link(cfg.connect, cfg.sysid, cfg.compid, transport=self.transport,
                          tlog_path=self.out / "link.tlog", policy=self.policy, greet=cfg.greet)
+        self.reports.link = self.link
         key = self.policy.key
         self.event("connecting", f"{cfg.connect}", signing=self.policy.signing,
                    key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist),
@@ -332,34 +244,23 @@ class Companion:
 
     def _booting(self) -> bool:
         hb = self.ap.heartbeat
-        return hb is not None and hb.system_status in (0, 1)  # UNINIT, BOOT
+        return hb is not None and hb.system_status in (mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_BOOT)
 
-    def _ready_check(self) -> End | bool:
-        """During the idle stream: True once the autopilot says it is ready to arm (HEARTBEAT
-        system_status STANDBY; PX4 reports UNINIT until its pre-flight checks pass, and in OFFBOARD
-        without a setpoint it acts on), False while waiting (at most ``ready_timeout_s`` since the
-        connection), an End when it will not be: NOT_READY with what SYS_STATUS (and STATUSTEXT,
-        which PX4 sends only to GCS-type links) says, SETPOINT_IGNORED when the autopilot is in
-        OFFBOARD already and stays unready while our setpoints stream."""
-        cfg = self.cfg
+    def _ready_wait_s(self) -> float:
+        """Seconds since the wait for the autopilot to become ready to arm began (0 while it is
+        ready; PX4 reports UNINIT until its pre-flight checks pass, and in OFFBOARD until a
+        setpoint it acts on arrives). Says when the wait begins and when it ends."""
         if self.ap.ready:
             if self._waiting_ready:
                 self.event("ready", f"autopilot ready to arm after {time.monotonic() - self._t_connect:.1f} s")
                 self._waiting_ready = False
-            return True
+            return 0.0
         now = time.monotonic()
         if not self._waiting_ready:
             self._waiting_ready = now
             self.event("waiting_ready", f"autopilot not ready to arm yet ({self.ap.mode}, {self.ap.why_not_ready()}): "
-                       f"waiting up to {cfg.ready_timeout_s:.0f} s")
-        if self.ap.offboard and now - self._waiting_ready > OFFBOARD_SIGNAL_WAIT_S + 1.0:
-            return self._setpoint_ignored(f"already in OFFBOARD with our setpoints streaming, the autopilot reports "
-                                          f"{self.ap.why_not_ready()}")
-        if now > self._t_connect + cfg.ready_timeout_s:
-            self.event("not_ready", f"not ready to arm {cfg.ready_timeout_s:.0f} s after connecting: "
-                       f"{self.ap.why_not_ready()}", severity=SEV.MAV_SEVERITY_ERROR)
-            return End.NOT_READY
-        return False
+                       f"waiting up to {self.cfg.ready_timeout_s:.0f} s")
+        return now - self._waiting_ready
 
     def _request_streams(self) -> End | None:
         cfg = self.cfg
@@ -508,7 +409,7 @@ class Companion:
     def _heartbeat(self) -> None:
         now = time.monotonic()
         if now - self._last_hb >= 1.0:
-            self.link.heartbeat(SEV.MAV_STATE_CRITICAL if self.phase in ("hold", "autoland") else SEV.MAV_STATE_ACTIVE)
+            self.link.heartbeat(SEV.MAV_STATE_CRITICAL if self.phase in (Phase.HOLD, Phase.AUTOLAND) else SEV.MAV_STATE_ACTIVE)
             self._last_hb = now
 
     # ------------------------------------------------------------------ run
@@ -595,9 +496,8 @@ class Companion:
             self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "
                        "off (the samples are off the control grid)")
         self.event("sequence", f"streaming idle setpoints ({cfg.output}, clock {self.clock})")
-        self.phase = "prestream"
-        prestream_until = None
-        tgt = (cfg.target.sysid, cfg.target.compid)
+        self.phase = Phase.PRESTREAM
+        self._prestream_until = None
         while True:
             trig = self._wait_trigger()
             tick_start = time.monotonic()
@@ -607,92 +507,101 @@ class Companion:
             # --- checks valid in every phase
             if self.signal_received is not None:
                 return self._interrupted()
-            if self.link.last_rx is not None and tick_start - self.link.last_rx > cfg.failsafe.link_lost_s:
-                self.phase = "link_lost"
+            if failsafe.link_lost(tick_start, self.link.last_rx, cfg.failsafe):
+                self.phase = Phase.LINK_LOST
                 self.event("link_lost", f"nothing received for {cfg.failsafe.link_lost_s:.1f} s: stopped sending; "
                            "the autopilot's offboard-loss failsafe (COM_OF_LOSS_T) takes over",
                            severity=SEV.MAV_SEVERITY_CRITICAL)
                 return End.LINK_LOST
-            ph = self.phase
             self.meas.new_attitude = False  # this tick consumes the trigger, whatever the phase
-            if ph == "prestream":
-                self.meas.take()
-                self._send_idle()
-                ready = self._ready_check()
-                if isinstance(ready, End):
-                    return ready
-                if prestream_until is None:
-                    prestream_until = self.ap_ms + cfg.sequence.prestream_s * 1000
-                elif self.ap_ms >= prestream_until and ready:
-                    self._startup_mark("ready_to_arm_s")
-                    self.event("ready_to_arm", f"ready to arm {self.startup['ready_to_arm_s']:.2f} s after start: "
-                               "commanding OFFBOARD", startup=dict(self.startup))
-                    self._cmd = Command(self.link, tgt, self.ap, CMD_SET_MODE, [1, 6, 0], cfg.command_timeout_s,
-                                        cfg.command_retries)
-                    self.phase = "offboard_wait"
-            elif ph == "offboard_wait":
-                self.meas.take()
-                self._send_idle()
-                r = self._cmd.poll()
-                if r == ACCEPTED and self.ap.offboard and self.ap.ready:
-                    self.event("offboard", "OFFBOARD engaged")
-                    self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [1], cfg.command_timeout_s, cfg.command_retries)
-                    self.phase = "arm_wait"
-                elif r == ACCEPTED and self.ap.offboard:
-                    # PX4 (>= 1.14) accepts OFFBOARD while disarmed and then reports its pre-flight
-                    # checks failing (system_status UNINIT) when no setpoint it acts on arrives
-                    if self._offboard_unready_at is None:
-                        self._offboard_unready_at = time.monotonic()
-                    elif time.monotonic() - self._offboard_unready_at > OFFBOARD_SIGNAL_WAIT_S:
-                        return self._setpoint_ignored("in OFFBOARD with our setpoints streaming, the autopilot "
-                                                      f"reports {self.ap.why_not_ready()}")
-                elif r is not None and r != ACCEPTED:
-                    self.event("offboard_refused", f"DO_SET_MODE OFFBOARD refused: {result_name(r)} "
-                               f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=r)
-                    return End.OFFBOARD_REFUSED
-            elif ph == "arm_wait":
-                self._send_idle()
-                r = self._cmd.poll()
-                if r == ACCEPTED and self.ap.armed:
-                    self.meas.take()
-                    x0 = self.meas.latest_state()
-                    if x0 is None:
-                        continue
-                    self._start_flight(x0)
-                elif r is not None and r != ACCEPTED:
-                    if self.ap.offboard and not self.ap.ready:
-                        return self._setpoint_ignored(f"COMPONENT_ARM_DISARM refused ({result_name(r)}) in OFFBOARD, "
-                                                      f"{self.ap.why_not_ready()}")
-                    self.event("arm_refused", f"COMPONENT_ARM_DISARM arm refused: {result_name(r)} "
-                               f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=r)
-                    return End.ARM_REFUSED
-                elif not self.ap.offboard:
-                    return self._takeover()
-            elif ph in ("flying", "hold"):
+            if self.phase in FLIGHT_PHASES:
                 end = self._fly_tick(trig, tick_start)
-                if end is not None:
-                    return end
-            elif ph == "disarm_wait":
-                self.meas.take()
-                self._send_idle()
-                r = self._cmd.poll()
-                if not self.ap.armed:
-                    self.event("disarmed", "landed and disarmed", severity=SEV.MAV_SEVERITY_INFO)
-                    return End.COMPLETED
-                if r is not None and r != ACCEPTED:
-                    self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [0], cfg.command_timeout_s, cfg.command_retries)
-            elif ph == "autoland":
+            elif self.phase is Phase.AUTOLAND:
                 end = self._autoland_tick()
-                if end is not None:
-                    return end
-            elif ph == "takeover":
-                self.meas.take()
-                if not self.ap.armed:
-                    self.event("takeover_done", "vehicle disarmed after the takeover")
-                    return End.PILOT_TAKEOVER
-                if time.monotonic() - self._takeover_at > cfg.failsafe.takeover_wait_s:
-                    self.event("takeover_timeout", "still armed after the takeover wait: exiting")
-                    return End.PILOT_TAKEOVER
+            else:
+                end = self._sequence_tick()
+            if end is not None:
+                return end
+
+    def _sequence_inputs(self) -> Inputs:
+        """This step's view of the autopilot and the timers, for :func:`~companion.app.sequence.advance`."""
+        ph, now, ap = self.phase, time.monotonic(), self.ap
+        if ph is not Phase.ARM_WAIT:
+            self.meas.take()
+        if ph is not Phase.TAKEOVER:
+            self._send_idle()
+        ack = self._cmd.poll() if ph in (Phase.OFFBOARD_WAIT, Phase.ARM_WAIT, Phase.DISARM_WAIT) else None
+        done = False
+        waited = 0.0
+        if ph is Phase.PRESTREAM:
+            waited = self._ready_wait_s()
+            if self._prestream_until is None:
+                self._prestream_until = self.ap_ms + self.cfg.sequence.prestream_s * 1000
+            else:
+                done = self.ap_ms >= self._prestream_until
+        state_known = False
+        if ph is Phase.ARM_WAIT and ack == ACCEPTED and ap.armed:
+            self.meas.take()
+            state_known = self.meas.latest_state() is not None
+        unready = None if self._offboard_unready_at is None else now - self._offboard_unready_at
+        return Inputs(ack=ack, offboard=ap.offboard, armed=ap.armed, ready=ap.ready, prestream_done=done,
+                      state_known=state_known, waited_ready_s=waited, connected_s=now - self._t_connect,
+                      ready_timeout_s=self.cfg.ready_timeout_s, unready_s=unready,
+                      takeover_s=now - self._takeover_at if self._takeover_at is not None else 0.0,
+                      takeover_wait_s=self.cfg.failsafe.takeover_wait_s)
+
+    def _sequence_tick(self) -> End | None:
+        """One step of the pre- and post-flight sequence: the pure transition, then its action
+        and its event."""
+        cfg, ph = self.cfg, self.phase
+        tgt = (cfg.target.sysid, cfg.target.compid)
+        i = self._sequence_inputs()
+        st = advance(ph, i)
+        act, why = st.act, st.why
+        if act is Act.HAND_BACK:
+            what = {"offboard_unready": ("already in OFFBOARD" if ph is Phase.PRESTREAM else "in OFFBOARD")
+                    + f" with our setpoints streaming, the autopilot reports {self.ap.why_not_ready()}",
+                    "arm_refused_unready": f"COMPONENT_ARM_DISARM refused ({result_name(i.ack)}) in OFFBOARD, "
+                                           f"{self.ap.why_not_ready()}"}[why]
+            return self._setpoint_ignored(what)
+        if st.end is End.NOT_READY:
+            self.event("not_ready", f"not ready to arm {cfg.ready_timeout_s:.0f} s after connecting: "
+                       f"{self.ap.why_not_ready()}", severity=SEV.MAV_SEVERITY_ERROR)
+        elif st.end is End.OFFBOARD_REFUSED:
+            self.event("offboard_refused", f"DO_SET_MODE OFFBOARD refused: {result_name(i.ack)} "
+                       f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=i.ack)
+        elif st.end is End.ARM_REFUSED:
+            self.event("arm_refused", f"COMPONENT_ARM_DISARM arm refused: {result_name(i.ack)} "
+                       f"({self.ap.why_not_ready()})", severity=SEV.MAV_SEVERITY_ERROR, result=i.ack)
+        elif st.end is End.COMPLETED:
+            self.event("disarmed", "landed and disarmed", severity=SEV.MAV_SEVERITY_INFO)
+        elif st.end is End.PILOT_TAKEOVER:
+            if why == "disarmed":
+                self.event("takeover_done", "vehicle disarmed after the takeover")
+            else:
+                self.event("takeover_timeout", "still armed after the takeover wait: exiting")
+        if st.end is not None:
+            return st.end
+        if act is Act.COMMAND_OFFBOARD:
+            self._startup_mark("ready_to_arm_s")
+            self.event("ready_to_arm", f"ready to arm {self.startup['ready_to_arm_s']:.2f} s after start: "
+                       "commanding OFFBOARD", startup=dict(self.startup))
+            self._cmd = Command(self.link, tgt, self.ap, CMD_SET_MODE, [MODE_FLAGS, Main.OFFBOARD, 0],
+                                cfg.command_timeout_s, cfg.command_retries)
+        elif act is Act.COMMAND_ARM:
+            self.event("offboard", "OFFBOARD engaged")
+            self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [1], cfg.command_timeout_s, cfg.command_retries)
+        elif act is Act.MARK_UNREADY:
+            self._offboard_unready_at = time.monotonic()
+        elif act is Act.RETRY_DISARM:
+            self._cmd = Command(self.link, tgt, self.ap, CMD_ARM, [0], cfg.command_timeout_s, cfg.command_retries)
+        elif act is Act.TAKEOVER:
+            return self._takeover()
+        elif act is Act.START_FLIGHT:
+            self._start_flight(self.meas.latest_state())
+            return None
+        self.phase = st.phase
+        return None
 
     # ------------------------------------------------------------------ flight
     def _start_flight(self, x0: np.ndarray) -> None:
@@ -703,7 +612,7 @@ class Companion:
         self.meas.pos_interval_ms = self._pos_interval_ms()
         self.meas.grid_ms, self.meas.grid_t0_ms = self.period * 1000.0, self.t0_ms  # the estimator's time grid
         self.meas.drop_rows()
-        self.plan = FlightPlan(self.mission, self.duration, x0[[6, 8, 10]], float(x0[4]),
+        self.plan = FlightPlan(self.mission, self.duration, x0[POS_IDX], float(x0[PSI]),
                                takeoff_speed_mps=s.takeoff_speed_mps, takeoff_min_s=s.takeoff_min_s,
                                settle_s=s.settle_s, land_speed_mps=s.land_speed_mps, land_below_m=s.land_below_m)
         self.pipe.trajectory = self.plan
@@ -711,10 +620,10 @@ class Companion:
         self.pipe.rotor_loss = RotorLossPolicy(hold=True, land_after_s=self.cfg.failsafe.rotor_loss_land_after_s,
                                                land_speed_mps=s.land_speed_mps, z_ground=self.plan.z_final)
         x0 = x0.copy()
-        x0[[7, 9, 11]] = 0.0  # on the ground
-        self._ground_z = float(x0[10])  # the autopilot's local frame need not start at the ground
+        x0[VEL_IDX] = 0.0  # on the ground
+        self._ground_z = float(x0[PZ])  # the autopilot's local frame need not start at the ground
         self.pipe.reset(x0, t=0.0)
-        self.phase = "flying"
+        self.phase = Phase.FLYING
         self.event("takeoff", f"armed: taking off, mission {self.scn.name} {self.duration:.0f} s from "
                    f"t = {self.plan.t_mission:.1f} s, landing at {self.plan.t_land:.1f} s",
                    severity=SEV.MAV_SEVERITY_INFO, plan=dict(t_mission=self.plan.t_mission, t_land=self.plan.t_land,
@@ -727,11 +636,11 @@ class Companion:
                    severity=SEV.MAV_SEVERITY_ERROR)
         if self.ap.offboard:  # hand back: leave OFFBOARD for Hold, never fly on a dropped setpoint type
             self.link.command_long((self.cfg.target.sysid, self.cfg.target.compid), CMD_SET_MODE,
-                                   1, AUTO_MAIN, LOITER_SUB)
+                                   MODE_FLAGS, Main.AUTO, AutoSub.LOITER)
         return End.SETPOINT_IGNORED
 
     def _takeover(self) -> End | None:
-        self.phase = "takeover"
+        self.phase = Phase.TAKEOVER
         self._takeover_at = time.monotonic()
         self.event("takeover", f"autopilot left OFFBOARD (now {self.ap.mode}): stopped commanding",
                    severity=SEV.MAV_SEVERITY_WARNING)
@@ -740,42 +649,38 @@ class Companion:
     def _command_land(self, why: End, u_hold, mode: str = "land") -> None:
         cfg = self.cfg
         self.hold_u = np.asarray(u_hold, float)
-        sub = LAND_SUB if mode == "land" else LOITER_SUB
+        sub = AutoSub.LAND if mode == "land" else AutoSub.LOITER
         self._cmd = Command(self.link, (cfg.target.sysid, cfg.target.compid), self.ap, CMD_SET_MODE,
-                            [1 | 128, AUTO_MAIN, sub], cfg.command_timeout_s, cfg.command_retries)
+                            [LAND_FLAGS, Main.AUTO, sub], cfg.command_timeout_s, cfg.command_retries)
         self._autoland_end = why
         self._autoland_acked = False
         self._autoland_at = time.monotonic()
-        self.phase = "autoland"
+        self.phase = Phase.AUTOLAND
 
     def _autoland_tick(self) -> End | None:
         self.meas.take()
         r = self._cmd.poll()
-        if not self._autoland_acked:
-            if r == ACCEPTED:
-                self._autoland_acked = True
-                self.event("autopilot_mode", f"autopilot accepted {self.ap.mode if not self.ap.offboard else 'the mode change'}: "
-                           "setpoints stopped")
-                if self._autoland_end is End.INTERRUPTED:
-                    return End.INTERRUPTED
-            elif r is not None:
-                self.event("mode_refused", f"autopilot did not accept the mode change (result {r}): setpoints stopped",
-                           severity=SEV.MAV_SEVERITY_CRITICAL)
-                return self._autoland_end
-            elif self.ap.offboard:
-                self._send(self.hold_u)  # keep the vehicle commanded until the autopilot takes over
-            return None
-        if not self.ap.armed:
+        d = autoland(r, self._autoland_acked, self.ap.offboard, self.ap.armed,
+                     time.monotonic() - self._autoland_at, self._autoland_end)
+        if d.acked:
+            self._autoland_acked = True
+            self.event("autopilot_mode", f"autopilot accepted {self.ap.mode if not self.ap.offboard else 'the mode change'}: "
+                       "setpoints stopped")
+        elif d.why == "refused":
+            self.event("mode_refused", f"autopilot did not accept the mode change (result {r}): setpoints stopped",
+                       severity=SEV.MAV_SEVERITY_CRITICAL)
+        elif d.why == "landed":
             self.event("landed", "the autopilot landed and disarmed")
-            return self._autoland_end
-        if time.monotonic() - self._autoland_at > 120.0:
-            return self._autoland_end
-        return None
+        if d.send_hold:
+            self._send(self.hold_u)  # keep the vehicle commanded until the autopilot takes over
+        return d.end
 
     def _interrupted(self) -> End:
         name = signal.Signals(self.signal_received).name
         fs = self.cfg.failsafe
-        if self.phase in ("flying", "hold"):
+        act = failsafe.on_signal(self.phase in FLIGHT_PHASES, self.ap.armed,
+                                 self.phase in (Phase.TAKEOVER, Phase.AUTOLAND), fs)
+        if act in (failsafe.OnSignal.LAND, failsafe.OnSignal.HOLD):
             self.event("signal", f"{name}: {'landing (AUTO.LAND)' if fs.on_signal == 'land' else 'handing back (AUTO.LOITER)'}",
                        severity=SEV.MAV_SEVERITY_WARNING)
             self._command_land(End.INTERRUPTED, self.last_u, fs.on_signal)
@@ -787,38 +692,39 @@ class Companion:
                     break
             return End.INTERRUPTED
         self.event("signal", f"{name} before the flight: stopping", severity=SEV.MAV_SEVERITY_WARNING)
-        if self.ap.armed and self.phase not in ("takeover", "autoland"):
+        if act is failsafe.OnSignal.DISARM:
             self.link.command_long((self.cfg.target.sysid, self.cfg.target.compid), CMD_ARM, 0)
         return End.INTERRUPTED
 
     def _fly_tick(self, trig: str, tick_start: float) -> End | None:
         cfg, fs = self.cfg, self.cfg.failsafe
-        if not self.ap.offboard:
+        mode = failsafe.offboard_lost(self.ap.offboard, self.ap.armed)
+        if mode is failsafe.InFlight.LEFT_OFFBOARD:
             return self._takeover()
-        if not self.ap.armed:
+        if mode is failsafe.InFlight.DISARMED:
             self.event("disarmed", "the autopilot disarmed during the flight", severity=SEV.MAV_SEVERITY_CRITICAL)
             return End.DISARMED
         att_age, pos_age = self.meas.ages_ms(self.ap_ms)
-        stale = max(att_age, pos_age) > fs.stale_s * 1000.0
+        stale = failsafe.stale(att_age, pos_age, fs)
         self.stats["ticks"] += 1
         if trig == "timeout":
             self.stats["timeout_ticks"] += 1
         if stale:
-            if self.phase != "hold":
-                self.phase = "hold"
+            if self.phase is not Phase.HOLD:
+                self.phase = Phase.HOLD
                 self._hold_since = self.ap_ms
                 self.event("stale", f"telemetry stale (attitude {att_age:.0f} ms, position {pos_age:.0f} ms): "
                            f"holding the last command", severity=SEV.MAV_SEVERITY_WARNING)
             y = self._fuse()  # rows that do arrive are still fused (the estimator predicts the gap)
             self._send(self.last_u)
             self._log_row(y, None, tick_start, trig)
-            if self.ap_ms - self._hold_since >= fs.hold_s * 1000.0:
+            if failsafe.hold_expired(self.ap_ms, self._hold_since, fs):
                 self.event("failsafe_stale", f"telemetry stale for {fs.stale_s + fs.hold_s:.2f} s: commanding AUTO.LAND",
                            severity=SEV.MAV_SEVERITY_CRITICAL)
                 self._command_land(End.FAILSAFE_STALE, self.last_u)
             return None
-        if self.phase == "hold":
-            self.phase = "flying"
+        if self.phase is Phase.HOLD:
+            self.phase = Phase.FLYING
             self.event("telemetry_back", "telemetry fresh again: resuming", severity=SEV.MAV_SEVERITY_INFO)
         y = self._fuse()
         t = self.t
@@ -833,18 +739,9 @@ class Companion:
         res = out.result
         fallback = not res.usable
         # --- estimator health
-        why = None
         xh, th = out.x_hat, out.theta_hat
-        if not (np.all(np.isfinite(xh)) and np.all(np.isfinite(th))):
-            why = "non-finite state or fault estimate"
-        elif self.est is not None and not getattr(self.est, "healthy", True):
-            why = "estimator diverged (covariance)"
-        else:
-            pm = self.meas.latest_position()
-            if pm is not None and np.linalg.norm(xh[[6, 8, 10]] - pm) > fs.max_position_error_m:
-                why = f"estimate {np.linalg.norm(xh[[6, 8, 10]] - pm):.1f} m from the measured position"
-            elif max(abs(xh[0]), abs(xh[2])) > math.radians(fs.max_tilt_deg):
-                why = f"estimated tilt beyond {fs.max_tilt_deg:.0f} deg"
+        why = failsafe.estimate_fault(xh, th, self.est is None or getattr(self.est, "healthy", True),
+                                      self.meas.latest_position(), fs)
         if why is not None:
             u = self.nmpc.fallback(self._theta_good)
             self._send(u)
@@ -865,7 +762,7 @@ class Companion:
         if fallback:
             self.stats["fallbacks"] += 1
         self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
-        self._report(out, y)
+        self.reports.step(self.ap_ms, out, y, self.pipe)
         return self._landing_check(y)
 
     def _fuse(self) -> np.ndarray:
@@ -875,15 +772,15 @@ class Companion:
         tel = self.cfg.telemetry
         lag = 0.0 if self.clock == "lockstep" else min(tel.fusion_lag_max_ms, max(
             tel.fusion_lag_min_ms, self.meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
-        y = np.full(9, np.nan)
+        y = np.full(NY, np.nan)
         for t_ms, row in self.meas.take_rows(self.ap_ms, lag):
             t = (t_ms - self.t0_ms) / 1000.0
             if not self.pipe.observe(t, row):  # late: counted by the pipeline (summary late_rows)
                 continue
             ok = np.isfinite(row)
             y[ok] = row[ok]
-            if ok[6] and self.plan is not None and self._flight_phase(t) == "mission":
-                e = row[6:9] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
+            if ok[POS_ROWS.start] and self.plan is not None and self._flight_phase(t) == "mission":
+                e = row[POS_ROWS] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
                 self._err2 += float(e @ e)
                 self._err_n += 1
         self.meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
@@ -910,16 +807,10 @@ class Companion:
         if self._flight_phase(self.t) not in ("land", "landed"):
             return None
         z = self.meas.latest_state()
-        h = None if z is None else z[10] - self._ground_z  # height over the takeoff point
-        low = h is not None and h < s.landed_z_m
-        # resting on the ground whatever the height says: past the landing reference's end (it is
-        # below the ground), not moving vertically while the command stays well under the hover
-        # thrust (PX4's EKF2 height can drift a metre over a SITL flight: the ground is then not
-        # where the takeoff was, and PX4's land detector waits for the thrust to drop)
-        resting = (self._flight_phase(self.t) == "landed" and z is not None and abs(z[11]) < 0.3
-                   and float(np.mean(self.last_u)) < 0.85 * self.model.weight / self.n)
-        on_ground = (low and abs(z[11]) < 0.3) or resting or (
-            self.ap.landed_state == LANDED_ON_GROUND and h is not None and h < 0.3)  # and not in the air
+        on_ground = z is not None and touched_down(
+            float(z[PZ]) - self._ground_z, float(z[VZ]), self._flight_phase(self.t) == "landed",
+            float(np.mean(self.last_u)), self.model.weight / self.n,
+            self.ap.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND, s.landed_z_m)
         if not on_ground:
             self._landed_since = None
             if self.t > self._t_end() + 15.0:
@@ -935,45 +826,8 @@ class Companion:
             cfg = self.cfg
             self._cmd = Command(self.link, (cfg.target.sysid, cfg.target.compid), self.ap, CMD_ARM, [0],
                                 cfg.command_timeout_s, cfg.command_retries)
-            self.phase = "disarm_wait"
+            self.phase = Phase.DISARM_WAIT
         return None
-
-    def _report(self, out, y) -> None:
-        rep = self.cfg.report
-        th = out.theta_hat
-        if self.ap_ms - self._last_report_ms >= 1000.0 / rep.fault_hz:
-            self._last_report_ms = self.ap_ms
-            for i, v in enumerate(th):
-                self.link.named_value_float(self.ap_ms, f"theta{i + 1}", float(v))
-        hi = th > rep.fault_threshold
-        for i in np.flatnonzero(hi & ~self._fault_reported):
-            self.event("motor_fault", f"motor {i + 1} fault estimate {th[i]:.2f}", severity=SEV.MAV_SEVERITY_WARNING,
-                       motor=int(i + 1), theta=float(th[i]))
-        self._fault_reported = (self._fault_reported & (th > 0.8 * rep.fault_threshold)) | hi
-        # the controller's alerts, each reported when it appears (and again after it cleared)
-        for a in set(out.alerts) - self._alerts_active:
-            self.event("controller_alert", FTCPipeline.ALERTS[a], severity=SEV.MAV_SEVERITY_CRITICAL
-                       if a != "theta_out_of_range" else SEV.MAV_SEVERITY_WARNING, alert=a)
-        self._alerts_active = set(out.alerts)
-        if len(self.pipe.isolations) < self._isolations_reported:  # the pipeline was reset
-            self._isolations_reported = 0
-        if len(self.pipe.rotor_losses) < self._losses_reported:
-            self._losses_reported = 0
-        for t_iso, iso in self.pipe.isolations[self._isolations_reported:]:
-            self.event("motor_isolated", f"motor {iso.motor + 1} loss isolated: {iso.theta_after:.2f}",
-                       severity=SEV.MAV_SEVERITY_WARNING, motor=iso.motor + 1, theta=iso.theta_after, t_fault=t_iso)
-        self._isolations_reported = len(self.pipe.isolations)
-        for t_loss, m in self.pipe.rotor_losses[self._losses_reported:]:
-            left = self.n - int(self.pipe.lost.sum())
-            self.event("rotor_lost", f"rotor {m + 1} lost: flying on {left} rotors, yaw given up, holding; "
-                       f"landing in {self.cfg.failsafe.rotor_loss_land_after_s:.0f} s",
-                       severity=SEV.MAV_SEVERITY_CRITICAL, motor=m + 1, t_detect=t_loss, mode="rotor_loss")
-        self._losses_reported = len(self.pipe.rotor_losses)
-        flags = out.flags & np.isfinite(y)  # a missing row is not an anomaly
-        if flags.any() and self.ap_ms - self._last_anomaly_text >= rep.anomaly_statustext_s * 1000.0:
-            self._last_anomaly_text = self.ap_ms
-            names = ",".join(MEAS_NAMES[i] for i in np.flatnonzero(flags))
-            self.event("anomaly", f"sensor anomaly on {names}", severity=SEV.MAV_SEVERITY_NOTICE)
 
     def _log_row(self, y, out, tick_start: float, trig: str, u_sent=None, fallback: bool = False) -> None:
         now = time.monotonic()
@@ -994,10 +848,10 @@ class Companion:
             if rec is not None:
                 self.events.write("health", phase=self.phase, t=round(self.t, 3), boot_ms=self.ap_ms, **rec)
         else:
-            xh, th, flags, status, solve = np.full(12, np.nan), np.full(n, np.nan), 0, -1, math.nan
+            xh, th, flags, status, solve = np.full(NX, np.nan), np.full(n, np.nan), 0, -1, math.nan
         u = self.last_u if u_sent is None else u_sent
         ref = self.pipe.trajectory.sample(self.t) if self.plan is not None else np.full(4, np.nan)
-        code = PHASE_CODES["hold"] if self.phase == "hold" else PHASE_CODES.get(self._flight_phase(self.t), 0)
+        code = PHASE_CODES["hold"] if self.phase is Phase.HOLD else PHASE_CODES.get(self._flight_phase(self.t), 0)
         self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
                         *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
                         int(miss), int(fallback)])
