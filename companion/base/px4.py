@@ -12,29 +12,11 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 
-def _px4(name: str) -> int:
-    return getattr(mavutil, f"PX4_CUSTOM_{name}")
-
-
-class Main(IntEnum):
-    MANUAL = _px4("MAIN_MODE_MANUAL")
-    ALTCTL = _px4("MAIN_MODE_ALTCTL")
-    POSCTL = _px4("MAIN_MODE_POSCTL")
-    AUTO = _px4("MAIN_MODE_AUTO")
-    ACRO = _px4("MAIN_MODE_ACRO")
-    OFFBOARD = _px4("MAIN_MODE_OFFBOARD")
-    STABILIZED = _px4("MAIN_MODE_STABILIZED")
-
-
-class AutoSub(IntEnum):
-    NONE = 0
-    READY = _px4("SUB_MODE_AUTO_READY")
-    TAKEOFF = _px4("SUB_MODE_AUTO_TAKEOFF")
-    LOITER = _px4("SUB_MODE_AUTO_LOITER")
-    MISSION = _px4("SUB_MODE_AUTO_MISSION")
-    RTL = _px4("SUB_MODE_AUTO_RTL")
-    LAND = _px4("SUB_MODE_AUTO_LAND")
-
+#: PX4's main modes (``Main.OFFBOARD`` = 6, ...) and AUTO's sub modes (``AutoSub.LAND`` = 6, ...)
+Main = IntEnum("Main", {m: getattr(mavutil, f"PX4_CUSTOM_MAIN_MODE_{m}") for m in (
+    "MANUAL", "ALTCTL", "POSCTL", "AUTO", "ACRO", "OFFBOARD", "STABILIZED")}, module=__name__)
+AutoSub = IntEnum("AutoSub", {"NONE": 0} | {m: getattr(mavutil, f"PX4_CUSTOM_SUB_MODE_AUTO_{m}") for m in (
+    "READY", "TAKEOFF", "LOITER", "MISSION", "RTL", "LAND")}, module=__name__)
 
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 MAV_MODE_FLAG_SAFETY_ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
