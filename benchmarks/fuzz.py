@@ -31,7 +31,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from sim_bridge.fuzz import FuzzGenerator, FuzzSender, _free_port, run_sim_campaign  # noqa: E402
+from companion.base.net import free_udp_port  # noqa: E402
+from sim_bridge.fuzz import FuzzGenerator, FuzzSender, run_sim_campaign  # noqa: E402
 from companion.app.testing import stop_process  # noqa: E402
 
 
@@ -65,7 +66,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     from companion.base.security import generate_key_file
     from sim_bridge.testing import Client
 
-    comp_port, gcs_port = _free_port(), _free_port()
+    comp_port, gcs_port = free_udp_port(), free_udp_port()
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_companion_"))
     stats_path = tmp / "sim_stats.json"
     fuzz_s = frames / rate

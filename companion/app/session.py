@@ -479,22 +479,7 @@ class Companion:
         if self.clock == "auto":
             self._probe_clock()
         if self.clock == "realtime" and self.pipe.isolator is not None:
-            # The onset isolator fits rates sampled on the control grid; a real-time link's samples
-            # are not (stamps 4-12 ms apart, late and lost ones), and there the fault estimate moves
-            # with lost samples, which triggers the excitation burst. Measured on a healthy 6 s
-            # lemniscate over a 10 % lossy link (+ 20 ms jitter): with both, 2.5-3.5x the clean
-            # RMSE and, jittered, false isolations and the estimator failsafe; isolator off alone
-            # 4.7x; both off 0.98x (1.33x), the earlier controller's figures.
-            # A stopped rotor is another matter: its torque (0.5-0.7 N m at hover) is far beyond what
-            # the off-grid samples fake, and without the isolator the adaptive law spreads it over
-            # several motors (measured: rotor 4 stopped, rotors 3 and 4 declared lost, then a flip).
-            # So the isolator stays, for stopped rotors only.
-            iso = self.pipe.isolator
-            iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta)})
-            ex = self.pipe.excite.cfg
-            self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
-            self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "
-                       "off (the samples are off the control grid)")
+            self._isolation_off_grid()
         self.event("sequence", f"streaming idle setpoints ({cfg.output}, clock {self.clock})")
         self.phase = Phase.PRESTREAM
         self._prestream_until = None
@@ -522,6 +507,25 @@ class Companion:
                 end = self._sequence_tick()
             if end is not None:
                 return end
+
+    def _isolation_off_grid(self) -> None:
+        """Real time: onset isolation for stopped rotors only, the excitation burst off."""
+        # The onset isolator fits rates sampled on the control grid; a real-time link's samples
+        # are not (stamps 4-12 ms apart, late and lost ones), and there the fault estimate moves
+        # with lost samples, which triggers the excitation burst. Measured on a healthy 6 s
+        # lemniscate over a 10 % lossy link (+ 20 ms jitter): with both, 2.5-3.5x the clean
+        # RMSE and, jittered, false isolations and the estimator failsafe; isolator off alone
+        # 4.7x; both off 0.98x (1.33x), the earlier controller's figures.
+        # A stopped rotor is another matter: its torque (0.5-0.7 N m at hover) is far beyond what
+        # the off-grid samples fake, and without the isolator the adaptive law spreads it over
+        # several motors (measured: rotor 4 stopped, rotors 3 and 4 declared lost, then a flip).
+        # So the isolator stays, for stopped rotors only.
+        iso = self.pipe.isolator
+        iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta)})
+        ex = self.pipe.excite.cfg
+        self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
+        self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "
+                   "off (the samples are off the control grid)")
 
     def _sequence_inputs(self) -> Inputs:
         """This step's view of the autopilot and the timers, for :func:`~companion.app.sequence.advance`."""
