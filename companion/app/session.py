@@ -5,7 +5,7 @@ when none comes, by a wall-clock backstop; the step assembles the measurement (f
 runs the pure :class:`~companion.core.pipeline.FTCPipeline` with the time budget the period leaves,
 sends the setpoint and logs the row. What to do next is decided by pure code: the flight sequence
 by :mod:`companion.app.sequence`, the failsafes by :mod:`companion.app.failsafe`; the reports to
-the ground are :mod:`companion.app.reports`', the logs :mod:`companion.app.logs`'.
+the ground are made by :mod:`companion.app.reports`, the logs written by :mod:`companion.app.logs`.
 
 Clocks (``--clock``):
 - ``realtime``: a step at most every period on the wall clock: on the ATTITUDE that arrives at
