@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 
 from companion.app.logs import read_log
-from companion.app.testing import (CompanionProcess, SimProcess, companion_args, free_udp_port, has_event,
-                                   read_events, wait_for)
-from sim_bridge.testing import Client
+from companion.base.net import free_udp_port
+from companion.base.px4 import AutoSub, Main, custom_mode
+from sim_bridge.process import SimProcess
+from tests.harness.processes import CompanionProcess, companion_args, has_event, read_events, wait_for
+from sim_bridge.peer import Client
 
 TIMEOUT = 90
-LAND_MODE = (4 << 16) | (6 << 24)
-FAILSAFE_MODE = 3 << 16  # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
+LAND_MODE = custom_mode(Main.AUTO, AutoSub.LAND)
+FAILSAFE_MODE = custom_mode(Main.POSCTL)  # COM_OBL_RC_ACT 0 (PX4's default): Position, which without RC descends and lands
 NAN_COMPANION = Path(__file__).resolve().parent / "harness" / "nan_companion.py"
 
 
