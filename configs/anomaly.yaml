@@ -1,4 +1,4 @@
-# Sensor-anomaly detector (paper section II-D, Table I); see companion/core/anomaly.py and
+# Sensor-anomaly detector (paper section II-D, Table I); see companion/core/anomaly/ and
 # docs/anomaly.md. Internal units are normalised: angles/(pi/2), rates/pi, positions/100.
 # Trained weights: configs/detectors/<method>_default.npz, loaded by default (regenerate with
 # `companion experiment train-detector [--kind lpf]`); the file fixes the network settings below.

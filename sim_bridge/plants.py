@@ -9,7 +9,6 @@ mismatch included); on ``paper`` it is the scenario's vehicle file, as the plant
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 from companion.base.config import ConfigError, load, PlantConfig, VehicleConfig
 
@@ -75,9 +74,9 @@ def make_plant(plant: str, vehicle: VehicleConfig, cfg: PlantConfig | None = Non
         from sim_bridge.physics import Plant
 
         return Plant(vehicle, cfg, faults, seed=seed, x0=x0, sensor_faults=sensor_faults)
-    from sim_bridge.plant.adapter import Plant
+    from sim_bridge.plant.adapter import RotorPlantAdapter
 
-    return Plant(vehicle, cfg, faults, seed=seed, x0=x0, sensor_faults=sensor_faults, preset=_setup(plant))
+    return RotorPlantAdapter(vehicle, cfg, faults, seed=seed, x0=x0, sensor_faults=sensor_faults, preset=_setup(plant))
 
 
 __all__ = ["PAPER", "plant_names", "resolve", "controller_vehicle", "known_latency", "make_plant"]

@@ -30,7 +30,7 @@ def x_air(z=5.0, psi=0.3):
 
 def test_hover_matches_the_old_plant(vehicle, model):
     old = physics.Plant(vehicle, x0=x_air())
-    new = adapter.Plant(vehicle, x0=x_air())
+    new = adapter.RotorPlantAdapter(vehicle, x0=x_air())
     u = model.hover_thrust()
     for _ in range(200):
         old.step(u, DT)
@@ -42,7 +42,7 @@ def test_hover_matches_the_old_plant(vehicle, model):
 def test_single_axis_flight_matches_the_old_plant(vehicle, model):
     """Roll torques only: the old plant (the core's equations) and the rigid body coincide."""
     old = physics.Plant(vehicle, x0=x_air())
-    new = adapter.Plant(vehicle, x0=x_air())
+    new = adapter.RotorPlantAdapter(vehicle, x0=x_air())
     pinv = np.linalg.pinv(model.A)
     for k in range(300):
         w = np.array([model.weight * (1 + 0.05 * np.sin(0.02 * k)), 0.02 * np.sin(0.03 * k), 0.0, 0.0])
@@ -56,7 +56,7 @@ def test_single_axis_flight_matches_the_old_plant(vehicle, model):
 def test_measurement_noise_is_the_old_plants(vehicle, model):
     cfg = PlantConfig(sensor_noise=SensorNoise(angle_rad=0.01, rate_radps=0.02, position_m=0.03))
     old = physics.Plant(vehicle, cfg, seed=4, x0=x_air())
-    new = adapter.Plant(vehicle, cfg, seed=4, x0=x_air())
+    new = adapter.RotorPlantAdapter(vehicle, cfg, seed=4, x0=x_air())
     for _ in range(5):
         assert np.allclose(new.measure(), old.measure(), atol=1e-9)
         old.step(model.hover_thrust(), DT)
@@ -64,7 +64,7 @@ def test_measurement_noise_is_the_old_plants(vehicle, model):
 
 
 def test_measure_is_the_state_on_the_matched_preset(vehicle, model):
-    p = adapter.Plant(vehicle, x0=x_air(psi=3.0))
+    p = adapter.RotorPlantAdapter(vehicle, x0=x_air(psi=3.0))
     rng = np.random.default_rng(0)
     for _ in range(300):
         p.step(model.hover_thrust() + 0.2 * rng.standard_normal(6), DT)
@@ -78,7 +78,7 @@ def test_sensor_delay_and_bias_reach_the_measurement(vehicle, model):
     sens = SensorsConfig(position=SensorChannel(bias=[0.0, 0.0, 0.03], delay_s=0.02),
                          attitude=SensorChannel(delay_s=0.02), gyro=SensorChannel(delay_s=0.02))
     setup = PlantSetup(base.preset.model_copy(update={"sensors": sens}), base.vehicle, None, None)
-    p = adapter.Plant(vehicle, x0=x_air(), preset=setup, seed=1)
+    p = adapter.RotorPlantAdapter(vehicle, x0=x_air(), preset=setup, seed=1)
     z = []
     for _ in range(50):
         z.append(p.state[10])
@@ -89,10 +89,10 @@ def test_sensor_delay_and_bias_reach_the_measurement(vehicle, model):
 
 
 def test_yaw_stays_continuous(vehicle, model):
-    p = adapter.Plant(vehicle, x0=x_air(psi=3.0))
+    p = adapter.RotorPlantAdapter(vehicle, x0=x_air(psi=3.0))
     x = x_air(psi=3.0)
     x[5] = 2.0  # spinning at 2 rad/s: psi must pass pi without a jump
-    p = adapter.Plant(vehicle, x0=x)
+    p = adapter.RotorPlantAdapter(vehicle, x0=x)
     psi = []
     for _ in range(100):
         p.step(model.hover_thrust(), DT)
@@ -107,14 +107,14 @@ def test_fault_schedule_and_full_failure(vehicle):
     assert fs(3.0)[2] == 1.0 and fs.change_times() == [1.0, 2.0]
     with pytest.raises(ValueError, match="6 motors"):
         adapter.FaultSchedule([FaultStep(t_s=0.0, theta=[0.1] * 4)], 6)
-    p = adapter.Plant(vehicle, faults=adapter.FaultSchedule.constant(1.0, 6), x0=x_air(10.0))
+    p = adapter.RotorPlantAdapter(vehicle, faults=adapter.FaultSchedule.constant(1.0, 6), x0=x_air(10.0))
     for _ in range(100):
         p.step(np.full(6, 8.0), DT)
     assert p.state[11] < -9.0 and np.allclose(p.theta, 1.0)
 
 
 def test_symmetric_fault_needs_more_thrust(vehicle, model):
-    p = adapter.Plant(vehicle, faults=adapter.FaultSchedule.constant(0.5, 6), x0=x_air(10.0))
+    p = adapter.RotorPlantAdapter(vehicle, faults=adapter.FaultSchedule.constant(0.5, 6), x0=x_air(10.0))
     for _ in range(100):
         p.step(model.hover_thrust() / 0.5, DT)
     assert abs(p.state[11]) < 1e-9
@@ -123,7 +123,7 @@ def test_symmetric_fault_needs_more_thrust(vehicle, model):
 def test_sensor_faults_and_mask(vehicle):
     sf = [SensorFault(channel="phi", kind="spike", period_samples=5, beta=3, sigma=0.1),
           SensorFault(channel="z", kind="dropout", t_start_s=0.02)]
-    p = adapter.Plant(vehicle, sensor_faults=sf)
+    p = adapter.RotorPlantAdapter(vehicle, sensor_faults=sf)
     ys, masks = [], []
     for _ in range(10):
         ys.append(p.measure())
@@ -136,7 +136,7 @@ def test_sensor_faults_and_mask(vehicle):
 
 
 def test_ground_and_takeoff(vehicle):
-    p = adapter.Plant(vehicle)
+    p = adapter.RotorPlantAdapter(vehicle)
     for _ in range(100):
         p.step(np.zeros(6), DT)
     assert p.on_ground and p.state[10] == 0.0
@@ -146,17 +146,17 @@ def test_ground_and_takeoff(vehicle):
 
 
 def test_scenario_motor_lag_overrides_the_preset(vehicle, model):
-    p = adapter.Plant(vehicle, PlantConfig(motor_tau_s=0.05), x0=x_air())
+    p = adapter.RotorPlantAdapter(vehicle, PlantConfig(motor_tau_s=0.05), x0=x_air())
     assert p.setup.vehicle.rotor.time_constant_s == 0.05
-    assert adapter.Plant(vehicle, PlantConfig(), x0=x_air()).setup.vehicle.rotor.time_constant_s == 0.0
+    assert adapter.RotorPlantAdapter(vehicle, PlantConfig(), x0=x_air()).setup.vehicle.rotor.time_constant_s == 0.0
 
 
 def test_bad_input(vehicle):
-    p = adapter.Plant(vehicle)
+    p = adapter.RotorPlantAdapter(vehicle)
     with pytest.raises(ValueError, match="6 finite"):
         p.step(np.array([1.0, np.nan, 1, 1, 1, 1]), DT)
     with pytest.raises(ValueError, match="12 finite"):
-        adapter.Plant(vehicle, x0=np.zeros(5))
+        adapter.RotorPlantAdapter(vehicle, x0=np.zeros(5))
     quad = vehicle.model_copy(update={"rotors": vehicle.rotors[:4]})
     with pytest.raises(ValueError, match="has 6"):
-        adapter.Plant(quad)
+        adapter.RotorPlantAdapter(quad)

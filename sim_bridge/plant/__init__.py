@@ -8,7 +8,7 @@ Independent of the controller's model (nothing here imports ``companion.core``):
 - :mod:`~sim_bridge.plant.wind`: mean wind, 1-cosine gusts, Dryden turbulence (MIL-F-8785C);
 - :mod:`~sim_bridge.plant.sensors`: truth with per-channel delay, bias and noise;
 - :mod:`~sim_bridge.plant.multirotor`: :class:`RotorPlant`, the plant itself;
-- :mod:`~sim_bridge.plant.adapter`: :class:`~sim_bridge.plant.adapter.Plant`, the same interface
+- :mod:`~sim_bridge.plant.adapter`: :class:`~sim_bridge.plant.adapter.RotorPlantAdapter`, the same interface
   as :class:`sim_bridge.physics.Plant` (thrusts in newtons, the core's 12-state z-up layout).
 
 Quick use::

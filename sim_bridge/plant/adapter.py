@@ -20,7 +20,7 @@ Frames: NED/FRD and the core's NWU/FLU differ by a rotation of pi about x: roll 
 pitch, yaw, east and down change sign, FLU rates are (p, -q, -r) of the FRD rates. The
 conversion is written out here because the plant imports nothing from ``companion.core``.
 
-Switching the experiments over is ``from sim_bridge.plant.adapter import FaultSchedule, Plant``
+Switching the experiments over is ``from sim_bridge.plant.adapter import FaultSchedule, RotorPlantAdapter``
 (``preset="matched"`` by default) and, for a mismatched preset, building the controller's model
 from :func:`~sim_bridge.plant.config.controller_belief`.
 """
@@ -35,7 +35,7 @@ from sim_bridge.plant.config import PlantSetup
 from companion.base.layout import MEAS_IDX, NX, NY, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ
 from sim_bridge.plant.faults import FaultSchedule, SensorFaults
 
-__all__ = ["FaultSchedule", "Plant", "SensorFaults", "core_from_ned"]
+__all__ = ["FaultSchedule", "RotorPlantAdapter", "SensorFaults", "core_from_ned"]
 from sim_bridge.plant.multirotor import RotorPlant
 
 _COS_MIN = 1e-6
@@ -74,7 +74,7 @@ def core_from_ned(roll, pitch, yaw, rates_frd, pos_ned, vel_ned, psi_ref=None) -
     return x
 
 
-class Plant:
+class RotorPlantAdapter:
     """:class:`sim_bridge.physics.Plant`'s interface on the rotor-level plant.
 
     ``vehicle`` is the controller's :class:`companion.base.config.VehicleConfig` (its thrust range
