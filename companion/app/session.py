@@ -39,11 +39,12 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import failsafe
 from companion.app.commands import CMD_ARM, CMD_SET_INTERVAL, CMD_SET_MODE, Command, result_name
-from companion.app.health import HealthMonitor, RunningStats
+from companion.app.fusion import fuse
 from companion.app.link import Link
-from companion.app.logs import PHASE_CODES, EventLog, SignalLog
+from companion.app.logs import PHASE_CODES
 from companion.app.outputs import make_output
 from companion.app.plan import FlightPlan
+from companion.app.recorder import Recorder
 from companion.app.reports import Reporter
 from companion.app.sequence import (ACCEPTED, FLIGHT_PHASES, Act, End, Inputs, Phase, advance, autoland,
                                     touched_down)
@@ -55,17 +56,15 @@ from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
 from companion.base.px4 import AutoSub, Main
 from companion.base.security import Allowlist, LinkPolicy, load_key
 from companion.core.estimation import make_estimator
-from companion.core.model import NX, NY, POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
+from companion.core.model import POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
 
 log = logging.getLogger("companion.app")
 
-STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
 LOCKSTEP_WAIT_S = 0.02
 SEV = mavlink
-_FLAG_BITS = 1 << np.arange(NY)  # anomaly flags (one per measurement channel) -> one integer in the log
 MODE_FLAGS = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param 1: PX4 reads param 2, 3
 LAND_FLAGS = MODE_FLAGS | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
@@ -113,8 +112,8 @@ class Companion:
         self.period = cfg.period_s
         self.ap = AutopilotState()
         self.meas = MeasurementAssembler()
-        self.events = EventLog(self.out / "events.jsonl")
-        self.sig = SignalLog(self.out / "signals.csv", self.n, cfg.log.flush_s)
+        self.rec = Recorder(self.out, self.n, self.period, est, cfg.log)
+        self.health = self.rec.health
         self.link: Link | None = None
         self.out_enc = None
         self.clock = cfg.clock
@@ -129,15 +128,6 @@ class Companion:
         self.last_u = self.model.hover_thrust()
         self.hold_u = None
         self.signal_received: int | None = None
-        self.stats = dict(ticks=0, timeout_ticks=0, deadline_misses=0, fallbacks=0, setpoints=0,
-                          statustexts=0)
-        self.latency_ms = RunningStats()  # bounded: an hour of steps costs what a second does
-        self.compute_ms = RunningStats()
-        self.solve_ms = RunningStats()
-        self.age_ms = RunningStats()  # autopilot time of the command minus that of the newest fused row
-        self.health = HealthMonitor(est, cfg.log.health_s, cfg.log.cov_check_every)
-        self._err2, self._err_n = 0.0, 0  # mission position error (measured), online
-        self._theta_last = None
         self.unsigned_heartbeats = 0
         self._hb_kind = None  # (MAV_TYPE, MAV_AUTOPILOT) of the autopilot's first heartbeat
         self.first_setpoint_boot_ms = None
@@ -159,13 +149,13 @@ class Companion:
 
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
-        ev = self.events.write(kind, phase=self.phase, t=None if not math.isfinite(self.t) else round(self.t, 3),
+        ev = self.rec.events.write(kind, phase=self.phase, t=None if not math.isfinite(self.t) else round(self.t, 3),
                                boot_ms=self.ap_ms, text=text, **fields)
         (log.warning if severity is not None and severity <= SEV.MAV_SEVERITY_WARNING else log.info)(
             "%s%s", kind, f": {text}" if text else "")
         if severity is not None and text and self.link is not None:
             self.link.statustext(f"FTC: {text}", severity)
-            self.stats["statustexts"] += 1
+            self.rec.count("statustexts")
         return ev
 
     def _on_heartbeat(self, hb) -> None:
@@ -177,7 +167,7 @@ class Companion:
         first = self._hb_kind
         if first is not None and (hb.type, hb.autopilot) != first:
             # a vehicle does not change its MAV_TYPE or autopilot: corrupted or forged
-            self.stats["heartbeats_mismatched"] = self.stats.get("heartbeats_mismatched", 0) + 1
+            self.rec.count("heartbeats_mismatched")
             return
         self.ap.on_heartbeat(hb, time.monotonic())
 
@@ -228,7 +218,7 @@ class Companion:
 
     def _on_statustext(self, m) -> None:
         self.ap.on_statustext(m)
-        self.events.write("autopilot_text", phase=self.phase, boot_ms=self.ap_ms, severity=int(m.severity),
+        self.rec.events.write("autopilot_text", phase=self.phase, boot_ms=self.ap_ms, severity=int(m.severity),
                           text=str(m.text))
 
     def _wait(self, timeout: float) -> None:
@@ -342,7 +332,7 @@ class Companion:
             earliest = base + 0.5 * self.period
             deadline = base + 1.2 * self.period
         # the last step's log rows are written here, between steps, not inside one
-        self.sig.drain()
+        self.rec.sig.drain()
         while True:
             now = time.monotonic()
             if self.meas.new_attitude and now >= earliest:
@@ -397,14 +387,14 @@ class Companion:
             self.first_setpoint_boot_ms = self.meas.latest_ms
         self.out_enc.idle(self.cfg.sequence.idle_control)
         self.last_send = time.monotonic()
-        self.stats["setpoints"] += 1
+        self.rec.count("setpoints")
 
     def _send(self, u, predicted=None, x_now=None) -> None:
         if self.first_setpoint_boot_ms is None:
             self.first_setpoint_boot_ms = self.meas.latest_ms
         self.out_enc.send(u, predicted, x_now)
         self.last_send = time.monotonic()
-        self.stats["setpoints"] += 1
+        self.rec.count("setpoints")
 
     def _heartbeat(self) -> None:
         now = time.monotonic()
@@ -710,9 +700,9 @@ class Companion:
             return End.DISARMED
         att_age, pos_age = self.meas.ages_ms(self.ap_ms)
         stale = failsafe.stale(att_age, pos_age, fs)
-        self.stats["ticks"] += 1
+        self.rec.count("ticks")
         if trig == "timeout":
-            self.stats["timeout_ticks"] += 1
+            self.rec.count("timeout_ticks")
         if stale:
             if self.phase is not Phase.HOLD:
                 self.phase = Phase.HOLD
@@ -749,7 +739,7 @@ class Companion:
         if why is not None:
             u = self.nmpc.fallback(self._theta_good)
             self._send(u)
-            self.stats["fallbacks"] += 1
+            self.rec.count("fallbacks")
             self._log_row(y, out, tick_start, trig, u_sent=u, fallback=True)
             self.event("failsafe_estimator", f"{why}: fallback hover trim, commanding AUTO.LAND",
                        severity=SEV.MAV_SEVERITY_CRITICAL)
@@ -764,33 +754,23 @@ class Companion:
             self.pipe.set_applied(np.clip(self._proj @ u, self.model.u_min, self.model.u_max))
         self.last_u = u
         if fallback:
-            self.stats["fallbacks"] += 1
+            self.rec.count("fallbacks")
         self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
         self.reports.step(self.ap_ms, out, y, self.pipe)
         return self._landing_check(y)
 
     def _fuse(self) -> np.ndarray:
-        """Fuse the time-stamped rows that are ready (lockstep: every row up to now; real time:
-        complete rows, and the others once older than the link's delay spread). Returns the newest
-        value of each channel among them (NaN where none), for the log and the reports."""
-        tel = self.cfg.telemetry
-        lag = 0.0 if self.clock == "lockstep" else min(tel.fusion_lag_max_ms, max(
-            tel.fusion_lag_min_ms, self.meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
-        y = np.full(NY, np.nan)
-        for t_ms, row in self.meas.take_rows(self.ap_ms, lag):
-            t = (t_ms - self.t0_ms) / 1000.0
-            if not self.pipe.observe(t, row):  # late: counted by the pipeline (summary late_rows)
-                continue
-            ok = np.isfinite(row)
-            y[ok] = row[ok]
-            if ok[POS_ROWS.start] and self.plan is not None and self._flight_phase(t) == "mission":
-                e = row[POS_ROWS] - self.plan.sample(t)[1:4]  # eq. (14) at the sample's own time
-                self._err2 += float(e @ e)
-                self._err_n += 1
-        self.meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
+        """Fuse the rows that are ready (:func:`~companion.app.fusion.fuse`), scoring the mission's
+        positions; returns the newest value of each channel (NaN where none)."""
+        y = fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._score)
         if self.pipe.t_est is not None:
-            self.age_ms.add(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
+            self.rec.estimate_age(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
         return y
+
+    def _score(self, t: float, row: np.ndarray) -> None:
+        """A fused row's position error during the mission (eq. 14 at the sample's own time)."""
+        if np.isfinite(row[POS_ROWS.start]) and self.plan is not None and self._flight_phase(t) == "mission":
+            self.rec.mission_error(row[POS_ROWS] - self.plan.sample(t)[1:4])
 
     def _flight_phase(self, t: float) -> str:
         """The plan's phase, or the rotor-loss reference's once a rotor was declared lost."""
@@ -834,62 +814,27 @@ class Companion:
         return None
 
     def _log_row(self, y, out, tick_start: float, trig: str, u_sent=None, fallback: bool = False) -> None:
-        now = time.monotonic()
-        compute = (now - tick_start) * 1000.0
-        lat = (now - self.meas.att_rx) * 1000.0 if (trig == "attitude" and self.meas.att_rx) else math.nan
-        miss = compute > self.period * 1000.0
-        if miss:
-            self.stats["deadline_misses"] += 1
-        self.compute_ms.add(compute)
-        self.latency_ms.add(lat)
-        n = self.n
-        if out is not None:
-            xh, th, flags = out.x_hat, out.theta_hat, int(np.dot(out.flags.astype(int), _FLAG_BITS))
-            status, solve = STATUS_CODES[out.result.status.value], out.result.solve_ms
-            self.solve_ms.add(solve)
-            self._theta_last = th
-            rec = self.health.step(self.t, solve)
-            if rec is not None:
-                self.events.write("health", phase=self.phase, t=round(self.t, 3), boot_ms=self.ap_ms, **rec)
-        else:
-            xh, th, flags, status, solve = np.full(NX, np.nan), np.full(n, np.nan), 0, -1, math.nan
-        u = self.last_u if u_sent is None else u_sent
         ref = self.pipe.trajectory.sample(self.t) if self.plan is not None else np.full(4, np.nan)
         code = PHASE_CODES["hold"] if self.phase is Phase.HOLD else PHASE_CODES.get(self._flight_phase(self.t), 0)
-        self.sig.write([int(self.ap_ms), float(self.t), code, *map(float, y), *map(float, xh), *map(float, th),
-                        *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
-                        int(miss), int(fallback)])
+        self.rec.row(boot_ms=self.ap_ms, t=self.t, phase=self.phase, code=code, y=y, out=out,
+                     u=self.last_u if u_sent is None else u_sent, ref=ref, tick_start=tick_start,
+                     rx=self.meas.att_rx if trig == "attitude" else None, fallback=fallback)
 
     # ------------------------------------------------------------------ end
     def summary(self, end: End) -> dict:
-        def stats(v: RunningStats):
-            d = v.summary()
-            return {k: d[k] for k in ("median", "p99", "max")}
-
-        s = {"end": end.name, "exit_code": end.code, "text": end.text, "scenario": self.scn.name,
-             "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
-             "flight_s": float(self.t) if math.isfinite(self.t) else 0.0, **self.stats,
-             "deadline_miss_rate": self.stats["deadline_misses"] / max(1, self.stats["ticks"]),
-             "solve_ms": stats(self.solve_ms), "compute_ms": stats(self.compute_ms),
-             "latency_ms": stats(self.latency_ms), "estimate_age_ms": stats(self.age_ms),
-             "late_rows": self.pipe.n_late_rows,
-             "fusion_lag_ms": self.meas.delay_spread_p95_ms, "pipeline_fallbacks": self.pipe.n_fallback,
-             "first_setpoint_boot_ms": self.first_setpoint_boot_ms, "t0_boot_ms": self.t0_ms,
-             "measurement": dict(self.meas.counters), "link": dict(self.link.counters) if self.link else {},
-             "config": dump(self.cfg), "controller": self.ctrl.preset, "estimator": self.est_kind,
-             "anomaly": self.cfg.anomaly,
-             "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),
-                          "unsigned_heartbeats_ignored": self.unsigned_heartbeats},
-             "health": self.health.summary(), "startup": dict(self.startup)}
-        if self.plan is not None:
-            s["plan"] = {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land, "t_end": self.plan.t_end}
-        # mission RMSE (paper eq. 14, measured position vs reference over the mission phase), kept
-        # online as the rows are logged: an hour's signals.csv is not read back into memory
-        self.sig.flush()
-        s["rmse_mission_m"] = math.sqrt(self._err2 / self._err_n) if self._err_n else math.nan
-        s["mission_rows"] = self._err_n
-        s["theta_hat_final"] = [float(v) for v in self._theta_last] if self._theta_last is not None else None
-        return s
+        run = {"end": end.name, "exit_code": end.code, "text": end.text, "scenario": self.scn.name,
+               "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
+               "flight_s": float(self.t) if math.isfinite(self.t) else 0.0}
+        context = {"late_rows": self.pipe.n_late_rows, "fusion_lag_ms": self.meas.delay_spread_p95_ms,
+                   "pipeline_fallbacks": self.pipe.n_fallback, "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
+                   "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),
+                   "link": dict(self.link.counters) if self.link else {}, "config": dump(self.cfg),
+                   "controller": self.ctrl.preset, "estimator": self.est_kind, "anomaly": self.cfg.anomaly,
+                   "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),
+                                "unsigned_heartbeats_ignored": self.unsigned_heartbeats}}
+        plan = None if self.plan is None else {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land,
+                                               "t_end": self.plan.t_end}
+        return self.rec.summary(run, context, dict(self.startup), plan)
 
     def _finish(self, end: End) -> None:
         try:
@@ -901,8 +846,7 @@ class Companion:
             (self.out / "summary.json").write_text(json.dumps(s, indent=2, default=str))
             self.result = s
         finally:
-            self.sig.close()
-            self.events.close()
+            self.rec.close()
             if self.link is not None:
                 self.link.close()
 

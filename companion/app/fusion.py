@@ -1,0 +1,47 @@
+"""Fusion of the assembled measurement rows into the pipeline's estimator, on the autopilot clock.
+
+The :class:`~companion.app.telemetry.MeasurementAssembler` keeps time-stamped 9-vector rows
+(attitude, rates and position, NaN where a channel has no sample at that stamp); :func:`fuse` hands
+the rows that are ready to :meth:`~companion.core.pipeline.FTCPipeline.observe` in time order. Which
+rows are ready depends on the clock: in lockstep every row up to now (the link neither delays nor
+reorders); in real time the complete rows, and the others once older than the link's delay spread
+(:func:`fusion_lag_ms`), so a late sample can still join its row.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from companion.core.model import NY
+
+
+def fusion_lag_ms(meas, clock: str, tel) -> float:
+    """How long an incomplete row waits for its missing samples [ms]: 0 in lockstep; in real time
+    the link's delay spread (95th percentile) plus ``tel.fusion_lag_margin_ms``, within
+    [``tel.fusion_lag_min_ms``, ``tel.fusion_lag_max_ms``]."""
+    if clock == "lockstep":
+        return 0.0
+    return min(tel.fusion_lag_max_ms, max(tel.fusion_lag_min_ms, meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
+
+
+def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
+         on_row: Callable[[float, np.ndarray], None] | None = None) -> np.ndarray:
+    """Fuse the rows of ``meas`` that are ready at autopilot time ``now_ms`` into ``pipe`` (flight
+    time: stamp minus ``t0_ms``); ``on_row(t, row)`` is called for each row the pipeline took (a
+    late one is counted by the pipeline, its ``n_late_rows``). Returns the newest value of each
+    channel among them (NaN where none), for the log and the reports."""
+    y = np.full(NY, np.nan)
+    for t_ms, row in meas.take_rows(now_ms, fusion_lag_ms(meas, clock, tel)):
+        t = (t_ms - t0_ms) / 1000.0
+        if not pipe.observe(t, row):
+            continue
+        ok = np.isfinite(row)
+        y[ok] = row[ok]
+        if on_row is not None:
+            on_row(t, row)
+    meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
+    return y
+
+
+__all__ = ["fuse", "fusion_lag_ms"]
