@@ -2,6 +2,7 @@
 UDP loopback): stale telemetry, estimator NaN, link lost, SIGTERM, SIGKILL, no heartbeat."""
 import json
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -25,12 +26,12 @@ NAN_COMPANION = Path(__file__).resolve().parent / "harness" / "nan_companion.py"
 class Rig:
     """Simulator (with a GCS link this test listens on) + companion, both child processes."""
 
-    def __init__(self, tmp_path, scenario, *extra, nan_at: float | None = None):
+    def __init__(self, tmp_path, scenario, *extra, nan_at: float | None = None, sim_extra=()):
         self.port, self.gport = free_udp_port(), free_udp_port()
         self.out = tmp_path / "comp"
         self.gcs = Client(f"udpin:127.0.0.1:{self.gport}")
         self.sim = SimProcess(f"udpout:127.0.0.1:{self.port}", f"{scenario}.yaml", gcs_port=self.gport,
-                              log_path=tmp_path / "sim.log")
+                              log_path=tmp_path / "sim.log", extra=sim_extra)
         args = companion_args(f"udpin:127.0.0.1:{self.port}", scenario, self.out, "--clock", "lockstep", *extra)
         if nan_at is not None:  # the same companion run, its estimator's output NaN from flight time nan_at
             py, dash_m, module, *rest = args
@@ -125,16 +126,15 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
     """SIGKILL mid-flight: signals.csv, events.jsonl and link.tlog are complete and readable up to
     the last flush (a torn last line / packet at most), and the simulator's own offboard-loss
     failsafe (COM_OF_LOSS_T) lands and disarms the vehicle."""
-    with Rig(tmp_path, "app_hover") as r:
+    with Rig(tmp_path, "app_hover", sim_extra=("-v",)) as r:  # -v: the vehicle's events in sim.log
         r.wait_flying(2.5)
         r.comp.proc.kill()
         r.comp.wait(5)
         t_kill = time.monotonic()
         r.gcs.drain()
-        land = r.wait_mode(FAILSAFE_MODE, 10)
+        land = r.wait_mode(FAILSAFE_MODE, 30)
         land_s = time.monotonic() - t_kill
         assert land is not None, "simulator did not enter its offboard-loss failsafe"
-        assert time.monotonic() - t_kill < 1.0 + 2.0  # COM_OF_LOSS_T = 1 s (+ heartbeat period, load)
         # Usually landed and disarmed 4-15 s after the kill. The NMPC's yaw limit cycle (+-1.3 rad,
         # found late in this session; see the README's known limitations) can leave the vehicle
         # spinning at the kill, and the simulator's own Land controller (no yaw-last
@@ -149,6 +149,7 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
                                  f"position {pos}, simulator log {(tmp_path / 'sim.log').read_text()[-2000:]!r}")
         time.sleep(0.1)
         a = read_log(r.out / "signals.csv")
+        sim_log = (tmp_path / "sim.log").read_text()
     assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0) and np.all(np.isfinite(a["u1"]))
     assert not (r.out / "summary.json").exists()  # killed: no summary, the logs are what is left
     lines = (r.out / "events.jsonl").read_text().splitlines()
@@ -158,15 +159,28 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
     from pymavlink import mavutil
 
     mf = mavutil.mavlink_connection(str(r.out / "link.tlog"))
-    seen, n = {}, 0
+    seen, n, last_att_ms = {}, 0, 0
     while n < 200000:
         m = mf.recv_match()
         if m is None:
             break
         n += 1
         seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+        if m.get_type() == "ATTITUDE":
+            last_att_ms = max(last_att_ms, m.time_boot_ms)
     assert seen.get("BAD_DATA", 0) <= 1  # at most the packet torn by the kill
     assert seen.get("SET_ACTUATOR_CONTROL_TARGET", 0) >= len(a["t_s"]) and seen.get("ATTITUDE", 0) > 100
+    # The failsafe took over about COM_OF_LOSS_T (1 s) after the companion's death, on the
+    # vehicle's own boot clock (after the kill the simulator steps on its wall clock, which a
+    # loaded machine starves, so no wall-clock bound): the vehicle's event in sim.log against the
+    # newest autopilot time the companion logged before the kill (its last ATTITUDE in link.tlog,
+    # its last row in signals.csv; both flushed a little behind, so the gap is at least 1 s).
+    fs = re.findall(r"t=([0-9.]+) s failsafe: offboard setpoints lost", sim_log)
+    assert len(fs) == 1, f"one offboard-loss failsafe expected in the simulator's events: {sim_log[-2000:]!r}"
+    last_ms = max(last_att_ms, float(a["t_boot_ms"][-1]))
+    gap_s = float(fs[0]) - last_ms / 1000.0
+    print(f"offboard-loss failsafe {gap_s:.3f} s (vehicle clock) after the last logged autopilot time")
+    assert 1.0 - 0.02 <= gap_s <= 1.0 + 1.0, (gap_s, fs[0], last_att_ms, a["t_boot_ms"][-1])
 
 
 def test_no_heartbeat_says_so(tmp_path):
