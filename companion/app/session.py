@@ -4,8 +4,9 @@ One thread. Each control step is triggered by a new ATTITUDE sample (the autopil
 when none comes, by a wall-clock backstop; the step assembles the measurement (fresh rows only),
 runs the pure :class:`~companion.core.pipeline.FTCPipeline` with the time budget the period leaves,
 sends the setpoint and logs the row. What to do next is decided by pure code: the flight sequence
-by :mod:`companion.app.sequence`, the failsafes by :mod:`companion.app.failsafe`; the reports to
-the ground are made by :mod:`companion.app.reports`, the logs written by :mod:`companion.app.logs`.
+by :mod:`companion.app.sequence`, the failsafes by :mod:`companion.app.failsafe`; the rows are fused
+by :mod:`companion.app.fusion`, the reports to the ground made by :mod:`companion.app.reports`, the
+logs, statistics and summary kept by :mod:`companion.app.recorder`.
 
 Clocks (``--clock``):
 - ``realtime``: a step at most every period on the wall clock: on the ATTITUDE that arrives at
