@@ -114,7 +114,7 @@ class Companion:
         self.ap = AutopilotState()
         self.meas = MeasurementAssembler()
         self.rec = Recorder(self.out, self.n, self.period, est, cfg.log)
-        self.health = self.rec.health
+        self.health = self.rec.health  # the estimator's covariance checks (its estimator may be swapped)
         self.link: Link | None = None
         self.out_enc = None
         self.clock = cfg.clock
@@ -151,7 +151,7 @@ class Companion:
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
         ev = self.rec.events.write(kind, phase=self.phase, t=None if not math.isfinite(self.t) else round(self.t, 3),
-                               boot_ms=self.ap_ms, text=text, **fields)
+                                   boot_ms=self.ap_ms, text=text, **fields)
         (log.warning if severity is not None and severity <= SEV.MAV_SEVERITY_WARNING else log.info)(
             "%s%s", kind, f": {text}" if text else "")
         if severity is not None and text and self.link is not None:
@@ -220,7 +220,7 @@ class Companion:
     def _on_statustext(self, m) -> None:
         self.ap.on_statustext(m)
         self.rec.events.write("autopilot_text", phase=self.phase, boot_ms=self.ap_ms, severity=int(m.severity),
-                          text=str(m.text))
+                              text=str(m.text))
 
     def _wait(self, timeout: float) -> None:
         """Poll the link for ``timeout`` s, keeping our heartbeat going (PX4 reports the onboard
