@@ -219,3 +219,36 @@ def test_lockstep_clock_is_not_checked_against_the_wall():
         for k in range(200):  # 2 s of autopilot time over 4 s of wall
             a.on_attitude(_att(1000 + 10 * k), 0.020 * k)
         assert (a.counters["clock_outliers"] > 0) == bool(dropped)
+
+
+def test_recorder_rows_counters_and_summary(tmp_path):
+    """The recorder's signals.csv row (a held step: no pipeline output), its deadline misses, its
+    counters and the online mission RMSE in the summary, after the session's own figures."""
+    from companion.app.logs import columns, read_events, read_log
+    from companion.app.recorder import Recorder
+
+    rec = Recorder(tmp_path, 6, 0.01, None, CompanionConfig().log)
+    rec.count("ticks")
+    rec.count("ticks")
+    rec.count("heartbeats_mismatched")  # a counter first counted here joins the summary
+    y, ref, u = np.arange(9.0), np.array([0.0, 1.0, 2.0, 3.0]), np.full(6, 2.5)
+    rec.row(boot_ms=1234.0, t=0.5, phase="flying", code=3, y=y, out=None, u=u, ref=ref,
+            tick_start=-1e9, rx=None, fallback=True)  # a step that began long ago: a deadline miss
+    rec.mission_error(np.array([3.0, 0.0, 4.0]))
+    rec.mission_error(np.array([0.0, 0.0, 0.0]))
+    rec.events.write("takeoff", t=0.0)
+    s = rec.summary({"end": "COMPLETED"}, {"late_rows": 0}, {"init_s": 1.0}, {"t_end": 9.0})
+    rec.close()
+    assert list(s)[:8] == ["end", "ticks", "timeout_ticks", "deadline_misses", "fallbacks", "setpoints",
+                           "statustexts", "heartbeats_mismatched"]
+    assert s["ticks"] == 2 and s["deadline_misses"] == 1 and s["deadline_miss_rate"] == 0.5
+    assert list(s)[-7:] == ["late_rows", "health", "startup", "plan", "rmse_mission_m", "mission_rows",
+                            "theta_hat_final"]
+    assert s["rmse_mission_m"] == pytest.approx(math.sqrt(25.0 / 2)) and s["mission_rows"] == 2
+    assert s["theta_hat_final"] is None and math.isnan(s["solve_ms"]["median"]) and s["plan"] == {"t_end": 9.0}
+    a = read_log(tmp_path / "signals.csv")
+    assert list(a) == columns(6) and len(a["t_s"]) == 1
+    assert a["t_boot_ms"][0] == 1234 and a["phase"][0] == 3 and a["y_z"][0] == 8.0 and a["ref_z"][0] == 3.0
+    assert np.isnan(a["xh_x"][0]) and a["status"][0] == -1 and a["deadline_miss"][0] == 1 and a["fallback"][0] == 1
+    assert np.isnan(a["latency_ms"][0]) and a["u6"][0] == 2.5
+    assert [e["event"] for e in read_events(tmp_path)] == ["takeoff"]
