@@ -18,9 +18,10 @@ def offset_free(plant: str | None, dt: float) -> dict:
     """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
     external acceleration estimated with the faults and fed to the NMPC's prediction, the
     measurement delay and motor time constant the controller knows of the vehicle, and the onset
-    isolator off (it models the command as acting at once; with the 30 ms motor lag of the
-    realistic preset it isolated healthy motors and the vehicle flipped: docs/estimation.md). None
-    on ``paper`` (or no plant): the paper's figures fly the estimator as configured."""
+    isolator for stopped rotors only (partial faults of a few percent are not told apart from the
+    turbulence and model error there: with its paper settings it isolated healthy motors 8 times in
+    5 s of realistic hover; docs/rotor_loss.md). None on ``paper`` (or no plant): the paper's
+    figures fly the estimator as configured."""
     from sim_bridge.plants import PAPER, known_latency
 
     if plant is None or plant == PAPER:
@@ -29,7 +30,7 @@ def offset_free(plant: str | None, dt: float) -> dict:
     base = load("estimator")
     return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
             "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
-            "isolation": {**base.isolation.model_dump(), "enabled": False}}
+            "isolation": base.isolation.stopped_only().model_dump()}
 
 
 def estimator_config(kind: str, dt: float, plant: str | None = None, **overrides) -> EstimatorConfig:

@@ -15,11 +15,13 @@ def _cfg(**kw):
     return NMPCConfig(**base)
 
 
+@pytest.mark.parametrize("tau", [0.0, 0.03])
 @pytest.mark.parametrize("kw", [dict(), dict(horizon_nc=3, horizon_np=30, state_constraint="first"),
                                 dict(reference_preview=False, r_rate=1.0),
                                 dict(horizon_nc=2, horizon_np=40, w_allocation=1.5)])
-def test_gradient_matches_central_differences(model, rng, kw):
+def test_gradient_matches_central_differences(model, rng, kw, tau):
     mpc = NMPC(model, _cfg(**kw))
+    mpc.set_motor_lag(tau)
     x0 = np.zeros(12)
     x0[[0, 1, 2, 3, 5, 7, 9, 10, 11]] = rng.normal(0, 0.3, 9)
     x0[10] = 1.0
@@ -227,3 +229,55 @@ def test_default_preset_hovers_without_chatter(model):
     amp = load("controller", "default").excitation.amplitude_n
     assert u.std(axis=0).max() < amp, f"per-motor std {u.std(axis=0)} (excitation amplitude {amp} N)"
     assert np.abs(u.mean(axis=0) - model.hover_thrust()).max() < 0.05, f"mean commands {u.mean(axis=0)}"
+
+
+@pytest.mark.parametrize("nc", [1, 3])
+def test_motor_lag_weights_are_the_first_order_filter(nc):
+    """Row i of the weights gives the thrust over predicted step i: the commands of the blocks
+    through f_i = f_{i-1} + alpha (u_b(i) - f_{i-1}) from the thrust acting now."""
+    from companion.core.nmpc.kernels import motor_lag_weights
+
+    npred, dt, tau = 40, 0.01, 0.03
+    lag = motor_lag_weights(npred, nc, dt, tau)
+    np.testing.assert_allclose(lag.sum(axis=1), 1.0, atol=1e-12)
+    rng = np.random.default_rng(3)
+    u, f0 = rng.normal(size=nc), rng.normal()
+    alpha = 1.0 - math.exp(-dt / tau)
+    f = f0
+    for i in range(npred):
+        f += alpha * (u[min(i, nc - 1)] - f)
+        assert lag[i, :nc] @ u + lag[i, nc] * f0 == pytest.approx(f, abs=1e-12)
+    none = motor_lag_weights(npred, nc, dt, 0.0)  # no lag: each step its own block, exactly
+    assert set(np.unique(none)) == {0.0, 1.0} and np.all(none[:, nc] == 0.0)
+
+
+def test_motor_lag_refuses_bad_values(model):
+    mpc = NMPC(model, _cfg())
+    for bad in (-0.01, math.nan, math.inf):
+        with pytest.raises(ValueError, match="motor time constant"):
+            mpc.set_motor_lag(bad)
+
+
+def test_motor_lag_slows_the_predicted_response(model):
+    """With the lag predicted, the first predicted step moves less towards a new command (the
+    thrust acting now is the old one), and a solve still returns a finite in-range command."""
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    hover = model.hover_thrust()
+    u = hover.copy()
+    u[0] += 1.0  # a roll command
+    free, lagged = NMPC(model, _cfg()), NMPC(model, _cfg())
+    lagged.set_motor_lag(0.03)
+    ref = np.array([0.0, 0.0, 0.0, 1.0])
+    r0 = free.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
+    r1 = lagged.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf, u_now=hover)
+    assert r0.usable and r1.usable and np.all(np.isfinite(r1.u))
+    assert np.all(r1.u >= model.u_min) and np.all(r1.u <= model.u_max)
+    from companion.core.nmpc.kernels import _finish
+
+    omt, w0 = np.ones(6), model.A @ hover
+    lag = lagged._lag
+    _, _, x_free = _finish(u, x0, omt, model.A, model.params, model.dt, model.u_min, model.u_max, 1.0, 0.0, w0)
+    _, _, x_lag = _finish(u, x0, omt, model.A, model.params, model.dt, model.u_min, model.u_max, lag[0, 0],
+                          lag[0, 1], w0)
+    assert 0 < abs(x_lag[1]) < abs(x_free[1])  # the roll rate after one step

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import enum
 import math
+import sys
 from typing import Annotated, Literal
 
 import numpy as np
@@ -88,6 +89,17 @@ class IsolationConfig(Frozen):
     stopped_confirm_s: NonNegFloat = Field(0.05, description=(
         "the adaptive law's estimate of a motor held at or above stopped_theta this long also declares it "
         "lost (a loss first isolated at a lower level, while the onset window still held healthy samples)"))
+    stopped_threshold_nm: PosFloat = Field(0.25, description=(
+        "the unexplained torque a window must hold when the isolator looks for stopped rotors only "
+        "(stopped_only): a stopped hover rotor of the hexacopter leaves 0.45-0.8 N m, the turbulence and "
+        "model error of the realistic plant 0.02-0.07 N m"))
+
+    def stopped_only(self) -> "IsolationConfig":
+        """These settings for stopped rotors only: a new loss of at least ``stopped_theta`` and an
+        unexplained torque of at least ``stopped_threshold_nm`` (where partial faults cannot be told
+        from what the model leaves out: a vehicle that is not its own model, or the real-time clock)."""
+        return self.model_copy(update={"min_delta": max(self.min_delta, self.stopped_theta),
+                                       "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm)})
 
 
 class DisturbanceConfig(Frozen):
@@ -542,6 +554,19 @@ class AEKF:
         return self._d_scale * self._buf[0]["th"][self.n:]
 
     @property
+    def u_acting(self) -> np.ndarray:
+        """The thrusts acting now [N]: the last command through the assumed motor lag
+        (``motor_time_constant_s``; without one, the last command)."""
+        return self._u_eff
+
+    @property
+    def u_measured(self) -> np.ndarray:
+        """The thrusts that acted over the step the last measurement closed [N]: :attr:`u_acting`
+        as many steps back as the measurement is delayed (``measurement_delay_steps``). What a
+        model of that measurement must be driven with (the onset isolator)."""
+        return self._u_hist[0]
+
+    @property
     def S(self) -> np.ndarray:
         return self._buf[0]["S"]
 
@@ -601,6 +626,8 @@ class AEKF:
         th = np.asarray(theta, float)
         if th.shape != (self.n,) or not np.all(np.isfinite(th)):
             raise ValueError(f"theta must be {self.n} finite numbers, got {theta!r}")
+        if not hold_s >= 0.0:
+            raise ValueError(f"hold_s must be >= 0 s (math.inf: for good), got {hold_s!r}")
         if not self.adaptive:
             return
         b = self._buf[0]
@@ -610,7 +637,7 @@ class AEKF:
         b["S"][:n, :] = 0.0  # the motor block restarts; the disturbance keeps its own
         b["S"][:, :n] = 0.0
         b["S"][:n, :n] = self.cfg.s0 * np.eye(n)
-        self._warm_steps = max(0, int(round(hold_s / self.model.dt)))
+        self._warm_steps = max(0, int(round(hold_s / self.model.dt))) if math.isfinite(hold_s) else sys.maxsize
 
     def seed_disturbance(self, d: np.ndarray) -> None:
         """Set the disturbance estimate (and what the NMPC is handed) to ``d`` [m/s^2, world, z

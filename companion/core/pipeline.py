@@ -16,6 +16,7 @@ invalid step yields the NMPC fallback (hover trim corrected by the fault estimat
 from __future__ import annotations
 
 import copy
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -98,7 +99,12 @@ class RotorLossPolicy:
     at ``land_speed_mps`` down to ``z_ground``."""
 
     hold: bool = True
-    hold_faults_s: float = 0.0  # 2 s measured worse on the paper plant: 2 of 18 hover flights declared a second rotor
+    # how long the estimates of the other motors are held after a declaration. None: for good when
+    # the estimator takes the vehicle for not its own model (it estimates a disturbance: the rotor-level
+    # plants), where the adaptive law otherwise put the model error into the rotors left, the idle
+    # opposite rotor's estimate ran to 1 within 0.8 s and the vehicle flipped (realistic hover: 17 of 18
+    # survived held); 0 on the paper's plant, whose exact model lets the law refine them (held: 15 of 18)
+    hold_faults_s: float | None = None
     onset_s: float = 0.3  # the disturbance estimate is restored to its value this long before a declaration
     land_after_s: float | None = 5.0
     land_speed_mps: float = 0.5
@@ -151,6 +157,21 @@ class FTCPipeline:
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
         self._stopped_count = np.zeros(n, dtype=np.int64)
+        # Once a rotor is lost on a vehicle whose motors lag (the estimator assumes a motor time
+        # constant: the rotor-level plants), the NMPC flown is another one: horizon_nc_rotor_lost
+        # moves, predicting the lag. Measured on the realistic plant, hover, 6 rotors x 3 seeds:
+        # one held move without the lag 15 of 18 survived, with it 16, three moves with it 18. The
+        # healthy flight keeps the configured NMPC without the lag (with it one realistic
+        # lemniscate of four tipped over at the start: docs/rotor_loss.md).
+        tau = float(getattr(getattr(self.estimator, "cfg", None), "motor_time_constant_s", 0.0) or 0.0)
+        self._nmpc_nominal = self.nmpc
+        self._nmpc_rotor_lost = None
+        if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag"):
+            c = self.nmpc.cfg
+            # built now, not at the loss: its first solve compiles or loads kernels
+            self._nmpc_rotor_lost = type(self.nmpc)(self.model, c.model_copy(
+                update={"horizon_nc": c.horizon_nc_rotor_lost}))
+            self._nmpc_rotor_lost.set_motor_lag(tau)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=64)
@@ -179,6 +200,9 @@ class FTCPipeline:
         self.u_prev = self.model.hover_thrust() if u0 is None else np.asarray(u0, float).copy()
         self.u_applied = self.u_prev.copy()
         self.theta_hat = np.zeros(self.model.n_motors)
+        if self._nmpc_rotor_lost is not None:
+            self._nmpc_rotor_lost.set_lost(np.zeros(self.model.n_motors, dtype=bool))
+        self.nmpc = self._nmpc_nominal
         self.nmpc.reset(self.u_prev)
         self.t_est = t
         self._u_log.clear()
@@ -279,7 +303,16 @@ class FTCPipeline:
         if self.isolator is None:
             self._confirm_stopped(t)
             return
-        iso = self.isolator.step(y, x_prev, u, self.theta_hat)
+        # the model of this measurement is driven with the thrusts that acted over its step (through
+        # the motor lag and the measurement delay the estimator assumes), not the commands
+        u_acted = getattr(self.estimator, "u_measured", None)
+        iso = self.isolator.step(y, x_prev, u if u_acted is None else u_acted, self.theta_hat)
+        if iso is not None and self.lost.any():
+            # once a rotor is lost, a second isolation is the recovery's own transient (measured on
+            # the realistic plant: rotor 4 named 0.8 s after rotor 2 stopped, rotor 4 (the idle
+            # opposite one) 1.3 s after rotor 3); an opposite pair moves no torque and is found by
+            # the adaptive law (_confirm_stopped), not here
+            iso = None
         if iso is None:
             self._confirm_stopped(t)
             return
@@ -309,12 +342,18 @@ class FTCPipeline:
         self.rotor_losses.extend((t, m) for m in new)
         th = np.where(self.lost, 1.0, np.nan_to_num(self.theta_hat, nan=0.0))
         if self.estimator is not None:
-            self.estimator.seed_fault(th, hold_s=self.rotor_loss.hold_faults_s)
+            hold = self.rotor_loss.hold_faults_s
+            if hold is None:
+                hold = math.inf if getattr(self.estimator, "disturbance", None) is not None else 0.0
+            self.estimator.seed_fault(th, hold_s=hold)
             onset = t - self.rotor_loss.onset_s
             before = [d for td, d in self._dist_log if td <= onset]
             if before and hasattr(self.estimator, "seed_disturbance"):
                 self.estimator.seed_disturbance(before[-1])
         self.theta_hat = th
+        if self._nmpc_rotor_lost is not None and self.nmpc is not self._nmpc_rotor_lost:
+            self._nmpc_rotor_lost.reset(self.u_prev)
+            self.nmpc = self._nmpc_rotor_lost
         if hasattr(self.nmpc, "set_lost"):
             self.nmpc.set_lost(self.lost)
         pol = self.rotor_loss
@@ -418,7 +457,8 @@ class FTCPipeline:
             ref = np.array(ref, float)
             ref[:, 0] = x0[PSI]
         res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms,
-                              disturbance=getattr(self.estimator, "disturbance", None))
+                              disturbance=getattr(self.estimator, "disturbance", None),
+                              u_now=getattr(self.estimator, "u_acting", None))
         if not res.usable:
             self.n_fallback += 1
         u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)

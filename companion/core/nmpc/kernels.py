@@ -56,12 +56,17 @@ def _euler_pairs(X, i, o, acc, dt):
 
 @njit(cache=True)
 def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
-              horizon_soft, Wn, X, W, grad):
+              horizon_soft, Wn, X, W, lag, w0, grad):
     """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
 
     ``ref`` is Np x 4 ([psi, x, y, z] per predicted step); ``Wn`` (n x n) weighs the allocation
     term 1/2 u_b' Wn u_b of every control block (:func:`null_projector`: the part of u that moves
     no force or torque); ``X`` (Np+1 x 12) and ``W`` (nc x 4) are work arrays. Returns J.
+
+    The wrench acting over predicted step i is ``sum_b lag[i, b] W_b + lag[i, nc] w0``: the
+    thrusts through the motors' first-order lag (:func:`motor_lag_weights`), ``w0`` the wrench of
+    the thrusts acting now. Without a lag ``lag[i]`` selects the step's own block (a one and zeros),
+    which reproduces the held-block rollout exactly.
 
     The forward rollout is three passes, same Euler steps: the attitude subsystem (no trig), the
     trig of every predicted attitude (independent calls, so they pipeline), the translational
@@ -78,16 +83,21 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
             for i in range(n):
                 acc += A[k, i] * omt[i] * z[b * n + i]
             W[b, k] = acc
+    WI = np.empty((npred, 4))  # the wrench acting over each predicted step
+    for i in range(npred):
+        for k in range(4):
+            acc = lag[i, nc] * w0[k]
+            for b in range(nc):
+                acc += lag[i, b] * W[b, k]
+            WI[i, k] = acc
     X[0, :] = x0
     for i in range(npred):  # attitude and body rates
-        b = i if i < nc else nc - 1
-        _euler_pairs(X, i, PHI, ang_acc(X[i, PHID], X[i, THETAD], X[i, PSID], W[b, 1], W[b, 2], W[b, 3], c), dt)
+        _euler_pairs(X, i, PHI, ang_acc(X[i, PHID], X[i, THETAD], X[i, PSID], WI[i, 1], WI[i, 2], WI[i, 3], c), dt)
     TR = np.empty((npred, 6))  # trig of X_0..X_{Np-1}, reused by the backward sweep
     for i in range(npred):
         trig(X[i], TR[i])
     for i in range(npred):  # positions and velocities
-        b = i if i < nc else nc - 1
-        _euler_pairs(X, i, PX, lin_acc_drag(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], W[b, 0],
+        _euler_pairs(X, i, PX, lin_acc_drag(TR[i, 0], TR[i, 1], TR[i, 2], TR[i, 3], TR[i, 4], TR[i, 5], WI[i, 0],
                                            X[i, VX], X[i, VY], X[i, VZ], c), dt)
     J = 0.0
     for g in range(nc * n):
@@ -159,12 +169,14 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
         lam[PZ] += q[3] * e3
         if i <= last:
             lam[kk[i]] += gk[i]
-        # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_b)
-        b = (i - 1) if (i - 1) < nc else nc - 1
-        vjp_c(X[i - 1], W[b, 0], c, TR[i - 1], lam, gx, gw)
+        # propagate through X_i = X_{i-1} + dt f(X_{i-1}, w_{i-1}), w_{i-1} = sum_b lag[i-1, b] W_b + ...
+        vjp_c(X[i - 1], WI[i - 1, 0], c, TR[i - 1], lam, gx, gw)
         for k in range(n):
             gu = A[0, k] * gw[0] + A[1, k] * gw[1] + A[2, k] * gw[2] + A[3, k] * gw[3]
-            grad[b * n + k] += dt * omt[k] * gu
+            for b in range(nc):
+                a = lag[i - 1, b]
+                if a != 0.0:
+                    grad[b * n + k] += dt * a * omt[k] * gu
         for k in range(NX):
             lam[k] += dt * gx[k]
     return J
@@ -206,7 +218,7 @@ def null_projector(A, omt, w, out):
 
 @njit(cache=True)
 def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc, x0, u_prev, omt, ref,
-                  p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, Wn, X, W):
+                  p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, Wn, X, W, lag, w0):
     """Objective in the preconditioned epigraph variables vs = [v, s]: z = z0 + M v,
     J = cost without the rate soft term + w_c s. Tracks the best iterate by the true cost in
     best_z / stats[0]; stats[1] counts evaluations."""
@@ -217,7 +229,7 @@ def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc
             acc += M[i, j] * vs[j]
         zbuf[i] = min(max(acc, lb[i]), ub[i])
     J0 = cost_grad(zbuf, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, 0.0,
-                   horizon_soft, Wn, X, W, g)
+                   horizon_soft, Wn, X, W, lag, w0, g)
     stats[1] += 1.0
     n = omt.shape[0]
     j_true = J0 + w_c * _rate_soft_value(zbuf, u_prev, du_step, rho, n)
@@ -295,17 +307,39 @@ def _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre):
 
 
 @njit(cache=True)
-def _finish(z, x0, omt, A, p, dt, u_min, u_max):
+def _finish(z, x0, omt, A, p, dt, u_min, u_max, a0, d0, w0):
     """(finite, z within the bounds, X_1 predicted for the first block: for body-rate outputs)."""
     for v in z:
         if not math.isfinite(v):
             return False, z, x0
     zc = np.minimum(np.maximum(z, u_min), u_max)
     n = omt.shape[0]
-    w = A @ (omt * zc[:n])
+    w = a0 * (A @ (omt * zc[:n])) + d0 * w0  # the first step's wrench (through the motor lag)
     d = np.empty(NX)
     deriv(x0, w, p, d)
     return True, zc, x0 + dt * d
+
+
+def motor_lag_weights(npred: int, nc: int, dt: float, tau_s: float) -> np.ndarray:
+    """The rollout's thrust weights through a first-order motor lag of time constant ``tau_s``
+    (the one the estimator assumes): row i gives the thrust acting over predicted step i as
+    ``sum_b lag[i, b] u_b + lag[i, nc] f0``, from the blocks u_b (held from step b, the last to the
+    end) and the thrusts f0 acting now, with f_i = f_{i-1} + alpha (u_{b(i)} - f_{i-1}),
+    alpha = 1 - exp(-dt / tau), f_{-1} = f0 (the estimator's discretisation). ``tau_s`` 0: no lag,
+    each row selects its step's block."""
+    lag = np.zeros((npred, nc + 1))
+    if tau_s <= 0.0:
+        for i in range(npred):
+            lag[i, min(i, nc - 1)] = 1.0
+        return lag
+    alpha = 1.0 - math.exp(-dt / tau_s)
+    f = np.zeros(nc + 1)
+    f[nc] = 1.0  # f_{-1} = f0
+    for i in range(npred):
+        f *= 1.0 - alpha
+        f[min(i, nc - 1)] += alpha
+        lag[i] = f
+    return lag
 
 
 # ----------------------------------------------------------------------------- the data block
@@ -314,8 +348,8 @@ _NZ, _NC, _N, _NPRED = SLOT["nz"], SLOT["nc"], SLOT["n"], SLOT["npred"]
 _HSOFT, _DT, _R, _RHO, _DU, _WS, _WC = (SLOT["horizon_soft"], SLOT["dt"], SLOT["r"], SLOT["rho"], SLOT["du_step"],
                                         SLOT["w_s"], SLOT["w_c"])
 (_X0, _UPREV, _OMT, _REF, _P, _A, _Q, _SB, _M, _Z0, _LB, _UB, _H, _ZBUF, _G, _BESTZ, _STATS, _X, _W, _CGRAD,
- _WN) = (FIELD[f] for f in ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub", "h", "zbuf",
-                            "g", "best_z", "stats", "X", "W", "cgrad", "Wn"))
+ _WN, _LAG, _W0) = (FIELD[f] for f in ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub", "h",
+                                      "zbuf", "g", "best_z", "stats", "X", "W", "cgrad", "Wn", "lag", "w0"))
 
 
 @njit(cache=True)
@@ -380,7 +414,8 @@ def block_objective(vs, grad, want_grad, D):
                          seg(D, _STATS, 2), nc, seg(D, _X0, NX), seg(D, _UPREV, n), seg(D, _OMT, n),
                          seg2(D, _REF, npred, 4), seg(D, _P, 9), seg2(D, _A, 4, n), D[_DT], seg(D, _Q, 4),
                          D[_R], D[_RHO], seg(D, _SB, 5), D[_DU], D[_WS], D[_WC], D[_HSOFT] != 0.0,
-                         seg2(D, _WN, n, n), seg2(D, _X, npred + 1, NX), seg2(D, _W, nc, 4))
+                         seg2(D, _WN, n, n), seg2(D, _X, npred + 1, NX), seg2(D, _W, nc, 4),
+                         seg2(D, _LAG, npred, nc + 1), seg(D, _W0, 4))
 
 
 @njit(cache=True)

@@ -19,8 +19,8 @@ from companion.core.model import NX
 HEADER = ("size", "nz", "nc", "n", "npred", "horizon_soft", "dt", "r", "rho", "du_step", "w_s", "w_c")
 
 #: Segments after the header, in order: (name, shape as a function of the sizes). Written once per
-#: controller: p (its [6:9] per solve: the disturbance), A, q, sb, lb, ub; per solve: x0, u_prev,
-#: omt, ref, M, z0, h, best_z, Wn; work arrays of the kernels: zbuf, g, stats, X, W, cgrad.
+#: controller: p (its [6:9] per solve: the disturbance), A, q, sb, lb, ub, lag; per solve: x0, u_prev,
+#: omt, ref, M, z0, h, best_z, Wn, w0; work arrays of the kernels: zbuf, g, stats, X, W, cgrad.
 FIELDS = (
     ("x0", lambda s: (NX,)),                       # state at the start of the horizon
     ("u_prev", lambda s: (s["n"],)),               # thrusts applied last
@@ -43,6 +43,8 @@ FIELDS = (
     ("W", lambda s: (s["nc"], 4)),                 # wrench of each control block
     ("cgrad", lambda s: (2 * s["nz"] + s["n"], s["nz"] + 1)),  # constraint Jacobian sink
     ("Wn", lambda s: (s["n"], s["n"])),            # allocation weight (null-space projector)
+    ("lag", lambda s: (s["npred"], s["nc"] + 1)),  # thrust weights of each predicted step (motor lag)
+    ("w0", lambda s: (4,)),                        # wrench of the thrusts acting now (motor lag)
 )
 
 #: Header index of a slot / of the first segment offset; the block's data start after them.

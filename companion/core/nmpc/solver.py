@@ -31,7 +31,7 @@ import numpy as np
 from companion.base.config import NMPCConfig, deg
 from companion.core.model import NX, PZ, Model
 from companion.core.nmpc.kernels import (_finish, _prepare, _rate_soft_value, block_constraints, block_objective,
-                                         cost_grad, inside, load, null_projector)
+                                         cost_grad, inside, load, motor_lag_weights, null_projector)
 from companion.core.nmpc.layout import Block
 
 _BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
@@ -98,6 +98,9 @@ class NMPC:
         self._g = np.empty(self.nz)
         self._Wn = np.zeros((self.n, self.n))
         self._pd = np.zeros(9)  # parameters + disturbance (_params)
+        self.motor_time_constant_s = 0.0  # the motor lag the prediction assumes (set_motor_lag)
+        self._lag = motor_lag_weights(c.horizon_np, c.horizon_nc, m.dt, 0.0)
+        self._w0 = np.zeros(4)  # wrench of the thrusts acting now (through the lag)
         self.lb = np.full(self.nz, m.u_min)
         self.ub = np.full(self.nz, m.u_max)
         self._z = np.tile(m.hover_thrust(), c.horizon_nc)
@@ -150,7 +153,8 @@ class NMPC:
         """The segments of a data block that change only with the controller (:meth:`set_lost`)."""
         m = self.model
         v["p"][:len(m.params)] = m.params  # [6:9]: the disturbance, written per solve
-        for name, val in (("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb), ("ub", self.ub)):
+        for name, val in (("A", m.A), ("q", self.q), ("sb", self.sb), ("lb", self.lb), ("ub", self.ub),
+                          ("lag", self._lag)):
             v[name][...] = val
 
     def _c_problem(self):
@@ -191,6 +195,34 @@ class NMPC:
             v["q"][...] = self.q
             v["ub"][...] = self.ub
 
+    def set_motor_lag(self, tau_s: float) -> None:
+        """Predict the thrusts through a first-order motor lag of time constant ``tau_s`` [s] (the
+        one the estimator assumes of the vehicle; 0: none, the paper's model). The plan is then the
+        command sequence, and the thrust acting over the horizon moves from the thrusts acting now
+        (:meth:`solve`'s ``u_now``) towards it. Measured on the realistic plant after a rotor
+        stopped: without it the NMPC's roll recovery overshot and flipped the vehicle in 2 of 18
+        hover flights more (docs/rotor_loss.md)."""
+        tau = float(tau_s)
+        if not math.isfinite(tau) or tau < 0.0:
+            raise ValueError(f"motor time constant must be a finite number >= 0 s, got {tau_s!r}")
+        c = self.cfg
+        self.motor_time_constant_s = tau
+        self._lag = motor_lag_weights(c.horizon_np, c.horizon_nc, self.model.dt, tau)
+        self._pre = None  # the Hessian changes with the lag
+        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+            v["lag"][...] = self._lag
+
+    def _acting_wrench(self, omt: np.ndarray, u_now, u_prev: np.ndarray) -> np.ndarray:
+        """The wrench of the thrusts acting now: ``u_now`` (the estimator's thrust after the lag) when
+        it is given and finite, else the last command."""
+        f0 = u_prev
+        if u_now is not None:
+            f = np.asarray(u_now, float)
+            if f.shape == (self.n,) and np.all(np.isfinite(f)):
+                f0 = np.clip(f, self.model.u_min, self.model.u_max)
+        np.dot(self.model.A, omt * f0, out=self._w0)
+        return self._w0
+
     def reset(self, u0: np.ndarray | None = None) -> None:
         u = self.model.hover_thrust() if u0 is None else np.asarray(u0, float)
         self._z = np.minimum(np.tile(np.clip(u, self.model.u_min, self.model.u_max), self.cfg.horizon_nc), self.ub)
@@ -201,11 +233,13 @@ class NMPC:
         ref = self._ref_array(ref)
         g = self._g if grad is None else grad
         c = self.cfg
-        return cost_grad(np.asarray(z, float), c.horizon_nc, np.asarray(x0, float),
-                         np.asarray(u_prev, float), 1.0 - np.asarray(theta, float), ref,
+        u_prev = np.asarray(u_prev, float)
+        omt = 1.0 - np.asarray(theta, float)
+        return cost_grad(np.asarray(z, float), c.horizon_nc, np.asarray(x0, float), u_prev, omt, ref,
                          self.model.params, self.model.A, self.model.dt, self.q, c.r_rate, c.rho,
                          self.sb, self.du_step, c.w_state_soft, c.w_rate_soft,
-                         c.state_constraint == "horizon", self._null_weight(theta), self._X, self._W, g)
+                         c.state_constraint == "horizon", self._null_weight(theta), self._X, self._W, self._lag,
+                         self._acting_wrench(omt, None, u_prev), g)
 
     def _null_weight(self, theta) -> np.ndarray:
         """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`)."""
@@ -262,12 +296,14 @@ class NMPC:
 
     # ------------------------------------------------------------------ solve
     def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None,
-              disturbance=None) -> NMPCResult:
+              disturbance=None, u_now=None) -> NMPCResult:
         """One SLSQP solve from the shifted previous solution.
 
         ``disturbance`` (3,): an external acceleration [m/s^2] in the world frame (z up) held along
         the horizon (the estimator's disturbance: wind, drag, a mass error), so the plan cancels it
         and a steady one leaves no steady position error; None or non-finite: none.
+        ``u_now`` (n,): the thrusts acting now, through the motor lag (:meth:`set_motor_lag`; the
+        estimator's :attr:`~companion.core.estimation.AEKF.u_acting`); None or non-finite: ``u_prev``.
 
         Never raises on bad numbers and never returns a non-finite or out-of-range ``u``: invalid
         inputs or a failed solve give the fallback (hover trim corrected by ``theta``).
@@ -295,7 +331,8 @@ class NMPC:
         params, A, dt, q, sb = self._params(disturbance), self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
         Wn = self._null_weight(theta)
-        X, W = self._X, self._W
+        X, W, lag = self._X, self._W, self._lag
+        w0 = self._acting_wrench(omt, u_now, u_prev)
         best = [math.inf, None]
         neval = [0]
 
@@ -304,7 +341,7 @@ class NMPC:
             # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
             z = np.minimum(np.maximum(z, self.lb), self.ub)
             J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, g)
+                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, lag, w0, g)
             neval[0] += 1
             if J < best[0] and math.isfinite(J):
                 best[0] = J
@@ -332,10 +369,12 @@ class NMPC:
             start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
             if self.nlopt_api == "c":
                 self._c_problem().v["p"][6:9] = params[6:9]
+                self._c_problem().v["w0"][:] = w0
                 status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
             else:
                 B = self._python_block()
                 B.v["p"][6:9] = params[6:9]
+                B.v["w0"][:] = w0
                 load(B.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, 0.0, Wn)
                 best_z, stats = B.v["best_z"], B.v["stats"]
                 stats[:] = [math.inf, 0.0]
@@ -365,7 +404,8 @@ class NMPC:
         zbest = best[1]
         if zbest is None:
             return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
-        ok, zbest, pred = _finish(zbest, x0, omt, A, params, dt, self.model.u_min, self.model.u_max)
+        ok, zbest, pred = _finish(zbest, x0, omt, A, params, dt, self.model.u_min, self.model.u_max, lag[0, 0],
+                                  lag[0, c.horizon_nc], w0)
         if not ok:
             return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
         self._z = zbest

@@ -1,0 +1,62 @@
+"""A whole rotor stops on a vehicle whose motors lag (the rotor-level plants): the onset isolator
+for stopped rotors only, fed the thrusts that acted; the controller flown on the rotors left
+(more moves, the lag predicted); no second declaration during the recovery."""
+import math
+
+import numpy as np
+import pytest
+
+from companion.assemble import detector_for, estimator_config, estimator_for
+from companion.base.config import load
+from companion.core.model import Model
+from companion.core.nmpc import NMPC
+from companion.core.pipeline import FTCPipeline
+from companion.core.trajectories import make_trajectory
+from companion.experiments.rotor_loss import fly_rotor_loss
+from sim_bridge.plants import controller_vehicle, known_latency
+
+
+def _pipeline(plant):
+    scn = load("scenario", "motor_sweep_hover")
+    vehicle = controller_vehicle(plant, load("vehicle", scn.vehicle))
+    model = Model.from_config(vehicle)
+    est, cfg = estimator_for("aekf", model, plant=plant)
+    pipe = FTCPipeline(model, NMPC(model, load("controller", scn.controller)), make_trajectory(scn.reference),
+                       est, detector_for("none"), r_nominal=np.array(cfg.r_diag))
+    return model, pipe
+
+
+def test_isolation_on_a_rotor_level_plant_is_for_stopped_rotors_only():
+    iso = estimator_config("aekf", 0.01, plant="realistic").isolation
+    base = load("estimator").isolation
+    assert iso.enabled and iso.min_delta >= iso.stopped_theta and iso.threshold_nm >= base.stopped_threshold_nm
+    assert estimator_config("aekf", 0.01, plant="paper").isolation == base  # the paper's settings
+
+
+def test_the_controller_after_a_loss_predicts_the_lag_with_more_moves():
+    model, pipe = _pipeline("realistic")
+    nominal = pipe.nmpc
+    tau = known_latency("realistic")[1]
+    assert tau > 0 and nominal.motor_time_constant_s == 0.0  # the healthy flight: as configured
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    pipe.reset(x0)
+    pipe.declare_lost(1.0, [1])
+    after = pipe.nmpc
+    assert after is not nominal and after.cfg.horizon_nc == nominal.cfg.horizon_nc_rotor_lost
+    assert after.motor_time_constant_s == pytest.approx(tau) and after.lost.tolist() == [False, True] + [False] * 4
+    out = pipe.step(1.01, x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]], budget_ms=math.inf)
+    assert out.u[1] == model.u_min and np.all(np.isfinite(out.u))
+    pipe.reset(x0)  # a new flight: the configured controller again, nothing lost
+    assert pipe.nmpc is nominal and not pipe.lost.any() and not after.lost.any()
+    _, paper = _pipeline("paper")
+    assert paper._nmpc_rotor_lost is None  # no lag: the configured controller flies on
+
+
+@pytest.mark.parametrize("rotor, seed", [(2, 2002), (3, 2002)])
+def test_a_stopped_rotor_on_the_realistic_plant_is_named_and_survived(rotor, seed):
+    """The two hover flights that flipped with one held move (docs/rotor_loss.md)."""
+    s = fly_rotor_loss({"reference": "hover", "plant": "realistic", "seed": seed, "rotors": [rotor]})["summary"]
+    assert s["declarations"] and s["declarations"][0][1] == rotor and s["detection_s"] <= 0.3, s
+    assert s["false_declarations"] == 0 and s["survived"] and s["landed_upright"], s
+    assert s["max_hold_error_m"] < 1.0, s
