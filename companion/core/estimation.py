@@ -93,13 +93,18 @@ class IsolationConfig(Frozen):
         "the unexplained torque a window must hold when the isolator looks for stopped rotors only "
         "(stopped_only): a stopped hover rotor of the hexacopter leaves 0.45-0.8 N m, the turbulence and "
         "model error of the realistic plant 0.02-0.07 N m"))
+    stopped_warmup_s: NonNegFloat = Field(2.0, description=(
+        "the hold-off after a restart when the isolator looks for stopped rotors only: the offset-free "
+        "estimator's start transient on the realistic lemniscate tilts the vehicle up to 50 deg, and with the "
+        "1 s hold-off a healthy rotor was named at 1.3 s in one of 24 flights"))
 
     def stopped_only(self) -> "IsolationConfig":
         """These settings for stopped rotors only: a new loss of at least ``stopped_theta`` and an
         unexplained torque of at least ``stopped_threshold_nm`` (where partial faults cannot be told
         from what the model leaves out: a vehicle that is not its own model, or the real-time clock)."""
         return self.model_copy(update={"min_delta": max(self.min_delta, self.stopped_theta),
-                                       "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm)})
+                                       "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm),
+                                       "warmup_s": max(self.warmup_s, self.stopped_warmup_s)})
 
 
 class DisturbanceConfig(Frozen):
