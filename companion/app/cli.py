@@ -56,9 +56,9 @@ def register(sub) -> None:
     w = sub.add_parser("warmup", help="compile the flight's kernels into numba's cache (at install or first start)",
                        description="Compile every kernel a live flight uses (each estimator, detector and "
                        "output) and write them to numba's cache, so that the first `companion run` loads "
-                       "them instead of compiling. The cache is next to the package when that is writable, "
-                       "else under the user's cache directory (~/.cache/numba), or NUMBA_CACHE_DIR when set "
-                       "(set it for `companion run` too). Prints what it did as JSON.")
+                       "them instead of compiling. The cache is ~/.cache/ftc-companion/numba-<hash of the sources> "
+                       "(a new one for every change of the code), or NUMBA_CACHE_DIR when set (set it for "
+                       "`companion run` too). Prints what it did as JSON.")
     w.add_argument("--controller", action="append", default=None, metavar="PRESET",
                    help="NMPC preset(s) to warm (default: the shipped scenarios' preset)")
     w.set_defaults(func=warmup_main)

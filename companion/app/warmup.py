@@ -1,10 +1,10 @@
 """Compiled kernels ready before the first flight, and what start-up cost.
 
 The core's kernels are numba functions with ``cache=True``: the first process that calls one
-compiles it (seconds each on a small board) and writes the machine code next to the module
-(``__pycache__``), or, where the package directory is read-only (a wheel installed system-wide),
-under the user's cache directory (numba's own fallback, ``~/.cache/numba/...``), or under
-``NUMBA_CACHE_DIR`` when that is set. Later processes load it from there.
+compiles it (seconds each on a small board) and writes the machine code to the cache directory
+(:mod:`companion.base.kernel_cache`: ``~/.cache/ftc-companion/numba-<hash of the sources>``, or
+``NUMBA_CACHE_DIR`` when that is set). Later processes load it from there; a changed source gives
+a fresh directory, so no kernel is ever loaded compiled from older code.
 
 :func:`warm_up` drives every kernel a live control step uses on throwaway objects (a pipeline
 of its own with its own NMPC, estimator and detector: the flight's objects are not touched), so
