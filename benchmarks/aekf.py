@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.base.config import FaultStep, PlantConfig, SensorNoise, load  # noqa: E402
 from companion.core.estimation import AEKF  # noqa: E402
-from companion.core.model import Model  # noqa: E402
+from companion.core.model import NX, PHI, PHID, PSI, PSID, PZ, THETA, THETAD, VZ, Model  # noqa: E402
 from sim_bridge.physics import FaultSchedule, Plant  # noqa: E402
 
 
@@ -30,8 +30,8 @@ def record(n: int, seed: int = 0):
     veh = load("vehicle")
     model = Model.from_config(veh)
     theta = np.array([0.10, 0.05, 0.20, 0.15, 0.10, 0.07])
-    x0 = np.zeros(12)
-    x0[10] = 1000.0
+    x0 = np.zeros(NX)
+    x0[PZ] = 1000.0
     pc = PlantConfig(sensor_noise=SensorNoise(angle_rad=0.002, rate_radps=0.005, position_m=0.01))
     plant = Plant(veh, pc, FaultSchedule([FaultStep(t_s=1.0, theta=list(theta))], 6), seed=seed, x0=x0)
     rng = np.random.default_rng(seed)
@@ -62,8 +62,9 @@ def time_filter(model, cfg, adaptive, x0, Y, U, warmup=200):
 def _hold(model, x, theta_true, z_ref, A_pinv):
     m, g = model.params[0], model.params[1]
     J = model.params[2:5]
-    T = m * (g + 4 * (z_ref - x[10]) - 3 * x[11]) / max(np.cos(x[0]) * np.cos(x[2]), 0.5)
-    tau = [J[0] * (-36 * x[0] - 12 * x[1]), J[1] * (-36 * x[2] - 12 * x[3]), J[2] * (-16 * x[4] - 8 * x[5])]
+    T = m * (g + 4 * (z_ref - x[PZ]) - 3 * x[VZ]) / max(np.cos(x[PHI]) * np.cos(x[THETA]), 0.5)
+    tau = [J[0] * (-36 * x[PHI] - 12 * x[PHID]), J[1] * (-36 * x[THETA] - 12 * x[THETAD]),
+           J[2] * (-16 * x[PSI] - 8 * x[PSID])]
     return (A_pinv @ np.r_[T, tau]) / (1.0 - theta_true)
 
 
@@ -74,8 +75,8 @@ def convergence(amp: float, kind: str, seed: int, t_fault=2.0, t_end=12.0, tol=0
     th1 = [0.10, 0.05, 0.20, 0.15, 0.10, 0.07]
     sched = FaultSchedule([FaultStep(t_s=t_fault, theta=th1)], 6)
     pc = PlantConfig(sensor_noise=SensorNoise(angle_rad=0.002, rate_radps=0.005, position_m=0.01))
-    x0 = np.zeros(12)
-    x0[10] = 10.0
+    x0 = np.zeros(NX)
+    x0[PZ] = 10.0
     plant = Plant(veh, pc, sched, seed=seed, x0=x0)
     est = AEKF(model, load("estimator", **cfg_over))
     est.reset(x0)

@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from companion.base.config import load  # noqa: E402
-from companion.core.model import Model  # noqa: E402
+from companion.core.model import PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ, Model  # noqa: E402
 from companion.core.nmpc import NMPC  # noqa: E402
 from companion.core.trajectories import make_trajectory  # noqa: E402
 from companion.experiments.flight import initial_state  # noqa: E402
@@ -81,16 +81,16 @@ def casadi_solver(model, cfg):
     x = x0
     J = 0
     for i in range(N):
-        phi, phid, th, thd, psi, psid = x[0], x[1], x[2], x[3], x[4], x[5]
+        phi, phid, th, thd, psi, psid = x[PHI], x[PHID], x[THETA], x[THETAD], x[PSI], x[PSID]
         f = ca.vertcat(
             phid, thd * psid * (jyy - jzz) / jxx + w[1] / jxx,
             thd, phid * psid * (jzz - jxx) / jyy + w[2] / jyy,
             psid, phid * thd * (jxx - jyy) / jzz + w[3] / jzz,
-            x[7], (ca.cos(phi) * ca.sin(th) * ca.cos(psi) + ca.sin(phi) * ca.sin(psi)) * T / m - kv * x[7] / m,
-            x[9], (ca.cos(phi) * ca.sin(th) * ca.sin(psi) - ca.sin(phi) * ca.cos(psi)) * T / m - kv * x[9] / m,
-            x[11], ca.cos(phi) * ca.cos(th) * T / m - g - kv * x[11] / m)
+            x[VX], (ca.cos(phi) * ca.sin(th) * ca.cos(psi) + ca.sin(phi) * ca.sin(psi)) * T / m - kv * x[VX] / m,
+            x[VY], (ca.cos(phi) * ca.sin(th) * ca.sin(psi) - ca.sin(phi) * ca.cos(psi)) * T / m - kv * x[VY] / m,
+            x[VZ], ca.cos(phi) * ca.cos(th) * T / m - g - kv * x[VZ] / m)
         x = x + dt * f
-        e = ca.vertcat(x[4], x[6], x[8], x[10]) - ref[i, :].T
+        e = ca.vertcat(x[PSI], x[PX], x[PY], x[PZ]) - ref[i, :].T
         J += 0.5 * (q[0] * e[0] ** 2 + q[1] * e[1] ** 2 + q[2] * e[2] ** 2 + q[3] * e[3] ** 2)
         if cfg.state_constraint == "horizon" or i == 0:
             c = ca.vertcat(*[ca.fabs(x[k]) / sb[j] - 1 for j, k in enumerate((0, 2, 7, 9, 11))])
