@@ -45,9 +45,11 @@ class CascadeSolver:
     def fallback(self, theta=None) -> np.ndarray:
         return self.model.hover_thrust()
 
-    def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None, disturbance=None) -> NMPCResult:
+    def solve(self, x0, u_prev, theta, ref, budget_ms: float | None = None, disturbance=None,
+              u_now=None) -> NMPCResult:
         # ``disturbance`` (the estimator's external acceleration) is not used: the cascade's
-        # velocity PID integrates its own way out of a steady force, as PX4's does
+        # velocity PID integrates its own way out of a steady force, as PX4's does; nor is
+        # ``u_now`` (the thrusts acting through the motor lag): PX4's rate loop does not model it
         t0 = time.perf_counter()
         self.n_solves += 1
         dt = self.model.dt
