@@ -23,8 +23,10 @@ import os
 import time
 from pathlib import Path
 
-from companion.base.config import load
 import numpy as np
+
+from companion.base.config import load
+from companion.base.layout import NX, PZ
 
 _T_IMPORT = time.monotonic()
 
@@ -73,8 +75,8 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     traj = mission if mission is not None else make_trajectory(HoverRef(type="hover"))
     r = np.array(cfg.r_diag) if r_nominal is None else np.asarray(r_nominal, float)
     pipe = FTCPipeline(model, NMPC(model, controller), traj, est, det, r_nominal=r)
-    x0 = np.zeros(12)
-    x0[10] = 1.0
+    x0 = np.zeros(NX)
+    x0[PZ] = 1.0
     pipe.reset(x0, t=0.0)
     for t, y in _hover_rows(model):
         pipe.observe(t, y)
