@@ -42,7 +42,7 @@ class TargetNotAvailable(RuntimeError):
 
 def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = "app_hover",
                            clock: str = "lockstep", signing: bool = False, duration_s: float | None = None,
-                           log=print) -> dict:
+                           log=print, hang_s: float = 2.5) -> dict:
     """Fuzz ``companion run``'s MAVLink input while it flies the simulator.
 
     Both are child processes on loopback; the fuzz stream goes from a third socket into the
@@ -50,7 +50,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     mission lasts ``duration_s`` simulated seconds (default: long enough to outlast the fuzzing at
     the lockstep speed of this machine), then the companion lands and exits; ``flight_completed``
     is that exit (0, COMPLETED). Crash: the companion died on a signal or exited with an internal
-    error (30); hang: its signal log stopped growing for 2.5 s while it was alive and flying, or it
+    error (30); hang: its signal log stopped growing for ``hang_s`` (2.5 s) while it was alive and flying, or it
     did not exit in time. ``nan_setpoints_seen`` is the simulator's count of received setpoints
     with a NaN/inf field (``--stats-json nonfinite_setpoints``): here only the companion sends
     setpoints, target 0. ``loop`` gives the control steps per wall second before and during the
@@ -107,7 +107,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
             watch["size"], watch["t_grow"] = size, now
         stall = now - watch["t_grow"]
         watch["max_stall_s"] = max(watch["max_stall_s"], stall)
-        if stall > 2.5 and comp.poll() is None:
+        if stall > hang_s and comp.poll() is None:
             watch["hang"] = True
 
     def ticks() -> int:
