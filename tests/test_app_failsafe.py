@@ -150,7 +150,13 @@ def test_sigkill_leaves_a_readable_log(tmp_path):
         time.sleep(0.1)
         a = read_log(r.out / "signals.csv")
         sim_log = (tmp_path / "sim.log").read_text()
-    assert len(a["t_s"]) > 100 and np.all(np.diff(a["t_s"]) > 0) and np.all(np.isfinite(a["u1"]))
+    # every row complete and in order; a lockstep step without new telemetry (its backstop, taken
+    # more often on a loaded machine) logs the same flight time again, so time never goes back
+    # but may repeat (seen once in CI: all steps 0.01 s but one)
+    dt = np.diff(a["t_s"])
+    assert len(a["t_s"]) > 100 and np.all(dt >= 0) and np.all(np.isfinite(a["u1"])), \
+        f"rows {len(a['t_s'])}, backwards steps {np.flatnonzero(dt < 0)[:5]}"
+    assert np.mean(dt > 0) > 0.9, f"flight time stood still in {np.sum(dt == 0)} of {dt.size} rows"
     assert not (r.out / "summary.json").exists()  # killed: no summary, the logs are what is left
     lines = (r.out / "events.jsonl").read_text().splitlines()
     ev = [json.loads(x) for x in lines]  # every line complete (flushed line by line)
