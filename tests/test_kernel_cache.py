@@ -18,13 +18,14 @@ def test_the_hash_follows_every_source_file(tmp_path):
     assert source_hash([pkg]) != h0
 
 
-def test_the_process_uses_the_keyed_directory_or_the_users():
+def test_the_process_uses_the_keyed_directory_or_the_users(tmp_path):
     code = "import companion, numba.core.config as c, os; print(c.CACHE_DIR); print(os.environ['NUMBA_CACHE_DIR'])"
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     numba_dir, env_dir = out.stdout.split()
     assert numba_dir == env_dir and "ftc-companion" in numba_dir and "numba-" in numba_dir, out.stdout
-    env["NUMBA_CACHE_DIR"] = "/tmp/my-own-numba-cache"
+    own = str(tmp_path / "numba")  # a user's own choice wins
+    env["NUMBA_CACHE_DIR"] = own
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
-    assert out.stdout.split()[0] == "/tmp/my-own-numba-cache", out.stdout
+    assert out.stdout.split()[0] == own, out.stdout
