@@ -102,8 +102,8 @@ class RotorLossPolicy:
     # how long the estimates of the other motors are held after a declaration. None: for good when
     # the estimator takes the vehicle for not its own model (it estimates a disturbance: the rotor-level
     # plants), where the adaptive law otherwise put the model error into the rotors left, the idle
-    # opposite rotor's estimate ran to 1 within 0.8 s and the vehicle flipped (realistic hover: 17 of 18
-    # survived held); 0 on the paper's plant, whose exact model lets the law refine them (held: 15 of 18)
+    # opposite rotor's estimate ran to 1 within 0.8 s and the vehicle flipped (docs/rotor_loss.md);
+    # 0 on the paper's plant, whose exact model lets the law refine them (held: 15 of 18)
     hold_faults_s: float | None = None
     onset_s: float = 0.3  # the disturbance estimate is restored to its value this long before a declaration
     land_after_s: float | None = 5.0
