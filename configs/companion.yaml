@@ -53,6 +53,8 @@ failsafe:
 rates:
   lead: 5.0                     # --output rates: 1 / (autopilot rate-loop gain x dt); sim-bridge MC_RATE_K 20 -> 5
   estimator: ekf                # the autopilot allocates: per-motor fault estimates are not trusted here
+motors:
+  delay_ms: 0.0                 # --output motors: the setpoint reaches the motors this much after it is sent (plan for then)
 deadline:
   margin_ms: 3.0                # NMPC budget = period - time already used - margin
 report:

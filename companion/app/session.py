@@ -728,8 +728,9 @@ class Companion:
         else:
             used = (time.monotonic() - tick_start) * 1000.0
             budget = max(0.5, self.period * 1000.0 - used - cfg.deadline.margin_ms)
-        # --output rates: plan for when the command takes effect through the autopilot's loop
-        delay = self.cfg.rates.delay_ms / 1000.0 if self.cfg.output == "rates" else 0.0
+        # plan for when the command takes effect: through the autopilot's rate loop (rates) or
+        # its path to the outputs (motors)
+        delay = (self.cfg.rates.delay_ms if self.cfg.output == "rates" else self.cfg.motors.delay_ms) / 1000.0
         out = self.pipe.command(t + delay, budget_ms=budget)
         res = out.result
         fallback = not res.usable

@@ -67,6 +67,17 @@ class RatesSettings(Frozen):
     estimator: Literal["ekf", "aekf"] = "ekf"
 
 
+class MotorsSettings(Frozen):
+    """``--output motors``: the per-motor thrust setpoints go to the motors through the link, the
+    autopilot's MAVLink receiver and its output driver."""
+
+    # the motors take a setpoint this much after it is sent (the link's one-way delay and the
+    # autopilot's path to its outputs; the motors' own lag is the estimator's, on the rotor-level
+    # presets): the NMPC plans from the state predicted that far ahead, with the commands already
+    # sent (0: sim-bridge in lockstep, whose plant takes the setpoint on its next step)
+    delay_ms: float = Field(0.0, ge=0.0, le=200.0)
+
+
 class Deadline(Frozen):
     margin_ms: NonNegFloat = 3.0
 
@@ -140,6 +151,7 @@ class CompanionConfig(Frozen):
     failsafe: Failsafe = Failsafe()
     telemetry: TelemetrySettings = TelemetrySettings()
     rates: RatesSettings = RatesSettings()
+    motors: MotorsSettings = MotorsSettings()
     deadline: Deadline = Deadline()
     report: Report = Report()
     log: LogSettings = LogSettings()
