@@ -60,3 +60,12 @@ wrap_yaw: true        # psi innovation taken modulo 2 pi
 # spike, not a fault.
 isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.35,
             holdoff_s: 0.5, warmup_s: 1.0, spike_sigmas: 10.0}
+
+# Offset-free flight (docs/estimation.md): an external acceleration [m/s^2, world, z up] estimated
+# with the faults and used by the NMPC's prediction. Off here (the paper's plant is its own
+# model); companion.assemble.offset_free turns it on for every rotor-level plant preset.
+# random_walk: the disturbance's own process noise (its block of S grows by rw^2 dt per step), so
+# it follows the drag along a manoeuvre and the slow part of the turbulence instead of only the
+# forgetting's 2 s memory.
+disturbance: {enabled: false, scale_mps2: 10.0, max_mps2: 5.0, fault_warmup_s: 0.0,
+              output_time_constant_s: 0.2, random_walk_mps2_per_sqrt_s: 0.3}

@@ -125,6 +125,10 @@ class DisturbanceConfig(Frozen):
     # the disturbance handed to the NMPC is the estimate through a first-order low-pass of this time
     # constant [s] (0: raw): the raw estimate swings by several m/s^2 in a take-over transient
     output_time_constant_s: NonNegFloat = 0.2
+    # random walk of the disturbance [m/s^2 per sqrt(s)]: added to its block of S every step, so
+    # the estimate follows a changing force (turbulence, a gust) faster than the forgetting alone
+    # lets it (0: forgetting only)
+    random_walk_mps2_per_sqrt_s: NonNegFloat = 0.0
 
 
 class EstimatorConfig(Frozen):
@@ -501,6 +505,10 @@ class AEKF:
         self._d_alpha = 1.0 if td <= 0 else 1.0 - math.exp(-model.dt / td)
         tau = cfg.motor_time_constant_s
         self._alpha = 1.0 if tau <= 0 else 1.0 - math.exp(-model.dt / tau)
+        # the lagged thrust's mean over a step, T0 + beta (u - T0), while its end is T0 + alpha (u - T0)
+        self._beta = 1.0 if tau <= 0 else 1.0 - (tau / model.dt) * self._alpha
+        # the disturbance's random walk: its variance grows by rw^2 dt per step (parameter units)
+        self._d_walk = (dc.random_walk_mps2_per_sqrt_s / dc.scale_mps2) ** 2 * model.dt if self.n_dist else 0.0
         self._dt = float(model.dt)
         self._lam = float(cfg.forgetting)
         self._clip_lo, self._clip_hi = map(float, cfg.clip)
@@ -694,15 +702,20 @@ class AEKF:
             self.n_bad_input += 1
         else:
             self._u_last = u.copy()
-        # the thrust that acted: the command through the assumed motor lag
+        # the thrust that acted: the command through the assumed motor lag; the model is driven
+        # with its mean over the step (what the velocities integrate), the lag's state is its end
+        u_step = self._u_eff + self._beta * (u - self._u_eff)
         self._u_eff = self._u_eff + self._alpha * (u - self._u_eff)
         hist = self._u_hist
-        hist.append(self._u_eff.copy())
+        hist.append(u_step)
         del hist[0]
         u = hist[0]  # with a measurement delay the filter runs that many steps behind
         cur, new = self._buf
         if self._warm_steps:
             self._hold_faults(cur)
+        if self._d_walk and adapt:
+            k = np.arange(self.n, self.n + self.n_dist)
+            cur["S"][k, k] += self._d_walk
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
                           self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
