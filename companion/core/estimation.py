@@ -126,8 +126,10 @@ class DisturbanceConfig(Frozen):
     # constant [s] (0: raw): the raw estimate swings by several m/s^2 in a take-over transient
     output_time_constant_s: NonNegFloat = 0.2
     # random walk of the disturbance [m/s^2 per sqrt(s)]: added to its block of S every step, so
-    # the estimate follows a changing force (turbulence, a gust) faster than the forgetting alone
-    # lets it (0: forgetting only)
+    # the estimate follows a changing force (the drag along a manoeuvre, the slow turbulence)
+    # faster than the forgetting alone lets it (0: forgetting only). Not while the motor faults
+    # are held (after a stopped rotor): the disturbance, then the only parameter adapting, would
+    # follow the recovery's own transient (measured: a realistic rotor-loss hover flipped)
     random_walk_mps2_per_sqrt_s: NonNegFloat = 0.0
 
 
@@ -713,7 +715,7 @@ class AEKF:
         cur, new = self._buf
         if self._warm_steps:
             self._hold_faults(cur)
-        if self._d_walk and adapt:
+        if self._d_walk and adapt and not self._warm_steps:
             k = np.arange(self.n, self.n + self.n_dist)
             cur["S"][k, k] += self._d_walk
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
