@@ -43,9 +43,12 @@ def test_nmpc_cancels_a_downward_disturbance(api):
     assert bad == pytest.approx(base, rel=1e-6)
 
 
-def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3):
-    """The model itself as plant with an external acceleration d_true, a PD hold on the truth,
-    the measurement ``delay`` steps old; returns the estimator, truth and estimates."""
+def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3, d_log=None):
+    """The model itself as plant with an external acceleration d_true (or ``d_true(k)`` at step
+    k), a PD hold on the truth, the measurement ``delay`` steps old; returns the estimator, truth
+    and estimates (the raw disturbance estimate of each step appended to ``d_log``)."""
+    d_of = d_true if callable(d_true) else (lambda k: d_true)
+    d_true = d_of(0)
     est = make_estimator(MODEL, cfg)
     p = np.zeros(9)
     p[:len(MODEL.params)] = MODEL.params
@@ -61,6 +64,7 @@ def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3):
     hist = [x.copy()] * (delay + 1)
     xs, xh = [], []
     for k in range(n):
+        p[6:9] = d_true = d_of(k)
         T = m * (g - d_true[2] + 4 * (5.0 - x[10]) - 3 * x[11])
         tau = [J[0] * (-36 * x[0] - 12 * x[1]), J[1] * (-36 * x[2] - 12 * x[3]), J[2] * (-16 * x[4] - 8 * x[5])]
         u = np.clip(A_PINV @ np.r_[T, tau] + 0.3 * np.sin(2 * np.pi * np.array([1.3, 1.7, 2.3, 2.9, 3.1, 3.7]) * k * MODEL.dt),
@@ -70,15 +74,18 @@ def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3):
         del hist[0]
         y = hist[0][MEAS_IDX] + 1e-4 * rng.standard_normal(9)
         x_hat, _ = est.step(y, u)
+        if d_log is not None:
+            d_log.append(est.disturbance_raw.copy())
         xs.append(x.copy())
         xh.append(x_hat)
     return est, np.array(xs), np.array(xh)
 
 
-def _cfg(**kw):
+def _cfg(disturbance=None, **kw):
+    """The estimator with the disturbance on (``disturbance``: its keys to change), isolator off."""
     base = load("estimator")
-    return load("estimator", disturbance={**base.disturbance.model_dump(), "enabled": True},
-                                 isolation={**base.isolation.model_dump(), "enabled": False}, **kw)
+    return load("estimator", disturbance={**base.disturbance.model_dump(), "enabled": True, **(disturbance or {})},
+                isolation={**base.isolation.model_dump(), "enabled": False}, **kw)
 
 
 def test_aekf_estimates_a_steady_external_acceleration_not_a_fault():
@@ -87,6 +94,54 @@ def test_aekf_estimates_a_steady_external_acceleration_not_a_fault():
     assert np.allclose(est.disturbance_raw, d_true, atol=0.05)
     assert np.allclose(est.disturbance, d_true, atol=0.08)
     assert est.theta.max() <= 0.03
+
+
+def _rise_time(cfg, k_step=200, n=500):
+    """Steps from the change of a 0.5 m/s^2 x acceleration until the estimate reaches 63 % of it."""
+    step = np.array([0.5, 0.0, 0.0])
+    log = []
+    _fly_open_loop(cfg, lambda k: step if k >= k_step else np.zeros(3), n=n, d_log=log)
+    dx = np.array(log)[k_step:, 0]
+    reached = np.flatnonzero(dx >= 0.63 * step[0])
+    assert reached.size, f"the estimate never reached 63 % of the step: last {dx[-5:]}"
+    return int(reached[0])
+
+
+def test_the_disturbance_random_walk_follows_a_changing_force_faster():
+    walk = _cfg({"random_walk_mps2_per_sqrt_s": 0.3})
+    still = _cfg({"random_walk_mps2_per_sqrt_s": 0.0})
+    fast, slow = _rise_time(walk), _rise_time(still)
+    assert fast < 0.7 * slow, (fast, slow)
+
+
+def test_the_random_walk_grows_the_disturbance_block_of_s_only():
+    cfg = _cfg({"random_walk_mps2_per_sqrt_s": 0.5})
+    est = make_estimator(MODEL, cfg)
+    est.reset(np.zeros(12))
+    S0 = est.S.copy()
+    est.step(np.full(9, np.nan), MODEL.hover_thrust())  # no measurement: S is not forgotten
+    grow = (0.5 / cfg.disturbance.scale_mps2) ** 2 * MODEL.dt
+    assert np.allclose(np.diag(est.S)[6:] - np.diag(S0)[6:], grow, rtol=1e-9, atol=0)
+    assert np.array_equal(est.S[:6, :6], S0[:6, :6])
+    est.seed_fault(np.zeros(6), hold_s=1.0)  # motor faults held: no walk (a stopped rotor's recovery)
+    S1 = est.S.copy()
+    est.step(np.full(9, np.nan), MODEL.hover_thrust())
+    assert np.allclose(np.diag(est.S)[6:], np.diag(S1)[6:], rtol=1e-12)
+
+
+def test_the_model_is_driven_by_the_lagged_thrust_averaged_over_the_step():
+    """A first-order motor lag: the thrust that acted over a step is the response's mean over it
+    (what the velocity integrates), the thrust acting at its end the response's end value."""
+    tau = 0.03
+    est = make_estimator(MODEL, _cfg(motor_time_constant_s=tau))
+    est.reset(np.zeros(12))
+    t0 = MODEL.hover_thrust()
+    u = t0 + np.linspace(0.2, 1.2, 6)
+    s = np.linspace(0.0, MODEL.dt, 20001)
+    resp = u[:, None] + (t0 - u)[:, None] * np.exp(-s / tau)[None, :]  # T(s) from T0 towards u
+    est.step(np.full(9, np.nan), u)
+    assert np.allclose(est.u_measured, np.trapezoid(resp, s, axis=1) / MODEL.dt, atol=1e-7)
+    assert np.allclose(est.u_acting, resp[:, -1], atol=1e-12)
 
 
 def test_disturbance_off_by_default_and_for_the_ekf():
