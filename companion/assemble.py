@@ -16,7 +16,8 @@ from companion.core.model import Model
 
 def offset_free(plant: str | None, dt: float) -> dict:
     """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
-    external acceleration estimated with the faults and fed to the NMPC's prediction, the
+    external acceleration estimated with the faults (``configs/estimator.yaml``'s ``disturbance``,
+    its random walk included) and fed to the NMPC's prediction, the
     measurement delay and motor time constant the controller knows of the vehicle, and the onset
     isolator for stopped rotors only (partial faults of a few percent are not told apart from the
     turbulence and model error there: with its paper settings it isolated healthy motors 8 times in
