@@ -17,8 +17,14 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/companion demo --out out/demo
 
+# The suite mostly waits (simulators, PX4 boots, real-time flights): the tests that can share the
+# machine run on two workers, a module per worker (module fixtures start one simulator or PX4
+# each); then the real firmware and the timing-sensitive flights, alone, one at a time.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	@status=0; \
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not px4 and not serial' || status=$$?; \
+	$(BIN)/python -m pytest -q -m 'px4 or serial' || status=$$?; \
+	exit $$status
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/nmpc.py --json

@@ -149,6 +149,9 @@ def exchanges(p: Peer, climb_thrust: float, hover_thrust: float) -> dict:
     """Run every exchange on an autopilot that has just been connected to; returns the observations."""
     o: dict = {}
     t0 = time.monotonic()
+    # the first heartbeat, however long the process takes to start on a busy machine (sim-bridge's
+    # imports took over 3 s with the test suite's other workers on both cores), then 3 s of traffic
+    p.wait_hb(lambda h: True, 60.0)
     p.pump(3.0)
     hbs = p.since(0, {"HEARTBEAT"})
     hb = hbs[0][1] if hbs else None

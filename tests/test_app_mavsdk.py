@@ -16,6 +16,7 @@ from sim_bridge.process import SimProcess  # noqa: E402
 from tests.harness.processes import CompanionProcess, companion_args, read_events, wait_for  # noqa: E402
 
 
+@pytest.mark.serial  # MAVSDK's real-time takeover: measured to miss its 30 s OFFBOARD wait with three workers beside it
 def test_gcs_takeover_with_mavsdk(tmp_path):
     port, gport = free_udp_port(), free_udp_port()
     out = tmp_path / "comp"
