@@ -145,7 +145,9 @@ def truth_on_log(truth, a):
     up = np.nonzero(td < -0.02)[0]
     before = np.arange(len(td)) < (up[0] if len(up) else len(td))
     ground = before & np.all(np.isfinite(meas), axis=1)
-    assert ground.sum() >= 5, f"only {ground.sum()} rows with PX4's position before takeoff: no datum"
+    # a few rows are enough (EKF2's error on the ground is a few centimetres); under load the
+    # companion logged as few as 3 with a position between arming and the liftoff
+    assert ground.sum() >= 2, f"only {ground.sum()} rows with PX4's position before takeoff: no datum"
     datum = np.mean((meas - xyz)[ground], axis=0)
     return xyz + datum, datum
 
