@@ -93,3 +93,59 @@ def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
     out = pipe.step(0.03, x_true=x, theta_true=np.full(6, np.nan))
     assert "theta_nonfinite" in out.alerts and np.all(np.isfinite(out.u))
     assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin", "rotor_lost"}
+
+
+def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, cfg=None):
+    """Open loop from 50 m up with the commands a controller and its excitation give (the hover
+    trim plus a seeded 0.5 N per motor and step): a stopped pair shows only in the course of its
+    two thrusts' difference, so the commands must move (at the bare trim nothing can name a pair)."""
+    sn = SensorNoise(angle_rad=noise * 0.3, rate_radps=noise, position_m=noise)
+    x0 = np.zeros(12)
+    x0[10] = 50.0
+    plant = Plant(vehicle, PlantConfig(sensor_noise=sn), FaultSchedule([FaultStep(t_s=t_fault, theta=list(theta))], 6),
+                  seed=seed, x0=x0)
+    # the settings the pair test flies with: stopped rotors only (the rotor-level plants), no hold-off
+    cfg = cfg or CFG.stopped_only().model_copy(update={"warmup_s": 0.0})
+    iso = OnsetIsolator(model, cfg, rate_sigma=(max(noise, 1e-3),) * 2)
+    rng = np.random.default_rng(seed + 100)
+    x_prev = plant.state.copy()
+    for k in range(steps):
+        u = model.hover_thrust() + rng.uniform(-0.5, 0.5, 6)
+        plant.step(u, model.dt)
+        det = iso.step(plant.measure(), x_prev, u, np.zeros(6))
+        x_prev = plant.state.copy()
+        if det is not None:
+            return det, k
+    return None, steps
+
+
+@pytest.mark.parametrize("pair", [(0, 1), (2, 3), (4, 5)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_stopped_opposite_pair_is_named_from_its_thrust_difference(vehicle, model, pair, seed):
+    theta = np.zeros(6)
+    theta[list(pair)] = 1.0
+    det, k = _run_pair(vehicle, model, theta, seed=seed)
+    assert det is not None, f"no isolation within 0.5 s of rotors {pair[0] + 1} and {pair[1] + 1} stopping"
+    assert det.partner is not None, f"a single rotor named for a stopped pair: {det}"
+    assert {det.motor, det.partner} == set(pair), f"named {det.motor + 1}+{det.partner + 1}: {det}"
+    assert det.theta_after == 1.0
+    assert (k + 1) * model.dt - 0.1 <= 0.2, f"named {(k + 1) * model.dt - 0.1:.2f} s after the onset"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_no_pair_for_a_single_rotor_a_weak_one_or_none(vehicle, model, seed):
+    """A stopped single rotor, a 0.3 loss on one, a healthy vehicle: never a pair. (The
+    isolator's first detection is checked; a single rotor may be named, or nothing.)"""
+    for theta in (np.array([1.0, 0, 0, 0, 0, 0]), np.array([0, 0, 0.3, 0, 0, 0]), np.zeros(6)):
+        det, _ = _run_pair(vehicle, model, theta, seed=seed)
+        assert det is None or det.partner is None, f"a pair named for theta {theta}: {det}"
+
+
+def test_pairs_are_the_opposite_counter_rotating_rotors(model):
+    """Hexa X: 1+2, 3+4, 5+6 (0-based here); a quad X's opposite rotors spin the same way: none."""
+    from companion.core.model import Model
+
+    assert model.opposite_pairs() == ((0, 1), (2, 3), (4, 5))
+    quad = Model.from_config(load("vehicle", "vehicles/px4_sih_quad"))
+    assert quad.n_motors == 4 and quad.opposite_pairs() == ()
+    assert OnsetIsolator(quad, CFG.model_copy(update={"pairs": True})).pairs == ()

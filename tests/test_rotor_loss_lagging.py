@@ -60,3 +60,28 @@ def test_a_stopped_rotor_on_the_realistic_plant_is_named_and_survived(rotor, see
     assert s["declarations"] and s["declarations"][0][1] == rotor and s["detection_s"] <= 0.3, s
     assert s["false_declarations"] == 0 and s["survived"] and s["landed_upright"], s
     assert s["max_hold_error_m"] < 1.0, s
+
+
+def test_an_opposite_pair_keeps_the_configured_controller():
+    """A pair lost: the configured single move, not the lagged several (which drove an altitude
+    oscillation on the four rotors left, docs/rotor_loss.md); both rotors pinned."""
+    model, pipe = _pipeline("realistic")
+    nominal = pipe.nmpc
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    pipe.reset(x0)
+    pipe.declare_lost(1.0, [2, 3])
+    assert pipe.nmpc is nominal and pipe.lost.tolist() == [False, False, True, True, False, False]
+    out = pipe.step(1.01, x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]], budget_ms=math.inf)
+    assert out.u[2] == model.u_min and out.u[3] == model.u_min and np.all(np.isfinite(out.u))
+
+
+@pytest.mark.parametrize("pair, seed", [((3, 4), 2000)])
+def test_a_stopped_pair_on_the_realistic_plant_is_named_and_landed(pair, seed):
+    """A pair moves no torque at equal thrusts: named from the course of its thrust difference
+    (companion/core/isolation.py), both rotors, then held and landed upright."""
+    s = fly_rotor_loss({"reference": "hover", "plant": "realistic", "seed": seed, "rotors": list(pair)})["summary"]
+    named = sorted(m for _, m in s["declarations"])
+    assert named == list(pair) and s["detection_s"] <= 0.3, s
+    assert s["false_declarations"] == 0 and s["survived"] and s["landed_upright"], s
+    assert s["max_yaw_excursion_rad"] <= 0.2 and s["max_hold_error_m"] < 1.0, s

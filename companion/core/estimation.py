@@ -98,11 +98,20 @@ class IsolationConfig(Frozen):
         "estimator's start transient on the realistic lemniscate tilts the vehicle up to 50 deg, and with the "
         "1 s hold-off a healthy rotor was named at 1.3 s in one of 24 flights"))
 
+    pairs: bool = Field(False, description=(
+        "also test the opposite-pair hypotheses (two rotors on opposite arms, spinning opposite ways, "
+        "stopped together: no torque at equal thrusts, so the single-rotor bank cannot name them)"))
+    pair_chi2: PosFloat = Field(20.0, description=(
+        "the residual sum of squares (in rate-noise variances, over the window) a stopped pair's "
+        "pattern must take out of the unexplained rates"))
+    pair_confirm_steps: int = Field(3, ge=1, le=100, description=(
+        "windows in a row that must choose the same pair"))
+
     def stopped_only(self) -> "IsolationConfig":
         """These settings for stopped rotors only: a new loss of at least ``stopped_theta`` and an
         unexplained torque of at least ``stopped_threshold_nm`` (where partial faults cannot be told
         from what the model leaves out: a vehicle that is not its own model, or the real-time clock)."""
-        return self.model_copy(update={"min_delta": max(self.min_delta, self.stopped_theta),
+        return self.model_copy(update={"pairs": True, "min_delta": max(self.min_delta, self.stopped_theta),
                                        "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm),
                                        "warmup_s": max(self.warmup_s, self.stopped_warmup_s)})
 

@@ -54,6 +54,7 @@ class Isolation:
     theta_after: float  # motor's new fault level
     torque_nm: tuple[float, float]
     misfit: float
+    partner: int | None = None  # an opposite pair stopped: the other rotor (both at theta_after 1)
 
 
 class OnsetIsolator:
@@ -72,6 +73,10 @@ class OnsetIsolator:
         k = np.arange(self.window) - 0.5 * (self.window - 1)
         self._slope = k / (k @ k) / model.dt  # least-squares slope of a sampled sequence [1/s]
         self.n_isolations = 0
+        self.pairs = model.opposite_pairs() if getattr(cfg, "pairs", False) else ()
+        self._sigma = np.asarray(rate_sigma, float)
+        self._pair_run: tuple[int, int] | None = None  # the pair the last windows chose, and how often
+        self._pair_count = 0
         self.reset(warmup=True)
 
     def reset(self, warmup: bool = False) -> None:
@@ -79,6 +84,7 @@ class OnsetIsolator:
         restarted, its own transient is not a fault)."""
         self._rows: list[tuple] = []  # per step: measured (phid, thetad), estimate rates, u, theta
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
+        self._pair_run, self._pair_count = None, 0
 
     def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
              ) -> Isolation | None:
@@ -120,9 +126,14 @@ class OnsetIsolator:
             return None  # a spike (a sensor fault the detector let through), not a torque
         rho = self.J * (self._slope @ d)
         mag = float(np.hypot(*rho))
+        U = np.array([row[2] for row in self._rows])
+        if self.pairs:
+            pair = self._pair(d, U, theta0, rho)
+            if pair is not None:
+                return pair
         if mag < c.threshold_nm:
             return None
-        u = np.mean([row[2] for row in self._rows], axis=0)
+        u = np.mean(U, axis=0)
         best = None
         for i in range(self.n):
             g = (1.0 - theta0[i]) * u[i] * self.G[:, i]
@@ -144,5 +155,74 @@ class OnsetIsolator:
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
                          misfit=misfit)
 
+    def _pair(self, d: np.ndarray, U: np.ndarray, theta0: np.ndarray, rho: np.ndarray) -> Isolation | None:
+        """The opposite-pair hypotheses on this window (``d``: the roll and pitch rates the model
+        does not explain, W x 2; ``U``: the thrusts applied, W x n).
+
+        A stopped pair moves no torque at equal thrusts: what it leaves unexplained is
+        (u_i - u_j) G_i, the pair's own thrust difference along the pair's arm, and that difference
+        is whatever the controller and the excitation command from step to step. The test is on
+        that time course: each hypothesis's integrated rates and ``d``, each with a constant rate
+        and a constant acceleration taken out (the model error and turbulence of a vehicle that is
+        not its own model), in rate-noise units; a hypothesis's score is the residual sum of
+        squares it takes out of ``d``.
+
+        - A pair is scored at a full loss (scale 1): a stopped pair loses exactly its thrust, and a
+          pattern of the right course but the wrong size is not a stopped pair.
+        - A single rotor is scored at its best scale up to 1 (a partial loss or a stopped rotor).
+          The roll command moves a pair's two thrusts apart symmetrically, so a rotor's own
+          pattern runs parallel to its pair's at half the size: only a loss beyond total would
+          explain a stopped pair, and the cap keeps that from happening.
+
+        A pair is chosen when its score is at least ``pair_chi2``, above every single rotor's and
+        every other pair's, the window's constant torque is the pair's within
+        ``stopped_threshold_nm``, in ``pair_confirm_steps`` windows in a row."""
+        c, m = self.cfg, self.model
+        W = d.shape[0]
+        k = np.arange(W, dtype=float)
+        Q = np.linalg.qr(np.column_stack([np.ones(W), k - k.mean()]))[0]
+
+        def perp(X):  # take out a constant and a slope, per axis
+            return X - Q @ (Q.T @ X)
+
+        w = 1.0 / self._sigma
+        dp = perp(d) * w
+        h = 1.0 - theta0
+
+        def mean_torque(cols) -> np.ndarray:  # the constant part of what the stopped rotors leave
+            return -np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T
+
+        def score(cols, most: float | None) -> float:
+            tau = -(U[:, cols] * h[cols]) @ self.G[:, cols].T  # W x 2: the torque the stopped rotors leave
+            P = perp(np.vstack([np.zeros(2), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])) * w
+            pp = float(np.sum(P * P))
+            if pp <= 1e-12:
+                return 0.0
+            dpp = float(np.sum(dp * P))
+            sc = 1.0 if most is None else float(np.clip(dpp / pp, 0.0, most))
+            return 2.0 * sc * dpp - sc * sc * pp
+
+        singles = max(score([i], 1.0) for i in range(self.n))
+        scored = sorted(((score(list(pr), None), pr) for pr in self.pairs), reverse=True)
+        best, pr = scored[0]
+        others = max([singles] + [g for g, _ in scored[1:]])
+        # the constant torque of the window must be the pair's too: taking the slope out leaves a
+        # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
+        # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
+        steady = float(np.hypot(*(rho - mean_torque(list(pr)))))
+        if not (best >= c.pair_chi2 and best > others and steady < c.stopped_threshold_nm):
+            self._pair_run, self._pair_count = None, 0
+            return None
+        self._pair_count = self._pair_count + 1 if self._pair_run == pr else 1
+        self._pair_run = pr
+        if self._pair_count < c.pair_confirm_steps:
+            return None
+        i, j = pr
+        self._hold = int(round(c.holdoff_s / m.dt))
+        self._rows.clear()
+        self._pair_run, self._pair_count = None, 0
+        self.n_isolations += 1
+        return Isolation(motor=i, theta0=theta0.copy(), theta_after=1.0, torque_nm=(float(rho[0]), float(rho[1])),
+                         misfit=float(max(0.0, 1.0 - best / max(float(np.sum(dp * dp)), 1e-12))), partner=j)
 
 __all__ = ["OnsetIsolator", "Isolation"]

@@ -101,6 +101,20 @@ class Model:
             eff = eff / (1.0 - th)
         return np.clip(eff, self.u_min, self.u_max)
 
+    def opposite_pairs(self, tol: float = 1e-6) -> tuple[tuple[int, int], ...]:
+        """The rotors (0-based) that sit on opposite arms and spin opposite ways: each pair's roll,
+        pitch and yaw columns cancel, so losing both moves no torque at equal thrusts, only thrust
+        (PX4 Hexa X: 1+2, 3+4, 5+6). Empty for a vehicle without such pairs (a quad X's opposite
+        rotors spin the same way)."""
+        G = self.A[1:4]
+        scale = max(float(np.abs(G).max()), 1e-12)
+        out = []
+        for i in range(self.n_motors):
+            for j in range(i + 1, self.n_motors):
+                if np.abs(G[:, i] + G[:, j]).max() <= tol * scale:
+                    out.append((i, j))
+        return tuple(out)
+
     def hover_allocation(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """Commands within the thrust bounds whose effective wrench (with the fault theta) comes
         closest to hovering, [m g, 0, 0, 0], and the distance left [N, N m]: 0 while the vehicle

@@ -316,14 +316,15 @@ class FTCPipeline:
         if iso is None:
             self._confirm_stopped(t)
             return
+        motors = [iso.motor] if iso.partner is None else [iso.motor, iso.partner]
         th = iso.theta0.copy()
-        th[iso.motor] = iso.theta_after
+        th[motors] = iso.theta_after
         th[self.lost] = 1.0
         self.estimator.seed_fault(th)
         self.theta_hat = np.clip(th, 0.0, 1.0)
         self.isolations.append((t, iso))
         if iso.theta_after >= self.stopped_theta:
-            self.declare_lost(t, [iso.motor])
+            self.declare_lost(t, motors)
 
     def declare_lost(self, t: float, motors) -> None:
         """Rotors ``motors`` (0-based) are lost from time t: their fault is 1 for the estimator
@@ -351,7 +352,12 @@ class FTCPipeline:
             if before and hasattr(self.estimator, "seed_disturbance"):
                 self.estimator.seed_disturbance(before[-1])
         self.theta_hat = th
-        if self._nmpc_rotor_lost is not None and self.nmpc is not self._nmpc_rotor_lost:
+        # a single rotor lost: the NMPC of several moves with the motor lag. Not for an opposite
+        # pair: on the four rotors left (rank 3, yaw locked to roll) its three moves drove a growing
+        # altitude oscillation (measured, realistic hover, rotors 3+4 stopped: 1.45-2.49 m and a
+        # 2.25 m/s touchdown; with the configured single move 2.00-2.13 m)
+        if (self._nmpc_rotor_lost is not None and self.nmpc is not self._nmpc_rotor_lost
+                and int(self.lost.sum()) == 1):
             self._nmpc_rotor_lost.reset(self.u_prev)
             self.nmpc = self._nmpc_rotor_lost
         if hasattr(self.nmpc, "set_lost"):
