@@ -104,6 +104,9 @@ class IsolationConfig(Frozen):
     pair_chi2: PosFloat = Field(20.0, description=(
         "the residual sum of squares (in rate-noise variances, over the window) a stopped pair's "
         "pattern must take out of the unexplained rates"))
+    pair_min_fraction: float = Field(0.5, gt=0.0, le=1.0, description=(
+        "the part of the window's unexplained rates (after a constant and a slope) a stopped pair's "
+        "pattern must take out"))
     pair_confirm_steps: int = Field(3, ge=1, le=100, description=(
         "windows in a row that must choose the same pair"))
 

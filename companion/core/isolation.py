@@ -174,7 +174,8 @@ class OnsetIsolator:
           pattern runs parallel to its pair's at half the size: only a loss beyond total would
           explain a stopped pair, and the cap keeps that from happening.
 
-        A pair is chosen when its score is at least ``pair_chi2``, above every single rotor's and
+        A pair is chosen when its score is at least ``pair_chi2`` and ``pair_min_fraction`` of what
+        the window leaves unexplained, above every single rotor's and
         every other pair's, the window's constant torque is the pair's within
         ``stopped_threshold_nm``, in ``pair_confirm_steps`` windows in a row."""
         c, m = self.cfg, self.model
@@ -210,7 +211,12 @@ class OnsetIsolator:
         # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
         # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
         steady = float(np.hypot(*(rho - mean_torque(list(pr)))))
-        if not (best >= c.pair_chi2 and best > others and steady < c.stopped_threshold_nm):
+        # and most of what the window leaves unexplained: on a manoeuvre the model error leaves a
+        # coloured residual (several times the noise) that a pair's pattern fits by chance a
+        # little (measured: a healthy realistic lemniscate, pair 5+6 named with 30-38 % of it)
+        total = float(np.sum(dp * dp))
+        if not (best >= c.pair_chi2 and best >= c.pair_min_fraction * total and best > others
+                and steady < c.stopped_threshold_nm):
             self._pair_run, self._pair_count = None, 0
             return None
         self._pair_count = self._pair_count + 1 if self._pair_run == pr else 1
@@ -223,6 +229,6 @@ class OnsetIsolator:
         self._pair_run, self._pair_count = None, 0
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=1.0, torque_nm=(float(rho[0]), float(rho[1])),
-                         misfit=float(max(0.0, 1.0 - best / max(float(np.sum(dp * dp)), 1e-12))), partner=j)
+                         misfit=float(max(0.0, 1.0 - best / max(total, 1e-12))), partner=j)
 
 __all__ = ["OnsetIsolator", "Isolation"]
