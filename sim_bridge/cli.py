@@ -109,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="give up when PX4 has not connected within S seconds (default 120)")
     g.add_argument("--px4-realtime", action="store_true",
                    help="step on the wall clock and hold PX4's newest command (PX4 built without lockstep, HITL)")
+    g.add_argument("--px4-timing-log", metavar="FILE",
+                   help="CSV of wall times (seconds since the epoch, the clock of the companion's tlog): a 'step' "
+                        "row per plant step (its plant time) and an 'rx' row per HIL_ACTUATOR_CONTROLS received "
+                        "(its six controls), for measuring the latency of the command and telemetry paths")
     g.add_argument("--speed", type=float, metavar="X",
                    help="lockstep: run at X times real time (default 1, so a real-time companion keeps up; "
                         "0 = as fast as PX4 answers)")

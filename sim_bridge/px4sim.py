@@ -247,7 +247,8 @@ def pressure_hpa(alt_m: float) -> float:
 class PX4Sim:
     """The plant under PX4: ``run()`` until PX4 leaves, ``stop()`` from a signal handler."""
 
-    def __init__(self, plant: RotorPlant, settings: HilSettings, transport, ground_truth_path=None):
+    def __init__(self, plant: RotorPlant, settings: HilSettings, transport, ground_truth_path=None,
+                 timing_path=None):
         self.plant, self.s, self.io = plant, settings, transport
         n = plant.n
         self.map = np.array(settings.motor_map or range(n), int)
@@ -274,6 +275,13 @@ class PX4Sim:
             self._gt.writerow(["t_s", "time_usec", "pN", "pE", "pD", "vN", "vE", "vD", "qw", "qx", "qy", "qz",
                                "p", "q", "r"] + [f"c{i + 1}" for i in range(n)] + [f"theta{i + 1}" for i in range(n)]
                               + ["armed"])
+        # the latency bench's wall-clock record (docs/px4.md): the wall time of each plant step and
+        # of each HIL_ACTUATOR_CONTROLS received, with its controls as received (before the motor map)
+        self._tm = None
+        if timing_path:
+            self._tm_file = open(timing_path, "w", newline="")
+            self._tm = csv.writer(self._tm_file)
+            self._tm.writerow(["kind", "wall_s", "t_s"] + [f"c{i + 1}" for i in range(n)])
         self._theta = np.zeros(n)
         self._every = {k: max(1, round(1.0 / (hz * settings.dt_s))) for k, hz in
                        (("mag", settings.mag_hz), ("baro", settings.baro_hz), ("gps", settings.gps_hz),
@@ -298,6 +306,8 @@ class PX4Sim:
                 self.stats["other_in"] += 1
                 continue
             c = np.asarray(m.controls[:self.plant.n], float)
+            if self._tm is not None:
+                self._tm.writerow(["rx", f"{time.time():.6f}", f"{self.plant.t:.4f}", *[f"{v:.5f}" for v in c]])
             if not np.all(np.isfinite(c)):
                 self.stats["controls_rejected"] += 1
                 log.warning("HIL_ACTUATOR_CONTROLS with non-finite motor values ignored: %s", list(c))
@@ -401,6 +411,8 @@ class PX4Sim:
         self.stats["steps"] += 1
         if self._gt is not None:
             self._write_truth()
+        if self._tm is not None:
+            self._tm.writerow(["step", f"{time.time():.6f}", f"{self.plant.t:.4f}"])
         self._sensors(k)
 
     def run(self, duration_s: float | None = None) -> None:
@@ -465,6 +477,9 @@ class PX4Sim:
         if self._gt is not None:
             self._gt_file.close()
             self._gt = None
+        if self._tm is not None:
+            self._tm_file.close()
+            self._tm = None
 
 
 def _i16(v: float) -> int:
@@ -565,7 +580,8 @@ def main(args) -> int:
     except PX4SimError as err:
         print(f"sim-bridge --px4-sim: {err}", file=sys.stderr)
         return 3
-    sim = PX4Sim(plant, settings, io, ground_truth_path=args.ground_truth)
+    sim = PX4Sim(plant, settings, io, ground_truth_path=args.ground_truth,
+                 timing_path=getattr(args, "px4_timing_log", None))
     signal.signal(signal.SIGTERM, lambda *_: sim.stop())
     print(f"sim-bridge --px4-sim: plant {setup.preset.name} ({setup.vehicle.name}, {plant.n} rotors), "
           f"{'lockstep' if settings.lockstep else 'real time'}, dt {settings.dt_s} s, waiting for PX4 on "

@@ -1,0 +1,187 @@
+"""The latency of `--output motors` on real PX4 v1.13.3 (no lockstep) flying our plant, measured
+from the logs of one flight, and that flight's figures.
+
+    python benchmarks/px4_latency.py --json out.json                    # hover, realistic plant, instance 60
+    python benchmarks/px4_latency.py --scenario px4_hil_lemniscate --plant matched --duration 12
+    python benchmarks/px4_latency.py --set motors.delay_ms=40 --set estimator=aekf
+
+One flight on ``tests/harness/px4hil.V113Bench`` (sim-bridge --px4-sim --px4-realtime and PX4
+v1.13.3 bin-nolockstep with the pass-through mixer of docs/px4.md; needs ../shared/px4/v1.13.3
+relative to the repository root) with ``configs/companion_px4_hil_v113.yaml`` (``--set KEY=VALUE``
+changes a key of a copy, dotted for nested keys; values are YAML). Printed (and with ``--json``
+written):
+
+- command path: wall time from each distinct SET_ACTUATOR_CONTROL_TARGET in the companion's tlog to
+  the simulator's receipt of the HIL_ACTUATOR_CONTROLS carrying the same six controls (its
+  ``--px4-timing-log``): median, 95th percentile, in ms and in plant steps (4 ms);
+- telemetry path: the lag that best aligns PX4's ATTITUDE (roll, pitch) and LOCAL_POSITION_NED
+  (velocities) as the companion received them with the plant's ground truth on the wall clock
+  (EKF2's own delay included), and the companion's own step (ATTITUDE received -> setpoint sent);
+- the flight: end, the plant's truth against the reference in PX4's local frame (RMSE by phase),
+  the largest tilt, the load average before and after.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from companion.app.logs import PHASE_CODES, read_events, read_log  # noqa: E402
+from tests.harness import px4hil  # noqa: E402
+
+CONFIG = REPO / "configs" / "companion_px4_hil_v113.yaml"
+
+
+def config_with(sets: list[str], into: Path) -> Path:
+    """The v1.13 config with ``KEY=VALUE`` changes (dotted keys, YAML values), written to ``into``."""
+    data = yaml.safe_load(CONFIG.read_text())
+    for s in sets:
+        key, sep, val = s.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {s!r}: expected KEY=VALUE")
+        d = data
+        *path, last = key.strip().split(".")
+        for k in path:
+            d = d.setdefault(k, {})
+        d[last] = yaml.safe_load(val)
+    into.write_text(yaml.safe_dump(data, sort_keys=False))
+    return into
+
+
+def stats_ms(x: np.ndarray) -> dict:
+    if not len(x):
+        return {"n": 0}
+    return {"n": int(len(x)), "median_ms": round(float(np.median(x)) * 1000, 2),
+            "p95_ms": round(float(np.percentile(x, 95)) * 1000, 2), "min_ms": round(float(np.min(x)) * 1000, 2),
+            "median_steps": round(float(np.median(x)) / px4hil.STEP_S, 2)}
+
+
+def companion_step(tl: dict) -> np.ndarray:
+    """Seconds from each ATTITUDE received to the next setpoint sent (the companion's own step)."""
+    ws, wa = tl["sent"][:, 0], tl["att"][:, 0]
+    j = np.searchsorted(ws, wa)
+    ok = j < len(ws)
+    d = ws[j[ok]] - wa[ok]
+    return d[d < 0.05]
+
+
+def flight_figures(bench: px4hil.V113Bench, out: Path, tl: dict, steps: dict) -> dict:
+    truth = bench.truth()
+    a = read_log(out)
+    xyz, datum = px4hil.truth_on_log(truth, steps, tl["att"], a)
+    ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
+    err = np.linalg.norm(xyz - ref, axis=1)
+    fig = {"datum_m": np.round(datum, 3).tolist()}
+    for name in ("takeoff", "settle", "mission", "land", "rotor_loss"):
+        m = (a["phase"] == PHASE_CODES[name]) & np.isfinite(err)
+        if m.sum() > 10:
+            fig[f"rmse_{name}_m"] = round(float(np.sqrt(np.mean(err[m] ** 2))), 3)
+            fig[f"rows_{name}"] = int(m.sum())
+    qx, qy = truth["qx"], truth["qy"]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
+    armed = truth["armed"] > 0
+    fig["max_tilt_deg"] = round(float(tilt[armed].max()), 1) if armed.any() else None
+    fig["max_alt_m"] = round(float((-truth["pD"][armed]).max()), 2) if armed.any() else None
+    faulted = np.nonzero(np.max(np.column_stack([truth[f"theta{i}"] for i in range(1, 7)]), axis=1) > 0.01)[0]
+    if faulted.size:
+        k0 = faulted[0]
+        tw = px4hil.truth_on_wall(truth, steps)
+        w = a["t_boot_ms"] / 1000.0 + px4hil.px4_wall_offset(tl["att"])
+        post = (w >= tw[k0]) & np.isin(a["phase"], [PHASE_CODES["mission"], PHASE_CODES["rotor_loss"]])
+        pre = (w < tw[k0]) & (a["phase"] == PHASE_CODES["mission"])
+        fig["fault_at_alt_m"] = round(float(-truth["pD"][k0]), 2)
+        fig["max_tilt_after_fault_deg"] = round(float(tilt[k0:].max()), 1)
+        for nm, m in (("rmse_mission_before_fault_m", pre), ("rmse_after_fault_m", post)):
+            m = m & np.isfinite(err)
+            if m.sum() > 10:
+                fig[nm] = round(float(np.sqrt(np.mean(err[m] ** 2))), 3)
+    fig["landed_disarmed"] = bool(truth["armed"][-1] == 0 and -truth["pD"][-1] < 0.1)
+    # roll/pitch oscillation: the dominant frequency of the truth's roll while armed and up
+    up = armed & (-truth["pD"] > 0.3)
+    if up.sum() > 500:
+        qw, qz = truth["qw"], truth["qz"]
+        roll = np.arctan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx ** 2 + qy ** 2))[up]
+        r = roll - roll.mean()
+        f = np.fft.rfftfreq(len(r), px4hil.STEP_S)
+        spec = np.abs(np.fft.rfft(r * np.hanning(len(r))))
+        band = (f > 0.3) & (f < 10)
+        fig["roll_peak_hz"] = round(float(f[band][np.argmax(spec[band])]), 2)
+        fig["roll_std_deg"] = round(float(np.degrees(np.std(r))), 2)
+    return fig
+
+
+def run(args) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="px4-latency-", dir=args.keep))
+    cfg = config_with(args.set, tmp / "companion.yaml")
+    bench = px4hil.V113Bench(tmp, args.instance, plant=args.plant, scenario=args.scenario, wind=args.wind)
+    load_before = os.getloadavg()
+    out = tmp / "flight"
+    result = {"plant": args.plant, "scenario": args.scenario, "set": args.set, "dir": str(tmp),
+              "uptime_before": [round(v, 2) for v in load_before]}
+    t0 = time.monotonic()
+    try:
+        bench.start()
+        extra = ["--duration", str(args.duration)] if args.duration else []
+        p = subprocess.run(["nice", "-n", "5", *bench.companion_args(cfg, args.scenario, out, *extra)], cwd=REPO,
+                           capture_output=True, text=True, timeout=args.timeout)
+        result["exit"] = p.returncode
+        result["companion_tail"] = (p.stdout + p.stderr)[-600:]
+    except subprocess.TimeoutExpired:
+        result["exit"] = None
+    finally:
+        result["wall_s"] = round(time.monotonic() - t0, 1)
+        result["uptime_after"] = [round(v, 2) for v in os.getloadavg()]
+        time.sleep(1.0)
+        bench.stop()
+    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    result["end"] = s.get("end")
+    result["events"] = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)][-8:]
+    tl = px4hil.read_tlog(out / "link.tlog", bench.px4.sysid)
+    steps, rx = px4hil.read_timing(bench.timing_path)
+    result["hil_actuator_controls_hz"] = round(len(rx["wall_s"]) / max(1e-9, rx["wall_s"][-1] - rx["wall_s"][0]), 1)
+    result["setpoints_hz"] = round(len(tl["sent"]) / max(1e-9, tl["sent"][-1, 0] - tl["sent"][0, 0]), 1)
+    result["command_path"] = stats_ms(px4hil.command_latency(tl["sent"], rx))
+    armed_w = rx["wall_s"][rx["c"].max(axis=1) > 0.05]
+    if len(armed_w):
+        result["telemetry_path"] = px4hil.telemetry_latency(tl, bench.truth(), steps, armed_w[0] + 1.0, armed_w[-1])
+    result["companion_step"] = stats_ms(companion_step(tl))
+    try:
+        result["flight"] = flight_figures(bench, out, tl, steps)
+    except (AssertionError, ValueError, KeyError) as err:
+        result["flight"] = {"error": str(err)}
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--instance", type=int, default=60, help="PX4_INSTANCE (default 60)")
+    ap.add_argument("--plant", default="realistic", help="realistic | matched")
+    ap.add_argument("--wind", default="calm", help="sim-bridge --wind (default calm)")
+    ap.add_argument("--scenario", default="px4_hil_hover")
+    ap.add_argument("--duration", type=float, default=None, help="companion --duration [s]")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="change the companion config")
+    ap.add_argument("--timeout", type=float, default=300.0)
+    ap.add_argument("--keep", default=None, help="directory for the flight's files (default a temporary one)")
+    ap.add_argument("--json", default=None, help="write the figures here")
+    args = ap.parse_args(argv)
+    res = run(args)
+    text = json.dumps(res, indent=1)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
