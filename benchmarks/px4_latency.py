@@ -124,7 +124,12 @@ def flight_figures(bench: px4hil.V113Bench, out: Path, tl: dict, steps: dict) ->
 def run(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="px4-latency-", dir=args.keep))
     cfg = config_with(args.set, tmp / "companion.yaml")
-    bench = px4hil.V113Bench(tmp, args.instance, plant=args.plant, scenario=args.scenario, wind=args.wind)
+    params = {}
+    for s in args.param:
+        k, _, v = s.partition("=")
+        params[k.strip()] = v.strip()
+    bench = px4hil.V113Bench(tmp, args.instance, plant=args.plant, scenario=args.scenario, wind=args.wind,
+                             params=params)
     load_before = os.getloadavg()
     out = tmp / "flight"
     result = {"plant": args.plant, "scenario": args.scenario, "set": args.set, "dir": str(tmp),
@@ -171,6 +176,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="px4_hil_hover")
     ap.add_argument("--duration", type=float, default=None, help="companion --duration [s]")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="change the companion config")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="a PX4 parameter to set")
     ap.add_argument("--timeout", type=float, default=300.0)
     ap.add_argument("--keep", default=None, help="directory for the flight's files (default a temporary one)")
     ap.add_argument("--json", default=None, help="write the figures here")

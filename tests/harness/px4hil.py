@@ -184,8 +184,9 @@ class V113Bench:
     the simulator its fault schedule (times from PX4's arming)."""
 
     def __init__(self, tmp: Path, instance: int, plant: str = "realistic", scenario: str | None = None,
-                 wind: str = "calm"):
+                 wind: str = "calm", params: dict | None = None):
         self.tmp = Path(tmp)
+        self.params = dict(params or {})
         self.instance, self.plant, self.scenario, self.wind = instance, plant, scenario, wind
         self.truth_path = self.tmp / "truth.csv"
         self.timing_path = self.tmp / "timing.csv"
@@ -212,7 +213,7 @@ class V113Bench:
                     raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
                 time.sleep(0.1)
             self.px4.start()
-            for name, value in NO_RC:
+            for name, value in (*NO_RC, *self.params.items()):
                 self.px4.set_param(name, value)
             mix = self.tmp / "pass6.main.mix"
             mix.write_text(PASS6_MIXER)
@@ -236,6 +237,10 @@ class V113Bench:
         return read_csv(self.truth_path)
 
     def stop(self) -> None:
+        import shutil
+
+        for f in (self.px4.tmp / "work" / "log").glob("*/*.ulg"):  # PX4's own flight log, kept as evidence
+            shutil.copy2(f, self.tmp / f.name)
         self.px4.stop()
         if self.sim is not None and self.sim.poll() is None:
             self.sim.send_signal(signal.SIGTERM)
