@@ -43,9 +43,9 @@ from tests.harness import px4hil  # noqa: E402
 CONFIG = REPO / "configs" / "companion_px4_hil_v113.yaml"
 
 
-def config_with(sets: list[str], into: Path) -> Path:
-    """The v1.13 config with ``KEY=VALUE`` changes (dotted keys, YAML values), written to ``into``."""
-    data = yaml.safe_load(CONFIG.read_text())
+def config_with(sets: list[str], into: Path, base: Path = CONFIG) -> Path:
+    """``base`` (the v1.13 config) with ``KEY=VALUE`` changes (dotted keys, YAML values), written to ``into``."""
+    data = yaml.safe_load(base.read_text())
     for s in sets:
         key, sep, val = s.partition("=")
         if not sep:
@@ -124,6 +124,10 @@ def flight_figures(bench: px4hil.V113Bench, out: Path, tl: dict, steps: dict) ->
 def run(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="px4-latency-", dir=args.keep))
     cfg = config_with(args.set, tmp / "companion.yaml")
+    scenario = args.scenario
+    if args.scenario_set:
+        src = REPO / "configs" / "scenarios" / f"{args.scenario}.yaml"
+        scenario = str(config_with(args.scenario_set, tmp / f"{args.scenario}.yaml", src))
     params = {}
     for s in args.param:
         k, _, v = s.partition("=")
@@ -138,7 +142,7 @@ def run(args) -> dict:
     try:
         bench.start()
         extra = ["--duration", str(args.duration)] if args.duration else []
-        p = subprocess.run(["nice", "-n", "5", *bench.companion_args(cfg, args.scenario, out, *extra)], cwd=REPO,
+        p = subprocess.run(["nice", "-n", "5", *bench.companion_args(cfg, scenario, out, *extra)], cwd=REPO,
                            capture_output=True, text=True, timeout=args.timeout)
         result["exit"] = p.returncode
         result["companion_tail"] = (p.stdout + p.stderr)[-600:]
@@ -176,6 +180,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="px4_hil_hover")
     ap.add_argument("--duration", type=float, default=None, help="companion --duration [s]")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="change the companion config")
+    ap.add_argument("--scenario-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="change the scenario the companion flies (e.g. plant.preset=realistic)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="a PX4 parameter to set")
     ap.add_argument("--timeout", type=float, default=300.0)
     ap.add_argument("--keep", default=None, help="directory for the flight's files (default a temporary one)")
