@@ -161,9 +161,9 @@ def run(args) -> dict:
     result["hil_actuator_controls_hz"] = round(len(rx["wall_s"]) / max(1e-9, rx["wall_s"][-1] - rx["wall_s"][0]), 1)
     result["setpoints_hz"] = round(len(tl["sent"]) / max(1e-9, tl["sent"][-1, 0] - tl["sent"][0, 0]), 1)
     result["command_path"] = stats_ms(px4hil.command_latency(tl["sent"], rx))
-    armed_w = rx["wall_s"][rx["c"].max(axis=1) > 0.05]
-    if len(armed_w):
-        result["telemetry_path"] = px4hil.telemetry_latency(tl, bench.truth(), steps, armed_w[0] + 1.0, armed_w[-1])
+    window = px4hil.flight_window(bench.truth(), steps)
+    if window is not None:
+        result["telemetry_path"] = px4hil.telemetry_latency(tl, bench.truth(), steps, *window)
     result["companion_step"] = stats_ms(companion_step(tl))
     try:
         result["flight"] = flight_figures(bench, out, tl, steps)

@@ -64,7 +64,8 @@ def read_timing(path) -> tuple[dict, dict]:
 
 def read_tlog(path, px4_sysid: int) -> dict:
     """The companion's tlog: its SET_ACTUATOR_CONTROL_TARGETs (wall time, six controls) and PX4's
-    ATTITUDE (wall, time_boot_ms, roll, pitch, yaw) and LOCAL_POSITION_NED (wall, time_boot_ms, x..vz)."""
+    ATTITUDE (wall, time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed) and
+    LOCAL_POSITION_NED (wall, time_boot_ms, x, y, z, vx, vy, vz)."""
     from pymavlink import mavutil
 
     mlog = mavutil.mavlink_connection(str(path), dialect="common")
@@ -80,10 +81,10 @@ def read_tlog(path, px4_sysid: int) -> dict:
         elif m.get_srcSystem() != px4_sysid:
             continue
         elif t == "ATTITUDE":
-            att.append([w, m.time_boot_ms, m.roll, m.pitch, m.yaw])
+            att.append([w, m.time_boot_ms, m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed])
         else:
             pos.append([w, m.time_boot_ms, m.x, m.y, m.z, m.vx, m.vy, m.vz])
-    return {"sent": np.array(sent, float).reshape(-1, 7), "att": np.array(att, float).reshape(-1, 5),
+    return {"sent": np.array(sent, float).reshape(-1, 7), "att": np.array(att, float).reshape(-1, 8),
             "pos": np.array(pos, float).reshape(-1, 8)}
 
 
@@ -134,28 +135,48 @@ def best_lag(t_sig: np.ndarray, sig: np.ndarray, t_ref: np.ndarray, ref: np.ndar
 
 
 def telemetry_latency(tl: dict, truth: dict, steps: dict, t_from: float, t_to: float) -> dict:
-    """Lag [s] from the plant's state to the companion's receipt of PX4's ATTITUDE (roll, pitch) and
-    LOCAL_POSITION_NED (vN, vE, vD), over the wall-time window [t_from, t_to]; and the part of it
-    that is PX4's clock stamp (receipt - the stamp's wall time)."""
+    """How late PX4's telemetry is against the plant, over the wall-time window [t_from, t_to]:
+    for ATTITUDE (roll, pitch, rollspeed, pitchspeed) and LOCAL_POSITION_NED (N, E and their
+    velocities), the lag [ms] that best aligns the values with the plant's truth, once on the
+    companion's receipt time (the whole telemetry path) and once on PX4's own stamp put on the wall
+    clock (what the companion's estimator fuses them at: the plant's sensor delay and EKF2's)."""
     tw = truth_on_wall(truth, steps)
     qw, qx, qy, qz = (truth[k] for k in ("qw", "qx", "qy", "qz"))
     roll = np.arctan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx ** 2 + qy ** 2))
     pitch = np.arcsin(np.clip(2 * (qw * qy - qz * qx), -1, 1))
+    off = px4_wall_offset(tl["att"])
     out = {}
-    att, pos = tl["att"], tl["pos"]
-    a = att[(att[:, 0] >= t_from) & (att[:, 0] <= t_to)]
-    p = pos[(pos[:, 0] >= t_from) & (pos[:, 0] <= t_to)]
-    off = px4_wall_offset(att)
-    for name, rows, col, ref in (("roll", a, 2, roll), ("pitch", a, 3, pitch), ("vN", p, 5, truth["vN"]),
-                                 ("vE", p, 6, truth["vE"]), ("vD", p, 7, truth["vD"])):
-        if len(rows) < 50:
+    for name, rows, col, ref in (("roll", tl["att"], 2, roll), ("pitch", tl["att"], 3, pitch),
+                                 ("rollspeed", tl["att"], 5, truth["p"]), ("pitchspeed", tl["att"], 6, truth["q"]),
+                                 ("pN", tl["pos"], 2, truth["pN"]), ("pE", tl["pos"], 3, truth["pE"]),
+                                 ("vN", tl["pos"], 5, truth["vN"]), ("vE", tl["pos"], 6, truth["vE"])):
+        r = rows[(rows[:, 0] >= t_from) & (rows[:, 0] <= t_to)]
+        if len(r) < 50:
             continue
-        lag, rms = best_lag(rows[:, 0], rows[:, col], tw, ref)
-        out[name] = {"lag_ms": round(lag * 1000, 1), "rms": round(rms, 5), "samples": int(len(rows)),
-                     "signal_std": round(float(np.std(rows[:, col])), 5)}
-    out["stamp_to_receipt_ms"] = {"attitude_median": round(float(np.median(att[:, 0] - att[:, 1] / 1000 - off)) * 1000, 2),
-                                  "attitude_p95": round(float(np.percentile(att[:, 0] - att[:, 1] / 1000 - off, 95)) * 1000, 2)}
+        lag_rx, rms = best_lag(r[:, 0], r[:, col], tw, ref)
+        lag_st, _ = best_lag(r[:, 1] / 1000.0 + off, r[:, col], tw, ref)
+        out[name] = {"receipt_lag_ms": round(lag_rx * 1000, 1), "stamp_lag_ms": round(lag_st * 1000, 1),
+                     "rms": round(rms, 5), "signal_std": round(float(np.std(r[:, col])), 5), "samples": int(len(r))}
+    for name, rows in (("attitude", tl["att"]), ("local_position", tl["pos"])):
+        d = rows[:, 0] - rows[:, 1] / 1000.0 - off
+        out[f"{name}_stamp_to_receipt_ms"] = {"median": round(float(np.median(d)) * 1000, 2),
+                                              "p95": round(float(np.percentile(d, 95)) * 1000, 2)}
     return out
+
+
+def flight_window(truth: dict, steps: dict, after_arm_s: float = 1.0, max_tilt_deg: float = 25.0):
+    """Wall-time window of the flight for the lag fits: from ``after_arm_s`` after arming to the end
+    of the armed rows or the first tilt beyond ``max_tilt_deg`` (a flip wraps the angles)."""
+    tw = truth_on_wall(truth, steps)
+    armed = truth["armed"] > 0
+    if not armed.any():
+        return None
+    qx, qy = truth["qx"], truth["qy"]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
+    w0 = tw[armed][0] + after_arm_s
+    bad = np.nonzero((tilt > max_tilt_deg) & (tw > w0))[0]
+    w1 = tw[bad[0]] if len(bad) else tw[armed][-1]
+    return (w0, w1) if w1 > w0 + 2.0 else None
 
 
 def truth_on_log(truth: dict, steps: dict, att: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
