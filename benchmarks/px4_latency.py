@@ -1,9 +1,10 @@
 """The latency of `--output motors` on real PX4 v1.13.3 (no lockstep) flying our plant, measured
 from the logs of one flight, and that flight's figures.
 
-    python benchmarks/px4_latency.py --json out.json                    # hover, realistic plant, instance 60
-    python benchmarks/px4_latency.py --scenario px4_hil_lemniscate --plant matched --duration 12
-    python benchmarks/px4_latency.py --set motors.delay_ms=40 --set estimator=aekf
+    python benchmarks/px4_latency.py --duration 12 --json out.json     # lemniscate, realistic plant, instance 60
+    python benchmarks/px4_latency.py --duration 12 --plant matched
+    python benchmarks/px4_latency.py --duration 12 --sim-scenario px4_hil_lemniscate --set estimator=aekf
+    python benchmarks/px4_latency.py --set motors.delay_ms=35 --param EKF2_GPS_DELAY=110
 
 One flight on ``tests/harness/px4hil.V113Bench`` (sim-bridge --px4-sim --px4-realtime and PX4
 v1.13.3 bin-nolockstep with the pass-through mixer of docs/px4.md; needs ../shared/px4/v1.13.3
@@ -132,11 +133,12 @@ def run(args) -> dict:
     for s in args.param:
         k, _, v = s.partition("=")
         params[k.strip()] = v.strip()
-    bench = px4hil.V113Bench(tmp, args.instance, plant=args.plant, scenario=args.scenario, wind=args.wind,
+    bench = px4hil.V113Bench(tmp, args.instance, plant=args.plant, scenario=args.sim_scenario or args.scenario, wind=args.wind,
                              params=params)
     load_before = os.getloadavg()
     out = tmp / "flight"
-    result = {"plant": args.plant, "scenario": args.scenario, "set": args.set, "dir": str(tmp),
+    result = {"plant": args.plant, "scenario": args.scenario, "sim_scenario": bench.scenario, "set": args.set,
+              "scenario_set": args.scenario_set, "px4_params": bench.params, "dir": str(tmp),
               "uptime_before": [round(v, 2) for v in load_before]}
     t0 = time.monotonic()
     try:
@@ -177,7 +179,10 @@ def main(argv=None) -> int:
     ap.add_argument("--instance", type=int, default=60, help="PX4_INSTANCE (default 60)")
     ap.add_argument("--plant", default="realistic", help="realistic | matched")
     ap.add_argument("--wind", default="calm", help="sim-bridge --wind (default calm)")
-    ap.add_argument("--scenario", default="px4_hil_hover")
+    ap.add_argument("--scenario", default="px4_hil_motors_lemniscate", help="what the companion flies")
+    ap.add_argument("--sim-scenario", default=None,
+                    help="the simulator's scenario, for its fault schedule (default --scenario; "
+                         "px4_hil_lemniscate: the 30 %% loss on motor 1, 12 s after arming)")
     ap.add_argument("--duration", type=float, default=None, help="companion --duration [s]")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="change the companion config")
     ap.add_argument("--scenario-set", action="append", default=[], metavar="KEY=VALUE",

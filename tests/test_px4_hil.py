@@ -267,77 +267,87 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Per-motor setpoints on the real firmware: PX4 v1.13.3 built without lockstep honours
 # SET_ACTUATOR_CONTROL_TARGET in OFFBOARD, into its mixer's group-0 inputs; a six-motor
-# pass-through mixer (docs/px4.md) makes those inputs the motors. sim-bridge --px4-sim in real time.
+# pass-through mixer (docs/px4.md) makes those inputs the motors. sim-bridge --px4-sim in real time
+# (tests/harness/px4hil.py: the bench, EKF2_GPS_DELAY set to the simulator's GPS delay).
 
-V113_INSTANCE = 32
-PASS6_MIXER = "".join(f"M: 1\nS: 0 {i}  20000  20000 -10000 -10000  10000\n" for i in range(6))  # 0..1 -> -1..1
+V113_INSTANCE = int(os.environ.get("PX4_HIL_V113_INSTANCE", "32"))
+V113_SCENARIO = "px4_hil_motors_lemniscate"
+V113_TILT_BOUND_DEG = 60.0
 
 
 @pytest.fixture(scope="module")
 def v113(tmp_path_factory):
-    from tests.harness.px4sitl import PX4_ROOT
+    from tests.harness.px4hil import V113, V113Bench
 
-    fw = PX4_ROOT / "v1.13.3"
-    firmware_or_skip(fw, "bin-nolockstep")
-    tmp = tmp_path_factory.mktemp("v113")
-    s = Stack(tmp)
-    s.px4 = PX4Sitl(V113_INSTANCE, mode="hexa", firmware=fw, bin_dir="bin-nolockstep",
-                    env={"PX4_FLAVOUR": "nolockstep"})
-    args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--px4-realtime", "--instance", str(V113_INSTANCE),
-            "--plant", "realistic", "--wind", "calm", "--ground-truth", str(s.truth_path), "-v"]
-    try:
-        s._sim_fh = open(s.sim_log, "w")
-        s.sim = subprocess.Popen(args, cwd=REPO, stdout=s._sim_fh, stderr=subprocess.STDOUT)
-        t_end = time.monotonic() + 60
-        while b"waiting for PX4" not in s.sim_log.read_bytes():
-            if s.sim.poll() is not None or time.monotonic() > t_end:
-                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{s.sim_log.read_text()}")
-            time.sleep(0.1)
-        s.px4.start()
-        for name, value in (("NAV_RCL_ACT", 0), ("COM_RCL_EXCEPT", 4), ("COM_DISARM_PRFLT", -1)):  # no RC
-            s.px4.set_param(name, value)
-        mix = tmp / "pass6.main.mix"
-        mix.write_text(PASS6_MIXER)
-        s.mixer_answer = s.px4.module("mixer", "load", "/dev/pwm_output0", str(mix))
-    except BaseException:
-        s.stop()
-        raise
-    yield s
-    s.stop()
+    firmware_or_skip(V113, "bin-nolockstep")
+    b = V113Bench(tmp_path_factory.mktemp("v113"), V113_INSTANCE, plant=os.environ.get("PX4_HIL_PLANT", "realistic"),
+                  scenario=V113_SCENARIO)
+    b.start()
+    yield b
+    b.stop()
 
 
-def test_motors_output_drives_each_motor_on_px4_v113(v113, tmp_path):
+def test_motors_output_flies_px4_v113_through_a_motor_loss(v113, tmp_path):
+    """Takeoff, settle, a 12 s lemniscate with the 30 % loss on motor 1 about 7 s into it, landing,
+    disarm, all on per-motor setpoints: every motor command the plant got in the first 2.5 s is one
+    of the companion's vectors (the pass-through), the lemniscate's RMSE on the plant's truth with
+    healthy motors within 0.5 m, the fault survived, landed and disarmed."""
+    from tests.harness import px4hil
+
     out = tmp_path / "motors"
-    px4 = v113.px4
-    args = [sys.executable, "-m", "companion", "run", "--config", "configs/companion_px4_hil_v113.yaml",
-            "--scenario", "px4_hil_hover", "--output", "motors", "--connect", px4.connect, "--greet", px4.greet,
-            "--target", f"{px4.sysid}:1", "--out", str(out), "--duration", "6"]
+    load = os.getloadavg()
+    t0 = time.monotonic()
+    args = v113.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
     try:
-        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=240)
+        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
         rc, text = p.returncode, p.stdout + p.stderr
     except subprocess.TimeoutExpired as err:
         rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
+    wall = time.monotonic() - t0
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-    events = [e.get("event") for e in read_events(out)]
-    seen = (f"exit {rc}, end {s.get('end')}, mixer load answered {v113.mixer_answer!r}\nevents {events}\n"
-            f"--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
-    assert "offboard" in events and "takeoff" in events, seen
+    events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
+    seen = (f"exit {rc}, end {s.get('end')}, wall {wall:.0f} s, load {load[0]:.1f}, mixer load answered "
+            f"{v113.mixer_answer!r}\n--- events\n" + "\n".join(events[-15:]) +
+            f"\n--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
+    assert (out / "link.tlog").exists() and "takeoff" in " ".join(events), seen
     tr = v113.truth()
     a = read_log(out)
+    # pass-through: every motor command the plant got in the first 2.5 s after arming (the
+    # companion's takeoff for certain) is one of the companion's vectors, motor by motor
     u = np.column_stack([a[f"u{i}"] for i in range(1, 7)]) / 7.6  # the companion's thrusts as controls
     u = u[np.all(np.isfinite(u), axis=1)]
     c = np.column_stack([tr[f"c{i}"] for i in range(1, 7)])
     t_arm = tr["t_s"][tr["armed"] > 0][0] if (tr["armed"] > 0).any() else np.inf
-    # the first 2.5 s after arming: the companion's takeoff for certain (after its failsafe hands
-    # over, PX4's own controllers' roll/pitch/yaw/thrust go through the same pass-through mixer)
     c = c[(tr["armed"] > 0) & (tr["t_s"] < t_arm + 2.5) & (c.max(axis=1) > 0.05)]
     assert len(c) > 100 and len(u) > 100, seen
-    # pass-through: every motor command the plant got is one of the companion's vectors, motor by motor
     gap = np.array([np.abs(u - ci).max(axis=1).min() for ci in c[:: max(1, len(c) // 400)]])
-    alt = -tr["pD"][tr["armed"] > 0]
-    outcome = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
-               f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; max altitude {alt.max():.2f} m")
-    print(outcome)
-    (tmp_path.parent / "v113_figures.txt").write_text(outcome + "\n")
-    assert np.percentile(gap, 95) < 0.01, f"{outcome}\n{seen}"
-    assert alt.max() > 0.5, f"{outcome}\n{seen}"
+    # the flight, on the plant's truth in PX4's local frame (PX4's clock to the plant's through the wall)
+    tl = px4hil.read_tlog(out / "link.tlog", v113.px4.sysid)
+    steps, _ = px4hil.read_timing(v113.timing_path)
+    xyz, datum = px4hil.truth_on_log(tr, steps, tl["att"], a)
+    ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
+    err = np.linalg.norm(xyz - ref, axis=1)
+    tw = px4hil.truth_on_wall(tr, steps)
+    w = a["t_boot_ms"] / 1000.0 + px4hil.px4_wall_offset(tl["att"])
+    faulted = tr["theta1"] > 0.29
+    assert faulted.any(), f"the 30 % loss on motor 1 was never applied in the plant\n{seen}"
+    k0 = np.nonzero(faulted)[0][0]
+    mission = a["phase"] == PHASE_CODES["mission"]
+    pre = mission & (w < tw[k0]) & np.isfinite(err)
+    rmse_pre = float(np.sqrt(np.mean(err[pre] ** 2))) if pre.any() else float("nan")
+    qx, qy = tr["qx"], tr["qy"]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
+    figures = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
+               f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; lemniscate RMSE on ground "
+               f"truth before the fault {rmse_pre:.3f} m ({pre.sum()} rows); fault at {-tr['pD'][k0]:.2f} m up, max "
+               f"tilt after it {tilt[k0:].max():.1f} deg; PX4's local-frame datum {np.round(datum, 3).tolist()} m; "
+               f"wall {wall:.0f} s, load {load[0]:.1f}")
+    print(figures)
+    (tmp_path.parent / "v113_figures.txt").write_text(figures + "\n")
+    assert np.percentile(gap, 95) < 0.01, f"{figures}\n{seen}"
+    assert -tr["pD"][k0] > 0.5, f"the fault came before takeoff\n{figures}\n{seen}"
+    assert pre.sum() > 300, f"the fault should come mid-lemniscate\n{figures}\n{seen}"
+    assert rc == 0 and s.get("end") == "COMPLETED", f"{figures}\n{seen}"
+    assert tilt[k0:].max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
+    assert rmse_pre <= RMSE_BOUND_M, f"{figures}\n{seen}"
+    assert tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{figures}\n{seen}"

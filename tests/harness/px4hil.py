@@ -33,6 +33,16 @@ from tests.harness.px4sitl import PX4_ROOT, REPO, PX4Sitl, firmware_or_skip
 V113 = PX4_ROOT / "v1.13.3"
 PASS6_MIXER = "".join(f"M: 1\nS: 0 {i}  20000  20000 -10000 -10000  10000\n" for i in range(6))  # 0..1 -> -1..1
 NO_RC = (("NAV_RCL_ACT", 0), ("COM_RCL_EXCEPT", 4), ("COM_DISARM_PRFLT", -1))
+
+
+def gps_delay_ms(plant: str) -> float:
+    """The delay of the simulator's GPS (HIL_GPS carries the plant's sensed position and velocity),
+    for EKF2_GPS_DELAY. PX4's default, 110 ms, is a real receiver's; with it EKF2 fuses our GPS as
+    100 ms older than it is and its horizontal position runs 20-30 % ahead of the truth (docs/px4.md)."""
+    from companion.base.config import load
+
+    sens = load("plant", plant).preset.sensors
+    return 1000.0 * max(sens.position.delay_s, sens.velocity.delay_s)
 STEP_S = 0.004  # the simulator's plant step (HilSettings.dt_s)
 
 
@@ -207,7 +217,7 @@ class V113Bench:
     def __init__(self, tmp: Path, instance: int, plant: str = "realistic", scenario: str | None = None,
                  wind: str = "calm", params: dict | None = None):
         self.tmp = Path(tmp)
-        self.params = dict(params or {})
+        self.params = {"EKF2_GPS_DELAY": round(gps_delay_ms(plant), 1), **(params or {})}
         self.instance, self.plant, self.scenario, self.wind = instance, plant, scenario, wind
         self.truth_path = self.tmp / "truth.csv"
         self.timing_path = self.tmp / "timing.csv"
