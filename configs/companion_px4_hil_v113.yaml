@@ -2,20 +2,27 @@
 # honours SET_ACTUATOR_CONTROL_TARGET in OFFBOARD), airframe typhoon_h480 (Hexa X), with a six-motor
 # pass-through mixer loaded over its hexa_x mixer, flying sim-bridge's rotor-level hexacopter
 # (sim-bridge --px4-sim --px4-realtime): the paper's per-motor setpoints on the real firmware.
-#   sim-bridge --px4-sim --px4-realtime --instance N --plant realistic --scenario px4_hil_lemniscate
+#   sim-bridge --px4-sim --px4-realtime --instance N --plant realistic --wind calm
 #   PX4_FLAVOUR=nolockstep PX4_INSTANCE=N ../shared/px4/v1.13.3/run.sh hexa
 #   px4-param --instance N set NAV_RCL_ACT 0; ... COM_RCL_EXCEPT 4; ... COM_DISARM_PRFLT -1   (no RC)
+#   px4-param --instance N set EKF2_GPS_DELAY 10    (the simulator's GPS delay: 10 ms realistic, 0 matched)
 #   px4-mixer --instance N load /dev/pwm_output0 pass6.main.mix     (the six-motor pass-through mixer of docs/px4.md)
-#   companion run --config configs/companion_px4_hil_v113.yaml --scenario px4_hil_lemniscate ...
-# docs/px4.md has the mixer and what it does.
+#   companion run --config configs/companion_px4_hil_v113.yaml --scenario px4_hil_motors_lemniscate ...
+# (benchmarks/px4_latency.py runs all of it and measures the latency.) EKF2_GPS_DELAY is what made
+# it fly: at PX4's default 110 ms (a real receiver's) EKF2 fuses the simulator's GPS as 100 ms older
+# than it is, its horizontal position runs 20-30 % larger than the truth, and the companion's
+# position loop oscillated at about 0.5 Hz into the tilt failsafe (hover and lemniscate, both
+# presets). The latency itself is small (docs/px4.md): a setpoint reaches the plant 0.2-0.7 ms after
+# it is sent (medians; 95th percentile at most 2.4 ms), PX4's attitude and position are 13-18 ms old
+# at their stamp (10 ms of it the plant's sensor delay) and 17-28 ms old when they arrive.
 connect: udpin:0.0.0.0:14540    # PX4 SITL instance 0's onboard link
 output: motors                  # SET_ACTUATOR_CONTROL_TARGET group 0 through the pass-through mixer
 clock: realtime                 # PX4 v1.13.3 without lockstep: real time
 rate_hz: 100
 rt_priority: 0
-estimator: ekf                  # aekf: the fault estimates ran to 0.8-1.0 within 0.1 s of the takeoff and the
-                                # vehicle flipped (the plant's 30 ms motor lag and the path's latency are not
-                                # in its model); with ekf it takes off and hovers
+estimator: ekf                  # healthy lemniscate 0.2 m on the truth; aekf (fault estimates, needs the
+                                # scenario's plant: realistic for its first-second hold) 0.27-0.37 m and the
+                                # 30 % loss survived 1 of 3 (docs/px4.md), as on sim-bridge in lockstep
 anomaly: none                   # the companion sees EKF2's estimates, not raw sensors (PX4 screens those);
                                 # the ESN flagged the roll-rate jump of the motor-loss onset as a sensor
                                 # anomaly, the estimator then coasted on the model and the tilt failsafe fired
@@ -68,6 +75,14 @@ rates:
                                 # vehicle, 10 and 12 flew (rates.delay_ms 80 and 100)
   delay_ms: 80                  # PX4's rate loop + the plant's 30 ms motor lag (120 flew too)
   estimator: ekf                # PX4 allocates: per-motor fault estimates are not used here
+motors:
+  delay_ms: 0.0                 # measured: the setpoint reaches the plant 2-3 ms after the step's clock
+                                # (the step's solve 1.4-2.2 ms + PX4's receiver, mixer and output 0.2-0.7 ms,
+                                # medians), a quarter of a control step, which the estimate's 10 ms grid
+                                # rounds away. The telemetry's 13-18 ms is the estimator's measurement delay
+                                # (scenario plant: realistic, one step) and the 30 ms motor lag its
+                                # motor_time_constant_s. 35 ms here (the motor lag as a dead time): 0.246 m
+                                # on the lemniscate against 0.235-0.238 m with 0 (docs/px4.md)
 deadline:
   margin_ms: 3.0
 report:

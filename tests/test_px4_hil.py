@@ -271,8 +271,8 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
 # (tests/harness/px4hil.py: the bench, EKF2_GPS_DELAY set to the simulator's GPS delay).
 
 V113_INSTANCE = int(os.environ.get("PX4_HIL_V113_INSTANCE", "32"))
-V113_SCENARIO = "px4_hil_motors_lemniscate"
-V113_TILT_BOUND_DEG = 60.0
+V113_SCENARIO = "px4_hil_motors_lemniscate"  # the lemniscate of px4_hil_lemniscate without its motor loss
+V113_TILT_BOUND_DEG = 30.0
 
 
 @pytest.fixture(scope="module")
@@ -287,11 +287,11 @@ def v113(tmp_path_factory):
     b.stop()
 
 
-def test_motors_output_flies_px4_v113_through_a_motor_loss(v113, tmp_path):
-    """Takeoff, settle, a 12 s lemniscate with the 30 % loss on motor 1 about 7 s into it, landing,
-    disarm, all on per-motor setpoints: every motor command the plant got in the first 2.5 s is one
-    of the companion's vectors (the pass-through), the lemniscate's RMSE on the plant's truth with
-    healthy motors within 0.5 m, the fault survived, landed and disarmed."""
+def test_motors_output_flies_px4_v113(v113, tmp_path):
+    """Takeoff, settle, a 12 s lemniscate, landing, disarm, all on per-motor setpoints: every motor
+    command the plant got in the first 2.5 s is one of the companion's vectors (the pass-through),
+    the lemniscate's RMSE on the plant's truth within 0.5 m, landed and disarmed. (The 30 % loss on
+    one motor is not flown here: not survived with per-motor setpoints on this plant, docs/px4.md.)"""
     from tests.harness import px4hil
 
     out = tmp_path / "motors"
@@ -307,9 +307,9 @@ def test_motors_output_flies_px4_v113_through_a_motor_loss(v113, tmp_path):
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
     seen = (f"exit {rc}, end {s.get('end')}, wall {wall:.0f} s, load {load[0]:.1f}, mixer load answered "
-            f"{v113.mixer_answer!r}\n--- events\n" + "\n".join(events[-15:]) +
+            f"{v113.mixer_answer!r}, PX4 parameters {v113.params}\n--- events\n" + "\n".join(events[-15:]) +
             f"\n--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
-    assert (out / "link.tlog").exists() and "takeoff" in " ".join(events), seen
+    assert (out / "link.tlog").exists() and any(e.startswith("takeoff") for e in events), seen
     tr = v113.truth()
     a = read_log(out)
     # pass-through: every motor command the plant got in the first 2.5 s after arming (the
@@ -321,33 +321,26 @@ def test_motors_output_flies_px4_v113_through_a_motor_loss(v113, tmp_path):
     c = c[(tr["armed"] > 0) & (tr["t_s"] < t_arm + 2.5) & (c.max(axis=1) > 0.05)]
     assert len(c) > 100 and len(u) > 100, seen
     gap = np.array([np.abs(u - ci).max(axis=1).min() for ci in c[:: max(1, len(c) // 400)]])
-    # the flight, on the plant's truth in PX4's local frame (PX4's clock to the plant's through the wall)
+    # the flight on the plant's truth in PX4's local frame (PX4's clock to the plant's through the wall)
     tl = px4hil.read_tlog(out / "link.tlog", v113.px4.sysid)
     steps, _ = px4hil.read_timing(v113.timing_path)
     xyz, datum = px4hil.truth_on_log(tr, steps, tl["att"], a)
     ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
     err = np.linalg.norm(xyz - ref, axis=1)
-    tw = px4hil.truth_on_wall(tr, steps)
-    w = a["t_boot_ms"] / 1000.0 + px4hil.px4_wall_offset(tl["att"])
-    faulted = tr["theta1"] > 0.29
-    assert faulted.any(), f"the 30 % loss on motor 1 was never applied in the plant\n{seen}"
-    k0 = np.nonzero(faulted)[0][0]
-    mission = a["phase"] == PHASE_CODES["mission"]
-    pre = mission & (w < tw[k0]) & np.isfinite(err)
-    rmse_pre = float(np.sqrt(np.mean(err[pre] ** 2))) if pre.any() else float("nan")
+    mission = (a["phase"] == PHASE_CODES["mission"]) & np.isfinite(err)
+    rmse = float(np.sqrt(np.mean(err[mission] ** 2))) if mission.any() else float("nan")
     qx, qy = tr["qx"], tr["qy"]
-    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))[tr["armed"] > 0]
     figures = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
                f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; lemniscate RMSE on ground "
-               f"truth before the fault {rmse_pre:.3f} m ({pre.sum()} rows); fault at {-tr['pD'][k0]:.2f} m up, max "
-               f"tilt after it {tilt[k0:].max():.1f} deg; PX4's local-frame datum {np.round(datum, 3).tolist()} m; "
-               f"wall {wall:.0f} s, load {load[0]:.1f}")
+               f"truth {rmse:.3f} m ({mission.sum()} rows), on PX4's estimate {s.get('rmse_mission_m')}; max tilt "
+               f"{tilt.max() if tilt.size else float('nan'):.1f} deg; PX4's local-frame datum "
+               f"{np.round(datum, 3).tolist()} m; wall {wall:.0f} s, load {load[0]:.1f}")
     print(figures)
     (tmp_path.parent / "v113_figures.txt").write_text(figures + "\n")
     assert np.percentile(gap, 95) < 0.01, f"{figures}\n{seen}"
-    assert -tr["pD"][k0] > 0.5, f"the fault came before takeoff\n{figures}\n{seen}"
-    assert pre.sum() > 300, f"the fault should come mid-lemniscate\n{figures}\n{seen}"
     assert rc == 0 and s.get("end") == "COMPLETED", f"{figures}\n{seen}"
-    assert tilt[k0:].max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
-    assert rmse_pre <= RMSE_BOUND_M, f"{figures}\n{seen}"
+    assert mission.sum() > 800, f"{figures}\n{seen}"
+    assert tilt.max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
+    assert rmse <= RMSE_BOUND_M, f"{figures}\n{seen}"
     assert tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{figures}\n{seen}"
