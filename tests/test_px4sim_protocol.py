@@ -104,3 +104,38 @@ def test_bad_options_are_refused(tmp_path):
                             "--px4-connect-timeout", "1", *extra], cwd=REPO, capture_output=True, text=True,
                            timeout=60)
         assert r.returncode in (2, 3) and what in r.stderr, (extra, r.returncode, r.stderr)
+
+
+def test_timing_log_records_each_step_and_each_command_received(tmp_path):
+    """``--px4-timing-log``: a 'step' row per plant step and an 'rx' row per HIL_ACTUATOR_CONTROLS
+    with its controls as received, on the wall clock (the latency bench of docs/px4.md reads it)."""
+    from tests.harness.px4hil import read_timing
+
+    timing = tmp_path / "timing.csv"
+    p, log = _start(tmp_path, "--px4-timing-log", str(timing))
+    t_before = time.time()
+    sent = []
+    try:
+        s = socket.create_connection(("127.0.0.1", 4560 + PORT_INSTANCE), timeout=10)
+        mav = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
+        t_end = time.monotonic() + 60
+        while len(sent) < 100 and time.monotonic() < t_end:
+            for m in mav.parse_buffer(s.recv(65536)) or []:
+                if m.get_type() == "HIL_SENSOR" and len(sent) < 100:
+                    c = [0.1 + 0.001 * len(sent)] + [0.2] * 5 + [0.0] * 10
+                    s.sendall(mav.hil_actuator_controls_encode(m.time_usec, c, 129, 1).pack(mav))
+                    sent.append(c[0])
+        s.close()
+        p.wait(30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+    steps, rx = read_timing(timing)
+    text = log.read_text()
+    n = len(rx["wall_s"])  # the last answers may still be in flight when the link closes
+    assert len(sent) == 100 and 95 <= n <= 100, f"{len(sent)} sent, {n} rx rows\n{text}"
+    assert np.allclose(rx["c"][:, 0], sent[:n], atol=1e-5) and np.allclose(rx["c"][:, 1:], 0.2, atol=1e-5), rx["c"][:5]
+    assert len(steps["t_s"]) >= 100 and np.all(np.diff(steps["t_s"]) > 0), steps["t_s"][:5]
+    for w in (steps["wall_s"], rx["wall_s"]):
+        assert np.all(np.diff(w) >= 0) and w[0] >= t_before - 1.0, w[:5]
