@@ -158,6 +158,9 @@ def run(args) -> dict:
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     result["end"] = s.get("end")
     result["events"] = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)][-8:]
+    if not (out / "link.tlog").exists():
+        result["error"] = "the companion left no link.tlog: it never connected (see companion_tail)"
+        return result
     tl = px4hil.read_tlog(out / "link.tlog", bench.px4.sysid)
     steps, rx = px4hil.read_timing(bench.timing_path)
     result["hil_actuator_controls_hz"] = round(len(rx["wall_s"]) / max(1e-9, rx["wall_s"][-1] - rx["wall_s"][0]), 1)
