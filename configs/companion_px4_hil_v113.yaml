@@ -20,9 +20,10 @@ output: motors                  # SET_ACTUATOR_CONTROL_TARGET group 0 through th
 clock: realtime                 # PX4 v1.13.3 without lockstep: real time
 rate_hz: 100
 rt_priority: 0
-estimator: ekf                  # healthy lemniscate 0.2 m on the truth; aekf (fault estimates, needs the
-                                # scenario's plant: realistic for its first-second hold) 0.27-0.37 m and the
-                                # 30 % loss survived 1 of 3 (docs/px4.md), as on sim-bridge in lockstep
+estimator: ekf                  # healthy lemniscate 0.24 m on the truth; aekf (fault estimates, needs the
+                                # scenario's plant: realistic for its first-second hold) 0.24-0.37 m in 4 of
+                                # 5 flights (one flipped before the loss), the 30 % loss survived 1 of 4;
+                                # with ekf 0 of 2, on sim-bridge in lockstep 0 of 1 each (docs/px4.md)
 anomaly: none                   # the companion sees EKF2's estimates, not raw sensors (PX4 screens those);
                                 # the ESN flagged the roll-rate jump of the motor-loss onset as a sensor
                                 # anomaly, the estimator then coasted on the model and the tilt failsafe fired
