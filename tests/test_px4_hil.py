@@ -14,8 +14,12 @@ onboard link with ``--output rates``:
 
 One PX4 and one simulator for the module (instance 31). Skips when ../shared/px4/v1.15.4 (relative
 to the repository root) is not there.
+
+And per-motor setpoints (``--output motors``) on PX4 v1.13.3 built without lockstep, with a six-motor
+pass-through mixer, on ``sim-bridge --px4-sim --px4-realtime`` (tests/harness/px4hil.py; instance 32,
+``PX4_HIL_V113_INSTANCE`` to change it): takeoff, a 12 s lemniscate, landing. Skips when
+../shared/px4/v1.13.3 with bin-nolockstep is not there.
 """
-import csv
 import json
 import os
 import signal
@@ -27,6 +31,7 @@ import numpy as np
 import pytest
 
 from companion.app.logs import PHASE_CODES, read_events, read_log
+from tests.harness.px4hil import Bench
 from tests.harness.px4sitl import REPO, PX4Sitl, firmware_or_skip
 
 pytestmark = pytest.mark.px4
@@ -39,37 +44,17 @@ WIND = [] if os.environ.get("PX4_HIL_WIND", "calm") == "preset" else ["--wind", 
 FAST_BOOT_S = 30.0  # plant seconds run as fast as PX4 answers: its boot and EKF2's settling
 
 
-def read_truth(path) -> dict[str, np.ndarray]:
-    with open(path) as fh:
-        r = csv.reader(fh)
-        head = next(r)
-        rows = [[float(v) for v in row] for row in r if len(row) == len(head)]
-    a = np.array(rows, float).reshape(-1, len(head))
-    return {k: a[:, i] for i, k in enumerate(head)}
-
-
-class Stack:
-    """sim-bridge --px4-sim and PX4 on top of it, both started here and stopped by pid."""
+class Stack(Bench):
+    """sim-bridge --px4-sim (lockstep, fast boot) and PX4 v1.15.4 on top of it."""
 
     def __init__(self, tmp):
-        self.tmp = tmp
-        self.truth_path = tmp / "truth.csv"
-        self.sim_log = tmp / "px4sim.log"
-        self.sim = None
-        self.px4 = PX4Sitl(INSTANCE, mode="hexa")
+        super().__init__(tmp, PX4Sitl(INSTANCE, mode="hexa"))
 
     def start(self):
         firmware_or_skip()
-        args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--instance", str(INSTANCE), "--plant", os.environ.get("PX4_HIL_PLANT", "realistic"),
-                "--scenario", "px4_hil_lemniscate", *WIND, "--ground-truth", str(self.truth_path), "--fast-boot",
-                str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"]
-        self._sim_fh = open(self.sim_log, "w")
-        self.sim = subprocess.Popen(args, cwd=REPO, stdout=self._sim_fh, stderr=subprocess.STDOUT)
-        t_end = time.monotonic() + 60
-        while b"waiting for PX4" not in self.sim_log.read_bytes():
-            if self.sim.poll() is not None or time.monotonic() > t_end:
-                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
-            time.sleep(0.1)
+        self.start_sim(["--instance", str(INSTANCE), "--plant", os.environ.get("PX4_HIL_PLANT", "realistic"),
+                        "--scenario", "px4_hil_lemniscate", *WIND, "--ground-truth", str(self.truth_path),
+                        "--fast-boot", str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"])
         self.px4.start()
         # a real-time companion must meet PX4 at real-time speed: wait out the fast boot
         t_end = time.monotonic() + 120
@@ -84,29 +69,6 @@ class Stack:
                 raise AssertionError(f"the plant did not reach {FAST_BOOT_S} s of boot\n{self.seen()}")
             time.sleep(0.2)
         return self
-
-    def truth(self):
-        return read_truth(self.truth_path)
-
-    def seen(self) -> str:
-        sim = self.sim_log.read_text()[-1500:] if self.sim_log.exists() else ""
-        return f"--- px4sim log (tail)\n{sim}\n--- PX4 console (tail)\n{self.px4.console_tail(30)}"
-
-    def stop(self):
-        import shutil
-
-        for f in (self.px4.tmp / "work" / "log").glob("*/*.ulg"):  # PX4's own flight log, kept as evidence
-            shutil.copy2(f, self.tmp / f.name)
-        self.px4.stop()
-        if self.sim is not None and self.sim.poll() is None:
-            self.sim.send_signal(signal.SIGTERM)
-            try:
-                self.sim.wait(15)
-            except subprocess.TimeoutExpired:
-                self.sim.kill()
-                self.sim.wait(5)
-        if getattr(self, "_sim_fh", None):
-            self._sim_fh.close()
 
 
 @pytest.fixture(scope="module")

@@ -209,56 +209,28 @@ def truth_on_log(truth: dict, steps: dict, att: np.ndarray, a: dict) -> tuple[np
     return xyz + datum, datum
 
 
-class V113Bench:
-    """sim-bridge --px4-sim --px4-realtime and PX4 v1.13.3 (bin-nolockstep) with the pass-through
-    mixer, both started here and stopped by pid. ``plant``: realistic | matched; ``scenario`` gives
-    the simulator its fault schedule (times from PX4's arming)."""
+class Bench:
+    """sim-bridge --px4-sim and a PX4 SITL on top of it, both started here and stopped by pid; the
+    simulator's log, ground truth and PX4's ULog (kept as evidence) in ``tmp``."""
 
-    def __init__(self, tmp: Path, instance: int, plant: str = "realistic", scenario: str | None = None,
-                 wind: str = "calm", params: dict | None = None):
+    def __init__(self, tmp: Path, px4: PX4Sitl):
         self.tmp = Path(tmp)
-        self.params = {"EKF2_GPS_DELAY": round(gps_delay_ms(plant), 1), **(params or {})}
-        self.instance, self.plant, self.scenario, self.wind = instance, plant, scenario, wind
         self.truth_path = self.tmp / "truth.csv"
-        self.timing_path = self.tmp / "timing.csv"
         self.sim_log = self.tmp / "px4sim.log"
         self.sim = None
         self._sim_fh = None
-        self.mixer_answer = None
-        self.px4 = PX4Sitl(instance, mode="hexa", firmware=V113, bin_dir="bin-nolockstep",
-                           env={"PX4_FLAVOUR": "nolockstep"})
+        self.px4 = px4
 
-    def start(self) -> "V113Bench":
-        firmware_or_skip(V113, "bin-nolockstep")
-        args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--px4-realtime", "--instance", str(self.instance),
-                "--plant", self.plant, "--wind", self.wind, "--ground-truth", str(self.truth_path),
-                "--px4-timing-log", str(self.timing_path), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"]
-        if self.scenario:
-            args += ["--scenario", self.scenario]
-        try:
-            self._sim_fh = open(self.sim_log, "w")
-            self.sim = subprocess.Popen(args, cwd=REPO, stdout=self._sim_fh, stderr=subprocess.STDOUT)
-            t_end = time.monotonic() + 60
-            while b"waiting for PX4" not in self.sim_log.read_bytes():
-                if self.sim.poll() is not None or time.monotonic() > t_end:
-                    raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
-                time.sleep(0.1)
-            self.px4.start()
-            for name, value in (*NO_RC, *self.params.items()):
-                self.px4.set_param(name, value)
-            mix = self.tmp / "pass6.main.mix"
-            mix.write_text(PASS6_MIXER)
-            self.mixer_answer = self.px4.module("mixer", "load", "/dev/pwm_output0", str(mix))
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def companion_args(self, config, scenario: str, out: Path, *extra: str) -> list[str]:
-        px4 = self.px4
-        return [sys.executable, "-m", "companion", "run", "--config", str(config), "--scenario", scenario,
-                "--output", "motors", "--connect", px4.connect, "--greet", px4.greet,
-                "--target", f"{px4.sysid}:1", "--out", str(out), *extra]
+    def start_sim(self, args: list[str]) -> None:
+        """Start ``python -m sim_bridge --px4-sim ...args`` and wait until it listens for PX4."""
+        self._sim_fh = open(self.sim_log, "w")
+        self.sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--px4-sim", *args], cwd=REPO,
+                                    stdout=self._sim_fh, stderr=subprocess.STDOUT)
+        t_end = time.monotonic() + 60
+        while b"waiting for PX4" not in self.sim_log.read_bytes():
+            if self.sim.poll() is not None or time.monotonic() > t_end:
+                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
+            time.sleep(0.1)
 
     def seen(self) -> str:
         sim = self.sim_log.read_text()[-1500:] if self.sim_log.exists() else ""
@@ -283,3 +255,45 @@ class V113Bench:
         if self._sim_fh is not None:
             self._sim_fh.close()
             self._sim_fh = None
+
+
+class V113Bench(Bench):
+    """sim-bridge --px4-sim --px4-realtime and PX4 v1.13.3 (bin-nolockstep) with the pass-through
+    mixer. ``plant``: realistic | matched; ``scenario`` gives the simulator its fault schedule (times
+    from PX4's arming); ``params`` are PX4 parameters set after boot (EKF2_GPS_DELAY defaults to the
+    simulator's GPS delay, :func:`gps_delay_ms`)."""
+
+    def __init__(self, tmp: Path, instance: int, plant: str = "realistic", scenario: str | None = None,
+                 wind: str = "calm", params: dict | None = None):
+        super().__init__(tmp, PX4Sitl(instance, mode="hexa", firmware=V113, bin_dir="bin-nolockstep",
+                                      env={"PX4_FLAVOUR": "nolockstep"}))
+        self.instance, self.plant, self.scenario, self.wind = instance, plant, scenario, wind
+        self.params = {"EKF2_GPS_DELAY": round(gps_delay_ms(plant), 1), **(params or {})}
+        self.timing_path = self.tmp / "timing.csv"
+        self.mixer_answer = None
+
+    def start(self) -> "V113Bench":
+        firmware_or_skip(V113, "bin-nolockstep")
+        args = ["--px4-realtime", "--instance", str(self.instance), "--plant", self.plant, "--wind", self.wind,
+                "--ground-truth", str(self.truth_path), "--px4-timing-log", str(self.timing_path),
+                "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"]
+        if self.scenario:
+            args += ["--scenario", self.scenario]
+        try:
+            self.start_sim(args)
+            self.px4.start()
+            for name, value in (*NO_RC, *self.params.items()):
+                self.px4.set_param(name, value)
+            mix = self.tmp / "pass6.main.mix"
+            mix.write_text(PASS6_MIXER)
+            self.mixer_answer = self.px4.module("mixer", "load", "/dev/pwm_output0", str(mix))
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def companion_args(self, config, scenario: str, out: Path, *extra: str) -> list[str]:
+        px4 = self.px4
+        return [sys.executable, "-m", "companion", "run", "--config", str(config), "--scenario", scenario,
+                "--output", "motors", "--connect", px4.connect, "--greet", px4.greet,
+                "--target", f"{px4.sysid}:1", "--out", str(out), *extra]
