@@ -12,7 +12,7 @@ onboard link with ``--output rates``:
 - the companion killed (SIGKILL) in flight: PX4's own offboard-loss failsafe brings the vehicle
   down and disarms it (what it decided is printed from its console).
 
-One PX4 and one simulator for the module (instance 31). Skips when ../shared/px4/v1.15.4 (relative
+One PX4 and one simulator for the module (instance 31, ``PX4_HIL_INSTANCE`` to change it). Skips when ../shared/px4/v1.15.4 (relative
 to the repository root) is not there.
 
 And per-motor setpoints (``--output motors``) on PX4 v1.13.3 built without lockstep, with a six-motor
@@ -31,12 +31,12 @@ import numpy as np
 import pytest
 
 from companion.app.logs import PHASE_CODES, read_events, read_log
-from tests.harness.px4hil import Bench
+from tests.harness.px4hil import Bench, in_local_frame
 from tests.harness.px4sitl import REPO, PX4Sitl, firmware_or_skip
 
 pytestmark = pytest.mark.px4
 
-INSTANCE = 31
+INSTANCE = int(os.environ.get("PX4_HIL_INSTANCE", "31"))
 RMSE_BOUND_M = 0.5
 # the preset's 3 m/s mean wind with turbulence leaves a steady downwind offset (0.5-0.7 m: the NMPC
 # has no integral action, README); the test flies in calm air, PX4_HIL_WIND=preset flies the wind
@@ -92,26 +92,8 @@ def companion_args(stack, out, *extra):
 
 def truth_on_log(truth, a):
     """The plant's true position at each log row's autopilot time (PX4's clock is the plant's in
-    lockstep), in PX4's local frame: core axes (x north, y west, z up), shifted by the datum of
-    EKF2's local frame, which is where EKF2 stood when it set its origin at boot, not always the
-    ground: in 2 of 8 flights it set it 0.6-0.8 m above (vehicle_local_position.ref_alt 488.59 m
-    with the vehicle at 488.0; EKF2's height ran down at 1.3 m/s for its first second). The datum
-    is the mean of (PX4's estimate - truth) on the ground before takeoff; EKF2's error relative to
-    it stays within a few centimetres in flight. Returns (position, datum offset)."""
-    t_ms = truth["time_usec"] / 1000.0
-    tn = np.interp(a["t_boot_ms"], t_ms, truth["pN"])
-    te = np.interp(a["t_boot_ms"], t_ms, truth["pE"])
-    td = np.interp(a["t_boot_ms"], t_ms, truth["pD"])
-    xyz = np.column_stack([tn, -te, -td])
-    meas = np.column_stack([a["y_x"], a["y_y"], a["y_z"]])
-    up = np.nonzero(td < -0.02)[0]
-    before = np.arange(len(td)) < (up[0] if len(up) else len(td))
-    ground = before & np.all(np.isfinite(meas), axis=1)
-    # a few rows are enough (EKF2's error on the ground is a few centimetres); under load the
-    # companion logged as few as 3 with a position between arming and the liftoff
-    assert ground.sum() >= 2, f"only {ground.sum()} rows with PX4's position before takeoff: no datum"
-    datum = np.mean((meas - xyz)[ground], axis=0)
-    return xyz + datum, datum
+    lockstep), in PX4's local frame (tests/harness/px4hil.in_local_frame). Returns (position, datum offset)."""
+    return in_local_frame(truth, truth["time_usec"] / 1000.0, a["t_boot_ms"], a)
 
 
 def test_companion_flies_px4_on_our_plant_through_a_motor_loss(stack, tmp_path):

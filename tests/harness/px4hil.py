@@ -189,24 +189,32 @@ def flight_window(truth: dict, steps: dict, after_arm_s: float = 1.0, max_tilt_d
     return (w0, w1) if w1 > w0 + 2.0 else None
 
 
-def truth_on_log(truth: dict, steps: dict, att: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The plant's true position at each companion log row's autopilot time, in PX4's local frame
-    (core axes: x north, y west, z up, shifted by the datum of EKF2's local frame: the mean of
-    PX4's estimate - truth on the ground before takeoff, as for the lockstep bench). Without
-    lockstep the row's autopilot time goes to the wall through :func:`px4_wall_offset`, the wall to
-    the plant through the simulator's timing log. Returns (position, datum offset)."""
-    tw = truth_on_wall(truth, steps)
-    w = a["t_boot_ms"] / 1000.0 + px4_wall_offset(att)
-    tn, te, td = (np.interp(w, tw, truth[k]) for k in ("pN", "pE", "pD"))
+def in_local_frame(truth: dict, t_truth: np.ndarray, t_rows: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's true position at each companion log row (``t_rows`` on the clock of ``t_truth``,
+    the truth's row times), in PX4's local frame: core axes (x north, y west, z up), shifted by the
+    datum of EKF2's local frame, which is where EKF2 stood when it set its origin at boot, not always
+    the ground: in 2 of 8 lockstep flights it set it 0.6-0.8 m above (vehicle_local_position.ref_alt
+    488.59 m with the vehicle at 488.0; EKF2's height ran down at 1.3 m/s for its first second). The
+    datum is the mean of (PX4's estimate - truth) on the ground before takeoff; EKF2's error relative
+    to it stays within a few centimetres in flight. Returns (position, datum offset)."""
+    tn, te, td = (np.interp(t_rows, t_truth, truth[k]) for k in ("pN", "pE", "pD"))
     xyz = np.column_stack([tn, -te, -td])
     meas = np.column_stack([a["y_x"], a["y_y"], a["y_z"]])
     up = np.nonzero(td < -0.02)[0]
     before = np.arange(len(td)) < (up[0] if len(up) else len(td))
     ground = before & np.all(np.isfinite(meas), axis=1)
-    if ground.sum() < 5:
+    # a few rows are enough (EKF2's error on the ground is a few centimetres); under load the
+    # companion logged as few as 3 with a position between arming and the liftoff
+    if ground.sum() < 2:
         raise AssertionError(f"only {ground.sum()} rows with PX4's position before takeoff: no datum")
     datum = np.mean((meas - xyz)[ground], axis=0)
     return xyz + datum, datum
+
+
+def truth_on_log(truth: dict, steps: dict, att: np.ndarray, a: dict) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`in_local_frame` without lockstep: the row's autopilot time goes to the wall through
+    :func:`px4_wall_offset`, the wall to the plant through the simulator's timing log."""
+    return in_local_frame(truth, truth_on_wall(truth, steps), a["t_boot_ms"] / 1000.0 + px4_wall_offset(att), a)
 
 
 class Bench:
