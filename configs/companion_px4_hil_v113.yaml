@@ -22,7 +22,7 @@ rate_hz: 100
 rt_priority: 0
 estimator: ekf                  # healthy lemniscate 0.24 m on the truth; aekf (fault estimates, needs the
                                 # scenario's plant: realistic for its first-second hold) 0.24-0.37 m in 4 of
-                                # 5 flights (one flipped before the loss), the 30 % loss survived 1 of 4;
+                                # 6 flights (two flipped before the loss), the 30 % loss survived 1 of 4;
                                 # with ekf 0 of 2, on sim-bridge in lockstep 0 of 1 each (docs/px4.md)
 anomaly: none                   # the companion sees EKF2's estimates, not raw sensors (PX4 screens those);
                                 # the ESN flagged the roll-rate jump of the motor-loss onset as a sensor
