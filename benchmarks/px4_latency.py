@@ -15,9 +15,12 @@ written):
 - command path: wall time from each distinct SET_ACTUATOR_CONTROL_TARGET in the companion's tlog to
   the simulator's receipt of the HIL_ACTUATOR_CONTROLS carrying the same six controls (its
   ``--px4-timing-log``): median, 95th percentile, in ms and in plant steps (4 ms);
-- telemetry path: the lag that best aligns PX4's ATTITUDE (roll, pitch) and LOCAL_POSITION_NED
-  (velocities) as the companion received them with the plant's ground truth on the wall clock
-  (EKF2's own delay included), and the companion's own step (ATTITUDE received -> setpoint sent);
+  The receipt time is when the simulator parses the message: it reads while it waits for its next
+  step, so a message that comes during a step's computation is stamped that much late.
+- telemetry path: the lag that best aligns PX4's ATTITUDE (roll, pitch, their rates) and
+  LOCAL_POSITION_NED (north, east and their velocities) with the plant's ground truth on the wall
+  clock, once at the companion's receipt and once at PX4's own stamp (EKF2's delay and the plant's
+  sensor delay included), and the companion's own step (ATTITUDE received -> setpoint sent);
 - the flight: end, the plant's truth against the reference in PX4's local frame (RMSE by phase),
   the largest tilt, the load average before and after.
 """
