@@ -12,9 +12,10 @@
 # it fly: at PX4's default 110 ms (a real receiver's) EKF2 fuses the simulator's GPS as 100 ms older
 # than it is, its horizontal position runs 20-30 % larger than the truth, and the companion's
 # position loop oscillated at about 0.5 Hz into the tilt failsafe (hover and lemniscate, both
-# presets). The latency itself is small (docs/px4.md): a setpoint reaches the plant 0.2-0.7 ms after
-# it is sent (medians; 95th percentile at most 2.4 ms), PX4's attitude and position are 13-18 ms old
-# at their stamp (10 ms of it the plant's sensor delay) and 17-28 ms old when they arrive.
+# presets). The latency itself is small (docs/px4.md): a setpoint reaches the plant 0.2-0.4 ms after
+# it is sent (medians; 95th percentile at most 2 ms), PX4's attitude is 14-17 ms old at its stamp
+# (10 ms of it the plant's sensor delay) and 16-20 ms old when it arrives (position, less well
+# fitted, about the same).
 connect: udpin:0.0.0.0:14540    # PX4 SITL instance 0's onboard link
 output: motors                  # SET_ACTUATOR_CONTROL_TARGET group 0 through the pass-through mixer
 clock: realtime                 # PX4 v1.13.3 without lockstep: real time
@@ -78,9 +79,9 @@ rates:
   estimator: ekf                # PX4 allocates: per-motor fault estimates are not used here
 motors:
   delay_ms: 0.0                 # measured: the setpoint reaches the plant 2-3 ms after the step's clock
-                                # (the step's solve 1.4-2.2 ms + PX4's receiver, mixer and output 0.2-0.7 ms,
+                                # (the step's solve 1.2-2.2 ms + PX4's receiver, mixer and output 0.2-0.4 ms,
                                 # medians), a quarter of a control step, which the estimate's 10 ms grid
-                                # rounds away. The telemetry's 13-18 ms is the estimator's measurement delay
+                                # rounds away. The telemetry's 14-17 ms is the estimator's measurement delay
                                 # (scenario plant: realistic, one step) and the 30 ms motor lag its
                                 # motor_time_constant_s. 35 ms here (the motor lag as a dead time): 0.246 m
                                 # on the lemniscate against 0.235-0.238 m with 0 (docs/px4.md)
