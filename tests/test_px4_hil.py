@@ -12,10 +12,14 @@ onboard link with ``--output rates``:
 - the companion killed (SIGKILL) in flight: PX4's own offboard-loss failsafe brings the vehicle
   down and disarms it (what it decided is printed from its console).
 
-One PX4 and one simulator for the module (instance 31). Skips when ../shared/px4/v1.15.4 (relative
+One PX4 and one simulator for the module (instance 31, ``PX4_HIL_INSTANCE`` to change it). Skips when ../shared/px4/v1.15.4 (relative
 to the repository root) is not there.
+
+And per-motor setpoints (``--output motors``) on PX4 v1.13.3 built without lockstep, with a six-motor
+pass-through mixer, on ``sim-bridge --px4-sim --px4-realtime`` (tests/harness/px4hil.py; instance 32,
+``PX4_HIL_V113_INSTANCE`` to change it): takeoff, a 12 s lemniscate, landing. Skips when
+../shared/px4/v1.13.3 with bin-nolockstep is not there.
 """
-import csv
 import json
 import os
 import signal
@@ -27,11 +31,12 @@ import numpy as np
 import pytest
 
 from companion.app.logs import PHASE_CODES, read_events, read_log
+from tests.harness.px4hil import Bench, in_local_frame
 from tests.harness.px4sitl import REPO, PX4Sitl, firmware_or_skip
 
 pytestmark = pytest.mark.px4
 
-INSTANCE = 31
+INSTANCE = int(os.environ.get("PX4_HIL_INSTANCE", "31"))
 RMSE_BOUND_M = 0.5
 # the preset's 3 m/s mean wind with turbulence leaves a steady downwind offset (0.5-0.7 m: the NMPC
 # has no integral action, README); the test flies in calm air, PX4_HIL_WIND=preset flies the wind
@@ -39,37 +44,17 @@ WIND = [] if os.environ.get("PX4_HIL_WIND", "calm") == "preset" else ["--wind", 
 FAST_BOOT_S = 30.0  # plant seconds run as fast as PX4 answers: its boot and EKF2's settling
 
 
-def read_truth(path) -> dict[str, np.ndarray]:
-    with open(path) as fh:
-        r = csv.reader(fh)
-        head = next(r)
-        rows = [[float(v) for v in row] for row in r if len(row) == len(head)]
-    a = np.array(rows, float).reshape(-1, len(head))
-    return {k: a[:, i] for i, k in enumerate(head)}
-
-
-class Stack:
-    """sim-bridge --px4-sim and PX4 on top of it, both started here and stopped by pid."""
+class Stack(Bench):
+    """sim-bridge --px4-sim (lockstep, fast boot) and PX4 v1.15.4 on top of it."""
 
     def __init__(self, tmp):
-        self.tmp = tmp
-        self.truth_path = tmp / "truth.csv"
-        self.sim_log = tmp / "px4sim.log"
-        self.sim = None
-        self.px4 = PX4Sitl(INSTANCE, mode="hexa")
+        super().__init__(tmp, PX4Sitl(INSTANCE, mode="hexa"))
 
     def start(self):
         firmware_or_skip()
-        args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--instance", str(INSTANCE), "--plant", os.environ.get("PX4_HIL_PLANT", "realistic"),
-                "--scenario", "px4_hil_lemniscate", *WIND, "--ground-truth", str(self.truth_path), "--fast-boot",
-                str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"]
-        self._sim_fh = open(self.sim_log, "w")
-        self.sim = subprocess.Popen(args, cwd=REPO, stdout=self._sim_fh, stderr=subprocess.STDOUT)
-        t_end = time.monotonic() + 60
-        while b"waiting for PX4" not in self.sim_log.read_bytes():
-            if self.sim.poll() is not None or time.monotonic() > t_end:
-                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{self.sim_log.read_text()}")
-            time.sleep(0.1)
+        self.start_sim(["--instance", str(INSTANCE), "--plant", os.environ.get("PX4_HIL_PLANT", "realistic"),
+                        "--scenario", "px4_hil_lemniscate", *WIND, "--ground-truth", str(self.truth_path),
+                        "--fast-boot", str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"])
         self.px4.start()
         # a real-time companion must meet PX4 at real-time speed: wait out the fast boot
         t_end = time.monotonic() + 120
@@ -84,29 +69,6 @@ class Stack:
                 raise AssertionError(f"the plant did not reach {FAST_BOOT_S} s of boot\n{self.seen()}")
             time.sleep(0.2)
         return self
-
-    def truth(self):
-        return read_truth(self.truth_path)
-
-    def seen(self) -> str:
-        sim = self.sim_log.read_text()[-1500:] if self.sim_log.exists() else ""
-        return f"--- px4sim log (tail)\n{sim}\n--- PX4 console (tail)\n{self.px4.console_tail(30)}"
-
-    def stop(self):
-        import shutil
-
-        for f in (self.px4.tmp / "work" / "log").glob("*/*.ulg"):  # PX4's own flight log, kept as evidence
-            shutil.copy2(f, self.tmp / f.name)
-        self.px4.stop()
-        if self.sim is not None and self.sim.poll() is None:
-            self.sim.send_signal(signal.SIGTERM)
-            try:
-                self.sim.wait(15)
-            except subprocess.TimeoutExpired:
-                self.sim.kill()
-                self.sim.wait(5)
-        if getattr(self, "_sim_fh", None):
-            self._sim_fh.close()
 
 
 @pytest.fixture(scope="module")
@@ -130,26 +92,8 @@ def companion_args(stack, out, *extra):
 
 def truth_on_log(truth, a):
     """The plant's true position at each log row's autopilot time (PX4's clock is the plant's in
-    lockstep), in PX4's local frame: core axes (x north, y west, z up), shifted by the datum of
-    EKF2's local frame, which is where EKF2 stood when it set its origin at boot, not always the
-    ground: in 2 of 8 flights it set it 0.6-0.8 m above (vehicle_local_position.ref_alt 488.59 m
-    with the vehicle at 488.0; EKF2's height ran down at 1.3 m/s for its first second). The datum
-    is the mean of (PX4's estimate - truth) on the ground before takeoff; EKF2's error relative to
-    it stays within a few centimetres in flight. Returns (position, datum offset)."""
-    t_ms = truth["time_usec"] / 1000.0
-    tn = np.interp(a["t_boot_ms"], t_ms, truth["pN"])
-    te = np.interp(a["t_boot_ms"], t_ms, truth["pE"])
-    td = np.interp(a["t_boot_ms"], t_ms, truth["pD"])
-    xyz = np.column_stack([tn, -te, -td])
-    meas = np.column_stack([a["y_x"], a["y_y"], a["y_z"]])
-    up = np.nonzero(td < -0.02)[0]
-    before = np.arange(len(td)) < (up[0] if len(up) else len(td))
-    ground = before & np.all(np.isfinite(meas), axis=1)
-    # a few rows are enough (EKF2's error on the ground is a few centimetres); under load the
-    # companion logged as few as 3 with a position between arming and the liftoff
-    assert ground.sum() >= 2, f"only {ground.sum()} rows with PX4's position before takeoff: no datum"
-    datum = np.mean((meas - xyz)[ground], axis=0)
-    return xyz + datum, datum
+    lockstep), in PX4's local frame (tests/harness/px4hil.in_local_frame). Returns (position, datum offset)."""
+    return in_local_frame(truth, truth["time_usec"] / 1000.0, a["t_boot_ms"], a)
 
 
 def test_companion_flies_px4_on_our_plant_through_a_motor_loss(stack, tmp_path):
@@ -269,77 +213,80 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Per-motor setpoints on the real firmware: PX4 v1.13.3 built without lockstep honours
 # SET_ACTUATOR_CONTROL_TARGET in OFFBOARD, into its mixer's group-0 inputs; a six-motor
-# pass-through mixer (docs/px4.md) makes those inputs the motors. sim-bridge --px4-sim in real time.
+# pass-through mixer (docs/px4.md) makes those inputs the motors. sim-bridge --px4-sim in real time
+# (tests/harness/px4hil.py: the bench, EKF2_GPS_DELAY set to the simulator's GPS delay).
 
-V113_INSTANCE = 32
-PASS6_MIXER = "".join(f"M: 1\nS: 0 {i}  20000  20000 -10000 -10000  10000\n" for i in range(6))  # 0..1 -> -1..1
+V113_INSTANCE = int(os.environ.get("PX4_HIL_V113_INSTANCE", "32"))
+V113_SCENARIO = "px4_hil_motors_lemniscate"  # the lemniscate of px4_hil_lemniscate without its motor loss
+V113_TILT_BOUND_DEG = 30.0
 
 
 @pytest.fixture(scope="module")
 def v113(tmp_path_factory):
-    from tests.harness.px4sitl import PX4_ROOT
+    from tests.harness.px4hil import V113, V113Bench
 
-    fw = PX4_ROOT / "v1.13.3"
-    firmware_or_skip(fw, "bin-nolockstep")
-    tmp = tmp_path_factory.mktemp("v113")
-    s = Stack(tmp)
-    s.px4 = PX4Sitl(V113_INSTANCE, mode="hexa", firmware=fw, bin_dir="bin-nolockstep",
-                    env={"PX4_FLAVOUR": "nolockstep"})
-    args = [sys.executable, "-m", "sim_bridge", "--px4-sim", "--px4-realtime", "--instance", str(V113_INSTANCE),
-            "--plant", "realistic", "--wind", "calm", "--ground-truth", str(s.truth_path), "-v"]
-    try:
-        s._sim_fh = open(s.sim_log, "w")
-        s.sim = subprocess.Popen(args, cwd=REPO, stdout=s._sim_fh, stderr=subprocess.STDOUT)
-        t_end = time.monotonic() + 60
-        while b"waiting for PX4" not in s.sim_log.read_bytes():
-            if s.sim.poll() is not None or time.monotonic() > t_end:
-                raise AssertionError(f"sim-bridge --px4-sim did not start listening:\n{s.sim_log.read_text()}")
-            time.sleep(0.1)
-        s.px4.start()
-        for name, value in (("NAV_RCL_ACT", 0), ("COM_RCL_EXCEPT", 4), ("COM_DISARM_PRFLT", -1)):  # no RC
-            s.px4.set_param(name, value)
-        mix = tmp / "pass6.main.mix"
-        mix.write_text(PASS6_MIXER)
-        s.mixer_answer = s.px4.module("mixer", "load", "/dev/pwm_output0", str(mix))
-    except BaseException:
-        s.stop()
-        raise
-    yield s
-    s.stop()
+    firmware_or_skip(V113, "bin-nolockstep")
+    b = V113Bench(tmp_path_factory.mktemp("v113"), V113_INSTANCE, plant=os.environ.get("PX4_HIL_PLANT", "realistic"),
+                  scenario=V113_SCENARIO)
+    b.start()
+    yield b
+    b.stop()
 
 
-def test_motors_output_drives_each_motor_on_px4_v113(v113, tmp_path):
+def test_motors_output_flies_px4_v113(v113, tmp_path):
+    """Takeoff, settle, a 12 s lemniscate, landing, disarm, all on per-motor setpoints: every motor
+    command the plant got in the first 2.5 s is one of the companion's vectors (the pass-through),
+    the lemniscate's RMSE on the plant's truth within 0.5 m, landed and disarmed. (The 30 % loss on
+    one motor is not flown here: not survived with per-motor setpoints on this plant, docs/px4.md.)"""
+    from tests.harness import px4hil
+
     out = tmp_path / "motors"
-    px4 = v113.px4
-    args = [sys.executable, "-m", "companion", "run", "--config", "configs/companion_px4_hil_v113.yaml",
-            "--scenario", "px4_hil_hover", "--output", "motors", "--connect", px4.connect, "--greet", px4.greet,
-            "--target", f"{px4.sysid}:1", "--out", str(out), "--duration", "6"]
+    load = os.getloadavg()
+    t0 = time.monotonic()
+    args = v113.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
     try:
-        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=240)
+        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
         rc, text = p.returncode, p.stdout + p.stderr
     except subprocess.TimeoutExpired as err:
         rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
+    wall = time.monotonic() - t0
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-    events = [e.get("event") for e in read_events(out)]
-    seen = (f"exit {rc}, end {s.get('end')}, mixer load answered {v113.mixer_answer!r}\nevents {events}\n"
-            f"--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
-    assert "offboard" in events and "takeoff" in events, seen
+    events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
+    seen = (f"exit {rc}, end {s.get('end')}, wall {wall:.0f} s, load {load[0]:.1f}, mixer load answered "
+            f"{v113.mixer_answer!r}, PX4 parameters {v113.params}\n--- events\n" + "\n".join(events[-15:]) +
+            f"\n--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
+    assert (out / "link.tlog").exists() and any(e.startswith("takeoff") for e in events), seen
     tr = v113.truth()
     a = read_log(out)
+    # pass-through: every motor command the plant got in the first 2.5 s after arming (the
+    # companion's takeoff for certain) is one of the companion's vectors, motor by motor
     u = np.column_stack([a[f"u{i}"] for i in range(1, 7)]) / 7.6  # the companion's thrusts as controls
     u = u[np.all(np.isfinite(u), axis=1)]
     c = np.column_stack([tr[f"c{i}"] for i in range(1, 7)])
     t_arm = tr["t_s"][tr["armed"] > 0][0] if (tr["armed"] > 0).any() else np.inf
-    # the first 2.5 s after arming: the companion's takeoff for certain (after its failsafe hands
-    # over, PX4's own controllers' roll/pitch/yaw/thrust go through the same pass-through mixer)
     c = c[(tr["armed"] > 0) & (tr["t_s"] < t_arm + 2.5) & (c.max(axis=1) > 0.05)]
     assert len(c) > 100 and len(u) > 100, seen
-    # pass-through: every motor command the plant got is one of the companion's vectors, motor by motor
     gap = np.array([np.abs(u - ci).max(axis=1).min() for ci in c[:: max(1, len(c) // 400)]])
-    alt = -tr["pD"][tr["armed"] > 0]
-    outcome = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
-               f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; max altitude {alt.max():.2f} m")
-    print(outcome)
-    (tmp_path.parent / "v113_figures.txt").write_text(outcome + "\n")
-    assert np.percentile(gap, 95) < 0.01, f"{outcome}\n{seen}"
-    assert alt.max() > 0.5, f"{outcome}\n{seen}"
+    # the flight on the plant's truth in PX4's local frame (PX4's clock to the plant's through the wall)
+    tl = px4hil.read_tlog(out / "link.tlog", v113.px4.sysid)
+    steps, _ = px4hil.read_timing(v113.timing_path)
+    xyz, datum = px4hil.truth_on_log(tr, steps, tl["att"], a)
+    ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
+    err = np.linalg.norm(xyz - ref, axis=1)
+    mission = (a["phase"] == PHASE_CODES["mission"]) & np.isfinite(err)
+    rmse = float(np.sqrt(np.mean(err[mission] ** 2))) if mission.any() else float("nan")
+    qx, qy = tr["qx"], tr["qy"]
+    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))[tr["armed"] > 0]
+    figures = (f"end {s.get('end')} (exit {rc}); plant command vs nearest companion command, median "
+               f"{np.median(gap):.4f}, 95th percentile {np.percentile(gap, 95):.4f}; lemniscate RMSE on ground "
+               f"truth {rmse:.3f} m ({mission.sum()} rows), on PX4's estimate {s.get('rmse_mission_m')}; max tilt "
+               f"{tilt.max() if tilt.size else float('nan'):.1f} deg; PX4's local-frame datum "
+               f"{np.round(datum, 3).tolist()} m; wall {wall:.0f} s, load {load[0]:.1f}")
+    print(figures)
+    (tmp_path.parent / "v113_figures.txt").write_text(figures + "\n")
+    assert np.percentile(gap, 95) < 0.01, f"{figures}\n{seen}"
+    assert rc == 0 and s.get("end") == "COMPLETED", f"{figures}\n{seen}"
+    assert mission.sum() > 800, f"{figures}\n{seen}"
+    assert tilt.max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
+    assert rmse <= RMSE_BOUND_M, f"{figures}\n{seen}"
+    assert tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{figures}\n{seen}"
