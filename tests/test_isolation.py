@@ -141,6 +141,15 @@ def test_no_pair_for_a_single_rotor_a_weak_one_or_none(vehicle, model, seed):
         assert det is None or det.partner is None, f"a pair named for theta {theta}: {det}"
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_no_pair_for_a_uniform_loss(vehicle, model, seed):
+    """Fig. 3's symmetric fault: every rotor loses the same share, which leaves that share of
+    the commanded torque unexplained; a pair's pattern fits it too, the uniform loss better."""
+    for level in (0.4, 0.5, 0.6):
+        det, _ = _run_pair(vehicle, model, np.full(6, level), seed=seed)
+        assert det is None or det.partner is None, f"a pair named for a uniform loss of {level}: {det}"
+
+
 def test_pairs_are_the_opposite_counter_rotating_rotors(model):
     """Hexa X: 1+2, 3+4, 5+6 (0-based here); a quad X's opposite rotors spin the same way: none."""
     from companion.core.model import Model

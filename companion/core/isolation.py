@@ -204,9 +204,13 @@ class OnsetIsolator:
             return 2.0 * sc * dpp - sc * sc * pp
 
         singles = max(score([i], 1.0) for i in range(self.n))
+        # a uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
+        # torque, which a pair's pattern also fits: the pair must beat it too (measured on the
+        # realistic plant without this: a uniform 0.5 loss named as pair 5+6 stopped, 0.12 s after)
+        uniform = score(list(range(self.n)), 1.0)
         scored = sorted(((score(list(pr), None), pr) for pr in self.pairs), reverse=True)
         best, pr = scored[0]
-        others = max([singles] + [g for g, _ in scored[1:]])
+        others = max([singles, uniform] + [g for g, _ in scored[1:]])
         # the constant torque of the window must be the pair's too: taking the slope out leaves a
         # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
         # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
