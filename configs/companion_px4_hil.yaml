@@ -64,7 +64,9 @@ rates:
                                 # is slower than SIH's (K ~ 10 1/s); lead 6 (SIH's) and 3 flipped the
                                 # vehicle, 10 and 12 flew (rates.delay_ms 80 and 100)
   delay_ms: 80                  # PX4's rate loop + the plant's 30 ms motor lag (120 flew too)
-  estimator: ekf                # PX4 allocates: per-motor fault estimates are not used here
+  estimator: aekf               # PX4 allocates: no per-motor fault estimates (held at 0), but with the scenario's
+                                # rotor-level plant the adaptive law estimates the external force (offset-free):
+                                # in the preset's 3 m/s wind the lemniscate went from 0.62-0.78 m (EKF) to 0.26 m
 deadline:
   margin_ms: 3.0
 report:

@@ -252,3 +252,15 @@ def test_recorder_rows_counters_and_summary(tmp_path):
     assert np.isnan(a["xh_x"][0]) and a["status"][0] == -1 and a["deadline_miss"][0] == 1 and a["fallback"][0] == 1
     assert np.isnan(a["latency_ms"][0]) and a["u6"][0] == 2.5
     assert [e["event"] for e in read_events(tmp_path)] == ["takeoff"]
+
+
+def test_estimator_overrides_hold_the_faults_for_good_with_rates():
+    """On a rotor-level plant the live companion's estimator is offset-free with the faults held
+    for the first second; with --output rates (the autopilot allocates) for good; none on paper."""
+    from companion.app.session import FAULTS_HELD_S, estimator_overrides
+
+    assert estimator_overrides("paper", "motors", 0.01) == {}
+    motors = estimator_overrides("realistic", "motors", 0.01)
+    rates = estimator_overrides("realistic", "rates", 0.01)
+    assert motors["disturbance"]["enabled"] and motors["disturbance"]["fault_warmup_s"] == 1.0
+    assert rates["disturbance"]["enabled"] and rates["disturbance"]["fault_warmup_s"] == FAULTS_HELD_S

@@ -31,15 +31,15 @@ import numpy as np
 import pytest
 
 from companion.app.logs import PHASE_CODES, read_events, read_log
-from tests.harness.px4hil import Bench, in_local_frame
+from tests.harness.px4hil import Bench, gps_delay_ms, in_local_frame
 from tests.harness.px4sitl import REPO, PX4Sitl, firmware_or_skip
 
 pytestmark = pytest.mark.px4
 
 INSTANCE = int(os.environ.get("PX4_HIL_INSTANCE", "31"))
 RMSE_BOUND_M = 0.5
-# the preset's 3 m/s mean wind with turbulence leaves a steady downwind offset (0.5-0.7 m: the NMPC
-# has no integral action, README); the test flies in calm air, PX4_HIL_WIND=preset flies the wind
+# the test flies in calm air; PX4_HIL_WIND=preset flies the preset's 3 m/s mean wind with turbulence
+# (the offset-free estimator takes its force: 0.26 m, README)
 WIND = [] if os.environ.get("PX4_HIL_WIND", "calm") == "preset" else ["--wind", os.environ.get("PX4_HIL_WIND", "calm")]
 FAST_BOOT_S = 30.0  # plant seconds run as fast as PX4 answers: its boot and EKF2's settling
 
@@ -52,10 +52,13 @@ class Stack(Bench):
 
     def start(self):
         firmware_or_skip()
-        self.start_sim(["--instance", str(INSTANCE), "--plant", os.environ.get("PX4_HIL_PLANT", "realistic"),
+        plant = os.environ.get("PX4_HIL_PLANT", "realistic")
+        self.start_sim(["--instance", str(INSTANCE), "--plant", plant,
                         "--scenario", "px4_hil_lemniscate", *WIND, "--ground-truth", str(self.truth_path),
                         "--fast-boot", str(FAST_BOOT_S), "--stats-json", str(self.tmp / "px4sim_stats.json"), "-v"])
         self.px4.start()
+        # the simulator's GPS delay, not a real receiver's 110 ms (tests/harness/px4hil.gps_delay_ms)
+        self.px4.set_param("EKF2_GPS_DELAY", round(gps_delay_ms(plant), 1))
         # a real-time companion must meet PX4 at real-time speed: wait out the fast boot
         t_end = time.monotonic() + 120
         while True:

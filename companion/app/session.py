@@ -70,6 +70,28 @@ MODE_FLAGS = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param 1: P
 LAND_FLAGS = MODE_FLAGS | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+def estimator_overrides(plant: str, output: str, dt: float) -> dict:
+    """The estimator settings for a flight on ``plant`` (the scenario's ``plant.preset``) with
+    ``output``: none on ``paper``; on a rotor-level plant the offset-free estimator
+    (:func:`companion.assemble.offset_free`) with the motor faults held, while only the
+    disturbance adapts, for the first second (the spin-up and lift-off transient is not a motor
+    fault; measured with the realistic demo: without the hold the estimates left [0, 1] within
+    0.1 s of takeoff and the vehicle tipped past 70 deg at 1.2 s; with it 0.380 m) and, with
+    ``--output rates``, for good: the autopilot allocates, so the companion does not know each
+    motor's thrust and the adaptive law estimates the disturbance alone."""
+    if plant == "paper":
+        return {}
+    over = offset_free(plant, dt)
+    warm = max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)
+    if output == "rates":
+        warm = FAULTS_HELD_S
+    over["disturbance"] = {**over["disturbance"], "fault_warmup_s": warm}
+    return over
+
+
+FAULTS_HELD_S = 1e9  # "for good": longer than any flight
+
+
 class Companion:
     """One live flight: ``Companion(cfg, scenario, out_dir).run()`` -> :class:`End`; the summary
     in ``result`` (and ``summary.json``)."""
@@ -91,15 +113,7 @@ class Companion:
         self.ctrl = controller or load("controller", scenario.controller)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
-        over = {}
-        if scenario.plant.preset != "paper":  # a simulated rotor-level plant: the offset-free estimator
-            over = offset_free(scenario.plant.preset, self.model.dt)
-            # The live flight starts on the ground: the spin-up and lift-off transient is not a motor
-            # fault, so the faults are held for the first second (only the disturbance adapts).
-            # Measured with the realistic demo: without the hold the estimates left [0, 1] within
-            # 0.1 s of takeoff and the vehicle tipped past 70 deg at 1.2 s; with it 0.380 m.
-            over["disturbance"] = {**over["disturbance"],
-                                   "fault_warmup_s": max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)}
+        over = estimator_overrides(scenario.plant.preset, cfg.output, self.model.dt)
         self.est_cfg = load("estimator", kind=self.est_kind, **over)
         est = make_estimator(self.model, self.est_cfg)
         self.t = -math.inf  # flight time [s] (autopilot clock since the takeoff started)

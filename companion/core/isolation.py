@@ -164,8 +164,8 @@ class OnsetIsolator:
         is whatever the controller and the excitation command from step to step. The test is on
         that time course: each hypothesis's integrated rates and ``d``, each with a constant rate
         and a constant acceleration taken out (the model error and turbulence of a vehicle that is
-        not its own model), in rate-noise units; a hypothesis's score is the residual sum of
-        squares it takes out of ``d``.
+        not its own model) and a uniform loss of every rotor taken out (below), in rate-noise
+        units; a hypothesis's score is the residual sum of squares it takes out of ``d``.
 
         - A pair is scored at a full loss (scale 1): a stopped pair loses exactly its thrust, and a
           pattern of the right course but the wrong size is not a stopped pair.
@@ -187,30 +187,45 @@ class OnsetIsolator:
             return X - Q @ (Q.T @ X)
 
         w = 1.0 / self._sigma
-        dp = perp(d) * w
         h = 1.0 - theta0
 
         def mean_torque(cols) -> np.ndarray:  # the constant part of what the stopped rotors leave
             return -np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T
 
-        def score(cols, most: float | None) -> float:
+        def pattern(cols) -> np.ndarray:  # the rates a full loss of ``cols`` leaves, in noise units
             tau = -(U[:, cols] * h[cols]) @ self.G[:, cols].T  # W x 2: the torque the stopped rotors leave
-            P = perp(np.vstack([np.zeros(2), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])) * w
-            pp = float(np.sum(P * P))
+            return perp(np.vstack([np.zeros(2), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])) * w
+
+        # A uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
+        # torque, the sum of the three pairs' patterns, which each pair's pattern fits in part:
+        # measured on the realistic plant, a uniform 0.5 loss was named as pair 5+6 stopped 0.12 s
+        # after (and with a uniform hypothesis merely scored beside the pairs, still 0.23 s after in
+        # 1-2 trials of 5). So the uniform loss, at whatever level, is taken out of the data and of
+        # every hypothesis like the constant and the slope: what a pair is scored on is what no
+        # uniform loss explains (for a stopped pair, two thirds of its pattern; for a uniform loss,
+        # nothing but noise).
+        Pu = pattern(list(range(self.n))).ravel()
+        nu = float(Pu @ Pu)
+
+        def clean(X) -> np.ndarray:
+            x = X.ravel()
+            return x - Pu * (float(Pu @ x) / nu) if nu > 1e-12 else x
+
+        dp = clean(perp(d) * w)
+
+        def score(cols, most: float | None) -> float:
+            P = clean(pattern(cols))
+            pp = float(P @ P)
             if pp <= 1e-12:
                 return 0.0
-            dpp = float(np.sum(dp * P))
+            dpp = float(dp @ P)
             sc = 1.0 if most is None else float(np.clip(dpp / pp, 0.0, most))
             return 2.0 * sc * dpp - sc * sc * pp
 
         singles = max(score([i], 1.0) for i in range(self.n))
-        # a uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
-        # torque, which a pair's pattern also fits: the pair must beat it too (measured on the
-        # realistic plant without this: a uniform 0.5 loss named as pair 5+6 stopped, 0.12 s after)
-        uniform = score(list(range(self.n)), 1.0)
         scored = sorted(((score(list(pr), None), pr) for pr in self.pairs), reverse=True)
         best, pr = scored[0]
-        others = max([singles, uniform] + [g for g, _ in scored[1:]])
+        others = max([singles] + [g for g, _ in scored[1:]])
         # the constant torque of the window must be the pair's too: taking the slope out leaves a
         # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
         # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
@@ -218,7 +233,7 @@ class OnsetIsolator:
         # and most of what the window leaves unexplained: on a manoeuvre the model error leaves a
         # coloured residual (several times the noise) that a pair's pattern fits by chance a
         # little (measured: a healthy realistic lemniscate, pair 5+6 named with 30-38 % of it)
-        total = float(np.sum(dp * dp))
+        total = float(dp @ dp)
         if not (best >= c.pair_chi2 and best >= c.pair_min_fraction * total and best > others
                 and steady < c.stopped_threshold_nm):
             self._pair_run, self._pair_count = None, 0
