@@ -18,11 +18,12 @@ demo: $(STAMP)
 	$(BIN)/companion demo --out out/demo
 
 # The suite mostly waits (simulators, PX4 boots, real-time flights): the tests that can share the
-# machine run on two workers, a module per worker (module fixtures start one simulator or PX4
-# each); then the real firmware and the timing-sensitive flights, alone, one at a time.
+# machine run on three workers, a module per worker (module fixtures start one simulator or PX4
+# each; measured on this 2-core machine, otherwise idle: 4.4 min, load 1.7, against 5.9 min on
+# two); then the real firmware and the timing-sensitive flights, alone, one at a time (4.4 min).
 test: $(STAMP)
 	@status=0; \
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m 'not px4 and not serial' || status=$$?; \
+	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m 'not px4 and not serial' || status=$$?; \
 	$(BIN)/python -m pytest -q -m 'px4 or serial' || status=$$?; \
 	exit $$status
 
