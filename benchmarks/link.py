@@ -16,11 +16,18 @@ physics runs at 100 Hz on the wall clock whatever the link does, as a real vehic
 or late setpoints are held by the autopilot and lost or late telemetry is predicted by the
 estimator: what the RMSE should measure.
 
-RMSE: the companion's ``summary.json: rmse_mission_m`` -- the simulator's LOCAL_POSITION_NED
-samples that arrived, against the reference, over the mission phase (paper eq. 14). (The
-simulator's ground-truth CSV is written too, for the mode sequence and the landing; its time is
-the plant's scenario time, not the autopilot boot time the companion logs, so it is not used for
-the RMSE.)
+RMSE, two of them per flight:
+- ``rmse_true_m``, the figure the ratios are of: the plant's true position (the simulator's
+  ground-truth CSV) against the reference, over the mission phase, each of the companion's log
+  rows matched to the plant at its autopilot time. In real time the simulator's plant and boot
+  clocks step together from its start, so plant time = ``time_boot_ms`` / 1000; in lockstep the
+  plant steps from the companion's first setpoint (``companion.demo.truth_metrics``). This scores
+  what the vehicle did, not the position samples that happened to get through.
+- ``rmse_mission_m``, the companion's own figure: the LOCAL_POSITION_NED samples that arrived
+  against the reference (paper eq. 14).
+
+``--motors-delay-ms`` sets the companion's ``motors.delay_ms`` (the NMPC plans from the state
+predicted to when the motors take the setpoint): the link's one-way delay on the setpoint path.
 """
 from __future__ import annotations
 
@@ -50,7 +57,8 @@ LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)
 
 def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0.0, scenario: str = "app_lemniscate",
                  duration_s: float | None = None, clock: str = "realtime", seed: int = 1, outage=None,
-                 out_dir=None, extra=(), timeout_s: float = 180.0, land_wait_s: float = 0.0) -> dict:
+                 out_dir=None, extra=(), timeout_s: float = 180.0, land_wait_s: float = 0.0,
+                 motors_delay_ms: float = 0.0) -> dict:
     """One flight through the proxy. ``outage`` = (start after takeoff [s], length [s]) in both
     directions. ``land_wait_s``: after the companion exits, watch the ground truth this long for
     the simulator's own landing (AUTO.LAND, on the ground, disarmed)."""
@@ -71,6 +79,8 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
                                start_new_session=True)
         args = [sys.executable, "-m", "companion", "run", "--connect", f"udpin:127.0.0.1:{p_comp}",
                 "--scenario", scenario, "--clock", clock, "--out", str(out / "companion"), *extra]
+        if motors_delay_ms:
+            args += ["--config", str(_config_with(out, {"motors": {"delay_ms": motors_delay_ms}}))]
         if duration_s is not None:
             args += ["--duration", f"{duration_s:g}"]
         comp = subprocess.Popen(args, cwd=REPO, env=env, stdout=open(out / "companion.stdout", "w"),
@@ -106,7 +116,36 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
                 "events": [e.get("event") for e in read_events(out / "companion")]})
     res["sim_modes"] = _modes(gt)
     res["sim_landed_disarmed"] = _landed(gt)
+    res["rmse_true_m"] = _rmse_true(out / "companion", gt, clock, s)
     return res
+
+
+def _config_with(out: Path, update: dict) -> Path:
+    """The shipped companion settings with ``update`` on top, written for this flight."""
+    import yaml
+
+    from companion.base.config import read_yaml, resolve
+
+    base = read_yaml(resolve("companion.yaml"))
+    for k, v in update.items():
+        base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
+    path = out / "companion.yaml"
+    path.write_text(yaml.safe_dump(base))
+    return path
+
+
+def _rmse_true(comp_dir: Path, gt: Path, clock: str, summary: dict) -> float | None:
+    """The plant's true position against the reference over the mission (module docstring)."""
+    from companion.app.logs import read_log
+    from companion.demo import _read_gt, truth_metrics
+
+    try:
+        log = read_log(comp_dir / "signals.csv")
+        t0 = 0.0 if clock == "realtime" else float(summary["first_setpoint_boot_ms"])
+        n = sum(1 for k in log if k.startswith("theta_hat"))
+        return float(truth_metrics(log, _read_gt(gt), t0, n)["rmse_true_m"])
+    except (OSError, KeyError, ValueError, TypeError, IndexError):
+        return None
 
 
 def _modes(gt) -> list[str]:
@@ -144,6 +183,7 @@ def main(argv=None) -> int:
     p.add_argument("--loss", type=float, nargs="+", default=list(LOSSES), help="loss rates (both directions)")
     p.add_argument("--jitter-ms", type=float, default=20.0)
     p.add_argument("--delay-ms", type=float, default=0.0)
+    p.add_argument("--motors-delay-ms", type=float, default=0.0, help="the companion's motors.delay_ms on the impaired points")
     p.add_argument("--scenario", default="app_lemniscate")
     p.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--repeats", type=int, default=1)
@@ -157,20 +197,30 @@ def main(argv=None) -> int:
     seen = {}
     for loss, jit in plan:
         k = seen[(loss, jit)] = seen.get((loss, jit), -1) + 1
-        r = fly_impaired(loss, jit, a.delay_ms if jit else 0.0, a.scenario, clock=a.clock, seed=1 + k)
-        print(f"[link] loss {loss:.0%} jitter {jit:g} ms: {r['end']} rmse {r['rmse_mission_m']:.3f} m "
-              f"stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
-        rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "seed", "end", "rmse_mission_m", "ticks",
+        impaired = bool(loss or jit)
+        r = fly_impaired(loss, jit, a.delay_ms if impaired else 0.0, a.scenario, clock=a.clock, seed=1 + k,
+                         motors_delay_ms=a.motors_delay_ms if impaired else 0.0)
+        print(f"[link] loss {loss:.0%} jitter {jit:g} ms: {r['end']} rmse true {r['rmse_true_m']} m, "
+              f"received {r['rmse_mission_m']} m, stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
+        r["motors_delay_ms"] = a.motors_delay_ms if impaired else 0.0
+        rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "motors_delay_ms", "seed", "end",
+                                          "rmse_true_m", "rmse_mission_m", "ticks",
                                           "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows",
                                           "estimate_age_ms", "fusion_lag_ms", "late_rows")})
-    clean = [r["rmse_mission_m"] for r in rows if r["loss"] == 0 and r["jitter_ms"] == 0
-             and r["rmse_mission_m"] is not None]
-    base = float(np.mean(clean)) if clean else math.nan
+    def clean_mean(key):
+        v = [r[key] for r in rows if r["loss"] == 0 and r["jitter_ms"] == 0 and r[key] is not None]
+        return float(np.mean(v)) if v else math.nan
+
+    base, base_rx = clean_mean("rmse_true_m"), clean_mean("rmse_mission_m")
     for r in rows:
-        r["ratio_to_clean"] = round(r["rmse_mission_m"] / base, 2) if base and r["rmse_mission_m"] else None
+        r["ratio_to_clean"] = round(r["rmse_true_m"] / base, 2) if base and r["rmse_true_m"] else None
+        r["ratio_to_clean_received"] = round(r["rmse_mission_m"] / base_rx, 2) if base_rx and r["rmse_mission_m"] else None
     res = {"scenario": a.scenario, "clock": a.clock, "jitter_ms": a.jitter_ms, "delay_ms": a.delay_ms,
-           "rmse_source": "companion summary.json rmse_mission_m (measured position vs reference, mission phase)",
-           "clean_rmse_m": base, "points": rows, "wall_s": round(time.monotonic() - t0, 1)}
+           "motors_delay_ms": a.motors_delay_ms,
+           "rmse_source": "rmse_true_m: the plant's ground truth vs the reference over the mission (ratio_to_clean); "
+                          "rmse_mission_m: the received position samples (ratio_to_clean_received)",
+           "clean_rmse_true_m": base, "clean_rmse_received_m": base_rx, "points": rows,
+           "wall_s": round(time.monotonic() - t0, 1)}
     print(json.dumps(res, indent=2, default=str))
     return 0 if all(r["end"] == "COMPLETED" for r in rows if r["loss"] <= 0.1) else 1
     # (the clean point -- no loss, no jitter -- is flown first: the reference of ratio_to_clean)
