@@ -141,6 +141,10 @@ def _rmse_true(comp_dir: Path, gt: Path, clock: str, summary: dict) -> float | N
 
     try:
         log = read_log(comp_dir / "signals.csv")
+        from companion.app.logs import PHASE_CODES
+
+        if not np.any(log["phase"] == PHASE_CODES["mission"]):
+            return None  # no mission flown (a failsafe before it): nothing to score
         t0 = 0.0 if clock == "realtime" else float(summary["first_setpoint_boot_ms"])
         n = sum(1 for k in log if k.startswith("theta_hat"))
         return float(truth_metrics(log, _read_gt(gt), t0, n)["rmse_true_m"])

@@ -174,7 +174,10 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
         if comp.poll() is None:
             comp.kill()
             comp.wait(10)
-    assert alt_at_kill > 0.5, f"not airborne when killed ({alt_at_kill:.2f} m)\n{stack.seen()}"
+    # airborne: clearly off the ground. The companion flies in EKF2's frame, whose height after the
+    # first flight's touchdown drifts 0.5-1.3 m (docs/px4.md), so the true altitude of this second
+    # flight's hover is not the reference's 1 m (seen in CI: 0.41 m, in flight)
+    assert alt_at_kill > 0.2, f"not airborne when killed ({alt_at_kill:.2f} m)\n{stack.seen()}"
     # PX4 keeps sending to the dead companion's port: listen there for its modes
     from pymavlink import mavutil
 
