@@ -136,13 +136,11 @@ def _config_with(out: Path, update: dict) -> Path:
 
 def _rmse_true(comp_dir: Path, gt: Path, clock: str, summary: dict) -> float | None:
     """The plant's true position against the reference over the mission (module docstring)."""
-    from companion.app.logs import read_log
+    from companion.app.logs import PHASE_CODES, read_log
     from companion.demo import _read_gt, truth_metrics
 
     try:
         log = read_log(comp_dir / "signals.csv")
-        from companion.app.logs import PHASE_CODES
-
         if not np.any(log["phase"] == PHASE_CODES["mission"]):
             return None  # no mission flown (a failsafe before it): nothing to score
         t0 = 0.0 if clock == "realtime" else float(summary["first_setpoint_boot_ms"])

@@ -68,6 +68,7 @@ LOCKSTEP_WAIT_S = 0.02
 SEV = mavlink
 MODE_FLAGS = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param 1: PX4 reads param 2, 3
 LAND_FLAGS = MODE_FLAGS | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+FAULTS_HELD_S = 1e9  # motor faults held "for good" (--output rates): longer than any flight
 
 
 def estimator_overrides(plant: str, output: str, dt: float) -> dict:
@@ -82,14 +83,9 @@ def estimator_overrides(plant: str, output: str, dt: float) -> dict:
     if plant == "paper":
         return {}
     over = offset_free(plant, dt)
-    warm = max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)
-    if output == "rates":
-        warm = FAULTS_HELD_S
+    warm = FAULTS_HELD_S if output == "rates" else max(over["disturbance"].get("fault_warmup_s", 0.0), 1.0)
     over["disturbance"] = {**over["disturbance"], "fault_warmup_s": warm}
     return over
-
-
-FAULTS_HELD_S = 1e9  # "for good": longer than any flight
 
 
 class Companion:

@@ -192,9 +192,11 @@ class OnsetIsolator:
         def mean_torque(cols) -> np.ndarray:  # the constant part of what the stopped rotors leave
             return -np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T
 
-        def pattern(cols) -> np.ndarray:  # the rates a full loss of ``cols`` leaves, in noise units
-            tau = -(U[:, cols] * h[cols]) @ self.G[:, cols].T  # W x 2: the torque the stopped rotors leave
-            return perp(np.vstack([np.zeros(2), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])) * w
+        # the rates a full loss of each rotor leaves, in noise units (W x 2, flattened); a loss of
+        # several rotors leaves the sum of theirs (the model is linear in the lost thrusts)
+        tau = -(U * h)[:, :, None] * self.G.T[None, :, :]  # W x n x 2: the torque each stopped rotor leaves
+        rates = np.concatenate([np.zeros((1, self.n, 2)), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])
+        P1 = np.stack([(perp(rates[:, i]) * w).ravel() for i in range(self.n)])
 
         # A uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
         # torque, the sum of the three pairs' patterns, which each pair's pattern fits in part:
@@ -204,17 +206,16 @@ class OnsetIsolator:
         # every hypothesis like the constant and the slope: what a pair is scored on is what no
         # uniform loss explains (for a stopped pair, two thirds of its pattern; for a uniform loss,
         # nothing but noise).
-        Pu = pattern(list(range(self.n))).ravel()
+        Pu = P1.sum(axis=0)
         nu = float(Pu @ Pu)
 
-        def clean(X) -> np.ndarray:
-            x = X.ravel()
-            return x - Pu * (float(Pu @ x) / nu) if nu > 1e-12 else x
+        def clean(x) -> np.ndarray:
+            return x - np.outer(x @ Pu, Pu).reshape(x.shape) / nu if nu > 1e-12 else x
 
-        dp = clean(perp(d) * w)
+        dp = clean((perp(d) * w).ravel())
+        P1 = clean(P1)
 
-        def score(cols, most: float | None) -> float:
-            P = clean(pattern(cols))
+        def score(P, most: float | None) -> float:
             pp = float(P @ P)
             if pp <= 1e-12:
                 return 0.0
@@ -222,8 +223,8 @@ class OnsetIsolator:
             sc = 1.0 if most is None else float(np.clip(dpp / pp, 0.0, most))
             return 2.0 * sc * dpp - sc * sc * pp
 
-        singles = max(score([i], 1.0) for i in range(self.n))
-        scored = sorted(((score(list(pr), None), pr) for pr in self.pairs), reverse=True)
+        singles = max(score(P1[i], 1.0) for i in range(self.n))
+        scored = sorted(((score(P1[i] + P1[j], None), (i, j)) for i, j in self.pairs), reverse=True)
         best, pr = scored[0]
         others = max([singles] + [g for g, _ in scored[1:]])
         # the constant torque of the window must be the pair's too: taking the slope out leaves a
@@ -249,5 +250,6 @@ class OnsetIsolator:
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=1.0, torque_nm=(float(rho[0]), float(rho[1])),
                          misfit=float(max(0.0, 1.0 - best / max(total, 1e-12))), partner=j)
+
 
 __all__ = ["OnsetIsolator", "Isolation"]
