@@ -193,6 +193,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if not 1 <= a.repeats <= 10 or len(a.loss) > 20:
         p.error("--repeats in 1..10, at most 20 loss rates")
+    if not 0.0 <= a.motors_delay_ms <= 200.0:
+        p.error(f"--motors-delay-ms {a.motors_delay_ms:g}: expected 0..200 ms (the companion's motors.delay_ms)")
     rows = []
     t0 = time.monotonic()
     plan = [(0.0, 0.0)] * a.repeats + [(loss, a.jitter_ms) for loss in a.loss for _ in range(a.repeats)]
