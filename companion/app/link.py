@@ -7,7 +7,8 @@ Layers, each replaceable (the fuzzer, the impairment proxy and signing wrap them
   connection string (``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, ``/dev/tty...,BAUD``); any
   object with those methods can be passed to :class:`Link` instead (an impairment layer, a pty);
 - the :class:`Link` owns a :class:`pymavlink.dialects.v20.common.MAVLink` (``link.mav``; MAVLink 2
-  signing is ``link.mav.setup_signing(...)``), parses what the transport delivers, writes every
+  signing is ``link.mav.setup_signing(...)``), parses what the transport delivers (the telemetry
+  of a step through :class:`companion.base.mavparse.FrameParser`, the rest by pymavlink), writes every
   packet both ways to a ``.tlog``, and hands each message to the handlers registered for its type
   as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal;
 - a :class:`companion.base.security.LinkPolicy` (``policy=``) signs the link and filters senders.
@@ -34,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.base.px4 import decode_custom_mode
 from companion.base.security import is_signature_rejection
 from companion.base.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
+from companion.base.mavparse import FrameParser
 
 log = logging.getLogger(__name__)
 
@@ -297,6 +299,9 @@ class Link:
         self.transport = transport if transport is not None else open_transport(url, greet)
         self.mav = mavlink.MAVLink(WriteSink(self), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        # the telemetry a step reads decoded without pymavlink's per-byte layers; the rest (and any
+        # frame that fails a check) by pymavlink itself: the same messages either way
+        self.parser = FrameParser(self.mav)
         self.tlog = Tlog(tlog_path) if tlog_path else None
         self.handlers: dict[str, list[Callable]] = defaultdict(list)
         self.any_handlers: list[Callable] = []
@@ -403,7 +408,7 @@ class Link:
         """Parse bytes and dispatch the messages; bad input is counted, never raised."""
         self.counters["rx_bytes"] += len(data)
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = self.parser.parse(data)
         except Exception as err:  # pymavlink raises assorted errors on hostile input
             self.counters["bad_frames"] += 1
             log.debug("parser error: %s", err)
