@@ -8,7 +8,7 @@ Layers, each replaceable (the fuzzer, the impairment proxy and signing wrap them
   object with those methods can be passed to :class:`Link` instead (an impairment layer, a pty);
 - the :class:`Link` owns a :class:`pymavlink.dialects.v20.common.MAVLink` (``link.mav``; MAVLink 2
   signing is ``link.mav.setup_signing(...)``), parses what the transport delivers (the telemetry
-  of a step through :class:`companion.base.mavparse.FrameParser`, the rest by pymavlink), writes every
+  of a step through :class:`companion.base.mavwire.FrameParser`, the rest by pymavlink), writes every
   packet both ways to a ``.tlog``, and hands each message to the handlers registered for its type
   as a typed object (:data:`TYPED`). A handler that raises is logged and counted, never fatal;
 - a :class:`companion.base.security.LinkPolicy` (``policy=``) signs the link and filters senders.
@@ -35,7 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.base.px4 import decode_custom_mode
 from companion.base.security import is_signature_rejection
 from companion.base.mavio import LinkError, Tlog, WriteSink  # noqa: F401 (re-exported)
-from companion.base.mavparse import FrameParser
+from companion.base.mavwire import FrameParser
 
 log = logging.getLogger(__name__)
 
@@ -362,6 +362,21 @@ class Link:
 
     def send(self, msg) -> None:
         self.mav.send(msg)
+
+    def send_fields(self, enc, *fields) -> bool:
+        """Send the frame ``enc`` (a :class:`companion.base.mavwire.FrameEncoder`) makes of
+        ``fields``, as :meth:`send` would send that message (the sequence number and counters as
+        pymavlink keeps them); False, and nothing sent, where only pymavlink can (a signing link,
+        a send callback)."""
+        mav = self.mav
+        buf = None if mav.send_callback is not None else enc.pack(mav, *fields)
+        if buf is None:
+            return False
+        self._write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        return True
 
     # -- input
     def fileno(self):

@@ -14,6 +14,8 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from companion.base.mavwire import FrameEncoder
+
 from companion.core.frames import euler_to_body_rates
 from companion.app.settings import ThrustCurve
 from companion.core.model import PHI, PHID, PSID, THETA, THETAD
@@ -37,9 +39,35 @@ def thrust_to_control(f_n, curve: ThrustCurve) -> np.ndarray:
     return np.clip(c, 0.0, 1.0)
 
 
+def thrust_to_control_list(f_n, curve: ThrustCurve) -> list[float]:
+    """:func:`thrust_to_control` of a few thrusts as a list, in plain floats: the same operations
+    in the same order, so the same numbers (a test compares them), without numpy's per-call cost
+    (on six motors most of the encoding's time was numpy dispatch)."""
+    lo, hi, k = curve.min_n, curve.max_n, curve.k
+    span = hi - lo
+    quad = k >= 1e-9
+    a, b, d = -(1.0 - k), (1.0 - k) ** 2, 2.0 * k
+    k4 = 4.0 * k
+    out = []
+    for f in (f_n.tolist() if isinstance(f_n, np.ndarray) else [float(v) for v in f_n]):
+        if f != f:
+            f = lo
+        elif f == math.inf:
+            f = hi
+        elif f == -math.inf:
+            f = lo
+        r = min(max((f - lo) / span, 0.0), 1.0)
+        c = (a + math.sqrt(b + k4 * r)) / d if quad else r
+        out.append(min(max(c, 0.0), 1.0))
+    return out
+
+
 def control_to_thrust(c, curve: ThrustCurve) -> np.ndarray:
     c = np.clip(np.asarray(c, float), 0.0, 1.0)
     return curve.min_n + (curve.max_n - curve.min_n) * ((1.0 - curve.k) * c + curve.k * c * c)
+
+
+_ACTUATOR_TARGET = FrameEncoder("SET_ACTUATOR_CONTROL_TARGET")  # wire order: time_usec, controls[8], group, ids
 
 
 class MotorOutput:
@@ -49,13 +77,13 @@ class MotorOutput:
         self.link, self.target, self.curve, self.n = link, target, curve, n_motors
 
     def controls(self, u) -> list[float]:
-        c = thrust_to_control(u, self.curve)
-        out = [float(v) for v in c[: self.n]] + [0.0] * (8 - min(self.n, 8))
-        return out
+        c = thrust_to_control_list(u, self.curve)
+        return c[: self.n] + [0.0] * (8 - min(self.n, 8))
 
     def send(self, u, predicted=None, x_now=None) -> list[float]:
         c = self.controls(u)
-        self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
+        if not self.link.send_fields(_ACTUATOR_TARGET, 0, *c, 0, self.target[0], self.target[1]):
+            self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
         return c
 
     def idle(self, control: float = 0.0) -> None:
@@ -106,4 +134,4 @@ def make_output(kind: str, link, target, curve: ThrustCurve, n_motors: int):
     return {"motors": MotorOutput, "rates": RatesOutput}[kind](link, target, curve, n_motors)
 
 
-__all__ = ["thrust_to_control", "control_to_thrust", "MotorOutput", "RatesOutput", "make_output"]
+__all__ = ["thrust_to_control", "thrust_to_control_list", "control_to_thrust", "MotorOutput", "RatesOutput", "make_output"]

@@ -1,4 +1,4 @@
-"""companion.base.mavparse: the fast parser gives what pymavlink's own parser gives, message for
+"""companion.base.mavwire: the fast parser gives what pymavlink's own parser gives, message for
 message and counter for counter, on clean, corrupted, split, signed and hostile byte streams."""
 import os
 import random
@@ -7,7 +7,7 @@ import struct
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.base.mavparse import FAST_TYPES, FrameParser, crc16_mcrf4xx
+from companion.base.mavwire import FAST_TYPES, FrameParser, crc16_mcrf4xx
 from companion.base.security import setup_signing
 from sim_bridge.fuzz import FuzzGenerator
 
@@ -201,3 +201,32 @@ def test_types_with_arrays_or_text_refused_by_name():
         FrameParser(_rx()[0], ("STATUSTEXT",))
     with pytest.raises(ValueError, match="NOT_A_MESSAGE"):
         FrameParser(_rx()[0], ("ATTITUDE", "NOT_A_MESSAGE"))
+
+
+def test_encoder_frames_are_pymavlinks_bytes():
+    """SET_ACTUATOR_CONTROL_TARGET from FrameEncoder: the bytes pymavlink packs, through every
+    sequence number, with zero tails (MAVLink 2 drops trailing zeros) and odd values."""
+    from companion.base.mavwire import FrameEncoder
+
+    enc = FrameEncoder("SET_ACTUATOR_CONTROL_TARGET")
+    rng = random.Random(12)
+    a, b = mavlink.MAVLink(None, 3, 191), mavlink.MAVLink(None, 3, 191)
+    specials = [0.0, -0.0, 1.0, float("nan"), float("inf"), 1e-45, 3.4e38]
+    for i in range(600):
+        n = rng.randrange(9)
+        c = [rng.choice(specials) if rng.random() < 0.2 else rng.random() for _ in range(n)] + [0.0] * (8 - n)
+        tgt = (rng.randrange(256), rng.randrange(256)) if i % 3 else (0, 0)
+        want = a.set_actuator_control_target_encode(0, 0, tgt[0], tgt[1], c).pack(a)
+        got = enc.pack(b, 0, *c, 0, tgt[0], tgt[1])
+        assert got == want, f"controls {c} target {tgt}: {got.hex()} != {want.hex()}"
+        a.seq = b.seq = (a.seq + 1) % 256
+        (m,) = FrameParser(_rx()[0], ("ATTITUDE",)).parse(got)  # and pymavlink reads it back
+        assert m.get_type() == "SET_ACTUATOR_CONTROL_TARGET"
+
+
+def test_encoder_leaves_a_signing_link_to_pymavlink():
+    from companion.base.mavwire import FrameEncoder
+
+    assert FrameEncoder("SET_ACTUATOR_CONTROL_TARGET").pack(_tx(signed=True), 0, *[0.5] * 8, 0, 1, 1) is None
+    with pytest.raises(ValueError, match="NOPE"):
+        FrameEncoder("NOPE")

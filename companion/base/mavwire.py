@@ -1,4 +1,4 @@
-"""A fast path through MAVLink parsing for the few messages a control step reads.
+"""A fast path through MAVLink for the few messages a control step reads and writes.
 
 pymavlink's pure-Python parser goes through several layers per frame (``parse_char``, the
 framing, ``decode``, a checksum object, copies of the buffer); on a board a telemetry datagram
@@ -20,6 +20,11 @@ frame after the magic byte, then the message type's CRC_EXTRA. A payload shorter
 a longer one cut, as pymavlink does. On a signed link a signed frame's signature is checked by
 the link's own ``check_signature`` (the one :func:`companion.base.security.setup_signing`
 installs) and an unsigned one is left to pymavlink's unsigned-message callback.
+
+:class:`FrameEncoder` writes the setpoint a step sends the same way: the frame pymavlink's
+``msg.pack(mav)`` makes, byte for byte (MAVLink 2, trailing zeros of the payload dropped, the
+link's sequence number and ids), without making a message object; a signing link is left to
+pymavlink (``pack`` returns None).
 """
 from __future__ import annotations
 
@@ -59,6 +64,29 @@ class _Spec:
         self.cls, self.msgid = cls, cls.id
         self.unpack, self.size, self.crc_extra = cls.unpacker.unpack, cls.unpacker.size, cls.crc_extra
         self.order = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+
+
+class FrameEncoder:
+    """Frames of one message type (``name``, without arrays of text) as pymavlink packs them."""
+
+    def __init__(self, name: str):
+        cls = {c.msgname: c for c in mavlink.mavlink_map.values()}.get(name)
+        if cls is None:
+            raise ValueError(f"unknown MAVLink message type {name!r} for the frame encoder")
+        self.msgid, self._pack = cls.id, cls.unpacker.pack
+        self._id = bytes((cls.id & 0xFF, (cls.id >> 8) & 0xFF, cls.id >> 16))
+        self._extra = bytes((cls.crc_extra,)).translate(_REV8)
+
+    def pack(self, mav, *fields) -> bytes | None:
+        """The frame of ``fields`` (in the wire order of the type's ``unpacker``) for the link
+        ``mav`` (its ``seq``, ``srcSystem``, ``srcComponent``), or None when ``mav`` signs."""
+        if mav.signing.sign_outgoing:
+            return None
+        payload = self._pack(*fields)
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 drops trailing zeros, keeps one byte
+        head = bytes((len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent)) + self._id + body
+        crc = _rev16(binascii.crc_hqx(self._extra, binascii.crc_hqx(head.translate(_REV8), 0xFFFF)))
+        return b"\xfd" + head + crc.to_bytes(2, "little")
 
 
 class FrameParser:
@@ -208,4 +236,4 @@ class FrameParser:
         return m
 
 
-__all__ = ["FrameParser", "FAST_TYPES", "crc16_mcrf4xx"]
+__all__ = ["FrameParser", "FrameEncoder", "FAST_TYPES", "crc16_mcrf4xx"]
