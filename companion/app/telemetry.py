@@ -17,6 +17,7 @@ as PX4's timesync does with round trips.
 """
 from __future__ import annotations
 
+import heapq
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -112,6 +113,33 @@ class AutopilotState:
     def mode(self) -> str:
         hb = self.heartbeat
         return "?" if hb is None else mode_name(hb.main_mode, hb.sub_mode)
+
+
+def percentile95(values) -> float:
+    """``float(np.percentile(values, 95))`` (numpy's default, linear interpolation: the same
+    operations, so the same number) from the few largest values, without sorting all of them
+    or numpy's per-call cost: this runs inside a control step."""
+    n = len(values)
+    v = (n - 1) * 0.95
+    lo = math.floor(v)
+    if v >= n - 1:
+        return float(max(values))
+    top = heapq.nlargest(n - lo, values)  # descending: top[-1] is sorted index lo, top[-2] lo + 1
+    a, b = top[-1], top[-2]
+    g = v - lo
+    d = b - a
+    return float(b - d * (1 - g) if g >= 0.5 else a + d * g)
+
+
+def theil_sen_slope(t, y) -> float | None:
+    """The median of the slopes (y[j] - y[i]) / (t[j] - t[i]) over the pairs i < j with t[j] > t[i]
+    (None without one), as numpy's ``median`` of them gives it, in plain floats."""
+    n = len(t)
+    s = sorted([(y[j] - y[i]) / (t[j] - t[i]) for i in range(n) for j in range(i + 1, n) if t[j] - t[i] > 0])
+    if not s:
+        return None
+    m = len(s) // 2
+    return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
 
 
 class MeasurementAssembler:
@@ -286,14 +314,9 @@ class MeasurementAssembler:
         if len(self._buckets) >= 6:
             # Theil-Sen (median of the pairwise slopes): one bucket without a fast sample (the
             # first after an anchor, a burst of delay) does not tilt the fit
-            t = np.array([x[1] for x in self._buckets])
-            y = np.array([x[2] for x in self._buckets])
-            i, j = np.triu_indices(len(t), 1)
-            dt = t[j] - t[i]
-            ok = dt > 0
-            if ok.any():
-                slope = float(np.median((y[j] - y[i])[ok] / dt[ok]))
-                self._skew = float(np.clip(slope, -self.MAX_SKEW, self.MAX_SKEW))
+            slope = theil_sen_slope([x[1] for x in self._buckets], [x[2] for x in self._buckets])
+            if slope is not None:
+                self._skew = min(max(slope, -self.MAX_SKEW), self.MAX_SKEW)
                 self._skew_known = True
 
     def _follow_step(self, now_ms: float, res: float) -> None:
@@ -338,7 +361,7 @@ class MeasurementAssembler:
                 self._spread.append(d - self._offset_ms)
                 self._n_clock += 1
                 if self._n_clock % 50 == 0:
-                    self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+                    self._lag_ms = percentile95(self._spread)
                 return True
         else:
             self._offset_ms, self._off_t = d, now_ms
@@ -469,4 +492,4 @@ class MeasurementAssembler:
         return X if np.all(np.isfinite(X)) else None
 
 
-__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS"]
+__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS", "percentile95", "theil_sen_slope"]
