@@ -25,6 +25,13 @@ STATUS_CODES = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
 _FLAG_BITS = 1 << np.arange(NY)  # anomaly flags (one per measurement channel) -> one integer in the log
 
 
+def _floats(v) -> list[float]:
+    """``[float(x) for x in v]``; a float array through ``tolist`` (the same numbers, one call)."""
+    if isinstance(v, np.ndarray) and v.dtype.kind == "f":
+        return v.tolist()
+    return [float(x) for x in v]
+
+
 def _quantiles(v: RunningStats) -> dict:
     d = v.summary()
     return {k: d[k] for k in ("median", "p99", "max")}
@@ -87,9 +94,8 @@ class Recorder:
                 self.events.write("health", phase=phase, t=round(t, 3), boot_ms=boot_ms, **rec)
         else:
             xh, th, flags, status, solve = np.full(NX, np.nan), np.full(self.n, np.nan), 0, -1, math.nan
-        self.sig.write([int(boot_ms), float(t), code, *map(float, y), *map(float, xh), *map(float, th),
-                        *map(float, ref), *map(float, u), flags, status, float(solve), float(compute), float(lat),
-                        int(miss), int(fallback)])
+        self.sig.write([int(boot_ms), float(t), code, *_floats(y), *_floats(xh), *_floats(th), *_floats(ref),
+                        *_floats(u), flags, status, float(solve), float(compute), float(lat), int(miss), int(fallback)])
 
     def summary(self, run: dict, context: dict, startup: dict, plan: dict | None = None) -> dict:
         """``summary.json``: ``run`` (how it ended, what flew, for how long), the counters and
