@@ -115,6 +115,12 @@ class AutopilotState:
         return "?" if hb is None else mode_name(hb.main_mode, hb.sub_mode)
 
 
+def _ned_to_core3(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """:func:`companion.core.frames.ned_to_core` of one vector, in plain floats (no arrays made:
+    this runs for every position sample; a test holds them equal)."""
+    return x, -y, -z
+
+
 def percentile95(values) -> float:
     """``float(np.percentile(values, 95))`` (numpy's default, linear interpolation: the same
     operations, so the same number) from the few largest values, without sorting all of them
@@ -213,11 +219,12 @@ class MeasurementAssembler:
 
     # -- handlers
     def on_attitude(self, a: Attitude, now: float) -> None:
-        vals = (a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed)
-        if not all(math.isfinite(v) for v in vals):
+        fin = math.isfinite
+        r, p, y, rs, ps, ys = a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed
+        if not (fin(r) and fin(p) and fin(y) and fin(rs) and fin(ps) and fin(ys)):
             self.counters["nonfinite_attitude"] += 1
             return
-        if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
+        if max(abs(r), abs(p), abs(y)) > self.MAX_ANGLE or max(abs(rs), abs(ps), abs(ys)) > self.MAX_RATE:
             self.counters["implausible_attitude"] += 1
             return
         how = self._admit("attitude", self.att, a.time_boot_ms, now)
@@ -228,7 +235,8 @@ class MeasurementAssembler:
             self._row_attitude(a)
 
     def on_position(self, p: LocalPosition, now: float) -> None:
-        if not all(math.isfinite(v) for v in (p.x, p.y, p.z, p.vx, p.vy, p.vz)):
+        fin = math.isfinite
+        if not (fin(p.x) and fin(p.y) and fin(p.z) and fin(p.vx) and fin(p.vy) and fin(p.vz)):
             self.counters["nonfinite_position"] += 1
             return
         if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
@@ -292,7 +300,7 @@ class MeasurementAssembler:
         r = self._row(p.time_boot_ms)
         if r is None or math.isfinite(r[POS_ROWS.start]):
             return
-        r[POS_ROWS] = ned_to_core([p.x, p.y, p.z])
+        r[POS_ROWS] = _ned_to_core3(p.x, p.y, p.z)
 
     def _offset_at(self, now_ms: float) -> float:
         """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""
@@ -478,7 +486,7 @@ class MeasurementAssembler:
         if self.att is None or self.pos is None:
             return None
         p = self.pos
-        return np.asarray(ned_to_core([p.x, p.y, p.z]), float)
+        return np.array(_ned_to_core3(p.x, p.y, p.z))
 
     def latest_state(self) -> np.ndarray | None:
         """A 12-state from the latest samples (velocities from LOCAL_POSITION_NED), for a reset."""
