@@ -11,26 +11,7 @@ from companion.app.link import Link
 from companion.app.outputs import MotorOutput, thrust_to_control, thrust_to_control_list
 from companion.app.settings import ThrustCurve
 from companion.base.security import setup_signing
-
-
-class _Wire:
-    """A transport that keeps what is written (the real Link writes through it)."""
-    datagram = True
-
-    def __init__(self):
-        self.out = []
-
-    def fileno(self):
-        return None
-
-    def read(self):
-        return b""
-
-    def write(self, buf):
-        self.out.append(bytes(buf))
-
-    def close(self):
-        pass
+from tests.test_app_units import _Loop  # a datagram transport that keeps what is written
 
 
 def _bits(v):
@@ -54,7 +35,7 @@ def test_controls_identical_to_the_numpy_curve():
 
 
 def _link(signed=False):
-    w = _Wire()
+    w = _Loop()
     link = Link(transport=w, sysid=1, compid=191)
     if signed:
         setup_signing(link.mav, bytes(range(32)), initial_timestamp=10**9)
@@ -73,7 +54,7 @@ def test_motor_frames_identical_to_pymavlinks_encoder():
         want = ref_mav.set_actuator_control_target_encode(0, 0, 1, 1, [float(v) for v in thrust_to_control(u, curve)]
                                                           + [0.0, 0.0]).pack(ref_mav)
         ref_mav.seq = (ref_mav.seq + 1) % 256
-        assert wf.out[-1] == want, f"step {i}: {wf.out[-1].hex()} != {want.hex()}"
+        assert wf.buf[-1] == want, f"step {i}: {wf.buf[-1].hex()} != {want.hex()}"
         assert len(c) == 8
     assert fast.mav.seq == ref_mav.seq and fast.mav.total_packets_sent == 700
     assert fast.counters["tx_packets"] == 700
@@ -82,5 +63,5 @@ def test_motor_frames_identical_to_pymavlinks_encoder():
 def test_signing_link_sends_through_pymavlink_signed():
     link, w = _link(signed=True)
     MotorOutput(link, (1, 1), ThrustCurve(), 6).send(np.full(6, 4.0))
-    (frame,) = w.out
+    (frame,) = w.buf
     assert frame[0] == 0xFD and frame[2] & mavlink.MAVLINK_IFLAG_SIGNED, frame.hex()
