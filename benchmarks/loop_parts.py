@@ -3,7 +3,7 @@
 The companion runs in a child process of this script against sim-bridge (real time, UDP loopback),
 as ``benchmarks/loop.py`` flies it, with the functions of the step wrapped in
 ``time.perf_counter`` timers (each wrapper adds ~1 us; nested parts are included in their
-callers). Prints, per part, the number of calls and the median / p99 per call in microseconds,
+callers). Prints, per part, the number of calls and the median / p99 / max per call in microseconds,
 the flight's telemetry-to-setpoint latency and step time, and the load average. Shares, not
 absolute times: on a shared machine they move 30-50 % from run to run, so compare two checkouts
 in one session (``--repo`` runs another checkout's code with the same timers).
@@ -130,14 +130,15 @@ def main(argv=None) -> int:
            "compute_ms": s["compute_ms"], "solve_ms": s["solve_ms"], "load_average": os.getloadavg(),
            "pin": a.pin, "rt_priority": a.rt_priority,
            "parts_us": {label: {"calls": len(v), "median": round(_quantile(v, 0.5) * 1e6, 1),
-                                "p99": round(_quantile(v, 0.99) * 1e6, 1)} for label, v in times.items()}}
+                                "p99": round(_quantile(v, 0.99) * 1e6, 1), "max": round(max(v, default=0.0) * 1e6, 1)}
+                     for label, v in times.items()}}
     if a.json:
         print(json.dumps(res, indent=2))
     else:
         print(f"{res['repo']}: {res['end']}, {res['steps']} steps, load {', '.join(f'{x:.2f}' for x in res['load_average'])}")
         print(f"latency ms {s['latency_ms']}  step ms {s['compute_ms']}")
         for label, d in res["parts_us"].items():
-            print(f"  {label:42s} {d['calls']:6d} calls  median {d['median']:7.1f} us  p99 {d['p99']:7.1f} us")
+            print(f"  {label:42s} {d['calls']:6d} calls  median {d['median']:7.1f} us  p99 {d['p99']:7.1f} us  max {d['max']:8.1f} us")
     return 0 if s["end"] == "COMPLETED" else 1
 
 
