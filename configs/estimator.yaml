@@ -58,8 +58,10 @@ wrap_yaw: true        # psi innovation taken modulo 2 pi
 # isolated), 0.5 s hold-off after an isolation, 1 s after a restart.
 # A window whose rates bend by more than 10 sigma of a second difference between samples holds a
 # spike, not a fault.
+# The opposite-pair test (rotor-level plants) looks at 16 steps: over 8, a stopped pair 5+6 on the
+# realistic plant was never named by it (the adaptive law named it after 0.81-0.86 s, docs/rotor_loss.md).
 isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05, max_misfit: 0.35,
-            holdoff_s: 0.5, warmup_s: 1.0, spike_sigmas: 10.0}
+            holdoff_s: 0.5, warmup_s: 1.0, spike_sigmas: 10.0, pair_window_steps: 16}
 
 # Offset-free flight (docs/estimation.md): an external acceleration [m/s^2, world, z up] estimated
 # with the faults and used by the NMPC's prediction. Off here (the paper's plant is its own

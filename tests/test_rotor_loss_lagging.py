@@ -76,12 +76,40 @@ def test_an_opposite_pair_keeps_the_configured_controller():
     assert out.u[2] == model.u_min and out.u[3] == model.u_min and np.all(np.isfinite(out.u))
 
 
-@pytest.mark.parametrize("pair, seed", [((3, 4), 2000)])
-def test_a_stopped_pair_on_the_realistic_plant_is_named_and_landed(pair, seed):
+@pytest.mark.parametrize("plant, pair, seed", [("realistic", (3, 4), 2000), ("matched", (3, 4), 2000)])
+def test_a_stopped_pair_on_a_rotor_level_plant_is_named_and_landed(plant, pair, seed):
     """A pair moves no torque at equal thrusts: named from the course of its thrust difference
-    (companion/core/isolation.py), both rotors, then held and landed upright."""
-    s = fly_rotor_loss({"reference": "hover", "plant": "realistic", "seed": seed, "rotors": list(pair)})["summary"]
+    (companion/core/isolation.py), both rotors, then held and landed upright. On the matched plant
+    nothing damps yaw: its rate after the loss is what the body rates were at the loss
+    (docs/rotor_loss.md), so this holds only from a calm hover (no excitation burst at start-up)."""
+    s = fly_rotor_loss({"reference": "hover", "plant": plant, "seed": seed, "rotors": list(pair)})["summary"]
     named = sorted(m for _, m in s["declarations"])
     assert named == list(pair) and s["detection_s"] <= 0.3, s
     assert s["false_declarations"] == 0 and s["survived"] and s["landed_upright"], s
     assert s["max_yaw_excursion_rad"] <= 0.2 and s["max_hold_error_m"] < 1.0, s
+
+
+def test_excitation_burst_is_held_off_after_a_reset_and_fires_after():
+    """The estimator's start transient moves the fault estimate: no burst for it in the first
+    trigger_holdoff_s after a reset; the same move later is a burst, and a reset starts over."""
+    from companion.base.config import ExcitationConfig
+    from companion.core.pipeline import Excitation
+
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=4.0,
+                           trigger_holdoff_s=3.0)
+    ex = Excitation(cfg, 6, 0.01)
+    th = np.zeros(6)
+    t0 = 100.0  # a live flight's clock does not start at 0
+    for k in range(200):  # 2 s of a converging estimate, 0.1 per second
+        ex(t0 + 0.01 * k, th + 0.001 * k)
+    assert not np.isfinite(ex.burst_until) and not ex.bursting
+    for k in range(200, 400):  # the estimate jumps at t0 + 3.5 s
+        ex(t0 + 0.01 * k, th + (0.2 if k >= 350 else 0.0))
+    # burst_s from the last window that shows the move (trigger_window_s 0.5 s)
+    assert t0 + 3.5 + 4.0 - 1e-9 <= ex.burst_until <= t0 + 3.5 + 0.5 + 4.0, ex.burst_until
+    assert np.abs(ex(t0 + 3.6, th + 0.2)).max() > 0.5
+    ex.reset()
+    assert not ex.bursting
+    ex(t0 + 10.0, th)
+    ex(t0 + 10.01, th + 0.5)
+    assert not ex.bursting

@@ -109,6 +109,9 @@ class IsolationConfig(Frozen):
         "pattern must take out"))
     pair_confirm_steps: int = Field(3, ge=1, le=100, description=(
         "windows in a row that must choose the same pair"))
+    pair_window_steps: int = Field(0, ge=0, le=200, description=(
+        "the pair test's own window [steps] (0: window_steps): a pair shows only through its thrust "
+        "difference's course, which a longer window sees more of than the single-rotor test needs"))
 
     def stopped_only(self) -> "IsolationConfig":
         """These settings for stopped rotors only: a new loss of at least ``stopped_theta`` and an

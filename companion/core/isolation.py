@@ -70,10 +70,14 @@ class OnsetIsolator:
         self.window = int(cfg.window_steps)
         self.J = np.array([model.params[2], model.params[3]])
         self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
-        k = np.arange(self.window) - 0.5 * (self.window - 1)
-        self._slope = k / (k @ k) / model.dt  # least-squares slope of a sampled sequence [1/s]
+        self.pair_window = int(getattr(cfg, "pair_window_steps", 0) or self.window)
+        self._slope = {}  # per window length: the least-squares slope of a sampled sequence [1/s]
+        for w in {self.window, self.pair_window}:
+            k = np.arange(w) - 0.5 * (w - 1)
+            self._slope[w] = k / (k @ k) / model.dt
         self.n_isolations = 0
         self.pairs = model.opposite_pairs() if getattr(cfg, "pairs", False) else ()
+        self._keep = max(self.window, self.pair_window) if self.pairs else self.window
         self._sigma = np.asarray(rate_sigma, float)
         self._pair_run: tuple[int, int] | None = None  # the pair the last windows chose, and how often
         self._pair_count = 0
@@ -102,7 +106,7 @@ class OnsetIsolator:
             return None
         self._rows.append((r, np.asarray(x_prev)[RATE_IDX], np.array(u_applied, float),
                            np.array(theta_hat, float)))
-        if len(self._rows) > self.window:
+        if len(self._rows) > self._keep:
             del self._rows[0]
         if self._hold > 0:
             self._hold -= 1
@@ -110,25 +114,14 @@ class OnsetIsolator:
         if len(self._rows) < self.window:
             return None
         m, c = self.model, self.cfg
-        p = m.params
-        jxx, jyy, jzz = p[2], p[3], p[4]
-        theta0 = self._rows[0][3]
-        R = np.array([row[0] for row in self._rows])
-        W = np.array([row[2] for row in self._rows]) * (1.0 - theta0) @ m.A.T  # wrench of each step
-        E = np.array([row[1] for row in self._rows])  # phid, thetad, psid of the estimate
-        # the model's angular accelerations (eq. 1); row j acts from sample j-1 to sample j
-        A = np.column_stack([E[:, 1] * E[:, 2] * (jyy - jzz) / jxx + W[:, 1] / jxx,
-                             E[:, 0] * E[:, 2] * (jzz - jxx) / jyy + W[:, 2] / jyy])
-        # rates minus the model's integrated acceleration: the slope of what is left is the
-        # acceleration the model does not explain
-        d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
-        if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
+        win = self._unexplained(self._rows[-self.window:])
+        if win is None:
             return None  # a spike (a sensor fault the detector let through), not a torque
-        rho = self.J * (self._slope @ d)
+        d, U, theta0, rho = win
         mag = float(np.hypot(*rho))
-        U = np.array([row[2] for row in self._rows])
-        if self.pairs:
-            pair = self._pair(d, U, theta0, rho)
+        if self.pairs and len(self._rows) >= self.pair_window:
+            pw = win if self.pair_window == self.window else self._unexplained(self._rows[-self.pair_window:])
+            pair = None if pw is None else self._pair(*pw)
             if pair is not None:
                 return pair
         if mag < c.threshold_nm:
@@ -154,6 +147,28 @@ class OnsetIsolator:
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
                          misfit=misfit)
+
+    def _unexplained(self, rows: list) -> tuple | None:
+        """What the model leaves of a window's roll and pitch rates: (d: W x 2, U: the thrusts
+        applied, theta0: the fault estimate of the window's first step, rho: the constant torque
+        the model does not explain [N m]); None when the window holds a spike."""
+        m = self.model
+        p = m.params
+        jxx, jyy, jzz = p[2], p[3], p[4]
+        theta0 = rows[0][3]
+        R = np.array([row[0] for row in rows])
+        U = np.array([row[2] for row in rows])
+        W = U * (1.0 - theta0) @ m.A.T  # wrench of each step
+        E = np.array([row[1] for row in rows])  # phid, thetad, psid of the estimate
+        # the model's angular accelerations (eq. 1); row j acts from sample j-1 to sample j
+        A = np.column_stack([E[:, 1] * E[:, 2] * (jyy - jzz) / jxx + W[:, 1] / jxx,
+                             E[:, 0] * E[:, 2] * (jzz - jxx) / jyy + W[:, 2] / jyy])
+        # rates minus the model's integrated acceleration: the slope of what is left is the
+        # acceleration the model does not explain
+        d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
+        if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
+            return None
+        return d, U, theta0, self.J * (self._slope[len(rows)] @ d)
 
     def _pair(self, d: np.ndarray, U: np.ndarray, theta0: np.ndarray, rho: np.ndarray) -> Isolation | None:
         """The opposite-pair hypotheses on this window (``d``: the roll and pitch rates the model

@@ -58,8 +58,13 @@ class Excitation:
         self.w = 2 * np.pi * f
         self.phase = 1.1 * np.arange(n_motors)
         self.window = max(1, int(round(cfg.trigger_window_s / dt)))
+        self.reset()
+
+    def reset(self) -> None:
+        """A new start: no burst, and the trigger held off for ``trigger_holdoff_s`` from the next call."""
         self.hist: list[np.ndarray] = []
         self.burst_until = -np.inf
+        self.t0: float | None = None
 
     def __call__(self, t: float, theta_hat: np.ndarray) -> np.ndarray:
         c = self.cfg
@@ -70,7 +75,10 @@ class Excitation:
             self.hist.append(np.array(theta_hat, float))
             if len(self.hist) > self.window:
                 self.hist.pop(0)
-            if np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta:
+            if self.t0 is None:
+                self.t0 = t
+            if (t - self.t0 >= c.trigger_holdoff_s
+                    and np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta):
                 self.burst_until = t + c.burst_s
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
@@ -204,6 +212,7 @@ class FTCPipeline:
             self._nmpc_rotor_lost.set_lost(np.zeros(self.model.n_motors, dtype=bool))
         self.nmpc = self._nmpc_nominal
         self.nmpc.reset(self.u_prev)
+        self.excite.reset()
         self.t_est = t
         self._u_log.clear()
         if t is not None:
