@@ -37,9 +37,10 @@ presets:
     # pitch apart: docs/rotor_loss.md).
     q_psi_rotor_lost: 5.0
     # Fault identifiability: a 0.2 N multi-sine floor, 0.8 N for 4 s after the fault estimate
-    # moves (README, "Beyond the paper"), but not for the estimator's own start transient: it moves
-    # the estimate for the first 1-3.3 s of a flight (measured on the realistic plant), and a burst
-    # for it shook the hover by 0.13 rad (roll std, matched plant) into the 5th second, where the
-    # body rates at the moment an opposite pair stops set the yaw rate the vehicle keeps after it
-    # (docs/rotor_loss.md).
-    excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, trigger_holdoff_s: 5.0}
+    # moves (README, "Beyond the paper"). In the first 3 s of a flight the estimator's own start
+    # transient moves the estimate: the burst it triggers is the start-up's identification, and
+    # ends at 3 s. Left to run its 4 s it shook the hover (0.13 rad roll std, matched plant) into
+    # the 5th second, and the body rates at the moment an opposite pair stops set the yaw rate the
+    # vehicle keeps after it (docs/rotor_loss.md); held off entirely, the realistic start lost it
+    # (seed 1000 of Fig. 3 flipped at 0.65 s).
+    excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0}

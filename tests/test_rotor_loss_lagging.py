@@ -89,27 +89,29 @@ def test_a_stopped_pair_on_a_rotor_level_plant_is_named_and_landed(plant, pair, 
     assert s["max_yaw_excursion_rad"] <= 0.2 and s["max_hold_error_m"] < 1.0, s
 
 
-def test_excitation_burst_is_held_off_after_a_reset_and_fires_after():
-    """The estimator's start transient moves the fault estimate: no burst for it in the first
-    trigger_holdoff_s after a reset; the same move later is a burst, and a reset starts over."""
+def test_a_burst_in_the_estimators_start_up_ends_with_it_and_later_ones_run_their_length():
+    """The estimator's start transient moves the fault estimate: the burst it triggers in the first
+    startup_s after a reset ends at startup_s; the same move later is a full burst, and a reset
+    starts over."""
     from companion.base.config import ExcitationConfig
     from companion.core.pipeline import Excitation
 
-    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=4.0,
-                           trigger_holdoff_s=3.0)
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=4.0, startup_s=3.0)
     ex = Excitation(cfg, 6, 0.01)
     th = np.zeros(6)
     t0 = 100.0  # a live flight's clock does not start at 0
     for k in range(200):  # 2 s of a converging estimate, 0.1 per second
         ex(t0 + 0.01 * k, th + 0.001 * k)
-    assert not np.isfinite(ex.burst_until) and not ex.bursting
-    for k in range(200, 400):  # the estimate jumps at t0 + 3.5 s
-        ex(t0 + 0.01 * k, th + (0.2 if k >= 350 else 0.0))
+    assert ex.burst_until == pytest.approx(t0 + 3.0), ex.burst_until
+    assert np.abs(ex(t0 + 2.0, th + 0.2)).max() > 0.5  # bursting in the start-up
+    for k in range(201, 400):  # still after it, then the estimate jumps at t0 + 3.5 s
+        v = ex(t0 + 0.01 * k, th + (0.4 if k >= 350 else 0.2))
+        if 310 <= k < 350:
+            assert np.abs(v).max() <= 0.2 + 1e-12, (k, v)  # the start-up's burst is over
     # burst_s from the last window that shows the move (trigger_window_s 0.5 s)
     assert t0 + 3.5 + 4.0 - 1e-9 <= ex.burst_until <= t0 + 3.5 + 0.5 + 4.0, ex.burst_until
-    assert np.abs(ex(t0 + 3.6, th + 0.2)).max() > 0.5
     ex.reset()
     assert not ex.bursting
     ex(t0 + 10.0, th)
     ex(t0 + 10.01, th + 0.5)
-    assert not ex.bursting
+    assert ex.burst_until == pytest.approx(t0 + 13.0)

@@ -95,8 +95,9 @@ class ExcitationConfig(Frozen):
     each motor (distinct, incommensurate frequencies) makes every motor's loss visible to the
     AEKF. ``always``: ``amplitude_n`` all the time; ``on_change``: ``amplitude_n`` as a floor and
     ``burst_amplitude_n`` for ``burst_s`` after the fault estimate moves by more than
-    ``trigger_theta`` within ``trigger_window_s``, except in the first ``trigger_holdoff_s`` after a
-    reset, where what moves the estimate is the estimator's own start transient, not a fault.
+    ``trigger_theta`` within ``trigger_window_s``. In the first ``startup_s`` after a reset what moves
+    the estimate is mostly the estimator's own start transient: a burst it triggers is the start-up's
+    identification and ends at ``startup_s``, so the vehicle is calm after it.
     """
 
     mode: Literal["off", "always", "on_change"] = "off"
@@ -105,7 +106,7 @@ class ExcitationConfig(Frozen):
     burst_s: PosFloat = 3.0
     trigger_theta: PosFloat = 0.02
     trigger_window_s: PosFloat = 0.5
-    trigger_holdoff_s: NonNegFloat = 0.0
+    startup_s: NonNegFloat = 0.0
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
 
 

@@ -61,7 +61,7 @@ class Excitation:
         self.reset()
 
     def reset(self) -> None:
-        """A new start: no burst, and the trigger held off for ``trigger_holdoff_s`` from the next call."""
+        """A new start: no burst, and the start-up (``startup_s``) counted from the next call."""
         self.hist: list[np.ndarray] = []
         self.burst_until = -np.inf
         self.t0: float | None = None
@@ -77,9 +77,10 @@ class Excitation:
                 self.hist.pop(0)
             if self.t0 is None:
                 self.t0 = t
-            if (t - self.t0 >= c.trigger_holdoff_s
-                    and np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta):
-                self.burst_until = t + c.burst_s
+            if np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta:
+                # in the estimator's start-up the burst is its identification and ends with it
+                end = t + c.burst_s
+                self.burst_until = min(end, self.t0 + c.startup_s) if t - self.t0 < c.startup_s else end
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
         return amp * np.sin(self.w * t + self.phase)
