@@ -95,7 +95,8 @@ class ExcitationConfig(Frozen):
     each motor (distinct, incommensurate frequencies) makes every motor's loss visible to the
     AEKF. ``always``: ``amplitude_n`` all the time; ``on_change``: ``amplitude_n`` as a floor and
     ``burst_amplitude_n`` for ``burst_s`` after the fault estimate moves by more than
-    ``trigger_theta`` within ``trigger_window_s``.
+    ``trigger_theta`` within ``trigger_window_s``, falling back to the floor linearly over
+    ``burst_ramp_s`` when that time is up.
     """
 
     mode: Literal["off", "always", "on_change"] = "off"
@@ -104,6 +105,11 @@ class ExcitationConfig(Frozen):
     burst_s: PosFloat = 3.0
     trigger_theta: PosFloat = 0.02
     trigger_window_s: PosFloat = 0.5
+    burst_ramp_s: NonNegFloat | None = Field(
+        None, description="how long the burst takes to fall back to the floor when it ends [s] (0: at once). None: "
+        "1 s when the estimator estimates a disturbance (a vehicle that is not the controller's model: the "
+        "rotor-level plants; there the step from 0.8 to 0.2 N kicked the vehicle 0.18 m off), at once on the "
+        "paper's plant, as its figures were flown")
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
 
 

@@ -52,8 +52,15 @@ class Screen(Protocol):
 class Excitation:
     """Zero-mean multi-sine added to the NMPC's thrusts (see :class:`ExcitationConfig`)."""
 
-    def __init__(self, cfg, n_motors: int, dt: float):
+    #: the burst's ramp down when the config leaves it open (``burst_ramp_s: null``) and the vehicle
+    #: is not the controller's model. Measured on the realistic hover (12 s, seeds 0-5, mean position
+    #: error after 2 s): a step 0.073-0.101 m (median 0.086), 1 s 0.057-0.072 (0.065), 2 s 0.058-0.072 (0.065)
+    RAMP_OFFSET_FREE_S = 1.0
+
+    def __init__(self, cfg, n_motors: int, dt: float, offset_free: bool = False):
         self.cfg = cfg
+        ramp = cfg.burst_ramp_s
+        self.ramp_s = float(ramp if ramp is not None else (self.RAMP_OFFSET_FREE_S if offset_free else 0.0))
         f = np.resize(np.asarray(cfg.frequencies_hz, float), n_motors)
         self.w = 2 * np.pi * f
         self.phase = 1.1 * np.arange(n_motors)
@@ -74,6 +81,11 @@ class Excitation:
                 self.burst_until = t + c.burst_s
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
+            elif t < self.burst_until + self.ramp_s:
+                # an abrupt end, at whatever phase the sines are in, is a torque kick (up to 0.6 N per
+                # motor from 0.8 to 0.2 N): it rolled the realistic vehicle 12 deg and 0.18 m off
+                left = 1.0 - (t - self.burst_until) / self.ramp_s
+                amp = max(amp, amp + (c.burst_amplitude_n - amp) * left)
         return amp * np.sin(self.w * t + self.phase)
 
     @property
@@ -140,7 +152,9 @@ class FTCPipeline:
             self.r_nominal = np.full(NY, 1e-4)
         self.n_fallback = 0
         self.n_anomalies = 0
-        self.excite = Excitation(self.nmpc.cfg.excitation, n, self.model.dt)
+        # an estimator with a disturbance takes the vehicle for not its own model (the rotor-level plants)
+        self.excite = Excitation(self.nmpc.cfg.excitation, n, self.model.dt,
+                                 offset_free=getattr(self.estimator, "n_dist", 0) > 0)
         self.u_applied = self.u_prev.copy()
         self.flags = np.zeros(NY, dtype=bool)
         self.t_est: float | None = None  # time of the estimate (observe/command); None: step() only
