@@ -43,10 +43,11 @@ def test_nmpc_cancels_a_downward_disturbance(api):
     assert bad == pytest.approx(base, rel=1e-6)
 
 
-def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3, d_log=None):
+def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3, d_log=None, yaw_torque=0.0):
     """The model itself as plant with an external acceleration d_true (or ``d_true(k)`` at step
-    k), a PD hold on the truth, the measurement ``delay`` steps old; returns the estimator, truth
-    and estimates (the raw disturbance estimate of each step appended to ``d_log``)."""
+    k) and a yaw torque ``yaw_torque`` [N m] the estimator is not told of, a PD hold on the truth,
+    the measurement ``delay`` steps old; returns the estimator, truth and estimates (the raw
+    disturbance estimate of each step appended to ``d_log``)."""
     d_of = d_true if callable(d_true) else (lambda k: d_true)
     d_true = d_of(0)
     est = make_estimator(MODEL, cfg)
@@ -69,7 +70,7 @@ def _fly_open_loop(cfg, d_true, n=600, delay=0, seed=3, d_log=None):
         tau = [J[0] * (-36 * x[0] - 12 * x[1]), J[1] * (-36 * x[2] - 12 * x[3]), J[2] * (-16 * x[4] - 8 * x[5])]
         u = np.clip(A_PINV @ np.r_[T, tau] + 0.3 * np.sin(2 * np.pi * np.array([1.3, 1.7, 2.3, 2.9, 3.1, 3.7]) * k * MODEL.dt),
                     MODEL.u_min, MODEL.u_max)
-        x = plant.step(x, u)
+        x = plant.step(x, u + A_PINV @ np.array([0.0, 0.0, 0.0, yaw_torque]))
         hist.append(x.copy())
         del hist[0]
         y = hist[0][MEAS_IDX] + 1e-4 * rng.standard_normal(9)
@@ -115,18 +116,45 @@ def test_the_disturbance_random_walk_follows_a_changing_force_faster():
 
 
 def test_the_random_walk_grows_the_disturbance_block_of_s_only():
-    cfg = _cfg({"random_walk_mps2_per_sqrt_s": 0.5})
+    cfg = _cfg({"random_walk_mps2_per_sqrt_s": 0.5, "yaw_torque_scale_nm": 0.05,
+                "yaw_torque_random_walk_nm_per_sqrt_s": 0.01})
     est = make_estimator(MODEL, cfg)
     est.reset(np.zeros(12))
+    assert est.S.shape == (10, 10)  # six faults, the force's three axes, the yaw torque
     S0 = est.S.copy()
     est.step(np.full(9, np.nan), MODEL.hover_thrust())  # no measurement: S is not forgotten
     grow = (0.5 / cfg.disturbance.scale_mps2) ** 2 * MODEL.dt
-    assert np.allclose(np.diag(est.S)[6:] - np.diag(S0)[6:], grow, rtol=1e-9, atol=0)
+    assert np.allclose(np.diag(est.S)[6:9] - np.diag(S0)[6:9], grow, rtol=1e-9, atol=0)
+    assert est.S[9, 9] - S0[9, 9] == pytest.approx((0.01 / 0.05) ** 2 * MODEL.dt, rel=1e-9)
     assert np.array_equal(est.S[:6, :6], S0[:6, :6])
     est.seed_fault(np.zeros(6), hold_s=1.0)  # motor faults held: no walk (a stopped rotor's recovery)
     S1 = est.S.copy()
     est.step(np.full(9, np.nan), MODEL.hover_thrust())
     assert np.allclose(np.diag(est.S)[6:], np.diag(S1)[6:], rtol=1e-12)
+
+
+def _spin_split(theta):
+    """The part of a fault estimate that a yaw torque looks like: the mean loss on the rotors of
+    one spin direction minus the other's."""
+    spin = np.sign(MODEL.A[3])
+    return float(theta[spin > 0].mean() - theta[spin < 0].mean())
+
+
+def test_a_yaw_torque_is_estimated_as_a_torque_not_as_a_split_by_spin():
+    """Rotor drag at unequal rotor speeds leaves a yaw moment the model does not have: with the
+    yaw-torque parameter it is estimated as one; without, it is read as a loss on the rotors of one
+    spin direction (the multi-sine lets the law tell a torque from a loss)."""
+    tau = 0.004  # N m: the rotor-drag yaw moment of the realistic vehicle along the figure-eight
+    with_tau = _cfg({"yaw_torque_scale_nm": 0.05})
+    est, _, _ = _fly_open_loop(with_tau, np.zeros(3), n=1500, yaw_torque=tau)
+    assert est.yaw_torque == pytest.approx(tau, abs=0.001)
+    assert abs(_spin_split(est.theta_internal)) < 0.002, est.theta_internal  # measured 2e-5
+    without, _, _ = _fly_open_loop(_cfg(), np.zeros(3), n=1500, yaw_torque=tau)
+    assert without.yaw_torque is None
+    assert abs(_spin_split(without.theta_internal)) > 0.01, without.theta_internal  # measured 0.015
+    # no torque there: none estimated
+    calm, _, _ = _fly_open_loop(with_tau, np.zeros(3), n=1500)
+    assert abs(calm.yaw_torque) < 0.0005 and abs(_spin_split(calm.theta_internal)) < 0.002
 
 
 def test_the_model_is_driven_by_the_lagged_thrust_averaged_over_the_step():
@@ -179,3 +207,34 @@ def test_scenario_key_chooses_the_plant():
 
     scn = load("scenario", "hover_realistic").model_copy(update={"duration_s": 0.2})
     assert fly(scn).summary["plant"] == "realistic"
+
+
+def _envelope(exc, t):
+    """The excitation's amplitude at t (the multi-sine divided by its unit sines)."""
+    s = np.sin(exc.w * t + exc.phase)
+    out = exc(t, np.zeros(6))
+    k = np.argmax(np.abs(s))
+    return float(out[k] / s[k])
+
+
+@pytest.mark.parametrize("offset_free, ramp_cfg, ramp", [(True, None, 1.0), (False, None, 0.0), (True, 0.0, 0.0),
+                                                         (False, 0.5, 0.5)])
+def test_the_excitation_burst_ramps_down_on_a_vehicle_not_its_own_model(offset_free, ramp_cfg, ramp):
+    """The burst falls back to the floor linearly over burst_ramp_s (unset: 1 s when the estimator
+    estimates a disturbance, at once on the paper's plant): an abrupt end kicked the vehicle."""
+    from companion.base.config import ExcitationConfig
+    from companion.core.pipeline import Excitation
+
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=2.0,
+                           burst_ramp_s=ramp_cfg)
+    exc = Excitation(cfg, 6, MODEL.dt, offset_free=offset_free)
+    exc(0.0, np.zeros(6))
+    exc(0.01, np.full(6, 0.1))  # the estimate moves: the burst runs until 2.01 s
+    assert exc.ramp_s == ramp
+    assert _envelope(exc, 1.0) == pytest.approx(0.8)
+    if ramp:
+        assert _envelope(exc, 2.01 + ramp / 2) == pytest.approx(0.5, abs=0.01)
+        assert _envelope(exc, 2.01 + 0.9 * ramp) == pytest.approx(0.26, abs=0.01)
+    else:
+        assert _envelope(exc, 2.02) == pytest.approx(0.2)
+    assert _envelope(exc, 2.02 + ramp) == pytest.approx(0.2)

@@ -143,6 +143,17 @@ class DisturbanceConfig(Frozen):
     # are held (after a stopped rotor): the disturbance, then the only parameter adapting, would
     # follow the recovery's own transient (measured: a realistic rotor-loss hover flipped)
     random_walk_mps2_per_sqrt_s: NonNegFloat = 0.0
+    # a yaw torque about the body z axis [N m] estimated beside the force (0: not estimated), in
+    # units of this scale, bounded to +-yaw_torque_max_nm, with its own random walk. What it is for:
+    # rotor drag (the H force of each rotor, growing with its speed times the airspeed) acts at the
+    # hubs, and when the rotors spin at different speeds (a fault, the excitation) the forces leave a
+    # yaw moment the model does not have; without this term the adaptive law took it as a loss on the
+    # rotors of one spin direction (docs/estimation.md). At a steady operating point it is the same
+    # equation as that split; the excitation tells them apart (a loss scales each motor's multi-sine,
+    # a torque does not), as it tells a uniform loss from a mass error.
+    yaw_torque_scale_nm: NonNegFloat = 0.0
+    yaw_torque_max_nm: PosFloat = 0.1
+    yaw_torque_random_walk_nm_per_sqrt_s: NonNegFloat = 0.0
 
 
 class EstimatorConfig(Frozen):
@@ -276,27 +287,32 @@ def _clip_eig(S, s_min, s_max):
 def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
                  th_lo, th_hi, wrap, p_max_trace,
                  x_new, th_new, P_new, S_new, Ups_new,
-                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale):
+                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale, tau_scale):
     """One predict + update. Reads (x, th, P, S, Ups), writes the *_new buffers and the logs.
 
     ``th`` holds the n motor faults and, when it is longer (n + 3), the disturbance parameters:
     an external acceleration d_scale * th[n:n+3] [m/s^2] in the world frame (z up), estimated by
     the same adaptive law (Phi's extra columns: dt d_scale on the velocity rows). ``p`` then has
-    nine entries; entries 6..8 are overwritten with that acceleration. ``th_lo``/``th_hi`` are
+    nine entries; entries 6..8 are overwritten with that acceleration. With ``tau_scale`` > 0 the
+    last parameter is a yaw torque tau_scale * th[-1] [N m] about the body z axis, added to the
+    wrench (Phi's column: dt tau_scale / Jzz on the yaw-rate row). ``th_lo``/``th_hi`` are
     per-parameter bounds.
 
     Returns 0 ok, 1 no measurement row used, 3 diverged (the *_new buffers are then garbage).
     """
     n = u.shape[0]
     npar = th.shape[0]
+    has_d = npar >= n + 3
     # ---- predict: x- = f_d(x, u, theta) (+ dt d), P- = F P F' + Q
-    if npar > n:
+    if has_d:
         for k in range(3):
             p[6 + k] = d_scale * th[n + k]
     ueff = np.empty(n)
     for j in range(n):
         ueff[j] = (1.0 - th[j]) * u[j]
     w = A @ ueff
+    if tau_scale > 0.0:
+        w[3] += tau_scale * th[npar - 1]  # the yaw torque: constant in the state, F unchanged
     euler_step(x, w, p, dt, x_prior)
     Fd = np.empty((NX, NX))
     Bd = np.empty((NX, n))
@@ -304,10 +320,12 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
     discrete_jacobians(x, u, th[:n], A, p, dt, Fd, Bd, Em)
     Ed = np.zeros((NX, npar))
     Ed[:, :n] = Em
-    if npar > n:
+    if has_d:
         Ed[7, n] = dt * d_scale
         Ed[9, n + 1] = dt * d_scale
         Ed[11, n + 2] = dt * d_scale
+    if tau_scale > 0.0:
+        Ed[5, npar - 1] = dt * tau_scale / p[4]
     FP = Fd @ P
     for i in range(NX):
         for j in range(NX):
@@ -508,11 +526,18 @@ class AEKF:
         dc = cfg.disturbance
         self.n_dist = 3 if (dc.enabled and self.adaptive) else 0
         self._d_scale = float(dc.scale_mps2)
-        npar = model.n_motors + self.n_dist
+        # the yaw torque beside the force (last parameter), only with the force
+        self.n_tau = 1 if (self.n_dist and dc.yaw_torque_scale_nm > 0) else 0
+        self._tau_scale = float(dc.yaw_torque_scale_nm) if self.n_tau else 0.0
+        npar = model.n_motors + self.n_dist + self.n_tau
         self._lo = np.full(npar, float(cfg.theta_internal[0]))
         self._hi = np.full(npar, float(cfg.theta_internal[1]))
-        self._lo[model.n_motors:] = -dc.max_mps2 / dc.scale_mps2
-        self._hi[model.n_motors:] = dc.max_mps2 / dc.scale_mps2
+        nd = model.n_motors + self.n_dist
+        self._lo[model.n_motors:nd] = -dc.max_mps2 / dc.scale_mps2
+        self._hi[model.n_motors:nd] = dc.max_mps2 / dc.scale_mps2
+        if self.n_tau:
+            self._lo[nd] = -dc.yaw_torque_max_nm / dc.yaw_torque_scale_nm
+            self._hi[nd] = dc.yaw_torque_max_nm / dc.yaw_torque_scale_nm
         self._delay = int(cfg.measurement_delay_steps)
         self._lead = int(cfg.command_delay_steps)
         td = dc.output_time_constant_s
@@ -523,6 +548,12 @@ class AEKF:
         self._beta = 1.0 if tau <= 0 else 1.0 - (tau / model.dt) * self._alpha
         # the disturbance's random walk: its variance grows by rw^2 dt per step (parameter units)
         self._d_walk = (dc.random_walk_mps2_per_sqrt_s / dc.scale_mps2) ** 2 * model.dt if self.n_dist else 0.0
+        # the diagonal of S that walks: the force's three entries and the torque's
+        self._walk = np.zeros(npar)
+        self._walk[model.n_motors:nd] = self._d_walk
+        if self.n_tau:
+            self._walk[nd] = (dc.yaw_torque_random_walk_nm_per_sqrt_s / dc.yaw_torque_scale_nm) ** 2 * model.dt
+        self._walk_idx = np.flatnonzero(self._walk)
         self._dt = float(model.dt)
         self._lam = float(cfg.forgetting)
         self._clip_lo, self._clip_hi = map(float, cfg.clip)
@@ -578,7 +609,14 @@ class AEKF:
         """The adaptive law's own disturbance estimate [m/s^2] (before the output low-pass)."""
         if not self.n_dist:
             return None
-        return self._d_scale * self._buf[0]["th"][self.n:]
+        return self._d_scale * self._buf[0]["th"][self.n:self.n + self.n_dist]
+
+    @property
+    def yaw_torque(self) -> float | None:
+        """The estimated yaw torque about the body z axis [N m] (None when not estimated)."""
+        if not self.n_tau:
+            return None
+        return self._tau_scale * float(self._buf[0]["th"][-1])
 
     @property
     def u_acting(self) -> np.ndarray:
@@ -675,7 +713,7 @@ class AEKF:
         d = np.asarray(d, float)
         if d.shape != (3,) or not np.all(np.isfinite(d)):
             raise ValueError(f"disturbance must be 3 finite numbers, got {d!r}")
-        self._buf[0]["th"][self.n:] = d / self._d_scale
+        self._buf[0]["th"][self.n:self.n + self.n_dist] = d / self._d_scale
         self._d_out = d.copy()
 
     # -- the step -------------------------------------------------------------------
@@ -727,16 +765,16 @@ class AEKF:
         cur, new = self._buf
         if self._warm_steps:
             self._hold_faults(cur)
-        if self._d_walk and adapt and not self._warm_steps:
-            k = np.arange(self.n, self.n + self.n_dist)
-            cur["S"][k, k] += self._d_walk
+        if self._walk_idx.size and adapt and not self._warm_steps:
+            k = self._walk_idx
+            cur["S"][k, k] += self._walk[k]
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
                           self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
                           self.cfg.p_max_trace,
                           new["x"], new["th"], new["P"], new["S"], new["Ups"],
                           self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
-                          self.K, self.Gamma, self._d_scale)
+                          self.K, self.Gamma, self._d_scale, self._tau_scale)
         self.k += 1
         self.n_rejected_rows += int(NY - use.sum())
         self.used = use.copy()
@@ -779,6 +817,8 @@ class AEKF:
         for j in range(k):
             u = self._u_hist[min(1 + j, self._delay)]
             np.dot(self._A, (1.0 - th) * u, out=w)
+            if self.n_tau:
+                w[3] += self._tau_scale * b["th"][-1]
             euler_step(x, w, self._p, self._dt, out)
             x, out = out, x
         return x
