@@ -95,8 +95,9 @@ class ExcitationConfig(Frozen):
     each motor (distinct, incommensurate frequencies) makes every motor's loss visible to the
     AEKF. ``always``: ``amplitude_n`` all the time; ``on_change``: ``amplitude_n`` as a floor and
     ``burst_amplitude_n`` for ``burst_s`` after the fault estimate moves by more than
-    ``trigger_theta`` within ``trigger_window_s``, falling back to the floor linearly over
-    ``burst_ramp_s`` when that time is up.
+    ``trigger_theta`` within ``trigger_window_s``, except in the first ``trigger_holdoff_s`` after a
+    reset, where what moves the estimate is the estimator's own start transient, not a fault; when
+    that time is up the burst falls back to the floor linearly over ``burst_ramp_s``.
     """
 
     mode: Literal["off", "always", "on_change"] = "off"
@@ -105,6 +106,7 @@ class ExcitationConfig(Frozen):
     burst_s: PosFloat = 3.0
     trigger_theta: PosFloat = 0.02
     trigger_window_s: PosFloat = 0.5
+    trigger_holdoff_s: NonNegFloat = 0.0
     burst_ramp_s: NonNegFloat | None = Field(
         None, description="how long the burst takes to fall back to the floor when it ends [s] (0: at once). None: "
         "1 s when the estimator estimates a disturbance (a vehicle that is not the controller's model: the "
