@@ -145,12 +145,11 @@ def test_a_yaw_torque_is_estimated_as_a_torque_not_as_a_split_by_spin():
     yaw-torque parameter it is estimated as one; without, it is read as a loss on the rotors of one
     spin direction (the multi-sine lets the law tell a torque from a loss)."""
     tau = 0.004  # N m: the rotor-drag yaw moment of the realistic vehicle along the figure-eight
-    with_tau = _cfg()  # as configured for the rotor-level plants
-    assert with_tau.disturbance.yaw_torque_scale_nm > 0
+    with_tau = _cfg({"yaw_torque_scale_nm": 0.05})
     est, _, _ = _fly_open_loop(with_tau, np.zeros(3), n=1500, yaw_torque=tau)
     assert est.yaw_torque == pytest.approx(tau, abs=0.001)
     assert abs(_spin_split(est.theta_internal)) < 0.002, est.theta_internal  # measured 2e-5
-    without, _, _ = _fly_open_loop(_cfg({"yaw_torque_scale_nm": 0.0}), np.zeros(3), n=1500, yaw_torque=tau)
+    without, _, _ = _fly_open_loop(_cfg(), np.zeros(3), n=1500, yaw_torque=tau)  # as configured: off
     assert without.yaw_torque is None
     assert abs(_spin_split(without.theta_internal)) > 0.01, without.theta_internal  # measured 0.015
     # no torque there: none estimated
