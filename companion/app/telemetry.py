@@ -17,6 +17,7 @@ as PX4's timesync does with round trips.
 """
 from __future__ import annotations
 
+import heapq
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -114,6 +115,39 @@ class AutopilotState:
         return "?" if hb is None else mode_name(hb.main_mode, hb.sub_mode)
 
 
+def _ned_to_core3(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """:func:`companion.core.frames.ned_to_core` of one vector, in plain floats (no arrays made:
+    this runs for every position sample; a test holds them equal)."""
+    return x, -y, -z
+
+
+def percentile95(values) -> float:
+    """``float(np.percentile(values, 95))`` (numpy's default, linear interpolation: the same
+    operations, so the same number) from the few largest values, without sorting all of them
+    or numpy's per-call cost: this runs inside a control step."""
+    n = len(values)
+    v = (n - 1) * 0.95
+    lo = math.floor(v)
+    if v >= n - 1:
+        return float(max(values))
+    top = heapq.nlargest(n - lo, values)  # descending: top[-1] is sorted index lo, top[-2] lo + 1
+    a, b = top[-1], top[-2]
+    g = v - lo
+    d = b - a
+    return float(b - d * (1 - g) if g >= 0.5 else a + d * g)
+
+
+def theil_sen_slope(t, y) -> float | None:
+    """The median of the slopes (y[j] - y[i]) / (t[j] - t[i]) over the pairs i < j with t[j] > t[i]
+    (None without one), as numpy's ``median`` of them gives it, in plain floats."""
+    n = len(t)
+    s = sorted([(y[j] - y[i]) / (t[j] - t[i]) for i in range(n) for j in range(i + 1, n) if t[j] - t[i] > 0])
+    if not s:
+        return None
+    m = len(s) // 2
+    return s[m] if len(s) % 2 else (s[m - 1] + s[m]) / 2
+
+
 class MeasurementAssembler:
     """ATTITUDE + LOCAL_POSITION_NED -> the core's 9-channel measurement, per-channel freshness."""
 
@@ -185,11 +219,12 @@ class MeasurementAssembler:
 
     # -- handlers
     def on_attitude(self, a: Attitude, now: float) -> None:
-        vals = (a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed)
-        if not all(math.isfinite(v) for v in vals):
+        fin = math.isfinite
+        r, p, y, rs, ps, ys = a.roll, a.pitch, a.yaw, a.rollspeed, a.pitchspeed, a.yawspeed
+        if not (fin(r) and fin(p) and fin(y) and fin(rs) and fin(ps) and fin(ys)):
             self.counters["nonfinite_attitude"] += 1
             return
-        if max(abs(v) for v in vals[:3]) > self.MAX_ANGLE or max(abs(v) for v in vals[3:]) > self.MAX_RATE:
+        if max(abs(r), abs(p), abs(y)) > self.MAX_ANGLE or max(abs(rs), abs(ps), abs(ys)) > self.MAX_RATE:
             self.counters["implausible_attitude"] += 1
             return
         how = self._admit("attitude", self.att, a.time_boot_ms, now)
@@ -200,7 +235,8 @@ class MeasurementAssembler:
             self._row_attitude(a)
 
     def on_position(self, p: LocalPosition, now: float) -> None:
-        if not all(math.isfinite(v) for v in (p.x, p.y, p.z, p.vx, p.vy, p.vz)):
+        fin = math.isfinite
+        if not (fin(p.x) and fin(p.y) and fin(p.z) and fin(p.vx) and fin(p.vy) and fin(p.vz)):
             self.counters["nonfinite_position"] += 1
             return
         if max(abs(p.x), abs(p.y), abs(p.z)) > self.MAX_POS or max(abs(p.vx), abs(p.vy), abs(p.vz)) > self.MAX_VEL:
@@ -264,7 +300,7 @@ class MeasurementAssembler:
         r = self._row(p.time_boot_ms)
         if r is None or math.isfinite(r[POS_ROWS.start]):
             return
-        r[POS_ROWS] = ned_to_core([p.x, p.y, p.z])
+        r[POS_ROWS] = _ned_to_core3(p.x, p.y, p.z)
 
     def _offset_at(self, now_ms: float) -> float:
         """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""
@@ -286,14 +322,9 @@ class MeasurementAssembler:
         if len(self._buckets) >= 6:
             # Theil-Sen (median of the pairwise slopes): one bucket without a fast sample (the
             # first after an anchor, a burst of delay) does not tilt the fit
-            t = np.array([x[1] for x in self._buckets])
-            y = np.array([x[2] for x in self._buckets])
-            i, j = np.triu_indices(len(t), 1)
-            dt = t[j] - t[i]
-            ok = dt > 0
-            if ok.any():
-                slope = float(np.median((y[j] - y[i])[ok] / dt[ok]))
-                self._skew = float(np.clip(slope, -self.MAX_SKEW, self.MAX_SKEW))
+            slope = theil_sen_slope([x[1] for x in self._buckets], [x[2] for x in self._buckets])
+            if slope is not None:
+                self._skew = min(max(slope, -self.MAX_SKEW), self.MAX_SKEW)
                 self._skew_known = True
 
     def _follow_step(self, now_ms: float, res: float) -> None:
@@ -338,7 +369,7 @@ class MeasurementAssembler:
                 self._spread.append(d - self._offset_ms)
                 self._n_clock += 1
                 if self._n_clock % 50 == 0:
-                    self._lag_ms = float(np.percentile(np.fromiter(self._spread, float), 95))
+                    self._lag_ms = percentile95(self._spread)
                 return True
         else:
             self._offset_ms, self._off_t = d, now_ms
@@ -455,7 +486,7 @@ class MeasurementAssembler:
         if self.att is None or self.pos is None:
             return None
         p = self.pos
-        return np.asarray(ned_to_core([p.x, p.y, p.z]), float)
+        return np.array(_ned_to_core3(p.x, p.y, p.z))
 
     def latest_state(self) -> np.ndarray | None:
         """A 12-state from the latest samples (velocities from LOCAL_POSITION_NED), for a reset."""
@@ -469,4 +500,4 @@ class MeasurementAssembler:
         return X if np.all(np.isfinite(X)) else None
 
 
-__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS"]
+__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS", "percentile95", "theil_sen_slope"]
