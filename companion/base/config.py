@@ -97,7 +97,8 @@ class ExcitationConfig(Frozen):
     ``burst_amplitude_n`` for ``burst_s`` after the fault estimate moves by more than
     ``trigger_theta`` within ``trigger_window_s``. In the first ``startup_s`` after a reset what moves
     the estimate is mostly the estimator's own start transient: a burst it triggers is the start-up's
-    identification and ends at ``startup_s``, so the vehicle is calm after it.
+    identification and ends at ``startup_s``, so the vehicle is calm after it. When a burst ends it
+    falls back to the floor linearly over ``burst_ramp_s``.
     """
 
     mode: Literal["off", "always", "on_change"] = "off"
@@ -107,6 +108,11 @@ class ExcitationConfig(Frozen):
     trigger_theta: PosFloat = 0.02
     trigger_window_s: PosFloat = 0.5
     startup_s: NonNegFloat = 0.0
+    burst_ramp_s: NonNegFloat | None = Field(
+        None, description="how long the burst takes to fall back to the floor when it ends [s] (0: at once). None: "
+        "1 s when the estimator estimates a disturbance (a vehicle that is not the controller's model: the "
+        "rotor-level plants; there the step from 0.8 to 0.2 N kicked the vehicle 0.18 m off), at once on the "
+        "paper's plant, as its figures were flown")
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
 
 
