@@ -148,11 +148,12 @@ class NMPCConfig(Frozen):
     q_psi_rotor_lost: NonNegFloat = Field(
         0.0, description="yaw tracking weight once a rotor is declared lost: a hexacopter on the rotors left "
         "cannot hold yaw and attitude together, so yaw is given up (0) or only weakly asked for")
-    horizon_nc_rotor_lost: int = Field(3, ge=1, le=20, description=(
+    horizon_nc_rotor_lost: int = Field(2, ge=1, le=20, description=(
         "control moves once a rotor is lost on a vehicle whose motors lag (the estimator assumes a motor "
         "time constant), the NMPC then predicting the lag: one held move cannot both start and stop the "
-        "roll recovery through the lag (realistic plant: 16 of 18 hover flights survived with 1, 18 of 18 "
-        "with 3); on the paper's plant (no lag) the configured NMPC flies on (3 moves there: 17 of 18)"))
+        "roll recovery through the lag (realistic plant: 16 of 18 hover flights survived with 1); 3 moves "
+        "held an altitude that oscillated and grew (3 m/s touchdowns), 2 land 18 of 18 below 0.22 m/s; on "
+        "the paper's plant (no lag) the configured NMPC flies on (3 moves there: 17 of 18)"))
     max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6

@@ -183,8 +183,9 @@ class FTCPipeline:
         # Once a rotor is lost on a vehicle whose motors lag (the estimator assumes a motor time
         # constant: the rotor-level plants), the NMPC flown is another one: horizon_nc_rotor_lost
         # moves, predicting the lag. Measured on the realistic plant, hover, 6 rotors x 3 seeds:
-        # one held move without the lag 15 of 18 survived, with it 16, three moves with it 18. The
-        # healthy flight keeps the configured NMPC without the lag (with it one realistic
+        # one held move without the lag 15 of 18 survived, with it 16, three moves with it 18 but
+        # a growing vertical oscillation in the hold (touchdowns up to 3 m/s), two moves 18 landed
+        # at 0.22 m/s at most, the hold within 0.09 m (docs/rotor_loss.md). The healthy flight keeps the configured NMPC without the lag (with it one realistic
         # lemniscate of four tipped over at the start: docs/rotor_loss.md).
         tau = float(getattr(getattr(self.estimator, "cfg", None), "motor_time_constant_s", 0.0) or 0.0)
         self._nmpc_nominal = self.nmpc
@@ -379,7 +380,8 @@ class FTCPipeline:
         # a single rotor lost: the NMPC of several moves with the motor lag. Not for an opposite
         # pair: on the four rotors left (rank 3, yaw locked to roll) its three moves drove a growing
         # altitude oscillation (measured, realistic hover, rotors 3+4 stopped: 1.45-2.49 m and a
-        # 2.25 m/s touchdown; with the configured single move 2.00-2.13 m)
+        # 2.25 m/s touchdown; with the configured single move 2.00-2.13 m); two moves landed 7 of 9
+        # realistic pairs below 1 m/s (1.27 and 1.59 m/s), the single move 9 of 9
         if (self._nmpc_rotor_lost is not None and self.nmpc is not self._nmpc_rotor_lost
                 and int(self.lost.sum()) == 1):
             self._nmpc_rotor_lost.reset(self.u_prev)
