@@ -86,12 +86,14 @@ def test_a_loss_that_leaves_no_hover_is_not_declared():
 @pytest.mark.parametrize("rotors,reference", [([3], "hover"), ([6], "lemniscate"), ([1, 2], "hover")])
 def test_stopped_rotor_is_isolated_survived_and_landed(rotors, reference):
     """The paper's plant, AEKF behind the ESN detector: the rotor stops at 5 s; it is named (only it)
-    within 0.5 s, the vehicle holds within 1 m from 3 s after and lands upright below 1 m/s."""
+    within 0.5 s (a pair, found by the adaptive law once the other estimates fall below a quarter
+    of the stopped level, within 1 s: docs/rotor_loss.md), the vehicle holds within 1 m from 3 s
+    after and lands upright below 1 m/s."""
     s = fly_rotor_loss({"reference": reference, "plant": "paper", "rotors": rotors, "seed": 2001})["summary"]
     seen = {k: s[k] for k in ("declarations", "detection_s", "survived", "max_hold_error_m", "touchdown_speed_mps",
                               "touchdown_tilt_deg", "max_yaw_excursion_rad")}
     assert s["survived"] and s["isolation_correct"] and s["false_declarations"] == 0, seen
-    assert s["detection_s"] is not None and s["detection_s"] <= 0.5, seen
+    assert s["detection_s"] is not None and s["detection_s"] <= (0.5 if len(rotors) == 1 else 1.0), seen
     assert s["max_hold_error_m"] <= 1.0, seen
     assert s["landed_upright"] and s["touchdown_speed_mps"] < 1.0, seen
     if len(rotors) == 2:

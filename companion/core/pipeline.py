@@ -307,8 +307,11 @@ class FTCPipeline:
         hi = th >= self.stopped_theta
         # a rotor stops alone (or with its opposite partner): with the other estimates high too the
         # filter has lost the vehicle, not a rotor (measured on a plant with unmodelled delay and
-        # drag: every estimate above 0.75 before any fault)
-        if hi.any() and (hi.sum() > 2 or np.any(th[~hi] >= 0.5 * self.stopped_theta)):
+        # drag: every estimate above 0.75 before any fault); and with the others at a quarter of the
+        # level, a uniform loss overshooting on two rotors, not a stop (measured on the paper's
+        # plant, Fig. 3: a uniform 0.27 loss read as 0.85 / 0.81 on rotors 5 and 6 with the others
+        # at 0.24-0.33, and the pair was declared lost)
+        if hi.any() and (hi.sum() > 2 or np.any(th[~hi] >= 0.25 * self.stopped_theta)):
             hi[:] = False
         self._stopped_count = np.where(hi, self._stopped_count + 1, 0)
         ready = np.flatnonzero(self._stopped_count >= self._confirm_steps)
