@@ -520,9 +520,12 @@ class Companion:
         # A stopped rotor is another matter: its torque (0.5-0.7 N m at hover) is far beyond what
         # the off-grid samples fake, and without the isolator the adaptive law spreads it over
         # several motors (measured: rotor 4 stopped, rotors 3 and 4 declared lost, then a flip).
-        # So the isolator stays, for stopped rotors only.
+        # So the isolator stays, for stopped rotors only, its pair test over the single-rotor
+        # test's window: over 16 off-grid steps it fitted a pair's pattern at a mission start
+        # (PX4 HIL bench: pair 3+4 named 4 s after takeoff, and the flight held and landed).
         iso = self.pipe.isolator
-        iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta)})
+        iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta),
+                                             "pair_window_steps": 0})
         ex = self.pipe.excite.cfg
         self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
         self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "

@@ -70,18 +70,18 @@ class OnsetIsolator:
         self.window = int(cfg.window_steps)
         self.J = np.array([model.params[2], model.params[3]])
         self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
-        self.pair_window = int(getattr(cfg, "pair_window_steps", 0) or self.window)
         self._slope = {}  # per window length: the least-squares slope of a sampled sequence [1/s]
-        for w in {self.window, self.pair_window}:
-            k = np.arange(w) - 0.5 * (w - 1)
-            self._slope[w] = k / (k @ k) / model.dt
         self.n_isolations = 0
         self.pairs = model.opposite_pairs() if getattr(cfg, "pairs", False) else ()
-        self._keep = max(self.window, self.pair_window) if self.pairs else self.window
         self._sigma = np.asarray(rate_sigma, float)
         self._pair_run: tuple[int, int] | None = None  # the pair the last windows chose, and how often
         self._pair_count = 0
         self.reset(warmup=True)
+
+    @property
+    def pair_window(self) -> int:
+        """The pair test's window [steps] (``pair_window_steps``, 0: the single-rotor test's)."""
+        return int(getattr(self.cfg, "pair_window_steps", 0) or self.window)
 
     def reset(self, warmup: bool = False) -> None:
         """Empty the window; ``warmup``: also hold off for ``warmup_s`` (after the estimator
@@ -106,7 +106,7 @@ class OnsetIsolator:
             return None
         self._rows.append((r, np.asarray(x_prev)[RATE_IDX], np.array(u_applied, float),
                            np.array(theta_hat, float)))
-        if len(self._rows) > self._keep:
+        if len(self._rows) > (max(self.window, self.pair_window) if self.pairs else self.window):
             del self._rows[0]
         if self._hold > 0:
             self._hold -= 1
@@ -168,7 +168,11 @@ class OnsetIsolator:
         d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
         if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
             return None
-        return d, U, theta0, self.J * (self._slope[len(rows)] @ d)
+        w = len(rows)
+        if w not in self._slope:
+            k = np.arange(w) - 0.5 * (w - 1)
+            self._slope[w] = k / (k @ k) / m.dt
+        return d, U, theta0, self.J * (self._slope[w] @ d)
 
     def _pair(self, d: np.ndarray, U: np.ndarray, theta0: np.ndarray, rho: np.ndarray) -> Isolation | None:
         """The opposite-pair hypotheses on this window (``d``: the roll and pitch rates the model

@@ -68,8 +68,9 @@ class PtyPair:
             r, _, _ = select.select(list(peer), [], [], 0.05)
             for fd in r:
                 try:
-                    data = os.read(fd, 65536)
-                    os.write(peer[fd], data)
+                    data = memoryview(os.read(fd, 65536))
+                    while data:  # a pty takes what its buffer has room for: the rest is written after
+                        data = data[os.write(peer[fd], data):]
                 except OSError:
                     pass
 
