@@ -105,6 +105,8 @@ def test_short_seeded_campaign_against_the_simulator_process():
     assert r["flight_continued"], r["flight"]
     # (the loop rate under the fuzz, r["loop_rate_hz"], is a wall-clock figure: benchmarks/fuzz.py reports
     # it; here the flight going on without a failsafe and without a hang shows the loop kept up)
-    assert r["nan_setpoints_seen"] >= r["nan_setpoints_sent"] > 0
+    # loopback UDP drops datagrams when the receiver falls behind (a CI run at load: 1263 of 1373
+    # arrived): most must arrive, and every one that did must be refused
+    assert r["nan_setpoints_sent"] > 0 and r["nan_setpoints_seen"] >= 0.5 * r["nan_setpoints_sent"], r
     c = r["sim_counters"]
-    assert c["rejected_setpoints"] >= r["nan_setpoints_sent"] and c["onboard.bad_frames"] > 0
+    assert c["rejected_setpoints"] >= r["nan_setpoints_seen"] and c["onboard.bad_frames"] > 0, c
