@@ -83,6 +83,11 @@ class OnsetIsolator:
         """The pair test's window [steps] (``pair_window_steps``, 0: the single-rotor test's)."""
         return int(getattr(self.cfg, "pair_window_steps", 0) or self.window)
 
+    @property
+    def _keep(self) -> int:
+        """Rows kept: the longer of the two tests' windows."""
+        return max(self.window, self.pair_window) if self.pairs else self.window
+
     def reset(self, warmup: bool = False) -> None:
         """Empty the window; ``warmup``: also hold off for ``warmup_s`` (after the estimator
         restarted, its own transient is not a fault)."""
@@ -106,7 +111,7 @@ class OnsetIsolator:
             return None
         self._rows.append((r, np.asarray(x_prev)[RATE_IDX], np.array(u_applied, float),
                            np.array(theta_hat, float)))
-        if len(self._rows) > (max(self.window, self.pair_window) if self.pairs else self.window):
+        if len(self._rows) > self._keep:
             del self._rows[0]
         if self._hold > 0:
             self._hold -= 1

@@ -185,8 +185,9 @@ class FTCPipeline:
         # moves, predicting the lag. Measured on the realistic plant, hover, 6 rotors x 3 seeds:
         # one held move without the lag 15 of 18 survived, with it 16, three moves with it 18 but
         # a growing vertical oscillation in the hold (touchdowns up to 3 m/s), two moves 18 landed
-        # at 0.22 m/s at most, the hold within 0.09 m (docs/rotor_loss.md). The healthy flight keeps the configured NMPC without the lag (with it one realistic
-        # lemniscate of four tipped over at the start: docs/rotor_loss.md).
+        # at 0.22 m/s at most, the hold within 0.09 m (docs/rotor_loss.md). The healthy flight
+        # keeps the configured NMPC without the lag (with it one realistic lemniscate of four
+        # tipped over at the start: docs/rotor_loss.md).
         tau = float(getattr(getattr(self.estimator, "cfg", None), "motor_time_constant_s", 0.0) or 0.0)
         self._nmpc_nominal = self.nmpc
         self._nmpc_rotor_lost = None
