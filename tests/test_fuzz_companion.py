@@ -16,6 +16,23 @@ def _bench():
     return mod
 
 
+def _why(res: dict) -> str:
+    """How the flight ended and the companion's own events of it (not the autopilot's texts): a
+    failure here must say which failsafe or transition ended the flight."""
+    import json
+    lines = [f"end {res.get('end')} exit {res.get('companion_exit_code')} flight_continued "
+             f"{res.get('flight_continued')} loop {res.get('loop')} measurement "
+             f"{(res.get('companion') or {}).get('measurement')} logs {res.get('logs')}"]
+    try:
+        for raw in (Path(res["logs"]) / "companion" / "events.jsonl").read_text().splitlines():
+            ev = json.loads(raw)
+            if ev.get("event") not in ("autopilot_text", "motor_fault", "controller_alert"):
+                lines.append(f"  t={ev.get('t')} {ev.get('event')}: {str(ev.get('text'))[:160]}")
+    except (OSError, ValueError, KeyError) as err:
+        lines.append(f"  (no companion events: {err})")
+    return "\n".join(lines[:60])
+
+
 def test_companion_survives_20k_fuzz_frames_in_a_lockstep_flight():
     # a hang here is a companion that stops for good; the benchmark's 2.5 s stall figure is a
     # wall-clock measure that a loaded 2-core machine can reach without anything being wrong
@@ -24,7 +41,7 @@ def test_companion_survives_20k_fuzz_frames_in_a_lockstep_flight():
     assert res["frames_sent"] == 20_000 and res["all_frames_sent"], res
     assert res["crashes"] == 0 and res["hangs"] == 0, res
     assert res["nan_setpoints_seen"] == 0, res
-    assert res["flight_continued"] and res["flight_completed"], res
+    assert res["flight_continued"] and res["flight_completed"], _why(res)
     c = res["companion"]
     assert c["link"]["bad_frames"] > 1000 and c["link"].get("handler_errors", 0) == 0, c["link"]
     m = c["measurement"]

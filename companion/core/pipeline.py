@@ -127,6 +127,13 @@ class RotorLossPolicy:
     # 0 on the paper's plant, whose exact model lets the law refine them (held: 15 of 18)
     hold_faults_s: float | None = None
     onset_s: float = 0.3  # the disturbance estimate is restored to its value this long before a declaration
+    # ... and this long before an opposite pair's: a pair moves no torque at equal thrusts, so it is
+    # named only once the excitation shows it (up to 0.75 s after the loss, realistic plant), while
+    # the disturbance estimate has been taking its thrust from the start. Restored from 0.3 s
+    # before, it kept -2.0 of the -3.4 m/s^2 it had reached (-0.9 before the loss) and the hold
+    # rolled +-0.5 rad (realistic hover, rotors 5+6, seed 2002: yaw 0.34 rad); from 1 s before,
+    # -0.9 and 0.27 rad (docs/rotor_loss.md)
+    pair_onset_s: float = 1.0
     land_after_s: float | None = 5.0
     land_speed_mps: float = 0.5
     z_ground: float = 0.0
@@ -151,6 +158,9 @@ class FTCPipeline:
     detector: Screen = field(default_factory=PassThrough)
     r_nominal: np.ndarray | None = None
     rotor_loss: RotorLossPolicy = field(default_factory=RotorLossPolicy)
+
+    #: how far back the disturbance estimate is kept [s] (the longest onset a declaration restores)
+    DIST_LOG_S = 2.0
 
     def __post_init__(self):
         n = self.model.n_motors
@@ -199,7 +209,7 @@ class FTCPipeline:
             self._nmpc_rotor_lost.set_motor_lag(tau)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
-        self._dist_log: deque = deque(maxlen=64)
+        self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
@@ -376,7 +386,7 @@ class FTCPipeline:
             if hold is None:
                 hold = math.inf if getattr(self.estimator, "disturbance", None) is not None else 0.0
             self.estimator.seed_fault(th, hold_s=hold)
-            onset = t - self.rotor_loss.onset_s
+            onset = t - min(self.DIST_LOG_S, self.rotor_loss.pair_onset_s if len(new) > 1 else self.rotor_loss.onset_s)
             before = [d for td, d in self._dist_log if td <= onset]
             if before and hasattr(self.estimator, "seed_disturbance"):
                 self.estimator.seed_disturbance(before[-1])
