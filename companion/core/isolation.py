@@ -71,8 +71,11 @@ class OnsetIsolator:
         self.J = np.array([model.params[2], model.params[3]])
         self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
         self._slope = {}  # per window length: the least-squares slope of a sampled sequence [1/s]
+        self._basis = {}  # per window length: an orthonormal basis of a constant and a slope (W x 2)
         self.n_isolations = 0
         self.pairs = model.opposite_pairs() if getattr(cfg, "pairs", False) else ()
+        self._pair_cols = (np.array([i for i, _ in self.pairs], dtype=np.int64),
+                           np.array([j for _, j in self.pairs], dtype=np.int64))
         self._sigma = np.asarray(rate_sigma, float)
         self._pair_run: tuple[int, int] | None = None  # the pair the last windows chose, and how often
         self._pair_count = 0
@@ -91,7 +94,12 @@ class OnsetIsolator:
     def reset(self, warmup: bool = False) -> None:
         """Empty the window; ``warmup``: also hold off for ``warmup_s`` (after the estimator
         restarted, its own transient is not a fault)."""
-        self._rows: list[tuple] = []  # per step: measured (phid, thetad), estimate rates, u, theta
+        # the window, oldest row first, as arrays (a step shifts them by one row): per step the
+        # measured (phid, thetad), the estimate's (phid, thetad, psid), the thrusts, the fault estimate
+        k, n = self._keep, self.n
+        self._R, self._E = np.zeros((k, 2)), np.zeros((k, 3))
+        self._U, self._TH = np.zeros((k, n)), np.zeros((k, n))
+        self._n_rows = 0
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
         self._pair_run, self._pair_count = None, 0
 
@@ -105,27 +113,25 @@ class OnsetIsolator:
         of the detection): what the adaptive law did inside the window, on the very data being
         tested, is not trusted."""
         r = np.asarray(y, float)[list(RATE_ROWS)]
-        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(u_applied)) and np.all(np.isfinite(x_prev))
-                and np.all(np.isfinite(theta_hat))):
-            self._rows.clear()  # a gap (a missing sample) breaks the slope fit, not the hold-off
+        x_prev = np.asarray(x_prev, float)
+        if not (np.isfinite(r).all() and np.isfinite(u_applied).all() and np.isfinite(x_prev).all()
+                and np.isfinite(theta_hat).all()):
+            self._n_rows = 0  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
-        self._rows.append((r, np.asarray(x_prev)[RATE_IDX], np.array(u_applied, float),
-                           np.array(theta_hat, float)))
-        if len(self._rows) > self._keep:
-            del self._rows[0]
+        self._push(r, x_prev[RATE_IDX], u_applied, theta_hat)
         if self._hold > 0:
             self._hold -= 1
             return None
-        if len(self._rows) < self.window:
+        if self._n_rows < self.window:
             return None
         m, c = self.model, self.cfg
-        win = self._unexplained(self._rows[-self.window:])
+        win = self._unexplained(self.window)
         if win is None:
             return None  # a spike (a sensor fault the detector let through), not a torque
         d, U, theta0, rho = win
         mag = float(np.hypot(*rho))
-        if self.pairs and len(self._rows) >= self.pair_window:
-            pw = win if self.pair_window == self.window else self._unexplained(self._rows[-self.pair_window:])
+        if self.pairs and self._n_rows >= self.pair_window:
+            pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
             pair = None if pw is None else self._pair(*pw)
             if pair is not None:
                 return pair
@@ -148,23 +154,35 @@ class OnsetIsolator:
         th0 = float(theta0[i])
         th1 = float(min(1.0, 1.0 - (1.0 - th0) * (1.0 - min(delta, 1.0))))
         self._hold = int(round(c.holdoff_s / m.dt))
-        self._rows.clear()
+        self._n_rows = 0
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
                          misfit=misfit)
 
-    def _unexplained(self, rows: list) -> tuple | None:
-        """What the model leaves of a window's roll and pitch rates: (d: W x 2, U: the thrusts
-        applied, theta0: the fault estimate of the window's first step, rho: the constant torque
-        the model does not explain [N m]); None when the window holds a spike."""
+    def _push(self, r, rates, u, theta) -> None:
+        """Append one step's row to the window (the oldest row drops out once it is full)."""
+        i = self._n_rows
+        if i == self._keep:
+            for b in (self._R, self._E, self._U, self._TH):
+                b[:-1] = b[1:]
+            i -= 1
+        else:
+            self._n_rows += 1
+        self._R[i], self._E[i], self._U[i], self._TH[i] = r, rates, u, theta
+
+    def _unexplained(self, w: int) -> tuple | None:
+        """What the model leaves of the last ``w`` steps' roll and pitch rates: (d: w x 2, U: the
+        thrusts applied, theta0: the fault estimate of the window's first step, rho: the constant
+        torque the model does not explain [N m]); None when the window holds a spike."""
         m = self.model
         p = m.params
         jxx, jyy, jzz = p[2], p[3], p[4]
-        theta0 = rows[0][3]
-        R = np.array([row[0] for row in rows])
-        U = np.array([row[2] for row in rows])
+        lo = self._n_rows - w
+        theta0 = self._TH[lo].copy()
+        R = self._R[lo:self._n_rows]
+        U = self._U[lo:self._n_rows].copy()
         W = U * (1.0 - theta0) @ m.A.T  # wrench of each step
-        E = np.array([row[1] for row in rows])  # phid, thetad, psid of the estimate
+        E = self._E[lo:self._n_rows]  # phid, thetad, psid of the estimate
         # the model's angular accelerations (eq. 1); row j acts from sample j-1 to sample j
         A = np.column_stack([E[:, 1] * E[:, 2] * (jyy - jzz) / jxx + W[:, 1] / jxx,
                              E[:, 0] * E[:, 2] * (jzz - jxx) / jyy + W[:, 2] / jyy])
@@ -173,7 +191,6 @@ class OnsetIsolator:
         d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
         if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
             return None
-        w = len(rows)
         if w not in self._slope:
             k = np.arange(w) - 0.5 * (w - 1)
             self._slope[w] = k / (k @ k) / m.dt
@@ -204,23 +221,24 @@ class OnsetIsolator:
         ``stopped_threshold_nm``, in ``pair_confirm_steps`` windows in a row."""
         c, m = self.cfg, self.model
         W = d.shape[0]
-        k = np.arange(W, dtype=float)
-        Q = np.linalg.qr(np.column_stack([np.ones(W), k - k.mean()]))[0]
-
-        def perp(X):  # take out a constant and a slope, per axis
-            return X - Q @ (Q.T @ X)
+        Q = self._basis.get(W)
+        if Q is None:
+            k = np.arange(W, dtype=float)
+            Q = self._basis[W] = np.linalg.qr(np.column_stack([np.ones(W), k - k.mean()]))[0]
 
         w = 1.0 / self._sigma
         h = 1.0 - theta0
-
-        def mean_torque(cols) -> np.ndarray:  # the constant part of what the stopped rotors leave
-            return -np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T
+        n = self.n
 
         # the rates a full loss of each rotor leaves, in noise units (W x 2, flattened); a loss of
-        # several rotors leaves the sum of theirs (the model is linear in the lost thrusts)
+        # several rotors leaves the sum of theirs (the model is linear in the lost thrusts). Each
+        # with a constant and a slope taken out, per axis (all rotors' columns at once).
         tau = -(U * h)[:, :, None] * self.G.T[None, :, :]  # W x n x 2: the torque each stopped rotor leaves
-        rates = np.concatenate([np.zeros((1, self.n, 2)), np.cumsum(tau[1:] / self.J, axis=0) * m.dt])
-        P1 = np.stack([(perp(rates[:, i]) * w).ravel() for i in range(self.n)])
+        rates = np.zeros((W, n, 2))
+        rates[1:] = np.cumsum(tau[1:] / self.J, axis=0) * m.dt
+        X = rates.reshape(W, 2 * n)
+        X = X - Q @ (Q.T @ X)
+        P1 = (X.reshape(W, n, 2) * w).transpose(1, 0, 2).reshape(n, 2 * W)
 
         # A uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
         # torque, the sum of the three pairs' patterns, which each pair's pattern fits in part:
@@ -232,29 +250,31 @@ class OnsetIsolator:
         # nothing but noise).
         Pu = P1.sum(axis=0)
         nu = float(Pu @ Pu)
+        dp = ((d - Q @ (Q.T @ d)) * w).ravel()
+        if nu > 1e-12:
+            dp = dp - (dp @ Pu) / nu * Pu
+            P1 = P1 - np.outer(P1 @ Pu, Pu) / nu
 
-        def clean(x) -> np.ndarray:
-            return x - np.outer(x @ Pu, Pu).reshape(x.shape) / nu if nu > 1e-12 else x
+        def scores(P: np.ndarray, most: float | None) -> np.ndarray:
+            """Each row's residual sum of squares taken out of ``dp``: at scale 1 (``most`` None) or
+            at its best scale in [0, most]; 0 for an empty pattern."""
+            pp = np.einsum("ij,ij->i", P, P)
+            dpp = P @ dp
+            live = pp > 1e-12
+            sc = np.ones_like(pp) if most is None else np.clip(np.divide(dpp, pp, out=np.zeros_like(pp), where=live),
+                                                              0.0, most)
+            return np.where(live, 2.0 * sc * dpp - sc * sc * pp, 0.0)
 
-        dp = clean((perp(d) * w).ravel())
-        P1 = clean(P1)
-
-        def score(P, most: float | None) -> float:
-            pp = float(P @ P)
-            if pp <= 1e-12:
-                return 0.0
-            dpp = float(dp @ P)
-            sc = 1.0 if most is None else float(np.clip(dpp / pp, 0.0, most))
-            return 2.0 * sc * dpp - sc * sc * pp
-
-        singles = max(score(P1[i], 1.0) for i in range(self.n))
-        scored = sorted(((score(P1[i] + P1[j], None), (i, j)) for i, j in self.pairs), reverse=True)
+        singles = float(scores(P1, 1.0).max())
+        ii, jj = self._pair_cols
+        scored = sorted(zip(scores(P1[ii] + P1[jj], None).tolist(), self.pairs), reverse=True)
         best, pr = scored[0]
         others = max([singles] + [g for g, _ in scored[1:]])
         # the constant torque of the window must be the pair's too: taking the slope out leaves a
         # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
         # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
-        steady = float(np.hypot(*(rho - mean_torque(list(pr)))))
+        cols = list(pr)  # the constant part of what the stopped pair leaves:
+        steady = float(np.hypot(*(rho + np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T)))
         # and most of what the window leaves unexplained: on a manoeuvre the model error leaves a
         # coloured residual (several times the noise) that a pair's pattern fits by chance a
         # little (measured: a healthy realistic lemniscate, pair 5+6 named with 30-38 % of it)
@@ -269,7 +289,7 @@ class OnsetIsolator:
             return None
         i, j = pr
         self._hold = int(round(c.holdoff_s / m.dt))
-        self._rows.clear()
+        self._n_rows = 0
         self._pair_run, self._pair_count = None, 0
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=1.0, torque_nm=(float(rho[0]), float(rho[1])),
