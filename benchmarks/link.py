@@ -113,6 +113,7 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
                 "ticks": s.get("ticks"), "timeout_ticks": s.get("timeout_ticks"),
                 "deadline_miss_rate": s.get("deadline_miss_rate"), "fallbacks": s.get("fallbacks"),
                 "stale_rows": s.get("measurement", {}).get("stale_attitude_rows"),
+                "link_delay": s.get("link_delay"),
                 "events": [e.get("event") for e in read_events(out / "companion")]})
     res["sim_modes"] = _modes(gt)
     res["sim_landed_disarmed"] = _landed(gt)
@@ -208,7 +209,7 @@ def main(argv=None) -> int:
               f"received {r['rmse_mission_m']} m, stale rows {r['stale_rows']}", file=sys.stderr, flush=True)
         r["motors_delay_ms"] = a.motors_delay_ms if impaired else 0.0
         rows.append({k2: r[k2] for k2 in ("loss", "jitter_ms", "delay_ms", "motors_delay_ms", "seed", "end",
-                                          "rmse_true_m", "rmse_mission_m", "ticks",
+                                          "rmse_true_m", "rmse_mission_m", "link_delay", "ticks",
                                           "timeout_ticks", "deadline_miss_rate", "fallbacks", "stale_rows",
                                           "estimate_age_ms", "fusion_lag_ms", "late_rows")})
     def clean_mean(key):

@@ -11,7 +11,9 @@ from companion.app.link import Attitude, Link, LocalPosition
 from companion.app.outputs import RatesOutput, control_to_thrust, thrust_to_control
 from companion.app.plan import FlightPlan
 from companion.app.settings import CompanionConfig, ThrustCurve
-from companion.app.telemetry import MeasurementAssembler
+from companion.app.fusion import fusion_lag_ms
+from companion.app.settings import TelemetrySettings
+from companion.app.telemetry import MeasurementAssembler, RoundTrips
 from companion.base.config import ConfigError, LemniscateRef, load
 from companion.core.frames import px4_from_state
 from companion.core.trajectories import Lemniscate
@@ -188,6 +190,42 @@ def test_clock_estimate_uses_the_least_delayed_samples():
     now = (5000 + 10 * 399 - 5000) / 1000.0 + 0.030
     assert a.ap_now_ms(now) == pytest.approx(5000 + 10 * 399 + 30 - 1, abs=1.5)
     assert 15.0 < a.delay_spread_p95_ms < 21.0
+
+
+def test_round_trips_give_the_delay_the_stamps_cannot_show():
+    """A constant 10 ms one-way delay reads, from the stamps alone, as a clock offset: the clock
+    then runs 10 ms late. Half the least TIMESYNC round trip puts it back, and the fusion lag
+    waits that much longer (the rows are that much older when they arrive)."""
+    a = MeasurementAssembler()
+    for k in range(200):  # autopilot clock = wall + 5 s; every sample 10 ms on the way
+        t_ms = 5000 + 10 * k
+        a.on_attitude(_att(t_ms), (t_ms - 5000) / 1000.0 + 0.010)
+    now = (10 * 199) / 1000.0 + 0.010
+    assert a.ap_now_ms(now) == pytest.approx(5000 + 10 * 199, abs=0.5)  # 10 ms behind the truth
+    tel = TelemetrySettings()
+    lag0 = fusion_lag_ms(a, "realtime", tel)
+    rt = RoundTrips()
+    rng = np.random.default_rng(1)
+    for k in range(60):  # 20 ms round trips plus 0-8 ms of queueing and processing
+        t = 10.0 + 0.1 * k
+        ts1 = rt.request(t)
+        assert rt.on_timesync(123_456_000, ts1, t + 0.020 + rng.uniform(0.0, 0.008))
+    assert rt.one_way_ms == pytest.approx(10.0, abs=0.5) and rt.counters["answers"] == 60
+    a.link_delay_ms = rt.one_way_ms
+    assert a.ap_now_ms(now) == pytest.approx(5000 + 10 * 199 + 10, abs=1.0)
+    assert fusion_lag_ms(a, "realtime", tel) == pytest.approx(lag0 + rt.one_way_ms)
+    assert fusion_lag_ms(a, "lockstep", tel) == 0.0
+    # not answers of ours: the autopilot's own requests, unknown or repeated ts1, a stale answer
+    n = rt.counters["answers"]
+    assert not rt.on_timesync(0, 777, 20.0)
+    assert not rt.on_timesync(5, 999_999, 20.0)
+    ts1 = rt.request(20.0)
+    assert rt.on_timesync(5, ts1, 20.001) and not rt.on_timesync(5, ts1, 20.002)
+    late = rt.request(21.0)
+    assert not rt.on_timesync(5, late, 21.0 + 2 * rt.MAX_RTT_MS / 1000.0)
+    assert rt.counters["answers"] == n + 1 and rt.counters["their_requests"] == 1
+    assert rt.counters["foreign_answers"] == 3
+    assert RoundTrips().one_way_ms == 0.0 and RoundTrips().rtt_min_ms is None
 
 
 def test_samples_that_do_not_fit_the_clock_are_dropped():

@@ -36,6 +36,21 @@ def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     assert jit["late_rows"] is not None and jit["fusion_lag_ms"] > 5.0  # the lag followed the jitter
 
 
+def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
+    """10 ms each way: the samples' stamps alone read a constant delay as a clock offset, so the
+    companion measures it from TIMESYNC round trips (sim-bridge answers them, behind the proxy's
+    delay) and plans from the autopilot's true now; with the command path's 10 ms given as
+    ``motors.delay_ms`` the flight is within 1.5x the clean link's true RMSE (benchmarks/link.py:
+    1.01-1.02x in 25 s flights, 1.22-1.26x before the round trips were measured)."""
+    assert clean["end"] == "COMPLETED", clean
+    assert clean["link_delay"]["answers"] > 20 and clean["link_delay"]["one_way_ms"] < 5.0, clean["link_delay"]
+    d = bench.fly_impaired(0.0, 0.0, delay_ms=10.0, scenario="app_lemniscate", duration_s=6,
+                           out_dir=tmp_path / "delay", motors_delay_ms=10.0)
+    assert d["end"] == "COMPLETED" and d["fallbacks"] == 0, d
+    assert 9.5 <= d["link_delay"]["one_way_ms"] <= 16.0, d["link_delay"]
+    assert d["rmse_true_m"] <= 1.5 * clean["rmse_true_m"], (d["rmse_true_m"], clean["rmse_true_m"])
+
+
 def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
     """A 0.8 s outage (> stale_s 0.1 s + hold_s 0.5 s, < link_lost_s 1 s and COM_OF_LOSS_T 1 s):
     the companion holds, then commands AUTO.LAND (delivered once the link is back), exit 21."""

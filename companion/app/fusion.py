@@ -19,10 +19,13 @@ from companion.core.model import NY
 def fusion_lag_ms(meas, clock: str, tel) -> float:
     """How long an incomplete row waits for its missing samples [ms]: 0 in lockstep; in real time
     the link's delay spread (95th percentile) plus ``tel.fusion_lag_margin_ms``, within
-    [``tel.fusion_lag_min_ms``, ``tel.fusion_lag_max_ms``]."""
+    [``tel.fusion_lag_min_ms``, ``tel.fusion_lag_max_ms``], plus the least-delayed samples' own
+    delay where round trips measured it (the autopilot clock then runs that much ahead of their
+    stamps)."""
     if clock == "lockstep":
         return 0.0
-    return min(tel.fusion_lag_max_ms, max(tel.fusion_lag_min_ms, meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
+    spread = min(tel.fusion_lag_max_ms, max(tel.fusion_lag_min_ms, meas.delay_spread_p95_ms + tel.fusion_lag_margin_ms))
+    return spread + meas.link_delay_ms
 
 
 def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,

@@ -50,7 +50,7 @@ from companion.app.reports import Reporter
 from companion.app.sequence import (ACCEPTED, FLIGHT_PHASES, Act, End, Inputs, Phase, advance, autoland,
                                     touched_down)
 from companion.app.settings import STREAM_IDS, CompanionConfig
-from companion.app.telemetry import POS_ROWS, AutopilotState, MeasurementAssembler
+from companion.app.telemetry import POS_ROWS, AutopilotState, MeasurementAssembler, RoundTrips
 from companion.app.warmup import process_age_s, warm_up
 from companion.assemble import detector_for, offset_free
 from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
@@ -144,6 +144,8 @@ class Companion:
         self.first_setpoint_boot_ms = None
         self.reports = Reporter(None, self.event, cfg, self.n)  # its link once connected
         self._last_hb = -math.inf
+        self.rtt = RoundTrips()  # the link's one-way delay from TIMESYNC round trips (real time)
+        self._last_ts = -math.inf
         self._landed_since = None
         self._ground_z = 0.0
         self._hold_since = None
@@ -218,6 +220,7 @@ class Companion:
         self.link.on("COMMAND_ACK", lambda m: self.ap.on_ack(m, now()))
         self.link.on("ATTITUDE", lambda m: self.meas.on_attitude(m, self.link.rx_time))
         self.link.on("LOCAL_POSITION_NED", lambda m: self.meas.on_position(m, self.link.rx_time))
+        self.link.on("TIMESYNC", self._on_timesync)
         self.ap.on_heartbeat(hb, now())
         self._hb_kind = (hb.type, hb.autopilot)
         self._startup_mark("heartbeat_s")
@@ -407,6 +410,19 @@ class Companion:
         self.last_send = time.monotonic()
         self.rec.count("setpoints")
 
+    def _on_timesync(self, m) -> None:
+        if self.rtt.on_timesync(int(m.tc1), int(m.ts1), self.link.rx_time):
+            self.meas.link_delay_ms = self.rtt.one_way_ms
+
+    def _timesync(self) -> None:
+        """A TIMESYNC request at ``telemetry.timesync_hz``, in real time only (a lockstep
+        autopilot answers when it steps, not when the request arrives)."""
+        hz = self.cfg.telemetry.timesync_hz
+        now = time.monotonic()
+        if hz > 0 and self.clock == "realtime" and now - self._last_ts >= 1.0 / hz:
+            self.link.send(self.link.mav.timesync_encode(0, self.rtt.request(now)))
+            self._last_ts = now
+
     def _heartbeat(self) -> None:
         now = time.monotonic()
         if now - self._last_hb >= 1.0:
@@ -490,6 +506,7 @@ class Companion:
             self.last_tick = tick_start
             self._advance_clock(trig)
             self._heartbeat()
+            self._timesync()
             # --- checks valid in every phase
             if self.signal_received is not None:
                 return self._interrupted()
@@ -843,6 +860,8 @@ class Companion:
         context = {"late_rows": self.pipe.n_late_rows, "fusion_lag_ms": self.meas.delay_spread_p95_ms,
                    "pipeline_fallbacks": self.pipe.n_fallback, "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
                    "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),
+                   "link_delay": {"one_way_ms": self.rtt.one_way_ms, "rtt_min_ms": self.rtt.rtt_min_ms,
+                                  **self.rtt.counters},
                    "link": dict(self.link.counters) if self.link else {}, "config": dump(self.cfg),
                    "controller": self.ctrl.preset, "estimator": self.est_kind, "anomaly": self.cfg.anomaly,
                    "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),

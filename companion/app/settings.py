@@ -118,6 +118,10 @@ class TelemetrySettings(Frozen):
     fusion_lag_min_ms: NonNegFloat = 2.0  # an incomplete row waits at least this long
     fusion_lag_max_ms: PosFloat = 40.0  # ... and at most this long
     fusion_lag_margin_ms: NonNegFloat = 1.0  # added to the link's 95th-percentile delay spread
+    # TIMESYNC requests per second in real time, whose round trips give the link's one-way delay
+    # (the samples' stamps alone read a constant delay as a clock offset); 0: none, the delay
+    # taken as 0. PX4 and sim-bridge answer them
+    timesync_hz: float = Field(10.0, ge=0.0, le=50.0)
 
 
 class CompanionConfig(Frozen):

@@ -196,6 +196,10 @@ class MeasurementAssembler:
         self._n_clock = 0
         self._anchors: list = []  # [offset, count, first seen] of candidate new clock anchors
         self.clock_check = True  # False: a lockstep autopilot, whose clock does not follow the wall
+        # the least-delayed samples' own one-way delay [ms] (:class:`RoundTrips`; 0: unknown). A
+        # constant delay moves every arrival alike, so from the samples it reads as a clock offset:
+        # measured over a link with 10 ms each way, the plan then started 10 ms in the past
+        self.link_delay_ms = 0.0
 
     def _time_ok(self, kind: str, prev, t_ms: int) -> bool:
         """New, and not far ahead of the previous sample unless a second sample confirms the jump
@@ -393,8 +397,12 @@ class MeasurementAssembler:
         return False
 
     def ap_now_ms(self, now: float) -> float | None:
-        """The autopilot's clock now (monotonic ``now``), from the least-delayed samples."""
-        return None if self._offset_ms is None else now * 1000.0 - self._offset_at(now * 1000.0)
+        """The autopilot's clock now (monotonic ``now``): the least-delayed samples' stamps, plus
+        the one-way delay those samples had (:attr:`link_delay_ms`, from round trips), which the
+        stamps alone cannot show."""
+        if self._offset_ms is None:
+            return None
+        return now * 1000.0 - self._offset_at(now * 1000.0) + self.link_delay_ms
 
     @property
     def clock_rate(self) -> float:
@@ -500,4 +508,55 @@ class MeasurementAssembler:
         return X if np.all(np.isfinite(X)) else None
 
 
-__all__ = ["AutopilotState", "MeasurementAssembler", "ATT_ROWS", "POS_ROWS", "percentile95", "theil_sen_slope"]
+class RoundTrips:
+    """The link's one-way delay from MAVLink TIMESYNC round trips, as PX4's timesync measures its
+    own: a request carries our clock in ``ts1`` (monotonic ns) and ``tc1`` 0, the autopilot answers
+    with its clock in ``tc1`` and our ``ts1`` back. Half the least round trip of the last
+    ``window`` answers is the one-way delay of the least-delayed messages (a symmetric link;
+    processing and queueing only add to a round trip, so the least one is the link's).
+
+    Only answers to requests of ours count: ``ts1`` must be one we sent and not yet answered (an
+    autopilot's own requests, ``tc1`` 0, and forged or repeated answers are counted and dropped)."""
+
+    MAX_RTT_MS = 1000.0  # an answer later than this is not a measure of the link
+
+    def __init__(self, window: int = 50):
+        self._sent: deque = deque(maxlen=32)  # ts1 of the requests not yet answered
+        self._rtt: deque = deque(maxlen=window)
+        self.counters: Counter = Counter()
+
+    def request(self, now: float) -> int:
+        """The ``ts1`` of a request sent at monotonic ``now`` [s]."""
+        ts1 = int(now * 1e9)
+        self._sent.append(ts1)
+        self.counters["requests"] += 1
+        return ts1
+
+    def on_timesync(self, tc1: int, ts1: int, now: float) -> bool:
+        """A TIMESYNC received at monotonic ``now`` [s]; True when it was an answer to us."""
+        if tc1 == 0:
+            self.counters["their_requests"] += 1
+            return False
+        if ts1 not in self._sent:
+            self.counters["foreign_answers"] += 1
+            return False
+        self._sent.remove(ts1)
+        rtt = (now * 1e9 - ts1) / 1e6
+        if not 0.0 <= rtt <= self.MAX_RTT_MS:
+            self.counters["foreign_answers"] += 1
+            return False
+        self._rtt.append(rtt)
+        self.counters["answers"] += 1
+        return True
+
+    @property
+    def rtt_min_ms(self) -> float | None:
+        return min(self._rtt) if self._rtt else None
+
+    @property
+    def one_way_ms(self) -> float:
+        """Half the least recent round trip [ms] (0 before any answer)."""
+        return 0.5 * min(self._rtt) if self._rtt else 0.0
+
+
+__all__ = ["AutopilotState", "MeasurementAssembler", "RoundTrips", "ATT_ROWS", "POS_ROWS", "percentile95", "theil_sen_slope"]
