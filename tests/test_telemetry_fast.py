@@ -47,10 +47,9 @@ def test_theil_sen_is_numpys():
 
 
 def test_position_frame_is_the_cores():
-    from companion.app.telemetry import _ned_to_core3
-    from companion.core.frames import ned_to_core
+    from companion.core.frames import ned_to_core, ned_to_core_xyz
 
     rng = random.Random(3)
     for _ in range(200):
         v = [rng.uniform(-1e4, 1e4), rng.choice((0.0, -0.0, rng.uniform(-5, 5))), rng.uniform(-50, 50)]
-        assert [struct.pack("<d", x) for x in _ned_to_core3(*v)] == [struct.pack("<d", x) for x in ned_to_core(v)]
+        assert [struct.pack("<d", x) for x in ned_to_core_xyz(*v)] == [struct.pack("<d", x) for x in ned_to_core(v)]

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, unwrap_to
+from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, ned_to_core_xyz, unwrap_to
 from companion.app.link import Attitude, CommandAck, ExtendedSysState, Heartbeat, LocalPosition
 from companion.base.px4 import Main, mode_name
 from companion.core.model import NX, NY, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ, Y_ATT, Y_POS
@@ -113,12 +113,6 @@ class AutopilotState:
     def mode(self) -> str:
         hb = self.heartbeat
         return "?" if hb is None else mode_name(hb.main_mode, hb.sub_mode)
-
-
-def _ned_to_core3(x: float, y: float, z: float) -> tuple[float, float, float]:
-    """:func:`companion.core.frames.ned_to_core` of one vector, in plain floats (no arrays made:
-    this runs for every position sample; a test holds them equal)."""
-    return x, -y, -z
 
 
 def percentile95(values) -> float:
@@ -304,7 +298,7 @@ class MeasurementAssembler:
         r = self._row(p.time_boot_ms)
         if r is None or math.isfinite(r[POS_ROWS.start]):
             return
-        r[POS_ROWS] = _ned_to_core3(p.x, p.y, p.z)
+        r[POS_ROWS] = ned_to_core_xyz(p.x, p.y, p.z)
 
     def _offset_at(self, now_ms: float) -> float:
         """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""
@@ -494,7 +488,7 @@ class MeasurementAssembler:
         if self.att is None or self.pos is None:
             return None
         p = self.pos
-        return np.array(_ned_to_core3(p.x, p.y, p.z))
+        return np.array(ned_to_core_xyz(p.x, p.y, p.z))
 
     def latest_state(self) -> np.ndarray | None:
         """A 12-state from the latest samples (velocities from LOCAL_POSITION_NED), for a reset."""

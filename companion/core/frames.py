@@ -20,10 +20,16 @@ import numpy as np
 _COS_MIN = 1e-6
 
 
+def ned_to_core_xyz(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """One NED vector's components to the core's NWU (z up), in plain floats: no arrays made, for
+    what runs on every telemetry sample."""
+    return x, -y, -z
+
+
 def ned_to_core(v_ned) -> np.ndarray:
     """A position or velocity in NED to the core's NWU (z up). Its own inverse."""
     v = np.asarray(v_ned, dtype=float)
-    return np.array([v[..., 0], -v[..., 1], -v[..., 2]]).T if v.ndim > 1 else np.array([v[0], -v[1], -v[2]])
+    return np.array([v[..., 0], -v[..., 1], -v[..., 2]]).T if v.ndim > 1 else np.array(ned_to_core_xyz(*v[:3]))
 
 
 core_to_ned = ned_to_core
