@@ -79,6 +79,29 @@ def test_slides_with_friction_and_stops():
     assert pl.velocity_ned[0] == 0.0
 
 
+
+@pytest.mark.parametrize("dt", [0.004, DT])
+def test_the_accelerometer_sees_the_touchdown(dt):
+    """A vehicle landing at 0.6 m/s stops through its gear, and the specific force it reports
+    integrates to the velocity it lost: an autopilot's estimator that integrates the IMU (PX4's
+    EKF2) stops where the vehicle stops instead of believing it still sinks."""
+    from sim_bridge.plant.dynamics import GEAR_DECEL, rotation
+
+    pl = RotorPlant(setup())
+    pl.set_state(position_ned=(0, 0, -0.05), velocity_ned=(0.3, 0.0, 0.6), rotor_speeds=np.zeros(6))
+    c = np.full(6, 0.2)  # lift below the weight: it lands and rests
+    v_imu, g, peak = pl.velocity_ned.copy(), np.array([0.0, 0.0, 9.81]), 0.0
+    for _ in range(int(0.5 / dt)):
+        pl.step(c, dt)
+        R = np.empty((3, 3))
+        rotation(*pl.quaternion, R)
+        a_ned = R @ pl.specific_force_frd + g
+        v_imu += a_ned * dt
+        peak = max(peak, float(np.linalg.norm(pl.specific_force_frd)))
+    assert pl.on_ground and pl.velocity_ned[2] == 0.0 and pl.position_ned[2] == 0.0
+    assert np.abs(v_imu - pl.velocity_ned).max() < 0.02, f"IMU-integrated velocity {v_imu}, truth {pl.velocity_ned}"
+    assert 9.81 < peak < 9.81 + GEAR_DECEL + 5.0 < 16 * 9.81, f"peak specific force {peak:.1f} m/s^2"
+
 def test_takes_off_with_enough_thrust():
     pl = RotorPlant(setup())
     for _ in range(100):

@@ -160,7 +160,13 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
         t_end = time.monotonic() + 240
         while time.monotonic() < t_end and comp.poll() is None:
             if "takeoff" in [e.get("event") for e in read_events(out)]:
-                time.sleep(8.0)  # takeoff (~2-3 s) and the 2 s settle hover: a few seconds into the lemniscate
+                break
+            time.sleep(0.2)
+        # killed in flight by the plant's truth, not by the clock: 0.5 m up, then 4 s on (the rest of
+        # the climb, the settle hover and the start of the lemniscate)
+        while time.monotonic() < t_end and comp.poll() is None:
+            if -stack.truth()["pD"][-1] > 0.5:
+                time.sleep(4.0)
                 break
             time.sleep(0.2)
         assert comp.poll() is None, (f"the companion ended (rc {comp.returncode}) before it could be killed in "
@@ -174,9 +180,8 @@ def test_px4_lands_when_the_companion_is_killed(stack, tmp_path):
         if comp.poll() is None:
             comp.kill()
             comp.wait(10)
-    # airborne: clearly off the ground. The companion flies in EKF2's frame, whose height after the
-    # first flight's touchdown drifts 0.5-1.3 m (docs/px4.md), so the true altitude of this second
-    # flight's hover is not the reference's 1 m (seen in CI: 0.41 m, in flight)
+    # airborne: clearly off the ground (the companion flies in EKF2's frame, whose datum can sit
+    # 0.6-0.9 m above the ground: docs/px4.md, so the true hover height is not the reference's 1 m)
     assert alt_at_kill > 0.2, f"not airborne when killed ({alt_at_kill:.2f} m)\n{stack.seen()}"
     # PX4 keeps sending to the dead companion's port: listen there for its modes
     from pymavlink import mavutil

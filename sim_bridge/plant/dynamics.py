@@ -22,6 +22,13 @@ Body drag at the centre of mass (airspeed v_b = R^T (v - v_wind)):
 
 Integrated by classical RK4 with the setpoint, wind and coefficients held over a step;
 the quaternion is normalised after every sub-step; ground contact follows each sub-step.
+
+Ground contact stops a descent through the landing gear at ``GEAR_DECEL`` (not in one sub-step),
+and a step that touched the ground reports its mean specific force, the velocity change over the
+step less gravity: an accelerometer sees the touchdown's deceleration, so an autopilot's estimator
+integrating it (PX4's EKF2) stops where the vehicle stops. (Reporting only the resting -g after an
+instantaneous stop hid the landing's 0.5-0.6 m/s from the IMU: EKF2 then believed the vehicle was
+still sinking, up to 1.2 m/s, and its height ran 0.5-1.3 m below the ground after touchdown.)
 """
 from __future__ import annotations
 
@@ -37,6 +44,9 @@ C_KT, C_KQ, C_KD, C_KZ, C_TAU = 0, 1, 2, 3, 4
 # entries of the body array ``body``: m, g, J (9, row-major), J^-1 (9), c_lin (3), c_quad (3)
 B_M, B_G, B_J, B_JINV, B_LIN, B_QUAD, B_LEN = 0, 1, 2, 11, 20, 23, 26
 NS_BASE = 13
+# the landing gear's stopping deceleration on touchdown [m/s^2]: skids or legs that give a few
+# centimetres (1 m/s stops in 33 ms over 17 mm), well inside an IMU's 16 g range
+GEAR_DECEL = 30.0
 
 
 @njit(cache=True)
@@ -141,7 +151,7 @@ def _ground(s, geo, coef, body, mu, h):
         return False
     s[2] = 0.0
     if s[5] > 0.0:
-        s[5] = 0.0
+        s[5] = max(s[5] - GEAR_DECEL * h, 0.0)
     g = body[B_G]
     v = math.sqrt(s[3] * s[3] + s[4] * s[4])
     if v > 0.0:
@@ -170,8 +180,9 @@ def advance(s, wsp, geo, coef, body, wind, h, nsub, ground, mu, sf):
     """``nsub`` RK4 sub-steps of size h with wsp, coefficients and wind held; s updated in place.
 
     ``sf`` receives the specific force (FRD, m/s^2) at the end: what an accelerometer measures,
-    (F_rotors + F_drag) / m in flight, -R^T g e_D resting on the ground. Returns True if the
-    vehicle ends on the ground (only when ``ground``)."""
+    (F_rotors + F_drag) / m in flight; for a step that touched the ground, the step's mean,
+    R^T (dv / dt - g e_D) (-R^T g e_D resting). Returns True if the vehicle ends on the ground
+    (only when ``ground``)."""
     ns = s.shape[0]
     k1 = np.empty(ns)
     k2 = np.empty(ns)
@@ -180,6 +191,8 @@ def advance(s, wsp, geo, coef, body, wind, h, nsub, ground, mu, sf):
     tmp = np.empty(ns)
     n = geo.shape[0]
     on = False
+    touched = False
+    v0N, v0E, v0D = s[3], s[4], s[5]
     for _ in range(nsub):
         for i in range(n):
             if coef[i, C_TAU] <= 0.0:
@@ -200,14 +213,18 @@ def advance(s, wsp, geo, coef, body, wind, h, nsub, ground, mu, sf):
         for j in range(6, 10):
             s[j] /= qn
         on = _ground(s, geo, coef, body, mu, h) if ground else False
+        touched = touched or on
     R = np.empty((3, 3))
     F = np.empty(3)
     M = np.empty(3)
     wrench(s, geo, coef, body, wind, R, F, M)
-    if on:
-        g = body[B_G]
+    if touched:
+        dt = nsub * h
+        aN = (s[3] - v0N) / dt
+        aE = (s[4] - v0E) / dt
+        aD = (s[5] - v0D) / dt - body[B_G]
         for j in range(3):
-            sf[j] = -R[2, j] * g
+            sf[j] = R[0, j] * aN + R[1, j] * aE + R[2, j] * aD
     else:
         im = 1.0 / body[B_M]
         for j in range(3):
