@@ -43,4 +43,11 @@ presets:
     # the 5th second, and the body rates at the moment an opposite pair stops set the yaw rate the
     # vehicle keeps after it (docs/rotor_loss.md); held off entirely, the realistic start lost it
     # (seed 1000 of Fig. 3 flipped at 0.65 s).
-    excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0}
+    # A burst also starts when the measured vertical velocity falls below the estimate's (where one
+    # is measured: the rotor-level plants, LOCAL_POSITION_NED live): a stopped opposite pair can
+    # leave the fault estimate still while the disturbance takes its thrust, and the pair test
+    # waits for the burst. Realistic 5+6, seed 2002: the fault estimate's trigger fired 0.41 s
+    # after the loss, this one 0.16 s (slack 2, threshold 20, in 0.08 m/s); healthy realistic
+    # hover and lemniscates, 120 s each, reached 4.2-7.4 (docs/rotor_loss.md).
+    excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0,
+                 drop_cusum: 20.0, drop_std_mps: 0.08, drop_slack: 2.0}

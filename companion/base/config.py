@@ -114,6 +114,13 @@ class ExcitationConfig(Frozen):
         "rotor-level plants; there the step from 0.8 to 0.2 N kicked the vehicle 0.18 m off), at once on the "
         "paper's plant, as its figures were flown")
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
+    drop_cusum: PosFloat | None = Field(
+        None, description="a burst also starts when the measured vertical velocity falls below the estimate's: a "
+        "one-sided CUSUM of (vz_estimate - vz_measured) / drop_std_mps - drop_slack passing this (None: off; "
+        "only where a vertical velocity is measured: the rotor-level plants, LOCAL_POSITION_NED live)")
+    drop_std_mps: PosFloat = Field(0.08, description="the CUSUM's scale: the measured vertical velocity's noise "
+                                   "and the estimate's error together [m/s]")
+    drop_slack: NonNegFloat = Field(1.0, description="the CUSUM's slack per step, in drop_std_mps")
 
 
 class NMPCConfig(Frozen):

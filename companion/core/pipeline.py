@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from companion.core.isolation import RATE_ROWS, Isolation, OnsetIsolator
-from companion.core.model import MEAS_IDX, NX, NY, PSI, PZ, TRACK_IDX, Model
+from companion.core.model import MEAS_IDX, NX, NY, PSI, PZ, TRACK_IDX, VZ, Model
 from companion.core.nmpc import NMPC, NMPCResult, SolveStatus
 from companion.core.trajectories import HoldThenLand, Trajectory
 
@@ -72,6 +72,32 @@ class Excitation:
         self.hist: list[np.ndarray] = []
         self.burst_until = -np.inf
         self.t0: float | None = None
+        self.drop_sum = 0.0
+        self.n_drop_triggers = 0
+
+    def _start_burst(self, t: float) -> None:
+        if self.t0 is None:
+            self.t0 = t
+        # in the estimator's start-up the burst is its identification and ends with it
+        end = t + self.cfg.burst_s
+        self.burst_until = min(end, self.t0 + self.cfg.startup_s) if t - self.t0 < self.cfg.startup_s else end
+
+    def observe_vz(self, t: float, vz_measured: float, vz_estimate: float) -> bool:
+        """The vertical-drop trigger (``drop_cusum``): a stopped rotor takes a sixth of the thrust at
+        once, a stopped pair a third, and the measured vertical velocity shows it within a few
+        steps, while the fault estimate may not move (the offset-free estimator's disturbance takes
+        a pair's lost thrust first, slowly) and the pair test waits for the burst's excitation.
+        Returns True when it started a burst."""
+        c = self.cfg
+        if c.mode != "on_change" or c.drop_cusum is None or not math.isfinite(vz_measured):
+            return False
+        self.drop_sum = max(0.0, self.drop_sum + (vz_estimate - vz_measured) / c.drop_std_mps - c.drop_slack)
+        if self.drop_sum <= c.drop_cusum:
+            return False
+        self.drop_sum = 0.0
+        self.n_drop_triggers += 1
+        self._start_burst(t)
+        return True
 
     def __call__(self, t: float, theta_hat: np.ndarray) -> np.ndarray:
         c = self.cfg
@@ -85,9 +111,7 @@ class Excitation:
             if self.t0 is None:
                 self.t0 = t
             if np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta:
-                # in the estimator's start-up the burst is its identification and ends with it
-                end = t + c.burst_s
-                self.burst_until = min(end, self.t0 + c.startup_s) if t - self.t0 < c.startup_s else end
+                self._start_burst(t)
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
             elif t < self.burst_until + self.ramp_s:
@@ -271,8 +295,10 @@ class FTCPipeline:
                 return u
         return self._u_log[0][1] if self._u_log else self.u_applied
 
-    def observe(self, t: float, y: np.ndarray) -> bool:
-        """Fuse the measurement row ``y`` (9 channels, NaN = not measured) taken at time t.
+    def observe(self, t: float, y: np.ndarray, vz: float | None = None) -> bool:
+        """Fuse the measurement row ``y`` (9 channels, NaN = not measured) taken at time t;
+        ``vz``: the vertical velocity measured at t (core frame, up; None or NaN: none), for the
+        excitation's vertical-drop trigger only (the estimator fuses the paper's nine channels).
 
         The estimate is predicted from its own time to t in steps of dt with the commands that
         were in force (rows with NaN, the last one carrying y), so a row that arrives late or
@@ -300,6 +326,8 @@ class FTCPipeline:
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
+        if vz is not None:
+            self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
@@ -448,8 +476,10 @@ class FTCPipeline:
         return self._plan(t, self.predicted_state(t), self.flags, budget_ms)
 
     def step(self, t: float, y: np.ndarray | None = None, x_true: np.ndarray | None = None,
-             theta_true: np.ndarray | None = None, budget_ms: float | None = None) -> StepOutput:
-        """One control period at time t. ``y`` is the 9-channel measurement (NaN = missing)."""
+             theta_true: np.ndarray | None = None, budget_ms: float | None = None,
+             vz: float | None = None) -> StepOutput:
+        """One control period at time t. ``y`` is the 9-channel measurement (NaN = missing);
+        ``vz`` the measured vertical velocity (as in :meth:`observe`)."""
         flags = np.zeros(NY, dtype=bool)
         if self.estimator is None:
             if x_true is None:
@@ -466,6 +496,8 @@ class FTCPipeline:
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
+            if vz is not None:
+                self.excite.observe_vz(t, float(vz), float(x_prev[VZ]))
             self._isolate(t, y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t

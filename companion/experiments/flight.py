@@ -96,7 +96,8 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     for k in range(n):
         t = k * dt
         y = plant.measure()
-        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta_effective, budget_ms=budget)
+        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta_effective, budget_ms=budget,
+                        vz=getattr(plant, "vz_measured", None))
         rec["t"][k] = t
         rec["x"][k] = plant.state
         rec["x_hat"][k] = out.x_hat

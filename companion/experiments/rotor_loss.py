@@ -107,7 +107,7 @@ def fly_rotor_loss(spec: dict) -> dict:
         if cut:
             u = np.full(nm, model.u_min)
         else:
-            out = pipe.step(t, y, budget_ms=math.inf)  # no wall-clock guard: a pure function of the seed
+            out = pipe.step(t, y, budget_ms=math.inf, vz=getattr(plant, "vz_measured", None))  # no wall-clock guard: a pure function of the seed
             u = out.u
         s = plant.state
         rec["t"][k] = t
