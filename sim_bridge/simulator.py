@@ -276,7 +276,8 @@ class Simulator:
     def _snapshot(self) -> Snapshot:
         p = self.plant
         thrust = float(np.sum(p.u_act * (1.0 - p.theta)))
-        return Snapshot(self.now_us, p.state.copy(), self.y, thrust, self._on_ground())
+        return Snapshot(self.now_us, p.state.copy(), self.y, thrust, self._on_ground(),
+                        getattr(p, "velocity_measured_ned", None))
 
     # ------------------------------------------------------------------ telemetry
     def emit(self) -> None:

@@ -2,8 +2,9 @@
 
 Attitude, body rates and position come from the plant's *measurement* (``Plant.measure()``), so
 the scenario's sensor faults appear on the wire; a NaN (dropout) in any channel a message needs
-means the message is not sent this time. Velocities, which the plant does not measure, come from
-the true state. Local NED origin = home; global position by a flat-earth offset from home.
+means the message is not sent this time. Velocities come from the plant's velocity sensor where
+it has one (the rotor-level plants: its noise, bias and delay), from the true state otherwise (the
+paper's plant measures none). Local NED origin = home; global position by a flat-earth offset from home.
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ class Snapshot:
     y: np.ndarray  # measurement (9, may hold NaN)
     thrust_n: float  # total effective thrust
     on_ground: bool
+    vel_ned: np.ndarray | None = None  # the plant's velocity sensor reading (NED), if it has one
 
 
 def _rot_frd_to_ned(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -83,7 +85,10 @@ class Measured:
         if self.pos_ok:
             n, w, u = y[Y_POS]  # z-up north, west, up -> NED
             self.pos = (float(n), float(-w), float(-u))
-        self.vel = (float(X[VX]), float(-X[VY]), float(-X[VZ]))
+        if s.vel_ned is not None and np.all(np.isfinite(s.vel_ned)):
+            self.vel = (float(s.vel_ned[0]), float(s.vel_ned[1]), float(s.vel_ned[2]))
+        else:
+            self.vel = (float(X[VX]), float(-X[VY]), float(-X[VZ]))
         # Specific force in FRD: thrust along -z in the air, the ground's reaction when on it.
         if self.att_ok:
             if s.on_ground:

@@ -181,6 +181,35 @@ def test_rows_out_of_order_are_fused_in_time_order():
     assert a.counters["late_rows"] == 1 and a.take_rows(1050.0, 5.0) == []
 
 
+def test_a_row_carries_the_position_samples_vertical_velocity():
+    """LOCAL_POSITION_NED's vz (down) rides in the row past the 9 channels, up in the core frame,
+    and fuse() hands it to the pipeline beside the 9 channels (the vertical-drop trigger)."""
+    from companion.app.fusion import fuse
+    from companion.app.link import LocalPosition
+    from companion.app.telemetry import VZ_COL
+    from companion.core.model import NY
+
+    a = MeasurementAssembler()
+    a.pos_interval_ms = 20.0
+    a.on_attitude(_att(1000), 1.000)
+    a.on_position(LocalPosition(1000, 0.0, 0.0, -1.0, 0.0, 0.0, 0.7), 1.000)
+    a.on_attitude(_att(1010), 1.010)
+    seen = []
+
+    class Pipe:
+        def observe(self, t, y, vz=None):
+            seen.append((t, len(y), vz))
+            return True
+
+    class Tel:
+        fusion_lag_max_ms, fusion_lag_min_ms, fusion_lag_margin_ms = 50.0, 5.0, 5.0
+
+    y = fuse(a, Pipe(), "lockstep", Tel(), 1010.0, 1000.0)
+    assert [(t, n) for t, n, _ in seen] == [(0.0, NY), (0.01, NY)]
+    assert seen[0][2] == pytest.approx(-0.7) and math.isnan(seen[1][2])  # no position sample at 1010
+    assert y.shape == (NY,) and VZ_COL == NY
+
+
 def test_clock_estimate_uses_the_least_delayed_samples():
     a = MeasurementAssembler()
     rng = np.random.default_rng(0)

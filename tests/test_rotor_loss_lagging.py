@@ -115,3 +115,37 @@ def test_a_burst_in_the_estimators_start_up_ends_with_it_and_later_ones_run_thei
     ex(t0 + 10.0, th)
     ex(t0 + 10.01, th + 0.5)
     assert ex.burst_until == pytest.approx(t0 + 13.0)
+
+
+def test_a_vertical_drop_starts_a_burst_and_noise_does_not():
+    """The vertical-drop trigger: the measured vertical velocity falling below the estimate's (a
+    stopped pair: a third of the thrust gone, 3.3 m/s^2 down) starts a burst within a few steps;
+    white noise at the configured scale, a NaN (no position sample) and a rise never do; off
+    without ``drop_cusum``."""
+    from companion.base.config import ExcitationConfig
+    from companion.core.pipeline import Excitation
+
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=4.0, startup_s=3.0,
+                           drop_cusum=20.0, drop_std_mps=0.08, drop_slack=2.0)
+    ex = Excitation(cfg, 6, 0.01)
+    rng = np.random.default_rng(5)
+    th = np.zeros(6)
+    for k in range(6000):  # 60 s of healthy noise (and rises) after the start-up
+        t = 10.0 + 0.01 * k
+        ex(t, th)
+        ex.observe_vz(t, float(0.08 * rng.standard_normal() + (0.5 if k % 997 < 30 else 0.0)), 0.0)
+        ex.observe_vz(t, math.nan, 0.0)
+    assert not ex.bursting and ex.n_drop_triggers == 0
+    t_loss = 80.0
+    fired = None
+    for k in range(100):
+        t = t_loss + 0.01 * k
+        ex(t, th)
+        vz = -3.3 * 0.01 * k + 0.08 * rng.standard_normal()
+        if ex.observe_vz(t, vz, 0.0):
+            fired = t
+            break
+    assert fired is not None and fired - t_loss <= 0.2, fired
+    assert ex.burst_until == pytest.approx(fired + 4.0) and np.abs(ex(fired + 1.0, th)).max() > 0.5
+    off = Excitation(cfg.model_copy(update={"drop_cusum": None}), 6, 0.01)
+    assert not any(off.observe_vz(1.0 + 0.01 * k, -1.0, 0.0) for k in range(100))

@@ -1,7 +1,8 @@
 """Fusion of the assembled measurement rows into the pipeline's estimator, on the autopilot clock.
 
-The :class:`~companion.app.telemetry.MeasurementAssembler` keeps time-stamped 9-vector rows
-(attitude, rates and position, NaN where a channel has no sample at that stamp); :func:`fuse` hands
+The :class:`~companion.app.telemetry.MeasurementAssembler` keeps time-stamped rows (the 9 channels:
+attitude, rates and position, NaN where a channel has no sample at that stamp; then the position
+sample's vertical velocity, for the excitation's vertical-drop trigger); :func:`fuse` hands
 the rows that are ready to :meth:`~companion.core.pipeline.FTCPipeline.observe` in time order. Which
 rows are ready depends on the clock: in lockstep every row up to now (the link neither delays nor
 reorders); in real time the complete rows, and the others once older than the link's delay spread
@@ -13,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from companion.app.telemetry import VZ_COL
 from companion.core.model import NY
 
 
@@ -37,10 +39,10 @@ def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
     y = np.full(NY, np.nan)
     for t_ms, row in meas.take_rows(now_ms, fusion_lag_ms(meas, clock, tel)):
         t = (t_ms - t0_ms) / 1000.0
-        if not pipe.observe(t, row):
+        if not pipe.observe(t, row[:NY], vz=float(row[VZ_COL])):
             continue
-        ok = np.isfinite(row)
-        y[ok] = row[ok]
+        ok = np.isfinite(row[:NY])
+        y[ok] = row[:NY][ok]
         if on_row is not None:
             on_row(t, row)
     meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it

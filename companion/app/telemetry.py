@@ -7,7 +7,8 @@ filled, the others are NaN (the estimator predicts them), so a 50 Hz position st
 100 Hz loop gives a position update every other step and a stale stream gives none. Samples that
 go back in time, repeat a timestamp or carry non-finite numbers are dropped and counted.
 
-In flight the assembler also keeps the samples as time-stamped rows (:meth:`take_rows`), so that
+In flight the assembler also keeps the samples as time-stamped rows (:meth:`take_rows`: the 9
+channels and the position sample's vertical velocity), so that
 a sample that arrives late or out of order over a jittery link is fused at its own time by
 :meth:`companion.core.pipeline.FTCPipeline.observe`. A row is handed out when it is complete (its
 attitude, and its position when one is due at that instant) or when it is older than the fusion
@@ -37,6 +38,10 @@ PREARM_BIT = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 # fill them: ATTITUDE the angles and rates, LOCAL_POSITION_NED the position (slices: no copies)
 ATT_ROWS = slice(int(Y_ATT[0]), int(Y_POS[0]))
 POS_ROWS = slice(int(Y_POS[0]), NY)
+# a time-stamped row carries one more column past the 9 channels: LOCAL_POSITION_NED's vertical
+# velocity (core frame, up), for the excitation's vertical-drop trigger (ExcitationConfig.drop_cusum)
+VZ_COL = NY
+ROW_LEN = NY + 1
 
 
 @dataclass
@@ -276,7 +281,7 @@ class MeasurementAssembler:
         if r is None:
             if len(self.rows) >= 200:  # nobody is taking rows (not flying): keep the newest
                 del self.rows[min(self.rows)]
-            r = self.rows[t_ms] = np.full(NY, np.nan)
+            r = self.rows[t_ms] = np.full(ROW_LEN, np.nan)
         return r
 
     def _attitude_channels(self, a: Attitude, keep_yaw: bool = True) -> tuple:
@@ -299,6 +304,7 @@ class MeasurementAssembler:
         if r is None or math.isfinite(r[POS_ROWS.start]):
             return
         r[POS_ROWS] = ned_to_core_xyz(p.x, p.y, p.z)
+        r[VZ_COL] = -p.vz
 
     def _offset_at(self, now_ms: float) -> float:
         """The minimum-delay offset (arrival - autopilot time) predicted at wall time ``now_ms``."""

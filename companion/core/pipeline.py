@@ -73,7 +73,7 @@ class Excitation:
         self.burst_until = -np.inf
         self.t0: float | None = None
         self.drop_sum = 0.0
-        self.n_drop_triggers = 0
+        self.drop_times: list[float] = []  # when the vertical-drop trigger started a burst
 
     def _start_burst(self, t: float) -> None:
         if self.t0 is None:
@@ -95,7 +95,7 @@ class Excitation:
         if self.drop_sum <= c.drop_cusum:
             return False
         self.drop_sum = 0.0
-        self.n_drop_triggers += 1
+        self.drop_times.append(t)
         self._start_burst(t)
         return True
 
@@ -120,6 +120,10 @@ class Excitation:
                 left = 1.0 - (t - self.burst_until) / self.ramp_s
                 amp = max(amp, amp + (c.burst_amplitude_n - amp) * left)
         return amp * np.sin(self.w * t + self.phase)
+
+    @property
+    def n_drop_triggers(self) -> int:
+        return len(self.drop_times)
 
     @property
     def bursting(self) -> bool:

@@ -135,6 +135,7 @@ def fly_rotor_loss(spec: dict) -> dict:
     summary.update(reference=spec["reference"], plant=plant_name, seed=int(spec["seed"]),
                    rotors=rotors, estimator=spec.get("estimator", "aekf"), anomaly=spec.get("anomaly", "esn"),
                    n_isolations=len(pipe.isolations), wall_s=time.perf_counter() - wall0,
+                   drop_triggers=[round(float(tt), 3) for tt in pipe.excite.drop_times],
                    duration_s=float(a["t"][-1] + dt) if len(a["t"]) else 0.0)
     out = {"summary": summary}
     if spec.get("keep"):
@@ -255,6 +256,10 @@ def aggregate(flights: list[dict]) -> dict:
     healthy = groups.get("healthy", [])
     if healthy:
         agg["healthy"]["flight_s"] = float(sum(f["duration_s"] for f in healthy))
+        # bursts the vertical-drop trigger started after the start-up (its own burst ends at 3 s):
+        # on a healthy vehicle each is a false alarm of that trigger (it only excites, never declares)
+        agg["healthy"]["drop_triggers_after_3s"] = int(sum(sum(t > 3.0 for t in f.get("drop_triggers", []))
+                                                           for f in healthy))
     return agg
 
 

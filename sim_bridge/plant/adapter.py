@@ -15,8 +15,9 @@ world (the core's 12-state z-up layout, thrusts in newtons):
   the old plant did.
 - ``theta``, ``t``, ``on_ground``, ``last_anomaly_mask``, ``u_act`` (rotor thrusts [N] before the
   fault), ``faults`` (a :class:`FaultSchedule` whose ``extra`` run-time faults the simulator sets),
-  and ``vz_measured``: the velocity sensor's vertical reading taken with the last ``measure()``
-  (the paper's plant has no such sensor).
+  and ``velocity_measured_ned`` / ``vz_measured``: the velocity sensor's reading (NED) and its
+  vertical one (core frame, up) taken with the last ``measure()`` (the paper's plant has no such
+  sensor).
 
 Frames: NED/FRD and the core's NWU/FLU differ by a rotation of pi about x: roll is the same,
 pitch, yaw, east and down change sign, FLU rates are (p, -q, -r) of the FRD rates. The
@@ -121,7 +122,8 @@ class RotorPlantAdapter:
         self.sensor_faults = SensorFaults(sensor_faults, seed)
         self.k = 0
         self.last_anomaly_mask = np.zeros(NY, dtype=bool)
-        self.vz_measured: float | None = None  # set by measure()
+        self.velocity_measured_ned: np.ndarray | None = None  # set by measure()
+        self.vz_measured: float | None = None
         lo, hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._lo, self._span = lo, hi - lo
 
@@ -180,8 +182,9 @@ class RotorPlantAdapter:
         """The paper's 9 measurements from the plant's sensors, with the scenario's noise and sensor
         faults; which channels a fault touched is left in :attr:`last_anomaly_mask`."""
         s = self.plant.sensors.read(self.plant.t)
-        # the velocity sensor's vertical reading (core frame, up) from the same read: what an
-        # autopilot's LOCAL_POSITION_NED vz gives the live companion
+        # the velocity sensor's reading (NED) from the same read: what an autopilot's
+        # LOCAL_POSITION_NED gives the live companion; its vertical one in the core frame (up)
+        self.velocity_measured_ned = s[12:15].copy()
         self.vz_measured = float(-s[14])
         roll, pitch, yaw = s[0], s[1], s[2]
         x = core_from_ned(roll, pitch, yaw, s[3:6], s[9:12], s[12:15], self.state[PSI])
