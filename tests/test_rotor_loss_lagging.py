@@ -50,7 +50,21 @@ def test_the_controller_after_a_loss_predicts_the_lag_with_more_moves():
     pipe.reset(x0)  # a new flight: the configured controller again, nothing lost
     assert pipe.nmpc is nominal and not pipe.lost.any() and not after.lost.any()
     _, paper = _pipeline("paper")
-    assert paper._nmpc_rotor_lost is None  # no lag: the configured controller flies on
+    assert paper._nmpc_rotor_lost is None  # the controller's own plant: the configured controller flies on
+    _, matched = _pipeline("matched")  # a rotor-level plant whose motors do not lag: the moves, no lag
+    lost = matched._nmpc_rotor_lost
+    assert lost is not None and lost.cfg.horizon_nc == nominal.cfg.horizon_nc_rotor_lost
+    assert lost.motor_time_constant_s == 0.0
+
+
+@pytest.mark.parametrize("rotor, seed", [(6, 2000), (2, 2000)])
+def test_a_stopped_rotor_in_the_matched_lemniscate_is_named_and_landed(rotor, seed):
+    """Rotor 6 flipped with the configured single move after the loss (tilt 86 deg, spinning at
+    2.7 rad/s); rotor 2, stopped mid-manoeuvre, was named as the pair 1+2 when three windows in a
+    row sufficed for a pair (docs/rotor_loss.md)."""
+    s = fly_rotor_loss({"reference": "lemniscate", "plant": "matched", "seed": seed, "rotors": [rotor]})["summary"]
+    assert [m for _, m in s["declarations"]] == [rotor] and s["detection_s"] <= 0.3, s
+    assert s["survived"] and s["landed_upright"] and s["max_hold_error_m"] < 1.0, s
 
 
 @pytest.mark.parametrize("rotor, seed", [(2, 2002), (3, 2002)])

@@ -107,8 +107,10 @@ class IsolationConfig(Frozen):
     pair_min_fraction: float = Field(0.5, gt=0.0, le=1.0, description=(
         "the part of the window's unexplained rates (after a constant and a slope) a stopped pair's "
         "pattern must take out"))
-    pair_confirm_steps: int = Field(3, ge=1, le=100, description=(
-        "windows in a row that must choose the same pair"))
+    pair_confirm_steps: int = Field(5, ge=1, le=100, description=(
+        "windows in a row that must choose the same pair (5: with 3, a single rotor stopped in a "
+        "manoeuvre was named as its pair 0.04 s after the loss, from the kink of its onset, before "
+        "its constant torque had grown: matched lemniscate, rotor 2 named as 1+2 in 2 seeds of 3)"))
     pair_window_steps: int = Field(0, ge=0, le=200, description=(
         "the pair test's own window [steps] (0: window_steps): a pair shows only through its thrust "
         "difference's course, which a longer window sees more of than the single-rotor test needs"))

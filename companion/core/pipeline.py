@@ -225,16 +225,20 @@ class FTCPipeline:
         # a growing vertical oscillation in the hold (touchdowns up to 3 m/s), two moves 18 landed
         # at 0.22 m/s at most, the hold within 0.09 m (docs/rotor_loss.md). The healthy flight
         # keeps the configured NMPC without the lag (with it one realistic lemniscate of four
-        # tipped over at the start: docs/rotor_loss.md).
+        # tipped over at the start: docs/rotor_loss.md). The same moves without a lag on a
+        # rotor-level plant whose motors do not lag (`matched`: the offset-free estimator, no
+        # motor time constant): with the configured single move the lemniscate's rotor 6 flipped
+        # in 3 seeds of 3 (tilt 83-86 deg, spinning at 2.6-3.8 rad/s), with two it landed.
         tau = float(getattr(getattr(self.estimator, "cfg", None), "motor_time_constant_s", 0.0) or 0.0)
         self._nmpc_nominal = self.nmpc
         self._nmpc_rotor_lost = None
-        if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag"):
+        if (tau > 0.0 or getattr(self.estimator, "n_dist", 0) > 0) and hasattr(self.nmpc, "set_motor_lag"):
             c = self.nmpc.cfg
             # built now, not at the loss: its first solve compiles or loads kernels
             self._nmpc_rotor_lost = type(self.nmpc)(self.model, c.model_copy(
                 update={"horizon_nc": c.horizon_nc_rotor_lost}))
-            self._nmpc_rotor_lost.set_motor_lag(tau)
+            if tau > 0.0:
+                self._nmpc_rotor_lost.set_motor_lag(tau)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
