@@ -59,6 +59,30 @@ def test_warm_up_leaves_nothing_to_compile_in_flight():
     assert _signatures() == before, "a live step compiled a kernel the warm-up had not"
 
 
+def test_warm_up_readies_the_onset_isolators_kernels():
+    """The isolator fits its first window seconds into a flight: its kernels are compiled by the
+    warm-up, with the argument types a flight's windows pass (single rotors and pairs)."""
+    from companion.assemble import estimator_config
+    from companion.core.isolation import OnsetIsolator
+
+    scn = load("scenario", "app_hover")
+    model = Model.from_config(load("vehicle", scn.vehicle))
+    warm_up(model, load("controller", scn.controller), "aekf", "esn")
+    before = _signatures()
+    assert all(before[f"companion.core.isolation.{k}"] >= 1
+               for k in ("_unexplained_kernel", "_single_kernel", "_pair_kernel")), before
+    iso = OnsetIsolator(model, estimator_config("aekf", model.dt, plant="realistic").isolation)
+    assert iso.pairs
+    iso.reset()
+    rng = np.random.default_rng(3)
+    x = np.zeros(12)
+    for k in range(40):
+        y = np.zeros(9)
+        y[[1, 3]] = 0.01 * rng.standard_normal(2) + (0.05 * (k - 20) if k > 20 else 0.0)
+        iso.step(y, x, model.hover_thrust() * (1.0 + 0.1 * rng.standard_normal(model.n_motors)), np.zeros(model.n_motors))
+    assert _signatures() == before, "the isolator compiled a kernel the warm-up had not"
+
+
 def test_warm_up_does_not_touch_the_flight_objects():
     scn = load("scenario", "app_hover")
     model = Model.from_config(load("vehicle", scn.vehicle))

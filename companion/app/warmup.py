@@ -87,6 +87,9 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     pipe.nmpc.solve(far, model.hover_thrust(), np.zeros(model.n_motors), traj.horizon(
         0.0, model.dt, controller.horizon_np, controller.reference_preview), math.inf)
     pipe.nmpc.fallback(np.zeros(model.n_motors))
+    from companion.core.isolation import warm_kernels
+
+    warm_kernels(model)  # the onset isolator's first window comes seconds into a flight
     return time.perf_counter() - t0
 
 
@@ -98,7 +101,7 @@ def numba_dispatchers() -> dict[str, object]:
 
     out = {}
     for mod in ("companion.core.model", "companion.core.nmpc.kernels", "companion.core.nmpc.capi",
-                "companion.core.estimation", "companion.core.anomaly.kernels"):
+                "companion.core.estimation", "companion.core.anomaly.kernels", "companion.core.isolation"):
         m = importlib.import_module(mod)
         for name, obj in vars(m).items():
             if isinstance(obj, CPUDispatcher) and obj.__module__ == mod:

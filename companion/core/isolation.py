@@ -35,13 +35,170 @@ Pure: arrays in, a detection out.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from companion.core.model import RATE_IDX, Y_RATE, Model
 
 RATE_ROWS = (int(Y_RATE[0]), int(Y_RATE[1]))  # phid, thetad in the measurement y
+
+
+# The window's arithmetic as compiled kernels: per step it is a few hundred small array
+# operations, which as numpy calls took 145 us of a live step (median, realistic hover); the
+# decisions stay in Python below.
+@njit(cache=True)
+def _unexplained_kernel(R, E, U, TH, lo, hi, A, p, dt, max_bend, slope, J, d, rho):
+    """What the model leaves of rows lo..hi-1 of the window (see :meth:`OnsetIsolator._unexplained`):
+    fills ``d`` (w x 2) and ``rho`` (2); False when the window holds a spike."""
+    jxx, jyy, jzz = p[2], p[3], p[4]
+    w = hi - lo
+    n = U.shape[1]
+    c0 = 0.0
+    c1 = 0.0
+    for k in range(w):
+        r = lo + k
+        if k > 0:
+            w1 = 0.0
+            w2 = 0.0
+            for i in range(n):
+                f = U[r, i] * (1.0 - TH[lo, i])
+                w1 += A[1, i] * f
+                w2 += A[2, i] * f
+            c0 += (E[r, 1] * E[r, 2] * (jyy - jzz) / jxx + w1 / jxx) * dt
+            c1 += (E[r, 0] * E[r, 2] * (jzz - jxx) / jyy + w2 / jyy) * dt
+        d[k, 0] = R[r, 0] - c0
+        d[k, 1] = R[r, 1] - c1
+    for a in range(2):
+        bend = 0.0
+        for k in range(2, w):
+            bend = max(bend, abs(d[k, a] - 2.0 * d[k - 1, a] + d[k - 2, a]))
+        if bend > max_bend[a]:
+            return False
+    for a in range(2):
+        acc = 0.0
+        for k in range(w):
+            acc += slope[k] * d[k, a]
+        rho[a] = J[a] * acc
+    return True
+
+
+@njit(cache=True)
+def _single_kernel(rho, U, lo, hi, theta0, G):
+    """The single-rotor hypotheses on the window's constant torque: (motor, delta, misfit) of the
+    best one with a positive delta (motor -1: none)."""
+    n = U.shape[1]
+    mag = math.hypot(rho[0], rho[1])
+    best, best_delta, best_misfit = -1, 0.0, 0.0
+    for i in range(n):
+        u = 0.0
+        for r in range(lo, hi):
+            u += U[r, i]
+        u /= hi - lo
+        g0 = (1.0 - theta0[i]) * u * G[0, i]
+        g1 = (1.0 - theta0[i]) * u * G[1, i]
+        gg = g0 * g0 + g1 * g1
+        if gg <= 1e-12:
+            continue
+        delta = -(rho[0] * g0 + rho[1] * g1) / gg
+        misfit = math.hypot(rho[0] + delta * g0, rho[1] + delta * g1) / mag
+        if delta > 0 and (best < 0 or misfit < best_misfit):
+            best, best_delta, best_misfit = i, delta, misfit
+    return best, best_delta, best_misfit
+
+
+@njit(cache=True)
+def _pair_kernel(d, U, lo, hi, theta0, rho, Q, G, J, dt, wn, ii, jj, pair_score, pair_steady):
+    """The pair test's scores on the window (see :meth:`OnsetIsolator._pair`): fills each pair's
+    score at a full loss and its steady-torque residual; returns (the best single rotor's score at
+    a scale in [0, 1], what the window leaves unexplained)."""
+    W = hi - lo
+    n = U.shape[1]
+    h = 1.0 - theta0
+    # the rates a full loss of each rotor leaves, a constant and a slope taken out, in noise units
+    P1 = np.zeros((n, 2 * W))
+    col = np.empty(W)
+    for i in range(n):
+        for a in range(2):
+            acc = 0.0
+            col[0] = 0.0
+            for k in range(1, W):
+                acc += -(U[lo + k, i] * h[i]) * G[a, i] / J[a] * dt
+                col[k] = acc
+            q0 = 0.0
+            q1 = 0.0
+            for k in range(W):
+                q0 += Q[k, 0] * col[k]
+                q1 += Q[k, 1] * col[k]
+            for k in range(W):
+                P1[i, 2 * k + a] = (col[k] - Q[k, 0] * q0 - Q[k, 1] * q1) * wn[a]
+    dp = np.empty(2 * W)
+    for a in range(2):
+        q0 = 0.0
+        q1 = 0.0
+        for k in range(W):
+            q0 += Q[k, 0] * d[k, a]
+            q1 += Q[k, 1] * d[k, a]
+        for k in range(W):
+            dp[2 * k + a] = (d[k, a] - Q[k, 0] * q0 - Q[k, 1] * q1) * wn[a]
+    # the uniform loss of every rotor taken out of the data and of every hypothesis
+    Pu = np.zeros(2 * W)
+    for i in range(n):
+        for m in range(2 * W):
+            Pu[m] += P1[i, m]
+    nu = 0.0
+    for m in range(2 * W):
+        nu += Pu[m] * Pu[m]
+    if nu > 1e-12:
+        c = 0.0
+        for m in range(2 * W):
+            c += dp[m] * Pu[m]
+        for m in range(2 * W):
+            dp[m] -= c / nu * Pu[m]
+        for i in range(n):
+            c = 0.0
+            for m in range(2 * W):
+                c += P1[i, m] * Pu[m]
+            for m in range(2 * W):
+                P1[i, m] -= c * Pu[m] / nu
+    singles = -math.inf
+    for i in range(n):
+        pp = 0.0
+        dpp = 0.0
+        for m in range(2 * W):
+            pp += P1[i, m] * P1[i, m]
+            dpp += P1[i, m] * dp[m]
+        sc = 0.0
+        if pp > 1e-12:
+            sc = min(max(dpp / pp, 0.0), 1.0)
+            sc = 2.0 * sc * dpp - sc * sc * pp
+        singles = max(singles, sc)
+    for k in range(ii.shape[0]):
+        i, j = ii[k], jj[k]
+        pp = 0.0
+        dpp = 0.0
+        for m in range(2 * W):
+            v = P1[i, m] + P1[j, m]
+            pp += v * v
+            dpp += v * dp[m]
+        pair_score[k] = 2.0 * dpp - pp if pp > 1e-12 else 0.0
+        # the window's constant torque less what the stopped pair leaves (rows after the first)
+        s0 = rho[0]
+        s1 = rho[1]
+        for c in (i, j):
+            u = 0.0
+            for r in range(lo + 1, hi):
+                u += U[r, c] * h[c]
+            u /= hi - lo - 1
+            s0 += u * G[0, c]
+            s1 += u * G[1, c]
+        pair_steady[k] = math.hypot(s0, s1)
+    total = 0.0
+    for m in range(2 * W):
+        total += dp[m] * dp[m]
+    return singles, total
 
 
 @dataclass(frozen=True)
@@ -69,7 +226,8 @@ class OnsetIsolator:
         self.n = model.n_motors
         self.window = int(cfg.window_steps)
         self.J = np.array([model.params[2], model.params[3]])
-        self.G = np.array(model.A[1:3])  # roll, pitch rows of the allocation
+        self._A = np.ascontiguousarray(model.A, dtype=float)
+        self.G = np.ascontiguousarray(model.A[1:3], dtype=float)  # roll, pitch rows of the allocation
         self._slope = {}  # per window length: the least-squares slope of a sampled sequence [1/s]
         self._basis = {}  # per window length: an orthonormal basis of a constant and a slope (W x 2)
         self.n_isolations = 0
@@ -128,7 +286,7 @@ class OnsetIsolator:
         win = self._unexplained(self.window)
         if win is None:
             return None  # a spike (a sensor fault the detector let through), not a torque
-        d, U, theta0, rho = win
+        d, lo, theta0, rho = win
         mag = float(np.hypot(*rho))
         if self.pairs and self._n_rows >= self.pair_window:
             pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
@@ -137,20 +295,9 @@ class OnsetIsolator:
                 return pair
         if mag < c.threshold_nm:
             return None
-        u = np.mean(U, axis=0)
-        best = None
-        for i in range(self.n):
-            g = (1.0 - theta0[i]) * u[i] * self.G[:, i]
-            gg = float(g @ g)
-            if gg <= 1e-12:
-                continue
-            delta = -float(rho @ g) / gg
-            misfit = float(np.hypot(*(rho + delta * g))) / mag
-            if delta > 0 and (best is None or misfit < best[2]):
-                best = (i, delta, misfit)
-        if best is None or best[2] > c.max_misfit or best[1] < c.min_delta:
+        i, delta, misfit = _single_kernel(rho, self._U, lo, self._n_rows, theta0, self.G)
+        if i < 0 or misfit > c.max_misfit or delta < c.min_delta:
             return None
-        i, delta, misfit = best
         th0 = float(theta0[i])
         th1 = float(min(1.0, 1.0 - (1.0 - th0) * (1.0 - min(delta, 1.0))))
         self._hold = int(round(c.holdoff_s / m.dt))
@@ -171,34 +318,28 @@ class OnsetIsolator:
         self._R[i], self._E[i], self._U[i], self._TH[i] = r, rates, u, theta
 
     def _unexplained(self, w: int) -> tuple | None:
-        """What the model leaves of the last ``w`` steps' roll and pitch rates: (d: w x 2, U: the
-        thrusts applied, theta0: the fault estimate of the window's first step, rho: the constant
-        torque the model does not explain [N m]); None when the window holds a spike."""
+        """What the model leaves of the last ``w`` steps' roll and pitch rates: (d: w x 2, lo: the
+        window's first row in the kept rows, theta0: the fault estimate of that step, rho: the
+        constant torque the model does not explain [N m]); None when the window holds a spike.
+
+        The model's angular accelerations (eq. 1) from the thrusts applied and theta0, row j acting
+        from sample j-1 to sample j; the rates minus their integral: the slope of what is left is
+        the acceleration the model does not explain (``_unexplained_kernel``)."""
         m = self.model
-        p = m.params
-        jxx, jyy, jzz = p[2], p[3], p[4]
         lo = self._n_rows - w
         theta0 = self._TH[lo].copy()
-        R = self._R[lo:self._n_rows]
-        U = self._U[lo:self._n_rows].copy()
-        W = U * (1.0 - theta0) @ m.A.T  # wrench of each step
-        E = self._E[lo:self._n_rows]  # phid, thetad, psid of the estimate
-        # the model's angular accelerations (eq. 1); row j acts from sample j-1 to sample j
-        A = np.column_stack([E[:, 1] * E[:, 2] * (jyy - jzz) / jxx + W[:, 1] / jxx,
-                             E[:, 0] * E[:, 2] * (jzz - jxx) / jyy + W[:, 2] / jyy])
-        # rates minus the model's integrated acceleration: the slope of what is left is the
-        # acceleration the model does not explain
-        d = R - np.vstack([np.zeros(2), np.cumsum(A[1:], axis=0) * m.dt])
-        if np.any(np.abs(d[2:] - 2.0 * d[1:-1] + d[:-2]).max(axis=0) > self.max_bend):
-            return None
         if w not in self._slope:
             k = np.arange(w) - 0.5 * (w - 1)
             self._slope[w] = k / (k @ k) / m.dt
-        return d, U, theta0, self.J * (self._slope[w] @ d)
+        d, rho = np.empty((w, 2)), np.empty(2)
+        if not _unexplained_kernel(self._R, self._E, self._U, self._TH, lo, self._n_rows, self._A, m.params, m.dt,
+                                   self.max_bend, self._slope[w], self.J, d, rho):
+            return None
+        return d, lo, theta0, rho
 
-    def _pair(self, d: np.ndarray, U: np.ndarray, theta0: np.ndarray, rho: np.ndarray) -> Isolation | None:
+    def _pair(self, d: np.ndarray, lo: int, theta0: np.ndarray, rho: np.ndarray) -> Isolation | None:
         """The opposite-pair hypotheses on this window (``d``: the roll and pitch rates the model
-        does not explain, W x 2; ``U``: the thrusts applied, W x n).
+        does not explain, W x 2; the thrusts applied are the kept rows from ``lo``).
 
         A stopped pair moves no torque at equal thrusts: what it leaves unexplained is
         (u_i - u_j) G_i, the pair's own thrust difference along the pair's arm, and that difference
@@ -224,61 +365,32 @@ class OnsetIsolator:
         Q = self._basis.get(W)
         if Q is None:
             k = np.arange(W, dtype=float)
-            Q = self._basis[W] = np.linalg.qr(np.column_stack([np.ones(W), k - k.mean()]))[0]
-
-        w = 1.0 / self._sigma
-        h = 1.0 - theta0
-        n = self.n
-
-        # the rates a full loss of each rotor leaves, in noise units (W x 2, flattened); a loss of
-        # several rotors leaves the sum of theirs (the model is linear in the lost thrusts). Each
-        # with a constant and a slope taken out, per axis (all rotors' columns at once).
-        tau = -(U * h)[:, :, None] * self.G.T[None, :, :]  # W x n x 2: the torque each stopped rotor leaves
-        rates = np.zeros((W, n, 2))
-        rates[1:] = np.cumsum(tau[1:] / self.J, axis=0) * m.dt
-        X = rates.reshape(W, 2 * n)
-        X = X - Q @ (Q.T @ X)
-        P1 = (X.reshape(W, n, 2) * w).transpose(1, 0, 2).reshape(n, 2 * W)
-
-        # A uniform loss on every rotor (Fig. 3's symmetric fault) leaves theta times the commanded
-        # torque, the sum of the three pairs' patterns, which each pair's pattern fits in part:
-        # measured on the realistic plant, a uniform 0.5 loss was named as pair 5+6 stopped 0.12 s
-        # after (and with a uniform hypothesis merely scored beside the pairs, still 0.23 s after in
-        # 1-2 trials of 5). So the uniform loss, at whatever level, is taken out of the data and of
-        # every hypothesis like the constant and the slope: what a pair is scored on is what no
-        # uniform loss explains (for a stopped pair, two thirds of its pattern; for a uniform loss,
-        # nothing but noise).
-        Pu = P1.sum(axis=0)
-        nu = float(Pu @ Pu)
-        dp = ((d - Q @ (Q.T @ d)) * w).ravel()
-        if nu > 1e-12:
-            dp = dp - (dp @ Pu) / nu * Pu
-            P1 = P1 - np.outer(P1 @ Pu, Pu) / nu
-
-        def scores(P: np.ndarray, most: float | None) -> np.ndarray:
-            """Each row's residual sum of squares taken out of ``dp``: at scale 1 (``most`` None) or
-            at its best scale in [0, most]; 0 for an empty pattern."""
-            pp = np.einsum("ij,ij->i", P, P)
-            dpp = P @ dp
-            live = pp > 1e-12
-            sc = np.ones_like(pp) if most is None else np.clip(np.divide(dpp, pp, out=np.zeros_like(pp), where=live),
-                                                              0.0, most)
-            return np.where(live, 2.0 * sc * dpp - sc * sc * pp, 0.0)
-
-        singles = float(scores(P1, 1.0).max())
+            Q = self._basis[W] = np.ascontiguousarray(np.linalg.qr(np.column_stack([np.ones(W), k - k.mean()]))[0])
+        # The rates a full loss of each rotor leaves, in noise units; a loss of several rotors
+        # leaves the sum of theirs (the model is linear in the lost thrusts); each with a constant
+        # and a slope taken out, per axis. A uniform loss on every rotor (Fig. 3's symmetric fault)
+        # leaves theta times the commanded torque, the sum of the three pairs' patterns, which each
+        # pair's pattern fits in part: measured on the realistic plant, a uniform 0.5 loss was
+        # named as pair 5+6 stopped 0.12 s after (and with a uniform hypothesis merely scored beside
+        # the pairs, still 0.23 s after in 1-2 trials of 5). So the uniform loss, at whatever level,
+        # is taken out of the data and of every hypothesis like the constant and the slope: what a
+        # pair is scored on is what no uniform loss explains (for a stopped pair, two thirds of its
+        # pattern; for a uniform loss, nothing but noise). Scores (``_pair_kernel``): a pair's at
+        # scale 1, a single rotor's at its best scale in [0, 1].
         ii, jj = self._pair_cols
-        scored = sorted(zip(scores(P1[ii] + P1[jj], None).tolist(), self.pairs), reverse=True)
-        best, pr = scored[0]
-        others = max([singles] + [g for g, _ in scored[1:]])
+        sc, steady_all = np.empty(len(self.pairs)), np.empty(len(self.pairs))
+        singles, total = _pair_kernel(d, self._U, lo, self._n_rows, theta0, rho, Q, self.G, self.J, m.dt,
+                                      1.0 / self._sigma, ii, jj, sc, steady_all)
+        order = sorted(range(len(self.pairs)), key=lambda k: (sc[k], self.pairs[k]), reverse=True)
+        best, pr = float(sc[order[0]]), self.pairs[order[0]]
+        others = max([singles] + [float(sc[k]) for k in order[1:]])
         # the constant torque of the window must be the pair's too: taking the slope out leaves a
         # stopped single rotor (0.45-0.8 N m, constant) only the kink of its onset, which any
         # pattern fits a little (measured: rotor 1 stopped, pair 3+4 named 0.05 s later)
-        cols = list(pr)  # the constant part of what the stopped pair leaves:
-        steady = float(np.hypot(*(rho + np.mean(U[1:, cols] * h[cols], axis=0) @ self.G[:, cols].T)))
+        steady = float(steady_all[order[0]])
         # and most of what the window leaves unexplained: on a manoeuvre the model error leaves a
         # coloured residual (several times the noise) that a pair's pattern fits by chance a
         # little (measured: a healthy realistic lemniscate, pair 5+6 named with 30-38 % of it)
-        total = float(dp @ dp)
         if not (best >= c.pair_chi2 and best >= c.pair_min_fraction * total and best > others
                 and steady < c.stopped_threshold_nm):
             self._pair_run, self._pair_count = None, 0
@@ -296,4 +408,23 @@ class OnsetIsolator:
                          misfit=float(max(0.0, 1.0 - best / max(total, 1e-12))), partner=j)
 
 
-__all__ = ["OnsetIsolator", "Isolation"]
+def warm_kernels(model: Model) -> None:
+    """Compile (or load from the cache) the window kernels with the argument types a flight
+    passes, on throwaway arrays: the isolator runs its first window seconds into a flight, which
+    must not be where a kernel compiles (companion.app.warmup)."""
+    n, w = model.n_motors, 8
+    R, E, U, TH = np.zeros((w, 2)), np.zeros((w, 3)), np.ones((w, n)), np.zeros((w, n))
+    d, rho = np.empty((w, 2)), np.empty(2)
+    A = np.ascontiguousarray(model.A, dtype=float)
+    G = np.ascontiguousarray(model.A[1:3], dtype=float)
+    J = np.array([model.params[2], model.params[3]])
+    k = np.arange(w) - 0.5 * (w - 1)
+    _unexplained_kernel(R, E, U, TH, 0, w, A, model.params, model.dt, np.ones(2), k / (k @ k), J, d, rho)
+    rho[:] = 0.1
+    _single_kernel(rho, U, 0, w, TH[0].copy(), G)
+    Q = np.ascontiguousarray(np.linalg.qr(np.column_stack([np.ones(w), k]))[0])
+    _pair_kernel(d, U, 0, w, TH[0].copy(), rho, Q, G, J, model.dt, np.ones(2), np.array([0], dtype=np.int64),
+                 np.array([1], dtype=np.int64), np.empty(1), np.empty(1))
+
+
+__all__ = ["OnsetIsolator", "Isolation", "warm_kernels"]
