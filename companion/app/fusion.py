@@ -39,10 +39,11 @@ def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
     y = np.full(NY, np.nan)
     for t_ms, row in meas.take_rows(now_ms, fusion_lag_ms(meas, clock, tel)):
         t = (t_ms - t0_ms) / 1000.0
-        if not pipe.observe(t, row[:NY], vz=float(row[VZ_COL])):
+        channels = row[:NY]
+        if not pipe.observe(t, channels, vz=float(row[VZ_COL])):
             continue
-        ok = np.isfinite(row[:NY])
-        y[ok] = row[:NY][ok]
+        ok = np.isfinite(channels)
+        y[ok] = channels[ok]
         if on_row is not None:
             on_row(t, row)
     meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it

@@ -410,21 +410,17 @@ class OnsetIsolator:
 
 def warm_kernels(model: Model) -> None:
     """Compile (or load from the cache) the window kernels with the argument types a flight
-    passes, on throwaway arrays: the isolator runs its first window seconds into a flight, which
-    must not be where a kernel compiles (companion.app.warmup)."""
-    n, w = model.n_motors, 8
-    R, E, U, TH = np.zeros((w, 2)), np.zeros((w, 3)), np.ones((w, n)), np.zeros((w, n))
-    d, rho = np.empty((w, 2)), np.empty(2)
-    A = np.ascontiguousarray(model.A, dtype=float)
-    G = np.ascontiguousarray(model.A[1:3], dtype=float)
-    J = np.array([model.params[2], model.params[3]])
-    k = np.arange(w) - 0.5 * (w - 1)
-    _unexplained_kernel(R, E, U, TH, 0, w, A, model.params, model.dt, np.ones(2), k / (k @ k), J, d, rho)
-    rho[:] = 0.1
-    _single_kernel(rho, U, 0, w, TH[0].copy(), G)
-    Q = np.ascontiguousarray(np.linalg.qr(np.column_stack([np.ones(w), k]))[0])
-    _pair_kernel(d, U, 0, w, TH[0].copy(), rho, Q, G, J, model.dt, np.ones(2), np.array([0], dtype=np.int64),
-                 np.array([1], dtype=np.int64), np.empty(1), np.empty(1))
+    passes, through a throwaway isolator's own methods: the isolator runs its first window seconds
+    into a flight, which must not be where a kernel compiles (companion.app.warmup)."""
+    from companion.core.estimation import IsolationConfig
+
+    iso = OnsetIsolator(model, IsolationConfig(pairs=True))
+    iso._U[:] = 1.0
+    iso._n_rows = iso._keep
+    d, lo, theta0, rho = iso._unexplained(iso.window)  # a still window: no spike
+    _single_kernel(rho + 0.1, iso._U, lo, iso._n_rows, theta0, iso.G)
+    if iso.pairs:
+        iso._pair(d, lo, theta0, rho)
 
 
 __all__ = ["OnsetIsolator", "Isolation", "warm_kernels"]

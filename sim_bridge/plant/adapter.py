@@ -123,7 +123,6 @@ class RotorPlantAdapter:
         self.k = 0
         self.last_anomaly_mask = np.zeros(NY, dtype=bool)
         self.velocity_measured_ned: np.ndarray | None = None  # set by measure()
-        self.vz_measured: float | None = None
         lo, hi = vehicle.thrust_min_n, vehicle.thrust_max_n
         self._lo, self._span = lo, hi - lo
 
@@ -178,14 +177,19 @@ class RotorPlantAdapter:
         self._update_state()
         return self.state
 
+    @property
+    def vz_measured(self) -> float | None:
+        """The velocity sensor's vertical reading of the last ``measure()``, core frame (up)."""
+        v = self.velocity_measured_ned
+        return None if v is None else float(-v[2])
+
     def measure(self) -> np.ndarray:
         """The paper's 9 measurements from the plant's sensors, with the scenario's noise and sensor
         faults; which channels a fault touched is left in :attr:`last_anomaly_mask`."""
         s = self.plant.sensors.read(self.plant.t)
         # the velocity sensor's reading (NED) from the same read: what an autopilot's
-        # LOCAL_POSITION_NED gives the live companion; its vertical one in the core frame (up)
+        # LOCAL_POSITION_NED gives the live companion
         self.velocity_measured_ned = s[12:15].copy()
-        self.vz_measured = float(-s[14])
         roll, pitch, yaw = s[0], s[1], s[2]
         x = core_from_ned(roll, pitch, yaw, s[3:6], s[9:12], s[12:15], self.state[PSI])
         y = x[MEAS_IDX]
