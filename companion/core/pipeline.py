@@ -350,6 +350,12 @@ class FTCPipeline:
             # far from the trim the estimates were tuned at (measured on the realistic plant: a
             # healthy rotor declared lost 0.1-1.1 s after the true one, then a flip)
             return
+        if self.theta_hat.max() < self.stopped_theta:
+            # the common case, without the arrays below: no estimate near a stop, so no count runs
+            # (a NaN estimate makes the max NaN and takes the full path, where it reads as 0)
+            if self._stopped_count.any():
+                self._stopped_count = np.zeros_like(self._stopped_count)
+            return
         th = np.nan_to_num(self.theta_hat, nan=0.0)
         hi = th >= self.stopped_theta
         # a rotor stops alone (or with its opposite partner): with the other estimates high too the
