@@ -5,6 +5,7 @@ benchmarks do too. Every wait is bounded; every child is killed on exit (``with`
 """
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -29,16 +30,19 @@ def stop_process(p: subprocess.Popen, grace: float = 3.0) -> None:
 
 class ChildProcess:
     """A child process in its own session, its output to ``log_path`` (or nowhere), stopped on leaving
-    the ``with`` block whatever happened: ``with ChildProcess(args) as c: c.proc``."""
+    the ``with`` block whatever happened: ``with ChildProcess(args) as c: c.proc``; ``env``: variables
+    set on top of this process's environment."""
 
-    def __init__(self, args: list[str], log_path=None):
+    def __init__(self, args: list[str], log_path=None, env: dict[str, str] | None = None):
         self.args, self.log_path = list(args), log_path
+        self.env = None if env is None else {**os.environ, **env}
         self.proc: subprocess.Popen | None = None
 
     def __enter__(self):
         out = open(self.log_path, "w") if self.log_path else subprocess.DEVNULL
         try:
-            self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+            self.proc = subprocess.Popen(self.args, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                         env=self.env)
         finally:
             if out is not subprocess.DEVNULL:
                 out.close()  # the child holds its own copy

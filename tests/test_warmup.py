@@ -114,6 +114,8 @@ def test_warmup_command_reports_the_cache():
         (e, d) for e in ("aekf", "ekf") for d in ("esn", "lpf", "none")}
     assert out["cache_dirs"], "numba reports where it caches"
     assert out["process_s"] > 0
+    # and the ahead-of-time module beside it (tests/test_aot.py flies it), or why there is none
+    assert out["aot"].get("exported", 0) >= 10 or "error" in out["aot"], out["aot"]
 
 
 def test_run_imports_flight_code_only():

@@ -49,18 +49,23 @@ def register(sub) -> None:
                    help="MAVLink 2 signing key file (64 hex digits, mode 0600; python -m companion.base.security gen FILE)")
     r.add_argument("--signing-key-env", default=None, metavar="VAR",
                    help="environment variable holding the signing key (64 hex digits)")
+    r.add_argument("--kernels", choices=["auto", "aot", "jit"], default="auto",
+                   help="auto (default): the ahead-of-time compiled kernels `companion warmup` built for this "
+                        "code, else numba's; aot: those or exit 2; jit: numba's (docs/performance.md)")
     r.add_argument("--allow", action="append", default=[], metavar="SYS:COMP",
                    help="listen only to these senders (repeatable, * = any; default: the target autopilot)")
     r.set_defaults(func=main)
 
-    w = sub.add_parser("warmup", help="compile the flight's kernels into numba's cache (at install or first start)",
+    w = sub.add_parser("warmup", help="compile the flight's kernels (at install or first start)",
                        description="Compile every kernel a live flight uses (each estimator, detector and "
-                       "output) and write them to numba's cache, so that the first `companion run` loads "
-                       "them instead of compiling. The cache is ~/.cache/ftc-companion/numba-<hash of the sources> "
-                       "(a new one for every change of the code), or NUMBA_CACHE_DIR when set (set it for "
-                       "`companion run` too). Prints what it did as JSON.")
+                       "output) into numba's cache, then ahead of time into one extension module that "
+                       "`companion run` loads without numba (needs a C compiler and the Python headers; "
+                       "without them the cache still serves). Both live in ~/.cache/ftc-companion/"
+                       "numba-<hash of the sources> (a new one for every change of the code), or "
+                       "NUMBA_CACHE_DIR when set (set it for `companion run` too). Prints what it did as JSON.")
     w.add_argument("--controller", action="append", default=None, metavar="PRESET",
                    help="NMPC preset(s) to warm (default: the shipped scenarios' preset)")
+    w.add_argument("--no-aot", action="store_true", help="numba's cache only, no ahead-of-time module")
     w.set_defaults(func=warmup_main)
 
 
@@ -68,12 +73,28 @@ def warmup_main(args: argparse.Namespace) -> int:
     from companion.app.warmup import process_age_s, warm_all
 
     res = warm_all(args.controller)
+    if not args.no_aot:
+        from companion.app.aot import AotError, build
+
+        try:
+            res["aot"] = build(warm=False)
+        except AotError as err:
+            print(f"companion warmup: no ahead-of-time module: {err}; `companion run` will use numba's cache",
+                  file=sys.stderr)
+            res["aot"] = {"error": str(err)}
     res["process_s"] = round(process_age_s(), 3)
     print(json.dumps(res, indent=2))
     return 0
 
 
 def main(args: argparse.Namespace) -> int:
+    from companion.app.aot import AotError, select
+
+    try:  # before the core is imported: its kernels are made at import
+        kernels = select(args.kernels)
+    except AotError as err:
+        print(f"companion run: --kernels aot: {err}", file=sys.stderr)
+        return 2
     from companion.app.session import Companion
 
     base = load("companion", args.config)
@@ -116,7 +137,7 @@ def main(args: argparse.Namespace) -> int:
     from companion.base.security import SigningKeyError
 
     try:
-        comp = Companion(cfg, scn, out, controller=ctrl)
+        comp = Companion(cfg, scn, out, controller=ctrl, kernels=kernels)
     except SigningKeyError as err:
         print(f"companion run: signing key: {err}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -56,6 +57,7 @@ from companion.assemble import detector_for, offset_free
 from companion.base.config import dump, load, NMPCConfig, ScenarioConfig
 from companion.base.px4 import AutoSub, Main
 from companion.base.security import Allowlist, LinkPolicy, load_key
+from companion.core import jit
 from companion.core.estimation import make_estimator
 from companion.core.model import POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
 from companion.core.nmpc import NMPC
@@ -93,7 +95,7 @@ class Companion:
     in ``result`` (and ``summary.json``)."""
 
     def __init__(self, cfg: CompanionConfig, scenario: ScenarioConfig, out_dir, *,
-                 controller: NMPCConfig | None = None, transport=None):
+                 controller: NMPCConfig | None = None, transport=None, kernels: dict | None = None):
         t_init = round(process_age_s(), 3)  # imports and configs done: what follows builds (and, with a
         # cold numba cache, compiles) the model, NMPC, estimator and detector
         self.cfg = cfg
@@ -159,6 +161,8 @@ class Companion:
         self._theta_good = np.zeros(self.n)
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
         self.startup: dict[str, float] = {"init_s": t_init, "constructed_s": round(process_age_s(), 3)}
+        # which kernels fly (companion.app.aot.select: the ahead-of-time module, or numba's, and why)
+        self._kernels = dict(kernels) if kernels else {"kernels": jit.mode()}
 
     # ------------------------------------------------------------------ reporting
     def event(self, kind: str, text: str | None = None, severity: int | None = None, **fields) -> None:
@@ -459,6 +463,11 @@ class Companion:
         t_warm = warm_up(self.model, self.ctrl, self.est_kind, self.cfg.anomaly, self.pipe.r_nominal)
         self.startup["warmup_s"] = round(t_warm, 3)
         self._startup_mark("kernels_ready_s")
+        self.startup["kernels"] = jit.mode()
+        self.startup["numba_loaded"] = "numba" in sys.modules  # what the kernels cost in memory (docs/performance.md)
+        k = self._kernels
+        self.event("kernels", "ahead-of-time kernels" if jit.mode() == "aot" else
+                   f"numba's kernels ({k.get('why', 'JIT')})", **{key: v for key, v in k.items() if key != "kernels"})
         log.info("compiled kernels ready %.2f s after start (warm-up %.2f s)", self.startup["kernels_ready_s"], t_warm)
 
     def _startup_mark(self, name: str) -> None:

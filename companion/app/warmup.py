@@ -100,7 +100,7 @@ def numba_dispatchers() -> dict[str, object]:
     from numba.core.registry import CPUDispatcher
 
     out = {}
-    for mod in ("companion.core.model", "companion.core.nmpc.kernels", "companion.core.nmpc.capi",
+    for mod in ("companion.core.model", "companion.core.nmpc.kernels", "companion.core.nmpc.callbacks",
                 "companion.core.estimation", "companion.core.anomaly.kernels", "companion.core.isolation"):
         m = importlib.import_module(mod)
         for name, obj in vars(m).items():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from functools import lru_cache
 from pathlib import Path
 
 PACKAGES = ("companion", "sim_bridge")
@@ -26,6 +27,24 @@ def source_hash(roots: list[Path]) -> str:
     return h.hexdigest()[:16]
 
 
+@lru_cache(maxsize=1)
+def current_hash() -> str:
+    """:func:`source_hash` of the installed ``companion`` and ``sim_bridge`` packages."""
+    here = Path(__file__).resolve().parent.parent.parent  # the folder holding both packages
+    return source_hash([here / p for p in PACKAGES if (here / p).is_dir()])
+
+
+def aot_dir() -> Path:
+    """Where the ahead-of-time kernel module of these sources lives (:mod:`companion.app.aot`):
+    ``aot-<hash>`` in numba's cache directory (so ``NUMBA_CACHE_DIR`` moves both)."""
+    base = os.environ.get("NUMBA_CACHE_DIR") or configure() or str(_user_cache())
+    return Path(base) / f"aot-{current_hash()}"
+
+
+def _user_cache() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ftc-companion"
+
+
 def configure() -> str | None:
     """Point numba's cache at ``<user cache>/ftc-companion/numba-<hash>`` unless
     ``NUMBA_CACHE_DIR`` is already set (then that is used, as numba documents). Must run before
@@ -33,10 +52,7 @@ def configure() -> str | None:
     keeps its default)."""
     if os.environ.get("NUMBA_CACHE_DIR"):
         return os.environ["NUMBA_CACHE_DIR"]
-    here = Path(__file__).resolve().parent.parent.parent  # the folder holding both packages
-    roots = [here / p for p in PACKAGES if (here / p).is_dir()]
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ftc-companion"
-    d = base / f"numba-{source_hash(roots)}"
+    d = _user_cache() / f"numba-{current_hash()}"
     try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError:

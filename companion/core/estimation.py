@@ -60,7 +60,7 @@ import sys
 from typing import Annotated, Literal
 
 import numpy as np
-from numba import njit
+from companion.core.jit import kernel
 from pydantic import Field, model_validator
 
 from companion.base.config import FiniteFloat, NonNegFloat, PosFloat, Frozen
@@ -209,7 +209,7 @@ class Status(enum.IntEnum):
 
 
 # ----------------------------------------------------------------------------- kernels
-@njit(cache=True)
+@kernel
 def _chol(A, m, L):
     """Lower Cholesky factor of the leading m x m block of A into L; False if not PD."""
     for j in range(m):
@@ -230,7 +230,7 @@ def _chol(A, m, L):
     return True
 
 
-@njit(cache=True)
+@kernel
 def _chol_solve(L, m, B, ncol):
     """Solve (L L') X = B in place for the leading m x ncol block of B."""
     for c in range(ncol):
@@ -246,7 +246,7 @@ def _chol_solve(L, m, B, ncol):
             B[i, c] = t / L[i, i]
 
 
-@njit(cache=True)
+@kernel
 def _symmetrise(M):
     n = M.shape[0]
     for i in range(n):
@@ -256,7 +256,7 @@ def _symmetrise(M):
             M[j, i] = v
 
 
-@njit(cache=True)
+@kernel
 def _clip_eig(S, s_min, s_max):
     """Clip the eigenvalues of the symmetric S into [s_min, s_max] (in place). True if changed."""
     n = S.shape[0]
@@ -288,7 +288,7 @@ def _clip_eig(S, s_min, s_max):
     return changed
 
 
-@njit(cache=True)
+@kernel
 def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
                  th_lo, th_hi, wrap, p_max_trace,
                  x_new, th_new, P_new, S_new, Ups_new,

@@ -39,7 +39,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from companion.core.jit import kernel
 
 from companion.core.model import RATE_IDX, Y_RATE, Model
 
@@ -49,7 +49,7 @@ RATE_ROWS = (int(Y_RATE[0]), int(Y_RATE[1]))  # phid, thetad in the measurement 
 # The window's arithmetic as compiled kernels: per step it is a few hundred small array
 # operations, which as numpy calls took 145 us of a live step (median, realistic hover); the
 # decisions stay in Python below.
-@njit(cache=True)
+@kernel
 def _unexplained_kernel(R, E, U, TH, lo, hi, A, p, dt, max_bend, slope, J, d, rho):
     """What the model leaves of rows lo..hi-1 of the window (see :meth:`OnsetIsolator._unexplained`):
     fills ``d`` (w x 2) and ``rho`` (2); False when the window holds a spike."""
@@ -85,7 +85,7 @@ def _unexplained_kernel(R, E, U, TH, lo, hi, A, p, dt, max_bend, slope, J, d, rh
     return True
 
 
-@njit(cache=True)
+@kernel
 def _single_kernel(rho, U, lo, hi, theta0, G):
     """The single-rotor hypotheses on the window's constant torque: (motor, delta, misfit) of the
     best one with a positive delta (motor -1: none)."""
@@ -109,7 +109,7 @@ def _single_kernel(rho, U, lo, hi, theta0, G):
     return best, best_delta, best_misfit
 
 
-@njit(cache=True)
+@kernel
 def _pair_kernel(d, U, lo, hi, theta0, rho, Q, G, J, dt, wn, ii, jj, pair_score, pair_steady):
     """The pair test's scores on the window (see :meth:`OnsetIsolator._pair`): fills each pair's
     score at a full loss and its steady-torque residual; returns (the best single rotor's score at

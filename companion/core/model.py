@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from companion.core.jit import kernel
 
 from companion.base.config import VehicleConfig
 
@@ -170,7 +170,7 @@ class Model:
 
 
 # ----------------------------------------------------------------------------- kernels
-@njit(cache=True)
+@kernel
 def trig(x, out):
     """[sin phi, cos phi, sin theta, cos theta, sin psi, cos psi] of state x."""
     out[0] = np.sin(x[PHI])
@@ -181,7 +181,7 @@ def trig(x, out):
     out[5] = np.cos(x[PSI])
 
 
-@njit(cache=True)
+@kernel
 def dyn_consts(p):
     """Constants of the equations of motion from p = [m, g, Jxx, Jyy, Jzz(, kv)]:
     (1/m, g, 1/Jxx, 1/Jyy, 1/Jzz, (Jyy-Jzz)/Jxx, (Jzz-Jxx)/Jyy, (Jxx-Jyy)/Jzz, kv/m), kv the linear
@@ -197,7 +197,7 @@ def dyn_consts(p):
             (jxx - jyy) / jzz, kd, dx, dy, dz)
 
 
-@njit(cache=True)
+@kernel
 def ang_acc(phid, thd, psid, tau_phi, tau_th, tau_psi, c):
     """(phi'', theta'', psi'') of eq. (1): Euler's equations with the body torques; c = dyn_consts."""
     return (c[5] * thd * psid + tau_phi * c[2],
@@ -205,7 +205,7 @@ def ang_acc(phid, thd, psid, tau_phi, tau_th, tau_psi, c):
             c[7] * phid * thd + tau_psi * c[4])
 
 
-@njit(cache=True)
+@kernel
 def lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c):
     """(x'', y'', z'') of eq. (1) (z up) for the total thrust T; c = dyn_consts."""
     tm = T * c[0]
@@ -214,7 +214,7 @@ def lin_acc(sphi, cphi, sth, cth, spsi, cpsi, T, c):
             cphi * cth * tm - c[1])
 
 
-@njit(cache=True)
+@kernel
 def lin_acc_drag(sphi, cphi, sth, cth, spsi, cpsi, T, vx, vy, vz, c):
     """:func:`lin_acc` with the linear drag -kv v / m of velocity (vx, vy, vz) (c[8] = kv / m) and
     the external acceleration c[9:12]."""
@@ -222,7 +222,7 @@ def lin_acc_drag(sphi, cphi, sth, cth, spsi, cpsi, T, vx, vy, vz, c):
     return ax - c[8] * vx + c[9], ay - c[8] * vy + c[10], az - c[8] * vz + c[11]
 
 
-@njit(cache=True)
+@kernel
 def deriv_t(x, w, p, tr, out):
     """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi], trig of x given."""
     c = dyn_consts(p)
@@ -236,7 +236,7 @@ def deriv_t(x, w, p, tr, out):
     out[VX], out[VY], out[VZ] = lin_acc_drag(tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], w[0], x[VX], x[VY], x[VZ], c)
 
 
-@njit(cache=True)
+@kernel
 def deriv(x, w, p, out):
     """dX/dt for the body wrench w = [T, tau_phi, tau_theta, tau_psi]."""
     tr = np.empty(6)
@@ -244,7 +244,7 @@ def deriv(x, w, p, out):
     deriv_t(x, w, p, tr, out)
 
 
-@njit(cache=True)
+@kernel
 def euler_step(x, w, p, dt, out):
     d = np.empty(NX)
     deriv(x, w, p, d)
@@ -252,7 +252,7 @@ def euler_step(x, w, p, dt, out):
         out[i] = x[i] + dt * d[i]
 
 
-@njit(cache=True)
+@kernel
 def jac_x(x, w, p, J):
     """J = d deriv / dX (12 x 12)."""
     m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
@@ -289,7 +289,7 @@ def jac_x(x, w, p, J):
         J[VX, VX] = J[VY, VY] = J[VZ, VZ] = -p[5] / m
 
 
-@njit(cache=True)
+@kernel
 def jac_w(x, p, J):
     """J = d deriv / dw (12 x 4), w = [T, tau_phi, tau_theta, tau_psi]."""
     m, jxx, jyy, jzz = p[0], p[2], p[3], p[4]
@@ -305,7 +305,7 @@ def jac_w(x, p, J):
     J[VZ, 0] = cphi * cth / m
 
 
-@njit(cache=True)
+@kernel
 def vjp_c(x, T, c, tr, lam, gx, gw):
     """Vector-Jacobian products: gx = (d deriv/dX)^T lam, gw = (d deriv/dw)^T lam, for the thrust T
     of w, c = dyn_consts and tr = trig of x.
@@ -338,13 +338,13 @@ def vjp_c(x, T, c, tr, lam, gx, gw):
     gw[3] = lam[PSID] * ijzz
 
 
-@njit(cache=True)
+@kernel
 def vjp_t(x, w, p, tr, lam, gx, gw):
     """:func:`vjp_c` for the wrench w and parameters p."""
     vjp_c(x, w[0], dyn_consts(p), tr, lam, gx, gw)
 
 
-@njit(cache=True)
+@kernel
 def vjp(x, w, p, lam, gx, gw):
     """:func:`vjp_t` computing the trig of x itself."""
     tr = np.empty(6)
@@ -352,7 +352,7 @@ def vjp(x, w, p, lam, gx, gw):
     vjp_t(x, w, p, tr, lam, gx, gw)
 
 
-@njit(cache=True)
+@kernel
 def discrete_jacobians(x, u, theta, A, p, dt, Fd, Bd, Ed):
     """Jacobians of the Euler step: Fd = I + dt Jx, Bd = dt Jw A diag(1-theta), Ed = -dt Jw A diag(u)."""
     n = u.shape[0]
@@ -372,7 +372,7 @@ def discrete_jacobians(x, u, theta, A, p, dt, Fd, Bd, Ed):
             Ed[i, j] = -dt * JwA[i, j] * u[j]
 
 
-@njit(cache=True)
+@kernel
 def rk4_substeps(x, w, p, h, n, out):
     """n classical RK4 steps of size h with the wrench w held (the plant's integrator)."""
     y = x.copy()

@@ -20,6 +20,16 @@ Quick use::
     belief = controller_belief(setup)          # belief.vehicle is a companion.base.config.VehicleConfig
 """
 from sim_bridge.plant.config import (Belief, PlantPreset, PlantSetup, VehicleTruth, controller_belief)
-from sim_bridge.plant.multirotor import RotorPlant
+
+
+def __getattr__(name):
+    # RotorPlant on first use: the configs (which the companion reads for what it knows of a
+    # preset, companion.assemble.offset_free) do not load the plant's numba kernels with them
+    if name == "RotorPlant":
+        from sim_bridge.plant.multirotor import RotorPlant
+
+        return RotorPlant
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["Belief", "PlantPreset", "PlantSetup", "VehicleTruth", "RotorPlant", "controller_belief"]

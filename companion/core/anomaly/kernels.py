@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from companion.core.jit import kernel
 
 _SQRT_HALF_PI = math.sqrt(math.pi / 2.0)  # E|x| = sigma sqrt(2/pi) for Gaussian x
 
@@ -48,7 +48,7 @@ def pack_params(cfg) -> tuple[np.ndarray, np.ndarray]:
     return prm, iprm
 
 
-@njit(cache=True)
+@kernel
 def _reservoir_update(A, Win, Wres, b0, leak, u):
     """One leaky-tanh reservoir step in place: A = (1-l) A + l tanh(Win u + Wres A + b0)."""
     nx = A.shape[0]
@@ -64,7 +64,7 @@ def _reservoir_update(A, Win, Wres, b0, leak, u):
         A[i] = (1.0 - leak) * A[i] + leak * math.tanh(z[i])
 
 
-@njit(cache=True)
+@kernel
 def _settle(A, Win, Wres, b0, u):
     """Fixed point A = tanh(Win u + Wres A + b0) by Newton (the leak does not move it)."""
     nx = A.shape[0]
@@ -84,7 +84,7 @@ def _settle(A, Win, Wres, b0, u):
         A -= np.linalg.solve(J, r)
 
 
-@njit(cache=True)
+@kernel
 def _features(f, A, u, use_input):
     nx = A.shape[0]
     for i in range(nx):
@@ -95,7 +95,7 @@ def _features(f, A, u, use_input):
             f[nx + 1 + j] = u[j]
 
 
-@njit(cache=True)
+@kernel
 def _readout(out, Wout, f):
     for o in range(Wout.shape[0]):
         s = 0.0
@@ -104,7 +104,7 @@ def _readout(out, Wout, f):
         out[o] = s
 
 
-@njit(cache=True)
+@kernel
 def _rls_update(P, Wout, f, target, lam):
     """RLS with forgetting, in place: k = P f/(lam + f'P f); P = (P - k f'P)/lam; Wout += e k'."""
     n = f.shape[0]
@@ -134,7 +134,7 @@ def _rls_update(P, Wout, f, target, lam):
             P[j, i] = v
 
 
-@njit(cache=True)
+@kernel
 def _esn_reset_at(u9, gidx, Win, Wres, b0, A, F, Wout, pred, use_input):
     """Put every network at its equilibrium for input u9 and compute the next prediction."""
     u = np.empty(3)
@@ -149,7 +149,7 @@ def _esn_reset_at(u9, gidx, Win, Wres, b0, A, F, Wout, pred, use_input):
             pred[gidx[g, j]] = out[j]
 
 
-@njit(cache=True)
+@kernel
 def _esn_advance(m9, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, lam, adapt, use_input):
     """RLS-update each network on target m9 (if allowed), then feed m9 and predict the next."""
     u = np.empty(3)
@@ -166,7 +166,7 @@ def _esn_advance(m9, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, lam
             pred[gidx[g, j]] = out[j]
 
 
-@njit(cache=True)
+@kernel
 def _screen(yn, pred, spread, consec, n_seen, prm, iprm, flags, m, delta):
     """The detection rule on one normalised sample. Writes flags, accepted values m and delta.
 
@@ -207,7 +207,7 @@ def _screen(yn, pred, spread, consec, n_seen, prm, iprm, flags, m, delta):
             spread[c] = (1.0 - rate) * spread[c] + rate * min(ad, thr)
 
 
-@njit(cache=True)
+@kernel
 def _normalised(y9, norm):
     yn = np.empty(y9.shape[0])
     for c in range(y9.shape[0]):
@@ -215,7 +215,7 @@ def _normalised(y9, norm):
     return yn
 
 
-@njit(cache=True)
+@kernel
 def _first_sample(yn, consec, flags, m, delta):
     """The first sample after a reset: nothing to compare with; only a non-finite one is flagged
     (and replaced by 0)."""
@@ -226,7 +226,7 @@ def _first_sample(yn, consec, flags, m, delta):
         consec[c] = 0
 
 
-@njit(cache=True)
+@kernel
 def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, spread, consec,
                     counters, prm, iprm, flags, m, delta):
     """One Detector step for the ESN: screen y9 (physical units), update, predict the next.
@@ -256,7 +256,7 @@ def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, sp
     counters[0] += 1
 
 
-@njit(cache=True)
+@kernel
 def esn_detect_run(Y, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, spread, consec,
                    counters, prm, iprm, flags_out, pred_out):
     """esn_detect_step over a (T, 9) series; pred_out[k] is the prediction screened at step k."""
@@ -272,7 +272,7 @@ def esn_detect_run(Y, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, spre
         flags_out[k] = fl
 
 
-@njit(cache=True)
+@kernel
 def esn_predict_run(Yn, gidx, Win, Wres, b0, leak, A, F, Wout, P, lam, adapt, use_input,
                     washout, pred_out):
     """Open-loop one-step prediction over a normalised (T, 9) series from a reset.
@@ -292,7 +292,7 @@ def esn_predict_run(Yn, gidx, Win, Wres, b0, leak, A, F, Wout, P, lam, adapt, us
                      F, Wout, P, pred, lam, adapt, use_input)
 
 
-@njit(cache=True)
+@kernel
 def ma_detect_step(y9, norm, buf, pred, spread, consec, counters, prm, iprm, flags, m, delta):
     """One Detector step for the moving average. counters = [n_seen, write position]; prm, iprm
     as in :func:`esn_detect_step`."""
@@ -321,7 +321,7 @@ def ma_detect_step(y9, norm, buf, pred, spread, consec, counters, prm, iprm, fla
     counters[0] += 1
 
 
-@njit(cache=True)
+@kernel
 def ma_detect_run(Y, norm, buf, pred, spread, consec, counters, prm, iprm, flags_out, pred_out):
     n = Y.shape[1]
     m = np.empty(n)

@@ -7,9 +7,10 @@ Through the Python API every evaluation costs a Python callback, two temporary a
 dispatch of some thirty arguments, about 25 us, three times the 8 us of the cost-and-gradient
 kernel itself. Here NLopt calls compiled code directly.
 
-The objective and the constraints are numba cfuncs. All their data lives in one float64 block
-(:class:`companion.core.nmpc.layout.Block`) whose address is NLopt's ``f_data``; the callbacks
-view that memory as an array and call the kernels the Python path calls
+The objective and the constraints are C functions (:mod:`companion.core.nmpc.callbacks`: numba
+cfuncs, or the same compiled ahead of time, :mod:`companion.core.jit`). All their data lives in
+one float64 block (:class:`companion.core.nmpc.layout.Block`) whose address is NLopt's
+``f_data``; the callbacks view that memory as an array and call the kernels the Python path calls
 (:func:`companion.core.nmpc.kernels.block_objective`, ``block_constraints``).
 :class:`SlsqpEpigraph` owns the block and the ``nlopt_opt`` handles.
 
@@ -24,53 +25,13 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from numba import carray, cfunc, njit, types
-from numba.extending import intrinsic
 
-from companion.core.nmpc.kernels import block_constraints, block_objective, gradient_sink, jacobian_sink
-from companion.core.nmpc.layout import SLOT, Block
+from companion.core.jit import callback_address
+from companion.core.nmpc.layout import Block
 
 LD_SLSQP = 40  # nlopt_algorithm enum (nlopt.LD_SLSQP)
 SUCCESS, STOPVAL, FTOL, XTOL, MAXEVAL, MAXTIME = 1, 2, 3, 4, 5, 6
 FAILURE, INVALID_ARGS, OUT_OF_MEMORY, ROUNDOFF_LIMITED, FORCED_STOP = -1, -2, -3, -4, -5
-_N = SLOT["n"]  # header slot of the motor count (more constraint rows than motors: the bound rows are in)
-
-
-@intrinsic
-def _ptr(typingctx, addr):
-    """An integer address as a ``double*`` (NLopt's pointers arrive as intp)."""
-    if not isinstance(addr, types.Integer):
-        return None
-    ptr_t = types.CPointer(types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(ptr_t))
-
-    return ptr_t(addr), codegen
-
-
-@njit(cache=True)
-def _block(dp):
-    """The data block at address dp (its length is its first header slot)."""
-    return carray(_ptr(dp), (int(carray(_ptr(dp), (1,))[0]),))
-
-
-@cfunc(types.float64(types.uint32, types.intp, types.intp, types.intp), cache=True)
-def objective(nv, xp, gp, dp):
-    D = _block(dp)
-    want = gp != 0
-    grad = carray(_ptr(gp), (nv,)) if want else gradient_sink(D, nv)
-    return block_objective(carray(_ptr(xp), (nv,)), grad, want, D)
-
-
-@cfunc(types.void(types.uint32, types.intp, types.uint32, types.intp, types.intp, types.intp),
-       cache=True)
-def constraints(m, rp, nv, xp, gp, dp):
-    D = _block(dp)
-    want = gp != 0
-    res = carray(_ptr(rp), (m,))
-    grad = carray(_ptr(gp), (m, nv)) if want else jacobian_sink(D, m)
-    block_constraints(res, carray(_ptr(xp), (nv,)), grad, want, D, m > int(D[_N]))
 
 
 @lru_cache(maxsize=1)
@@ -89,6 +50,16 @@ def _lib():
         fn = getattr(lib, name)  # AttributeError if not exported
         fn.restype, fn.argtypes = res, args
     return lib
+
+
+def _callback(name: str) -> int:
+    """The C address of the callback ``name`` (objective | constraints)."""
+    def jit():
+        from companion.core.nmpc import callbacks
+
+        return getattr(callbacks, name)
+
+    return callback_address(f"companion.core.nmpc.callbacks.{name}", jit)
 
 
 def available() -> bool:
@@ -124,13 +95,14 @@ class SlsqpEpigraph:
         self._opts = {}
         lib = self._lib
         dp = D.ctypes.data
+        f_addr, c_addr = _callback("objective"), _callback("constraints")
         for bounds, m in ((True, self.m), (False, n)):
             opt = lib.nlopt_create(LD_SLSQP, self.nv)
             if not opt:
                 raise MemoryError("nlopt_create failed")
             self._opts[bounds] = opt
-            codes = [lib.nlopt_set_min_objective(opt, objective.address, dp),
-                     lib.nlopt_add_inequality_mconstraint(opt, m, constraints.address, dp, self._tol.ctypes.data),
+            codes = [lib.nlopt_set_min_objective(opt, f_addr, dp),
+                     lib.nlopt_add_inequality_mconstraint(opt, m, c_addr, dp, self._tol.ctypes.data),
                      lib.nlopt_set_ftol_rel(opt, ftol_rel), lib.nlopt_set_xtol_rel(opt, xtol_rel),
                      lib.nlopt_set_maxeval(opt, int(max_eval))]
             if min(codes) < 0:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from companion.core.jit import kernel
 
 from companion.core.model import (NX, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ, ang_acc,
                                   deriv, dyn_consts, lin_acc_drag, trig, vjp_c)
@@ -18,14 +18,14 @@ from companion.core.nmpc.layout import FIELD, OFFSETS, SLOT
 SOFT_IDX = np.array([PHI, THETA, VX, VY, VZ], dtype=np.int64)  # the states of the soft constraint
 
 
-@njit(cache=True)
+@kernel
 def _softplus(z):
     if z > 0:
         return z + math.log1p(math.exp(-z))
     return math.log1p(math.exp(z))
 
 
-@njit(cache=True)
+@kernel
 def _sigmoid(z):
     if z >= 0:
         return 1.0 / (1.0 + math.exp(-z))
@@ -33,7 +33,7 @@ def _sigmoid(z):
     return e / (1.0 + e)
 
 
-@njit(cache=True)
+@kernel
 def _softplus_sigmoid(z):
     """(softplus(z), sigmoid(z)) with one exp: e = exp(-|z|), softplus = max(z, 0) + log1p(e).
     For e < 1e-5, log1p(e) is its series e - e^2/2 + e^3/3 (next term e^4/4, below 2.5e-16 e)."""
@@ -44,7 +44,7 @@ def _softplus_sigmoid(z):
     return lp, e / (1.0 + e)
 
 
-@njit(cache=True)
+@kernel
 def _euler_pairs(X, i, o, acc, dt):
     """Euler step of three (value, rate) pairs X[., o:o+6] from row i to i+1, rates' derivatives acc
     (the state is ordered in such pairs: PHI, PHID, ... and PX, VX, ...)."""
@@ -54,7 +54,7 @@ def _euler_pairs(X, i, o, acc, dt):
         X[i + 1, k + 1] = X[i, k + 1] + dt * acc[j]
 
 
-@njit(cache=True)
+@kernel
 def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s, w_c,
               horizon_soft, Wn, X, W, lag, w0, grad):
     """Cost (eq. 7a as above) and its exact gradient in ``grad`` (len nc * n).
@@ -182,7 +182,7 @@ def cost_grad(z, nc, x0, u_prev, omt, ref, p, A, dt, q, r, rho, sb, du_step, w_s
     return J
 
 
-@njit(cache=True)
+@kernel
 def _rate_soft_value(z, u_prev, du_step, rho, n):
     """||softplus(rho c_c)/rho||_inf of the first move (softplus of the largest c_c)."""
     cb = -1e300
@@ -193,7 +193,7 @@ def _rate_soft_value(z, u_prev, du_step, rho, n):
     return _softplus(rho * cb) / rho
 
 
-@njit(cache=True)
+@kernel
 def null_projector(A, omt, w, out):
     """out = w (I - Ae' (Ae Ae')^-1 Ae), Ae = A diag(omt): w times the projector onto the thrusts
     that the fault-aware allocation Ae maps to no force or torque. 1/2 u' out u is then w/2 times
@@ -216,7 +216,7 @@ def null_projector(A, omt, w, out):
             out[i, j] = w * ((1.0 if i == j else 0.0) - acc)
 
 
-@njit(cache=True)
+@kernel
 def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc, x0, u_prev, omt, ref,
                   p, A, dt, q, r, rho, sb, du_step, w_s, w_c, horizon_soft, Wn, X, W, lag, w0):
     """Objective in the preconditioned epigraph variables vs = [v, s]: z = z0 + M v,
@@ -246,7 +246,7 @@ def epi_objective(vs, grad, want_grad, M, z0, lb, ub, zbuf, g, best_z, stats, nc
     return J0 + w_c * vs[nz]
 
 
-@njit(cache=True)
+@kernel
 def epi_constraints(res, vs, grad, want_grad, M, z0, h, u_prev, du_step, rho, n, bounds=True):
     """Rows: with ``bounds``, z0 + M v <= ub and -(z0 + M v) <= -lb (as M v - h, 2 nz rows); then
     the rate epigraph softplus(rho c_i)/rho - s <= 0 for each motor i of the first move (n rows)."""
@@ -279,7 +279,7 @@ def epi_constraints(res, vs, grad, want_grad, M, z0, h, u_prev, du_step, rho, n,
                 grad[e0 + i, nz] = -1.0
 
 
-@njit(cache=True)
+@kernel
 def _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre):
     """Checks and conditions one solve's inputs. Returns (bad, theta, u_prev, 1 - theta, z0,
     max |theta - theta_pre|): bad
@@ -306,7 +306,7 @@ def _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre):
     return bad, th, up, 1.0 - th, z0, np.max(np.abs(th - theta_pre))
 
 
-@njit(cache=True)
+@kernel
 def _finish(z, x0, omt, A, p, dt, u_min, u_max, a0, d0, w0):
     """(finite, z within the bounds, X_1 predicted for the first block: for body-rate outputs)."""
     for v in z:
@@ -352,14 +352,14 @@ _HSOFT, _DT, _R, _RHO, _DU, _WS, _WC = (SLOT["horizon_soft"], SLOT["dt"], SLOT["
                                       "zbuf", "g", "best_z", "stats", "X", "W", "cgrad", "Wn", "lag", "w0"))
 
 
-@njit(cache=True)
+@kernel
 def seg(D, k, n):
     """Segment k of the block D (its first n entries)."""
     o = int(D[OFFSETS + k])
     return D[o:o + n]
 
 
-@njit(cache=True)
+@kernel
 def seg2(D, k, rows, cols):
     """Segment k of the block D as a rows x cols matrix."""
     o = int(D[OFFSETS + k])
@@ -367,7 +367,7 @@ def seg2(D, k, rows, cols):
     return D[o:o + r * c].reshape((r, c))
 
 
-@njit(cache=True)
+@kernel
 def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
     """Writes one solve's data into the block: x0, u_prev, omt, ref, M (``Mp``), z0, the slacks
     h = [ub - z0, z0 - lb], best_z = z0, the allocation weight Wn. Returns True when z0 is more
@@ -391,7 +391,7 @@ def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
     return clear
 
 
-@njit(cache=True)
+@kernel
 def inside(D, x, tol):
     """Whether z0 + M v of the point x = [v, s] is within the bounds (slacks h) to ``tol``."""
     nz = int(D[_NZ])
@@ -405,7 +405,7 @@ def inside(D, x, tol):
     return True
 
 
-@njit(cache=True)
+@kernel
 def block_objective(vs, grad, want_grad, D):
     """:func:`epi_objective` on the data of block D; ``grad`` is ignored unless ``want_grad``."""
     nz, nc, n, npred = int(D[_NZ]), int(D[_NC]), int(D[_N]), int(D[_NPRED])
@@ -418,7 +418,7 @@ def block_objective(vs, grad, want_grad, D):
                          seg2(D, _LAG, npred, nc + 1), seg(D, _W0, 4))
 
 
-@njit(cache=True)
+@kernel
 def block_constraints(res, vs, grad, want_grad, D, bounds):
     """:func:`epi_constraints` on the data of block D, with or without the thrust-bound rows
     (``bounds``: ``res`` has 2 nz + n rows, else n)."""
@@ -427,13 +427,13 @@ def block_constraints(res, vs, grad, want_grad, D, bounds):
                     seg(D, _UPREV, n), D[_DU], D[_RHO], n, bounds)
 
 
-@njit(cache=True)
+@kernel
 def gradient_sink(D, nv):
     """An array of nv in the block to pass as the gradient of an objective call without one."""
     return seg(D, _ZBUF, nv)
 
 
-@njit(cache=True)
+@kernel
 def jacobian_sink(D, m):
     """An m x nv array in the block to pass as the Jacobian of a constraint call without one."""
     return seg2(D, _CGRAD, m, int(D[_NZ]) + 1)
