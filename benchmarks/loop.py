@@ -57,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--output", choices=["motors", "rates"], default="motors")
     ap.add_argument("--pin", type=int, default=None, metavar="CORE",
                     help="pin the companion to this core (the simulator to another one)")
+    ap.add_argument("--kernels", choices=["auto", "aot", "jit"], default="auto",
+                    help="companion run --kernels: the ahead-of-time module `companion warmup` built, or numba's")
     ap.add_argument("--cpu-hog", action="store_true",
                     help="a busy process on the core the companion is not pinned to (one per core without --pin)")
     a = ap.parse_args(argv)
@@ -71,7 +73,7 @@ def main(argv=None) -> int:
             out = Path(tmp) / "c"
             sim_extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
             comp_extra = ["--clock", "realtime", "--rate", str(a.rate), "--duration", str(a.duration),
-                          "--output", a.output]
+                          "--output", a.output, "--kernels", a.kernels]
             if a.rt_priority:
                 comp_extra += ["--rt-priority", str(max(1, a.rt_priority - 10))]
             peak = hwm = 0.0

@@ -167,3 +167,4 @@ def test_a_live_flight_on_aot_kernels(built, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert rc == 0 and s["end"] == "COMPLETED", s
     assert s["startup"]["kernels"] == "aot" and s["startup"]["numba_loaded"] is False, s["startup"]
+    assert s["kernels"] == {"mode": "aot", "jit_fallbacks": [], "numba_loaded": False}, s["kernels"]

@@ -874,7 +874,10 @@ class Companion:
                    "link": dict(self.link.counters) if self.link else {}, "config": dump(self.cfg),
                    "controller": self.ctrl.preset, "estimator": self.est_kind, "anomaly": self.cfg.anomaly,
                    "security": {**(self.link.security_stats() if self.link else {"signing": self.policy.signing}),
-                                "unsigned_heartbeats_ignored": self.unsigned_heartbeats}}
+                                "unsigned_heartbeats_ignored": self.unsigned_heartbeats},
+                   # which kernels flew, and any the AOT module lacked that numba compiled in flight
+                   "kernels": {"mode": jit.mode(), "jit_fallbacks": jit.jit_fallbacks(),
+                               "numba_loaded": "numba" in sys.modules}}
         plan = None if self.plan is None else {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land,
                                                "t_end": self.plan.t_end}
         return self.rec.summary(run, context, dict(self.startup), plan)
