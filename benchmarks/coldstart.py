@@ -10,8 +10,9 @@ not counted) in lockstep, it measures:
 
 - ``no_warmup``: the first ``companion run`` with an empty cache (it compiles during its warm-up,
   before connecting), then a second run (warm);
-- ``with_warmup``: with a new empty cache, ``companion warmup`` (the install step), then the first
-  ``companion run`` (it loads the kernels), then a second one.
+- ``with_warmup``: with a new empty cache, ``companion warmup`` (the install step: numba's cache,
+  then the module compiled ahead of time, ``aot``), then the first ``companion run`` (it loads that
+  module: ``kernels`` says which kernels flew), then a second one.
 
 Each run's figures come from its ``summary.json: startup`` (seconds since the process started):
 ``init_s`` (imports and configs done), ``constructed_s`` (model, NMPC, estimator, detector built:
@@ -148,7 +149,8 @@ def main(argv=None) -> int:
                            timeout=900)
         warm = json.loads(w.stdout) if w.returncode == 0 else {"error": w.stderr[-2000:]}
         res["with_warmup"] = {"warmup": {"exit_code": w.returncode, "wall_s": round(time.monotonic() - t, 2),
-                                         "total_s": warm.get("total_s"), "cache_dirs": warm.get("cache_dirs")},
+                                         "total_s": warm.get("total_s"), "cache_dirs": warm.get("cache_dirs"),
+                                         "aot": warm.get("aot")},
                               "first_run": fly(bindir, env_b, cwd, root / "b1", sim_env),
                               "second_run": fly(bindir, env_b, cwd, root / "b2", sim_env)}
         res["load_average"] = os.getloadavg()

@@ -3,6 +3,8 @@ module builds, a process that loads it flies the same commands bit for bit as nu
 without importing numba, and a missing, stale or incomplete module is refused or made up for
 with a message that says why."""
 import json
+import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -59,13 +61,23 @@ FLY = textwrap.dedent("""
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    d = tmp_path_factory.mktemp("aot")
-    code = f"from pathlib import Path; from companion.app import aot; import json; print(json.dumps(aot.build(Path({str(d)!r}))))"
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=BUILD_TIMEOUT)
-    if r.returncode != 0 and "C compiler" in r.stderr:
-        pytest.skip(f"no C toolchain for numba's AOT compiler here: {r.stderr.strip().splitlines()[-1]}")
+    """``companion warmup`` into a cache directory of the tests' own (a copy of the suite's numba
+    cache, so it loads rather than compiles; the suite's own directory gets no AOT module, so the
+    other live tests fly numba's kernels whatever the order they run in)."""
+    from companion.base import kernel_cache
+
+    cache = tmp_path_factory.mktemp("aot") / "cache"
+    shutil.copytree(os.environ["NUMBA_CACHE_DIR"], cache, ignore=shutil.ignore_patterns("aot-*"))
+    r = subprocess.run([sys.executable, "-m", "companion", "warmup"], capture_output=True, text=True,
+                       timeout=BUILD_TIMEOUT, env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
     assert r.returncode == 0, r.stderr[-3000:]
-    return d, json.loads(r.stdout.strip().splitlines()[-1])
+    res = json.loads(r.stdout)["aot"]
+    if "error" in res and "C compiler" in res["error"]:
+        pytest.skip(f"no C toolchain for numba's AOT compiler here: {res['error']}")
+    assert "error" not in res, res
+    d = cache / f"aot-{kernel_cache.current_hash()}"
+    assert res["dir"] == str(d), res
+    return d, res
 
 
 def _fly(mode, d, tmp_path):
@@ -146,19 +158,12 @@ def test_run_with_aot_kernels_asked_for_and_none_built_exits_2(tmp_path):
 
 
 def test_a_live_flight_on_aot_kernels(built, tmp_path):
-    """``companion run`` finds the module in numba's cache directory (here the test's own) and
-    flies a lockstep hover on it over UDP, numba never imported."""
+    """``companion run`` finds the module in numba's cache directory (the one ``companion warmup``
+    wrote it to) and flies a lockstep hover on it over UDP, numba never imported."""
     d, _ = built
-    from companion.base import kernel_cache
-
-    cache = tmp_path / "cache"
-    target = cache / f"aot-{kernel_cache.current_hash()}"
-    target.mkdir(parents=True)
-    for f in d.iterdir():
-        (target / f.name).write_bytes(f.read_bytes())
+    env = {"NUMBA_CACHE_DIR": str(d.parent)}
     port = free_udp_port()
     out = tmp_path / "live"
-    env = {"NUMBA_CACHE_DIR": str(cache)}
     with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", log_path=tmp_path / "sim.log"):
         with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, "--clock", "lockstep",
                                              "--duration", "4", "--kernels", "aot"),

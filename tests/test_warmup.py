@@ -107,15 +107,17 @@ def test_warm_up_does_not_touch_the_flight_objects():
 
 
 def test_warmup_command_reports_the_cache():
-    r = subprocess.run([sys.executable, "-m", "companion", "warmup"], capture_output=True, text=True, timeout=900)
+    # numba's cache only: the suite's live flights fly numba's kernels (tests/test_aot.py builds and
+    # flies the ahead-of-time module in a cache directory of its own)
+    r = subprocess.run([sys.executable, "-m", "companion", "warmup", "--no-aot"], capture_output=True, text=True,
+                       timeout=900)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert {(x["estimator"], x["anomaly"]) for x in out["runs"]} == {
         (e, d) for e in ("aekf", "ekf") for d in ("esn", "lpf", "none")}
     assert out["cache_dirs"], "numba reports where it caches"
     assert out["process_s"] > 0
-    # and the ahead-of-time module beside it (tests/test_aot.py flies it), or why there is none
-    assert out["aot"].get("exported", 0) >= 10 or "error" in out["aot"], out["aot"]
+    assert "aot" not in out
 
 
 def test_run_imports_flight_code_only():
