@@ -8,7 +8,7 @@ the flight's telemetry-to-setpoint latency and step time, and the load average. 
 absolute times: on a shared machine they move 30-50 % from run to run, so compare two checkouts
 in one session (``--repo`` runs another checkout's code with the same timers).
 
-    python benchmarks/loop_parts.py [--duration 15] [--rt-priority 50] [--pin 1] [--repo DIR] [--json]
+    python benchmarks/loop_parts.py [--duration 15] [--rt-priority 50] [--pin 1] [--kernels aot|jit] [--repo DIR] [--json]
 """
 from __future__ import annotations
 
@@ -49,6 +49,8 @@ PARTS = [
 CHILD = r'''
 import functools, json, sys, time, importlib
 parts, dump = json.loads(sys.argv[1]), sys.argv[2]
+from companion.app.aot import select
+select(sys.argv[sys.argv.index("--kernels") + 1])  # before the wrapped modules import the core
 times = {}
 for mod, owner, attr, label in parts:
     m = importlib.import_module(mod)
@@ -86,6 +88,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO for both processes (0 = off)")
     ap.add_argument("--pin", type=int, default=None, metavar="CORE", help="pin the companion here, the simulator elsewhere")
     ap.add_argument("--repo", type=Path, default=ROOT, help="the checkout whose companion flies (default: this one)")
+    ap.add_argument("--kernels", choices=["auto", "aot", "jit"], default="auto",
+                    help="companion run --kernels (the ahead-of-time module, if built, or numba's)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -102,7 +106,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         out, dump = Path(tmp) / "c", Path(tmp) / "times.json"
         args = ["run", "--connect", f"udpin:127.0.0.1:{port}", "--scenario", "app_hover", "--out", str(out),
-                "--clock", "realtime", "--duration", str(a.duration)]
+                "--clock", "realtime", "--duration", str(a.duration), "--kernels", a.kernels]
         if a.rt_priority:
             args += ["--rt-priority", str(max(1, a.rt_priority - 10))]
         sim_extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []

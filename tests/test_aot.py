@@ -148,6 +148,15 @@ def test_use_aot_after_the_kernels_were_made_is_refused():
     assert jit.mode() == "jit"
 
 
+def test_a_module_loaded_after_the_core_is_refused_not_half_used(built):
+    d, _ = built
+    code = ("from pathlib import Path; import companion.core.model; from companion.app import aot; "
+            f"print(aot.select('auto')); aot.load(Path({str(d)!r}))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "AotError" in r.stderr and "imported first" in r.stderr, r.stderr[-2000:]
+    assert "'kernels': 'jit'" in r.stdout, r.stdout
+
+
 def test_run_with_aot_kernels_asked_for_and_none_built_exits_2(tmp_path):
     env_cache = tmp_path / "cache"
     r = subprocess.run([sys.executable, "-m", "companion", "run", "--kernels", "aot", "--connect", "udpin:127.0.0.1:9",

@@ -36,6 +36,7 @@ from companion.base import kernel_cache
 
 MODULE = "ftc_kernels"
 MANIFEST = "manifest.json"
+_loaded: dict = {}  # what load() loaded in this process
 
 
 class AotError(RuntimeError):
@@ -157,6 +158,8 @@ def load(directory: Path | None = None) -> dict:
     stale (nothing is loaded then: the caller flies numba's kernels)."""
     from companion.core import jit
 
+    if _loaded:  # this process has it already (a benchmark that selected before the CLI did)
+        return dict(_loaded)
     d = Path(directory) if directory is not None else kernel_cache.aot_dir()
     mf = d / MANIFEST
     if not mf.is_file():
@@ -171,6 +174,9 @@ def load(directory: Path | None = None) -> dict:
                        f"{kernel_cache.current_hash()}); run `companion warmup` again")
     if not file.name.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)):
         raise AotError(f"{file}: not an extension module of this Python ({sys.version.split()[0]})")
+    if jit.kernels_made():
+        raise AotError("the core's kernels were made before the module could be loaded (companion.core "
+                       "imported first): numba's kernels fly")
     try:
         spec = importlib.util.spec_from_file_location(MODULE, file)
         mod = importlib.util.module_from_spec(spec)
@@ -180,7 +186,8 @@ def load(directory: Path | None = None) -> dict:
     except (ImportError, OSError, AttributeError) as err:
         raise AotError(f"{file}: cannot load it ({err}); run `companion warmup` again") from None
     jit.use_aot(mod, addresses)
-    return {"dir": str(d), "module": file.name, "exported": len(m.get("exported", []))}
+    _loaded.update({"dir": str(d), "module": file.name, "exported": len(m.get("exported", []))})
+    return dict(_loaded)
 
 
 def select(kind: str) -> dict:

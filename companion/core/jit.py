@@ -49,6 +49,11 @@ def mode() -> str:
     return "jit" if _aot is None else "aot"
 
 
+def kernels_made() -> bool:
+    """Whether a core module has made its kernels already (too late for :func:`use_aot`)."""
+    return _decorated
+
+
 def jit_fallbacks() -> list[str]:
     """Kernels that, in AOT mode, were not in the module and have been compiled by numba."""
     return list(_fallbacks)
@@ -96,4 +101,4 @@ def callback_address(qualname: str, jit_callback) -> int:
     return jit_callback().address
 
 
-__all__ = ["kernel", "use_aot", "mode", "jit_fallbacks", "callback_address", "export_name"]
+__all__ = ["kernel", "use_aot", "mode", "kernels_made", "jit_fallbacks", "callback_address", "export_name"]
