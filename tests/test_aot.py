@@ -16,7 +16,7 @@ import pytest
 from companion.app import aot
 from companion.base.net import free_udp_port
 from sim_bridge.process import SimProcess
-from tests.harness.processes import CompanionProcess, companion_args
+from tests.harness.processes import CompanionProcess, companion_args, read_events
 
 BUILD_TIMEOUT = 1200  # the JIT warm-up and the AOT compile of every kernel, on a busy 2-core machine
 
@@ -182,3 +182,5 @@ def test_a_live_flight_on_aot_kernels(built, tmp_path):
     assert rc == 0 and s["end"] == "COMPLETED", s
     assert s["startup"]["kernels"] == "aot" and s["startup"]["numba_loaded"] is False, s["startup"]
     assert s["kernels"] == {"mode": "aot", "jit_fallbacks": [], "numba_loaded": False}, s["kernels"]
+    connecting = next(e for e in read_events(out) if e["event"] == "connecting")
+    assert connecting["kernels"]["kernels"] == "aot" and connecting["kernels"]["dir"] == str(d), connecting

@@ -71,14 +71,17 @@ class Recorder:
         self.age_ms.add(ms)
 
     def row(self, *, boot_ms: float, t: float, phase, code: int, y, out, u, ref, tick_start: float,
-            rx: float | None, fallback: bool) -> None:
+            rx: float | None, fallback: bool, sent: float | None = None) -> None:
         """One control step's row of ``signals.csv``: ``out`` the pipeline's output (None when the
         step held the last command), ``u`` the command sent, ``ref`` the reference (psi, x, y, z),
-        ``tick_start`` when the step began and ``rx`` when its triggering ATTITUDE arrived (None
-        without one; monotonic clock). A block's ``health`` record goes to the events."""
+        ``tick_start`` when the step began, ``rx`` when its triggering ATTITUDE arrived (None
+        without one) and ``sent`` when its setpoint was written (None: now); monotonic clock. The
+        latency is ``rx`` to ``sent``, the step time ``tick_start`` to now (the step's own
+        bookkeeping after the setpoint left included). A block's ``health`` record goes to the
+        events."""
         now = time.monotonic()
         compute = (now - tick_start) * 1000.0
-        lat = (now - rx) * 1000.0 if rx else math.nan
+        lat = ((now if sent is None else sent) - rx) * 1000.0 if rx else math.nan
         miss = compute > self.period_ms
         if miss:
             self.stats["deadline_misses"] += 1

@@ -200,7 +200,7 @@ class Companion:
         key = self.policy.key
         self.event("connecting", f"{cfg.connect}", signing=self.policy.signing,
                    key_fingerprint=key.fingerprint if key is not None else None, allow=str(self.policy.allowlist),
-                   startup=dict(self.startup))
+                   startup=dict(self.startup), kernels=dict(self._kernels))
         tgt = (cfg.target.sysid, cfg.target.compid)
         self._t_connect = time.monotonic()
         t_end = time.monotonic() + cfg.heartbeat_timeout_s
@@ -465,9 +465,9 @@ class Companion:
         self._startup_mark("kernels_ready_s")
         self.startup["kernels"] = jit.mode()
         self.startup["numba_loaded"] = "numba" in sys.modules  # what the kernels cost in memory (docs/performance.md)
-        k = self._kernels
-        self.event("kernels", "ahead-of-time kernels" if jit.mode() == "aot" else
-                   f"numba's kernels ({k.get('why', 'JIT')})", **{key: v for key, v in k.items() if key != "kernels"})
+        self._kernels["kernels"] = jit.mode()
+        log.info("kernels: %s", "ahead-of-time module" if jit.mode() == "aot" else
+                 f"numba's ({self._kernels.get('why', 'JIT')})")
         log.info("compiled kernels ready %.2f s after start (warm-up %.2f s)", self.startup["kernels_ready_s"], t_warm)
 
     def _startup_mark(self, name: str) -> None:
@@ -786,9 +786,9 @@ class Companion:
                        severity=SEV.MAV_SEVERITY_CRITICAL)
             self._command_land(End.FAILSAFE_ESTIMATOR, u)
             return None
-        self._theta_good = np.clip(th, 0.0, 0.99)
         u = out.u
         self._send(u, res.predicted, xh)
+        self._theta_good = np.clip(th, 0.0, 0.99)  # a later step's fallback (after the setpoint is out)
         if self.cfg.output == "rates":
             # the autopilot allocates [T, tau] with its pseudo-inverse: the thrusts the motors get
             # are the projection of ours onto the allocation's row space (what the estimator is told)
@@ -859,7 +859,8 @@ class Companion:
         code = PHASE_CODES["hold"] if self.phase is Phase.HOLD else PHASE_CODES.get(self._flight_phase(self.t), 0)
         self.rec.row(boot_ms=self.ap_ms, t=self.t, phase=self.phase, code=code, y=y, out=out,
                      u=self.last_u if u_sent is None else u_sent, ref=ref, tick_start=tick_start,
-                     rx=self.meas.att_rx if trig == "attitude" else None, fallback=fallback)
+                     rx=self.meas.att_rx if trig == "attitude" else None, fallback=fallback,
+                     sent=self.last_send if self.last_send >= tick_start else None)
 
     # ------------------------------------------------------------------ end
     def summary(self, end: End) -> dict:
