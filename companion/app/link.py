@@ -309,6 +309,7 @@ class Link:
         self.accept: tuple[int, int] | None = None
         self.last_rx = None  # time.monotonic() of the last accepted message
         self.rx_time = 0.0  # time.monotonic() when the batch being dispatched was read
+        self.tx_time = -math.inf  # time.monotonic() when the last frame was written
         self.policy = None
         self._trusted = 0  # messages that passed every filter (and the signature check, if on)
         if policy is not None:
@@ -356,6 +357,7 @@ class Link:
             self.counters["write_errors"] += 1
             log.debug("write failed: %s", err)
             return
+        self.tx_time = time.monotonic()  # when the last frame left (before the tlog's copy of it)
         self.counters["tx_packets"] += 1
         if self.tlog is not None:
             self.tlog.write(buf)

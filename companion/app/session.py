@@ -159,6 +159,7 @@ class Companion:
         self._t_connect = time.monotonic()
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
+        self._fused_positions: list[tuple[float, np.ndarray]] = []  # this step's, scored after the setpoint
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
         self.startup: dict[str, float] = {"init_s": t_init, "constructed_s": round(process_age_s(), 3)}
         # which kernels fly (companion.app.aot.select: the ahead-of-time module, or numba's, and why)
@@ -801,17 +802,25 @@ class Companion:
         return self._landing_check(y)
 
     def _fuse(self) -> np.ndarray:
-        """Fuse the rows that are ready (:func:`~companion.app.fusion.fuse`), scoring the mission's
-        positions; returns the newest value of each channel (NaN where none)."""
-        y = fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._score)
+        """Fuse the rows that are ready (:func:`~companion.app.fusion.fuse`), keeping their
+        positions for the mission's score (:meth:`_score`, after the setpoint is out); returns the
+        newest value of each channel (NaN where none)."""
+        return fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position)
+
+    def _keep_position(self, t: float, row: np.ndarray) -> None:
+        if np.isfinite(row[POS_ROWS.start]):
+            self._fused_positions.append((t, row[POS_ROWS].copy()))
+
+    def _score(self) -> None:
+        """The step's bookkeeping of what it fused, done once its setpoint is out: each fused
+        position's error during the mission (eq. 14 at the sample's own time) and the estimate's age."""
+        if self.plan is not None:
+            for t, p in self._fused_positions:
+                if self._flight_phase(t) == "mission":
+                    self.rec.mission_error(p - self.plan.sample(t)[1:4])
+        self._fused_positions.clear()
         if self.pipe.t_est is not None:
             self.rec.estimate_age(self.ap_ms - self.t0_ms - 1000.0 * self.pipe.t_est)
-        return y
-
-    def _score(self, t: float, row: np.ndarray) -> None:
-        """A fused row's position error during the mission (eq. 14 at the sample's own time)."""
-        if np.isfinite(row[POS_ROWS.start]) and self.plan is not None and self._flight_phase(t) == "mission":
-            self.rec.mission_error(row[POS_ROWS] - self.plan.sample(t)[1:4])
 
     def _flight_phase(self, t: float) -> str:
         """The plan's phase, or the rotor-loss reference's once a rotor was declared lost."""
@@ -855,12 +864,14 @@ class Companion:
         return None
 
     def _log_row(self, y, out, tick_start: float, trig: str, u_sent=None, fallback: bool = False) -> None:
+        tx = self.link.tx_time if self.link is not None else -math.inf
+        sent = tx if tx >= tick_start else None  # the setpoint's write (a failed one: now)
+        self._score()
         ref = self.pipe.trajectory.sample(self.t) if self.plan is not None else np.full(4, np.nan)
         code = PHASE_CODES["hold"] if self.phase is Phase.HOLD else PHASE_CODES.get(self._flight_phase(self.t), 0)
         self.rec.row(boot_ms=self.ap_ms, t=self.t, phase=self.phase, code=code, y=y, out=out,
                      u=self.last_u if u_sent is None else u_sent, ref=ref, tick_start=tick_start,
-                     rx=self.meas.att_rx if trig == "attitude" else None, fallback=fallback,
-                     sent=self.last_send if self.last_send >= tick_start else None)
+                     rx=self.meas.att_rx if trig == "attitude" else None, fallback=fallback, sent=sent)
 
     # ------------------------------------------------------------------ end
     def summary(self, end: End) -> dict:
