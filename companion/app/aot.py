@@ -26,6 +26,7 @@ import ctypes
 import importlib.machinery
 import importlib.util
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -135,7 +136,7 @@ def build(out_dir: Path | None = None, controller_presets=None, warm: bool = Tru
         # each file copied beside its place and renamed over it: a flight that has the old module
         # mapped keeps its own inode, and a reader never sees half a file
         for f in (so, build_dir / MANIFEST):
-            tmp = out / f".{f.name}.tmp"
+            tmp = out / f".{f.name}.{os.getpid()}.tmp"  # two warm-ups at once do not write one file
             shutil.copy2(f, tmp)
             tmp.replace(out / f.name)
     except OSError as err:
