@@ -101,6 +101,10 @@ def build(out_dir: Path | None = None, controller_presets=None, warm: bool = Tru
 
     out = Path(out_dir) if out_dir is not None else kernel_cache.aot_dir()
     cc = CC(MODULE)
+    # for this machine's CPU, as numba's JIT compiles (the module is built where it flies: the
+    # install step on the board); pycc's default, a generic x86-64, measured 2-3 % slower on the
+    # NMPC's solve here (223-231 against 217-222 us median, the JIT 219-222 us)
+    cc.target_cpu = "host"
     exported, not_exported = [], {}  # the latter: used by other kernels only, or not in flight
     for qual, d in sorted(numba_dispatchers().items()):
         sigs = [s for s in d.nopython_signatures if _literal_free(s)]
