@@ -599,7 +599,7 @@ class AEKF:
     @property
     def theta(self) -> np.ndarray:
         """Fault estimate for the controller, clipped to ``cfg.clip`` ([0, 1])."""
-        return np.clip(self._buf[0]["th"][:self.n], self._clip_lo, self._clip_hi)
+        return self._buf[0]["th"][:self.n].clip(self._clip_lo, self._clip_hi)
 
     @property
     def disturbance(self) -> np.ndarray | None:
@@ -744,7 +744,7 @@ class AEKF:
             r = self.R_diag
         else:
             r = np.asarray(r_diag, dtype=float)
-            if r.shape != (NY,) or np.any(np.isnan(r)) or np.any(r <= 0):
+            if r.shape != (NY,) or not (r > 0).all():  # NaN is not > 0 either
                 raise ValueError(f"r_diag must be {NY} positive variances (inf drops a row), got {r_diag!r}")
         use = self._use
         np.isfinite(y, out=use)
@@ -752,7 +752,7 @@ class AEKF:
         if mask is not None:
             use &= np.asarray(mask, dtype=bool)
         adapt = self.adaptive
-        bad_u = not np.all(np.isfinite(u))
+        bad_u = not np.isfinite(u).all()
         if bad_u:
             u = self._u_last
             adapt = False
@@ -815,7 +815,7 @@ class AEKF:
         if k == 0:
             return x.copy()
         b = self._buf[0]
-        th = np.clip(b["th"][:self.n], self._clip_lo, self._clip_hi)
+        th = b["th"][:self.n].clip(self._clip_lo, self._clip_hi)
         w = np.empty(4)
         out = np.empty(NX)
         x = x.copy()

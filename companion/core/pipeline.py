@@ -333,7 +333,7 @@ class FTCPipeline:
             u_j = self._u_at(self.t_est + j * dt)
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
-        self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
+        self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, th.clip(0.0, 1.0))
         if vz is not None:
             self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
@@ -509,7 +509,7 @@ class FTCPipeline:
             self.n_anomalies += int(flags.any())
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
-            self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, np.clip(th, 0.0, 1.0))
+            self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, th.clip(0.0, 1.0))
             if vz is not None:
                 self.excite.observe_vz(t, float(vz), float(x_prev[VZ]))
             self._isolate(t, y, x_prev, self.u_applied)
@@ -529,10 +529,10 @@ class FTCPipeline:
     def _alerts(self) -> tuple[str, ...]:
         out = ["rotor_lost"] if self.lost.any() else []
         th_int = getattr(self.estimator, "theta_internal", None)
-        if th_int is not None and np.all(np.isfinite(th_int)) and (th_int.min() < -0.05 or th_int.max() > 1.05):
+        if th_int is not None and np.isfinite(th_int).all() and (th_int.min() < -0.05 or th_int.max() > 1.05):
             out.append("theta_out_of_range")
         th = self.theta_hat
-        if not np.all(np.isfinite(th)):
+        if not np.isfinite(th).all():
             out.append("theta_nonfinite")
         else:
             if self._margin_theta is None or np.max(np.abs(th - self._margin_theta)) > 0.01:
@@ -553,12 +553,13 @@ class FTCPipeline:
                               u_now=getattr(self.estimator, "u_acting", None))
         if not res.usable:
             self.n_fallback += 1
-        u = np.clip(np.nan_to_num(res.u, nan=0.0), self.model.u_min, self.model.u_max)
+        # (the solver's u is finite by contract; nan_to_num only where it is not, the same numbers)
+        u = (res.u if np.isfinite(res.u).all() else np.nan_to_num(res.u, nan=0.0)).clip(self.model.u_min, self.model.u_max)
         move = u
         if res.usable and not self.lost.any():
             # no excitation on five rotors: the opposite rotor sits at its lower bound, so a clipped
             # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s)
-            u = np.clip(u + self.excite(t, self.theta_hat), self.model.u_min, self.model.u_max)
+            u = (u + self.excite(t, self.theta_hat)).clip(self.model.u_min, self.model.u_max)
         if self.lost.any():
             u = np.where(self.lost, self.model.u_min, u)
             move = np.where(self.lost, self.model.u_min, move)

@@ -139,7 +139,7 @@ class NMPC:
         pd = self._pd
         pd[:len(self.model.params)] = self.model.params
         d = None if disturbance is None else np.asarray(disturbance, float)
-        pd[6:9] = d if d is not None and d.shape == (3,) and np.all(np.isfinite(d)) else 0.0
+        pd[6:9] = d if d is not None and d.shape == (3,) and np.isfinite(d).all() else 0.0
         return pd
 
     def _problem_sizes(self) -> dict:
@@ -218,8 +218,8 @@ class NMPC:
         f0 = u_prev
         if u_now is not None:
             f = np.asarray(u_now, float)
-            if f.shape == (self.n,) and np.all(np.isfinite(f)):
-                f0 = np.clip(f, self.model.u_min, self.model.u_max)
+            if f.shape == (self.n,) and np.isfinite(f).all():
+                f0 = f.clip(self.model.u_min, self.model.u_max)
         np.dot(self.model.A, omt * f0, out=self._w0)
         return self._w0
 
