@@ -62,8 +62,10 @@ FLY = textwrap.dedent("""
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     """``companion warmup`` into a cache directory of the tests' own (a copy of the suite's numba
-    cache, so it loads rather than compiles; the suite's own directory gets no AOT module, so the
-    other live tests fly numba's kernels whatever the order they run in)."""
+    cache, so it loads rather than compiles): the tests put no AOT module into the suite's own
+    directory, so which kernels the other live tests fly does not depend on the order they run in
+    (numba's, unless someone ran ``companion warmup`` for these sources on this machine: the same
+    commands either way, as the test below holds)."""
     from companion.base import kernel_cache
 
     cache = tmp_path_factory.mktemp("aot") / "cache"
