@@ -466,7 +466,6 @@ class Companion:
         self._startup_mark("kernels_ready_s")
         self.startup["kernels"] = jit.mode()
         self.startup["numba_loaded"] = "numba" in sys.modules  # what the kernels cost in memory (docs/performance.md)
-        self._kernels["kernels"] = jit.mode()
         log.info("kernels: %s", "ahead-of-time module" if jit.mode() == "aot" else
                  f"numba's ({self._kernels.get('why', 'JIT')})")
         log.info("compiled kernels ready %.2f s after start (warm-up %.2f s)", self.startup["kernels_ready_s"], t_warm)

@@ -37,7 +37,7 @@ def current_hash() -> str:
 def aot_dir() -> Path:
     """Where the ahead-of-time kernel module of these sources lives (:mod:`companion.app.aot`):
     ``aot-<hash>`` in numba's cache directory (so ``NUMBA_CACHE_DIR`` moves both)."""
-    base = os.environ.get("NUMBA_CACHE_DIR") or configure() or str(_user_cache())
+    base = configure() or str(_user_cache())  # configure(): NUMBA_CACHE_DIR, set or made
     return Path(base) / f"aot-{current_hash()}"
 
 

@@ -96,8 +96,11 @@ def kernel(fn):
 def callback_address(qualname: str, jit_callback) -> int:
     """The C address of the callback ``module.function``: from the AOT module in AOT mode, else
     ``jit_callback()``'s (a numba ``cfunc``, made on demand so that AOT mode never imports it)."""
-    if _aot is not None and qualname in _addresses:
-        return _addresses[qualname]
+    if _aot is not None:
+        if qualname in _addresses:
+            return _addresses[qualname]
+        if qualname not in _fallbacks:  # a module without it: numba's, and said so like a kernel's
+            _fallbacks.append(qualname)
     return jit_callback().address
 
 
