@@ -22,6 +22,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# numba's cache directory as the user gave it: importing this checkout's companion below sets it
+# to this checkout's (its sources' hash), which another checkout (--repo) must not inherit
+USER_NUMBA_CACHE = os.environ.get("NUMBA_CACHE_DIR")
 
 # (module, owner, attribute, label): ``owner`` None is a module-level function
 PARTS = [
@@ -110,7 +113,9 @@ def main(argv=None) -> int:
         if a.rt_priority:
             args += ["--rt-priority", str(max(1, a.rt_priority - 10))]
         sim_extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
-        env = {**os.environ, "PYTHONPATH": str(repo)}
+        env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | {"PYTHONPATH": str(repo)}
+        if USER_NUMBA_CACHE:
+            env["NUMBA_CACHE_DIR"] = USER_NUMBA_CACHE
         with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=sim_extra) as sim:
             if a.pin is not None and ncpu > 1:
                 os.sched_setaffinity(sim.proc.pid, {c for c in range(ncpu) if c != a.pin})

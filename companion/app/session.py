@@ -514,8 +514,6 @@ class Companion:
             tick_start = time.monotonic()
             self.last_tick = tick_start
             self._advance_clock(trig)
-            self._heartbeat()
-            self._timesync()
             # --- checks valid in every phase
             if self.signal_received is not None:
                 return self._interrupted()
@@ -534,6 +532,12 @@ class Companion:
                 end = self._sequence_tick()
             if end is not None:
                 return end
+            # the heartbeat (1 Hz) and the TIMESYNC request (telemetry.timesync_hz) go out after the
+            # step's setpoint, not before it: each is a frame written, and a TIMESYNC request took
+            # 150 us (line_profiler) of every tenth step (it does not show in the latency's p99,
+            # which the solve's and the fusion's own spread set: docs/performance.md)
+            self._heartbeat()
+            self._timesync()
 
     def _isolation_off_grid(self) -> None:
         """Real time: onset isolation for stopped rotors only, the excitation burst off."""
