@@ -230,7 +230,7 @@ class FTCPipeline:
         # motor time constant): with the configured single move the lemniscate's rotor 6 flipped
         # in 3 seeds of 3 (tilt 83-86 deg, spinning at 2.6-3.8 rad/s), with two it landed.
         tau = float(getattr(getattr(self.estimator, "cfg", None), "motor_time_constant_s", 0.0) or 0.0)
-        self._nmpc_nominal = self.nmpc
+        self._nmpc_nominal = self.nmpc  # the configured NMPC: the start, and an opposite pair lost
         self._nmpc_rotor_lost = None
         if (tau > 0.0 or getattr(self.estimator, "n_dist", 0) > 0) and hasattr(self.nmpc, "set_motor_lag"):
             c = self.nmpc.cfg
@@ -239,6 +239,20 @@ class FTCPipeline:
                 update={"horizon_nc": c.horizon_nc_rotor_lost}))
             if tau > 0.0:
                 self._nmpc_rotor_lost.set_motor_lag(tau)
+        # The healthy flight on a vehicle whose motors lag, after the start: the NMPC of
+        # horizon_nc_lagging moves predicting the lag. One held move steers the attitude only
+        # through the position terms of a 1 s plan; measured on the realistic hover, one weak motor
+        # (0.2-0.7 on each of motors 1-6, 3 seeds) flipped 21 of 72 flights with it (the roll grew
+        # to 25 deg in 0.5 s after a 0.2 loss on motor 1), none with two moves and the lag, 21 with
+        # one move and the lag; two moves without the lag held the hover in a growing altitude
+        # oscillation (docs/estimation.md, "One weak motor on the realistic plant").
+        self._nmpc_lagging = None
+        self._t_start: float | None = None  # the time of the first plan since the reset
+        if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag"):
+            c = self.nmpc.cfg
+            if c.horizon_nc_lagging != c.horizon_nc:
+                self._nmpc_lagging = type(self.nmpc)(self.model, c.model_copy(update={"horizon_nc": c.horizon_nc_lagging}))
+                self._nmpc_lagging.set_motor_lag(tau)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
@@ -267,9 +281,11 @@ class FTCPipeline:
         self.u_prev = self.model.hover_thrust() if u0 is None else np.asarray(u0, float).copy()
         self.u_applied = self.u_prev.copy()
         self.theta_hat = np.zeros(self.model.n_motors)
-        if self._nmpc_rotor_lost is not None:
-            self._nmpc_rotor_lost.set_lost(np.zeros(self.model.n_motors, dtype=bool))
+        for other in (self._nmpc_rotor_lost, self._nmpc_lagging):
+            if other is not None:
+                other.set_lost(np.zeros(self.model.n_motors, dtype=bool))
         self.nmpc = self._nmpc_nominal
+        self._t_start = None
         self.nmpc.reset(self.u_prev)
         self.excite.reset()
         self.t_est = t
@@ -442,6 +458,9 @@ class FTCPipeline:
                 and int(self.lost.sum()) == 1):
             self._nmpc_rotor_lost.reset(self.u_prev)
             self.nmpc = self._nmpc_rotor_lost
+        elif self.nmpc is self._nmpc_lagging:  # an opposite pair: the configured NMPC (see above)
+            self._nmpc_nominal.reset(self.u_prev)
+            self.nmpc = self._nmpc_nominal
         if hasattr(self.nmpc, "set_lost"):
             self.nmpc.set_lost(self.lost)
         pol = self.rotor_loss
@@ -542,7 +561,19 @@ class FTCPipeline:
                 out.append("no_hover_margin")
         return tuple(out)
 
+    def _healthy_nmpc(self, t: float) -> None:
+        """From ``lagging_start_s`` after the start on, the lag-aware NMPC of the healthy flight (if
+        one is built: a vehicle whose motors lag), warm-started from the last command."""
+        if self._t_start is None:
+            self._t_start = t
+        lag = self._nmpc_lagging
+        if (lag is not None and self.nmpc is self._nmpc_nominal and not self.lost.any()
+                and t - self._t_start >= self._nmpc_nominal.cfg.lagging_start_s):
+            lag.reset(self.u_prev)
+            self.nmpc = lag
+
     def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
+        self._healthy_nmpc(t)
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
         if self.lost.any():  # yaw given up: asked only not to move from where it is
