@@ -163,3 +163,53 @@ def test_a_vertical_drop_starts_a_burst_and_noise_does_not():
     assert ex.burst_until == pytest.approx(fired + 4.0) and np.abs(ex(fired + 1.0, th)).max() > 0.5
     off = Excitation(cfg.model_copy(update={"drop_cusum": None}), 6, 0.01)
     assert not any(off.observe_vz(1.0 + 0.01 * k, -1.0, 0.0) for k in range(100))
+
+
+def test_the_healthy_flight_on_a_lagging_vehicle_flies_two_moves_that_predict_the_lag_after_the_start():
+    model, pipe = _pipeline("realistic")
+    nominal, c = pipe.nmpc, pipe.nmpc.cfg
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    y = x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+    pipe.reset(x0)
+    for k in range(int(round(c.lagging_start_s / model.dt))):  # the start: the configured NMPC
+        pipe.step(k * model.dt, y, budget_ms=math.inf)
+        assert pipe.nmpc is nominal, f"switched at step {k}"
+    out = pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
+    lag = pipe.nmpc
+    assert lag is not nominal and lag.cfg.horizon_nc == c.horizon_nc_lagging == 2
+    assert lag.motor_time_constant_s == pytest.approx(known_latency("realistic")[1])
+    assert out.result.zeta.shape == (2 * model.n_motors,) and np.all(np.isfinite(out.u))
+    pipe.declare_lost(2.0, [4, 5])  # an opposite pair: the configured single move, on four rotors
+    assert pipe.nmpc is nominal and nominal.lost.tolist() == [False] * 4 + [True, True]
+    pipe.reset(x0)  # a new flight starts on the configured NMPC, nothing lost anywhere
+    assert pipe.nmpc is nominal and not nominal.lost.any() and not lag.lost.any()
+    pipe.step(0.0, y, budget_ms=math.inf)
+    pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
+    pipe.declare_lost(c.lagging_start_s, [1])  # one rotor: the rotor-loss NMPC, as before
+    assert pipe.nmpc is pipe._nmpc_rotor_lost
+    _, paper = _pipeline("paper")  # the controller's own plant (no lag): the configured NMPC throughout
+    assert paper._nmpc_lagging is None
+
+
+@pytest.mark.parametrize("seed", [1000, 1002])
+def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_predict_the_lag(seed):
+    """Hover, motor 2 at 0.3 from 5 s (the realistic plant): with the configured single held move the
+    roll grows while the estimates spread and the vehicle flips; with two moves predicting the lag
+    it is held. (Not every weak motor is: 7 of 216 single-motor sweep flights still flip, README.)"""
+    from types import SimpleNamespace
+
+    from companion.experiments.flight import fly
+    from sim_bridge.plant.faults import FaultSchedule
+
+    scn = load("scenario", "motor_sweep_hover").model_copy(update={"duration_s": 9.0})
+    two = load("controller", scn.controller)
+    one = two.model_copy(update={"horizon_nc_lagging": two.horizon_nc})
+    tilts = {}
+    for name, ctrl in (("one move", one), ("two moves", two)):
+        r = fly(scn, controller=ctrl, estimator="aekf", anomaly="esn", seed=seed, plant="realistic",
+                faults=FaultSchedule([SimpleNamespace(t_s=5.0, theta=[0.0, 0.3, 0.0, 0.0, 0.0, 0.0])], 6))
+        x = r.arrays["x"]
+        tilts[name] = (len(x) / 100, float(np.degrees(np.max(np.abs(x[:, [0, 2]])))), r.summary["crashed"])
+    assert tilts["one move"][2], f"the single move held it: {tilts}"
+    assert not tilts["two moves"][2] and tilts["two moves"][1] < 45.0, f"(flight s, max tilt deg, flipped): {tilts}"
