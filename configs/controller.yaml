@@ -15,7 +15,7 @@ presets:
     reference_preview: false
   # Ours: the paper's horizons, with the state soft constraint over the whole horizon and the
   # reference sampled along the horizon (README: each deviation with its measured reason).
-  default:
+  default: &default
     horizon_np: 100
     horizon_nc: 1
     q_tracking: [5.0, 10.0, 10.0, 10.0]  # q_psi 1 let yaw limit-cycle at +-1.3 rad (README)
@@ -51,3 +51,11 @@ presets:
     # hover and lemniscates, 120 s each, reached 4.2-7.4 (docs/rotor_loss.md).
     excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0,
                  drop_cusum: 20.0, drop_std_mps: 0.08, drop_slack: 2.0}
+  # `default` with two moves predicting the motor lag on a vehicle whose motors lag (the
+  # rotor-level plants), from 1 s after the start: in-process on the realistic hover one weak motor
+  # flipped 7 of 216 flights against 44 (docs/estimation.md, "One weak motor on the realistic
+  # plant"). Not the default: against PX4 SITL on that plant it flipped the vehicle in three HIL
+  # flights that `default` flies, and its solve takes 0.7 ms (0.2 ms).
+  two_moves:
+    <<: *default
+    horizon_nc_lagging: 2

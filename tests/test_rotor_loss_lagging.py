@@ -16,12 +16,12 @@ from companion.experiments.rotor_loss import fly_rotor_loss
 from sim_bridge.plants import controller_vehicle, known_latency
 
 
-def _pipeline(plant):
+def _pipeline(plant, controller=None):
     scn = load("scenario", "motor_sweep_hover")
     vehicle = controller_vehicle(plant, load("vehicle", scn.vehicle))
     model = Model.from_config(vehicle)
     est, cfg = estimator_for("aekf", model, plant=plant)
-    pipe = FTCPipeline(model, NMPC(model, load("controller", scn.controller)), make_trajectory(scn.reference),
+    pipe = FTCPipeline(model, NMPC(model, load("controller", controller or scn.controller)), make_trajectory(scn.reference),
                        est, detector_for("none"), r_nominal=np.array(cfg.r_diag))
     return model, pipe
 
@@ -165,8 +165,9 @@ def test_a_vertical_drop_starts_a_burst_and_noise_does_not():
     assert not any(off.observe_vz(1.0 + 0.01 * k, -1.0, 0.0) for k in range(100))
 
 
-def test_the_healthy_flight_on_a_lagging_vehicle_flies_two_moves_that_predict_the_lag_after_the_start():
-    model, pipe = _pipeline("realistic")
+def test_the_two_moves_preset_flies_two_moves_that_predict_the_lag_after_the_start_on_a_lagging_vehicle():
+    assert _pipeline("realistic")[1]._nmpc_lagging is None  # the default: the configured NMPC throughout
+    model, pipe = _pipeline("realistic", "two_moves")
     nominal, c = pipe.nmpc, pipe.nmpc.cfg
     x0 = np.zeros(12)
     x0[10] = 2.0
@@ -188,23 +189,22 @@ def test_the_healthy_flight_on_a_lagging_vehicle_flies_two_moves_that_predict_th
     pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
     pipe.declare_lost(c.lagging_start_s, [1])  # one rotor: the rotor-loss NMPC, as before
     assert pipe.nmpc is pipe._nmpc_rotor_lost
-    _, paper = _pipeline("paper")  # the controller's own plant (no lag): the configured NMPC throughout
+    _, paper = _pipeline("paper", "two_moves")  # the controller's own plant (no lag): the configured NMPC
     assert paper._nmpc_lagging is None
 
 
 @pytest.mark.parametrize("seed", [1000, 1002])
 def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_predict_the_lag(seed):
-    """Hover, motor 2 at 0.3 from 5 s (the realistic plant): with the configured single held move the
-    roll grows while the estimates spread and the vehicle flips; with two moves predicting the lag
-    it is held. (Not every weak motor is: 7 of 216 single-motor sweep flights still flip, README.)"""
+    """Hover, motor 2 at 0.3 from 5 s (the realistic plant, in-process): with the configured single held
+    move the roll grows while the estimates spread and the vehicle flips; with the two_moves preset
+    it is held. (Not every weak motor is: 7 of 216 single-motor sweep flights still flip with it.)"""
     from types import SimpleNamespace
 
     from companion.experiments.flight import fly
     from sim_bridge.plant.faults import FaultSchedule
 
     scn = load("scenario", "motor_sweep_hover").model_copy(update={"duration_s": 9.0})
-    two = load("controller", scn.controller)
-    one = two.model_copy(update={"horizon_nc_lagging": two.horizon_nc})
+    one, two = load("controller", scn.controller), load("controller", "two_moves")
     tilts = {}
     for name, ctrl in (("one move", one), ("two moves", two)):
         r = fly(scn, controller=ctrl, estimator="aekf", anomaly="esn", seed=seed, plant="realistic",

@@ -161,15 +161,18 @@ class NMPCConfig(Frozen):
         "roll recovery through the lag (realistic plant: 16 of 18 hover flights survived with 1); 3 moves "
         "held an altitude that oscillated and grew (3 m/s touchdowns), 2 land 18 of 18 below 0.22 m/s; on "
         "the paper's plant (no lag) the configured NMPC flies on (3 moves there: 17 of 18)"))
-    horizon_nc_lagging: int = Field(2, ge=1, le=20, description=(
+    horizon_nc_lagging: int = Field(1, ge=1, le=20, description=(
         "control moves of the NMPC flown, healthy, on a vehicle whose motors lag (the estimator assumes a "
-        "motor time constant), the NMPC then predicting the lag, from lagging_start_s after the start: one "
-        "held move over the 1 s horizon steers the attitude only through the position terms, and one weak "
-        "motor tipped the realistic vehicle over (21 of 72 hover flights flipped, motors 1-6 at 0.2-0.7; "
-        "with 2 moves and the lag 0; 1 move with the lag 21). Set to horizon_nc to fly the configured NMPC"))
+        "motor time constant), the NMPC then predicting the lag, from lagging_start_s after the start; the "
+        "same as horizon_nc: the configured NMPC throughout. One held move over the 1 s horizon steers the "
+        "attitude only through the position terms: in-process on the realistic plant one weak motor flipped "
+        "44 of 216 hover flights with it, 7 with 2 moves and the lag (preset two_moves). Not the default: "
+        "against PX4 SITL on the same plant (real time) 2 moves flipped the vehicle in 3 HIL tests that 1 "
+        "move flies, and the solve takes 0.7 ms instead of 0.2 (docs/estimation.md)"))
     lagging_start_s: NonNegFloat = Field(1.0, description=(
-        "the configured NMPC flies the start (the estimator's own start-up); with 2 moves from the first "
-        "step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at the thrust bounds)"))
+        "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
+        "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "
+        "the thrust bounds)"))
     max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6
