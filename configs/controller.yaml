@@ -54,8 +54,8 @@ presets:
   # `default` with two moves predicting the motor lag on a vehicle whose motors lag (the
   # rotor-level plants), from 1 s after the start: in-process on the realistic hover one weak motor
   # flipped 7 of 216 flights against 44 (docs/estimation.md, "One weak motor on the realistic
-  # plant"). Not the default: against PX4 SITL on that plant it flipped the vehicle in three HIL
-  # flights that `default` flies, and its solve takes 0.7 ms (0.2 ms).
+  # plant"). Not the default: against PX4 SITL on that plant it failed three HIL flights that
+  # `default` flies, its commands chatter (twice the std in hover), and its solve takes 0.7 ms (0.2).
   two_moves:
     <<: *default
     horizon_nc_lagging: 2

@@ -167,8 +167,9 @@ class NMPCConfig(Frozen):
         "same as horizon_nc: the configured NMPC throughout. One held move over the 1 s horizon steers the "
         "attitude only through the position terms: in-process on the realistic plant one weak motor flipped "
         "44 of 216 hover flights with it, 7 with 2 moves and the lag (preset two_moves). Not the default: "
-        "against PX4 SITL on the same plant (real time) 2 moves flipped the vehicle in 3 HIL tests that 1 "
-        "move flies, and the solve takes 0.7 ms instead of 0.2 (docs/estimation.md)"))
+        "against PX4 SITL on the same plant (real time) 2 moves failed 3 HIL tests that 1 move passes, its "
+        "commands chatter (twice the std in hover; in HIL the pair test then named a healthy pair lost), "
+        "and the solve takes 0.7 ms instead of 0.2 (docs/estimation.md)"))
     lagging_start_s: NonNegFloat = Field(1.0, description=(
         "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
         "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "
