@@ -233,32 +233,34 @@ class FTCPipeline:
         self._nmpc_nominal = self.nmpc  # the configured NMPC: the start, and an opposite pair lost
         self._nmpc_rotor_lost = None
         if (tau > 0.0 or getattr(self.estimator, "n_dist", 0) > 0) and hasattr(self.nmpc, "set_motor_lag"):
-            c = self.nmpc.cfg
             # built now, not at the loss: its first solve compiles or loads kernels
-            self._nmpc_rotor_lost = type(self.nmpc)(self.model, c.model_copy(
-                update={"horizon_nc": c.horizon_nc_rotor_lost}))
-            if tau > 0.0:
-                self._nmpc_rotor_lost.set_motor_lag(tau)
+            self._nmpc_rotor_lost = self._nmpc_variant(self.nmpc.cfg.horizon_nc_rotor_lost, tau)
         # The healthy flight on a vehicle whose motors lag, after the start: the NMPC of
-        # horizon_nc_lagging moves predicting the lag. One held move steers the attitude only
-        # through the position terms of a 1 s plan; measured on the realistic hover, one weak motor
-        # (0.2-0.7 on each of motors 1-6, 3 seeds) flipped 21 of 72 flights with it (the roll grew
-        # to 25 deg in 0.5 s after a 0.2 loss on motor 1), none with two moves and the lag, 21 with
-        # one move and the lag; two moves without the lag held the hover in a growing altitude
-        # oscillation (docs/estimation.md, "One weak motor on the realistic plant").
-        self._nmpc_lagging = None
+        # horizon_nc_lagging moves predicting the lag (opt-in, the controller preset two_moves: the
+        # default keeps the configured NMPC, since against PX4 SITL two moves failed three HIL
+        # flights). One held move steers the attitude only through the position terms of a 1 s
+        # plan; measured in-process on the realistic hover, one weak motor (0.2-0.7 on each of
+        # motors 1-6, 3 seeds) flipped 21 of 72 flights with it (the roll grew to 25 deg in 0.5 s
+        # after a 0.2 loss on motor 1), none with two moves and the lag, 21 with one move and the
+        # lag; two moves without the lag held the hover in a growing altitude oscillation
+        # (docs/estimation.md, "One weak motor on the realistic plant").
+        c = self.nmpc.cfg
+        self._nmpc_lagging = (self._nmpc_variant(c.horizon_nc_lagging, tau) if tau > 0.0 and hasattr(
+            self.nmpc, "set_motor_lag") and c.horizon_nc_lagging != c.horizon_nc else None)
         self._t_start: float | None = None  # the time of the first plan since the reset
-        if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag"):
-            c = self.nmpc.cfg
-            if c.horizon_nc_lagging != c.horizon_nc:
-                self._nmpc_lagging = type(self.nmpc)(self.model, c.model_copy(update={"horizon_nc": c.horizon_nc_lagging}))
-                self._nmpc_lagging.set_motor_lag(tau)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
+
+    def _nmpc_variant(self, horizon_nc: int, tau: float):
+        """The configured NMPC with ``horizon_nc`` moves, predicting a motor lag ``tau`` [s] if > 0."""
+        nmpc = type(self.nmpc)(self.model, self.nmpc.cfg.model_copy(update={"horizon_nc": horizon_nc}))
+        if tau > 0.0:
+            nmpc.set_motor_lag(tau)
+        return nmpc
 
     def _warm_up(self) -> None:
         """Run the detector and estimator kernels once on copies (JIT compile or cache load), so
@@ -564,10 +566,12 @@ class FTCPipeline:
     def _healthy_nmpc(self, t: float) -> None:
         """From ``lagging_start_s`` after the start on, the lag-aware NMPC of the healthy flight (if
         one is built: a vehicle whose motors lag), warm-started from the last command."""
+        lag = self._nmpc_lagging
+        if lag is None:
+            return
         if self._t_start is None:
             self._t_start = t
-        lag = self._nmpc_lagging
-        if (lag is not None and self.nmpc is self._nmpc_nominal and not self.lost.any()
+        if (self.nmpc is self._nmpc_nominal and not self.lost.any()
                 and t - self._t_start >= self._nmpc_nominal.cfg.lagging_start_s):
             lag.reset(self.u_prev)
             self.nmpc = lag
