@@ -51,11 +51,18 @@ presets:
     # hover and lemniscates, 120 s each, reached 4.2-7.4 (docs/rotor_loss.md).
     excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0,
                  drop_cusum: 20.0, drop_std_mps: 0.08, drop_slack: 2.0}
-  # `default` with two moves predicting the motor lag on a vehicle whose motors lag (the
-  # rotor-level plants), from 1 s after the start: in-process on the realistic hover one weak motor
-  # flipped 7 of 216 flights against 44 (docs/estimation.md, "One weak motor on the realistic
-  # plant"). Not the default: against PX4 SITL on that plant it failed three HIL flights that
-  # `default` flies, its commands chatter (twice the std in hover), and its solve takes 0.7 ms (0.2).
-  two_moves:
-    <<: *default
+    # On a vehicle whose motors lag (the rotor-level plants: the estimator assumes a motor time
+    # constant), from 1 s after the start and when the companion commands the motors: two moves
+    # that predict the lag. One held move over the 1 s horizon steers the attitude only through the
+    # position terms; in-process on the realistic hover one weak motor flipped 21 of 72 flights with
+    # it, 3 with these two (docs/estimation.md, "One weak motor on the realistic plant"). Their
+    # input-rate weight is 10x the single move's: at 0.1 the 10 ms first move, nearly free in the
+    # plan, chattered (0.13 N step to step in hover against 0.034 with one move; 0.040 at 1.0), and
+    # against PX4 SITL the onset isolator then named a healthy pair lost. With --output rates the
+    # autopilot's rate loop steers the attitude and the single move flies throughout.
     horizon_nc_lagging: 2
+    r_rate_lagging: 0.3
+  # The single held move throughout, on every vehicle (the default before the two moves above).
+  one_move:
+    <<: *default
+    horizon_nc_lagging: 1

@@ -165,9 +165,9 @@ def test_a_vertical_drop_starts_a_burst_and_noise_does_not():
     assert not any(off.observe_vz(1.0 + 0.01 * k, -1.0, 0.0) for k in range(100))
 
 
-def test_the_two_moves_preset_flies_two_moves_that_predict_the_lag_after_the_start_on_a_lagging_vehicle():
-    assert _pipeline("realistic")[1]._nmpc_lagging is None  # the default: the configured NMPC throughout
-    model, pipe = _pipeline("realistic", "two_moves")
+def test_the_default_flies_two_moves_that_predict_the_lag_after_the_start_on_a_lagging_vehicle():
+    assert _pipeline("realistic", "one_move")[1]._nmpc_lagging is None  # the configured NMPC throughout
+    model, pipe = _pipeline("realistic")
     nominal, c = pipe.nmpc, pipe.nmpc.cfg
     x0 = np.zeros(12)
     x0[10] = 2.0
@@ -179,6 +179,7 @@ def test_the_two_moves_preset_flies_two_moves_that_predict_the_lag_after_the_sta
     out = pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
     lag = pipe.nmpc
     assert lag is not nominal and lag.cfg.horizon_nc == c.horizon_nc_lagging == 2
+    assert lag.cfg.r_rate == c.r_rate_lagging == 1.0 and nominal.cfg.r_rate == 0.1  # the first move's chatter
     assert lag.motor_time_constant_s == pytest.approx(known_latency("realistic")[1])
     assert out.result.zeta.shape == (2 * model.n_motors,) and np.all(np.isfinite(out.u))
     pipe.declare_lost(2.0, [4, 5])  # an opposite pair: the configured single move, on four rotors
@@ -189,22 +190,32 @@ def test_the_two_moves_preset_flies_two_moves_that_predict_the_lag_after_the_sta
     pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
     pipe.declare_lost(c.lagging_start_s, [1])  # one rotor: the rotor-loss NMPC, as before
     assert pipe.nmpc is pipe._nmpc_rotor_lost
-    _, paper = _pipeline("paper", "two_moves")  # the controller's own plant (no lag): the configured NMPC
+    _, paper = _pipeline("paper")  # the controller's own plant (no lag): the configured NMPC
     assert paper._nmpc_lagging is None
+
+
+def test_with_rates_output_the_single_move_flies_throughout():
+    """With --output rates the autopilot's rate loop steers the attitude: no lagging NMPC."""
+    from companion.app.session import controller_for_output
+
+    c = load("controller", "default")
+    assert c.horizon_nc_lagging == 2
+    assert controller_for_output(c, "rates").horizon_nc_lagging == c.horizon_nc
+    assert controller_for_output(c, "motors") == c
 
 
 @pytest.mark.parametrize("seed", [1000, 1002])
 def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_predict_the_lag(seed):
-    """Hover, motor 2 at 0.3 from 5 s (the realistic plant, in-process): with the configured single held
-    move the roll grows while the estimates spread and the vehicle flips; with the two_moves preset
-    it is held. (Not every weak motor is: 7 of 216 single-motor sweep flights still flip with it.)"""
+    """Hover, motor 2 at 0.3 from 5 s (the realistic plant, in-process): with a single held move
+    (preset one_move) the roll grows while the estimates spread and the vehicle flips; with the
+    default's two moves it is held. (Not every weak motor is: some sweep flights still flip.)"""
     from types import SimpleNamespace
 
     from companion.experiments.flight import fly
     from sim_bridge.plant.faults import FaultSchedule
 
     scn = load("scenario", "motor_sweep_hover").model_copy(update={"duration_s": 9.0})
-    one, two = load("controller", scn.controller), load("controller", "two_moves")
+    one, two = load("controller", "one_move"), load("controller", scn.controller)
     tilts = {}
     for name, ctrl in (("one move", one), ("two moves", two)):
         r = fly(scn, controller=ctrl, estimator="aekf", anomaly="esn", seed=seed, plant="realistic",

@@ -90,6 +90,17 @@ def estimator_overrides(plant: str, output: str, dt: float) -> dict:
     return over
 
 
+def controller_for_output(ctrl: NMPCConfig, output: str) -> NMPCConfig:
+    """The NMPC settings for ``output``: with ``rates`` the autopilot's rate loop steers the
+    attitude, so the single held move flies throughout (``horizon_nc_lagging`` is the moves that
+    steer it through the motor lag when the companion commands the motors; against PX4 SITL with
+    rates their livelier plan made the onset isolator name a healthy rotor lost,
+    docs/estimation.md)."""
+    if output == "rates" and ctrl.horizon_nc_lagging != ctrl.horizon_nc:
+        return ctrl.model_copy(update={"horizon_nc_lagging": ctrl.horizon_nc})
+    return ctrl
+
+
 class Companion:
     """One live flight: ``Companion(cfg, scenario, out_dir).run()`` -> :class:`End`; the summary
     in ``result`` (and ``summary.json``)."""
@@ -108,7 +119,7 @@ class Companion:
         self.out.mkdir(parents=True, exist_ok=True)
         vehicle = load("vehicle", scenario.vehicle)
         self.model = Model.from_config(vehicle)
-        self.ctrl = controller or load("controller", scenario.controller)
+        self.ctrl = controller_for_output(controller or load("controller", scenario.controller), cfg.output)
         self.nmpc = NMPC(self.model, self.ctrl)
         self.est_kind = cfg.rates.estimator if cfg.output == "rates" else cfg.estimator
         over = estimator_overrides(scenario.plant.preset, cfg.output, self.model.dt)

@@ -166,10 +166,13 @@ class NMPCConfig(Frozen):
         "motor time constant), the NMPC then predicting the lag, from lagging_start_s after the start; the "
         "same as horizon_nc: the configured NMPC throughout. One held move over the 1 s horizon steers the "
         "attitude only through the position terms: in-process on the realistic plant one weak motor flipped "
-        "44 of 216 hover flights with it, 7 with 2 moves and the lag (preset two_moves). Not the default: "
-        "against PX4 SITL on the same plant (real time) 2 moves failed 3 HIL tests that 1 move passes, its "
-        "commands chatter (twice the std in hover; in HIL the pair test then named a healthy pair lost), "
-        "and the solve takes 0.7 ms instead of 0.2 (docs/estimation.md)"))
+        "21 of 72 hover flights with it, 3 with 2 moves, the lag and r_rate_lagging 1 (the default preset; "
+        "docs/estimation.md). With --output rates the live companion flies the single move throughout "
+        "(companion.app.session.controller_for_output)"))
+    r_rate_lagging: NonNegFloat | None = Field(None, description=(
+        "input-rate weight of the NMPC of horizon_nc_lagging moves (None: r_rate). Its 10 ms first move is "
+        "nearly free in the plan: at r_rate 0.1 the commands chattered (0.13 N step to step in the realistic "
+        "hover against 0.034 N with one move; 0.040 N at 1.0)"))
     lagging_start_s: NonNegFloat = Field(1.0, description=(
         "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
         "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "

@@ -236,17 +236,18 @@ class FTCPipeline:
             # built now, not at the loss: its first solve compiles or loads kernels
             self._nmpc_rotor_lost = self._nmpc_variant(self.nmpc.cfg.horizon_nc_rotor_lost, tau)
         # The healthy flight on a vehicle whose motors lag, after the start: the NMPC of
-        # horizon_nc_lagging moves predicting the lag (opt-in, the controller preset two_moves: the
-        # default keeps the configured NMPC, since against PX4 SITL two moves failed three HIL
-        # flights). One held move steers the attitude only through the position terms of a 1 s
-        # plan; measured in-process on the realistic hover, one weak motor (0.2-0.7 on each of
-        # motors 1-6, 3 seeds) flipped 21 of 72 flights with it (the roll grew to 25 deg in 0.5 s
-        # after a 0.2 loss on motor 1), none with two moves and the lag, 21 with one move and the
-        # lag; two moves without the lag held the hover in a growing altitude oscillation
-        # (docs/estimation.md, "One weak motor on the realistic plant").
+        # horizon_nc_lagging moves predicting the lag, with its own input-rate weight (the default
+        # preset: 2 moves, r_rate_lagging 1; the live companion with --output rates keeps the single
+        # move, the autopilot's rate loop steering the attitude). One held move steers the attitude
+        # only through the position terms of a 1 s plan; measured in-process on the realistic hover,
+        # one weak motor (0.2-0.7 on each of motors 1-6, 3 seeds) flipped 21 of 72 flights with it
+        # (the roll grew to 25 deg in 0.5 s after a 0.2 loss on motor 1), 3 with the two moves, 21
+        # with one move and the lag; two moves without the lag held the hover in a growing altitude
+        # oscillation (docs/estimation.md, "One weak motor on the realistic plant").
         c = self.nmpc.cfg
-        self._nmpc_lagging = (self._nmpc_variant(c.horizon_nc_lagging, tau) if tau > 0.0 and hasattr(
-            self.nmpc, "set_motor_lag") and c.horizon_nc_lagging != c.horizon_nc else None)
+        self._nmpc_lagging = (self._nmpc_variant(c.horizon_nc_lagging, tau, c.r_rate_lagging)
+                              if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag")
+                              and c.horizon_nc_lagging != c.horizon_nc else None)
         self._t_start: float | None = None  # the time of the first plan since the reset
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
@@ -255,9 +256,11 @@ class FTCPipeline:
         self._hover_gap = 0.0
         self._warm_up()
 
-    def _nmpc_variant(self, horizon_nc: int, tau: float):
-        """The configured NMPC with ``horizon_nc`` moves, predicting a motor lag ``tau`` [s] if > 0."""
-        nmpc = type(self.nmpc)(self.model, self.nmpc.cfg.model_copy(update={"horizon_nc": horizon_nc}))
+    def _nmpc_variant(self, horizon_nc: int, tau: float, r_rate: float | None = None):
+        """The configured NMPC with ``horizon_nc`` moves, predicting a motor lag ``tau`` [s] if > 0,
+        with the input-rate weight ``r_rate`` if given."""
+        update = {"horizon_nc": horizon_nc} | ({} if r_rate is None else {"r_rate": r_rate})
+        nmpc = type(self.nmpc)(self.model, self.nmpc.cfg.model_copy(update=update))
         if tau > 0.0:
             nmpc.set_motor_lag(tau)
         return nmpc
