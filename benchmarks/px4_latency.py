@@ -41,7 +41,7 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from companion.app.logs import PHASE_CODES, read_events, read_log  # noqa: E402
+from companion.app.logs import read_events  # noqa: E402
 from tests.harness import px4hil  # noqa: E402
 
 CONFIG = REPO / "configs" / "companion_px4_hil_v113.yaml"
@@ -80,52 +80,9 @@ def companion_step(tl: dict) -> np.ndarray:
     return d[d < 0.05]
 
 
-def flight_figures(bench: px4hil.V113Bench, out: Path, tl: dict, steps: dict) -> dict:
-    truth = bench.truth()
-    a = read_log(out)
-    xyz, datum = px4hil.truth_on_log(truth, steps, tl["att"], a)
-    ref = np.column_stack([a["ref_x"], a["ref_y"], a["ref_z"]])
-    err = np.linalg.norm(xyz - ref, axis=1)
-    fig = {"datum_m": np.round(datum, 3).tolist()}
-    for name in ("takeoff", "settle", "mission", "land", "rotor_loss"):
-        m = (a["phase"] == PHASE_CODES[name]) & np.isfinite(err)
-        if m.sum() > 10:
-            fig[f"rmse_{name}_m"] = round(float(np.sqrt(np.mean(err[m] ** 2))), 3)
-            fig[f"rows_{name}"] = int(m.sum())
-    qx, qy = truth["qx"], truth["qy"]
-    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (qx ** 2 + qy ** 2), -1, 1)))
-    armed = truth["armed"] > 0
-    fig["max_tilt_deg"] = round(float(tilt[armed].max()), 1) if armed.any() else None
-    fig["max_alt_m"] = round(float((-truth["pD"][armed]).max()), 2) if armed.any() else None
-    faulted = np.nonzero(np.max(np.column_stack([truth[f"theta{i}"] for i in range(1, 7)]), axis=1) > 0.01)[0]
-    if faulted.size:
-        k0 = faulted[0]
-        tw = px4hil.truth_on_wall(truth, steps)
-        w = a["t_boot_ms"] / 1000.0 + px4hil.px4_wall_offset(tl["att"])
-        post = (w >= tw[k0]) & np.isin(a["phase"], [PHASE_CODES["mission"], PHASE_CODES["rotor_loss"]])
-        pre = (w < tw[k0]) & (a["phase"] == PHASE_CODES["mission"])
-        fig["fault_at_alt_m"] = round(float(-truth["pD"][k0]), 2)
-        fig["max_tilt_after_fault_deg"] = round(float(tilt[k0:].max()), 1)
-        for nm, m in (("rmse_mission_before_fault_m", pre), ("rmse_after_fault_m", post)):
-            m = m & np.isfinite(err)
-            if m.sum() > 10:
-                fig[nm] = round(float(np.sqrt(np.mean(err[m] ** 2))), 3)
-    fig["landed_disarmed"] = bool(truth["armed"][-1] == 0 and -truth["pD"][-1] < 0.1)
-    # roll/pitch oscillation: the dominant frequency of the truth's roll while armed and up
-    up = armed & (-truth["pD"] > 0.3)
-    if up.sum() > 500:
-        qw, qz = truth["qw"], truth["qz"]
-        roll = np.arctan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx ** 2 + qy ** 2))[up]
-        r = roll - roll.mean()
-        f = np.fft.rfftfreq(len(r), px4hil.STEP_S)
-        spec = np.abs(np.fft.rfft(r * np.hanning(len(r))))
-        band = (f > 0.3) & (f < 10)
-        fig["roll_peak_hz"] = round(float(f[band][np.argmax(spec[band])]), 2)
-        fig["roll_std_deg"] = round(float(np.degrees(np.std(r))), 2)
-    return fig
-
-
 def run(args) -> dict:
+    if args.keep:
+        Path(args.keep).mkdir(parents=True, exist_ok=True)  # the flight's files go in a new folder in it
     tmp = Path(tempfile.mkdtemp(prefix="px4-latency-", dir=args.keep))
     cfg = config_with(args.set, tmp / "companion.yaml")
     scenario = args.scenario
@@ -174,7 +131,7 @@ def run(args) -> dict:
         result["telemetry_path"] = px4hil.telemetry_latency(tl, bench.truth(), steps, *window)
     result["companion_step"] = stats_ms(companion_step(tl))
     try:
-        result["flight"] = flight_figures(bench, out, tl, steps)
+        result["flight"] = px4hil.flight_figures(bench, out, tl, steps)
     except (AssertionError, ValueError, KeyError) as err:
         result["flight"] = {"error": str(err)}
     return result

@@ -236,14 +236,31 @@ V113_SCENARIO = "px4_hil_motors_lemniscate"  # the lemniscate of px4_hil_lemnisc
 V113_TILT_BOUND_DEG = 30.0
 
 
-@pytest.fixture(scope="module")
-def v113(tmp_path_factory):
+def _v113_bench(tmp_path_factory, name: str, instance: int, scenario: str):
     from tests.harness.px4hil import V113, V113Bench
 
     firmware_or_skip(V113, "bin-nolockstep")
-    b = V113Bench(tmp_path_factory.mktemp("v113"), V113_INSTANCE, plant=os.environ.get("PX4_HIL_PLANT", "realistic"),
-                  scenario=V113_SCENARIO)
-    b.start()
+    return V113Bench(tmp_path_factory.mktemp(name), instance, plant=os.environ.get("PX4_HIL_PLANT", "realistic"),
+                     scenario=scenario).start()
+
+
+# one bench at a time (function scope): two real-time PX4s and plants on a 2-core machine would load it
+@pytest.fixture
+def v113(tmp_path_factory):
+    b = _v113_bench(tmp_path_factory, "v113", V113_INSTANCE, V113_SCENARIO)
+    yield b
+    b.stop()
+
+
+V113_LOSS_INSTANCE = int(os.environ.get("PX4_HIL_V113_LOSS_INSTANCE", "33"))
+V113_LOSS_SCENARIO = "px4_hil_lemniscate"  # the simulator's schedule: 30 % loss on motor 1, 12 s after arming
+V113_LOSS_TILT_BOUND_DEG = 30.0
+V113_LOSS_RMSE_BOUND_M = 1.0
+
+
+@pytest.fixture
+def v113_loss(tmp_path_factory):
+    b = _v113_bench(tmp_path_factory, "v113_loss", V113_LOSS_INSTANCE, V113_LOSS_SCENARIO)
     yield b
     b.stop()
 
@@ -305,3 +322,34 @@ def test_motors_output_flies_px4_v113(v113, tmp_path):
     assert tilt.max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
     assert rmse <= RMSE_BOUND_M, f"{figures}\n{seen}"
     assert tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{figures}\n{seen}"
+
+
+def test_motors_output_on_px4_v113_survives_one_weak_motor(v113_loss, tmp_path):
+    """The same flight with the 30 % loss on motor 1 (right) some 7 s into the lemniscate, on
+    per-motor setpoints through PX4 v1.13.3 and the config's EKF: the offset-free disturbance and
+    the two moves that predict the motor lag hold it (with a single held move it flipped, 118 and 119
+    deg, docs/px4.md). Completed, landed and disarmed; the tilt after the loss within 30 deg and the
+    truth's RMSE after it within 1 m (measured: 12.5-14.7 deg, 0.27-0.35 m)."""
+    from tests.harness import px4hil
+
+    out = tmp_path / "motors_loss"
+    load = os.getloadavg()
+    args = v113_loss.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
+    try:
+        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
+        rc, text = p.returncode, p.stdout + p.stderr
+    except subprocess.TimeoutExpired as err:
+        rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
+    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
+    events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
+    seen = (f"exit {rc}, end {s.get('end')}, load {load[0]:.1f}\n--- events\n" + "\n".join(events[-15:]) +
+            f"\n--- companion (tail)\n{text[-1500:]}\n{v113_loss.seen()}")
+    assert (out / "link.tlog").exists() and any(e.startswith("takeoff") for e in events), seen
+    tl = px4hil.read_tlog(out / "link.tlog", v113_loss.px4.sysid)
+    steps, _ = px4hil.read_timing(v113_loss.timing_path)
+    fig = px4hil.flight_figures(v113_loss, out, tl, steps)
+    print(fig)
+    assert "max_tilt_after_fault_deg" in fig, f"the loss did not come during the flight: {fig}\n{seen}"
+    assert rc == 0 and s.get("end") == "COMPLETED" and fig["landed_disarmed"], f"{fig}\n{seen}"
+    assert fig["max_tilt_after_fault_deg"] < V113_LOSS_TILT_BOUND_DEG, f"{fig}\n{seen}"
+    assert fig.get("rmse_after_fault_m", float("inf")) <= V113_LOSS_RMSE_BOUND_M, f"{fig}\n{seen}"

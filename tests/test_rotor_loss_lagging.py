@@ -179,7 +179,7 @@ def test_the_default_flies_two_moves_that_predict_the_lag_after_the_start_on_a_l
     out = pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
     lag = pipe.nmpc
     assert lag is not nominal and lag.cfg.horizon_nc == c.horizon_nc_lagging == 2
-    assert lag.cfg.r_rate == c.r_rate_lagging == 1.0 and nominal.cfg.r_rate == 0.1  # the first move's chatter
+    assert lag.cfg.r_rate == c.r_rate_lagging == 0.3 and nominal.cfg.r_rate == 0.1  # the first move's chatter
     assert lag.motor_time_constant_s == pytest.approx(known_latency("realistic")[1])
     assert out.result.zeta.shape == (2 * model.n_motors,) and np.all(np.isfinite(out.u))
     pipe.declare_lost(2.0, [4, 5])  # an opposite pair: the configured single move, on four rotors
