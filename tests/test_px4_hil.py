@@ -265,17 +265,12 @@ def v113_loss(tmp_path_factory):
     b.stop()
 
 
-def test_motors_output_flies_px4_v113(v113, tmp_path):
-    """Takeoff, settle, a 12 s lemniscate, landing, disarm, all on per-motor setpoints: every motor
-    command the plant got in the first 2.5 s is one of the companion's vectors (the pass-through),
-    the lemniscate's RMSE on the plant's truth within 0.5 m, landed and disarmed. (The 30 % loss on
-    one motor is not flown here: not survived with per-motor setpoints on this plant, docs/px4.md.)"""
-    from tests.harness import px4hil
-
-    out = tmp_path / "motors"
+def _fly_v113(bench, out):
+    """The companion's 12 s lemniscate on the v1.13 bench: (exit code, summary, wall s, what was
+    seen), once it is known to have taken off."""
     load = os.getloadavg()
     t0 = time.monotonic()
-    args = v113.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
+    args = bench.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
     try:
         p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
         rc, text = p.returncode, p.stdout + p.stderr
@@ -285,9 +280,22 @@ def test_motors_output_flies_px4_v113(v113, tmp_path):
     s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
     seen = (f"exit {rc}, end {s.get('end')}, wall {wall:.0f} s, load {load[0]:.1f}, mixer load answered "
-            f"{v113.mixer_answer!r}, PX4 parameters {v113.params}\n--- events\n" + "\n".join(events[-15:]) +
-            f"\n--- companion (tail)\n{text[-1500:]}\n{v113.seen()}")
+            f"{bench.mixer_answer!r}, PX4 parameters {bench.params}\n--- events\n" + "\n".join(events[-15:]) +
+            f"\n--- companion (tail)\n{text[-1500:]}\n{bench.seen()}")
     assert (out / "link.tlog").exists() and any(e.startswith("takeoff") for e in events), seen
+    return rc, s, wall, seen
+
+
+def test_motors_output_flies_px4_v113(v113, tmp_path):
+    """Takeoff, settle, a 12 s lemniscate, landing, disarm, all on per-motor setpoints: every motor
+    command the plant got in the first 2.5 s is one of the companion's vectors (the pass-through),
+    the lemniscate's RMSE on the plant's truth within 0.5 m, landed and disarmed. (The 30 % loss on
+    one motor: the next test.)"""
+    from tests.harness import px4hil
+
+    out = tmp_path / "motors"
+    load = os.getloadavg()
+    rc, s, wall, seen = _fly_v113(v113, out)
     tr = v113.truth()
     a = read_log(out)
     # pass-through: every motor command the plant got in the first 2.5 s after arming (the
@@ -333,18 +341,7 @@ def test_motors_output_on_px4_v113_survives_one_weak_motor(v113_loss, tmp_path):
     from tests.harness import px4hil
 
     out = tmp_path / "motors_loss"
-    load = os.getloadavg()
-    args = v113_loss.companion_args("configs/companion_px4_hil_v113.yaml", V113_SCENARIO, out, "--duration", "12")
-    try:
-        p = subprocess.run(["nice", "-n", "5", *args], cwd=REPO, capture_output=True, text=True, timeout=300)
-        rc, text = p.returncode, p.stdout + p.stderr
-    except subprocess.TimeoutExpired as err:
-        rc, text = None, f"timed out: {err.stdout or ''}{err.stderr or ''}"
-    s = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
-    events = [f"{e.get('event')}: {e.get('text')}" for e in read_events(out)]
-    seen = (f"exit {rc}, end {s.get('end')}, load {load[0]:.1f}\n--- events\n" + "\n".join(events[-15:]) +
-            f"\n--- companion (tail)\n{text[-1500:]}\n{v113_loss.seen()}")
-    assert (out / "link.tlog").exists() and any(e.startswith("takeoff") for e in events), seen
+    rc, s, _, seen = _fly_v113(v113_loss, out)
     tl = px4hil.read_tlog(out / "link.tlog", v113_loss.px4.sysid)
     steps, _ = px4hil.read_timing(v113_loss.timing_path)
     fig = px4hil.flight_figures(v113_loss, out, tl, steps)
