@@ -54,12 +54,13 @@ presets:
     # On a vehicle whose motors lag (the rotor-level plants: the estimator assumes a motor time
     # constant), from 1 s after the start and when the companion commands the motors: two moves
     # that predict the lag. One held move over the 1 s horizon steers the attitude only through the
-    # position terms; in-process on the realistic hover one weak motor flipped 21 of 72 flights with
-    # it, 3 with these two (docs/estimation.md, "One weak motor on the realistic plant"). Their
-    # input-rate weight is 10x the single move's: at 0.1 the 10 ms first move, nearly free in the
-    # plan, chattered (0.13 N step to step in hover against 0.034 with one move; 0.040 at 1.0), and
-    # against PX4 SITL the onset isolator then named a healthy pair lost. With --output rates the
-    # autopilot's rate loop steers the attitude and the single move flies throughout.
+    # position terms; in-process on the realistic hover one weak motor flipped 44 of 216 flights with
+    # it, 12 with these two (docs/estimation.md, "One weak motor on the realistic plant"). Their
+    # input-rate weight is 3x the single move's: at 0.1 the 10 ms first move, nearly free in the
+    # plan, chattered (0.13 N step to step in hover against 0.034 with one move, 0.073-0.080 at 0.3),
+    # and against PX4 SITL the onset isolator then named a healthy pair lost; at 1.0 a stopped
+    # opposite pair was named late (0.61-0.64 s) and 2 of 3 such flights were lost. With --output
+    # rates the autopilot's rate loop steers the attitude and the single move flies throughout.
     horizon_nc_lagging: 2
     r_rate_lagging: 0.3
   # The single held move throughout, on every vehicle (the default before the two moves above).

@@ -166,13 +166,14 @@ class NMPCConfig(Frozen):
         "motor time constant), the NMPC then predicting the lag, from lagging_start_s after the start; the "
         "same as horizon_nc: the configured NMPC throughout. One held move over the 1 s horizon steers the "
         "attitude only through the position terms: in-process on the realistic plant one weak motor flipped "
-        "21 of 72 hover flights with it, 3 with 2 moves, the lag and r_rate_lagging 1 (the default preset; "
+        "44 of 216 hover flights with it, 12 with 2 moves, the lag and r_rate_lagging 0.3 (the default preset; "
         "docs/estimation.md). With --output rates the live companion flies the single move throughout "
         "(companion.app.session.controller_for_output)"))
     r_rate_lagging: NonNegFloat | None = Field(None, description=(
         "input-rate weight of the NMPC of horizon_nc_lagging moves (None: r_rate). Its 10 ms first move is "
-        "nearly free in the plan: at r_rate 0.1 the commands chattered (0.13 N step to step in the realistic "
-        "hover against 0.034 N with one move; 0.040 N at 1.0)"))
+        "nearly free in the plan: at 0.1 the commands chattered (0.13 N step to step in the realistic hover "
+        "against 0.034 N with one move; 0.073-0.080 N at 0.3); at 1.0 (0.040 N) a stopped opposite pair was "
+        "named 0.61-0.64 s after the loss and 2 of 3 such flights were lost (docs/estimation.md)"))
     lagging_start_s: NonNegFloat = Field(1.0, description=(
         "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
         "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "

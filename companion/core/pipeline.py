@@ -237,13 +237,14 @@ class FTCPipeline:
             self._nmpc_rotor_lost = self._nmpc_variant(self.nmpc.cfg.horizon_nc_rotor_lost, tau)
         # The healthy flight on a vehicle whose motors lag, after the start: the NMPC of
         # horizon_nc_lagging moves predicting the lag, with its own input-rate weight (the default
-        # preset: 2 moves, r_rate_lagging 1; the live companion with --output rates keeps the single
-        # move, the autopilot's rate loop steering the attitude). One held move steers the attitude
-        # only through the position terms of a 1 s plan; measured in-process on the realistic hover,
-        # one weak motor (0.2-0.7 on each of motors 1-6, 3 seeds) flipped 21 of 72 flights with it
-        # (the roll grew to 25 deg in 0.5 s after a 0.2 loss on motor 1), 3 with the two moves, 21
-        # with one move and the lag; two moves without the lag held the hover in a growing altitude
-        # oscillation (docs/estimation.md, "One weak motor on the realistic plant").
+        # preset: 2 moves, r_rate_lagging 0.3; the live companion with --output rates keeps the
+        # single move, the autopilot's rate loop steering the attitude). One held move steers the
+        # attitude only through the position terms of a 1 s plan; measured in-process on the
+        # realistic hover, one weak motor (0.1-0.9 on each of motors 1-6, 4 seeds) flipped 44 of 216
+        # flights with it (the roll grew to 25 deg in 0.5 s after a 0.2 loss on motor 1), 12 with
+        # the two moves; one move with the lag flipped as many as one without it (21 of 72), and two moves
+        # without the lag held the hover in a growing altitude oscillation (docs/estimation.md, "One
+        # weak motor on the realistic plant").
         c = self.nmpc.cfg
         self._nmpc_lagging = (self._nmpc_variant(c.horizon_nc_lagging, tau, c.r_rate_lagging)
                               if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag")
