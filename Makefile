@@ -20,7 +20,8 @@ demo: $(STAMP)
 # The suite mostly waits (simulators, PX4 boots, real-time flights): the tests that can share the
 # machine run on three workers, a module per worker (module fixtures start one simulator or PX4
 # each; measured on this 2-core machine, otherwise idle: 4.4 min, load 1.7, against 5.9 min on
-# two); then the real firmware and the timing-sensitive flights, alone, one at a time (4.8 min with the two PX4 v1.13 flights).
+# two); then the real firmware and the timing-sensitive flights, alone, one at a time (4.8 min
+# with the two PX4 v1.13 flights).
 test: $(STAMP)
 	@status=0; \
 	$(BIN)/python -m pytest -q -n 3 --dist loadfile -m 'not px4 and not serial' || status=$$?; \

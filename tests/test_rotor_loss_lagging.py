@@ -21,8 +21,9 @@ def _pipeline(plant, controller=None):
     vehicle = controller_vehicle(plant, load("vehicle", scn.vehicle))
     model = Model.from_config(vehicle)
     est, cfg = estimator_for("aekf", model, plant=plant)
-    pipe = FTCPipeline(model, NMPC(model, load("controller", controller or scn.controller)), make_trajectory(scn.reference),
-                       est, detector_for("none"), r_nominal=np.array(cfg.r_diag))
+    nmpc = NMPC(model, load("controller", controller or scn.controller))
+    pipe = FTCPipeline(model, nmpc, make_trajectory(scn.reference), est, detector_for("none"),
+                       r_nominal=np.array(cfg.r_diag))
     return model, pipe
 
 

@@ -242,9 +242,9 @@ class FTCPipeline:
         # attitude only through the position terms of a 1 s plan; measured in-process on the
         # realistic hover, one weak motor (0.1-0.9 on each of motors 1-6, 4 seeds) flipped 44 of 216
         # flights with it (the roll grew to 25 deg in 0.5 s after a 0.2 loss on motor 1), 12 with
-        # the two moves; one move with the lag flipped as many as one without it (21 of 72), and two moves
-        # without the lag held the hover in a growing altitude oscillation (docs/estimation.md, "One
-        # weak motor on the realistic plant").
+        # the two moves; one move with the lag flipped as many as one without it (21 of 72), and
+        # two moves without the lag held the hover in a growing altitude oscillation
+        # (docs/estimation.md, "One weak motor on the realistic plant").
         c = self.nmpc.cfg
         self._nmpc_lagging = (self._nmpc_variant(c.horizon_nc_lagging, tau, c.r_rate_lagging)
                               if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag")
