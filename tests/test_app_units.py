@@ -93,6 +93,25 @@ class _Loop:
         pass
 
 
+def test_a_stream_joined_mid_frame_is_not_a_bad_frame_but_later_garbage_is():
+    """A serial or TCP link opened while a frame is on the wire starts with that frame's tail: the
+    parser's way in (``sync_at_start``), not a corrupt frame; the same tail after a good frame is."""
+    class _Stream(_Loop):
+        datagram = False
+
+    tr = _Stream()
+    link = Link(transport=tr, sysid=1, compid=1)
+    link.send(link.mav.heartbeat_encode(2, 12, 0, 0, 3))
+    frame = tr.read()
+    link.send(link.mav.attitude_encode(5, 0.1, 0.2, 0.3, 0, 0, 0))
+    link.feed(frame[7:] + tr.read())
+    assert link.counters["sync_at_start"] == 1 and link.counters["bad_frames"] == 0
+    assert link.counters["rx_packets"] == 1, dict(link.counters)
+    link.feed(frame[7:] + frame)
+    assert link.counters["bad_frames"] == 1 and link.counters["sync_at_start"] == 1, dict(link.counters)
+    assert link.counters["rx_packets"] == 2, dict(link.counters)
+
+
 def test_link_handler_errors_are_not_fatal_and_tlog_reads(tmp_path):
     tr = _Loop()
     link = Link(transport=tr, sysid=1, compid=1, tlog_path=tmp_path / "x.tlog")

@@ -447,6 +447,11 @@ class Link:
                 if pol is not None and is_signature_rejection(m):
                     pol.accept(m)  # rate-limited warning with the sender (never the key)
                     self.counters["rejected_signature"] += 1
+                elif not self.counters["rx_packets"] and not getattr(self.transport, "datagram", False):
+                    # a byte stream (serial, TCP) joined while a frame was on the wire starts with
+                    # that frame's tail: the parser's way into the stream, not a corrupt frame
+                    # (pyserial empties a port's input buffer as it opens it, whatever it held)
+                    self.counters["sync_at_start"] += 1
                 else:
                     self.counters["bad_frames"] += 1
                 continue
