@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from companion.base.config import ConfigError, load
+from companion.base.threads import one_blas_thread
 
 log = logging.getLogger("companion")
 
@@ -289,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(flight_only=bool(words) and words[0] in FLIGHT_COMMANDS).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger(__name__).debug("BLAS threads: %s", one_blas_thread())
     try:
         return _dispatch(args)
     except ConfigError as err:

@@ -9,6 +9,7 @@ import sys
 
 from companion.base.config import ConfigError, load
 from companion.base.security import SigningKeyError
+from companion.base.threads import one_blas_thread
 from sim_bridge.link import LinkError, Tlog, VehicleLink
 from sim_bridge.params import PARAM_DEFS
 from sim_bridge.settings import LinkConfig
@@ -216,6 +217,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger(__name__).debug("BLAS threads: %s", one_blas_thread())
     if args.px4_sim:
         from sim_bridge.px4sim import main as px4sim_main
 

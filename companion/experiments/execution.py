@@ -15,6 +15,8 @@ from typing import Any, Callable, Sequence
 
 from tqdm import tqdm
 
+from companion.base.threads import one_blas_thread
+
 log = logging.getLogger(__name__)
 
 
@@ -53,9 +55,9 @@ def run_tasks(fn: Callable[[dict], Any], specs: Sequence[dict], *, workers: int 
 
 
 def _worker_init() -> None:
-    # one BLAS thread per worker: the workers are the parallelism
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # one BLAS thread per worker: the workers are the parallelism. (Environment variables set here
+    # came too late: a forked worker has numpy's OpenBLAS loaded already, with a thread per core.)
+    one_blas_thread()
 
 
 def _run_dask(fn, specs, scheduler, results, bar) -> None:
