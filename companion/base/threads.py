@@ -2,16 +2,15 @@
 
 Every matrix this project factors or multiplies is small (the AEKF's 18 x 18 covariance, the NMPC's
 12 x 12 preconditioner, the ESN's reservoir), far below the size at which a second BLAS thread
-pays. But OpenBLAS starts a thread per core at import, and each one it wakes for a call spins
-for a while after it before it sleeps: CPU taken from the control loop, from the other campaign
-worker, from the simulator beside them. Measured on the 2-core development machine:
-
-- a realistic-plant Fig. 3 flight in-process used 4.38 s of CPU in 4.23 s of wall time with
-  OpenBLAS's default (the spinning threads: 6 % of the samples of a profile), 3.81 s in 3.94 s
-  with one thread;
-- the live loop against sim-bridge (``benchmarks/loop.py --pin 1 --rt-priority 50``, two pairs
-  alternating): latency p99 2.09 / 2.34 ms with one thread against 2.55 / 2.89 ms, NMPC solve p99
-  0.54 / 0.49 ms against 0.73 / 0.65 ms.
+pays. But OpenBLAS starts a thread per core at import, and the threads it wakes for a call spin
+for a while after it before they sleep: CPU taken from whatever shares the machine (the other
+campaign worker, the simulator, a camera pipeline on a companion board). Measured on the 2-core
+development machine, a realistic-plant Fig. 3 flight in-process, three pairs alternating in one
+process: 1.88 / 2.38 / 2.10 s of CPU in 1.77 / 2.28 / 2.00 s of wall time with two threads (the
+excess is the spinning: 6 % of a profile's samples), CPU time equal to wall time with one. What
+it did not measurably change: the Fig. 3 sweep's wall time (its two workers are CPU-bound on the
+NMPC's solves) and the live loop's latency (``benchmarks/loop.py``, within the run-to-run
+spread; docs/performance.md).
 
 ``threadpoolctl`` sets the limit at run time in every BLAS and OpenMP library already loaded
 (numpy's OpenBLAS), which an environment variable cannot do once numpy is imported; the
