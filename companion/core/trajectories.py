@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from functools import lru_cache
 
 import numpy as np
 
@@ -21,8 +22,16 @@ class Trajectory(ABC):
     def horizon(self, t0: float, dt: float, n: int, preview: bool) -> np.ndarray:
         """n x 4 reference for predicted steps 1..n: sampled ahead, or held at t0 (paper eq. 7d)."""
         if preview:
-            return self.sample(t0 + dt * np.arange(1, n + 1))
+            return self.sample(t0 + _steps(dt, n))
         return np.broadcast_to(self.sample(t0), (n, 4))
+
+
+@lru_cache(maxsize=8)
+def _steps(dt: float, n: int) -> np.ndarray:
+    """dt * [1 .. n], made once per horizon (read-only)."""
+    a = dt * np.arange(1, n + 1)
+    a.setflags(write=False)
+    return a
 
 
 class Lemniscate(Trajectory):

@@ -96,14 +96,14 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     for k in range(n):
         t = k * dt
         y = plant.measure()
-        out = pipe.step(t, y, x_true=plant.state, theta_true=plant.theta_effective, budget_ms=budget,
+        theta_eff = plant.theta_effective  # the loss relative to the controller's belief
+        out = pipe.step(t, y, x_true=plant.state, theta_true=theta_eff, budget_ms=budget,
                         vz=getattr(plant, "vz_measured", None))
         rec["t"][k] = t
         rec["x"][k] = plant.state
         rec["x_hat"][k] = out.x_hat
-        rec["ref"][k] = traj.sample(t)
         rec["u"][k] = out.u
-        rec["theta"][k] = plant.theta_effective  # the loss relative to the controller's belief
+        rec["theta"][k] = theta_eff
         rec["theta_hat"][k] = out.theta_hat
         rec["y"][k] = y
         rec["flags"][k] = out.flags
@@ -120,6 +120,7 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
                 break
     wall = time.perf_counter() - wall0
     arrays = {k: v[:k_end] for k, v in rec.items()}
+    arrays["ref"][:] = traj.sample(arrays["t"])  # the mission's reference, sampled after the flight at once
     summary = summarize(arrays, crashed, wall, faults)
     summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
                    controller=solver.cfg.preset, controller_kind=controller_kind, fallbacks=pipe.n_fallback)
