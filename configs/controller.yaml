@@ -63,6 +63,11 @@ presets:
     # rates the autopilot's rate loop steers the attitude and the single move flies throughout.
     horizon_nc_lagging: 2
     r_rate_lagging: 0.3
+    # While this NMPC flies the start of such a vehicle (lagging_start_s, before the two moves): a
+    # 25 deg tilt bound. On the realistic plant the figure-eight's start flipped 5 of 86 healthy
+    # lemniscates at 0.5-0.6 s with the 50 deg bound (the reference leaves at 1.7 m/s while the
+    # estimator's start transient is under way), none of the same 86 with 25 (docs/rotor_loss.md).
+    start_tilt_max_deg: 25.0
   # The single held move throughout, on every vehicle (the default before the two moves above).
   one_move:
     <<: *default

@@ -281,3 +281,21 @@ def test_motor_lag_slows_the_predicted_response(model):
     _, _, x_lag = _finish(u, x0, omt, model.A, model.params, model.dt, model.u_min, model.u_max, lag[0, 0],
                           lag[0, 1], w0)
     assert 0 < abs(x_lag[1]) < abs(x_free[1])  # the roll rate after one step
+
+
+def test_the_tilt_bound_is_set_in_both_solver_paths_and_restored_exactly(model):
+    mpc = NMPC(model, _cfg())
+    py = NMPC(model, _cfg().model_copy(update={"nlopt_api": "python"}))
+    for m in (mpc, py):
+        m.solve(np.zeros(12), model.hover_thrust(), np.zeros(6), np.array([0.0, 0.0, 0.0, 1.0]), budget_ms=math.inf)
+        own = m.sb.copy()
+        m.set_tilt_bound(25.0)
+        assert m.sb[0] == m.sb[1] == pytest.approx(math.radians(25.0)) and np.array_equal(m.sb[2:], own[2:])
+        blocks = [b.v for b in (m._capi, m._block) if b is not None]
+        assert blocks and all(np.array_equal(v["sb"], m.sb) for v in blocks)
+        m.set_tilt_bound(None)
+        assert np.array_equal(m.sb, own) and all(np.array_equal(v["sb"], own) for v in blocks)
+        for bad in (0.0, 90.0, -5.0, math.nan, math.inf):
+            with pytest.raises(ValueError, match="tilt bound"):
+                m.set_tilt_bound(bad)
+        assert np.array_equal(m.sb, own)

@@ -174,11 +174,17 @@ def test_the_default_flies_two_moves_that_predict_the_lag_after_the_start_on_a_l
     x0[10] = 2.0
     y = x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
     pipe.reset(x0)
+    tilt = math.radians(c.start_tilt_max_deg)
     for k in range(int(round(c.lagging_start_s / model.dt))):  # the start: the configured NMPC
         pipe.step(k * model.dt, y, budget_ms=math.inf)
         assert pipe.nmpc is nominal, f"switched at step {k}"
+        # with the start's tilt bound, in the data block its solver reads too
+        assert nominal.sb[0] == nominal.sb[1] == tilt and np.array_equal(nominal._capi.v["sb"], nominal.sb)
     out = pipe.step(c.lagging_start_s, y, budget_ms=math.inf)
     lag = pipe.nmpc
+    # after the start the configured NMPC has its own bound again (it flies an opposite pair lost)
+    assert nominal.sb[0] == math.radians(c.roll_max_deg) and nominal.sb[1] == math.radians(c.pitch_max_deg)
+    assert np.array_equal(nominal._capi.v["sb"], nominal.sb)
     assert lag is not nominal and lag.cfg.horizon_nc == c.horizon_nc_lagging == 2
     assert lag.cfg.r_rate == c.r_rate_lagging == 0.3 and nominal.cfg.r_rate == 0.1  # the first move's chatter
     assert lag.motor_time_constant_s == pytest.approx(known_latency("realistic")[1])
@@ -193,6 +199,21 @@ def test_the_default_flies_two_moves_that_predict_the_lag_after_the_start_on_a_l
     assert pipe.nmpc is pipe._nmpc_rotor_lost
     _, paper = _pipeline("paper")  # the controller's own plant (no lag): the configured NMPC
     assert paper._nmpc_lagging is None
+
+
+@pytest.mark.parametrize("seed", [2111, 2134])
+def test_the_realistic_figure_eight_start_holds_with_the_start_tilt_bound(seed):
+    """Healthy realistic lemniscates (AEKF + ESN, in-process) that flipped 0.5-0.6 s after the
+    start with the configured 50 deg tilt bound throughout: with the start's 25 deg they fly."""
+    from companion.experiments.flight import fly
+
+    scn = load("scenario", "fault_sweep").model_copy(update={"duration_s": 3.0})
+    r = fly(scn, estimator="aekf", anomaly="esn", seed=seed, plant="realistic")
+    assert not r.summary["crashed"], f"seed {seed}: flipped at {r.summary['duration_s']:.2f} s"
+    assert r.summary["max_tilt_deg"] < 60.0, f"seed {seed}: tilted to {r.summary['max_tilt_deg']:.1f} deg"
+    wide = load("controller", scn.controller).model_copy(update={"start_tilt_max_deg": None})
+    r = fly(scn, wide, estimator="aekf", anomaly="esn", seed=seed, plant="realistic")
+    assert r.summary["crashed"], f"seed {seed} no longer flips with 50 deg: the test above proves nothing"
 
 
 def test_with_rates_output_the_single_move_flies_throughout():

@@ -174,6 +174,12 @@ class NMPCConfig(Frozen):
         "nearly free in the plan: at 0.1 the commands chattered (0.13 N step to step in the realistic hover "
         "against 0.034 N with one move; 0.073-0.080 N at 0.3); at 1.0 (0.040 N) a stopped opposite pair was "
         "named 0.61-0.64 s after the loss and 2 of 3 such flights were lost (docs/estimation.md)"))
+    start_tilt_max_deg: PosFloat | None = Field(None, le=89.0, description=(
+        "with horizon_nc_lagging: the roll and pitch bound of the state soft constraint while the configured "
+        "NMPC flies the start (lagging_start_s), then roll_max_deg / pitch_max_deg again (None: those "
+        "throughout). On the realistic plant the figure-eight's start (the reference leaving at 1.7 m/s, the "
+        "estimator's own start transient) flipped 5 of 86 healthy lemniscates at 0.5-0.6 s with the 50 deg "
+        "bound, none of the same 86 with 25 (docs/rotor_loss.md)"))
     lagging_start_s: NonNegFloat = Field(1.0, description=(
         "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
         "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "

@@ -250,6 +250,7 @@ class FTCPipeline:
                               if tau > 0.0 and hasattr(self.nmpc, "set_motor_lag")
                               and c.horizon_nc_lagging != c.horizon_nc else None)
         self._t_start: float | None = None  # the time of the first plan since the reset
+        self._start_tilt: float | None = None  # the configured NMPC's tilt bound now (None: its own)
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
@@ -569,14 +570,24 @@ class FTCPipeline:
 
     def _healthy_nmpc(self, t: float) -> None:
         """From ``lagging_start_s`` after the start on, the lag-aware NMPC of the healthy flight (if
-        one is built: a vehicle whose motors lag), warm-started from the last command."""
+        one is built: a vehicle whose motors lag), warm-started from the last command; before it,
+        the configured NMPC with the start's tilt bound (``start_tilt_max_deg``)."""
         lag = self._nmpc_lagging
         if lag is None:
             return
         if self._t_start is None:
             self._t_start = t
-        if (self.nmpc is self._nmpc_nominal and not self.lost.any()
-                and t - self._t_start >= self._nmpc_nominal.cfg.lagging_start_s):
+        nominal = self._nmpc_nominal
+        start = self.nmpc is nominal and not self.lost.any() and t - self._t_start < nominal.cfg.lagging_start_s
+        # the figure-eight's start on the realistic plant flipped 5 of 86 healthy lemniscates with
+        # the configured 50 deg, none of the same 86 with 25 (docs/rotor_loss.md); an opposite pair lost
+        # later is flown by this NMPC with its configured bound
+        tilt = nominal.cfg.start_tilt_max_deg if start else None
+        if tilt != self._start_tilt and hasattr(nominal, "set_tilt_bound"):
+            nominal.set_tilt_bound(tilt)
+            self._start_tilt = tilt
+        if (self.nmpc is nominal and not self.lost.any()
+                and t - self._t_start >= nominal.cfg.lagging_start_s):
             lag.reset(self.u_prev)
             self.nmpc = lag
 

@@ -195,6 +195,21 @@ class NMPC:
             v["q"][...] = self.q
             v["ub"][...] = self.ub
 
+    def set_tilt_bound(self, degrees: float | None) -> None:
+        """Bound the state soft constraint's roll and pitch at ``degrees`` (None: the configured
+        ``roll_max_deg`` and ``pitch_max_deg``)."""
+        c = self.cfg
+        if degrees is None:
+            roll, pitch = deg(c.roll_max_deg), deg(c.pitch_max_deg)
+        else:
+            d = float(degrees)
+            if not (math.isfinite(d) and 0.0 < d < 90.0):
+                raise ValueError(f"tilt bound must be a number of degrees in (0, 90), got {degrees!r}")
+            roll = pitch = deg(d)
+        self.sb[0], self.sb[1] = roll, pitch
+        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+            v["sb"][...] = self.sb
+
     def set_motor_lag(self, tau_s: float) -> None:
         """Predict the thrusts through a first-order motor lag of time constant ``tau_s`` [s] (the
         one the estimator assumes of the vehicle; 0: none, the paper's model). The plan is then the
