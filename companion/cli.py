@@ -290,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser(flight_only=bool(words) and words[0] in FLIGHT_COMMANDS).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger(__name__).debug("BLAS threads: %s", one_blas_thread())
+    blas = one_blas_thread()
+    logging.getLogger(__name__).debug("BLAS threads: %s", blas)
     try:
         return _dispatch(args)
     except ConfigError as err:

@@ -217,7 +217,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger(__name__).debug("BLAS threads: %s", one_blas_thread())
+    blas = one_blas_thread()
+    logging.getLogger(__name__).debug("BLAS threads: %s", blas)
     if args.px4_sim:
         from sim_bridge.px4sim import main as px4sim_main
 

@@ -578,16 +578,16 @@ class FTCPipeline:
         if self._t_start is None:
             self._t_start = t
         nominal = self._nmpc_nominal
-        start = self.nmpc is nominal and not self.lost.any() and t - self._t_start < nominal.cfg.lagging_start_s
+        healthy = self.nmpc is nominal and not self.lost.any()
+        start = healthy and t - self._t_start < nominal.cfg.lagging_start_s
         # the figure-eight's start on the realistic plant flipped 5 of 86 healthy lemniscates with
-        # the configured 50 deg, none of the same 86 with 25 (docs/rotor_loss.md); an opposite pair lost
-        # later is flown by this NMPC with its configured bound
+        # the configured 50 deg, none of the same 86 with 25 (docs/rotor_loss.md); an opposite
+        # pair lost later is flown by this NMPC with its configured bound
         tilt = nominal.cfg.start_tilt_max_deg if start else None
-        if tilt != self._start_tilt and hasattr(nominal, "set_tilt_bound"):
+        if tilt != self._start_tilt:
             nominal.set_tilt_bound(tilt)
             self._start_tilt = tilt
-        if (self.nmpc is nominal and not self.lost.any()
-                and t - self._t_start >= nominal.cfg.lagging_start_s):
+        if healthy and not start:
             lag.reset(self.u_prev)
             self.nmpc = lag
 

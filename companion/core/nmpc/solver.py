@@ -176,6 +176,11 @@ class NMPC:
             self._fill_constants(self._block.v)
         return self._block
 
+    def _data_blocks(self) -> list[dict]:
+        """The segment views of the data blocks built so far (C API, Python path): what a
+        reconfiguration writes besides the NMPC's own arrays."""
+        return [P.v for P in (self._capi, self._block) if P is not None]
+
     def set_lost(self, lost) -> None:
         """Reconfigure for the rotors ``lost`` (bool per motor): their thrusts pinned at the lower
         bound, and yaw given up (its weight ``q_psi_rotor_lost``) while any rotor is lost, since a
@@ -191,7 +196,7 @@ class NMPC:
         self.q[0] = self.cfg.q_psi_rotor_lost if lost.any() else self.cfg.q_tracking[0]
         self._z = np.minimum(self._z, self.ub)
         self._pre = None  # the Hessian changes with the yaw weight
-        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+        for v in self._data_blocks():
             v["q"][...] = self.q
             v["ub"][...] = self.ub
 
@@ -207,7 +212,7 @@ class NMPC:
                 raise ValueError(f"tilt bound must be a number of degrees in (0, 90), got {degrees!r}")
             roll = pitch = deg(d)
         self.sb[0], self.sb[1] = roll, pitch
-        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+        for v in self._data_blocks():
             v["sb"][...] = self.sb
 
     def set_motor_lag(self, tau_s: float) -> None:
@@ -224,7 +229,7 @@ class NMPC:
         self.motor_time_constant_s = tau
         self._lag = motor_lag_weights(c.horizon_np, c.horizon_nc, self.model.dt, tau)
         self._pre = None  # the Hessian changes with the lag
-        for v in ([] if self._capi is None else [self._capi.v]) + ([] if self._block is None else [self._block.v]):
+        for v in self._data_blocks():
             v["lag"][...] = self._lag
 
     def _acting_wrench(self, omt: np.ndarray, u_now, u_prev: np.ndarray) -> np.ndarray:
