@@ -9,7 +9,9 @@ links; ``run()`` is the select loop.
 
 Clocks (``now_us`` is the vehicle's boot clock, ``plant.t`` the scenario time):
 - lockstep: each setpoint message advances the plant by one ``dt`` and the telemetry due at the
-  new time goes out at once. If no setpoint arrives for ``lockstep_fallback_s`` of wall time the
+  new time goes out at once; a setpoint stamped with the time of an older state (an answer to a
+  state the plant has left: the companion stamps its setpoints so) is taken as the command without
+  a step (``late_setpoints``). If no setpoint arrives for ``lockstep_fallback_s`` of wall time the
   clock falls back to real time: while armed or airborne the plant keeps stepping (so a setpoint
   loss still ends in the failsafe); while disarmed on the ground only the boot clock and the
   telemetry advance (the plant, its noise generator and the scenario time stand still), so a
@@ -89,6 +91,9 @@ def try_realtime_priority(priority: int) -> bool:
 def _int(x: float, default: int = 0) -> int:
     """An int from a command parameter; NaN (MAVSDK's 'unused') and inf give ``default``."""
     return int(x) if isinstance(x, (int, float)) and math.isfinite(x) else default
+
+
+LATE_ANSWER_MS = 1000  # lockstep: a stamped setpoint this much older than the plant is an old answer
 
 
 class GroundTruth:
@@ -598,8 +603,21 @@ class Simulator:
                 if self.handle(link, msg):
                     n_sp += 1
                     if self.settings.clock == "lockstep":
-                        self.step()
+                        if self._late_answer(msg):
+                            self.counters["late_setpoints"] += 1
+                        else:
+                            self.step()
         return n_sp
+
+    def _late_answer(self, msg) -> bool:
+        """A setpoint stamped (``time_usec`` / ``time_boot_ms``) with the time of a state older
+        than the plant's, within the last LATE_ANSWER_MS: an answer to a state the plant has left
+        (it stepped on its own in the lockstep fallback, or on the first copy of a re-sent
+        setpoint). It is the held command from now on, but steps nothing: one step per state.
+        Unstamped setpoints (0) and stamps on another clock step the plant as they come."""
+        stamp_ms = msg.time_usec // 1000 if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" else msg.time_boot_ms
+        now_ms = self.now_us // 1000
+        return 0 < stamp_ms and now_ms - LATE_ANSWER_MS <= stamp_ms < now_ms
 
     def run(self, duration_s: float | None = None) -> None:
         """Serve until :meth:`stop` (or ``duration_s`` of wall time)."""

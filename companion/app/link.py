@@ -70,9 +70,14 @@ class UdpInTransport:
     pymavlink's ``mavudp`` server sends every write to *every* address it ever received from, for
     ever: one datagram from a rogue (or a fuzzer) and the companion's setpoints go there too, and a
     sender that rotates its source port grows that set without bound. Here the reply address is
-    the source of the last datagram that held a message the :class:`Link` accepted from the
-    autopilot (signed, when signing is on): :meth:`confirm`, called by the link. Until then
-    writes go to the last datagram's source (how the link finds the autopilot at all).
+    the source of a datagram that held a message the :class:`Link` accepted from the autopilot
+    (signed, when signing is on): :meth:`confirm`, called by the link. Until then writes go to the
+    last datagram's source (how the link finds the autopilot at all). Once confirmed, the peer is
+    kept for as long as it speaks: another address with accepted messages takes over only after
+    the peer was silent for PEER_SILENT_S (an autopilot that restarted on a new port). Without
+    signing anyone can send as system 1/1: measured in a fuzzed flight, frames forged from another
+    port moved the reply address there dozens of times a second, the companion's setpoints went to
+    the forger, and the simulator flew on its held command between them.
 
     ``greet`` (host, port): where to write before anything has been received. PX4 SITL sends its
     onboard link to a fixed port only for instances 0-9 (14540 + N); from instance 10 on every
@@ -81,6 +86,7 @@ class UdpInTransport:
     the port we listen on makes PX4 send here (and keeps it so for later runs on the same port)."""
 
     datagram = True
+    PEER_SILENT_S = 1.0  # the companion's own link_lost_s default: by then the flight has stopped
 
     def __init__(self, host: str, port: int, greet: tuple[str, int] | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -88,6 +94,7 @@ class UdpInTransport:
         self.sock.bind((host, int(port)))
         self.sock.setblocking(False)
         self.peer = None  # confirmed
+        self._peer_rx = -math.inf  # monotonic time of the peer's last confirmed datagram
         self.last_src = None
         self.greet = greet
         self.peer_changes = 0
@@ -105,10 +112,20 @@ class UdpInTransport:
         self.last_src = addr
         return data
 
-    def confirm(self) -> None:
-        if self.last_src is not None and self.last_src != self.peer:
-            self.peer = self.last_src
+    def confirm(self) -> bool:
+        """The last datagram held an accepted message of the autopilot. False: it came from
+        another address while the peer is alive (the peer is kept)."""
+        src = self.last_src
+        if src is None:
+            return True
+        now = time.monotonic()
+        if src != self.peer:
+            if self.peer is not None and now - self._peer_rx < self.PEER_SILENT_S:
+                return False
+            self.peer = src
             self.peer_changes += 1
+        self._peer_rx = now
+        return True
 
     def write(self, buf: bytes) -> None:
         dest = self.peer or self.last_src or self.greet
@@ -418,7 +435,9 @@ class Link:
             before = self._trusted
             n += self.feed(data)
             if self._trusted != before and hasattr(self.transport, "confirm"):
-                self.transport.confirm()  # answer the address the autopilot's (signed) message came from
+                # answer the address the autopilot's (signed) message came from
+                if not self.transport.confirm():
+                    self.counters["other_peer"] += 1
         return n
 
     def feed(self, data: bytes) -> int:

@@ -6,6 +6,11 @@
 - ``rates``: SET_ATTITUDE_TARGET with FRD body rates from the NMPC's first predicted state X_1 and
   the normalised collective thrust (mean motor thrust through the same inverse curve); what stock
   PX4 >= 1.14 accepts in offboard mode.
+
+``stamp_ms`` (``send``): the autopilot time [ms] of the state the setpoint answers, in the
+message's own time field (``time_usec`` in us, ``time_boot_ms``), or 0 (none; PX4 reads neither).
+A lockstep simulator steps its plant on a setpoint that answers its newest state and takes an
+older answer as the held command without a step (docs/sim_bridge.md, "Lockstep").
 """
 from __future__ import annotations
 
@@ -80,10 +85,11 @@ class MotorOutput:
         c = thrust_to_control_list(u, self.curve)
         return c[: self.n] + [0.0] * (8 - min(self.n, 8))
 
-    def send(self, u, predicted=None, x_now=None) -> list[float]:
+    def send(self, u, predicted=None, x_now=None, stamp_ms: int = 0) -> list[float]:
         c = self.controls(u)
-        if not self.link.send_fields(_ACTUATOR_TARGET, 0, *c, 0, self.target[0], self.target[1]):
-            self.link.send(self.link.mav.set_actuator_control_target_encode(0, 0, self.target[0], self.target[1], c))
+        t_us = stamp_ms * 1000
+        if not self.link.send_fields(_ACTUATOR_TARGET, t_us, *c, 0, self.target[0], self.target[1]):
+            self.link.send(self.link.mav.set_actuator_control_target_encode(t_us, 0, self.target[0], self.target[1], c))
         return c
 
     def idle(self, control: float = 0.0) -> None:
@@ -118,9 +124,9 @@ class RatesOutput:
         rates = [min(max(v, -MAX_RATE_RADPS), MAX_RATE_RADPS) if math.isfinite(v) else 0.0 for v in (p, q, r)]
         return rates[0], rates[1], rates[2], thrust
 
-    def send(self, u, predicted=None, x_now=None):
+    def send(self, u, predicted=None, x_now=None, stamp_ms: int = 0):
         p, q, r, thrust = self.rates_thrust(u, predicted, x_now)
-        self.link.send(self.link.mav.set_attitude_target_encode(0, self.target[0], self.target[1], ATT_IGNORE_ATTITUDE,
+        self.link.send(self.link.mav.set_attitude_target_encode(stamp_ms, self.target[0], self.target[1], ATT_IGNORE_ATTITUDE,
                                                                 [1.0, 0.0, 0.0, 0.0], p, q, r, thrust))
         return [p, q, r, thrust]
 
