@@ -55,7 +55,8 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     with a NaN/inf field (``--stats-json nonfinite_setpoints``): here only the companion sends
     setpoints, target 0. ``loop`` gives the control steps per wall second before and during the
     fuzzing (lockstep: the simulator advances one step per setpoint, so this is the loop rate) and
-    the companion's steps without fresh telemetry. ``signing``: both sides signed, the fuzzer has
+    the companion's steps without fresh telemetry. ``command_timing``: when each command acted on
+    the plant (:func:`companion.demo.command_timing`; one lag for all: none acted late). ``signing``: both sides signed, the fuzzer has
     no key (its frames then die at the signature check, heartbeats excepted).
     """
     try:
@@ -70,7 +71,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     tmp = Path(tempfile.mkdtemp(prefix="fuzz_companion_"))
     stats_path = tmp / "sim_stats.json"
     fuzz_s = frames / rate
-    if duration_s is None:  # lockstep runs up to ~7x faster than real time on an idle machine, ~1x under the fuzz
+    if duration_s is None:  # lockstep runs up to ~8x faster than real time on an idle machine, ~7x under the fuzz
         duration_s = 8.0 * (fuzz_s + 2.5) + 5.0 if clock == "lockstep" else fuzz_s + 10.0
     env = dict(os.environ, PYTHONPATH=str(REPO))
     sec = []
@@ -81,7 +82,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", clock, "--seed", str(seed),
                             "--link", f"udpout:127.0.0.1:{comp_port}", "--bind", "0",
                             "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0",
-                            "--stats-json", str(stats_path), *sec],
+                            "--stats-json", str(stats_path), "--ground-truth", str(tmp / "gt.csv"), *sec],
                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / "sim_stderr.txt", "w"),
                            start_new_session=True)
     key = bytes.fromhex((tmp / "mav.key").read_text()) if signing else None
@@ -179,9 +180,22 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
         "sim_counters": {k: v for k, v in stats.items() if not k.startswith("dropped_")},
     })
     res["loop"]["timeout_ticks"] = summary.get("timeout_ticks")
+    res["command_timing"] = _command_timing(comp_out / "signals.csv", tmp / "gt.csv")
     res["ok"] = bool(res["crashes"] == 0 and res["hangs"] == 0 and res["nan_setpoints_seen"] == 0
                      and res["flight_continued"] and res["flight_completed"])
     return res
+
+
+def _command_timing(signals: Path, gt: Path) -> dict:
+    """:func:`companion.demo.command_timing` of the flight: did every command act when planned?"""
+    from companion.app.logs import read_log
+    from companion.demo import _read_gt, command_timing
+
+    try:
+        log = read_log(signals)
+        return command_timing(log, _read_gt(gt), sum(1 for k in log if k.startswith("theta_hat")))
+    except (OSError, KeyError, ValueError, IndexError) as err:
+        return {"error": f"{type(err).__name__}: {err}"}
 
 
 def main(argv=None) -> int:

@@ -58,10 +58,11 @@ LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)
 def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0.0, scenario: str = "app_lemniscate",
                  duration_s: float | None = None, clock: str = "realtime", seed: int = 1, outage=None,
                  out_dir=None, extra=(), timeout_s: float = 180.0, land_wait_s: float = 0.0,
-                 motors_delay_ms: float = 0.0) -> dict:
+                 motors_delay_ms: float = 0.0, to_companion: Impairment | None = None) -> dict:
     """One flight through the proxy. ``outage`` = (start after takeoff [s], length [s]) in both
     directions. ``land_wait_s``: after the companion exits, watch the ground truth this long for
-    the simulator's own landing (AUTO.LAND, on the ground, disarmed)."""
+    the simulator's own landing (AUTO.LAND, on the ground, disarmed). ``to_companion``: the
+    simulator-to-companion direction's own impairment (default: the one both ways)."""
     out = Path(out_dir or tempfile.mkdtemp(prefix="link_"))
     out.mkdir(parents=True, exist_ok=True)
     p_proxy, p_comp = free_udp_port(), free_udp_port()
@@ -70,7 +71,7 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
     imp = Impairment(loss=loss, delay_ms=delay_ms, jitter_ms=jitter_ms)
     res = {"loss": loss, "delay_ms": delay_ms, "jitter_ms": jitter_ms, "clock": clock, "scenario": scenario,
            "seed": seed, "outage": outage, "logs": str(out)}
-    with ImpairProxy(p_proxy, ("127.0.0.1", p_comp), a2b=imp, b2a=imp, seed=seed) as px:
+    with ImpairProxy(p_proxy, ("127.0.0.1", p_comp), a2b=to_companion or imp, b2a=imp, seed=seed) as px:
         sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", clock, "--seed", str(seed),
                                 "--link", f"udpout:127.0.0.1:{p_proxy}", "--bind", "0", "--no-gcs",
                                 "--scenario", f"{scenario}.yaml", "--ground-truth", str(gt),

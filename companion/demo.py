@@ -96,6 +96,36 @@ def truth_metrics(log: dict, gt: dict, first_setpoint_boot_ms: float, n_motors: 
             "theta_hat_final": th_hat[-1].tolist(), "fault_steps_at_mission_s": [float(tp[k] - tp[0]) for k in steps]}
 
 
+def command_timing(log: dict, gt: dict, n_motors: int, tol_n: float = 1e-4) -> dict:
+    """When each command of the companion's log acted on the plant: the first ground-truth step
+    whose motor commands equal the row's (within ``tol_n`` N), as its plant time minus the row's
+    autopilot time. A flight whose commands act when they were planned has one lag for every row
+    (the offset of the two clocks); a command that acts a step late has that lag + dt (in
+    lockstep, a second setpoint for one state stepped the plant once more, and every later
+    command acted a step late). Returns the rows with commands, how many were found, the most
+    common lag [ms] and the fraction of found rows at it, and the largest distance from it [ms]."""
+    U = np.column_stack([log[f"u{i + 1}"] for i in range(n_motors)])
+    G = np.column_stack([gt[f"u{i + 1}_n"] for i in range(n_motors)])
+    index: dict[tuple, list[int]] = {}
+    for j, key in enumerate(map(tuple, np.round(G / 0.01).astype(np.int64).tolist())):
+        index.setdefault(key, []).append(j)
+    rows = np.flatnonzero(np.all(np.isfinite(U), axis=1))
+    lags, j_prev = [], 0
+    for k in rows:  # in order: a command acts at or after the step the one before it acted
+        for j in index.get(tuple(np.round(U[k] / 0.01).astype(np.int64).tolist()), ()):
+            if j >= j_prev and np.max(np.abs(G[j] - U[k])) < tol_n:
+                lags.append(round(gt["t_s"][j] * 1000.0 - log["t_boot_ms"][k]))
+                j_prev = j
+                break
+    if not lags:
+        return {"rows": int(rows.size), "found": 0}
+    vals, counts = np.unique(lags, return_counts=True)
+    mode = int(vals[np.argmax(counts)])
+    return {"rows": int(rows.size), "found": len(lags), "lag_mode_ms": mode,
+            "at_mode": float(counts.max() / len(lags)),
+            "max_off_ms": int(np.max(np.abs(np.asarray(lags) - mode)))}
+
+
 def _live(args) -> int:
     from companion.app.logs import plot_log, read_log
     from companion.app.session import Companion

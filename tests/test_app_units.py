@@ -350,3 +350,56 @@ def test_estimator_overrides_hold_the_faults_for_good_with_rates():
     rates = estimator_overrides("realistic", "rates", 0.01)
     assert motors["disturbance"]["enabled"] and motors["disturbance"]["fault_warmup_s"] == 1.0
     assert rates["disturbance"]["enabled"] and rates["disturbance"]["fault_warmup_s"] == FAULTS_HELD_S
+
+
+def test_udpin_answers_the_autopilot_not_a_sender_posing_as_it(monkeypatch):
+    """A ``udpin`` link answers the address the autopilot's messages come from. Another port that
+    sends messages as system 1/1 (unsigned, anyone can) does not take the setpoints away while the
+    autopilot speaks (counted ``other_peer``); it does once the autopilot was silent for
+    PEER_SILENT_S (an autopilot restarted on a new port)."""
+    import socket
+    import time
+
+    from companion.app.link import UdpInTransport
+    from companion.base.net import free_udp_port
+
+    monkeypatch.setattr(UdpInTransport, "PEER_SILENT_S", 0.3)
+    port = free_udp_port()
+    link = Link(f"udpin:127.0.0.1:{port}", sysid=1, compid=191)
+    link.accept = (1, 1)
+    ap, rogue = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        for s in (ap, rogue):
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.2)
+        mav = mavlink.MAVLink(None, 1, 1)
+
+        def speak(s):
+            s.sendto(mav.heartbeat_encode(2, 12, 0, 0, 4).pack(mav), ("127.0.0.1", port))
+            assert link.poll(1.0) == 1
+
+        def who_hears() -> list:
+            link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))
+            heard = []
+            for name, s in (("autopilot", ap), ("rogue", rogue)):
+                try:
+                    s.recv(512)
+                    heard.append(name)
+                except socket.timeout:
+                    pass
+            return heard
+
+        speak(ap)
+        assert who_hears() == ["autopilot"]
+        for _ in range(3):
+            speak(rogue)
+            speak(ap)
+            speak(rogue)
+        assert who_hears() == ["autopilot"] and link.counters["other_peer"] == 6, dict(link.counters)
+        time.sleep(0.35)  # the autopilot falls silent
+        speak(rogue)
+        assert who_hears() == ["rogue"]
+    finally:
+        ap.close()
+        rogue.close()
+        link.transport.close()

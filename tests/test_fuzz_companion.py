@@ -2,7 +2,8 @@
 --target companion: 20,000 datagrams (random bytes, truncated, bit-flipped, bad CRC, NaN / inf /
 extreme telemetry impersonating the autopilot, unknown ids, floods) into the companion's port
 during a lockstep hover flight. Zero crashes, zero hangs, no non-finite setpoint reached the
-simulator (its --stats-json nonfinite_setpoints), the flight went on and completed."""
+simulator (its --stats-json nonfinite_setpoints), the flight went on and completed, its setpoints
+went to the simulator and each acted at the step it was planned for (the simulator's ground truth)."""
 import importlib.util
 from pathlib import Path
 
@@ -47,3 +48,10 @@ def test_companion_survives_20k_fuzz_frames_in_a_lockstep_flight():
     m = c["measurement"]
     assert m.get("nonfinite_attitude", 0) + m.get("nonfinite_position", 0) > 50, m
     assert c["fallbacks"] == 0 and res["rmse_mission_m"] < 0.3, res
+    # the forged frames (1/1 from another port) never became the reply address: the setpoints
+    # went to the simulator, not to the fuzzer (before: the simulator flew on held commands)
+    assert c["link"].get("other_peer", 0) > 100, c["link"]
+    # every command acted on the plant, at the step it was planned for (lockstep: one step per
+    # state; before, a late answer stepped the plant once more and every later command acted late)
+    ct = res["command_timing"]
+    assert ct.get("found", 0) >= 0.98 * ct["rows"] and ct["at_mode"] >= 0.98, ct

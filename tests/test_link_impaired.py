@@ -51,6 +51,25 @@ def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
     assert d["rmse_true_m"] <= 1.5 * clean["rmse_true_m"], (d["rmse_true_m"], clean["rmse_true_m"])
 
 
+def test_lockstep_answers_each_state_once_when_its_telemetry_is_late(tmp_path):
+    """Lockstep, 30 ms from the simulator to the companion (in order): each step's telemetry comes
+    after the companion's 20 ms backstop, which answers the next state from the estimate's
+    prediction; the late telemetry is then fused, not answered again. So every command acts on
+    the plant at the step it was planned for (found in the simulator's ground truth at one lag).
+    Before, each late ATTITUDE was answered too: each answer stepped the plant once more, and the
+    commands acted up to 4 steps late (a quarter of them at the common lag)."""
+    from companion.app.logs import read_log
+    from companion.demo import _read_gt, command_timing
+    from sim_bridge.impair import Impairment
+
+    r = bench.fly_impaired(0.0, 0.0, scenario="app_hover", duration_s=2, clock="lockstep", out_dir=tmp_path,
+                           to_companion=Impairment(delay_ms=30.0))
+    assert r["end"] == "COMPLETED" and r["fallbacks"] == 0, r
+    assert r["timeout_ticks"] > 0.3 * r["ticks"], r  # the backstop answered most states
+    ct = command_timing(read_log(tmp_path / "companion" / "signals.csv"), _read_gt(tmp_path / "gt.csv"), 6)
+    assert ct["found"] >= 0.99 * ct["rows"] and ct["at_mode"] >= 0.99, ct
+
+
 def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
     """A 0.8 s outage (> stale_s 0.1 s + hold_s 0.5 s, < link_lost_s 1 s and COM_OF_LOSS_T 1 s):
     the companion holds, then commands AUTO.LAND (delivered once the link is back), exit 21."""

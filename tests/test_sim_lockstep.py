@@ -64,3 +64,31 @@ def test_sensor_faults_show_on_the_wire(tmp_path):
     # x dropout 3.0-3.5 s: LOCAL_POSITION_NED is not sent (30 Hz -> ~15 missing)
     assert 12 <= stats.get("dropped_LOCAL_POSITION_NED", 0) <= 17
     assert stats.get("dropped_ATTITUDE", 0) == 0
+
+
+def test_a_setpoint_answering_a_state_the_plant_has_left_steps_nothing():
+    """Lockstep is one step per state: a setpoint stamped with the time of the newest state steps
+    the plant, a second one with the same stamp (a re-send, a late answer) is only the held
+    command (``late_setpoints``), and an unstamped one steps the plant as it comes."""
+    from sim_bridge.pilot import HOVER_CONTROL
+
+    port = free_udp_port()
+    cl = Client(f"udpin:127.0.0.1:{port}")
+    try:
+        # a fallback of 5 s: no wall-clock step of the simulator's own comes into this test
+        with SimThread(f"udpout:127.0.0.1:{port}", fallback_s=5.0) as st:
+            last = lockstep_flight(cl, n_steps=20)[-1][0]
+            steps = st.sim.steps
+            c = [HOVER_CONTROL] * 6 + [0.0, 0.0]
+            for k in range(2):  # the answer to state `last`, then the same answer again
+                cl.send(cl.mav.set_actuator_control_target_encode(last * 1000, 0, 1, 1, [v + 0.01 * k for v in c]))
+            m = cl.recv("ATTITUDE", 2.0, cond=lambda a: a.time_boot_ms > last)
+            assert m is not None and m.time_boot_ms == last + 10
+            assert cl.recv("ATTITUDE", 0.3, cond=lambda a: a.time_boot_ms > last + 10) is None
+            assert st.sim.steps == steps + 1 and st.sim.counters["late_setpoints"] == 1, st.sim.stats()
+            assert abs(st.sim.setpoint.controls[0] - (HOVER_CONTROL + 0.01)) < 1e-6  # the held command
+            cl.actuators(c)  # unstamped
+            m = cl.recv("ATTITUDE", 2.0, cond=lambda a: a.time_boot_ms > last + 10)
+            assert m is not None and m.time_boot_ms == last + 20 and st.sim.steps == steps + 2
+    finally:
+        cl.close()

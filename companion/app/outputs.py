@@ -10,7 +10,7 @@
 ``stamp_ms`` (``send``): the autopilot time [ms] of the state the setpoint answers, in the
 message's own time field (``time_usec`` in us, ``time_boot_ms``), or 0 (none; PX4 reads neither).
 A lockstep simulator steps its plant on a setpoint that answers its newest state and takes an
-older answer as the held command without a step (docs/sim_bridge.md, "Lockstep").
+older answer as the held command without a step (docs/sim_bridge.md, clocks).
 """
 from __future__ import annotations
 

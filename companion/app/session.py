@@ -14,11 +14,13 @@ Clocks (``--clock``):
   budget is the period minus the time already used minus ``deadline.margin_ms``.
 - ``lockstep``: the simulator advances one dt per setpoint, so a step runs as soon as the
   ATTITUDE of the new state arrives (and the LOCAL_POSITION_NED of the same instant, when one is
-  due), answering the newest state only. Each setpoint carries the time of the state it answers,
-  so the simulator steps once per state; the backstop, 20 ms of wall time without telemetry, is no
-  step: it re-sends the last setpoint with its own stamp (the step a lost setpoint missed, a no-op
-  otherwise) and moves the clock, so telemetry that stops goes stale. The NMPC runs without a wall-clock budget (bounded by its evaluation limit), as the
-  in-process flights do, so a lockstep flight is reproducible.
+  due), answering the newest state only; the backstop is 20 ms of wall time (a step without new
+  telemetry, whose setpoint answers the next state: a simulator that sends no ATTITUDE for a step
+  still moves on). Each state is answered once: its telemetry, when it comes after the backstop
+  answered it, is fused but not answered again, and each setpoint carries the time of the state it
+  answers, so the simulator steps once per state. The NMPC runs without a wall-clock budget
+  (bounded by its evaluation limit), as the in-process flights do, so a lockstep flight is
+  reproducible.
 - ``auto``: probe during the idle stream: lockstep when every setpoint is answered by an ATTITUDE
   exactly one dt later within 5 ms.
 
@@ -150,7 +152,7 @@ class Companion:
         self.ap_ms = 0.0
         self.plan: FlightPlan | None = None
         self.last_send = -math.inf
-        self._last_out = None  # (u, predicted, x_now, stamp_ms) of the last flight setpoint
+        self._answered_ms = -1  # lockstep: the newest state a flight setpoint answered (its stamp)
         self.last_tick = None
         self.last_u = self.model.hover_thrust()
         self.hold_u = None
@@ -428,16 +430,15 @@ class Companion:
         self.last_send = time.monotonic()
         self.rec.count("setpoints")
 
-    def _send(self, u, predicted=None, x_now=None, stamp_ms: int | None = None) -> None:
+    def _send(self, u, predicted=None, x_now=None) -> None:
         """A flight setpoint. In lockstep it carries the autopilot time of the state it answers
-        (``stamp_ms``, default the step's clock), so the simulator steps once per state whatever
-        reaches it twice or late (:mod:`companion.app.outputs`)."""
+        (the step's clock), so the simulator steps once per state whatever reaches it late
+        (:mod:`companion.app.outputs`)."""
         if self.first_setpoint_boot_ms is None:
             self.first_setpoint_boot_ms = self.meas.latest_ms
-        if stamp_ms is None:
-            stamp_ms = int(self.ap_ms) & 0xFFFFFFFF if self.clock == "lockstep" else 0
+        stamp_ms = int(self.ap_ms) & 0xFFFFFFFF if self.clock == "lockstep" else 0
         self.out_enc.send(u, predicted, x_now, stamp_ms)
-        self._last_out = (u, predicted, x_now, stamp_ms)
+        self._answered_ms = max(self._answered_ms, stamp_ms)
         self.last_send = time.monotonic()
         self.rec.count("setpoints")
 
@@ -790,19 +791,16 @@ class Companion:
         if self.phase is Phase.HOLD:
             self.phase = Phase.FLYING
             self.event("telemetry_back", "telemetry fresh again: resuming", severity=SEV.MAV_SEVERITY_INFO)
-        if trig == "timeout" and self.clock == "lockstep":
-            # No step: the last setpoint again, stamped with the state it answered. A lockstep
-            # plant advances one dt per setpoint, so a new setpoint for a state it has not answered
-            # yet stepped it once more, and every later command then acted one dt after the time
-            # it was planned for, for the rest of the flight (a hidden actuation delay, one dt per
-            # such tick). Measured in a fuzzed lockstep hover (a datagram flood starving the
-            # companion: 17 to 116 such ticks): a 2 rad/s roll-rate limit cycle that outlived the
-            # flood, and the estimator failsafe in 2 of 5 flights. The old stamp makes the
-            # re-send a no-op for a simulator that has stepped (its answer is only late) and the
-            # step it missed for one that lost the setpoint. The clock above still moves, so
-            # telemetry that stops is stale after failsafe.stale_s (the hold steps the plant).
-            if self._last_out is not None:
-                self._send(*self._last_out)
+        if trig == "attitude" and self.clock == "lockstep" and self.meas.att.time_boot_ms <= self._answered_ms:
+            # A state answered already, by the step that stopped waiting for its telemetry (20 ms,
+            # the backstop): fused, not answered twice. A lockstep plant advances one dt per
+            # setpoint; a second answer stepped it once more, and every later command then acted
+            # one dt after the time it was planned for, for the rest of the flight. Measured in
+            # fuzzed lockstep hovers (a datagram flood made such late telemetry common): a 2 rad/s
+            # roll limit cycle that outlived the flood, the estimator failsafe in 2 of 5 flights.
+            # (The setpoints carry the state's time too, and sim-bridge steps on an answer to its
+            # newest state only: docs/companion.md, "Clocks".)
+            self._fuse()
             return None
         y = self._fuse()
         t = self.t
