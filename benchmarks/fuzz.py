@@ -56,8 +56,9 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     setpoints, target 0. ``loop`` gives the control steps per wall second before and during the
     fuzzing (lockstep: the simulator advances one step per setpoint, so this is the loop rate) and
     the companion's steps without fresh telemetry. ``command_timing``: when each command acted on
-    the plant (:func:`companion.demo.command_timing`; one lag for all: none acted late). ``signing``: both sides signed, the fuzzer has
-    no key (its frames then die at the signature check, heartbeats excepted).
+    the plant (:func:`companion.demo.command_timing`; one lag for all: none acted late).
+    ``signing``: both sides signed, the fuzzer has no key (its frames then die at the signature
+    check, heartbeats excepted).
     """
     try:
         import companion.app  # noqa: F401

@@ -612,8 +612,9 @@ class Simulator:
     def _late_answer(self, msg) -> bool:
         """A setpoint stamped (``time_usec`` / ``time_boot_ms``) with the time of a state older
         than the plant's, within the last LATE_ANSWER_MS: an answer to a state the plant has left
-        (it stepped on its own in the lockstep fallback, or on the first copy of a re-sent
-        setpoint). It is the held command from now on, but steps nothing: one step per state.
+        (it stepped on its own in the lockstep fallback, or on the client's own step that stopped
+        waiting for that state's telemetry). It is the held command from now on, but steps
+        nothing: one step per state.
         Unstamped setpoints (0) and stamps on another clock step the plant as they come."""
         stamp_ms = msg.time_usec // 1000 if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET" else msg.time_boot_ms
         now_ms = self.now_us // 1000

@@ -796,8 +796,9 @@ class Companion:
             # the backstop): fused, not answered twice. A lockstep plant advances one dt per
             # setpoint; a second answer stepped it once more, and every later command then acted
             # one dt after the time it was planned for, for the rest of the flight. Measured in
-            # fuzzed lockstep hovers (a datagram flood made such late telemetry common): a 2 rad/s
-            # roll limit cycle that outlived the flood, the estimator failsafe in 2 of 5 flights.
+            # fuzzed lockstep hovers (forged frames had taken the reply address, and telemetry was
+            # often late): a 2 rad/s roll limit cycle that outlived the flood, and the estimator
+            # failsafe in 2 of 5 flights.
             # (The setpoints carry the state's time too, and sim-bridge steps on an answer to its
             # newest state only: docs/companion.md, "Clocks".)
             self._fuse()
