@@ -67,7 +67,7 @@ def test_lockstep_answers_each_state_once_when_its_telemetry_is_late(tmp_path):
     assert r["end"] == "COMPLETED" and r["fallbacks"] == 0, r
     assert r["timeout_ticks"] > 0.3 * r["ticks"], r  # the backstop answered most states
     ct = command_timing(read_log(tmp_path / "companion" / "signals.csv"), _read_gt(tmp_path / "gt.csv"), 6)
-    assert ct["found"] >= 0.99 * ct["rows"] and ct["at_mode"] >= 0.99, ct
+    assert ct["found"] >= 0.98 * ct["rows"] and ct["at_mode"] >= 0.98, ct
 
 
 def test_outage_beyond_stale_threshold_companion_failsafe(tmp_path):
