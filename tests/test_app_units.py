@@ -355,8 +355,9 @@ def test_estimator_overrides_hold_the_faults_for_good_with_rates():
 def test_udpin_answers_the_autopilot_not_a_sender_posing_as_it(monkeypatch):
     """A ``udpin`` link answers the address the autopilot's messages come from. Another port that
     sends messages as system 1/1 (unsigned, anyone can) does not take the setpoints away while the
-    autopilot speaks (counted ``other_peer``); it does once the autopilot was silent for
-    PEER_SILENT_S (an autopilot restarted on a new port)."""
+    autopilot speaks (counted ``other_peer``), nor keeps the link alive (``last_rx``, the
+    link-lost failsafe's clock); it does once the autopilot was silent for PEER_SILENT_S (an
+    autopilot restarted on a new port)."""
     import socket
     import time
 
@@ -394,7 +395,9 @@ def test_udpin_answers_the_autopilot_not_a_sender_posing_as_it(monkeypatch):
         for _ in range(3):
             speak(rogue)
             speak(ap)
+            alive = link.last_rx
             speak(rogue)
+            assert link.last_rx == alive  # the rogue does not keep the link alive
         assert who_hears() == ["autopilot"] and link.counters["other_peer"] == 6, dict(link.counters)
         time.sleep(0.35)  # the autopilot falls silent
         speak(rogue)

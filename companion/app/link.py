@@ -432,12 +432,15 @@ class Link:
             if not data:
                 break
             self.rx_time = time.monotonic()
-            before = self._trusted
+            before, alive = self._trusted, self.last_rx
             n += self.feed(data)
             if self._trusted != before and hasattr(self.transport, "confirm"):
-                # answer the address the autopilot's (signed) message came from
+                # answer the address the autopilot's (signed) message came from; one from another
+                # address while the autopilot speaks does not keep the link alive either (else a
+                # sender posing as 1/1 would hold off link_lost after the autopilot went silent)
                 if not self.transport.confirm():
                     self.counters["other_peer"] += 1
+                    self.last_rx = alive
         return n
 
     def feed(self, data: bytes) -> int:
