@@ -181,22 +181,12 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
         "sim_counters": {k: v for k, v in stats.items() if not k.startswith("dropped_")},
     })
     res["loop"]["timeout_ticks"] = summary.get("timeout_ticks")
-    res["command_timing"] = _command_timing(comp_out / "signals.csv", tmp / "gt.csv")
+    from companion.demo import flight_command_timing
+
+    res["command_timing"] = flight_command_timing(comp_out / "signals.csv", tmp / "gt.csv")
     res["ok"] = bool(res["crashes"] == 0 and res["hangs"] == 0 and res["nan_setpoints_seen"] == 0
                      and res["flight_continued"] and res["flight_completed"])
     return res
-
-
-def _command_timing(signals: Path, gt: Path) -> dict:
-    """:func:`companion.demo.command_timing` of the flight: did every command act when planned?"""
-    from companion.app.logs import read_log
-    from companion.demo import _read_gt, command_timing
-
-    try:
-        log = read_log(signals)
-        return command_timing(log, _read_gt(gt), sum(1 for k in log if k.startswith("theta_hat")))
-    except (OSError, KeyError, ValueError, IndexError) as err:
-        return {"error": f"{type(err).__name__}: {err}"}
 
 
 def main(argv=None) -> int:

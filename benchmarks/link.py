@@ -51,6 +51,7 @@ from companion.app.logs import read_events  # noqa: E402
 from companion.base.net import free_udp_port  # noqa: E402
 from sim_bridge.process import stop_process  # noqa: E402
 from sim_bridge.impair import ImpairProxy, Impairment  # noqa: E402
+from companion.demo import flight_command_timing  # noqa: E402
 
 LOSSES = (0.0, 0.02, 0.05, 0.10, 0.20)
 
@@ -119,6 +120,7 @@ def fly_impaired(loss: float = 0.0, jitter_ms: float = 20.0, delay_ms: float = 0
     res["sim_modes"] = _modes(gt)
     res["sim_landed_disarmed"] = _landed(gt)
     res["rmse_true_m"] = _rmse_true(out / "companion", gt, clock, s)
+    res["command_timing"] = flight_command_timing(out / "companion" / "signals.csv", gt)
     return res
 
 

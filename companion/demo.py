@@ -126,6 +126,18 @@ def command_timing(log: dict, gt: dict, n_motors: int, tol_n: float = 1e-4) -> d
             "max_off_ms": int(np.max(np.abs(np.asarray(lags) - mode)))}
 
 
+def flight_command_timing(signals: Path, gt: Path) -> dict:
+    """:func:`command_timing` of a live flight from its files (the companion's ``signals.csv``, the
+    simulator's ``--ground-truth`` CSV); unreadable files give ``{"error": ...}``."""
+    from companion.app.logs import read_log
+
+    try:
+        log = read_log(signals)
+        return command_timing(log, _read_gt(gt), sum(1 for k in log if k.startswith("theta_hat")))
+    except (OSError, KeyError, ValueError, IndexError) as err:
+        return {"error": f"{type(err).__name__}: {err}"}
+
+
 def _live(args) -> int:
     from companion.app.logs import plot_log, read_log
     from companion.app.session import Companion

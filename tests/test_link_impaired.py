@@ -58,15 +58,13 @@ def test_lockstep_answers_each_state_once_when_its_telemetry_is_late(tmp_path):
     the plant at the step it was planned for (found in the simulator's ground truth at one lag).
     Before, each late ATTITUDE was answered too: each answer stepped the plant once more, and the
     commands acted up to 4 steps late (a quarter of them at the common lag)."""
-    from companion.app.logs import read_log
-    from companion.demo import _read_gt, command_timing
     from sim_bridge.impair import Impairment
 
     r = bench.fly_impaired(0.0, 0.0, scenario="app_hover", duration_s=2, clock="lockstep", out_dir=tmp_path,
                            to_companion=Impairment(delay_ms=30.0))
     assert r["end"] == "COMPLETED" and r["fallbacks"] == 0, r
     assert r["timeout_ticks"] > 0.3 * r["ticks"], r  # the backstop answered most states
-    ct = command_timing(read_log(tmp_path / "companion" / "signals.csv"), _read_gt(tmp_path / "gt.csv"), 6)
+    ct = r["command_timing"]
     assert ct["found"] >= 0.98 * ct["rows"] and ct["at_mode"] >= 0.98, ct
 
 
