@@ -2,7 +2,7 @@
 import pytest
 
 from companion.base.config import load
-from companion.base.config import (ConfigError, ScenarioConfig, VehicleConfig, read_yaml, validate)
+from companion.base.config import (CONFIG_DIR, ConfigError, ScenarioConfig, VehicleConfig, read_yaml, validate)
 
 
 def test_shipped_configs_load():
@@ -14,6 +14,29 @@ def test_shipped_configs_load():
         c = load("controller", preset)
         assert c.horizon_np == 100 and c.horizon_nc == 1
     assert load("controller", "paper").state_constraint == "first"
+
+
+def test_every_shipped_file_parses_as_the_pure_python_loader_reads_it():
+    """read_yaml uses libyaml's parser where it is built in: it must read every shipped file into the
+    very data PyYAML's own safe loader gives."""
+    import yaml
+
+    files = sorted(CONFIG_DIR.rglob("*.yaml"))
+    assert len(files) > 20
+    for f in files:
+        assert read_yaml(f) == yaml.safe_load(f.read_text()), f
+
+
+def test_read_yaml_hands_out_copies(tmp_path):
+    """A file's text is parsed once per process; what one caller changes never reaches the next, and
+    a file rewritten with new text is read anew."""
+    p = tmp_path / "a.yaml"
+    p.write_text("a: {b: [1, 2]}\n")
+    d = read_yaml(p)
+    d["a"]["b"].append(3)
+    assert read_yaml(p) == {"a": {"b": [1, 2]}}
+    p.write_text("a: {b: [4]}\n")
+    assert read_yaml(p) == {"a": {"b": [4]}}
 
 
 def test_unknown_key_named(tmp_path):

@@ -10,6 +10,7 @@ to the core's z-up frame (see :mod:`companion.core.model`).
 """
 from __future__ import annotations
 
+import copy
 import importlib
 import json
 import math
@@ -338,6 +339,26 @@ def validate(model: type[M], data: Any, src: str = "<config>") -> M:
         raise ConfigError(_format_errors(src, err)) from None
 
 
+#: libyaml's parser where PyYAML was built with it (the same safe constructor, ~10x faster than the
+#: pure-Python one: a campaign's flight reads its plant preset and vehicle files three times)
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+_PARSED: dict[str, Any] = {}  # file text -> its parsed data (read_yaml)
+_PARSED_MAX = 64
+
+
+def parse_yaml(text: str) -> Any:
+    """YAML text as data (a safe load). The same text is parsed once per process; each caller gets
+    its own copy, so nothing it changes reaches the next."""
+    try:
+        data = _PARSED[text]
+    except KeyError:
+        data = yaml.load(text, Loader=_YAML_LOADER)
+        if len(_PARSED) >= _PARSED_MAX:
+            _PARSED.pop(next(iter(_PARSED)))
+        _PARSED[text] = data
+    return copy.deepcopy(data)
+
+
 def read_yaml(path: str | Path) -> Any:
     path = Path(path)
     try:
@@ -345,7 +366,7 @@ def read_yaml(path: str | Path) -> Any:
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config: {err.strerror or err}") from None
     try:
-        return yaml.safe_load(text)
+        return parse_yaml(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -204,19 +205,26 @@ def wrench_matrix(v: VehicleTruth) -> np.ndarray:
     return W
 
 
+@lru_cache(maxsize=32)
+def _thrusts_balance(w_bytes: bytes, n: int, weight: float, fmin: float, fmax: float) -> bool:
+    """The linear program of :func:`hover_feasible` (W: 6 x n, as bytes), solved once per vehicle
+    and process (~8 ms each; every flight of a campaign validates its vehicle files again)."""
+    from scipy.optimize import linprog
+
+    W = np.frombuffer(w_bytes).reshape(6, n)
+    b = np.array([0.0, 0.0, -weight, 0.0, 0.0, 0.0])
+    res = linprog(np.ones(n), A_eq=W, b_eq=b, bounds=[(fmin, fmax)] * n, method="highs")
+    return res.status == 0
+
+
 def hover_feasible(v: VehicleTruth) -> tuple[bool, str]:
     """Is there a set of rotor thrusts within [k_T w_min^2, k_T w_max^2] giving a force m g up and
     no moment? (A linear feasibility problem; it also catches a layout that cannot balance yaw.)"""
-    from scipy.optimize import linprog
-
     kT = v.rotor.thrust_coefficient_n_per_radps2
     fmin, fmax = kT * v.rotor.speed_min_radps ** 2, kT * v.rotor.speed_max_radps ** 2
     W = wrench_matrix(v)
     weight = v.mass_kg * v.gravity_mps2
-    b = np.array([0.0, 0.0, -weight, 0.0, 0.0, 0.0])
-    n = len(v.rotors)
-    res = linprog(np.ones(n), A_eq=W, b_eq=b, bounds=[(fmin, fmax)] * n, method="highs")
-    if res.status == 0:
+    if _thrusts_balance(W.tobytes(), W.shape[1], weight, fmin, fmax):
         return True, ""
     up = float(-W[2].sum() * fmax)
     if up <= weight:
