@@ -208,6 +208,9 @@ class Status(enum.IntEnum):
     DIVERGED = 3        # estimate restored to the previous one; call reset()
 
 
+_STATUS = tuple(Status)  # by value (the filter kernel returns the value)
+
+
 # ----------------------------------------------------------------------------- kernels
 @kernel
 def _chol(A, m, L):
@@ -559,6 +562,9 @@ class AEKF:
         if self.n_tau:
             self._walk[nd] = (dc.yaw_torque_random_walk_nm_per_sqrt_s / dc.yaw_torque_scale_nm) ** 2 * model.dt
         self._walk_idx = np.flatnonzero(self._walk)
+        # the walk's diagonal entries of S as flat indices (S is npar x npar, C order), and their steps
+        self._walk_flat = self._walk_idx * (npar + 1)
+        self._walk_step = self._walk[self._walk_idx]
         self._dt = float(model.dt)
         self._lam = float(cfg.forgetting)
         self._clip_lo, self._clip_hi = map(float, cfg.clip)
@@ -771,8 +777,7 @@ class AEKF:
         if self._warm_steps:
             self._hold_faults(cur)
         if self._walk_idx.size and adapt and not self._warm_steps:
-            k = self._walk_idx
-            cur["S"][k, k] += self._walk[k]
+            cur["S"].reshape(-1)[self._walk_flat] += self._walk_step  # (a view: S is contiguous)
         st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
                           self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
                           self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
@@ -781,14 +786,14 @@ class AEKF:
                           self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
                           self.K, self.Gamma, self._d_scale, self._tau_scale)
         self.k += 1
-        self.n_rejected_rows += int(NY - use.sum())
+        self.n_rejected_rows += NY - int(np.count_nonzero(use))
         self.used = use.copy()
         if st == 3:
             self._healthy = False
             self.status = Status.DIVERGED
         else:
             self._buf.reverse()
-            self.status = Status.BAD_INPUT if bad_u else Status(st)
+            self.status = Status.BAD_INPUT if bad_u else _STATUS[st]
             self._x_out = self._predict_out()
             if self.n_dist:
                 self._d_out += self._d_alpha * (self.disturbance_raw - self._d_out)
@@ -815,13 +820,13 @@ class AEKF:
         if k == 0:
             return x.copy()
         b = self._buf[0]
-        th = b["th"][:self.n].clip(self._clip_lo, self._clip_hi)
+        omt = 1.0 - b["th"][:self.n].clip(self._clip_lo, self._clip_hi)
         w = np.empty(4)
         out = np.empty(NX)
         x = x.copy()
         for j in range(k):
             u = self._u_hist[min(1 + j, self._delay)]
-            np.dot(self._A, (1.0 - th) * u, out=w)
+            np.dot(self._A, omt * u, out=w)
             if self.n_tau:
                 w[3] += self._tau_scale * b["th"][-1]
             euler_step(x, w, self._p, self._dt, out)

@@ -552,13 +552,15 @@ class FTCPipeline:
               "no_hover_margin": "the estimated motor faults leave no thrust that can hover",
               "rotor_lost": "a rotor is lost: flying on the rest, yaw given up"}
 
-    def _alerts(self) -> tuple[str, ...]:
-        out = ["rotor_lost"] if self.lost.any() else []
+    def _alerts(self, lost: bool) -> tuple[str, ...]:
+        out = ["rotor_lost"] if lost else []
         th_int = getattr(self.estimator, "theta_internal", None)
-        if th_int is not None and np.isfinite(th_int).all() and (th_int.min() < -0.05 or th_int.max() > 1.05):
-            out.append("theta_out_of_range")
+        if th_int is not None:
+            lo, hi = float(th_int.min()), float(th_int.max())  # NaN or inf in either if anywhere
+            if math.isfinite(lo) and math.isfinite(hi) and (lo < -0.05 or hi > 1.05):
+                out.append("theta_out_of_range")
         th = self.theta_hat
-        if not np.isfinite(th).all():
+        if not (math.isfinite(float(th.min())) and math.isfinite(float(th.max()))):
             out.append("theta_nonfinite")
         else:
             if self._margin_theta is None or np.max(np.abs(th - self._margin_theta)) > 0.01:
@@ -595,7 +597,8 @@ class FTCPipeline:
         self._healthy_nmpc(t)
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
-        if self.lost.any():  # yaw given up: asked only not to move from where it is
+        lost = bool(self.lost.any())
+        if lost:  # yaw given up: asked only not to move from where it is
             ref = np.array(ref, float)
             ref[:, 0] = x0[PSI]
         res = self.nmpc.solve(x0, self.u_prev, self.theta_hat, ref, budget_ms,
@@ -606,11 +609,11 @@ class FTCPipeline:
         # (the solver's u is finite by contract; nan_to_num only where it is not, the same numbers)
         u = (res.u if np.isfinite(res.u).all() else np.nan_to_num(res.u, nan=0.0)).clip(self.model.u_min, self.model.u_max)
         move = u
-        if res.usable and not self.lost.any():
+        if res.usable and not lost:
             # no excitation on five rotors: the opposite rotor sits at its lower bound, so a clipped
             # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s)
             u = (u + self.excite(t, self.theta_hat)).clip(self.model.u_min, self.model.u_max)
-        if self.lost.any():
+        if lost:
             u = np.where(self.lost, self.model.u_min, u)
             move = np.where(self.lost, self.model.u_min, move)
         # What the motors get is what the estimator is told. The reference of the NMPC's
@@ -624,7 +627,7 @@ class FTCPipeline:
         self.u_applied = u
         self.u_prev = move if c.rate_reference == "move" else u
         self._u_log.append((t, u))
-        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts())
+        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts(lost))
 
 
 __all__ = ["FTCPipeline", "RotorLossPolicy", "PassThrough", "StepOutput", "Estimator", "Screen", "SolveStatus"]

@@ -41,10 +41,15 @@ class Lemniscate(Trajectory):
     def sample(self, t):
         c = self.c
         t = np.asarray(t, float)
-        s = np.sin(c.omega_radps * t)
-        co = np.cos(c.omega_radps * t)
-        out = np.stack([np.full_like(t, c.yaw_rad), c.amplitude_m * s, c.amplitude_m * s * co,
-                        c.z0_m + c.climb_mps * t], axis=-1)
+        wt = c.omega_radps * t
+        s = np.sin(wt)
+        out = np.empty(t.shape + (4,))  # filled column by column: the same products as the formulas
+        out[..., 0] = c.yaw_rad
+        x = out[..., 1]
+        np.multiply(c.amplitude_m, s, out=x)
+        np.multiply(x, np.cos(wt), out=out[..., 2])   # A sin(wt) cos(wt)
+        np.multiply(c.climb_mps, t, out=out[..., 3])
+        out[..., 3] += c.z0_m                          # z0 + climb t
         return out
 
 

@@ -263,7 +263,7 @@ class NMPC:
 
     def _null_weight(self, theta) -> np.ndarray:
         """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`)."""
-        omt = 1.0 - np.clip(np.asarray(theta, float), 0.0, 0.99)
+        omt = 1.0 - np.minimum(np.maximum(np.asarray(theta, float), 0.0), 0.99)  # (np.clip's own wrapper costs more)
         null_projector(self.model.A, omt, self.cfg.w_allocation, self._Wn)
         return self._Wn
 
@@ -355,19 +355,6 @@ class NMPC:
         w0 = self._acting_wrench(omt, u_now, u_prev)
         best = [math.inf, None]
         neval = [0]
-
-        def f(z, grad):
-            g = grad if grad.size else self._g
-            # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
-            z = np.minimum(np.maximum(z, self.lb), self.ub)
-            J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, lag, w0, g)
-            neval[0] += 1
-            if J < best[0] and math.isfinite(J):
-                best[0] = J
-                best[1] = z.copy()
-            return J
-
         budget = c.time_budget_ms if budget_ms is None else budget_ms
         # inf: no wall-clock guard (deterministic offline runs)
         maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
@@ -412,6 +399,18 @@ class NMPC:
                 opt.add_inequality_mconstraint(cons, np.full(2 * nz + n, 1e-8))
                 status, msg = self._run_python(opt, start, maxtime)
         else:
+            def f(z, grad):
+                g = grad if grad.size else self._g
+                # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
+                z = np.minimum(np.maximum(z, self.lb), self.ub)
+                J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
+                              sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, lag, w0, g)
+                neval[0] += 1
+                if J < best[0] and math.isfinite(J):
+                    best[0] = J
+                    best[1] = z.copy()
+                return J
+
             opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
             opt.set_min_objective(f)
             opt.set_lower_bounds(self.lb)
