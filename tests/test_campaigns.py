@@ -97,3 +97,28 @@ def test_every_result_kind_has_its_registered_figures(tmp_path, capsys):
     assert cli.main(["plot", str(tmp_path / "absent")]) == 2
     with pytest.raises(ValueError, match="drawn by .*plot_fault_sweep already"):
         figures.register("fault-sweep")(lambda d: [])
+
+
+def _same_flight(a: dict, b: dict) -> bool:
+    """Two flight_task results equal but for the wall-clock figures."""
+    wall = ("wall_s", "solve_ms")
+    sa = {k: v for k, v in a["summary"].items() if k not in wall}
+    sb = {k: v for k, v in b["summary"].items() if k not in wall}
+    return sa == sb and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a if k != "summary")
+
+
+@pytest.mark.parametrize("plant", ["paper", "realistic"])
+def test_flights_sharing_the_time_before_their_fault_fly_as_they_do_alone(plant):
+    """run_flights flies the part before the fault once for the flights that differ only in their
+    fault, then each from a copy: every flight must be the one it is alone, bit for bit (levels and
+    per-motor faults, a flight that loses the vehicle, an array kept), in the specs' order."""
+    base = {"scenario": "fault_sweep", "controller": None, "duration_s": 6.5, "plant": plant, "t_fault": 5.0}
+    specs = [dict(base, estimator="aekf", seed=1000, level=lv) for lv in (0.0, 0.3, 0.9)]
+    specs += [dict(base, estimator="aekf", seed=1000, theta=[0.0, 0.0, 0.4, 0.0, 0.0, 0.0], group="3"),
+              dict(base, estimator="ekf", seed=1001, level=0.2, stride=5, keep=("x", "ref"))]
+    shared = campaigns.run_flights(specs, workers=1, progress=False, per_task=2)
+    alone = [campaigns.flight_task(s) for s in specs]
+    assert len(shared) == len(specs)
+    for s, a, b in zip(specs, shared, alone):
+        assert _same_flight(a, b), (s, a["summary"], b["summary"])
+    assert "x" in shared[-1] and shared[-1]["x"].shape == alone[-1]["x"].shape

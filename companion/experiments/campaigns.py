@@ -16,7 +16,7 @@ from companion.base.config import dump, load
 from companion.core.model import POS_IDX
 from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
-from companion.experiments.flight import fly
+from companion.experiments.flight import fly_branches
 from sim_bridge.plant.faults import FaultSchedule
 from sim_bridge.plants import controller_vehicle, resolve as resolve_plant
 
@@ -26,28 +26,78 @@ SETTLE_TOL = 0.02
 
 
 # ----------------------------------------------------------------------------- tasks
-def flight_task(spec: dict) -> dict:
-    """One flight from a picklable spec (runs in a worker process)."""
+#: What a flight spec sets besides its fault: flights equal in all of these fly the same until the
+#: fault (``run_flights`` flies that part once for them).
+FLIGHT_KEYS = ("scenario", "duration_s", "controller", "controller_kind", "cascade_config", "estimator",
+               "anomaly", "seed", "plant", "t_fault")
+PER_TASK = 8  # flights of one such group per task (enough tasks to keep the workers evenly busy)
+
+
+def _fault_of(spec: dict, n: int = 6) -> FaultSchedule | None:
+    if "theta" in spec:  # per-motor levels
+        return FaultSchedule.constant(spec["theta"], len(spec["theta"]), spec.get("t_fault", 5.0))
+    if "level" in spec:  # the same level on every motor
+        return FaultSchedule.constant(spec["level"], n, spec.get("t_fault", 5.0))
+    return None
+
+
+def _kept(res, spec: dict) -> dict:
+    out = {"summary": res.summary}
+    stride = spec.get("stride", 0)
+    if stride:
+        for k in spec.get("keep", ()):
+            out[k] = res.arrays[k][::stride]
+    return out
+
+
+def flights_task(spec: dict) -> list[dict]:
+    """The flights ``spec["flights"]`` (each a level or per-motor theta, and what it keeps) with the
+    settings of ``spec`` (:data:`FLIGHT_KEYS`), the part before their faults flown once
+    (:func:`companion.experiments.flight.fly_branches`); runs in a worker process."""
     scn = load("scenario", spec["scenario"])
     if spec.get("duration_s"):
         scn = scn.model_copy(update={"duration_s": spec["duration_s"]})
     ctrl = load("controller", spec.get("controller") or scn.controller)
-    faults = None
-    if "theta" in spec:  # per-motor levels
-        faults = FaultSchedule.constant(spec["theta"], len(spec["theta"]), spec.get("t_fault", 5.0))
-    elif "level" in spec:  # the same level on every motor
-        faults = FaultSchedule.constant(spec["level"], 6, spec.get("t_fault", 5.0))
     kind = spec.get("controller_kind", "nmpc")
     cascade = load("cascade", spec.get("cascade_config", "cascade.yaml")) if kind == "px4-cascade" else None
-    res = fly(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
-              seed=spec["seed"], faults=faults, controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
-    out = {"summary": res.summary}
-    a = res.arrays
-    stride = spec.get("stride", 0)
-    if stride:
-        for k in spec.get("keep", ()):
-            out[k] = a[k][::stride]
-    return out
+    flights = spec["flights"]
+    res = fly_branches(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
+                       seed=spec["seed"], schedules=[_fault_of(dict(f, t_fault=spec.get("t_fault", 5.0)))
+                                                     for f in flights],
+                       controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
+    return [_kept(r, f) for r, f in zip(res, flights)]
+
+
+def flight_task(spec: dict) -> dict:
+    """One flight from a picklable spec (runs in a worker process)."""
+    base = {k: spec[k] for k in FLIGHT_KEYS if k in spec}
+    return flights_task(dict(base, flights=[{k: v for k, v in spec.items() if k not in FLIGHT_KEYS}]))[0]
+
+
+def run_flights(specs: list[dict], *, workers=None, scheduler=None, progress=True, desc="flights",
+                per_task: int = PER_TASK) -> list[dict]:
+    """:func:`flight_task` of every spec, in their order, the same results: flights that differ only
+    in their fault go in tasks of up to ``per_task`` whose shared part before the fault is flown
+    once (a Fig. 3 sweep's 71 levels share their first 5 s). A group's flights are dealt to its
+    tasks in turn, so each task mixes low and high levels and the tasks cost about the same."""
+    groups: dict[tuple, list[int]] = {}
+    for i, s in enumerate(specs):
+        groups.setdefault(tuple(repr(s.get(k)) for k in FLIGHT_KEYS), []).append(i)
+    tasks, index = [], []
+    for idx in groups.values():
+        parts = -(-len(idx) // per_task)
+        for c in range(parts):
+            part = idx[c::parts]
+            base = {k: specs[part[0]][k] for k in FLIGHT_KEYS if k in specs[part[0]]}
+            flights = [{k: v for k, v in specs[i].items() if k not in FLIGHT_KEYS} for i in part]
+            tasks.append(dict(base, flights=flights))
+            index.append(part)
+    out = run_tasks(flights_task, tasks, workers=workers, scheduler=scheduler, progress=progress, desc=desc)
+    results: list = [None] * len(specs)
+    for part, rs in zip(index, out):
+        for i, r in zip(part, rs):
+            results[i] = r
+    return results
 
 
 # ----------------------------------------------------------------------------- the rule
@@ -100,8 +150,7 @@ def fault_sweep(out: str | Path, levels=None, trials: int = 5, estimators=("ekf"
                               "seed": 1000 + tr, "stride": 5 if keep_traj else 0, "keep": ("x", "ref"),
                               "duration_s": duration_s, "plant": plant})
     t0 = time.perf_counter()
-    res = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
-                    desc="fault sweep")
+    res = run_flights(specs, workers=workers, scheduler=scheduler, progress=progress, desc="fault sweep")
     wall = time.perf_counter() - t0
     E, L, T = len(estimators), len(levels), trials
     rmse = np.full((E, L, T), np.nan)

@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -67,6 +68,33 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     controller's own equations) or a rotor-level preset; for a preset the controller's model is the
     preset's belief of the vehicle (``sim_bridge.plants.controller_vehicle``).
     """
+    return fly_branches(scn, controller, vehicle, estimator, anomaly, seed, [faults], stop_on_flip,
+                        wall_clock_budget, controller_kind, cascade, plant)[0]
+
+
+def common_until(schedules: list[FaultSchedule]) -> float:
+    """The time up to which every schedule gives the same faults (inf if they are the same
+    throughout): the schedules are piecewise constant, so they agree until the first change time at
+    which their values part."""
+    first = schedules[0]
+    if any(s.n != first.n or not np.array_equal(s.extra, first.extra) for s in schedules):
+        return -math.inf
+    for tau in sorted({float(t) for s in schedules for t in s.times}):
+        if any(not np.array_equal(s(tau), first(tau)) for s in schedules[1:]):
+            return tau
+    return math.inf
+
+
+def fly_branches(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: VehicleConfig | None = None,
+                 estimator: str = "truth", anomaly: str = "none", seed: int | None = None,
+                 schedules: list[FaultSchedule | None] | None = None, stop_on_flip: bool = True,
+                 wall_clock_budget: bool = False, controller_kind: str = "nmpc",
+                 cascade: CascadeConfig | None = None, plant: str | None = None) -> list[FlightResult]:
+    """:func:`fly` once per fault schedule in ``schedules`` (None: the scenario's), the same
+    flights bit for bit, with the part they share flown once: up to a step before the schedules
+    first part (:func:`common_until`: a Fig. 3 sweep's levels share the 5 s before the fault), the
+    plant and the pipeline are one, then each schedule flies on from a copy of them. Each flight's
+    ``wall_s`` counts the shared part's time and its own."""
     plant_name = resolve_plant(plant, scn.plant)
     vehicle = controller_vehicle(plant_name, vehicle or load("vehicle", scn.vehicle))
     controller = controller or load("controller", scn.controller)
@@ -74,8 +102,8 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     model = Model.from_config(vehicle)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
-    faults = faults or FaultSchedule(scn.actuator_faults, vehicle.n_motors)
-    plant = make_plant(plant_name, vehicle, scn.plant, faults, seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
+    schedules = [s or FaultSchedule(scn.actuator_faults, vehicle.n_motors) for s in (schedules or [None])]
+    plant = make_plant(plant_name, vehicle, scn.plant, schedules[0], seed=seed, x0=x0, sensor_faults=scn.sensor_faults)
     est, est_cfg = estimator_for(estimator, model, plant=plant_name)
     solver = make_controller(controller_kind, model, controller, cascade)
     pipe = FTCPipeline(model, solver, traj, est, detector_for(anomaly),
@@ -83,51 +111,80 @@ def fly(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehicle: Vehi
     pipe.reset(x0)
     dt = model.dt
     n = int(round(scn.duration_s / dt))
-    nm = model.n_motors
-    rec = {k: np.full((n,) + s, np.nan) for k, s in [
-        ("t", ()), ("x", (NX,)), ("x_hat", (NX,)), ("ref", (4,)), ("u", (nm,)), ("theta", (nm,)),
-        ("theta_hat", (nm,)), ("y", (NY,)), ("flags", (NY,)), ("true_anomaly", (NY,)), ("solve_ms", ()),
-        ("n_eval", ()), ("status", ())]}
-    status_code = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
-    crashed = False
-    budget = None if wall_clock_budget else math.inf
-    wall0 = time.perf_counter()
-    k_end = n
-    for k in range(n):
-        t = k * dt
-        y = plant.measure()
-        theta_eff = plant.theta_effective  # the loss relative to the controller's belief
-        out = pipe.step(t, y, x_true=plant.state, theta_true=theta_eff, budget_ms=budget,
-                        vz=getattr(plant, "vz_measured", None))
-        rec["t"][k] = t
-        rec["x"][k] = plant.state
-        rec["x_hat"][k] = out.x_hat
-        rec["u"][k] = out.u
-        rec["theta"][k] = theta_eff
-        rec["theta_hat"][k] = out.theta_hat
-        rec["y"][k] = y
-        rec["flags"][k] = out.flags
-        rec["true_anomaly"][k] = plant.last_anomaly_mask
-        rec["solve_ms"][k] = out.result.solve_ms
-        rec["n_eval"][k] = out.result.n_eval
-        rec["status"][k] = status_code[out.result.status.value]
-        plant.step(out.u, dt)
-        s = plant.state
-        if not np.all(np.isfinite(s)) or abs(s[PHI]) > FLIP_RAD or abs(s[THETA]) > FLIP_RAD:
-            crashed = True
-            if stop_on_flip:
-                k_end = k + 1
-                break
-    wall = time.perf_counter() - wall0
-    arrays = {k: v[:k_end] for k, v in rec.items()}
-    arrays["ref"][:] = traj.sample(arrays["t"])  # the mission's reference, sampled after the flight at once
-    summary = summarize(arrays, crashed, wall, faults)
-    summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
-                   controller=solver.cfg.preset, controller_kind=controller_kind, fallbacks=pipe.n_fallback)
+    loop = _Loop(plant, pipe, n, model.n_motors, budget=None if wall_clock_budget else math.inf,
+                 stop_on_flip=stop_on_flip)
+    # one whole step of margin before the schedules part (the plant keeps its own summed clock)
+    t_part = common_until(schedules) - dt if len(schedules) > 1 else math.inf
+    loop.run(lambda: max(loop.k * dt, plant.t) < t_part)
     cfg = {"scenario": dump(scn), "plant": plant_name, "controller_kind": controller_kind,
            "controller": dump(solver.cascade_cfg) if controller_kind == "px4-cascade" else dump(controller),
            "vehicle": dump(vehicle), "estimator": dump(est_cfg), "anomaly": anomaly, "seed": seed}
-    return FlightResult(arrays, summary, cfg)
+    results = []
+    for i, faults in enumerate(schedules):
+        branch = loop if i == len(schedules) - 1 else copy.deepcopy(loop)
+        branch.plant.faults = faults
+        branch.run(lambda: True)
+        arrays = branch.arrays(traj)
+        summary = summarize(arrays, branch.crashed, branch.wall, faults)
+        summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
+                       controller=solver.cfg.preset, controller_kind=controller_kind,
+                       fallbacks=branch.pipe.n_fallback)
+        results.append(FlightResult(arrays, summary, cfg))
+    return results
+
+
+class _Loop:
+    """A flight's closed loop between steps: the plant, the pipeline, what is recorded so far."""
+
+    STATUS = {"converged": 0, "budget": 1, "failed": 2, "invalid_input": 3}
+
+    def __init__(self, plant, pipe: FTCPipeline, n: int, nm: int, budget: float | None, stop_on_flip: bool):
+        self.plant, self.pipe, self.n, self.budget, self.stop_on_flip = plant, pipe, n, budget, stop_on_flip
+        self.rec = {k: np.full((n,) + s, np.nan) for k, s in [
+            ("t", ()), ("x", (NX,)), ("x_hat", (NX,)), ("ref", (4,)), ("u", (nm,)), ("theta", (nm,)),
+            ("theta_hat", (nm,)), ("y", (NY,)), ("flags", (NY,)), ("true_anomaly", (NY,)), ("solve_ms", ()),
+            ("n_eval", ()), ("status", ())]}
+        self.k = 0
+        self.k_end = n
+        self.crashed = False
+        self.wall = 0.0
+
+    def run(self, go) -> None:
+        """Step while ``go()`` holds, to the end of the flight (or a flip, with ``stop_on_flip``)."""
+        plant, pipe, rec, dt = self.plant, self.pipe, self.rec, self.pipe.model.dt
+        wall0 = time.perf_counter()
+        while self.k < self.k_end and go():
+            k = self.k
+            t = k * dt
+            y = plant.measure()
+            theta_eff = plant.theta_effective  # the loss relative to the controller's belief
+            out = pipe.step(t, y, x_true=plant.state, theta_true=theta_eff, budget_ms=self.budget,
+                            vz=getattr(plant, "vz_measured", None))
+            rec["t"][k] = t
+            rec["x"][k] = plant.state
+            rec["x_hat"][k] = out.x_hat
+            rec["u"][k] = out.u
+            rec["theta"][k] = theta_eff
+            rec["theta_hat"][k] = out.theta_hat
+            rec["y"][k] = y
+            rec["flags"][k] = out.flags
+            rec["true_anomaly"][k] = plant.last_anomaly_mask
+            rec["solve_ms"][k] = out.result.solve_ms
+            rec["n_eval"][k] = out.result.n_eval
+            rec["status"][k] = self.STATUS[out.result.status.value]
+            plant.step(out.u, dt)
+            self.k = k + 1
+            s = plant.state
+            if not np.all(np.isfinite(s)) or abs(s[PHI]) > FLIP_RAD or abs(s[THETA]) > FLIP_RAD:
+                self.crashed = True
+                if self.stop_on_flip:
+                    self.k_end = self.k
+        self.wall += time.perf_counter() - wall0
+
+    def arrays(self, traj) -> dict[str, np.ndarray]:
+        arrays = {k: v[:self.k_end] for k, v in self.rec.items()}
+        arrays["ref"][:] = traj.sample(arrays["t"])  # the mission's reference, sampled after the flight at once
+        return arrays
 
 
 def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None = None) -> dict:

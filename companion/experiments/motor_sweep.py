@@ -27,9 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from companion.base.config import dump, load
-from companion.experiments.campaigns import (RULE, finite_or_none, record_config, flight_task, max_tolerated, plant_of, recovered)
+from companion.experiments.campaigns import (RULE, finite_or_none, record_config, max_tolerated, plant_of, recovered, run_flights)
 from companion.experiments.controllers import CONTROLLER_KINDS
-from companion.experiments.execution import run_tasks
 from companion.experiments.figures import pyplot, register
 
 N_MOTORS = 6
@@ -183,8 +182,7 @@ def motor_sweep(out: str | Path, motors=range(1, N_MOTORS + 1), pairs: bool = Fa
     specs = make_specs(controllers, estimators, groups, levels, trials, scenario, controller, anomaly, duration_s,
                        cascade_config, plant=plant)
     t0 = time.perf_counter()
-    results = run_tasks(flight_task, specs, workers=workers, scheduler=scheduler, progress=progress,
-                        desc="motor sweep")
+    results = run_flights(specs, workers=workers, scheduler=scheduler, progress=progress, desc="motor sweep")
     wall = time.perf_counter() - t0
     arrays = collect(specs, results, controllers, estimators, groups, levels, trials)
     labels = [label(g) for g in groups]
