@@ -552,7 +552,10 @@ class FTCPipeline:
               "no_hover_margin": "the estimated motor faults leave no thrust that can hover",
               "rotor_lost": "a rotor is lost: flying on the rest, yaw given up"}
 
-    def _alerts(self, lost: bool) -> tuple[str, ...]:
+    def _alerts(self, lost: bool | None = None) -> tuple[str, ...]:
+        """The :attr:`ALERTS` that hold now (``lost``: whether a rotor is lost, if known)."""
+        if lost is None:
+            lost = bool(self.lost.any())
         out = ["rotor_lost"] if lost else []
         th_int = getattr(self.estimator, "theta_internal", None)
         if th_int is not None:
