@@ -33,11 +33,17 @@ FLIGHT_KEYS = ("scenario", "duration_s", "controller", "controller_kind", "casca
 PER_TASK = 8  # flights of one such group per task (enough tasks to keep the workers evenly busy)
 
 
-def _fault_of(spec: dict, n: int = 6) -> FaultSchedule | None:
-    if "theta" in spec:  # per-motor levels
-        return FaultSchedule.constant(spec["theta"], len(spec["theta"]), spec.get("t_fault", 5.0))
-    if "level" in spec:  # the same level on every motor
-        return FaultSchedule.constant(spec["level"], n, spec.get("t_fault", 5.0))
+def _split(spec: dict) -> tuple[dict, dict]:
+    """A flight spec as (its :data:`FLIGHT_KEYS`, the rest: its fault and what it keeps)."""
+    return ({k: v for k, v in spec.items() if k in FLIGHT_KEYS},
+            {k: v for k, v in spec.items() if k not in FLIGHT_KEYS})
+
+
+def _fault_of(flight: dict, t_fault: float) -> FaultSchedule | None:
+    if "theta" in flight:  # per-motor levels
+        return FaultSchedule.constant(flight["theta"], len(flight["theta"]), t_fault)
+    if "level" in flight:  # the same level on every motor
+        return FaultSchedule.constant(flight["level"], 6, t_fault)
     return None
 
 
@@ -62,16 +68,15 @@ def flights_task(spec: dict) -> list[dict]:
     cascade = load("cascade", spec.get("cascade_config", "cascade.yaml")) if kind == "px4-cascade" else None
     flights = spec["flights"]
     res = fly_branches(scn, ctrl, estimator=spec["estimator"], anomaly=spec.get("anomaly", "none"),
-                       seed=spec["seed"], schedules=[_fault_of(dict(f, t_fault=spec.get("t_fault", 5.0)))
-                                                     for f in flights],
+                       seed=spec["seed"], schedules=[_fault_of(f, spec.get("t_fault", 5.0)) for f in flights],
                        controller_kind=kind, cascade=cascade, plant=spec.get("plant"))
     return [_kept(r, f) for r, f in zip(res, flights)]
 
 
 def flight_task(spec: dict) -> dict:
     """One flight from a picklable spec (runs in a worker process)."""
-    base = {k: spec[k] for k in FLIGHT_KEYS if k in spec}
-    return flights_task(dict(base, flights=[{k: v for k, v in spec.items() if k not in FLIGHT_KEYS}]))[0]
+    base, flight = _split(spec)
+    return flights_task(dict(base, flights=[flight]))[0]
 
 
 def run_flights(specs: list[dict], *, workers=None, scheduler=None, progress=True, desc="flights",
@@ -88,9 +93,7 @@ def run_flights(specs: list[dict], *, workers=None, scheduler=None, progress=Tru
         parts = -(-len(idx) // per_task)
         for c in range(parts):
             part = idx[c::parts]
-            base = {k: specs[part[0]][k] for k in FLIGHT_KEYS if k in specs[part[0]]}
-            flights = [{k: v for k, v in specs[i].items() if k not in FLIGHT_KEYS} for i in part]
-            tasks.append(dict(base, flights=flights))
+            tasks.append(dict(_split(specs[part[0]])[0], flights=[_split(specs[i])[1] for i in part]))
             index.append(part)
     out = run_tasks(flights_task, tasks, workers=workers, scheduler=scheduler, progress=progress, desc=desc)
     results: list = [None] * len(specs)

@@ -204,8 +204,7 @@ def summarize(a: dict, crashed: bool, wall: float, faults: FaultSchedule | None 
         "solve_ms": {"median": float(np.median(solve)), "p99": float(np.percentile(solve, 99)),
                      "max": float(np.max(solve))},
         "wall_s": float(wall),
-        "status_counts": {name: int(np.sum(a["status"] == code)) for code, name in
-                          enumerate(["converged", "budget", "failed", "invalid_input"])},
+        "status_counts": {name: int(np.sum(a["status"] == code)) for name, code in _Loop.STATUS.items()},
     }
     th, th_hat = a["theta"], a["theta_hat"]
     s["fault_error"] = {"mean_abs": float(np.nanmean(np.abs(th_hat - th))),
