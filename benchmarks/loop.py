@@ -101,7 +101,9 @@ def main(argv=None) -> int:
         "end": s["end"], "exit_code": rc, "flight_s": s["flight_s"], "rate_hz": a.rate, "output": a.output,
         "steps": s["ticks"], "latency_ms": lat, "compute_ms": s["compute_ms"], "solve_ms": s["solve_ms"],
         "deadline_misses": s["deadline_misses"], "deadline_miss_rate": miss,
-        "timeout_steps": s["timeout_ticks"], "rss_peak_mb": round(max(peak, hwm), 1),
+        "timeout_steps": s["timeout_ticks"],
+        "prepared_steps": s.get("prepared_steps"), "estimator_steps": s.get("estimator_steps"),
+        "rss_peak_mb": round(max(peak, hwm), 1),
         "rss_peak_sampled_mb": round(peak, 1), "rss_hwm_mb": round(hwm, 1),
         "startup_s": s.get("startup"),
         "targets": ({"latency_p99_le_2ms": lat["p99"] <= 2.0, "misses_lt_0.5pct": miss < 0.005} if hogged else

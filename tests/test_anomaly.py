@@ -223,6 +223,7 @@ def test_step_and_run_agree(trained, Y):
     fr, pr = a.run(Yt)
     fs = np.array([b.step(y)[0].copy() for y in Yt])
     np.testing.assert_array_equal(fr, fs)
+    b.advance()  # the last sample's learning, which a step leaves for the time after the setpoint
     np.testing.assert_array_equal(a.pred, b.pred)
     np.testing.assert_array_equal(a.predictor.Wout, b.predictor.Wout)
 

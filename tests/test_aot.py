@@ -97,7 +97,9 @@ def test_the_module_holds_every_flight_kernel(built):
     # their callers; with a warm numba cache they have no signature of their own and are not exported)
     assert res["exported"] == len(m["exported"]) >= 10, res
     assert set(m["callbacks"]) == {"companion.core.nmpc.callbacks.objective", "companion.core.nmpc.callbacks.constraints"}
-    for must in ("companion.core.estimation._filter_step", "companion.core.anomaly.kernels.esn_detect_step",
+    for must in ("companion.core.estimation._filter_step", "companion.core.estimation._predict",
+                 "companion.core.estimation._update", "companion.core.anomaly.kernels.esn_screen",
+                 "companion.core.anomaly.kernels.esn_advance_step",
                  "companion.core.anomaly.kernels.ma_detect_step", "companion.core.model.euler_step",
                  "companion.core.nmpc.kernels.load", "companion.core.nmpc.kernels._prepare",
                  "companion.core.nmpc.kernels._finish", "companion.core.isolation._pair_kernel"):

@@ -22,9 +22,15 @@ def test_realtime_100hz_60s_deadlines(tmp_path):
             rc = c.wait(120)
     s = json.loads((out / "summary.json").read_text())
     print(json.dumps({k: s[k] for k in ("flight_s", "ticks", "deadline_misses", "deadline_miss_rate", "timeout_ticks",
-                                        "compute_ms", "latency_ms", "solve_ms", "rmse_mission_m")}, indent=1))
+                                        "compute_ms", "latency_ms", "solve_ms", "rmse_mission_m",
+                                        "prepared_steps", "estimator_steps")}, indent=1))
     assert rc == 0 and s["end"] == "COMPLETED", s
     assert 59.5 <= s["flight_s"] <= 60.6
     assert s["ticks"] >= 0.97 * 100 * s["flight_s"]
     assert s["deadline_miss_rate"] < 0.005
     assert s["rmse_mission_m"] < 0.1
+    # the rows without a position (50 Hz under the 100 Hz loop) are fused between steps, once their
+    # fusion lag is over, and each step's time update was made after the last setpoint: most steps
+    # find theirs prepared (a step with two rows to fuse, after a late one, prepares only the first)
+    assert s["estimator_steps"] >= 0.97 * 100 * s["flight_s"], s["estimator_steps"]
+    assert s["prepared_steps"] >= 0.5 * s["estimator_steps"], (s["prepared_steps"], s["estimator_steps"])

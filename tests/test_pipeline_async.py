@@ -87,3 +87,58 @@ def test_a_gap_is_predicted_with_the_commands_in_force(model):
     for i, u in enumerate(us):
         x, th = est0.step(y if i == 2 else nan, u, p.r_nominal)
     assert np.allclose(p.x_hat, x) and np.allclose(p.theta_hat, np.clip(th, 0, 1))
+
+
+@pytest.mark.parametrize("plant_preset", [None, "realistic"])
+def test_the_preparation_changes_no_command(model, plant_preset):
+    """FTCPipeline.prepare (the live loop's work between a setpoint and the next telemetry: the
+    detector's advance, the estimator's time update) computes what the next observe would, so a
+    flight with it flies the same commands bit for bit: on rows on the grid, after a lost row (a
+    gap), a late row, a row of NaN, a fault seeded and a command replaced (set_applied) between the
+    preparation and the row, each of which makes observe compute its own."""
+    plant, a, x0 = _setup(model)
+    est, cfg = estimator_for("aekf", model, plant=plant_preset)
+    a.estimator, a.detector = est, detector_for("esn")
+    a.__post_init__()  # the pipeline's own set-up for this estimator (isolator, NMPC variants)
+    b = copy.deepcopy(a)
+    a.reset(x0, t=0.0)
+    b.reset(x0, t=0.0)
+    n = 0
+    for k in range(1, 160):
+        t = k * model.dt
+        y = plant.measure()
+        if k % 37 == 0:
+            continue  # a lost row: the next one closes a gap of two steps
+        if k % 41 == 0:
+            y = np.full(9, np.nan)
+        for p in (a, b):
+            assert p.observe(t, y)
+            if k % 29 == 0:
+                assert not p.observe(t - 0.5 * model.dt, y)  # late: dropped
+        outs = [p.command(t + 0.003, budget_ms=float("inf")) for p in (a, b)]
+        for o in outs[1:]:
+            assert np.array_equal(o.u, outs[0].u), f"step {k}: commands differ"
+            assert np.array_equal(o.x_hat, outs[0].x_hat) and np.array_equal(o.theta_hat, outs[0].theta_hat)
+            assert np.array_equal(o.flags, outs[0].flags)
+        u = outs[0].u
+        if k % 23 == 0:  # the autopilot's allocation changed what the motors got
+            u = np.clip(u * 0.99, model.u_min, model.u_max)
+            for p in (a, b):
+                p.set_applied(u)
+        if k % 31 == 0:
+            b.prepare()  # prepared, then the fault estimate is seeded: observe must make its own
+            for p in (a, b):
+                p.estimator.seed_fault(np.full(model.n_motors, 0.05))
+        elif k % 23 != 1:
+            b.prepare()
+        n += 1
+        plant.step(u, model.dt)
+    for name in ("x", "P", "S", "Upsilon", "theta_internal"):
+        assert np.array_equal(getattr(a.estimator, name), getattr(b.estimator, name)), name
+    b.detector.advance()
+    a.detector.advance()
+    assert np.array_equal(a.detector.pred, b.detector.pred)
+    assert np.array_equal(a.detector.predictor.Wout, b.detector.predictor.Wout)
+    # the preparation was used, and was not where it could not be
+    assert a.estimator.n_prepared == 0
+    assert 0.8 * n < b.estimator.n_prepared < n, (b.estimator.n_prepared, n)

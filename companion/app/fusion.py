@@ -10,6 +10,7 @@ reorders); in real time the complete rows, and the others once older than the li
 """
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import numpy as np
@@ -31,12 +32,16 @@ def fusion_lag_ms(meas, clock: str, tel) -> float:
 
 
 def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
-         on_row: Callable[[float, np.ndarray], None] | None = None) -> np.ndarray:
+         on_row: Callable[[float, np.ndarray], None] | None = None, step: bool = True,
+         y: np.ndarray | None = None) -> np.ndarray:
     """Fuse the rows of ``meas`` that are ready at autopilot time ``now_ms`` into ``pipe`` (flight
     time: stamp minus ``t0_ms``); ``on_row(t, row)`` is called for each row the pipeline took (a
     late one is counted by the pipeline, its ``n_late_rows``). Returns the newest value of each
-    channel among them (NaN where none), for the log and the reports."""
-    y = np.full(NY, np.nan)
+    channel among them (NaN where none), for the log and the reports: written into ``y`` if given
+    (channels of no row keep what ``y`` held). ``step``: a control step's fusion, which counts its
+    use of the latest samples (False: rows fused between steps, :func:`next_row_ready_ms`)."""
+    if y is None:
+        y = np.full(NY, np.nan)
     for t_ms, row in meas.take_rows(now_ms, fusion_lag_ms(meas, clock, tel)):
         t = (t_ms - t0_ms) / 1000.0
         channels = row[:NY]
@@ -46,8 +51,18 @@ def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
         y[ok] = channels[ok]
         if on_row is not None:
             on_row(t, row)
-    meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
+    if step:
+        meas.mark_used()  # freshness bookkeeping (stale-row counters) as take() keeps it
     return y
 
 
-__all__ = ["fuse", "fusion_lag_ms"]
+def next_row_ready_ms(meas, clock: str, tel, now_ms: float) -> float:
+    """How long until the oldest row still buffered is ready to fuse by its age [ms] (0: it is;
+    inf: no row is buffered). A row that completes earlier is ready on its sample's arrival."""
+    t = meas.oldest_row_ms()
+    if t is None:
+        return math.inf
+    return max(0.0, t + fusion_lag_ms(meas, clock, tel) - now_ms)
+
+
+__all__ = ["fuse", "fusion_lag_ms", "next_row_ready_ms"]

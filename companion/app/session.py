@@ -45,7 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import failsafe
 from companion.app.commands import CMD_ARM, CMD_SET_INTERVAL, CMD_SET_MODE, Command, result_name
-from companion.app.fusion import fuse
+from companion.app.fusion import fuse, next_row_ready_ms
 from companion.app.link import Link
 from companion.app.logs import PHASE_CODES
 from companion.app.outputs import make_output
@@ -63,7 +63,7 @@ from companion.base.px4 import AutoSub, Main
 from companion.base.security import Allowlist, LinkPolicy, load_key
 from companion.core import jit
 from companion.core.estimation import make_estimator
-from companion.core.model import POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
+from companion.core.model import NY, POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
@@ -175,6 +175,11 @@ class Companion:
         self._t_connect = time.monotonic()
         self._end_after_ack: End | None = None
         self._theta_good = np.zeros(self.n)
+        # a flight step's setpoint went out: until the next step, its preparation is made and (in
+        # real time) the rows that become ready are fused (_fuse_between), their newest channels kept
+        # for the next step's log row
+        self._between_steps = False
+        self._y_between = np.full(NY, np.nan)
         self._fused_positions: list[tuple[float, np.ndarray]] = []  # this step's, scored after the setpoint
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
         self.startup: dict[str, float] = {"init_s": t_init, "constructed_s": round(process_age_s(), 3)}
@@ -368,6 +373,12 @@ class Companion:
             deadline = base + 1.2 * self.period
         # the last step's log rows are written here, between steps, not inside one
         self.rec.sig.drain()
+        between, self._between_steps = self._between_steps, False
+        if between:
+            # then the next step's work that needs no telemetry (FTCPipeline.prepare): out of the
+            # time from the ATTITUDE to the setpoint, the same commands
+            self.pipe.prepare()
+        fuse_early = between and not lock
         while True:
             now = time.monotonic()
             if self.meas.new_attitude and now >= earliest:
@@ -385,7 +396,26 @@ class Companion:
             if now >= deadline:
                 return "timeout"
             wait = (earliest - now) if self.meas.new_attitude else (deadline - now)
+            if fuse_early:
+                wait = min(wait, self._fuse_between(now))
             self.link.poll(max(0.0, min(wait, 0.05)))
+
+    def _fuse_between(self, now: float) -> float:
+        """Between flight steps, in real time: fuse the rows that are ready now, so that the next
+        step fuses only its own row. A row without a sample that is due (PX4's position at 50 Hz
+        under a 100 Hz loop: every other row) waits the fusion lag for it, a few milliseconds, and
+        the step after it would otherwise fuse it with its own row, twice the estimator's work
+        between the ATTITUDE and the setpoint. The rule is the same (a row is fused once complete or
+        older than the lag), applied when the row becomes ready instead of at the next step. The
+        next step is then prepared again. Returns the seconds until the oldest row left is ready."""
+        ap = self.meas.ap_now_ms(now)
+        if ap is None or self.t0_ms is None:
+            return math.inf
+        tel, t_est = self.cfg.telemetry, self.pipe.t_est
+        fuse(self.meas, self.pipe, self.clock, tel, ap, self.t0_ms, self._keep_position, step=False, y=self._y_between)
+        if self.pipe.t_est != t_est:
+            self.pipe.prepare()
+        return next_row_ready_ms(self.meas, self.clock, tel, ap) / 1000.0
 
     def _advance_clock(self, trigger: str) -> None:
         if trigger == "attitude" and self.meas.att is not None:
@@ -837,6 +867,7 @@ class Companion:
             # are the projection of ours onto the allocation's row space (what the estimator is told)
             self.pipe.set_applied(np.clip(self._proj @ u, self.model.u_min, self.model.u_max))
         self.last_u = u
+        self._between_steps = True
         if fallback:
             self.rec.count("fallbacks")
         self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
@@ -847,7 +878,10 @@ class Companion:
         """Fuse the rows that are ready (:func:`~companion.app.fusion.fuse`), keeping their
         positions for the mission's score (:meth:`_score`, after the setpoint is out); returns the
         newest value of each channel (NaN where none)."""
-        return fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position)
+        y = fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position,
+                 y=self._y_between)  # with the newest channels of the rows fused since the last step
+        self._y_between = np.full(NY, np.nan)
+        return y
 
     def _keep_position(self, t: float, row: np.ndarray) -> None:
         if np.isfinite(row[POS_ROWS.start]):
@@ -921,6 +955,9 @@ class Companion:
                "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
                "flight_s": float(self.t) if math.isfinite(self.t) else 0.0}
         context = {"late_rows": self.pipe.n_late_rows, "fusion_lag_ms": self.meas.delay_spread_p95_ms,
+                   # filter steps whose time update was made between steps (FTCPipeline.prepare)
+                   "prepared_steps": int(getattr(self.est, "n_prepared", 0)),
+                   "estimator_steps": int(getattr(self.est, "k", 0)),
                    "pipeline_fallbacks": self.pipe.n_fallback, "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
                    "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),
                    "link_delay": {"one_way_ms": self.rtt.one_way_ms, "rtt_min_ms": self.rtt.rtt_min_ms,

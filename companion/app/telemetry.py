@@ -435,6 +435,10 @@ class MeasurementAssembler:
             self.fused_ms = t
         return out
 
+    def oldest_row_ms(self) -> float | None:
+        """The stamp of the oldest row still buffered (None: none)."""
+        return min(self.rows) if self.rows else None
+
     def drop_rows(self) -> None:
         """Outside flight: forget the buffered rows up to the newest sample."""
         self.rows.clear()

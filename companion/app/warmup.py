@@ -81,6 +81,7 @@ def warm_up(model, controller, estimator: str, anomaly: str, r_nominal=None, mis
     for t, y in _hover_rows(model):
         pipe.observe(t, y)
         pipe.command(t + 0.5 * model.dt, budget_ms=math.inf)
+        pipe.prepare()  # the live loop's preparation of the next step, after its setpoint
     # a start far from the reference drives SLSQP against the thrust bounds (its second pass)
     far = x0.copy()
     far[10] = -5.0

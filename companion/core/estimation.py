@@ -292,22 +292,11 @@ def _clip_eig(S, s_min, s_max):
 
 
 @kernel
-def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
-                 th_lo, th_hi, wrap, p_max_trace,
-                 x_new, th_new, P_new, S_new, Ups_new,
-                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale, tau_scale):
-    """One predict + update. Reads (x, th, P, S, Ups), writes the *_new buffers and the logs.
-
-    ``th`` holds the n motor faults and, when it is longer (n + 3), the disturbance parameters:
-    an external acceleration d_scale * th[n:n+3] [m/s^2] in the world frame (z up), estimated by
-    the same adaptive law (Phi's extra columns: dt d_scale on the velocity rows). ``p`` then has
-    nine entries; entries 6..8 are overwritten with that acceleration. With ``tau_scale`` > 0 the
-    last parameter is a yaw torque tau_scale * th[-1] [N m] about the body z axis, added to the
-    wrench (Phi's column: dt tau_scale / Jzz on the yaw-rate row). ``th_lo``/``th_hi`` are
-    per-parameter bounds.
-
-    Returns 0 ok, 1 no measurement row used, 3 diverged (the *_new buffers are then garbage).
-    """
+def _predict(x, th, P, u, Q, A, p, dt, d_scale, tau_scale, x_prior, P_prior, Fd, Ed):
+    """The time update of :func:`_filter_step`: from (x, th, P) and the thrusts u, writes the prior
+    (x_prior, P_prior), the discrete state Jacobian Fd and the parameters' Ed (Phi before Zhang's
+    Upsilon; NX x npar), and the disturbance into p[6:9]. Needs no measurement: a live loop runs
+    it for the next row after its setpoint is out (:meth:`AEKF.prepare`)."""
     n = u.shape[0]
     npar = th.shape[0]
     has_d = npar >= n + 3
@@ -322,11 +311,10 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
     if tau_scale > 0.0:
         w[3] += tau_scale * th[npar - 1]  # the yaw torque: constant in the state, F unchanged
     euler_step(x, w, p, dt, x_prior)
-    Fd = np.empty((NX, NX))
     Bd = np.empty((NX, n))
     Em = np.empty((NX, n))
     discrete_jacobians(x, u, th[:n], A, p, dt, Fd, Bd, Em)
-    Ed = np.zeros((NX, npar))
+    Ed[:, :] = 0.0
     Ed[:, :n] = Em
     if has_d:
         Ed[7, n] = dt * d_scale
@@ -343,6 +331,19 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
             P_prior[i, j] = t
     _symmetrise(P_prior)
 
+
+
+@kernel
+def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_lo, th_hi, wrap, p_max_trace,
+            x_new, th_new, P_new, S_new, Ups_new, x_prior, P_prior, innov, sigma_full, K_out, Gamma_out):
+    """The measurement update of :func:`_filter_step` from the prior (xp, Pp, Fd, Ed of
+    :func:`_predict`), which it also writes to the logs x_prior and P_prior (they may be the same
+    arrays). Returns as :func:`_filter_step`."""
+    npar = th.shape[0]
+    for i in range(NX):  # (element by element: the same arrays in _filter_step)
+        x_prior[i] = xp[i]
+        for j in range(NX):
+            P_prior[i, j] = Pp[i, j]
     # ---- innovation e = y - C x- on every row (logged even for rows not used)
     for i in range(NY):
         e = y[i] - x_prior[MEAS_IDX[i]]
@@ -505,6 +506,33 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
     return status
 
 
+
+@kernel
+def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
+                 th_lo, th_hi, wrap, p_max_trace,
+                 x_new, th_new, P_new, S_new, Ups_new,
+                 x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale, tau_scale):
+    """One predict + update (:func:`_predict`, then :func:`_update`). Reads (x, th, P, S, Ups),
+    writes the *_new buffers and the logs.
+
+    ``th`` holds the n motor faults and, when it is longer (n + 3), the disturbance parameters:
+    an external acceleration d_scale * th[n:n+3] [m/s^2] in the world frame (z up), estimated by
+    the same adaptive law (Phi's extra columns: dt d_scale on the velocity rows). ``p`` then has
+    nine entries; entries 6..8 are overwritten with that acceleration. With ``tau_scale`` > 0 the
+    last parameter is a yaw torque tau_scale * th[-1] [N m] about the body z axis, added to the
+    wrench (Phi's column: dt tau_scale / Jzz on the yaw-rate row). ``th_lo``/``th_hi`` are
+    per-parameter bounds.
+
+    Returns 0 ok, 1 no measurement row used, 3 diverged (the *_new buffers are then garbage).
+    """
+    Fd = np.empty((NX, NX))
+    Ed = np.empty((NX, th.shape[0]))
+    _predict(x, th, P, u, Q, A, p, dt, d_scale, tau_scale, x_prior, P_prior, Fd, Ed)
+    return _update(x_prior, P_prior, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_lo, th_hi, wrap,
+                   p_max_trace, x_new, th_new, P_new, S_new, Ups_new, x_prior, P_prior, innov, sigma_full, K_out,
+                   Gamma_out)
+
+
 # ----------------------------------------------------------------------------- filter
 class AEKF:
     """Joint state / actuator-fault estimator (``adaptive=True``) or EKF baseline (``False``).
@@ -582,6 +610,13 @@ class AEKF:
         self.Gamma = np.zeros((npar, NY))
         self.used = np.zeros(NY, dtype=bool)
         self._use = np.zeros(NY, dtype=np.bool_)
+        # the next step's time update, made ahead by prepare(): its prior, Jacobians and parameters,
+        # and what it was made for, (generation, command bytes); None: none made
+        self._prep_x, self._prep_P = np.zeros(NX), np.eye(NX)
+        self._prep_F, self._prep_E = np.zeros((NX, NX)), np.zeros((NX, npar))
+        self._prep_p = self._p.copy()
+        self._prep_key: tuple[int, bytes] | None = None
+        self._gen = 0  # counts the changes of the filter's state (steps, resets, seeded estimates)
         self.reset(np.zeros(NX))
 
     # -- state access ---------------------------------------------------------------
@@ -666,6 +701,7 @@ class AEKF:
             raise ValueError(f"theta0 must be {self.n} finite numbers, got {theta0!r}")
         if not self.adaptive:
             th0 = np.zeros(self.n) if theta0 is None else th0
+        self._gen += 1
         b = self._buf[0]
         b["x"][:] = x0
         b["th"][:] = 0.0
@@ -684,6 +720,7 @@ class AEKF:
         self._healthy = True
         self.status = Status.OK
         self.k = 0
+        self.n_prepared = 0  # steps that used the time update prepare() had made
         self.n_rejected_rows = 0
         self.n_bad_input = 0
 
@@ -706,6 +743,7 @@ class AEKF:
             raise ValueError(f"hold_s must be >= 0 s (math.inf: for good), got {hold_s!r}")
         if not self.adaptive:
             return
+        self._gen += 1
         b = self._buf[0]
         n = self.n
         b["th"][:n] = np.clip(th, self._th_lo, self._th_hi)
@@ -724,10 +762,32 @@ class AEKF:
         d = np.asarray(d, float)
         if d.shape != (3,) or not np.all(np.isfinite(d)):
             raise ValueError(f"disturbance must be 3 finite numbers, got {d!r}")
+        self._gen += 1
         self._buf[0]["th"][self.n:self.n + self.n_dist] = d / self._d_scale
         self._d_out = d.copy()
 
     # -- the step -------------------------------------------------------------------
+    def prepare(self, u: np.ndarray) -> None:
+        """Make the time update of the next :meth:`step` now, for the command ``u`` it will be given
+        (the prior, its Jacobians: everything :func:`_predict` does, which needs no measurement).
+        That step uses it if it is given the same command (bit for bit) and the filter did not
+        change in between (no step, reset or seeded estimate); otherwise it makes its own. So it
+        never changes a result: a live loop calls it after its setpoint is out, taking the time
+        update out of the time from telemetry to setpoint (:meth:`FTCPipeline.prepare
+        <companion.core.pipeline.FTCPipeline.prepare>`)."""
+        self._prep_key = None
+        u = np.asarray(u, dtype=float)
+        if not self._healthy or u.shape != (self.n,) or not np.isfinite(u).all():
+            return  # (the step handles these itself)
+        # the thrust that will act, as step() derives it: through the lag, then the delay
+        u_step = self._u_eff + self._beta * (u - self._u_eff)
+        u_act = self._u_hist[1] if self._delay else u_step
+        cur = self._buf[0]
+        self._prep_p[:] = self._p
+        _predict(cur["x"], cur["th"], cur["P"], u_act, self.Q, self._A, self._prep_p, self._dt, self._d_scale,
+                 self._tau_scale, self._prep_x, self._prep_P, self._prep_F, self._prep_E)
+        self._prep_key = (self._gen, u.tobytes())
+
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,
              mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Advance one period: ``u`` (n,) applied over the last dt, ``y`` (9,) measured now.
@@ -758,6 +818,10 @@ class AEKF:
         if mask is not None:
             use &= np.asarray(mask, dtype=bool)
         adapt = self.adaptive
+        key = self._prep_key
+        prepared = key is not None and key[0] == self._gen and key[1] == u.tobytes()
+        self._prep_key = None
+        self._gen += 1
         bad_u = not np.isfinite(u).all()
         if bad_u:
             u = self._u_last
@@ -778,13 +842,22 @@ class AEKF:
             self._hold_faults(cur)
         if self._walk_idx.size and adapt and not self._warm_steps:
             cur["S"].reshape(-1)[self._walk_flat] += self._walk_step  # (a view: S is contiguous)
-        st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
-                          self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
-                          self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
-                          self.cfg.p_max_trace,
-                          new["x"], new["th"], new["P"], new["S"], new["Ups"],
-                          self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
-                          self.K, self.Gamma, self._d_scale, self._tau_scale)
+        if prepared:  # the time update made by prepare() for this command and this state
+            self.n_prepared += 1
+            self._p[:] = self._prep_p
+            st = _update(self._prep_x, self._prep_P, self._prep_F, self._prep_E, cur["th"], cur["S"], cur["Ups"],
+                         y, r, use, self._lam, adapt, self.cfg.s_min, self.cfg.s_max, self._lo, self._hi,
+                         self.cfg.wrap_yaw, self.cfg.p_max_trace,
+                         new["x"], new["th"], new["P"], new["S"], new["Ups"],
+                         self.x_prior, self.P_prior, self.innovation, self.innovation_cov, self.K, self.Gamma)
+        else:
+            st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
+                              self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
+                              self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
+                              self.cfg.p_max_trace,
+                              new["x"], new["th"], new["P"], new["S"], new["Ups"],
+                              self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
+                              self.K, self.Gamma, self._d_scale, self._tau_scale)
         self.k += 1
         self.n_rejected_rows += NY - int(np.count_nonzero(use))
         self.used = use.copy()

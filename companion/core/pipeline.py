@@ -503,6 +503,20 @@ class FTCPipeline:
             x = self.model.step(x, self._u_at(self.t_est + j * dt), self.theta_hat)
         return x
 
+    def prepare(self) -> None:
+        """The preparation phase of the next step (as in a real-time iteration scheme): the work of
+        the next :meth:`observe` that needs nothing of its measurement, done now, once this step's
+        setpoint is out. The detector's advance on the last sample (the ESN's learning, reservoir
+        update and next prediction) and the estimator's time update to the next row's time with the
+        command acting over it. Neither changes a result: each is made again, the same, if the next
+        row is not the one prepared for (a gap, a reset, a seeded fault, another command)."""
+        advance = getattr(self.detector, "advance", None)
+        if advance is not None:
+            advance()
+        est = self.estimator
+        if est is not None and self.t_est is not None and hasattr(est, "prepare"):
+            est.prepare(self._u_at(self.t_est))
+
     def set_applied(self, u: np.ndarray) -> None:
         """What the actuators were actually given for the last command (e.g. after the
         autopilot's own allocation), for the estimator and the input-rate reference."""

@@ -10,8 +10,8 @@ from typing import Mapping
 import numpy as np
 
 from companion.core.anomaly.config import NORM, TRAINED_KEYS, AnomalyConfig, validate_cfg
-from companion.core.anomaly.kernels import (esn_detect_run, esn_detect_step, ma_detect_run, ma_detect_step,
-                                            pack_params)
+from companion.core.anomaly.kernels import (esn_advance_step, esn_detect_run, esn_screen, ma_detect_run,
+                                            ma_detect_step, pack_params)
 from companion.core.anomaly.predictors import EsnPredictor, as_series, make_predictor
 from companion.core.model import NY
 
@@ -31,7 +31,7 @@ class Detector:
 
     def __init__(self, cfg: AnomalyConfig | None = None, r_nominal: np.ndarray | None = None):
         self.cfg = cfg = cfg or AnomalyConfig()
-        self.predictor = make_predictor(cfg)
+        self._predictor = make_predictor(cfg)
         self.r_nominal = np.ones(NY) if r_nominal is None else self._check_r(r_nominal)
         self.spread0 = np.zeros(NY)  # initial spread (normalised), from training residuals
         self._prm, self._iprm = pack_params(cfg)
@@ -39,6 +39,7 @@ class Detector:
         self._m = np.zeros(NY)
         self._delta = np.zeros(NY)
         self._r = np.empty(NY)
+        self._rls_ok = np.zeros(len(getattr(self._predictor, "gidx", ())), dtype=bool)
         self.reset()
 
     @staticmethod
@@ -53,9 +54,10 @@ class Detector:
         """Train the predictor on (T, 9) flight measurements (physical units, MEAS_NAMES order)
         and set the initial error spread from the trained predictor's residuals on that data."""
         flights = as_series(Y)
-        if self.predictor is None:
+        if self._predictor is None:
             return self
-        self.predictor.fit(flights)
+        self._pending = False  # what the last screened sample would have taught is retrained anyway
+        self._predictor.fit(flights)
         res = []
         for y in flights:
             p = self._predict_frozen(y)
@@ -68,13 +70,13 @@ class Detector:
         return self
 
     def _predict_frozen(self, y):
-        if isinstance(self.predictor, EsnPredictor):
-            P = self.predictor
+        if isinstance(self._predictor, EsnPredictor):
+            P = self._predictor
             saved = (P.Wout.copy(), P.P.copy())
             out = P.predict_series(y, adapt=False)
             P.Wout[:], P.P[:] = saved
             return out
-        return self.predictor.predict_series(y)
+        return self._predictor.predict_series(y)
 
     # ---------------------------------------------------------------- online
     def reset(self) -> None:
@@ -83,10 +85,36 @@ class Detector:
         self.spread = self.spread0.copy()
         self.consec = np.zeros(NY, dtype=np.int64)
         self.counters = np.zeros(2, dtype=np.int64)
-        self.pred = np.zeros(NY)
+        self._pred = np.zeros(NY)
         self._buf = np.zeros((cfg.lpf_window, NY))
         self._last = np.zeros(NY)
         self.y_filled = np.zeros(NY)
+        self._pending = False  # the ESN's advance on the last screened sample is still to run
+
+    @property
+    def predictor(self):
+        """The trained predictor (its readout and reservoir as the last sample left them)."""
+        self.advance()
+        return self._predictor
+
+    @property
+    def pred(self) -> np.ndarray:
+        """The prediction of the next sample (normalised units), the advance on the last one done."""
+        self.advance()
+        return self._pred
+
+    def advance(self) -> None:
+        """The part of the last :meth:`step` that needs nothing of the next measurement: the ESN's
+        readouts learn from the accepted sample, the reservoirs take it in, the next sample is
+        predicted. :meth:`step` runs it first if it is still due, so calling it is never needed for
+        the results; a live loop calls it after its setpoint is out, taking it out of the time from
+        telemetry to setpoint (the preparation phase, :meth:`FTCPipeline.prepare
+        <companion.core.pipeline.FTCPipeline.prepare>`)."""
+        if self._pending:
+            p = self._predictor
+            esn_advance_step(self._m, self._rls_ok, p.gidx, p.Win, p.Wres, self.cfg.reservoir_bias,
+                             self.cfg.leak_rate, p.A, p.F, p.Wout, p.P, self._pred, self._prm, self._iprm)
+            self._pending = False
 
     def step(self, y9, r_diag: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Screen one measurement (9,) in MEAS_NAMES order, physical units.
@@ -100,9 +128,11 @@ class Detector:
         y = np.asarray(y9, dtype=float)
         if y.shape != (NY,):
             raise ValueError(f"a measurement has {NY} channels in MEAS_NAMES order, got shape {y.shape}")
+        if self._pending:
+            self.advance()
         fl, m = self._flags, self._m
-        self.prediction = self.pred * NORM
-        p = self.predictor
+        self.prediction = self._pred * NORM
+        p = self._predictor
         if p is None:
             fin = np.isfinite(y)
             np.logical_not(fin, out=fl)
@@ -110,11 +140,11 @@ class Detector:
             m[:] = self._last / NORM
             self.counters[0] += 1
         elif p.kind == "esn":
-            esn_detect_step(y, NORM, p.gidx, p.Win, p.Wres, self.cfg.reservoir_bias, self.cfg.leak_rate,
-                            p.A, p.F, p.Wout, p.P, self.pred, self.spread, self.consec, self.counters,
-                            self._prm, self._iprm, fl, m, self._delta)
+            self._pending = esn_screen(y, NORM, p.gidx, p.Win, p.Wres, self.cfg.reservoir_bias, p.A, p.F, p.Wout,
+                                       self._pred, self.spread, self.consec, self.counters, self._prm, self._iprm,
+                                       fl, m, self._delta, self._rls_ok)
         else:
-            ma_detect_step(y, NORM, self._buf, self.pred, self.spread, self.consec, self.counters,
+            ma_detect_step(y, NORM, self._buf, self._pred, self.spread, self.consec, self.counters,
                            self._prm, self._iprm, fl, m, self._delta)
         np.multiply(m, NORM, out=self.y_filled)
         r = self._r
@@ -131,20 +161,21 @@ class Detector:
         """Screen a (T, 9) series from the current state. Returns (flags (T, 9), predictions
         (T, 9) the samples were compared with, physical units; NaN where none existed)."""
         (y,) = as_series([Y])
+        self.advance()
         T = y.shape[0]
         flags = np.zeros((T, NY), dtype=bool)
         preds = np.empty((T, NY))
-        p = self.predictor
+        p = self._predictor
         if p is None:
             flags[:] = ~np.isfinite(y)
             preds[:] = np.nan
             return flags, preds
         if p.kind == "esn":
             esn_detect_run(y, NORM, p.gidx, p.Win, p.Wres, self.cfg.reservoir_bias, self.cfg.leak_rate,
-                           p.A, p.F, p.Wout, p.P, self.pred, self.spread, self.consec, self.counters,
+                           p.A, p.F, p.Wout, p.P, self._pred, self.spread, self.consec, self.counters,
                            self._prm, self._iprm, flags, preds)
         else:
-            ma_detect_run(y, NORM, self._buf, self.pred, self.spread, self.consec, self.counters,
+            ma_detect_run(y, NORM, self._buf, self._pred, self.spread, self.consec, self.counters,
                           self._prm, self._iprm, flags, preds)
         return flags, preds
 
@@ -153,10 +184,11 @@ class Detector:
         """The trained detector as named arrays: its config (JSON), initial spread, nominal R and
         the predictor's trained state. :meth:`from_arrays` is the inverse; the file format around
         them is :mod:`companion.detector_files`."""
+        self.advance()  # the readouts as the last sample left them
         arrays = {"config_json": np.array(self.cfg.model_dump_json()), "spread0": self.spread0,
                   "r_nominal": self.r_nominal}
-        if self.predictor is not None:
-            arrays.update(self.predictor.to_arrays())
+        if self._predictor is not None:
+            arrays.update(self._predictor.to_arrays())
         return arrays
 
     @classmethod

@@ -227,33 +227,52 @@ def _first_sample(yn, consec, flags, m, delta):
 
 
 @kernel
-def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, spread, consec,
-                    counters, prm, iprm, flags, m, delta):
-    """One Detector step for the ESN: screen y9 (physical units), update, predict the next.
-
-    counters = [n_seen]; prm, iprm: the rule's and the RLS's settings in the slots of
-    :func:`pack_params`; b0 and leak (the reservoir bias and leak rate) are passed as such.
-    """
+def esn_screen(y9, norm, gidx, Win, Wres, b0, A, F, Wout, pred, spread, consec, counters, prm, iprm,
+               flags, m, delta, rls_ok):
+    """The first half of :func:`esn_detect_step`: screen y9 (physical units) against the prediction.
+    Writes flags, the accepted values m and, per network, whether its readout may learn from them
+    (``rls_ok``); returns whether :func:`esn_advance_step` must follow (not after the first sample
+    since a reset, which settles the reservoir at once)."""
     yn = _normalised(y9, norm)
-    use_input = iprm[I_USE_INPUT] != 0
     if counters[0] == 0:
         # first sample after a reset: settle the reservoir there; nothing to compare with yet
         _first_sample(yn, consec, flags, m, delta)
-        _esn_reset_at(m, gidx, Win, Wres, b0, A, F, Wout, pred, use_input)
+        _esn_reset_at(m, gidx, Win, Wres, b0, A, F, Wout, pred, iprm[I_USE_INPUT] != 0)
         counters[0] = 1
-        return
+        return False
     _screen(yn, pred, spread, consec, counters[0], prm, iprm, flags, m, delta)
-    G = gidx.shape[0]
-    rls_ok = np.empty(G, dtype=np.bool_)
-    for g in range(G):
+    for g in range(gidx.shape[0]):
         ok = counters[0] > iprm[I_WASHOUT]  # past the washout (inside the warm-up all samples are accepted)
         for j in range(3):
             if flags[gidx[g, j]]:
                 ok = False
         rls_ok[g] = ok
-    _esn_advance(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm[P_RLS_FORGETTING], iprm[I_ADAPT] != 0,
-                 use_input)
     counters[0] += 1
+    return True
+
+
+@kernel
+def esn_advance_step(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm, iprm):
+    """The second half of :func:`esn_detect_step`: the readouts learn from the accepted values m,
+    the reservoirs take them in, and the next sample is predicted. Needs nothing of the next
+    measurement, so a live loop runs it after its setpoint is out (:meth:`Detector.advance`)."""
+    _esn_advance(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm[P_RLS_FORGETTING], iprm[I_ADAPT] != 0,
+                 iprm[I_USE_INPUT] != 0)
+
+
+@kernel
+def esn_detect_step(y9, norm, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, spread, consec,
+                    counters, prm, iprm, flags, m, delta):
+    """One Detector step for the ESN: screen y9 (physical units), update, predict the next
+    (:func:`esn_screen`, then :func:`esn_advance_step`).
+
+    counters = [n_seen]; prm, iprm: the rule's and the RLS's settings in the slots of
+    :func:`pack_params`; b0 and leak (the reservoir bias and leak rate) are passed as such.
+    """
+    rls_ok = np.empty(gidx.shape[0], dtype=np.bool_)
+    if esn_screen(y9, norm, gidx, Win, Wres, b0, A, F, Wout, pred, spread, consec, counters, prm, iprm,
+                  flags, m, delta, rls_ok):
+        esn_advance_step(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm, iprm)
 
 
 @kernel
