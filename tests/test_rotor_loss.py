@@ -77,7 +77,7 @@ def test_a_loss_that_leaves_no_hover_is_not_declared():
     pipe.declare_lost(1.0, [0, 2, 4])  # three rotors on one side: the rest cannot hover
     assert not pipe.lost.any() and pipe.rotor_losses == []
     pipe.declare_lost(1.0, [0])
-    assert pipe.lost.tolist() == [True] + [False] * 5 and "rotor_lost" in pipe._alerts()
+    assert pipe.lost.tolist() == [True] + [False] * 5 and "rotor_lost" in pipe.alerts()
     assert isinstance(pipe.trajectory, HoldThenLand) and pipe.trajectory.t_land == pytest.approx(6.0)
     pipe.reset(x0)
     assert not pipe.lost.any() and not isinstance(pipe.trajectory, HoldThenLand)

@@ -154,7 +154,9 @@ def test_flight_plan_fast_path_is_the_general_path(scenario):
     plan = FlightPlan(make_trajectory(load("scenario", scenario).reference), 12.0, [0.3, -0.2, 0.05], 0.4)
     dt, n = 0.01, 100
     for t0 in np.arange(-0.5, plan.t_end + 2.0, 0.01):
-        assert np.array_equal(plan.horizon(t0, dt, n, True), _general_sample(plan, t0 + dt * np.arange(1, n + 1)))
+        h = plan.horizon(t0, dt, n, True)
+        assert np.array_equal(h, _general_sample(plan, t0 + dt * np.arange(1, n + 1)))
+        h[:] = np.nan  # each horizon is the caller's own (one held point is copied, not shared)
         assert np.array_equal(plan.sample(t0), _general_sample(plan, t0)[0])
     assert np.array_equal(plan.horizon(3.0, dt, n, False), np.broadcast_to(plan.sample(3.0), (n, 4)))
 

@@ -43,15 +43,32 @@ class FlightPlan(Trajectory):
         self.t_end = self.t_land + max(0.0, self.end[3] - self.z_final) / land_speed_mps
 
         self._offsets: dict[tuple[float, int], np.ndarray] = {}
+        self._held: dict[tuple[str, int], np.ndarray] = {}  # n rows of a point held, by phase
 
     def horizon(self, t0: float, dt: float, n: int, preview: bool) -> np.ndarray:
-        """As :meth:`Trajectory.horizon`, with the horizon's time offsets made once (same numbers)."""
+        """As :meth:`Trajectory.horizon`, with the horizon's time offsets made once, and a horizon
+        inside one phase that holds a point (the settle, a hover mission) copied from one made
+        once (the same numbers)."""
         if not preview:
             return super().horizon(t0, dt, n, preview)
         offs = self._offsets.get((dt, n))
         if offs is None:
             offs = self._offsets[(dt, n)] = dt * np.arange(1, n + 1)
+        lo, hi = t0 + offs[0], t0 + offs[-1]  # the horizon's first and last times (as in t0 + offs)
+        if self.t_takeoff <= lo and hi < self.t_mission:
+            return self._held_rows("settle", n, self.start)
+        if self.t_mission <= lo and hi < self.t_land:
+            if self.mission.constant:
+                return self._held_rows("mission", n, self.mission.sample(0.0))
+            return np.asarray(self.mission.sample((t0 + offs) - self.t_mission), float)
         return self.sample(t0 + offs)
+
+    def _held_rows(self, phase: str, n: int, point) -> np.ndarray:
+        rows = self._held.get((phase, n))
+        if rows is None:
+            rows = self._held[(phase, n)] = np.empty((n, 4))
+            rows[:] = point
+        return rows.copy()
 
     def sample(self, t) -> np.ndarray:
         t = np.asarray(t, float)

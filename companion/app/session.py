@@ -843,7 +843,7 @@ class Companion:
         # plan for when the command takes effect: through the autopilot's rate loop (rates) or
         # its path to the outputs (motors)
         delay = (self.cfg.rates.delay_ms if self.cfg.output == "rates" else self.cfg.motors.delay_ms) / 1000.0
-        out = self.pipe.command(t + delay, budget_ms=budget)
+        out = self.pipe.command(t + delay, budget_ms=budget, alerts=False)  # (alerts: after the setpoint)
         res = out.result
         fallback = not res.usable
         # --- estimator health
@@ -861,6 +861,7 @@ class Companion:
             return None
         u = out.u
         self._send(u, res.predicted, xh)
+        out.alerts = self.pipe.alerts()
         self._theta_good = np.clip(th, 0.0, 0.99)  # a later step's fallback (after the setpoint is out)
         if self.cfg.output == "rates":
             # the autopilot allocates [T, tau] with its pseudo-inverse: the thrusts the motors get

@@ -525,9 +525,11 @@ class FTCPipeline:
         if self._u_log:
             self._u_log[-1] = (self._u_log[-1][0], u)
 
-    def command(self, t: float, budget_ms: float | None = None) -> StepOutput:
-        """Plan at time t from the estimate predicted to t (after :meth:`observe`)."""
-        return self._plan(t, self.predicted_state(t), self.flags, budget_ms)
+    def command(self, t: float, budget_ms: float | None = None, alerts: bool = True) -> StepOutput:
+        """Plan at time t from the estimate predicted to t (after :meth:`observe`). ``alerts``
+        False leaves the output's ``alerts`` empty, for a caller that asks :meth:`alerts` once its
+        setpoint is out (the live loop: they do not change the command)."""
+        return self._plan(t, self.predicted_state(t), self.flags, budget_ms, alerts)
 
     def step(self, t: float, y: np.ndarray | None = None, x_true: np.ndarray | None = None,
              theta_true: np.ndarray | None = None, budget_ms: float | None = None,
@@ -566,7 +568,7 @@ class FTCPipeline:
               "no_hover_margin": "the estimated motor faults leave no thrust that can hover",
               "rotor_lost": "a rotor is lost: flying on the rest, yaw given up"}
 
-    def _alerts(self, lost: bool | None = None) -> tuple[str, ...]:
+    def alerts(self, lost: bool | None = None) -> tuple[str, ...]:
         """The :attr:`ALERTS` that hold now (``lost``: whether a rotor is lost, if known)."""
         if lost is None:
             lost = bool(self.lost.any())
@@ -610,7 +612,8 @@ class FTCPipeline:
             lag.reset(self.u_prev)
             self.nmpc = lag
 
-    def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None) -> StepOutput:
+    def _plan(self, t: float, x0: np.ndarray, flags: np.ndarray, budget_ms: float | None,
+              alerts: bool = True) -> StepOutput:
         self._healthy_nmpc(t)
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
@@ -644,7 +647,8 @@ class FTCPipeline:
         self.u_applied = u
         self.u_prev = move if c.rate_reference == "move" else u
         self._u_log.append((t, u))
-        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res, alerts=self._alerts(lost))
+        return StepOutput(u=u, x_hat=x0, theta_hat=self.theta_hat, flags=flags, result=res,
+                          alerts=self.alerts(lost) if alerts else ())
 
 
 __all__ = ["FTCPipeline", "RotorLossPolicy", "PassThrough", "StepOutput", "Estimator", "Screen", "SolveStatus"]

@@ -12,6 +12,9 @@ from companion.base.config import HoverRef, LemniscateRef, WaypointsRef
 class Trajectory(ABC):
     """``sample(t)`` takes a scalar or an array of times and returns (..., 4) [psi, x, y, z]."""
 
+    #: the same reference at every time (a hover): a horizon of it is one row repeated
+    constant = False
+
     @abstractmethod
     def sample(self, t) -> np.ndarray:
         """The reference at time(s) t."""
@@ -54,6 +57,8 @@ class Lemniscate(Trajectory):
 
 
 class Hover(Trajectory):
+    constant = True
+
     def __init__(self, cfg: HoverRef):
         self.p = np.array([cfg.yaw_rad, *cfg.position_m])
 

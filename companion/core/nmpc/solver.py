@@ -97,6 +97,7 @@ class NMPC:
         self._W = np.empty((c.horizon_nc, 4))
         self._g = np.empty(self.nz)
         self._Wn = np.zeros((self.n, self.n))
+        self._Wn_key: bytes | None = None  # the (1 - theta) _Wn was made for
         self._pd = np.zeros(9)  # parameters + disturbance (_params)
         self.motor_time_constant_s = 0.0  # the motor lag the prediction assumes (set_motor_lag)
         self._lag = motor_lag_weights(c.horizon_np, c.horizon_nc, m.dt, 0.0)
@@ -262,9 +263,13 @@ class NMPC:
                          self._acting_wrench(omt, None, u_prev), g)
 
     def _null_weight(self, theta) -> np.ndarray:
-        """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`)."""
+        """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`); made
+        again only when theta changed (bit for bit: a step without a new measurement, the EKF)."""
         omt = 1.0 - np.minimum(np.maximum(np.asarray(theta, float), 0.0), 0.99)  # (np.clip's own wrapper costs more)
-        null_projector(self.model.A, omt, self.cfg.w_allocation, self._Wn)
+        key = omt.tobytes()
+        if key != self._Wn_key:
+            null_projector(self.model.A, omt, self.cfg.w_allocation, self._Wn)
+            self._Wn_key = key
         return self._Wn
 
     def _ref_array(self, ref) -> np.ndarray:
