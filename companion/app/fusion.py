@@ -19,6 +19,10 @@ from companion.app.telemetry import VZ_COL
 from companion.core.model import NY
 
 
+#: no channel measured: the template of the newest values a fusion returns (copied, never written)
+NAN_Y = np.full(NY, np.nan)
+
+
 def fusion_lag_ms(meas, clock: str, tel) -> float:
     """How long an incomplete row waits for its missing samples [ms]: 0 in lockstep; in real time
     the link's delay spread (95th percentile) plus ``tel.fusion_lag_margin_ms``, within
@@ -41,7 +45,7 @@ def fuse(meas, pipe, clock: str, tel, now_ms: float, t0_ms: float,
     (channels of no row keep what ``y`` held). ``step``: a control step's fusion, which counts its
     use of the latest samples (False: rows fused between steps, :func:`next_row_ready_ms`)."""
     if y is None:
-        y = np.full(NY, np.nan)
+        y = NAN_Y.copy()
     for t_ms, row in meas.take_rows(now_ms, fusion_lag_ms(meas, clock, tel)):
         t = (t_ms - t0_ms) / 1000.0
         channels = row[:NY]

@@ -45,7 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.app import failsafe
 from companion.app.commands import CMD_ARM, CMD_SET_INTERVAL, CMD_SET_MODE, Command, result_name
-from companion.app.fusion import fuse, next_row_ready_ms
+from companion.app.fusion import NAN_Y, fuse, next_row_ready_ms
 from companion.app.link import Link
 from companion.app.logs import PHASE_CODES
 from companion.app.outputs import make_output
@@ -63,7 +63,7 @@ from companion.base.px4 import AutoSub, Main
 from companion.base.security import Allowlist, LinkPolicy, load_key
 from companion.core import jit
 from companion.core.estimation import make_estimator
-from companion.core.model import NY, POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
+from companion.core.model import POS_IDX, PSI, PZ, VEL_IDX, VZ, Model
 from companion.core.nmpc import NMPC
 from companion.core.pipeline import FTCPipeline, RotorLossPolicy
 from companion.core.trajectories import HoldThenLand, make_trajectory
@@ -179,7 +179,7 @@ class Companion:
         # real time) the rows that become ready are fused (_fuse_between), their newest channels kept
         # for the next step's log row
         self._between_steps = False
-        self._y_between = np.full(NY, np.nan)
+        self._y_between = NAN_Y.copy()
         self._fused_positions: list[tuple[float, np.ndarray]] = []  # this step's, scored after the setpoint
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
         self.startup: dict[str, float] = {"init_s": t_init, "constructed_s": round(process_age_s(), 3)}
@@ -881,7 +881,7 @@ class Companion:
         newest value of each channel (NaN where none)."""
         y = fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position,
                  y=self._y_between)  # with the newest channels of the rows fused since the last step
-        self._y_between = np.full(NY, np.nan)
+        self._y_between = NAN_Y.copy()
         return y
 
     def _keep_position(self, t: float, row: np.ndarray) -> None:

@@ -42,6 +42,7 @@ POS_ROWS = slice(int(Y_POS[0]), NY)
 # velocity (core frame, up), for the excitation's vertical-drop trigger (ExcitationConfig.drop_cusum)
 VZ_COL = NY
 ROW_LEN = NY + 1
+_NAN_ROW = np.full(ROW_LEN, np.nan)  # a new row's template (never written)
 
 
 @dataclass
@@ -281,7 +282,7 @@ class MeasurementAssembler:
         if r is None:
             if len(self.rows) >= 200:  # nobody is taking rows (not flying): keep the newest
                 del self.rows[min(self.rows)]
-            r = self.rows[t_ms] = np.full(ROW_LEN, np.nan)
+            r = self.rows[t_ms] = _NAN_ROW.copy()  # (np.full costs several times a copy in a live step)
         return r
 
     def _attitude_channels(self, a: Attitude, keep_yaw: bool = True) -> tuple:
