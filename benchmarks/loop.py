@@ -103,6 +103,7 @@ def main(argv=None) -> int:
         "deadline_misses": s["deadline_misses"], "deadline_miss_rate": miss,
         "timeout_steps": s["timeout_ticks"],
         "prepared_steps": s.get("prepared_steps"), "estimator_steps": s.get("estimator_steps"),
+        "estimate_age_ms": s.get("estimate_age_ms"),
         "rss_peak_mb": round(max(peak, hwm), 1),
         "rss_peak_sampled_mb": round(peak, 1), "rss_hwm_mb": round(hwm, 1),
         "startup_s": s.get("startup"),
