@@ -56,18 +56,20 @@ class FlightPlan(Trajectory):
             offs = self._offsets[(dt, n)] = dt * np.arange(1, n + 1)
         lo, hi = t0 + offs[0], t0 + offs[-1]  # the horizon's first and last times (as in t0 + offs)
         if self.t_takeoff <= lo and hi < self.t_mission:
-            return self._held_rows("settle", n, self.start)
+            return self._held_rows("settle", n)
         if self.t_mission <= lo and hi < self.t_land:
             if self.mission.constant:
-                return self._held_rows("mission", n, self.mission.sample(0.0))
+                return self._held_rows("mission", n)
             return np.asarray(self.mission.sample((t0 + offs) - self.t_mission), float)
         return self.sample(t0 + offs)
 
-    def _held_rows(self, phase: str, n: int, point) -> np.ndarray:
+    def _held_rows(self, phase: str, n: int) -> np.ndarray:
+        """n rows of the point ``phase`` holds (the settle: the mission's start; a constant mission:
+        its point), made once, copied."""
         rows = self._held.get((phase, n))
         if rows is None:
             rows = self._held[(phase, n)] = np.empty((n, 4))
-            rows[:] = point
+            rows[:] = self.start if phase == "settle" else self.mission.sample(0.0)
         return rows.copy()
 
     def sample(self, t) -> np.ndarray:

@@ -373,6 +373,7 @@ class Companion:
             deadline = base + 1.2 * self.period
         # the last step's log rows are written here, between steps, not inside one
         self.rec.sig.drain()
+        self._y_between = NAN_Y.copy()  # the newest channels of the rows fused from here to the next step
         between, self._between_steps = self._between_steps, False
         if between:
             # then the next step's work that needs no telemetry (FTCPipeline.prepare): out of the
@@ -879,10 +880,8 @@ class Companion:
         """Fuse the rows that are ready (:func:`~companion.app.fusion.fuse`), keeping their
         positions for the mission's score (:meth:`_score`, after the setpoint is out); returns the
         newest value of each channel (NaN where none)."""
-        y = fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position,
-                 y=self._y_between)  # with the newest channels of the rows fused since the last step
-        self._y_between = NAN_Y.copy()
-        return y
+        return fuse(self.meas, self.pipe, self.clock, self.cfg.telemetry, self.ap_ms, self.t0_ms, self._keep_position,
+                    y=self._y_between)  # with the newest channels of the rows fused since the last step
 
     def _keep_position(self, t: float, row: np.ndarray) -> None:
         if np.isfinite(row[POS_ROWS.start]):

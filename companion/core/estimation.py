@@ -332,7 +332,6 @@ def _predict(x, th, P, u, Q, A, p, dt, d_scale, tau_scale, x_prior, P_prior, Fd,
     _symmetrise(P_prior)
 
 
-
 @kernel
 def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_lo, th_hi, wrap, p_max_trace,
             x_new, th_new, P_new, S_new, Ups_new, x_prior, P_prior, innov, sigma_full, K_out, Gamma_out):
@@ -504,7 +503,6 @@ def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_
         if not math.isfinite(th_new[j]) or not (S_new[j, j] > 0.0) or not math.isfinite(S_new[j, j]):
             return 3
     return status
-
 
 
 @kernel
@@ -780,7 +778,7 @@ class AEKF:
         if not self._healthy or u.shape != (self.n,) or not np.isfinite(u).all():
             return  # (the step handles these itself)
         # the thrust that will act, as step() derives it: through the lag, then the delay
-        u_step = self._u_eff + self._beta * (u - self._u_eff)
+        u_step = self._lagged_mean(u)
         u_act = self._u_hist[1] if self._delay else u_step
         cur = self._buf[0]
         self._prep_p[:] = self._p
@@ -831,7 +829,7 @@ class AEKF:
             self._u_last = u.copy()
         # the thrust that acted: the command through the assumed motor lag; the model is driven
         # with its mean over the step (what the velocities integrate), the lag's state is its end
-        u_step = self._u_eff + self._beta * (u - self._u_eff)
+        u_step = self._lagged_mean(u)
         self._u_eff = self._u_eff + self._alpha * (u - self._u_eff)
         hist = self._u_hist
         hist.append(u_step)
@@ -871,6 +869,11 @@ class AEKF:
             if self.n_dist:
                 self._d_out += self._d_alpha * (self.disturbance_raw - self._d_out)
         return self._x_out.copy(), self.theta
+
+    def _lagged_mean(self, u: np.ndarray) -> np.ndarray:
+        """The mean over the next step of the thrust that command ``u`` makes through the assumed
+        motor lag, from the lag's state now (what the model is driven with)."""
+        return self._u_eff + self._beta * (u - self._u_eff)
 
     def _hold_faults(self, b) -> None:
         """During the fault warm-up: the motor block of S at s_min (the law leaves theta where it
