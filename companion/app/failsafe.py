@@ -59,12 +59,13 @@ def estimate_fault(x_hat: np.ndarray, theta_hat: np.ndarray, healthy: bool, pos_
     """Why the estimate cannot be flown on (None: it can): non-finite state or fault estimate, a
     diverged estimator (``healthy`` False), the position estimate further than
     ``max_position_error_m`` from the measured one, or a tilt beyond ``max_tilt_deg``."""
-    if not (np.all(np.isfinite(x_hat)) and np.all(np.isfinite(theta_hat))):
+    if not (np.isfinite(x_hat).all() and np.isfinite(theta_hat).all()):
         return "non-finite state or fault estimate"
     if not healthy:
         return "estimator diverged (covariance)"
     if pos_measured is not None:
-        err = float(np.linalg.norm(x_hat[POS_IDX] - pos_measured))
+        d = x_hat[POS_IDX] - pos_measured
+        err = math.sqrt(float(d.dot(d)))  # np.linalg.norm's own sum, without its wrapper (in every step)
         if err > fs.max_position_error_m:
             return f"estimate {err:.1f} m from the measured position"
     if max(abs(x_hat[PHI]), abs(x_hat[THETA])) > math.radians(fs.max_tilt_deg):

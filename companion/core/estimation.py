@@ -606,8 +606,7 @@ class AEKF:
         self.innovation_cov = np.full((NY, NY), np.nan)
         self.K = np.zeros((NX, NY))
         self.Gamma = np.zeros((npar, NY))
-        self.used = np.zeros(NY, dtype=bool)
-        self._use = np.zeros(NY, dtype=np.bool_)
+        self._use = np.zeros(NY, dtype=np.bool_)  # the rows the last step used (:attr:`used`)
         # the next step's time update, made ahead by prepare(): its prior, Jacobians and parameters,
         # and what it was made for, (generation, command bytes); None: none made
         self._prep_x, self._prep_P = np.zeros(NX), np.eye(NX)
@@ -808,7 +807,7 @@ class AEKF:
             r = self.R_diag
         else:
             r = np.asarray(r_diag, dtype=float)
-            if r.shape != (NY,) or not (r > 0).all():  # NaN is not > 0 either
+            if r.shape != (NY,) or not r.min() > 0.0:  # a NaN's min is NaN, not > 0 either
                 raise ValueError(f"r_diag must be {NY} positive variances (inf drops a row), got {r_diag!r}")
         use = self._use
         np.isfinite(y, out=use)
@@ -858,7 +857,6 @@ class AEKF:
                               self.K, self.Gamma, self._d_scale, self._tau_scale)
         self.k += 1
         self.n_rejected_rows += NY - int(np.count_nonzero(use))
-        self.used = use.copy()
         if st == 3:
             self._healthy = False
             self.status = Status.DIVERGED
@@ -869,6 +867,11 @@ class AEKF:
             if self.n_dist:
                 self._d_out += self._d_alpha * (self.disturbance_raw - self._d_out)
         return self._x_out.copy(), self.theta
+
+    @property
+    def used(self) -> np.ndarray:
+        """The measurement rows the last step fused (a copy; all False before the first)."""
+        return self._use.copy()
 
     def _lagged_mean(self, u: np.ndarray) -> np.ndarray:
         """The mean over the next step of the thrust that command ``u`` makes through the assumed

@@ -44,6 +44,7 @@ from companion.core.jit import kernel
 from companion.core.model import RATE_IDX, Y_RATE, Model
 
 RATE_ROWS = (int(Y_RATE[0]), int(Y_RATE[1]))  # phid, thetad in the measurement y
+_RATE_ROWS = np.array(RATE_ROWS)  # (an index array: a list is converted on every use)
 
 
 # The window's arithmetic as compiled kernels: per step it is a few hundred small array
@@ -270,7 +271,7 @@ class OnsetIsolator:
         The hypotheses are tested against the fault estimate of the window's first step (``theta0``
         of the detection): what the adaptive law did inside the window, on the very data being
         tested, is not trusted."""
-        r = np.asarray(y, float)[list(RATE_ROWS)]
+        r = np.asarray(y, float)[_RATE_ROWS]
         x_prev = np.asarray(x_prev, float)
         if not (np.isfinite(r).all() and np.isfinite(u_applied).all() and np.isfinite(x_prev).all()
                 and np.isfinite(theta_hat).all()):

@@ -110,7 +110,7 @@ class Excitation:
                 self.hist.pop(0)
             if self.t0 is None:
                 self.t0 = t
-            if np.max(np.abs(self.hist[-1] - self.hist[0])) > c.trigger_theta:
+            if np.abs(self.hist[-1] - self.hist[0]).max() > c.trigger_theta:  # (np.max's wrapper costs more)
                 self._start_burst(t)
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
@@ -213,6 +213,7 @@ class FTCPipeline:
                                                            and getattr(self.estimator, "adaptive", False)) else None
         self.isolations: list[tuple[float, Isolation]] = []  # (time, what was isolated)
         self.lost = np.zeros(n, dtype=bool)  # rotors declared lost
+        self.any_lost = False  # self.lost.any(), kept with it (asked several times a step)
         self.rotor_losses: list[tuple[float, int]] = []  # (time, motor index) of each declaration
         iso_cfg = getattr(self.isolator, "cfg", None)
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
@@ -305,6 +306,7 @@ class FTCPipeline:
             self.isolator.reset(warmup=True)
             self.isolations.clear()
         self.lost[:] = False
+        self.any_lost = False
         self._stopped_count[:] = 0
         self._dist_log.clear()
         self.rotor_losses.clear()
@@ -356,7 +358,8 @@ class FTCPipeline:
             u_j = self._u_at(self.t_est + j * dt)
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
-        self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, th.clip(0.0, 1.0))
+        th = th.clip(0.0, 1.0)
+        self.x_hat, self.theta_hat = x, (np.where(self.lost, 1.0, th) if self.any_lost else th)
         if vz is not None:
             self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
@@ -367,7 +370,7 @@ class FTCPipeline:
         """A motor whose estimated loss has stayed at or above ``stopped_theta`` for
         ``stopped_confirm_s`` is declared lost (the adaptive law finishing what an onset isolation
         at a lower level started, or alone where the isolator is off)."""
-        if not getattr(self.estimator, "adaptive", False) or self.lost.any():
+        if not getattr(self.estimator, "adaptive", False) or self.any_lost:
             # after a declaration the estimates of the rotors left are not evidence of a loss: the
             # rotor opposite a lost one idles (its estimate is unobservable) and the vehicle flies
             # far from the trim the estimates were tuned at (measured on the realistic plant: a
@@ -411,7 +414,7 @@ class FTCPipeline:
         # the motor lag and the measurement delay the estimator assumes), not the commands
         u_acted = getattr(self.estimator, "u_measured", None)
         iso = self.isolator.step(y, x_prev, u if u_acted is None else u_acted, self.theta_hat)
-        if iso is not None and self.lost.any():
+        if iso is not None and self.any_lost:
             # once a rotor is lost, a second isolation is the recovery's own transient (measured on
             # the realistic plant: rotor 4 named 0.8 s after rotor 2 stopped, rotor 4 (the idle
             # opposite one) 1.3 s after rotor 3); an opposite pair moves no torque and is found by
@@ -444,6 +447,7 @@ class FTCPipeline:
             # alert and the failsafes speak for it); the estimate is not trusted that far
             return
         self.lost[new] = True
+        self.any_lost = True
         self.rotor_losses.extend((t, m) for m in new)
         th = np.where(self.lost, 1.0, np.nan_to_num(self.theta_hat, nan=0.0))
         if self.estimator is not None:
@@ -571,7 +575,7 @@ class FTCPipeline:
     def alerts(self, lost: bool | None = None) -> tuple[str, ...]:
         """The :attr:`ALERTS` that hold now (``lost``: whether a rotor is lost, if known)."""
         if lost is None:
-            lost = bool(self.lost.any())
+            lost = self.any_lost
         out = ["rotor_lost"] if lost else []
         th_int = getattr(self.estimator, "theta_internal", None)
         if th_int is not None:
@@ -599,7 +603,7 @@ class FTCPipeline:
         if self._t_start is None:
             self._t_start = t
         nominal = self._nmpc_nominal
-        healthy = self.nmpc is nominal and not self.lost.any()
+        healthy = self.nmpc is nominal and not self.any_lost
         start = healthy and t - self._t_start < nominal.cfg.lagging_start_s
         # the figure-eight's start on the realistic plant flipped 5 of 86 healthy lemniscates with
         # the configured 50 deg, none of the same 86 with 25 (docs/rotor_loss.md); an opposite
@@ -617,7 +621,7 @@ class FTCPipeline:
         self._healthy_nmpc(t)
         c = self.nmpc.cfg
         ref = self.trajectory.horizon(t, self.model.dt, c.horizon_np, c.reference_preview)
-        lost = bool(self.lost.any())
+        lost = self.any_lost
         if lost:  # yaw given up: asked only not to move from where it is
             ref = np.array(ref, float)
             ref[:, 0] = x0[PSI]

@@ -112,6 +112,7 @@ class NMPC:
         self._capi = None  # capi.SlsqpEpigraph, built at the first solve (not copied)
         self._block = None  # layout.Block of the Python-NLopt path, built at its first solve
         self.lost = np.zeros(self.n, dtype=bool)  # rotors declared lost (set_lost)
+        self._any_lost = False
         self.n_bound_resolves = 0  # C API: solves repeated with the thrust-bound rows
         self.nlopt_api = "python"
         if c.nlopt_api == "c" and c.precondition:
@@ -192,6 +193,7 @@ class NMPC:
         if lost.shape != (self.n,):
             raise ValueError(f"lost must be {self.n} booleans (one per motor), got shape {lost.shape}")
         self.lost = lost.copy()
+        self._any_lost = bool(lost.any())
         m = self.model
         self.ub[:] = np.tile(np.where(lost, m.u_min, m.u_max), self.cfg.horizon_nc)
         self.q[0] = self.cfg.q_psi_rotor_lost if lost.any() else self.cfg.q_tracking[0]
@@ -351,7 +353,7 @@ class NMPC:
         if bad:
             names = [nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference")) if bad >> bit & 1]
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
-        if self.lost.any():  # the warm start inside the pinned bounds
+        if self._any_lost:  # the warm start inside the pinned bounds
             z0 = np.minimum(z0, self.ub)
         params, A, dt, q, sb = self._params(disturbance), self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
@@ -380,8 +382,9 @@ class NMPC:
             start = np.zeros(nz + 1)
             start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
             if self.nlopt_api == "c":
-                self._c_problem().v["p"][6:9] = params[6:9]
-                self._c_problem().v["w0"][:] = w0
+                v = self._c_problem().v
+                v["p"][6:9] = params[6:9]
+                v["w0"][:] = w0
                 status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
             else:
                 B = self._python_block()
