@@ -73,6 +73,27 @@ def test_measurement_freshness_and_timestamps():
     assert np.max(np.abs(np.diff(ys))) < 0.2
 
 
+def test_attitude_arrival_gaps():
+    """How soon the next ATTITUDE can come (the live loop prepares its next step just before): the
+    5th percentile of the new samples' arrival intervals, None until there are 20; an old sample
+    arriving late is not the arrival of a new one."""
+    a = MeasurementAssembler()
+    rng = np.random.default_rng(3)
+    arrivals = []
+    for k in range(60):
+        ms = 1000 + 10 * k  # the autopilot's stamps, 100 Hz
+        delay = 0.004 if k % 8 == 5 else 0.001 + 0.0001 * rng.random()  # a delayed one now and then
+        t = ms / 1000.0 + delay
+        a.on_attitude(Attitude(ms, 0, 0, 0, 0, 0, 0), t)
+        arrivals.append(t)
+        if k == 19:
+            assert a.attitude_gap_low_s() is None  # 19 intervals
+        a.on_attitude(Attitude(ms - 5, 0, 0, 0, 0, 0, 0), t + 0.0005)  # older than the newest
+    gaps = np.diff(arrivals)
+    assert a.attitude_gap_low_s() == pytest.approx(sorted(gaps)[len(gaps) // 20])
+    assert a.attitude_gap_low_s() == pytest.approx(0.007, abs=2e-4)  # the one after a delayed sample
+
+
 class _Loop:
     """A transport that hands back what was written (datagram-like)."""
     datagram = True

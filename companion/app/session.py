@@ -71,6 +71,13 @@ from companion.core.trajectories import HoldThenLand, make_trajectory
 log = logging.getLogger("companion.app")
 
 LOCKSTEP_WAIT_S = 0.02
+# The preparation of the next step is made this long before the next ATTITUDE can be expected
+# (the fastest 5 % of the arrival intervals): a core that idled since the last step has lost its
+# caches by then (on a VM host, or a board with other work on it), and the step would find them
+# cold (measured in-process, the step after an 8.5 ms sleep: 0.83-1.05 ms with the preparation
+# made at once, 0.59-0.75 ms with it made 0.2 ms before the step; live, 0.6 ms ahead of the
+# fastest arrivals left 1 % of the steps unprepared: docs/performance.md)
+PREPARE_LEAD_S = 0.0006
 SEV = mavlink
 MODE_FLAGS = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # DO_SET_MODE param 1: PX4 reads param 2, 3
 LAND_FLAGS = MODE_FLAGS | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
@@ -179,6 +186,9 @@ class Companion:
         # real time) the rows that become ready are fused (_fuse_between), their newest channels kept
         # for the next step's log row
         self._between_steps = False
+        self._prep_due = False
+        self._n_waits = 0
+        self._gap_low: float | None = None  # the ATTITUDE's fastest arrival intervals [s] (attitude_gap_low_s)
         self._y_between = NAN_Y.copy()
         self._fused_positions: list[tuple[float, np.ndarray]] = []  # this step's, scored after the setpoint
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
@@ -375,13 +385,24 @@ class Companion:
         self.rec.sig.drain()
         self._y_between = NAN_Y.copy()  # the newest channels of the rows fused from here to the next step
         between, self._between_steps = self._between_steps, False
-        if between:
-            # then the next step's work that needs no telemetry (FTCPipeline.prepare): out of the
-            # time from the ATTITUDE to the setpoint, the same commands
-            self.pipe.prepare()
+        # then the next step's work that needs no telemetry (FTCPipeline.prepare): out of the
+        # time from the ATTITUDE to the setpoint, the same commands; in real time made just before
+        # the next ATTITUDE can come (PREPARE_LEAD_S), at once until its arrivals are known
+        self._prep_due = between
+        prep_at = -math.inf
+        if between and not lock:
+            self._n_waits += 1
+            if self._n_waits % 25 == 1:
+                self._gap_low = self.meas.attitude_gap_low_s()
+            if self._gap_low is not None and self.meas.att_rx is not None:
+                prep_at = self.meas.att_rx + self._gap_low - PREPARE_LEAD_S
         fuse_early = between and not lock
         while True:
             now = time.monotonic()
+            if self._prep_due and now >= prep_at and not self.meas.new_attitude:
+                self.pipe.prepare()
+                self._prep_due = False
+                now = time.monotonic()
             if self.meas.new_attitude and now >= earliest:
                 if lock:
                     # the newest state only: a simulator that stepped on its own while this
@@ -399,6 +420,8 @@ class Companion:
             wait = (earliest - now) if self.meas.new_attitude else (deadline - now)
             if fuse_early:
                 wait = min(wait, self._fuse_between(now))
+            if self._prep_due:
+                wait = min(wait, prep_at - now)
             self.link.poll(max(0.0, min(wait, 0.05)))
 
     def _fuse_between(self, now: float) -> float:
@@ -415,7 +438,7 @@ class Companion:
         tel, t_est = self.cfg.telemetry, self.pipe.t_est
         fuse(self.meas, self.pipe, self.clock, tel, ap, self.t0_ms, self._keep_position, step=False, y=self._y_between)
         if self.pipe.t_est != t_est:
-            self.pipe.prepare()
+            self._prep_due = True
         return next_row_ready_ms(self.meas, self.clock, tel, ap) / 1000.0
 
     def _advance_clock(self, trigger: str) -> None:

@@ -172,6 +172,7 @@ class MeasurementAssembler:
         self.att: Attitude | None = None
         self.pos: LocalPosition | None = None
         self.att_rx = self.pos_rx = None  # monotonic arrival times
+        self._att_gaps: deque = deque(maxlen=200)  # between new ATTITUDEs' arrivals [s]
         self._att_used = self._pos_used = -1
         self._psi = 0.0
         self.counters: Counter = Counter()
@@ -233,6 +234,8 @@ class MeasurementAssembler:
             return
         how = self._admit("attitude", self.att, a.time_boot_ms, now)
         if how == "new":
+            if self.att_rx is not None:
+                self._att_gaps.append(now - self.att_rx)
             self.att, self.att_rx = a, now
             self.new_attitude = True
         if how:
@@ -396,6 +399,12 @@ class MeasurementAssembler:
             cands.append([d, 1, now])
         self._anchors = cands
         return False
+
+    def attitude_gap_low_s(self) -> float | None:
+        """The 5th percentile of the last 200 intervals between new ATTITUDEs' arrivals [s]: how
+        soon the next one can be expected after the last (None: fewer than 20 intervals yet)."""
+        n = len(self._att_gaps)
+        return sorted(self._att_gaps)[n // 20] if n >= 20 else None
 
     def ap_now_ms(self, now: float) -> float | None:
         """The autopilot's clock now (monotonic ``now``): the least-delayed samples' stamps, plus
