@@ -510,7 +510,7 @@ class FTCPipeline:
     def prepare(self) -> None:
         """The preparation phase of the next step (as in a real-time iteration scheme): the work of
         the next :meth:`observe` that needs nothing of its measurement, done now, once this step's
-        setpoint is out. The detector's advance on the last sample (the ESN's learning, reservoir
+        setpoint is out (the live loop: just before the next measurement can come). The detector's advance on the last sample (the ESN's learning, reservoir
         update and next prediction) and the estimator's time update to the next row's time with the
         command acting over it. Neither changes a result: each is made again, the same, if the next
         row is not the one prepared for (a gap, a reset, a seeded fault, another command)."""

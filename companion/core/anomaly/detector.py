@@ -107,7 +107,7 @@ class Detector:
         """The part of the last :meth:`step` that needs nothing of the next measurement: the ESN's
         readouts learn from the accepted sample, the reservoirs take it in, the next sample is
         predicted. :meth:`step` runs it first if it is still due, so calling it is never needed for
-        the results; a live loop calls it after its setpoint is out, taking it out of the time from
+        the results; a live loop calls it between steps, taking it out of the time from
         telemetry to setpoint (the preparation phase, :meth:`FTCPipeline.prepare
         <companion.core.pipeline.FTCPipeline.prepare>`)."""
         if self._pending:
