@@ -90,6 +90,7 @@ class SlsqpEpigraph:
         D = self.D
         self._tol = np.full(self.m, constraint_tol)
         self.x = np.zeros(self.nv)
+        self._xp = self.x.ctypes.data  # (x is only written in place; .ctypes makes an object per use)
         self._f = ctypes.c_double(0.0)
         self._fref = ctypes.byref(self._f)
         self._opts = {}
@@ -116,7 +117,7 @@ class SlsqpEpigraph:
         st[0], st[1] = math.inf, 0.0
         opt = self._opts[bool(bounds)]
         self._lib.nlopt_set_maxtime(opt, maxtime_s if 0 < maxtime_s < math.inf else 0.0)
-        return self._lib.nlopt_optimize(opt, self.x.ctypes.data, self._fref)
+        return self._lib.nlopt_optimize(opt, self._xp, self._fref)
 
     def __del__(self):
         opts, self._opts = getattr(self, "_opts", {}), {}

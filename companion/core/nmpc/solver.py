@@ -78,6 +78,10 @@ def _status_of(code: int) -> tuple[SolveStatus, str]:
     return SolveStatus.FAILED, f"nlopt failed, code {code}"
 
 
+# _status_of of NLopt's codes, made once (a solve's result, every step)
+_STATUS = {code: _status_of(code) for code in range(-5, 7)}
+
+
 @dataclass
 class NMPC:
     """The optimal-control problem, built once; :meth:`solve` is one receding-horizon step."""
@@ -463,7 +467,7 @@ class NMPC:
         if code is None:
             v["best_z"][:] = z0
             code = P.optimize(start, maxtime, bounds=True)
-        status, msg = _status_of(code)
+        status, msg = _STATUS.get(code) or _status_of(code)
         return status, msg, v["best_z"].copy(), v["stats"]
 
     def _run_python(self, opt, start, maxtime) -> tuple[SolveStatus, str]:
