@@ -187,8 +187,6 @@ class Companion:
         # for the next step's log row
         self._between_steps = False
         self._prep_due = False
-        self._n_waits = 0
-        self._gap_low: float | None = None  # the ATTITUDE's fastest arrival intervals [s] (attitude_gap_low_s)
         self._y_between = NAN_Y.copy()
         self._fused_positions: list[tuple[float, np.ndarray]] = []  # this step's, scored after the setpoint
         self._proj = np.linalg.pinv(self.model.A) @ self.model.A
@@ -390,12 +388,9 @@ class Companion:
         # the next ATTITUDE can come (PREPARE_LEAD_S), at once until its arrivals are known
         self._prep_due = between
         prep_at = -math.inf
-        if between and not lock:
-            self._n_waits += 1
-            if self._n_waits % 25 == 1:
-                self._gap_low = self.meas.attitude_gap_low_s()
-            if self._gap_low is not None and self.meas.att_rx is not None:
-                prep_at = self.meas.att_rx + self._gap_low - PREPARE_LEAD_S
+        gap = self.meas.attitude_gap_low_s() if between and not lock else None
+        if gap is not None and self.meas.att_rx is not None:
+            prep_at = self.meas.att_rx + gap - PREPARE_LEAD_S
         fuse_early = between and not lock
         while True:
             now = time.monotonic()

@@ -769,7 +769,7 @@ class AEKF:
         (the prior, its Jacobians: everything :func:`_predict` does, which needs no measurement).
         That step uses it if it is given the same command (bit for bit) and the filter did not
         change in between (no step, reset or seeded estimate); otherwise it makes its own. So it
-        never changes a result: a live loop calls it after its setpoint is out, taking the time
+        never changes a result: a live loop calls it between steps, taking the time
         update out of the time from telemetry to setpoint (:meth:`FTCPipeline.prepare
         <companion.core.pipeline.FTCPipeline.prepare>`)."""
         self._prep_key = None

@@ -358,13 +358,17 @@ class FTCPipeline:
             u_j = self._u_at(self.t_est + j * dt)
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
-        th = th.clip(0.0, 1.0)
-        self.x_hat, self.theta_hat = x, (np.where(self.lost, 1.0, th) if self.any_lost else th)
+        self.x_hat, self.theta_hat = x, self._theta_flown(th)
         if vz is not None:
             self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
+
+    def _theta_flown(self, th: np.ndarray) -> np.ndarray:
+        """The estimator's fault estimate in [0, 1], 1 for the rotors declared lost."""
+        th = th.clip(0.0, 1.0)
+        return np.where(self.lost, 1.0, th) if self.any_lost else th
 
     def _confirm_stopped(self, t: float) -> None:
         """A motor whose estimated loss has stayed at or above ``stopped_theta`` for
@@ -509,10 +513,10 @@ class FTCPipeline:
 
     def prepare(self) -> None:
         """The preparation phase of the next step (as in a real-time iteration scheme): the work of
-        the next :meth:`observe` that needs nothing of its measurement, done now, once this step's
-        setpoint is out (the live loop: just before the next measurement can come). The detector's advance on the last sample (the ESN's learning, reservoir
-        update and next prediction) and the estimator's time update to the next row's time with the
-        command acting over it. Neither changes a result: each is made again, the same, if the next
+        the next :meth:`observe` that needs nothing of its measurement, done once this step's
+        setpoint is out (the live loop: just before the next measurement can come). The detector's
+        advance on the last sample (the ESN's learning, reservoir update and next prediction) and
+        the estimator's time update to the next row's time with the command acting over it. Neither changes a result: each is made again, the same, if the next
         row is not the one prepared for (a gap, a reset, a seeded fault, another command)."""
         advance = getattr(self.detector, "advance", None)
         if advance is not None:
@@ -555,7 +559,7 @@ class FTCPipeline:
             self.n_anomalies += int(flags.any())
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
-            self.x_hat, self.theta_hat = x, np.where(self.lost, 1.0, th.clip(0.0, 1.0))
+            self.x_hat, self.theta_hat = x, self._theta_flown(th)
             if vz is not None:
                 self.excite.observe_vz(t, float(vz), float(x_prev[VZ]))
             self._isolate(t, y, x_prev, self.u_applied)

@@ -255,7 +255,7 @@ def esn_screen(y9, norm, gidx, Win, Wres, b0, A, F, Wout, pred, spread, consec, 
 def esn_advance_step(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm, iprm):
     """The second half of :func:`esn_detect_step`: the readouts learn from the accepted values m,
     the reservoirs take them in, and the next sample is predicted. Needs nothing of the next
-    measurement, so a live loop runs it after its setpoint is out (:meth:`Detector.advance`)."""
+    measurement, so a live loop runs it between steps (:meth:`Detector.advance`)."""
     _esn_advance(m, rls_ok, gidx, Win, Wres, b0, leak, A, F, Wout, P, pred, prm[P_RLS_FORGETTING], iprm[I_ADAPT] != 0,
                  iprm[I_USE_INPUT] != 0)
 

@@ -200,7 +200,7 @@ class NMPC:
         self._any_lost = bool(lost.any())
         m = self.model
         self.ub[:] = np.tile(np.where(lost, m.u_min, m.u_max), self.cfg.horizon_nc)
-        self.q[0] = self.cfg.q_psi_rotor_lost if lost.any() else self.cfg.q_tracking[0]
+        self.q[0] = self.cfg.q_psi_rotor_lost if self._any_lost else self.cfg.q_tracking[0]
         self._z = np.minimum(self._z, self.ub)
         self._pre = None  # the Hessian changes with the yaw weight
         for v in self._data_blocks():
@@ -320,7 +320,7 @@ class NMPC:
         return self._pre
 
     def fallback(self, theta) -> np.ndarray:
-        if self.lost.any():  # the hover allocation on the rotors left
+        if self._any_lost:  # the hover allocation on the rotors left
             th = np.where(self.lost, 1.0, np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 0.95))
             return np.where(self.lost, self.model.u_min, self.model.hover_allocation(th)[0])
         return self.model.hover_thrust(theta)
