@@ -4,7 +4,11 @@ ground), deadline misses below 0.5 % of the steps.
 
 Both processes ask for SCHED_FIFO (refused without privilege: they then run at normal priority,
 and on a loaded 2-core machine the OS scheduler, not the companion, sets the miss rate: measured
-2.1 % at load average 8 without it)."""
+2.1 % at load average 8 without it).
+
+With ``--busy-wait`` the companion polls the link between steps without sleeping (at normal
+priority: it is refused with SCHED_FIFO): a shorter flight that must still complete, having polled
+thousands of times a step where the sleeping loop polls a few times."""
 import json
 
 from companion.base.net import free_udp_port
@@ -34,3 +38,26 @@ def test_realtime_100hz_60s_deadlines(tmp_path):
     # find theirs prepared (a step with two rows to fuse, after a late one, prepares only the first)
     assert s["estimator_steps"] >= 0.97 * 100 * s["flight_s"], s["estimator_steps"]
     assert s["prepared_steps"] >= 0.5 * s["estimator_steps"], (s["prepared_steps"], s["estimator_steps"])
+    # it sleeps between steps: a few polls of the link a step, a small share of one core
+    assert s["wait_polls"] < 20 * s["ticks"], (s["wait_polls"], s["ticks"])
+    assert s["cpu"]["fraction"] < 0.6, s["cpu"]
+
+
+def test_realtime_busy_wait(tmp_path):
+    port = free_udp_port()
+    out = tmp_path / "busy"
+    with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=["--rt-priority", "50"], log_path=tmp_path / "sim.log"):
+        with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, "--clock", "realtime",
+                                             "--rate", "100", "--duration", "8", "--busy-wait"),
+                              log_path=tmp_path / "comp.log") as c:
+            rc = c.wait(120)
+    s = json.loads((out / "summary.json").read_text())
+    print(json.dumps({k: s[k] for k in ("flight_s", "ticks", "deadline_misses", "latency_ms", "cpu", "wait_polls",
+                                        "rmse_mission_m")}, indent=1))
+    assert rc == 0 and s["end"] == "COMPLETED", s
+    assert s["config"]["busy_wait"] is True
+    assert s["ticks"] >= 0.97 * 100 * s["flight_s"]
+    assert s["rmse_mission_m"] < 0.1
+    # it never sleeps: the link is polled with a zero timeout over and over between steps (each
+    # poll a few microseconds: hundreds a step even on a loaded core, where the sleeping loop makes a few)
+    assert s["wait_polls"] > 100 * s["ticks"], (s["wait_polls"], s["ticks"])

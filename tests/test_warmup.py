@@ -7,7 +7,7 @@ docs/performance.md).
 - ``companion run`` imports no experiment, plotting or cluster code;
 - the flight plan's one-phase path gives the general path's numbers exactly;
 - the signal log's queue reaches the file (drain, flush, close);
-- ``--pin`` checks its input.
+- ``--pin`` checks its input, and ``--busy-wait`` is refused with SCHED_FIFO.
 """
 from __future__ import annotations
 
@@ -194,3 +194,18 @@ def test_cpus_setting_is_validated():
     assert load("companion", None, cpus=[0]).cpus == [0]
     with pytest.raises(ConfigError, match="cpus"):
         load("companion", None, cpus=[-1])
+
+
+def test_busy_wait_is_not_combined_with_sched_fifo(tmp_path):
+    """A SCHED_FIFO process that never sleeps is throttled by the kernel (50 ms of every second by
+    default): the two are refused together, in the config and on the command line, saying why."""
+    from companion.base.config import ConfigError
+
+    assert load("companion", None, busy_wait=True).busy_wait
+    assert not load("companion", None).busy_wait
+    with pytest.raises(ConfigError, match="busy_wait with rt_priority 40"):
+        load("companion", None, busy_wait=True, rt_priority=40)
+    r = subprocess.run([sys.executable, "-m", "companion", "run", "--busy-wait", "--rt-priority", "40",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "busy_wait" in r.stderr and "throttling" in r.stderr, r.stderr

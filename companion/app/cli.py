@@ -35,6 +35,10 @@ def register(sub) -> None:
     r.add_argument("--clock", choices=["lockstep", "realtime", "auto"], default=None)
     r.add_argument("--rate", type=float, default=None, dest="rate_hz", help="control loop rate [Hz] (default 100)")
     r.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority (0 = off; needs privilege)")
+    r.add_argument("--busy-wait", action="store_true", default=None,
+                   help="poll the link between steps without sleeping: lower latency on a core the loop "
+                        "has to itself (with --pin), at the cost of that whole core; not with --rt-priority "
+                        "(docs/performance.md)")
     r.add_argument("--pin", default=None, metavar="CPU[,CPU]",
                    help="run on these CPU cores only (os.sched_setaffinity), e.g. 1; with --rt-priority: "
                         "docs/performance.md")
@@ -99,7 +103,8 @@ def main(args: argparse.Namespace) -> int:
 
     base = load("companion", args.config)
     over = dict(connect=args.connect, output=args.output, clock=args.clock, rate_hz=args.rate_hz,
-                estimator=args.estimator, anomaly=args.anomaly, rt_priority=args.rt_priority)
+                estimator=args.estimator, anomaly=args.anomaly, rt_priority=args.rt_priority,
+                busy_wait=args.busy_wait)
     seq = base.sequence.model_dump()
     if args.duration is not None:
         seq["duration_s"] = args.duration

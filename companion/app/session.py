@@ -160,6 +160,8 @@ class Companion:
         self.plan: FlightPlan | None = None
         self.last_send = -math.inf
         self._answered_ms = -1  # lockstep: the newest state a flight setpoint answered (its stamp)
+        self.n_wait_polls = 0  # link polls while waiting for a step's trigger (busy_wait: thousands a step)
+        self._cpu0: tuple[float, float] | None = None  # (wall, process CPU) at the loop's start
         self.last_tick = None
         self.last_u = self.model.hover_thrust()
         self.hold_u = None
@@ -392,6 +394,7 @@ class Companion:
         if gap is not None and self.meas.att_rx is not None:
             prep_at = self.meas.att_rx + gap - PREPARE_LEAD_S
         fuse_early = between and not lock
+        busy = self.cfg.busy_wait
         while True:
             now = time.monotonic()
             if self._prep_due and now >= prep_at and not self.meas.new_attitude:
@@ -417,7 +420,10 @@ class Companion:
                 wait = min(wait, self._fuse_between(now))
             if self._prep_due:
                 wait = min(wait, prep_at - now)
-            self.link.poll(max(0.0, min(wait, 0.05)))
+            # busy_wait: never sleep, so the core is not handed back to the host (or the OS) between
+            # steps and the step finds its caches as it left them (docs/performance.md)
+            self.link.poll(0.0 if busy else max(0.0, min(wait, 0.05)))
+            self.n_wait_polls += 1
 
     def _fuse_between(self, now: float) -> float:
         """Between flight steps, in real time: fuse the rows that are ready now, so that the next
@@ -578,6 +584,9 @@ class Companion:
 
     def _loop(self) -> End:
         cfg = self.cfg
+        self._cpu0 = (time.monotonic(), time.process_time())
+        if cfg.busy_wait:
+            self.event("busy_wait", "polling the link between steps without sleeping: this process takes a whole core")
         if self.clock == "auto":
             self._probe_clock()
         if self.clock == "realtime" and self.pipe.isolator is not None:
@@ -976,6 +985,7 @@ class Companion:
                    # filter steps whose time update was made between steps (FTCPipeline.prepare)
                    "prepared_steps": int(getattr(self.est, "n_prepared", 0)),
                    "estimator_steps": int(getattr(self.est, "k", 0)),
+                   "cpu": self._cpu_use(), "wait_polls": self.n_wait_polls,
                    "pipeline_fallbacks": self.pipe.n_fallback, "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
                    "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),
                    "link_delay": {"one_way_ms": self.rtt.one_way_ms, "rtt_min_ms": self.rtt.rtt_min_ms,
@@ -990,6 +1000,15 @@ class Companion:
         plan = None if self.plan is None else {"t_mission": self.plan.t_mission, "t_land": self.plan.t_land,
                                                "t_end": self.plan.t_end}
         return self.rec.summary(run, context, dict(self.startup), plan)
+
+    def _cpu_use(self) -> dict | None:
+        """The process's CPU time over the loop (from the connection on), and its share of the wall
+        time: about 0.1 of a core sleeping between steps at 100 Hz, 1.0 with ``busy_wait``."""
+        if self._cpu0 is None:
+            return None
+        wall, cpu = time.monotonic() - self._cpu0[0], time.process_time() - self._cpu0[1]
+        return {"wall_s": round(wall, 3), "process_s": round(cpu, 3),
+                "fraction": round(cpu / wall, 3) if wall > 0 else None}
 
     def _finish(self, end: End) -> None:
         try:

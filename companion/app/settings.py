@@ -133,6 +133,9 @@ class CompanionConfig(Frozen):
     clock: Literal["lockstep", "realtime", "auto"] = "auto"
     rate_hz: PosFloat = Field(100.0, le=1000.0)
     rt_priority: int = Field(0, ge=0, le=99)
+    # between steps, poll the link without sleeping (the core never idles: a whole core for the
+    # loop, with --pin). docs/performance.md, "Waiting without sleeping"
+    busy_wait: bool = False
     # the CPU cores the process may run on (os.sched_setaffinity; empty: all). docs/performance.md
     cpus: list[Annotated[int, Field(ge=0, le=1023)]] = Field(default_factory=list)
     estimator: Literal["ekf", "aekf"] = "aekf"
@@ -175,6 +178,15 @@ class CompanionConfig(Frozen):
     def _greet_udpin(self) -> "CompanionConfig":
         if self.greet is not None and not self.connect.startswith("udpin:"):
             raise ValueError(f"greet ({self.greet}) only applies to a udpin: connection, not {self.connect!r}")
+        return self
+
+    @model_validator(mode="after")
+    def _busy_wait_not_fifo(self) -> "CompanionConfig":
+        if self.busy_wait and self.rt_priority > 0:
+            raise ValueError(f"busy_wait with rt_priority {self.rt_priority}: a SCHED_FIFO process that never "
+                             "sleeps holds its core until the kernel's real-time throttling takes it away "
+                             "(by default 50 ms of every second: five missed steps at 100 Hz); choose one "
+                             "(busy_wait at normal priority on a core of its own, or rt_priority)")
         return self
 
     @field_validator("streams_hz")
