@@ -9,11 +9,12 @@ from /proc every 0.1 s, and the peak the kernel keeps, VmHWM, read just before i
 ``--pin CORE`` pins the companion to that core (and the simulator to the other one);
 ``--cpu-hog`` runs a busy process pinned to the core the companion is not on (with ``--pin``),
 or one per core without it; ``--busy-wait`` flies ``companion run --busy-wait`` (its CPU share,
-``summary.json: cpu``, is reported either way). Targets (docs/performance.md): latency median <= 0.6 ms, p99 <=
+``summary.json: cpu``, is reported either way), ``--companion-normal-priority`` leaves the
+companion out of ``--rt-priority``. Targets (docs/performance.md): latency median <= 0.6 ms, p99 <=
 1.0 ms, misses < 0.1 %; with a hog on the other core and the loop pinned p99 <= 2 ms, misses <
 0.5 %; peak RSS <= 120 MB.
 
-    python benchmarks/loop.py --json [--duration 20] [--rt-priority 50] [--pin 1] [--cpu-hog] [--busy-wait]
+    python benchmarks/loop.py --json [--duration 20] [--rt-priority 50] [--pin 1] [--cpu-hog] [--busy-wait [--companion-normal-priority]]
 """
 from __future__ import annotations
 
@@ -61,8 +62,10 @@ def main(argv=None) -> int:
     ap.add_argument("--kernels", choices=["auto", "aot", "jit"], default="auto",
                     help="companion run --kernels: the ahead-of-time module `companion warmup` built, or numba's")
     ap.add_argument("--busy-wait", action="store_true",
-                    help="companion run --busy-wait: poll between steps without sleeping (the companion then "
-                         "runs at normal priority: --rt-priority applies to the simulator only)")
+                    help="companion run --busy-wait: poll between steps without sleeping (with --rt-priority "
+                         "after sleeping a tenth of each period)")
+    ap.add_argument("--companion-normal-priority", action="store_true",
+                    help="--rt-priority for the simulator only: the companion at normal priority")
     ap.add_argument("--cpu-hog", action="store_true",
                     help="a busy process on the core the companion is not pinned to (one per core without --pin)")
     a = ap.parse_args(argv)
@@ -78,9 +81,9 @@ def main(argv=None) -> int:
             sim_extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
             comp_extra = ["--clock", "realtime", "--rate", str(a.rate), "--duration", str(a.duration),
                           "--output", a.output, "--kernels", a.kernels]
-            if a.busy_wait:  # (SCHED_FIFO would be throttled: companion.app.settings refuses both)
+            if a.busy_wait:
                 comp_extra += ["--busy-wait"]
-            elif a.rt_priority:
+            if a.rt_priority and not a.companion_normal_priority:
                 comp_extra += ["--rt-priority", str(max(1, a.rt_priority - 10))]
             peak = hwm = 0.0
             with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=sim_extra) as sim:
@@ -110,7 +113,8 @@ def main(argv=None) -> int:
         "timeout_steps": s["timeout_ticks"],
         "prepared_steps": s.get("prepared_steps"), "estimator_steps": s.get("estimator_steps"),
         "estimate_age_ms": s.get("estimate_age_ms"),
-        "cpu": s.get("cpu"), "busy_wait": a.busy_wait,
+        "cpu": s.get("cpu"), "busy_wait": a.busy_wait, "wait_polls": s.get("wait_polls"),
+        "companion_fifo": bool(a.rt_priority and not a.companion_normal_priority),
         "rss_peak_mb": round(max(peak, hwm), 1),
         "rss_peak_sampled_mb": round(peak, 1), "rss_hwm_mb": round(hwm, 1),
         "startup_s": s.get("startup"),

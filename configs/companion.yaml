@@ -5,7 +5,8 @@ output: motors                  # motors: SET_ACTUATOR_CONTROL_TARGET | rates: S
 clock: auto                     # lockstep | realtime | auto (lockstep when the autopilot is sim-bridge in lockstep)
 rate_hz: 100                    # control loop rate (the model's dt is 0.01 s: keep 100)
 rt_priority: 0                  # > 0: ask for SCHED_FIFO at this priority (needs CAP_SYS_NICE; refused -> normal)
-busy_wait: false                # true: poll the link between steps without sleeping (a whole core; not with rt_priority)
+busy_wait: false                # true: poll the link between steps without sleeping (a whole core)
+busy_wait_rest_ms: null         # busy_wait: sleep this long after each step first (null: 0, or a tenth of the period with rt_priority)
 estimator: aekf                 # ekf | aekf
 anomaly: esn                    # esn | lpf | none
 sysid: 1                        # our system id (the autopilot's, as a companion on the same vehicle)

@@ -6,9 +6,10 @@ Both processes ask for SCHED_FIFO (refused without privilege: they then run at n
 and on a loaded 2-core machine the OS scheduler, not the companion, sets the miss rate: measured
 2.1 % at load average 8 without it).
 
-With ``--busy-wait`` the companion polls the link between steps without sleeping (at normal
-priority: it is refused with SCHED_FIFO): a shorter flight that must still complete, having polled
-thousands of times a step where the sleeping loop polls a few times."""
+With ``--busy-wait`` the companion polls the link between steps without sleeping: a shorter
+flight, with and without SCHED_FIFO (under which it sleeps a tenth of each period first), that must
+still complete, having polled hundreds of times a step where the sleeping loop polls a few times."""
+import pytest
 import json
 
 from companion.base.net import free_udp_port
@@ -43,15 +44,21 @@ def test_realtime_100hz_60s_deadlines(tmp_path):
     assert s["cpu"]["fraction"] < 0.6, s["cpu"]
 
 
-def test_realtime_busy_wait(tmp_path):
+@pytest.mark.parametrize("fifo", [False, True], ids=["normal-priority", "sched-fifo"])
+def test_realtime_busy_wait(tmp_path, fifo):
     port = free_udp_port()
     out = tmp_path / "busy"
+    prio = ["--rt-priority", "40"] if fifo else []
     with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=["--rt-priority", "50"], log_path=tmp_path / "sim.log"):
         with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, "--clock", "realtime",
-                                             "--rate", "100", "--duration", "8", "--busy-wait"),
+                                             "--rate", "100", "--duration", "8", "--busy-wait", *prio),
                               log_path=tmp_path / "comp.log") as c:
             rc = c.wait(120)
     s = json.loads((out / "summary.json").read_text())
+    events = {e["event"]: e for e in map(json.loads, (out / "events.jsonl").read_text().splitlines())}
+    # the rest after each step: a tenth of the period where SCHED_FIFO was granted, else none
+    granted = fifo and "refused" not in events["priority"]["text"]
+    assert events["busy_wait"]["rest_ms"] == (1.0 if granted else 0.0), (events.get("priority"), events["busy_wait"])
     print(json.dumps({k: s[k] for k in ("flight_s", "ticks", "deadline_misses", "latency_ms", "cpu", "wait_polls",
                                         "rmse_mission_m")}, indent=1))
     assert rc == 0 and s["end"] == "COMPLETED", s

@@ -7,7 +7,7 @@ docs/performance.md).
 - ``companion run`` imports no experiment, plotting or cluster code;
 - the flight plan's one-phase path gives the general path's numbers exactly;
 - the signal log's queue reaches the file (drain, flush, close);
-- ``--pin`` checks its input, and ``--busy-wait`` is refused with SCHED_FIFO.
+- ``--pin`` checks its input, and ``--busy-wait``'s rest under SCHED_FIFO.
 """
 from __future__ import annotations
 
@@ -196,16 +196,26 @@ def test_cpus_setting_is_validated():
         load("companion", None, cpus=[-1])
 
 
-def test_busy_wait_is_not_combined_with_sched_fifo(tmp_path):
-    """A SCHED_FIFO process that never sleeps is throttled by the kernel (50 ms of every second by
-    default): the two are refused together, in the config and on the command line, saying why."""
+def test_busy_wait_rests_under_sched_fifo(tmp_path):
+    """A SCHED_FIFO process that never sleeps is throttled by the kernel once it has run 95 % of a
+    second: under SCHED_FIFO the busy loop sleeps a tenth of each period first (by default), and a
+    shorter rest is refused, in the config and on the command line, saying why."""
+    from companion.app.settings import busy_rest_s
     from companion.base.config import ConfigError
 
-    assert load("companion", None, busy_wait=True).busy_wait
-    assert not load("companion", None).busy_wait
-    with pytest.raises(ConfigError, match="busy_wait with rt_priority 40"):
-        load("companion", None, busy_wait=True, rt_priority=40)
-    r = subprocess.run([sys.executable, "-m", "companion", "run", "--busy-wait", "--rt-priority", "40",
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    cfg = load("companion", None, busy_wait=True, rt_priority=40)
+    assert busy_rest_s(cfg, fifo=True) == pytest.approx(0.001)
+    assert busy_rest_s(cfg, fifo=False) == 0.0  # SCHED_FIFO refused: no throttling to keep under
+    assert busy_rest_s(load("companion", None, busy_wait=True, busy_wait_rest_ms=2.5), fifo=False) == 0.0025
+    assert busy_rest_s(load("companion", None), fifo=True) == 0.0
+    assert busy_rest_s(load("companion", None, busy_wait=True, rt_priority=40, rate_hz=50), fifo=True) == 0.002
+    with pytest.raises(ConfigError, match="busy_wait_rest_ms 0.5 with rt_priority 40"):
+        load("companion", None, busy_wait=True, rt_priority=40, busy_wait_rest_ms=0.5)
+    with pytest.raises(ConfigError, match="busy_wait_rest_ms"):
+        load("companion", None, busy_wait=True, busy_wait_rest_ms=-1)
+    bad = tmp_path / "companion.yaml"
+    bad.write_text("busy_wait: true\nrt_priority: 40\nbusy_wait_rest_ms: 0.5\n")
+    r = subprocess.run([sys.executable, "-m", "companion", "run", "--config", str(bad), "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
-    assert "busy_wait" in r.stderr and "throttling" in r.stderr, r.stderr
+    assert "busy_wait_rest_ms" in r.stderr and "throttling" in r.stderr and str(bad) in r.stderr, r.stderr

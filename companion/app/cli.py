@@ -37,8 +37,8 @@ def register(sub) -> None:
     r.add_argument("--rt-priority", type=int, default=None, help="SCHED_FIFO priority (0 = off; needs privilege)")
     r.add_argument("--busy-wait", action="store_true", default=None,
                    help="poll the link between steps without sleeping: lower latency on a core the loop "
-                        "has to itself (with --pin), at the cost of that whole core; not with --rt-priority "
-                        "(docs/performance.md)")
+                        "has to itself (with --pin), at the cost of that whole core; with --rt-priority it "
+                        "sleeps a tenth of each period first (busy_wait_rest_ms; docs/performance.md)")
     r.add_argument("--pin", default=None, metavar="CPU[,CPU]",
                    help="run on these CPU cores only (os.sched_setaffinity), e.g. 1; with --rt-priority: "
                         "docs/performance.md")

@@ -54,7 +54,7 @@ from companion.app.recorder import Recorder
 from companion.app.reports import Reporter
 from companion.app.sequence import (ACCEPTED, FLIGHT_PHASES, Act, End, Inputs, Phase, advance, autoland,
                                     touched_down)
-from companion.app.settings import STREAM_IDS, CompanionConfig
+from companion.app.settings import STREAM_IDS, CompanionConfig, busy_rest_s
 from companion.app.telemetry import POS_ROWS, AutopilotState, MeasurementAssembler, RoundTrips
 from companion.app.warmup import process_age_s, warm_up
 from companion.assemble import detector_for, offset_free
@@ -162,6 +162,8 @@ class Companion:
         self._answered_ms = -1  # lockstep: the newest state a flight setpoint answered (its stamp)
         self.n_wait_polls = 0  # link polls while waiting for a step's trigger (busy_wait: thousands a step)
         self._cpu0: tuple[float, float] | None = None  # (wall, process CPU) at the loop's start
+        self.fifo = False  # SCHED_FIFO granted (rt_priority)
+        self._busy_rest_s = 0.0  # busy_wait: the sleep after each step before polling without one
         self.last_tick = None
         self.last_u = self.model.hover_thrust()
         self.hold_u = None
@@ -395,6 +397,7 @@ class Companion:
             prep_at = self.meas.att_rx + gap - PREPARE_LEAD_S
         fuse_early = between and not lock
         busy = self.cfg.busy_wait
+        rest_until = time.monotonic() + self._busy_rest_s
         while True:
             now = time.monotonic()
             if self._prep_due and now >= prep_at and not self.meas.new_attitude:
@@ -420,9 +423,11 @@ class Companion:
                 wait = min(wait, self._fuse_between(now))
             if self._prep_due:
                 wait = min(wait, prep_at - now)
-            # busy_wait: never sleep, so the core is not handed back to the host (or the OS) between
-            # steps and the step finds its caches as it left them (docs/performance.md)
-            self.link.poll(0.0 if busy else max(0.0, min(wait, 0.05)))
+            if busy:  # after its rest, no sleep: the core is not handed back to the host (or the OS)
+                # while the loop waits, and the step finds its caches as it left them (docs/performance.md)
+                self.link.poll(0.0 if now >= rest_until else max(0.0, min(wait, rest_until - now)))
+            else:
+                self.link.poll(max(0.0, min(wait, 0.05)))
             self.n_wait_polls += 1
 
     def _fuse_between(self, now: float) -> float:
@@ -533,6 +538,7 @@ class Companion:
             return
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.fifo = True
             self.event("priority", f"SCHED_FIFO priority {prio}")
         except (OSError, AttributeError) as err:
             self.event("priority", f"SCHED_FIFO priority {prio} refused ({err}): normal priority "
@@ -585,8 +591,10 @@ class Companion:
     def _loop(self) -> End:
         cfg = self.cfg
         self._cpu0 = (time.monotonic(), time.process_time())
+        self._busy_rest_s = busy_rest_s(cfg, self.fifo)
         if cfg.busy_wait:
-            self.event("busy_wait", "polling the link between steps without sleeping: this process takes a whole core")
+            self.event("busy_wait", f"polling the link between steps without sleeping, {self._busy_rest_s * 1e3:g} ms "
+                       "after each step: this process takes most of a core", rest_ms=self._busy_rest_s * 1e3)
         if self.clock == "auto":
             self._probe_clock()
         if self.clock == "realtime" and self.pipe.isolator is not None:

@@ -124,6 +124,23 @@ class TelemetrySettings(Frozen):
     timesync_hz: float = Field(10.0, ge=0.0, le=50.0)
 
 
+#: with busy_wait under SCHED_FIFO, the share of each period the loop sleeps after its step (by
+#: default; at least this when set): the kernel's real-time throttling allows 95 % of each second
+BUSY_REST_FIFO = 0.1
+
+
+def busy_rest_s(cfg: "CompanionConfig", fifo: bool) -> float:
+    """How long the loop sleeps after each step before it polls without sleeping [s]: the
+    configured ``busy_wait_rest_ms``, or by default none at normal priority and
+    :data:`BUSY_REST_FIFO` of the period under SCHED_FIFO (``fifo``: granted); 0 without busy_wait
+    (the loop then sleeps until its trigger anyway)."""
+    if not cfg.busy_wait:
+        return 0.0
+    if cfg.busy_wait_rest_ms is not None:
+        return cfg.busy_wait_rest_ms / 1000.0
+    return BUSY_REST_FIFO * cfg.period_s if fifo else 0.0
+
+
 class CompanionConfig(Frozen):
     connect: str = "udpin:0.0.0.0:14540"
     # udpin only: HOST:PORT to write to until the autopilot is heard from (PX4 SITL instance N >= 10
@@ -133,9 +150,13 @@ class CompanionConfig(Frozen):
     clock: Literal["lockstep", "realtime", "auto"] = "auto"
     rate_hz: PosFloat = Field(100.0, le=1000.0)
     rt_priority: int = Field(0, ge=0, le=99)
-    # between steps, poll the link without sleeping (the core never idles: a whole core for the
+    # between steps, poll the link without sleeping (the core hardly idles: a whole core for the
     # loop, with --pin). docs/performance.md, "Waiting without sleeping"
     busy_wait: bool = False
+    # with busy_wait: how long the loop sleeps after each step before it polls [ms]; None: none at
+    # normal priority, a tenth of the period under SCHED_FIFO, whose processes the kernel stops once
+    # they have run 95 % of a second (its real-time throttling, sched_rt_runtime_us)
+    busy_wait_rest_ms: NonNegFloat | None = None
     # the CPU cores the process may run on (os.sched_setaffinity; empty: all). docs/performance.md
     cpus: list[Annotated[int, Field(ge=0, le=1023)]] = Field(default_factory=list)
     estimator: Literal["ekf", "aekf"] = "aekf"
@@ -182,11 +203,13 @@ class CompanionConfig(Frozen):
 
     @model_validator(mode="after")
     def _busy_wait_not_fifo(self) -> "CompanionConfig":
-        if self.busy_wait and self.rt_priority > 0:
-            raise ValueError(f"busy_wait with rt_priority {self.rt_priority}: a SCHED_FIFO process that never "
-                             "sleeps holds its core until the kernel's real-time throttling takes it away "
-                             "(by default 50 ms of every second: five missed steps at 100 Hz); choose one "
-                             "(busy_wait at normal priority on a core of its own, or rt_priority)")
+        rest, floor = self.busy_wait_rest_ms, BUSY_REST_FIFO * 1000.0 / self.rate_hz
+        if self.busy_wait and self.rt_priority > 0 and rest is not None and rest < floor:
+            raise ValueError(f"busy_wait_rest_ms {rest:g} with rt_priority {self.rt_priority}: under SCHED_FIFO "
+                             f"the loop must sleep at least a tenth of each period ({floor:g} ms at "
+                             f"{self.rate_hz:g} Hz), or the kernel's real-time throttling stops it for the rest "
+                             "of each second once it has run 95 % of it (measured: 1-4 missed steps per 2 660 "
+                             "with 0.5 ms at 100 Hz); leave it unset for that tenth")
         return self
 
     @field_validator("streams_hz")
@@ -207,4 +230,4 @@ class CompanionConfig(Frozen):
         return 1.0 / self.rate_hz
 
 
-__all__ = ["CompanionConfig", "ConfigError", "STREAM_IDS"]
+__all__ = ["BUSY_REST_FIFO", "CompanionConfig", "ConfigError", "STREAM_IDS", "busy_rest_s"]
