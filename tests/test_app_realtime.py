@@ -59,6 +59,7 @@ def test_realtime_busy_wait(tmp_path, fifo):
     # the rest after each step: a tenth of the period where SCHED_FIFO was granted, else none
     granted = fifo and "refused" not in events["priority"]["text"]
     assert events["busy_wait"]["rest_ms"] == (1.0 if granted else 0.0), (events.get("priority"), events["busy_wait"])
+    assert events["busy_wait"]["pinned"] is False and "--pin" in events["busy_wait"]["text"], events["busy_wait"]
     print(json.dumps({k: s[k] for k in ("flight_s", "ticks", "deadline_misses", "latency_ms", "cpu", "wait_polls",
                                         "rmse_mission_m")}, indent=1))
     assert rc == 0 and s["end"] == "COMPLETED", s

@@ -594,7 +594,9 @@ class Companion:
         self._busy_rest_s = busy_rest_s(cfg, self.fifo)
         if cfg.busy_wait:
             self.event("busy_wait", f"polling the link between steps without sleeping, {self._busy_rest_s * 1e3:g} ms "
-                       "after each step: this process takes most of a core", rest_ms=self._busy_rest_s * 1e3)
+                       "after each step: this process takes most of a core"
+                       + ("" if cfg.cpus else " (not pinned: --pin gives it one of its own)"),
+                       rest_ms=self._busy_rest_s * 1e3, pinned=bool(cfg.cpus))
         if self.clock == "auto":
             self._probe_clock()
         if self.clock == "realtime" and self.pipe.isolator is not None:
