@@ -1012,8 +1012,9 @@ class Companion:
         return self.rec.summary(run, context, dict(self.startup), plan)
 
     def _cpu_use(self) -> dict | None:
-        """The process's CPU time over the loop (from the connection on), and its share of the wall
-        time: about 0.1 of a core sleeping between steps at 100 Hz, 1.0 with ``busy_wait``."""
+        """The process's CPU time over the loop (from its start, after connecting), and its share of
+        the wall time: about 0.2 of a core sleeping between steps at 100 Hz (measured 0.17-0.24), 0.9-1.0
+        with ``busy_wait``."""
         if self._cpu0 is None:
             return None
         wall, cpu = time.monotonic() - self._cpu0[0], time.process_time() - self._cpu0[1]

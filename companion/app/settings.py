@@ -138,7 +138,7 @@ def busy_rest_s(cfg: "CompanionConfig", fifo: bool) -> float:
         return 0.0
     if cfg.busy_wait_rest_ms is not None:
         return cfg.busy_wait_rest_ms / 1000.0
-    return BUSY_REST_FIFO * cfg.period_s if fifo else 0.0
+    return cfg.busy_rest_fifo_s if fifo else 0.0
 
 
 class CompanionConfig(Frozen):
@@ -202,8 +202,8 @@ class CompanionConfig(Frozen):
         return self
 
     @model_validator(mode="after")
-    def _busy_wait_not_fifo(self) -> "CompanionConfig":
-        rest, floor = self.busy_wait_rest_ms, BUSY_REST_FIFO * 1000.0 / self.rate_hz
+    def _busy_wait_rests_under_fifo(self) -> "CompanionConfig":
+        rest, floor = self.busy_wait_rest_ms, self.busy_rest_fifo_s * 1000.0
         if self.busy_wait and self.rt_priority > 0 and rest is not None and rest < floor:
             raise ValueError(f"busy_wait_rest_ms {rest:g} with rt_priority {self.rt_priority}: under SCHED_FIFO "
                              f"the loop must sleep at least a tenth of each period ({floor:g} ms at "
@@ -228,6 +228,12 @@ class CompanionConfig(Frozen):
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def busy_rest_fifo_s(self) -> float:
+        """busy_wait under SCHED_FIFO: the rest after each step by default, and the least allowed
+        (:data:`BUSY_REST_FIFO` of the period) [s]."""
+        return BUSY_REST_FIFO * self.period_s
 
 
 __all__ = ["BUSY_REST_FIFO", "CompanionConfig", "ConfigError", "STREAM_IDS", "busy_rest_s"]
