@@ -299,3 +299,26 @@ def test_the_tilt_bound_is_set_in_both_solver_paths_and_restored_exactly(model):
             with pytest.raises(ValueError, match="tilt bound"):
                 m.set_tilt_bound(bad)
         assert np.array_equal(m.sb, own)
+
+
+@pytest.mark.parametrize("api", ["c", "python"])
+def test_the_acting_wrench_survives_a_new_preconditioner(model, api):
+    """The solve's data hold the wrench of the thrusts acting now (u_now through the lag) on every
+    solve, also on one where theta moved enough to make the preconditioner again (its Hessian
+    is the cost's at a hover, whose own acting wrench must not take the solve's place)."""
+    mpc = NMPC(model, _cfg(horizon_nc=2, nlopt_api=api))
+    mpc.set_motor_lag(0.03)
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    ref = np.array([0.0, 0.0, 0.0, 1.0])
+    hover = model.hover_thrust()
+    acting = hover + np.array([1.0, -0.5, 0.3, 0.0, -0.8, 0.6])
+    for theta in (np.zeros(6), np.array([0.2, 0.0, 0.0, 0.1, 0.0, 0.0])):  # the second: a new preconditioner
+        pre = mpc._pre
+        res = mpc.solve(x0, hover, theta, ref, budget_ms=math.inf, u_now=acting)
+        assert res.usable
+        blk = mpc._capi.block if api == "c" else mpc._block
+        want = model.A @ ((1.0 - theta) * acting)
+        assert np.allclose(blk.v["w0"], want, rtol=0, atol=1e-12), \
+            f"theta {theta}: the block's acting wrench {blk.v['w0']}, the thrusts acting give {want}"
+    assert mpc._pre is not pre, "the second solve did not make a new preconditioner"

@@ -363,6 +363,9 @@ class NMPC:
         horizon = c.state_constraint == "horizon"
         Wn = self._null_weight(theta)
         X, W, lag = self._X, self._W, self._lag
+        # (before the acting wrench: a new preconditioner evaluates the cost at a hover, whose own
+        # acting wrench would otherwise take the place of this solve's)
+        M = self._preconditioner(theta, dth) if c.precondition else None
         w0 = self._acting_wrench(omt, u_now, u_prev)
         best = [math.inf, None]
         neval = [0]
@@ -381,7 +384,6 @@ class NMPC:
             # the cost. Same optimum, but smooth: the max-norm's kink between motors otherwise
             # costs SLSQP 5-6x more iterations whenever the rate bound is active (measured: median
             # 65 -> 11 evaluations per solve with the AEKF in the loop).
-            M = self._preconditioner(theta, dth)
             nz = self.nz
             start = np.zeros(nz + 1)
             start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
