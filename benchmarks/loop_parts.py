@@ -8,7 +8,7 @@ the flight's telemetry-to-setpoint latency and step time, and the load average. 
 absolute times: on a shared machine they move 30-50 % from run to run, so compare two checkouts
 in one session (``--repo`` runs another checkout's code with the same timers).
 
-    python benchmarks/loop_parts.py [--duration 15] [--rt-priority 50] [--pin 1] [--kernels aot|jit] [--repo DIR] [--json]
+    python benchmarks/loop_parts.py [--duration 15] [--rt-priority 50] [--pin 1] [--kernels aot|jit] [--busy-wait] [--repo DIR] [--json]
 """
 from __future__ import annotations
 
@@ -33,6 +33,10 @@ PARTS = [
     ("companion.core.pipeline", "FTCPipeline", "command", "FTCPipeline.command (solve included)"),
     ("companion.core.pipeline", "FTCPipeline", "observe", "FTCPipeline.observe (per row)"),
     ("companion.app.session", "Companion", "_fuse", "_fuse (observe included)"),
+    ("companion.core.estimation", "AEKF", "step", "AEKF.step"),
+    ("companion.core.pipeline", "FTCPipeline", "_isolate", "FTCPipeline._isolate"),
+    ("companion.core.anomaly.detector", "Detector", "screen", "detector screen"),
+    ("companion.core.nmpc.capi", "SlsqpEpigraph", "optimize", "NLopt optimize (C)"),
     ("companion.app.link", "Link", "feed", "Link.feed (per datagram)"),
     ("companion.app.link", "Link", "dispatch", "Link.dispatch (per message)"),
     ("companion.app.telemetry", "MeasurementAssembler", "on_attitude", "on_attitude"),
@@ -93,6 +97,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repo", type=Path, default=ROOT, help="the checkout whose companion flies (default: this one)")
     ap.add_argument("--kernels", choices=["auto", "aot", "jit"], default="auto",
                     help="companion run --kernels (the ahead-of-time module, if built, or numba's)")
+    ap.add_argument("--busy-wait", action="store_true", help="companion run --busy-wait (poll between steps)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -112,6 +117,8 @@ def main(argv=None) -> int:
                 "--clock", "realtime", "--duration", str(a.duration), "--kernels", a.kernels]
         if a.rt_priority:
             args += ["--rt-priority", str(max(1, a.rt_priority - 10))]
+        if a.busy_wait:
+            args.append("--busy-wait")
         sim_extra = ["--rt-priority", str(a.rt_priority)] if a.rt_priority else []
         env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | {"PYTHONPATH": str(repo)}
         if USER_NUMBA_CACHE:

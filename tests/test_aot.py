@@ -101,8 +101,8 @@ def test_the_module_holds_every_flight_kernel(built):
                  "companion.core.estimation._update", "companion.core.anomaly.kernels.esn_screen",
                  "companion.core.anomaly.kernels.esn_advance_step",
                  "companion.core.anomaly.kernels.ma_detect_step", "companion.core.model.euler_step",
-                 "companion.core.nmpc.kernels.load", "companion.core.nmpc.kernels._prepare",
-                 "companion.core.nmpc.kernels._finish", "companion.core.isolation._pair_kernel"):
+                 "companion.core.nmpc.kernels.stage", "companion.core.nmpc.kernels.finish_block",
+                 "companion.core.isolation._pair_kernel"):
         assert must in m["exported"], f"{must} not exported: {m['not_exported']}"
 
 

@@ -76,7 +76,7 @@ class SlsqpEpigraph:
     as two ``nlopt_opt`` handles over one data block, built once per controller: one with the
     thrust bounds as linear constraints (2 nz + n rows) and one with the n epigraph rows only.
 
-    Fill :attr:`v` (:func:`companion.core.nmpc.kernels.load`) before each :meth:`optimize`; the best iterate by the true cost is in ``v["best_z"]`` and ``v["stats"]``
+    Fill :attr:`v` (:func:`companion.core.nmpc.kernels.stage`) before each :meth:`optimize`; the best iterate by the true cost is in ``v["best_z"]`` and ``v["stats"]``
     (``[cost, evaluations]``) afterwards, NLopt's final point in :attr:`x`.
     """
 

@@ -348,8 +348,9 @@ _NZ, _NC, _N, _NPRED = SLOT["nz"], SLOT["nc"], SLOT["n"], SLOT["npred"]
 _HSOFT, _DT, _R, _RHO, _DU, _WS, _WC = (SLOT["horizon_soft"], SLOT["dt"], SLOT["r"], SLOT["rho"], SLOT["du_step"],
                                         SLOT["w_s"], SLOT["w_c"])
 (_X0, _UPREV, _OMT, _REF, _P, _A, _Q, _SB, _M, _Z0, _LB, _UB, _H, _ZBUF, _G, _BESTZ, _STATS, _X, _W, _CGRAD,
- _WN, _LAG, _W0) = (FIELD[f] for f in ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub", "h",
-                                      "zbuf", "g", "best_z", "stats", "X", "W", "cgrad", "Wn", "lag", "w0"))
+ _WN, _LAG, _W0, _WNOMT) = (FIELD[f] for f in ("x0", "u_prev", "omt", "ref", "p", "A", "q", "sb", "M", "z0", "lb", "ub",
+                                              "h", "zbuf", "g", "best_z", "stats", "X", "W", "cgrad", "Wn", "lag", "w0",
+                                              "wn_omt"))
 
 
 @kernel
@@ -368,18 +369,50 @@ def seg2(D, k, rows, cols):
 
 
 @kernel
-def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
-    """Writes one solve's data into the block: x0, u_prev, omt, ref, M (``Mp``), z0, the slacks
-    h = [ub - z0, z0 - lb], best_z = z0, the allocation weight Wn. Returns True when z0 is more
-    than ``margin`` inside every bound (the bound rows may then be left out)."""
-    nz = z0.shape[0]
-    n = omt.shape[0]
-    seg2(D, _WN, n, n)[:, :] = Wn
+def stage(D, x0, u_prev, theta, ref, z_last, theta_pre, dist, u_now, u_min, u_max, w_alloc, margin):
+    """One solve's inputs checked, conditioned and written into the block D, in one call: the
+    checks and the warm start of :func:`_prepare` (the warm start also inside the bounds in D,
+    which pin a lost rotor), x0, u_prev, omt, ref, z0, best_z = z0, the slacks
+    h = [ub - z0, z0 - lb], the disturbance acceleration ``dist`` into p[6:9] (zero unless it is
+    3 finite numbers), the wrench w0 of the thrusts acting now (``u_now`` within the thrust bounds
+    if it is n finite numbers, else u_prev), and the allocation weight Wn made again only when
+    1 - theta changed (bit for bit). The preconditioner M is not written (the caller copies it in
+    when it changes). Returns (bad, max |theta - theta_pre|, clear, the epigraph variable's start):
+    ``bad`` as :func:`_prepare`'s (nothing written then), ``clear`` True when z0 is more than
+    ``margin`` inside every bound (the bound rows may then be left out)."""
+    nz, n = int(D[_NZ]), int(D[_N])
+    bad, th, up, omt, z0, dth = _prepare(x0, u_prev, theta, ref, z_last, n, u_min, u_max, theta_pre)
+    if bad:
+        return bad, dth, False, 0.0
+    lb, ub = seg(D, _LB, nz), seg(D, _UB, nz)
+    for i in range(nz):
+        z0[i] = min(z0[i], ub[i])
+    p = seg(D, _P, 9)
+    finite = dist.shape[0] == 3
+    for v in dist:
+        finite = finite and math.isfinite(v)
+    for k in range(3):
+        p[6 + k] = dist[k] if finite else 0.0
+    f0 = up
+    if u_now.shape[0] == n:
+        finite = True
+        for v in u_now:
+            finite = finite and math.isfinite(v)
+        if finite:
+            f0 = np.minimum(np.maximum(u_now, u_min), u_max)
+    A = seg2(D, _A, 4, n)
+    seg(D, _W0, 4)[:] = A @ (omt * f0)  # (numba's @ is numpy's BLAS product, bit for bit)
+    key = seg(D, _WNOMT, n)
+    same = True
+    for i in range(n):
+        same = same and key[i] == omt[i]
+    if not same:
+        null_projector(A, omt, w_alloc, seg2(D, _WN, n, n))
+        key[:] = omt
     seg(D, _X0, NX)[:] = x0
-    seg(D, _UPREV, n)[:] = u_prev
+    seg(D, _UPREV, n)[:] = up
     seg(D, _OMT, n)[:] = omt
     seg2(D, _REF, ref.shape[0], 4)[:, :] = ref
-    seg2(D, _M, nz, nz)[:, :] = Mp
     seg(D, _Z0, nz)[:] = z0
     seg(D, _BESTZ, nz)[:] = z0
     h = seg(D, _H, 2 * nz)
@@ -388,7 +421,16 @@ def load(D, x0, u_prev, omt, ref, Mp, z0, lb, ub, margin, Wn):
         h[i] = ub[i] - z0[i]
         h[nz + i] = z0[i] - lb[i]
         clear = clear and min(h[i], h[nz + i]) > margin
-    return clear
+    return bad, dth, clear, _rate_soft_value(z0, up, D[_DU], D[_RHO], n)
+
+
+@kernel
+def finish_block(D, z, u_min, u_max):
+    """:func:`_finish` of the iterate z on the solve's data in block D (after :func:`stage`)."""
+    nc, n, npred = int(D[_NC]), int(D[_N]), int(D[_NPRED])
+    lag = seg2(D, _LAG, npred, nc + 1)
+    return _finish(z, seg(D, _X0, NX), seg(D, _OMT, n), seg2(D, _A, 4, n), seg(D, _P, 9), D[_DT], u_min, u_max,
+                   lag[0, 0], lag[0, nc], seg(D, _W0, 4))
 
 
 @kernel

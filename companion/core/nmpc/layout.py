@@ -20,7 +20,8 @@ HEADER = ("size", "nz", "nc", "n", "npred", "horizon_soft", "dt", "r", "rho", "d
 
 #: Segments after the header, in order: (name, shape as a function of the sizes). Written once per
 #: controller: p (its [6:9] per solve: the disturbance), A, q, sb, lb, ub, lag; per solve: x0, u_prev,
-#: omt, ref, M, z0, h, best_z, Wn, w0; work arrays of the kernels: zbuf, g, stats, X, W, cgrad.
+#: omt, ref, z0, h, best_z, w0 (:func:`companion.core.nmpc.kernels.stage`); when theta has moved:
+#: Wn (with wn_omt) and M; work arrays of the kernels: zbuf, g, stats, X, W, cgrad.
 FIELDS = (
     ("x0", lambda s: (NX,)),                       # state at the start of the horizon
     ("u_prev", lambda s: (s["n"],)),               # thrusts applied last
@@ -45,6 +46,7 @@ FIELDS = (
     ("Wn", lambda s: (s["n"], s["n"])),            # allocation weight (null-space projector)
     ("lag", lambda s: (s["npred"], s["nc"] + 1)),  # thrust weights of each predicted step (motor lag)
     ("w0", lambda s: (4,)),                        # wrench of the thrusts acting now (motor lag)
+    ("wn_omt", lambda s: (s["n"],)),               # the 1 - theta that Wn was made for (0: none yet)
 )
 
 #: Header index of a slot / of the first segment offset; the block's data start after them.
@@ -71,3 +73,4 @@ class Block:
         self.v = {name: D[offs[i]:offs[i + 1]].reshape(shapes[i]) for i, (name, _) in enumerate(FIELDS)}
         self.nv = nz + 1
         self.m = 2 * nz + n
+        self.m_source = None  # the preconditioner last copied into M (copied again only when it changes)

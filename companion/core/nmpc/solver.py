@@ -30,8 +30,8 @@ import numpy as np
 
 from companion.base.config import NMPCConfig, deg
 from companion.core.model import NX, PZ, Model
-from companion.core.nmpc.kernels import (_finish, _prepare, _rate_soft_value, block_constraints, block_objective,
-                                         cost_grad, inside, load, motor_lag_weights, null_projector)
+from companion.core.nmpc.kernels import (_finish, _prepare, block_constraints, block_objective, cost_grad,
+                                         finish_block, inside, motor_lag_weights, null_projector, stage)
 from companion.core.nmpc.layout import Block
 
 _BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
@@ -80,6 +80,26 @@ def _status_of(code: int) -> tuple[SolveStatus, str]:
 
 # _status_of of NLopt's codes, made once (a solve's result, every step)
 _STATUS = {code: _status_of(code) for code in range(-5, 7)}
+_NONE = np.zeros(0)  # an input not given (:func:`stage` reads it as absent)
+
+
+def _vector(a) -> np.ndarray:
+    """An optional vector input as :func:`stage` takes it: a 1-D float64 array, or empty for none."""
+    if a is None:
+        return _NONE
+    a = np.asarray(a, float)
+    return np.ascontiguousarray(a) if a.ndim == 1 else _NONE
+
+
+def _clip_theta(theta: np.ndarray) -> np.ndarray:
+    """theta within [0, 0.99], as :func:`_prepare` clips it."""
+    return np.minimum(np.maximum(theta, 0.0), 0.99)
+
+
+def _bad_inputs(bad: int) -> str:
+    """The message of :func:`_prepare`'s bits for the non-finite inputs."""
+    return "non-finite " + ", ".join(nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference"))
+                                     if bad >> bit & 1)
 
 
 @dataclass
@@ -352,113 +372,126 @@ class NMPC:
             return self._fail(SolveStatus.INVALID_INPUT, theta, t0,
                               f"mis-shaped input: state {x0.shape}, u_prev {u_prev.shape}, theta {theta.shape}")
         c = self.cfg
+        budget = c.time_budget_ms if budget_ms is None else budget_ms
+        # inf: no wall-clock guard (deterministic offline runs)
+        maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
+        if c.precondition:
+            return self._solve_preconditioned(x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
         bad, theta, u_prev, omt, z0, dth = _prepare(x0, u_prev, theta, refa, self._z, self.n, self.model.u_min,
                                                     self.model.u_max, self._pre_theta)
         if bad:
-            names = [nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference")) if bad >> bit & 1]
-            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, "non-finite " + ", ".join(names))
+            return self._fail(SolveStatus.INVALID_INPUT, theta, t0, _bad_inputs(bad))
         if self._any_lost:  # the warm start inside the pinned bounds
             z0 = np.minimum(z0, self.ub)
         params, A, dt, q, sb = self._params(disturbance), self.model.A, self.model.dt, self.q, self.sb
         horizon = c.state_constraint == "horizon"
         Wn = self._null_weight(theta)
         X, W, lag = self._X, self._W, self._lag
-        # (before the acting wrench: a new preconditioner evaluates the cost at a hover, whose own
-        # acting wrench would otherwise take the place of this solve's)
-        M = self._preconditioner(theta, dth) if c.precondition else None
         w0 = self._acting_wrench(omt, u_now, u_prev)
         best = [math.inf, None]
         neval = [0]
-        budget = c.time_budget_ms if budget_ms is None else budget_ms
-        # inf: no wall-clock guard (deterministic offline runs)
-        maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
-        n = self.n
-        if c.precondition:
-            # Solve in v with z = z0 + M v, M = H^-1/2 for the cost Hessian H at hover: the problem
-            # SLSQP sees is then near unit-conditioned (its BFGS starts from the identity), so it
-            # converges in fewer iterations. The thrust bounds become the linear constraints
-            # lb <= z0 + M v <= ub, which SLSQP handles exactly.
-            #
-            # The rate soft constraint w_c ||softplus(rho c_c(du))/rho||_inf is moved into its
-            # epigraph: an extra variable s >= softplus(rho c_i)/rho for each motor i, and w_c s in
-            # the cost. Same optimum, but smooth: the max-norm's kink between motors otherwise
-            # costs SLSQP 5-6x more iterations whenever the rate bound is active (measured: median
-            # 65 -> 11 evaluations per solve with the AEKF in the loop).
-            nz = self.nz
-            start = np.zeros(nz + 1)
-            start[nz] = _rate_soft_value(z0, u_prev, self.du_step, c.rho, n)
-            if self.nlopt_api == "c":
-                v = self._c_problem().v
-                v["p"][6:9] = params[6:9]
-                v["w0"][:] = w0
-                status, msg, best_z, stats = self._solve_c(x0, u_prev, omt, refa, M, z0, start, maxtime, t0)
-            else:
-                B = self._python_block()
-                B.v["p"][6:9] = params[6:9]
-                B.v["w0"][:] = w0
-                load(B.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, 0.0, Wn)
-                best_z, stats = B.v["best_z"], B.v["stats"]
-                stats[:] = [math.inf, 0.0]
-                D, no_grad = B.D, B.v["cgrad"]
 
-                def fv(vs, grad):
-                    return block_objective(vs, grad, grad.size > 0, D)
+        def f(z, grad):
+            g = grad if grad.size else self._g
+            # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
+            z = np.minimum(np.maximum(z, self.lb), self.ub)
+            J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
+                          sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, lag, w0, g)
+            neval[0] += 1
+            if J < best[0] and math.isfinite(J):
+                best[0] = J
+                best[1] = z.copy()
+            return J
 
-                def cons(res, vs, grad):
-                    want = grad.size > 0
-                    block_constraints(res, vs, grad if want else no_grad, want, D, True)
-
-                opt = nlopt.opt(nlopt.LD_SLSQP, nz + 1)
-                opt.set_min_objective(fv)
-                opt.add_inequality_mconstraint(cons, np.full(2 * nz + n, 1e-8))
-                status, msg = self._run_python(opt, start, maxtime)
-        else:
-            def f(z, grad):
-                g = grad if grad.size else self._g
-                # a slightly infeasible iterate (constraint tolerance) is evaluated inside the bounds
-                z = np.minimum(np.maximum(z, self.lb), self.ub)
-                J = cost_grad(z, c.horizon_nc, x0, u_prev, omt, refa, params, A, dt, q, c.r_rate, c.rho,
-                              sb, self.du_step, c.w_state_soft, c.w_rate_soft, horizon, Wn, X, W, lag, w0, g)
-                neval[0] += 1
-                if J < best[0] and math.isfinite(J):
-                    best[0] = J
-                    best[1] = z.copy()
-                return J
-
-            opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
-            opt.set_min_objective(f)
-            opt.set_lower_bounds(self.lb)
-            opt.set_upper_bounds(self.ub)
-            status, msg = self._run_python(opt, z0, maxtime)
-        if c.precondition:
-            neval[0] = int(stats[1])
-            if math.isfinite(stats[0]):
-                best[:] = [float(stats[0]), best_z]
+        opt = nlopt.opt(nlopt.LD_SLSQP, self.nz)
+        opt.set_min_objective(f)
+        opt.set_lower_bounds(self.lb)
+        opt.set_upper_bounds(self.ub)
+        status, msg = self._run_python(opt, z0, maxtime)
         zbest = best[1]
         if zbest is None:
             return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
         ok, zbest, pred = _finish(zbest, x0, omt, A, params, dt, self.model.u_min, self.model.u_max, lag[0, 0],
                                   lag[0, c.horizon_nc], w0)
+        return self._result(ok, zbest, pred, status, best[0], neval[0], msg, theta, t0)
+
+    def _solve_preconditioned(self, x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0) -> NMPCResult:
+        """The solve in v with z = z0 + M v, M = H^-1/2 for the cost Hessian H at hover: the problem
+        SLSQP sees is then near unit-conditioned (its BFGS starts from the identity), so it
+        converges in fewer iterations. The thrust bounds become the linear constraints
+        lb <= z0 + M v <= ub, which SLSQP handles exactly.
+
+        The rate soft constraint w_c ||softplus(rho c_c(du))/rho||_inf is moved into its
+        epigraph: an extra variable s >= softplus(rho c_i)/rho for each motor i, and w_c s in
+        the cost. Same optimum, but smooth: the max-norm's kink between motors otherwise
+        costs SLSQP 5-6x more iterations whenever the rate bound is active (measured: median
+        65 -> 11 evaluations per solve with the AEKF in the loop).
+
+        The solve's data go into the problem's block in one compiled call (:func:`stage`: a dozen
+        numpy calls of the Python path before, each a few microseconds on a cold cache, the step's
+        latency: docs/performance.md)."""
+        c, m, n, nz = self.cfg, self.model, self.n, self.nz
+        capi = self.nlopt_api == "c"
+        P = self._c_problem() if capi else None
+        blk = P.block if capi else self._python_block()
+        D, v = blk.D, blk.v
+        bad, dth, clear, soft0 = stage(D, x0, u_prev, theta, refa, self._z, self._pre_theta, _vector(disturbance),
+                                       _vector(u_now), m.u_min, m.u_max, c.w_allocation, _BOUND_MARGIN * self.du_step)
+        if bad:
+            return self._fail(SolveStatus.INVALID_INPUT, _clip_theta(theta), t0, _bad_inputs(bad))
+        M = self._pre
+        if M is None or dth > 0.05:
+            M = self._preconditioner(_clip_theta(theta), dth)
+        if blk.m_source is not M:
+            v["M"][...] = M
+            blk.m_source = M
+        start = np.zeros(nz + 1)
+        start[nz] = soft0
+        if capi:
+            status, msg = self._solve_c(P, clear, start, maxtime, t0)
+        else:
+            no_grad = v["cgrad"]
+            v["stats"][:] = [math.inf, 0.0]
+
+            def fv(vs, grad):
+                return block_objective(vs, grad, grad.size > 0, D)
+
+            def cons(res, vs, grad):
+                want = grad.size > 0
+                block_constraints(res, vs, grad if want else no_grad, want, D, True)
+
+            opt = nlopt.opt(nlopt.LD_SLSQP, nz + 1)
+            opt.set_min_objective(fv)
+            opt.add_inequality_mconstraint(cons, np.full(2 * nz + n, 1e-8))
+            status, msg = self._run_python(opt, start, maxtime)
+        cost, neval = v["stats"]
+        if not math.isfinite(cost):
+            return self._fail(SolveStatus.FAILED, _clip_theta(theta), t0, msg or "no finite iterate")
+        ok, zbest, pred = finish_block(D, v["best_z"], m.u_min, m.u_max)
+        return self._result(ok, zbest, pred, status, float(cost), int(neval), msg, theta, t0)
+
+    def _result(self, ok, zbest, pred, status, cost, neval, msg, theta, t0) -> NMPCResult:
+        """The solve's result from :func:`_finish`'s (ok, z within the bounds, X_1)."""
         if not ok:
-            return self._fail(SolveStatus.FAILED, theta, t0, msg or "no finite iterate")
+            return self._fail(SolveStatus.FAILED, _clip_theta(theta), t0, msg or "no finite iterate")
         self._z = zbest
-        return NMPCResult(u=zbest[:n].copy(), status=status, cost=best[0], n_eval=neval[0],
-                          solve_ms=(time.perf_counter() - t0) * 1e3, zeta=zbest.copy(),
-                          predicted=pred, message=msg)
+        return NMPCResult(u=zbest[:self.n].copy(), status=status, cost=cost, n_eval=neval,
+                          solve_ms=(time.perf_counter() - t0) * 1e3, zeta=zbest.copy(), predicted=pred, message=msg)
 
-    def _solve_c(self, x0, u_prev, omt, refa, M, z0, start, maxtime, t0):
-        """The preconditioned epigraph problem through NLopt's C API (compiled callbacks).
+    def _solve_c(self, P, clear: bool, start, maxtime, t0) -> tuple[SolveStatus, str]:
+        """The preconditioned epigraph problem through NLopt's C API (compiled callbacks), on the
+        data :func:`stage` wrote into ``P``'s block.
 
-        While the warm start is clear of the thrust bounds (by ``_BOUND_MARGIN`` rate steps) it is
-        solved first without their 2 nz constraint rows, which makes SLSQP's QP subproblem about a
-        third the size: an optimum that lies inside the bounds is the optimum with them. If NLopt's
-        final point leaves the bounds (or the run fails), it is solved again with them, in the time
-        that is left; if none is left the best iterate (always evaluated inside the bounds) stands.
+        While the warm start is clear of the thrust bounds (``clear``: by ``_BOUND_MARGIN`` rate
+        steps) it is solved first without their 2 nz constraint rows, which makes SLSQP's QP
+        subproblem about a third the size: an optimum that lies inside the bounds is the optimum
+        with them. If NLopt's final point leaves the bounds (or the run fails), it is solved again
+        with them, in the time that is left; if none is left the best iterate (always evaluated
+        inside the bounds) stands.
         """
-        P = self._c_problem()
         v = P.v
         code = None
-        if load(P.D, x0, u_prev, omt, refa, M, z0, self.lb, self.ub, _BOUND_MARGIN * self.du_step, self._Wn):
+        if clear:
             code = P.optimize(start, maxtime, bounds=False)
             if (code < 0 and code != nlopt.ROUNDOFF_LIMITED) or not inside(P.D, P.x, 1e-9):
                 left = maxtime - (time.perf_counter() - t0) if math.isfinite(maxtime) else math.inf
@@ -467,10 +500,9 @@ class NMPC:
                     code = None
                     maxtime = left
         if code is None:
-            v["best_z"][:] = z0
+            v["best_z"][:] = v["z0"]
             code = P.optimize(start, maxtime, bounds=True)
-        status, msg = _STATUS.get(code) or _status_of(code)
-        return status, msg, v["best_z"].copy(), v["stats"]
+        return _STATUS.get(code) or _status_of(code)
 
     def _run_python(self, opt, start, maxtime) -> tuple[SolveStatus, str]:
         c = self.cfg
