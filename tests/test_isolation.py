@@ -95,7 +95,7 @@ def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
     assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin", "rotor_lost"}
 
 
-def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, cfg=None):
+def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, cfg=None, estimate=None):
     """Open loop from 50 m up with the commands a controller and its excitation give (the hover
     trim plus a seeded 0.5 N per motor and step): a stopped pair shows only in the course of its
     two thrusts' difference, so the commands must move (at the bare trim nothing can name a pair)."""
@@ -112,7 +112,7 @@ def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, 
     for k in range(steps):
         u = model.hover_thrust() + rng.uniform(-0.5, 0.5, 6)
         plant.step(u, model.dt)
-        det = iso.step(plant.measure(), x_prev, u, np.zeros(6))
+        det = iso.step(plant.measure(), x_prev, u, np.zeros(6) if estimate is None else estimate(k))
         x_prev = plant.state.copy()
         if det is not None:
             return det, k
@@ -158,3 +158,22 @@ def test_pairs_are_the_opposite_counter_rotating_rotors(model):
     quad = Model.from_config(load("vehicle", "vehicles/px4_sih_quad"))
     assert quad.n_motors == 4 and quad.opposite_pairs() == ()
     assert OnsetIsolator(quad, CFG.model_copy(update={"pairs": True})).pairs == ()
+
+
+def test_the_pair_test_waits_while_the_estimates_uniform_part_rises(vehicle, model):
+    """While the adaptive law is still learning a large uniform loss (every rotor's estimate rising
+    together) the pair test waits; one rotor's estimate rising (a single loss being learned) does
+    not hold it. A stopped pair 3+4, the estimate handed to the isolator rising by 0.01 a step."""
+    theta = np.zeros(6)
+    theta[[2, 3]] = 1.0
+    uniform = lambda k: np.full(6, min(0.3, 0.01 * k))  # noqa: E731
+    one = lambda k: np.array([min(0.3, 0.01 * k), 0, 0, 0, 0, 0])  # noqa: E731
+    cfg = CFG.stopped_only().model_copy(update={"warmup_s": 0.0})
+    assert cfg.pair_quiet_s == 0.5 and cfg.pair_quiet_rise == 0.1
+    det, k = _run_pair(vehicle, model, theta, estimate=uniform, cfg=cfg)
+    assert det is None, f"a pair named {k * model.dt:.2f} s in, the estimate's floor rising: {det}"
+    # the same flight with the wait off names it (so it is the wait that held it)
+    det, k = _run_pair(vehicle, model, theta, estimate=uniform, cfg=cfg.model_copy(update={"pair_quiet_s": 0.0}))
+    assert det is not None and det.partner is not None, f"without the wait: {det}"
+    det, k = _run_pair(vehicle, model, theta, estimate=one, cfg=cfg)
+    assert det is not None and {det.motor, det.partner} == {2, 3}, f"one rotor's estimate rising held the test: {det}"

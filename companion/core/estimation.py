@@ -111,6 +111,16 @@ class IsolationConfig(Frozen):
         "windows in a row that must choose the same pair (5: with 3, a single rotor stopped in a "
         "manoeuvre was named as its pair 0.04 s after the loss, from the kink of its onset, before "
         "its constant torque had grown: matched lemniscate, rotor 2 named as 1+2 in 2 seeds of 3)"))
+    pair_quiet_s: NonNegFloat = Field(0.5, description=(
+        "the pair test waits while the fault estimate's uniform part (its smallest entry) has risen by more "
+        "than pair_quiet_rise within this long [s] (0: it never waits). The test is made against the "
+        "estimate, and while the adaptive law is still learning a large uniform loss its split between the "
+        "rotors is off by tenths, which leaves pair-like patterns: measured on the realistic plant, a uniform "
+        "0.55 loss was named as pair 3+4 stopped 1.75 s after it (the estimates 0.38-0.60 against 0.57 true, "
+        "their smallest entry up 0.19 in 0.5 s), while in 18 stopped-pair flights it rose by at most 0.05 "
+        "before the pair was named"))
+    pair_quiet_rise: PosFloat = Field(0.1, description=(
+        "the rise of the fault estimate's smallest entry within pair_quiet_s that holds the pair test"))
     pair_window_steps: int = Field(0, ge=0, le=200, description=(
         "the pair test's own window [steps] (0: window_steps): a pair shows only through its thrust "
         "difference's course, which a longer window sees more of than the single-rotor test needs"))

@@ -261,6 +261,9 @@ class OnsetIsolator:
         self._n_rows = 0
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
         self._pair_run, self._pair_count = None, 0
+        # the smallest entry of the fault estimate over the last pair_quiet_s (a ring, one per step)
+        self._floor = np.full(max(1, int(round(getattr(self.cfg, "pair_quiet_s", 0.0) / self.model.dt))), np.nan)
+        self._floor_i = 0
 
     def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
              ) -> Isolation | None:
@@ -278,6 +281,9 @@ class OnsetIsolator:
             self._n_rows = 0  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
         self._push(r, x_prev[RATE_IDX], u_applied, theta_hat)
+        floor = self._floor
+        self._floor_i = (self._floor_i + 1) % floor.size
+        floor[self._floor_i] = np.asarray(theta_hat, float).min()
         if self._hold > 0:
             self._hold -= 1
             return None
@@ -289,7 +295,9 @@ class OnsetIsolator:
             return None  # a spike (a sensor fault the detector let through), not a torque
         d, lo, theta0, rho = win
         mag = float(np.hypot(*rho))
-        if self.pairs and self._n_rows >= self.pair_window:
+        if self.pairs and self._n_rows >= self.pair_window and self._estimate_moving():
+            self._pair_run, self._pair_count = None, 0
+        elif self.pairs and self._n_rows >= self.pair_window:
             pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
             pair = None if pw is None else self._pair(*pw)
             if pair is not None:
@@ -306,6 +314,17 @@ class OnsetIsolator:
         self.n_isolations += 1
         return Isolation(motor=i, theta0=theta0.copy(), theta_after=th1, torque_nm=(float(rho[0]), float(rho[1])),
                          misfit=misfit)
+
+    def _estimate_moving(self) -> bool:
+        """Whether the fault estimate's uniform part (its smallest entry) has risen by more than
+        ``pair_quiet_rise`` within the last ``pair_quiet_s``: the adaptive law is still learning a
+        large uniform loss, and the pair test, made against the estimate, waits (the reason is
+        :class:`~companion.core.estimation.IsolationConfig`'s ``pair_quiet_s``)."""
+        c = self.cfg
+        if getattr(c, "pair_quiet_s", 0.0) <= 0.0:
+            return False
+        f = self._floor
+        return bool(f[self._floor_i] - np.nanmin(f) > c.pair_quiet_rise)  # (the newest entry is finite)
 
     def _push(self, r, rates, u, theta) -> None:
         """Append one step's row to the window (the oldest row drops out once it is full)."""
