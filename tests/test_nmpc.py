@@ -322,3 +322,29 @@ def test_the_acting_wrench_survives_a_new_preconditioner(model, api):
         assert np.allclose(blk.v["w0"], want, rtol=0, atol=1e-12), \
             f"theta {theta}: the block's acting wrench {blk.v['w0']}, the thrusts acting give {want}"
     assert mpc._pre is not pre, "the second solve did not make a new preconditioner"
+
+
+@pytest.mark.parametrize("api", ["c", "python"])
+def test_optional_inputs_that_are_not_usable_are_read_as_absent(model, api):
+    """u_now and the disturbance are optional: not given, non-finite or mis-shaped, the solve
+    predicts from the last command and with no disturbance (the data it hands NLopt say so); a
+    finite one is used as given, the acting thrusts within the thrust bounds."""
+    mpc = NMPC(model, _cfg(nlopt_api=api))
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    ref = np.array([0.0, 0.0, 0.0, 1.0])
+    theta = np.array([0.1, 0.0, 0.0, 0.0, 0.0, 0.0])
+    u_prev = model.hover_thrust() + 0.5
+    omt = 1.0 - theta
+    for u_now in (None, np.full(6, np.nan), np.ones(5), np.ones((1, 6)), [1.0] * 5 + [math.inf]):
+        for dist in (None, np.array([0.1, np.nan, 0.0]), np.zeros(2), np.ones((3, 1))):
+            res = mpc.solve(x0, u_prev, theta, ref, budget_ms=math.inf, disturbance=dist, u_now=u_now)
+            blk = mpc._capi.block if api == "c" else mpc._block
+            assert res.usable, (u_now, dist, res.message)
+            assert np.array_equal(blk.v["w0"], model.A @ (omt * u_prev)), (u_now, blk.v["w0"])
+            assert np.array_equal(blk.v["p"][6:9], np.zeros(3)), (dist, blk.v["p"][6:9])
+    big = np.full(6, 2 * model.u_max)
+    mpc.solve(x0, u_prev, theta, ref, budget_ms=math.inf, disturbance=[0.5, -0.2, 1.0], u_now=big)
+    blk = mpc._capi.block if api == "c" else mpc._block
+    assert np.array_equal(blk.v["p"][6:9], [0.5, -0.2, 1.0])
+    assert np.array_equal(blk.v["w0"], model.A @ (omt * np.full(6, model.u_max)))
