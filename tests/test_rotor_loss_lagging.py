@@ -246,3 +246,43 @@ def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_p
         tilts[name] = (len(x) / 100, float(np.degrees(np.max(np.abs(x[:, [0, 2]])))), r.summary["crashed"])
     assert tilts["one move"][2], f"the single move held it: {tilts}"
     assert not tilts["two moves"][2] and tilts["two moves"][1] < 45.0, f"(flight s, max tilt deg, flipped): {tilts}"
+
+
+@pytest.mark.parametrize("restart", [True, False])
+def test_a_vertical_drop_after_the_start_up_restarts_the_adaptive_law(restart):
+    """After a long flight the adaptive law's gain S has settled far below s0, and a sudden loss
+    takes it seconds to learn; a vertical drop after the start-up restarts its motor block (S back
+    to s0, the estimate kept), not one during the start-up, and not with ``drop_restart`` off."""
+    model, pipe = _pipeline("realistic")
+    if not restart:
+        pipe.excite.cfg = pipe.excite.cfg.model_copy(update={"drop_restart": False})
+    est, dt = pipe.estimator, model.dt
+    s0 = est.cfg.s0
+    x0 = np.zeros(12)
+    x0[10] = 2.0
+    y = x0[[0, 1, 2, 3, 4, 5, 6, 8, 10]]
+    pipe.reset(x0)
+    motor_s = lambda: np.diag(est._buf[0]["S"])[:6].copy()  # noqa: E731
+
+    def fly(k0, k1, vz):
+        for k in range(k0, k1):
+            n = pipe.excite.n_drop_triggers
+            pipe.step(k * dt, y, budget_ms=math.inf, vz=vz)
+            if pipe.excite.n_drop_triggers > n:
+                return k
+        return None
+
+    fly(0, 50, 0.0)
+    k = fly(50, 100, -3.0)  # a drop in the start-up (startup_s 3 s): a burst, no restart
+    assert k is not None and k * dt < pipe.excite.cfg.startup_s
+    assert motor_s().max() < 0.5 * s0, motor_s()
+    fly(k + 1, 500, 0.0)
+    assert motor_s().max() < 0.01 * s0, f"S has not settled after 5 s: {motor_s()}"
+    theta = est.theta.copy()
+    k = fly(500, 560, -3.0)
+    assert k is not None, "no drop trigger"
+    if restart:
+        assert np.allclose(motor_s(), s0, rtol=0, atol=1e-15), f"S after the drop {motor_s()}, s0 {s0}"
+    else:
+        assert motor_s().max() < 0.01 * s0, motor_s()
+    assert np.abs(est.theta - theta).max() < 0.05  # the estimate kept (one step of the law moved it)
