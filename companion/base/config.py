@@ -122,11 +122,6 @@ class ExcitationConfig(Frozen):
     drop_std_mps: PosFloat = Field(0.08, description="the CUSUM's scale: the measured vertical velocity's noise "
                                    "and the estimate's error together [m/s]")
     drop_slack: NonNegFloat = Field(1.0, description="the CUSUM's slack per step, in drop_std_mps")
-    drop_restart: bool = Field(True, description=(
-        "after the start-up (startup_s), a vertical drop also restarts the adaptive law's motor block (its gain "
-        "S back to s0, the estimate kept): after a long flight S has settled about a thousand times lower and "
-        "the law learns a sudden loss over seconds (a uniform 0.55 on the realistic plant: the vehicle fell "
-        "1.6 m to the ground before the estimate had it, 1.2-1.3 m with the restart)"))
 
 
 class NMPCConfig(Frozen):

@@ -750,26 +750,15 @@ class AEKF:
             raise ValueError(f"hold_s must be >= 0 s (math.inf: for good), got {hold_s!r}")
         if not self.adaptive:
             return
-        self._buf[0]["th"][:self.n] = np.clip(th, self._th_lo, self._th_hi)
-        self.restart_adaptation()
-        self._warm_steps = max(0, int(round(hold_s / self.model.dt))) if math.isfinite(hold_s) else sys.maxsize
-
-    def restart_adaptation(self) -> None:
-        """The adaptive law's motor block restarted, the estimate kept: S back to its initial value
-        s0 and Zhang's Upsilon cleared for the motors (the disturbance keeps its own), so the law
-        learns at its initial rate again. After a long flight S has settled far below s0 (about a
-        thousand times on the realistic hover), where a sudden loss takes seconds to learn; the
-        pipeline restarts it when a sudden loss shows (a vertical drop,
-        :class:`~companion.base.config.ExcitationConfig`'s ``drop_restart``). No-op for the EKF."""
-        if not self.adaptive:
-            return
         self._gen += 1
         b = self._buf[0]
         n = self.n
+        b["th"][:n] = np.clip(th, self._th_lo, self._th_hi)
         b["Ups"][:, :n] = 0.0
         b["S"][:n, :] = 0.0  # the motor block restarts; the disturbance keeps its own
         b["S"][:, :n] = 0.0
         b["S"][:n, :n] = self.cfg.s0 * np.eye(n)
+        self._warm_steps = max(0, int(round(hold_s / self.model.dt))) if math.isfinite(hold_s) else sys.maxsize
 
     def seed_disturbance(self, d: np.ndarray) -> None:
         """Set the disturbance estimate (and what the NMPC is handed) to ``d`` [m/s^2, world, z

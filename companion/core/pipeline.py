@@ -359,23 +359,11 @@ class FTCPipeline:
             x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, self._theta_flown(th)
-        if vz is not None and self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ])):
-            self._drop_restart(self.t_est)
+        if vz is not None:
+            self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
-
-    def _drop_restart(self, t: float) -> None:
-        """A vertical drop after the start-up restarts the adaptive law's motor block
-        (``ExcitationConfig.drop_restart``; :meth:`AEKF.restart_adaptation
-        <companion.core.estimation.AEKF.restart_adaptation>`), unless a rotor is declared lost (the
-        estimates of the rotors left are held then)."""
-        ex = self.excite
-        if not ex.cfg.drop_restart or self.any_lost or ex.t0 is None or t - ex.t0 < ex.cfg.startup_s:
-            return
-        restart = getattr(self.estimator, "restart_adaptation", None)
-        if restart is not None:
-            restart()
 
     def _theta_flown(self, th: np.ndarray) -> np.ndarray:
         """The estimator's fault estimate in [0, 1], 1 for the rotors declared lost."""
@@ -572,8 +560,8 @@ class FTCPipeline:
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag)
             self.x_hat, self.theta_hat = x, self._theta_flown(th)
-            if vz is not None and self.excite.observe_vz(t, float(vz), float(x_prev[VZ])):
-                self._drop_restart(t)
+            if vz is not None:
+                self.excite.observe_vz(t, float(vz), float(x_prev[VZ]))
             self._isolate(t, y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t
