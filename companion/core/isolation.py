@@ -281,9 +281,10 @@ class OnsetIsolator:
             self._n_rows = 0  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
         self._push(r, x_prev[RATE_IDX], u_applied, theta_hat)
-        floor = self._floor
-        self._floor_i = (self._floor_i + 1) % floor.size
-        floor[self._floor_i] = np.asarray(theta_hat, float).min()
+        if self.pairs:  # (only the pair test reads it)
+            floor = self._floor
+            self._floor_i = (self._floor_i + 1) % floor.size
+            floor[self._floor_i] = np.asarray(theta_hat, float).min()
         if self._hold > 0:
             self._hold -= 1
             return None
@@ -295,13 +296,14 @@ class OnsetIsolator:
             return None  # a spike (a sensor fault the detector let through), not a torque
         d, lo, theta0, rho = win
         mag = float(np.hypot(*rho))
-        if self.pairs and self._n_rows >= self.pair_window and self._estimate_moving():
-            self._pair_run, self._pair_count = None, 0
-        elif self.pairs and self._n_rows >= self.pair_window:
-            pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
-            pair = None if pw is None else self._pair(*pw)
-            if pair is not None:
-                return pair
+        if self.pairs and self._n_rows >= self.pair_window:
+            if self._estimate_moving():
+                self._pair_run, self._pair_count = None, 0
+            else:
+                pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
+                pair = None if pw is None else self._pair(*pw)
+                if pair is not None:
+                    return pair
         if mag < c.threshold_nm:
             return None
         i, delta, misfit = _single_kernel(rho, self._U, lo, self._n_rows, theta0, self.G)

@@ -369,6 +369,45 @@ def seg2(D, k, rows, cols):
 
 
 @kernel
+def set_disturbance(p, dist):
+    """The disturbance acceleration ``dist`` into the parameters' entries 6..8
+    (:func:`companion.core.model.dyn_consts`): zero unless it is 3 finite numbers."""
+    finite = dist.shape[0] == 3
+    for v in dist:
+        finite = finite and math.isfinite(v)
+    for k in range(3):
+        p[6 + k] = dist[k] if finite else 0.0
+
+
+@kernel
+def acting_wrench(A, omt, u_last, u_now, u_min, u_max, out):
+    """out = A (omt * f0), the wrench of the thrusts acting now: f0 = ``u_now`` within the thrust
+    bounds if it is n finite numbers (the estimator's thrusts after the motor lag), else ``u_last``."""
+    n = omt.shape[0]
+    f0 = u_last
+    if u_now.shape[0] == n:
+        finite = True
+        for v in u_now:
+            finite = finite and math.isfinite(v)
+        if finite:
+            f0 = np.minimum(np.maximum(u_now, u_min), u_max)
+    out[:] = A @ (omt * f0)  # (numba's @ is numpy's BLAS product, bit for bit)
+
+
+@kernel
+def null_weight(A, omt, w, Wn, key):
+    """Wn = :func:`null_projector` (A, omt, w), made again only when omt differs from ``key`` (the
+    omt it was made for, which it then holds; zeros: none yet, as omt >= 0.01)."""
+    n = omt.shape[0]
+    same = True
+    for i in range(n):
+        same = same and key[i] == omt[i]
+    if not same:
+        null_projector(A, omt, w, Wn)
+        key[:] = omt
+
+
+@kernel
 def stage(D, x0, u_prev, theta, ref, z_last, theta_pre, dist, u_now, u_min, u_max, w_alloc, margin):
     """One solve's inputs checked, conditioned and written into the block D, in one call: the
     checks and the warm start of :func:`_prepare` (the warm start also inside the bounds in D,
@@ -387,28 +426,10 @@ def stage(D, x0, u_prev, theta, ref, z_last, theta_pre, dist, u_now, u_min, u_ma
     lb, ub = seg(D, _LB, nz), seg(D, _UB, nz)
     for i in range(nz):
         z0[i] = min(z0[i], ub[i])
-    p = seg(D, _P, 9)
-    finite = dist.shape[0] == 3
-    for v in dist:
-        finite = finite and math.isfinite(v)
-    for k in range(3):
-        p[6 + k] = dist[k] if finite else 0.0
-    f0 = up
-    if u_now.shape[0] == n:
-        finite = True
-        for v in u_now:
-            finite = finite and math.isfinite(v)
-        if finite:
-            f0 = np.minimum(np.maximum(u_now, u_min), u_max)
+    set_disturbance(seg(D, _P, 9), dist)
     A = seg2(D, _A, 4, n)
-    seg(D, _W0, 4)[:] = A @ (omt * f0)  # (numba's @ is numpy's BLAS product, bit for bit)
-    key = seg(D, _WNOMT, n)
-    same = True
-    for i in range(n):
-        same = same and key[i] == omt[i]
-    if not same:
-        null_projector(A, omt, w_alloc, seg2(D, _WN, n, n))
-        key[:] = omt
+    acting_wrench(A, omt, up, u_now, u_min, u_max, seg(D, _W0, 4))
+    null_weight(A, omt, w_alloc, seg2(D, _WN, n, n), seg(D, _WNOMT, n))
     seg(D, _X0, NX)[:] = x0
     seg(D, _UPREV, n)[:] = up
     seg(D, _OMT, n)[:] = omt

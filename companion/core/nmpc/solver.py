@@ -30,8 +30,9 @@ import numpy as np
 
 from companion.base.config import NMPCConfig, deg
 from companion.core.model import NX, PZ, Model
-from companion.core.nmpc.kernels import (_finish, _prepare, block_constraints, block_objective, cost_grad,
-                                         finish_block, inside, motor_lag_weights, null_projector, stage)
+from companion.core.nmpc.kernels import (_finish, _prepare, acting_wrench, block_constraints, block_objective,
+                                         cost_grad, finish_block, inside, motor_lag_weights, null_weight,
+                                         set_disturbance, stage)
 from companion.core.nmpc.layout import Block
 
 _BOUND_MARGIN = 5.0  # rate steps (du_max dt) between warm start and a thrust bound to skip its rows
@@ -121,7 +122,7 @@ class NMPC:
         self._W = np.empty((c.horizon_nc, 4))
         self._g = np.empty(self.nz)
         self._Wn = np.zeros((self.n, self.n))
-        self._Wn_key: bytes | None = None  # the (1 - theta) _Wn was made for
+        self._Wn_omt = np.zeros(self.n)  # the 1 - theta _Wn was made for (null_weight)
         self._pd = np.zeros(9)  # parameters + disturbance (_params)
         self.motor_time_constant_s = 0.0  # the motor lag the prediction assumes (set_motor_lag)
         self._lag = motor_lag_weights(c.horizon_np, c.horizon_nc, m.dt, 0.0)
@@ -164,8 +165,7 @@ class NMPC:
         (:func:`companion.core.model.dyn_consts`); zero when none is given or it is not finite."""
         pd = self._pd
         pd[:len(self.model.params)] = self.model.params
-        d = None if disturbance is None else np.asarray(disturbance, float)
-        pd[6:9] = d if d is not None and d.shape == (3,) and np.isfinite(d).all() else 0.0
+        set_disturbance(pd, _vector(disturbance))
         return pd
 
     def _problem_sizes(self) -> dict:
@@ -260,14 +260,10 @@ class NMPC:
             v["lag"][...] = self._lag
 
     def _acting_wrench(self, omt: np.ndarray, u_now, u_prev: np.ndarray) -> np.ndarray:
-        """The wrench of the thrusts acting now: ``u_now`` (the estimator's thrust after the lag) when
-        it is given and finite, else the last command."""
-        f0 = u_prev
-        if u_now is not None:
-            f = np.asarray(u_now, float)
-            if f.shape == (self.n,) and np.isfinite(f).all():
-                f0 = f.clip(self.model.u_min, self.model.u_max)
-        np.dot(self.model.A, omt * f0, out=self._w0)
+        """The wrench of the thrusts acting now (:func:`acting_wrench`): ``u_now`` (the estimator's
+        thrust after the lag) when it is given and finite, else the last command."""
+        m = self.model
+        acting_wrench(m.A, omt, u_prev, _vector(u_now), m.u_min, m.u_max, self._w0)
         return self._w0
 
     def reset(self, u0: np.ndarray | None = None) -> None:
@@ -291,11 +287,8 @@ class NMPC:
     def _null_weight(self, theta) -> np.ndarray:
         """Wn = w_allocation P_null for the fault estimate theta (see :func:`null_projector`); made
         again only when theta changed (bit for bit: a step without a new measurement, the EKF)."""
-        omt = 1.0 - np.minimum(np.maximum(np.asarray(theta, float), 0.0), 0.99)  # (np.clip's own wrapper costs more)
-        key = omt.tobytes()
-        if key != self._Wn_key:
-            null_projector(self.model.A, omt, self.cfg.w_allocation, self._Wn)
-            self._Wn_key = key
+        omt = 1.0 - _clip_theta(np.asarray(theta, float))
+        null_weight(self.model.A, omt, self.cfg.w_allocation, self._Wn, self._Wn_omt)
         return self._Wn
 
     def _ref_array(self, ref) -> np.ndarray:
