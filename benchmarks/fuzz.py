@@ -42,7 +42,7 @@ class TargetNotAvailable(RuntimeError):
 
 def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = "app_hover",
                            clock: str = "lockstep", signing: bool = False, duration_s: float | None = None,
-                           log=print, hang_s: float = 2.5) -> dict:
+                           log=print, hang_s: float = 2.5, sim_fallback_s: float | None = None) -> dict:
     """Fuzz ``companion run``'s MAVLink input while it flies the simulator.
 
     Both are child processes on loopback; the fuzz stream goes from a third socket into the
@@ -58,7 +58,11 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     the companion's steps without fresh telemetry. ``command_timing``: when each command acted on
     the plant (:func:`companion.demo.command_timing`; one lag for all: none acted late).
     ``signing``: both sides signed, the fuzzer has no key (its frames then die at the signature
-    check, heartbeats excepted).
+    check, heartbeats excepted). ``sim_fallback_s``: the simulator's ``--fallback`` (lockstep: wall
+    seconds without setpoints before its plant steps on its own; default its own 0.05 s). A busy
+    machine can stall the companion longer than 0.05 s, and the plant's own steps in that gap take
+    the held command (some commands then act late or never), so a check of command timing needs it
+    longer than the stalls it may meet.
     """
     try:
         import companion.app  # noqa: F401
@@ -83,7 +87,8 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     sim = subprocess.Popen([sys.executable, "-m", "sim_bridge", "--clock", clock, "--seed", str(seed),
                             "--link", f"udpout:127.0.0.1:{comp_port}", "--bind", "0",
                             "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0",
-                            "--stats-json", str(stats_path), "--ground-truth", str(tmp / "gt.csv"), *sec],
+                            "--stats-json", str(stats_path), "--ground-truth", str(tmp / "gt.csv"), *sec,
+                            *(["--fallback", f"{sim_fallback_s:g}"] if sim_fallback_s is not None else [])],
                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / "sim_stderr.txt", "w"),
                            start_new_session=True)
     key = bytes.fromhex((tmp / "mav.key").read_text()) if signing else None
@@ -203,6 +208,8 @@ def main(argv=None) -> int:
                         "steps per wall second are then bounded by the CPU the flood leaves)")
     p.add_argument("--mission-s", type=float, default=None,
                    help="companion target: mission length [simulated s] (default: outlasts the fuzzing)")
+    p.add_argument("--sim-fallback", type=float, default=None,
+                   help="companion target, lockstep: the simulator's --fallback [wall s] (default its own)")
     p.add_argument("--json", action="store_true", help="print the result as JSON (default: also JSON)")
     a = p.parse_args(argv)
     if not 1 <= a.frames <= 50_000_000:
@@ -217,7 +224,7 @@ def main(argv=None) -> int:
                                    max_wall_s=a.frames / a.rate * 3 + 120, log=log)
         else:
             res = run_companion_campaign(a.frames, a.seed, a.rate, a.scenario, a.clock, a.signing, a.mission_s,
-                                         log=log)
+                                         log=log, sim_fallback_s=a.sim_fallback)
     except TargetNotAvailable as err:
         print(f"benchmarks/fuzz.py: {err}", file=sys.stderr)
         return 2

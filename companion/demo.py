@@ -96,14 +96,17 @@ def truth_metrics(log: dict, gt: dict, first_setpoint_boot_ms: float, n_motors: 
             "theta_hat_final": th_hat[-1].tolist(), "fault_steps_at_mission_s": [float(tp[k] - tp[0]) for k in steps]}
 
 
-def command_timing(log: dict, gt: dict, n_motors: int, tol_n: float = 1e-4) -> dict:
+def command_timing(log: dict, gt: dict, n_motors: int, tol_n: float = 1e-4, window_ms: float = 1000.0) -> dict:
     """When each command of the companion's log acted on the plant: the first ground-truth step
     whose motor commands equal the row's (within ``tol_n`` N), as its plant time minus the row's
     autopilot time. A flight whose commands act when they were planned has one lag for every row
     (the offset of the two clocks); a command that acts a step late has that lag + dt (in
     lockstep, a second setpoint for one state stepped the plant once more, and every later
-    command acted a step late). Returns the rows with commands, how many were found, the most
-    common lag [ms] and the fraction of found rows at it, and the largest distance from it [ms]."""
+    command acted a step late). A match is looked for within ``window_ms`` of the lag found last:
+    a command that never acted (superseded before a step took it) can equal a later one (a steady
+    hover repeats its commands to 0.1 mN), and taking that would skip every row between the two.
+    Returns the rows with commands, how many were found, the most common lag [ms] and the fraction
+    of found rows at it, and the largest distance from it [ms]."""
     U = np.column_stack([log[f"u{i + 1}"] for i in range(n_motors)])
     G = np.column_stack([gt[f"u{i + 1}_n"] for i in range(n_motors)])
     index: dict[tuple, list[int]] = {}
@@ -113,8 +116,11 @@ def command_timing(log: dict, gt: dict, n_motors: int, tol_n: float = 1e-4) -> d
     lags, j_prev = [], 0
     for k in rows:  # in order: a command acts at or after the step the one before it acted
         for j in index.get(tuple(np.round(U[k] / 0.01).astype(np.int64).tolist()), ()):
+            lag = round(gt["t_s"][j] * 1000.0 - log["t_boot_ms"][k])
+            if lags and lag > lags[-1] + window_ms:
+                break
             if j >= j_prev and np.max(np.abs(G[j] - U[k])) < tol_n:
-                lags.append(round(gt["t_s"][j] * 1000.0 - log["t_boot_ms"][k]))
+                lags.append(lag)
                 j_prev = j
                 break
     if not lags:

@@ -36,9 +36,12 @@ def _why(res: dict) -> str:
 
 def test_companion_survives_20k_fuzz_frames_in_a_lockstep_flight():
     # a hang here is a companion that stops for good; the benchmark's 2.5 s stall figure is a
-    # wall-clock measure that a loaded 2-core machine can reach without anything being wrong
+    # wall-clock measure that a loaded 2-core machine can reach without anything being wrong.
+    # The simulator waits 2 s (not its 0.05 s) before stepping on its own: a busy machine stalls
+    # the companion longer than 0.05 s, and the plant's own steps would then take held commands,
+    # which is the machine's load and not the companion's timing that the last check judges
     res = _bench().run_companion_campaign(20_000, seed=3, rate=5000.0, scenario="app_hover", clock="lockstep",
-                                          log=lambda *a: None, hang_s=30.0)
+                                          log=lambda *a: None, hang_s=30.0, sim_fallback_s=2.0)
     assert res["frames_sent"] == 20_000 and res["all_frames_sent"], res
     assert res["crashes"] == 0 and res["hangs"] == 0, res
     assert res["nan_setpoints_seen"] == 0, res
