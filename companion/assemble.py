@@ -18,7 +18,8 @@ def offset_free(plant: str | None, dt: float) -> dict:
     """Estimator overrides for a vehicle that is not its own model (a rotor-level preset): an
     external acceleration estimated with the faults (``configs/estimator.yaml``'s ``disturbance``,
     its random walk included) and fed to the NMPC's prediction, the
-    measurement delay and motor time constant the controller knows of the vehicle, and the onset
+    measurement delay and motor time constant the controller knows of the vehicle, the measured
+    vertical velocity fused (``fuse_vz``: these plants measure it, as PX4 does), and the onset
     isolator for stopped rotors only (partial faults of a few percent are not told apart from the
     turbulence and model error there: with its paper settings it isolated healthy motors 8 times in
     5 s of realistic hover; docs/rotor_loss.md). None on ``paper`` (or no plant): the paper's
@@ -31,7 +32,7 @@ def offset_free(plant: str | None, dt: float) -> dict:
     base = load("estimator")
     return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
             "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
-            "isolation": base.isolation.stopped_only().model_dump()}
+            "isolation": base.isolation.stopped_only().model_dump(), "fuse_vz": True}
 
 
 def estimator_config(kind: str, dt: float, plant: str | None = None, **overrides) -> EstimatorConfig:

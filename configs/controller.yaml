@@ -43,14 +43,18 @@ presets:
     # the 5th second, and the body rates at the moment an opposite pair stops set the yaw rate the
     # vehicle keeps after it (docs/rotor_loss.md); held off entirely, the realistic start lost it
     # (seed 1000 of Fig. 3 flipped at 0.65 s).
-    # A burst also starts when the measured vertical velocity falls below the estimate's (where one
-    # is measured: the rotor-level plants, LOCAL_POSITION_NED live): a stopped opposite pair can
-    # leave the fault estimate still while the disturbance takes its thrust, and the pair test
-    # waits for the burst. Realistic 5+6, seed 2002: the fault estimate's trigger fired 0.41 s
-    # after the loss, this one 0.16 s (slack 2, threshold 20, in 0.08 m/s); healthy realistic
-    # hover and lemniscates, 120 s each, reached 4.2-7.4 (docs/rotor_loss.md).
+    # A burst also starts when the measured vertical velocity falls below the estimator's
+    # prediction of it (where one is measured: the rotor-level plants, LOCAL_POSITION_NED live): a
+    # stopped opposite pair can leave the fault estimate still while the disturbance takes its
+    # thrust, and the pair test waits for the burst. The estimator fuses that velocity there, so a
+    # drop shows in its prediction and not in its estimate: a one-sided CUSUM of the prediction's
+    # excess in 0.05 m/s (the innovation's std on the realistic plant: 0.055), slack 2, threshold
+    # 20. Realistic stopped pairs: it fired 0.17-0.23 s after the loss; healthy realistic hover and
+    # lemniscates reached at most 2.8 in 120 s each, and it fired in none of 10 min of each
+    # (docs/rotor_loss.md). (Against the estimate, before the velocity was fused: 0.08 m/s; realistic
+    # 5+6, seed 2002, it fired 0.16 s after the loss and the fault estimate's own trigger 0.41 s.)
     excitation: {mode: on_change, amplitude_n: 0.2, burst_amplitude_n: 0.8, burst_s: 4.0, startup_s: 3.0,
-                 drop_cusum: 20.0, drop_std_mps: 0.08, drop_slack: 2.0}
+                 drop_cusum: 20.0, drop_std_mps: 0.05, drop_slack: 2.0}
     # On a vehicle whose motors lag (the rotor-level plants: the estimator assumes a motor time
     # constant), from 1 s after the start and when the companion commands the motors: two moves
     # that predict the lag. One held move over the 1 s horizon steers the attitude only through the

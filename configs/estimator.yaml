@@ -17,6 +17,16 @@ q_diag: [1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5, 1.0e-8, 1.0e-5,
 # 1e4 for a step (per-step override), which makes the update ignore it.
 r_diag: [1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4]
 
+# The measured vertical velocity as a tenth measurement row (LOCAL_POSITION_NED's vz live; the
+# rotor-level plants' velocity sensor in-process), with variance r_vz per step: (5 cm/s)^2, an
+# RTK-class velocity (the realistic plant's sensor; configs/plants/realistic.yaml). Off here: the
+# paper's nine rows have none, and its plant measures none. companion.assemble.offset_free turns it
+# on for every rotor-level plant preset: the position alone, 3 cm of noise, shows a sudden uniform
+# loss late, and the vehicle fell 1.35-1.55 m at 0.5 on the realistic plant (0.90-1.07 m with it;
+# Fig. 3 there tolerates 0.60 against 0.58: docs/estimation.md).
+fuse_vz: false
+r_vz: 2.5e-3
+
 # Initial state covariance: measured states start within a few R of the truth; velocities
 # (not measured) may be off by ~0.3 m/s at start-up.
 p0_diag: [1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3, 1.0e-4, 1.0e-3,

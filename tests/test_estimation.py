@@ -204,6 +204,76 @@ def test_per_channel_variance_makes_update_ignore_channel():
     assert est.innovation_cov[0, 0] > 1e4 - 1   # logged with this step's R
 
 
+def _vz_hook(std: float, seed: int = 11):
+    """A ``fly`` hook that hands each step the true vertical velocity with white noise (the
+    rotor-level plants' velocity sensor; the paper plant measures none)."""
+    rng = np.random.default_rng(seed)
+    box = {}
+
+    def hook(k, e, y, u):
+        vz = box["plant"].state[11] + std * rng.standard_normal()
+        return e.step(y, u, vz=vz)
+    return box, hook
+
+
+def test_a_step_without_a_vertical_velocity_is_the_nine_row_step():
+    # fuse_vz on, no vz given (or not finite): the tenth row is not used and the step is the
+    # nine-row filter's, bit for bit
+    est, ref = aekf(fuse_vz=True), aekf()
+    y, u = _warm(est)
+    _warm(ref)
+    for vz in (None, np.nan, np.inf):
+        x1, t1 = est.step(y, u, vz=vz)
+        x2, t2 = ref.step(y, u)
+        np.testing.assert_array_equal(x1, x2)
+        np.testing.assert_array_equal(t1, t2)
+        np.testing.assert_array_equal(est.P, ref.P)
+    assert est.n_vz_fused == 0 and est.used.shape == (9,) and est.innovation.shape == (9,)
+
+
+def test_a_vertical_velocity_is_ignored_unless_fused():
+    est, ref = aekf(), aekf()
+    y, u = _warm(est)
+    _warm(ref)
+    x1, t1 = est.step(y, u, vz=3.0)
+    x2, t2 = ref.step(y, u)
+    np.testing.assert_array_equal(x1, x2)
+    np.testing.assert_array_equal(t1, t2)
+    assert est.n_vz_fused == 0
+
+
+def test_the_measured_vertical_velocity_is_fused():
+    # a uniform 0.3 loss at 1 s under the PD hold (which knows the loss: the vehicle holds its
+    # height while the filter's model, healthy until it learns, predicts a climb). With a 5 cm/s
+    # velocity sensor fused the filter's vertical velocity stays within half the error it has
+    # from the 1 cm position alone, and the loss is learned no later (measured: 1.45 s against
+    # 1.47; the adaptive law's gain, not the information, sets that pace here)
+    sched = FaultSchedule([FaultStep(t_s=0.0, theta=[0] * 6), FaultStep(t_s=1.0, theta=[0.3] * 6)], 6)
+    box, hook = _vz_hook(0.05)
+    res = {}
+    for fuse in (False, True):
+        est = aekf(fuse_vz=fuse)
+        orig = Plant.__init__
+
+        def grab(self, *a, **k):  # the hook reads the plant fly() builds
+            orig(self, *a, **k)
+            box["plant"] = self
+        Plant.__init__ = grab
+        try:
+            TH, XH, TR, X = fly([est], sched, 300, hook=hook if fuse else None)
+        finally:
+            Plant.__init__ = orig
+        mean_err = np.abs(TH[0].mean(axis=1) - TR.mean(axis=1))
+        after = np.arange(300) >= 100
+        learned = np.flatnonzero(after & (mean_err < 0.05))
+        res[fuse] = (learned[0] - 100 if learned.size else 999,
+                     float(np.sqrt(np.mean((XH[0, 100:150, 11] - X[100:150, 11]) ** 2))), est.n_vz_fused)
+    (k_off, vz_off, _), (k_on, vz_on, n_on) = res[False], res[True]
+    assert n_on == 300, res
+    assert k_on <= k_off, res
+    assert vz_on < 0.6 * vz_off, res
+
+
 def test_bad_r_diag_raises():
     est = aekf()
     with pytest.raises(ValueError):

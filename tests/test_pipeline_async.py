@@ -104,17 +104,20 @@ def test_the_preparation_changes_no_command(model, plant_preset):
     a.reset(x0, t=0.0)
     b.reset(x0, t=0.0)
     n = 0
+    rng = np.random.default_rng(3)
     for k in range(1, 160):
         t = k * model.dt
         y = plant.measure()
+        # the vertical velocity a rotor-level plant measures, fused there (every 7th row without)
+        vz = None if plant_preset is None or k % 7 == 0 else plant.state[11] + 0.05 * rng.standard_normal()
         if k % 37 == 0:
             continue  # a lost row: the next one closes a gap of two steps
         if k % 41 == 0:
             y = np.full(9, np.nan)
         for p in (a, b):
-            assert p.observe(t, y)
+            assert p.observe(t, y, vz=vz)
             if k % 29 == 0:
-                assert not p.observe(t - 0.5 * model.dt, y)  # late: dropped
+                assert not p.observe(t - 0.5 * model.dt, y, vz=vz)  # late: dropped
         outs = [p.command(t + 0.003, budget_ms=float("inf")) for p in (a, b)]
         for o in outs[1:]:
             assert np.array_equal(o.u, outs[0].u), f"step {k}: commands differ"
@@ -142,3 +145,6 @@ def test_the_preparation_changes_no_command(model, plant_preset):
     # the preparation was used, and was not where it could not be
     assert a.estimator.n_prepared == 0
     assert 0.8 * n < b.estimator.n_prepared < n, (b.estimator.n_prepared, n)
+    # and on the rotor-level plant the measured vertical velocity was fused on the rows with one
+    fused = b.estimator.n_vz_fused
+    assert fused == a.estimator.n_vz_fused and (fused == 0 if plant_preset is None else 0.7 * n < fused < n), fused

@@ -327,6 +327,9 @@ def test_motors_output_flies_px4_v113(v113, tmp_path):
     assert np.percentile(gap, 95) < 0.01, f"{figures}\n{seen}"
     assert rc == 0 and s.get("end") == "COMPLETED", f"{figures}\n{seen}"
     assert mission.sum() > 800, f"{figures}\n{seen}"
+    # the estimator fused PX4's vertical velocity (LOCAL_POSITION_NED vz) on the rows that carry one
+    fused, steps = s.get("vz_fused_steps", 0), s.get("estimator_steps", 0)
+    assert fused > 0.3 * steps, f"vz fused on {fused} of {steps} estimator steps\n{figures}\n{seen}"
     assert tilt.max() < V113_TILT_BOUND_DEG, f"{figures}\n{seen}"
     assert rmse <= RMSE_BOUND_M, f"{figures}\n{seen}"
     assert tr["armed"][-1] == 0 and -tr["pD"][-1] < 0.1, f"not landed and disarmed at the end\n{figures}\n{seen}"

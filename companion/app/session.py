@@ -995,6 +995,8 @@ class Companion:
                    # filter steps whose time update was made between steps (FTCPipeline.prepare)
                    "prepared_steps": int(getattr(self.est, "n_prepared", 0)),
                    "estimator_steps": int(getattr(self.est, "k", 0)),
+                   # steps that fused the measured vertical velocity (rotor-level plants: fuse_vz)
+                   "vz_fused_steps": int(getattr(self.est, "n_vz_fused", 0)),
                    "cpu": self._cpu_use(), "wait_polls": self.n_wait_polls,
                    "pipeline_fallbacks": self.pipe.n_fallback, "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
                    "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),

@@ -116,11 +116,12 @@ class ExcitationConfig(Frozen):
         "paper's plant, as its figures were flown")
     frequencies_hz: Annotated[list[PosFloat], Field(min_length=1)] = [1.3, 1.9, 2.6, 3.1, 3.7, 4.4]
     drop_cusum: PosFloat | None = Field(
-        None, description="a burst also starts when the measured vertical velocity falls below the estimate's: a "
-        "one-sided CUSUM of (vz_estimate - vz_measured) / drop_std_mps - drop_slack passing this (None: off; "
-        "only where a vertical velocity is measured: the rotor-level plants, LOCAL_POSITION_NED live)")
+        None, description="a burst also starts when the measured vertical velocity falls below the estimator's "
+        "prediction of it: a one-sided CUSUM of (vz_predicted - vz_measured) / drop_std_mps - drop_slack passing "
+        "this (None: off; only where a vertical velocity is measured: the rotor-level plants, "
+        "LOCAL_POSITION_NED live)")
     drop_std_mps: PosFloat = Field(0.08, description="the CUSUM's scale: the measured vertical velocity's noise "
-                                   "and the estimate's error together [m/s]")
+                                   "and the prediction's error together [m/s]")
     drop_slack: NonNegFloat = Field(1.0, description="the CUSUM's slack per step, in drop_std_mps")
 
 

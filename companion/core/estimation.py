@@ -33,7 +33,7 @@ Numerical choices (measured figures in ``docs/estimation.md``):
 * Joseph form for P and the Joseph-equivalent form for S, followed by symmetrisation. With a mix
   of tiny (1e-6) and huge (1e4, anomaly) variances the short form (I - K C) P loses symmetry and
   definiteness through cancellation; the Joseph form is a sum of two PSD terms.
-* All inverses are Cholesky factorisations of the (at most 9 x 9) innovation matrices, written out
+* All inverses are Cholesky factorisations of the (at most 10 x 10) innovation matrices, written out
   in the kernel; a failed factorisation marks the filter diverged instead of producing NaN.
 * Anti wind-up: with forgetting, S grows by 1 / lambda per step in every direction that the input
   does not excite (a saturated or idle motor, or the 2-dimensional null space of the 4 x 6
@@ -64,6 +64,7 @@ from companion.core.jit import kernel
 from pydantic import Field, model_validator
 
 from companion.base.config import FiniteFloat, NonNegFloat, PosFloat, Frozen
+from companion.base.layout import VZ
 from companion.core.model import MEAS_IDX, NX, NY, Model, discrete_jacobians, euler_step
 
 __all__ = ["EstimatorConfig", "Status", "AEKF", "EKF", "make_estimator"]
@@ -197,6 +198,10 @@ class EstimatorConfig(Frozen):
     command_delay_steps: int = Field(0, ge=0, le=50)
     # first-order motor lag the estimator assumes between command and thrust [s] (0: none)
     motor_time_constant_s: NonNegFloat = 0.0
+    # the measured vertical velocity fused as a tenth row where a step is given one, with this
+    # variance per step [m^2/s^2] (the paper's nine rows have none: off)
+    fuse_vz: bool = False
+    r_vz: PosFloat = 2.5e-3
 
     @model_validator(mode="after")
     def _check(self) -> "EstimatorConfig":
@@ -343,30 +348,32 @@ def _predict(x, th, P, u, Q, A, p, dt, d_scale, tau_scale, x_prior, P_prior, Fd,
 
 
 @kernel
-def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_lo, th_hi, wrap, p_max_trace,
+def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, midx, lam, adapt, s_min, s_max, th_lo, th_hi, wrap, p_max_trace,
             x_new, th_new, P_new, S_new, Ups_new, x_prior, P_prior, innov, sigma_full, K_out, Gamma_out):
     """The measurement update of :func:`_filter_step` from the prior (xp, Pp, Fd, Ed of
     :func:`_predict`), which it also writes to the logs x_prior and P_prior (they may be the same
-    arrays). Returns as :func:`_filter_step`."""
+    arrays). ``midx``: the state index each measurement row reads (the paper's nine, ``MEAS_IDX``,
+    and the vertical velocity's where it is fused). Returns as :func:`_filter_step`."""
     npar = th.shape[0]
+    ny = midx.shape[0]
     for i in range(NX):  # (element by element: the same arrays in _filter_step)
         x_prior[i] = xp[i]
         for j in range(NX):
             P_prior[i, j] = Pp[i, j]
     # ---- innovation e = y - C x- on every row (logged even for rows not used)
-    for i in range(NY):
-        e = y[i] - x_prior[MEAS_IDX[i]]
+    for i in range(ny):
+        e = y[i] - x_prior[midx[i]]
         if wrap and i == PSI_ROW and math.isfinite(e):
             e -= 2.0 * math.pi * math.floor(e / (2.0 * math.pi) + 0.5)
         innov[i] = e
-    for i in range(NY):
-        for j in range(NY):
-            sigma_full[i, j] = P_prior[MEAS_IDX[i], MEAS_IDX[j]]
+    for i in range(ny):
+        for j in range(ny):
+            sigma_full[i, j] = P_prior[midx[i], midx[j]]
         sigma_full[i, i] += r[i]
 
-    rows = np.empty(NY, np.int64)
+    rows = np.empty(ny, np.int64)
     m = 0
-    for i in range(NY):
+    for i in range(ny):
         if use[i]:
             rows[m] = i
             m += 1
@@ -398,7 +405,7 @@ def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_
         Kt = np.empty((m, NX))  # K' = Sigma^-1 C P-
         for a in range(m):
             for j in range(NX):
-                Kt[a, j] = P_prior[MEAS_IDX[rows[a]], j]
+                Kt[a, j] = P_prior[midx[rows[a]], j]
         _chol_solve(L, m, Kt, NX)
         ev = np.empty(m)
         for a in range(m):
@@ -407,7 +414,7 @@ def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_
         IKC = np.eye(NX)
         for i in range(NX):
             for a in range(m):
-                IKC[i, MEAS_IDX[rows[a]]] -= Kt[a, i]
+                IKC[i, midx[rows[a]]] -= Kt[a, i]
         T = IKC @ P_prior
         for i in range(NX):
             for j in range(NX):
@@ -434,7 +441,7 @@ def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_
             Om = np.empty((m, npar))
             for a in range(m):
                 for j in range(npar):
-                    Om[a, j] = M[MEAS_IDX[rows[a]], j]
+                    Om[a, j] = M[midx[rows[a]], j]
             for i in range(NX):
                 for j in range(npar):
                     t = M[i, j]
@@ -516,7 +523,7 @@ def _update(xp, Pp, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_
 
 
 @kernel
-def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min, s_max,
+def _filter_step(x, th, P, S, Ups, y, u, r, use, midx, Q, A, p, dt, lam, adapt, s_min, s_max,
                  th_lo, th_hi, wrap, p_max_trace,
                  x_new, th_new, P_new, S_new, Ups_new,
                  x_prior, P_prior, innov, sigma_full, K_out, Gamma_out, d_scale, tau_scale):
@@ -536,7 +543,7 @@ def _filter_step(x, th, P, S, Ups, y, u, r, use, Q, A, p, dt, lam, adapt, s_min,
     Fd = np.empty((NX, NX))
     Ed = np.empty((NX, th.shape[0]))
     _predict(x, th, P, u, Q, A, p, dt, d_scale, tau_scale, x_prior, P_prior, Fd, Ed)
-    return _update(x_prior, P_prior, Fd, Ed, th, S, Ups, y, r, use, lam, adapt, s_min, s_max, th_lo, th_hi, wrap,
+    return _update(x_prior, P_prior, Fd, Ed, th, S, Ups, y, r, use, midx, lam, adapt, s_min, s_max, th_lo, th_hi, wrap,
                    p_max_trace, x_new, th_new, P_new, S_new, Ups_new, x_prior, P_prior, innov, sigma_full, K_out,
                    Gamma_out)
 
@@ -612,11 +619,16 @@ class AEKF:
             for _ in range(2)]
         self.x_prior = np.zeros(NX)
         self.P_prior = np.eye(NX)
-        self.innovation = np.full(NY, np.nan)
-        self.innovation_cov = np.full((NY, NY), np.nan)
-        self.K = np.zeros((NX, NY))
-        self.Gamma = np.zeros((npar, NY))
-        self._use = np.zeros(NY, dtype=np.bool_)  # the rows the last step used (:attr:`used`)
+        # the rows fused: the paper's nine, and the vertical velocity as a tenth with ``fuse_vz``;
+        # the logs below are of the nine (views of the update's arrays)
+        self.fuse_vz = bool(cfg.fuse_vz)
+        ny = NY + int(self.fuse_vz)
+        self._midx = np.ascontiguousarray(np.append(MEAS_IDX, [VZ] if self.fuse_vz else []), dtype=np.int64)
+        self._y_all, self._r_all = np.zeros(ny), np.zeros(ny)
+        self._innov_all, self._sig_all = np.full(ny, np.nan), np.full((ny, ny), np.nan)
+        self._K_all, self._G_all = np.zeros((NX, ny)), np.zeros((npar, ny))
+        self._use_all = np.zeros(ny, dtype=np.bool_)  # the rows the last step used (:attr:`used`)
+        self.n_vz_fused = 0
         # the next step's time update, made ahead by prepare(): its prior, Jacobians and parameters,
         # and what it was made for, (generation, command bytes); None: none made
         self._prep_x, self._prep_P = np.zeros(NX), np.eye(NX)
@@ -627,6 +639,28 @@ class AEKF:
         self.reset(np.zeros(NX))
 
     # -- state access ---------------------------------------------------------------
+    # (the logs of the paper's nine rows are views made on access, not kept: a copied filter,
+    # deepcopy or pickle, would keep a view detached from the array its update writes)
+    @property
+    def innovation(self) -> np.ndarray:
+        """The last step's innovation of the nine rows against the prior (NaN where y was not finite)."""
+        return self._innov_all[:NY]
+
+    @property
+    def innovation_cov(self) -> np.ndarray:
+        """The last step's C P- C' + R of the nine rows (with that step's R)."""
+        return self._sig_all[:NY, :NY]
+
+    @property
+    def K(self) -> np.ndarray:
+        """The last step's Kalman gain (12 x 9; zero columns for rows not used)."""
+        return self._K_all[:, :NY]
+
+    @property
+    def Gamma(self) -> np.ndarray:
+        """The last step's adaptive gain (parameters x 9; zero columns for rows not used)."""
+        return self._G_all[:, :NY]
+
     @property
     def x(self) -> np.ndarray:
         return self._buf[0]["x"]
@@ -796,11 +830,13 @@ class AEKF:
         self._prep_key = (self._gen, u.tobytes())
 
     def step(self, y: np.ndarray, u: np.ndarray, r_diag: np.ndarray | None = None,
-             mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+             mask: np.ndarray | None = None, vz: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Advance one period: ``u`` (n,) applied over the last dt, ``y`` (9,) measured now.
 
         ``r_diag`` (9,) overrides the measurement variances for this step (``inf`` drops a row);
         ``mask`` (bool 9) marks rows to use (False = rejected). Non-finite y rows are never used.
+        ``vz``: the vertical velocity measured with y (up, m/s), fused with variance ``r_vz`` when
+        the config's ``fuse_vz`` is on (None or not finite: not measured; ignored otherwise).
         Returns copies of ``(x_hat, theta_hat_clipped)``. A diverged filter keeps returning its
         last good estimate with ``healthy`` False until :meth:`reset`.
         """
@@ -819,11 +855,20 @@ class AEKF:
             r = np.asarray(r_diag, dtype=float)
             if r.shape != (NY,) or not r.min() > 0.0:  # a NaN's min is NaN, not > 0 either
                 raise ValueError(f"r_diag must be {NY} positive variances (inf drops a row), got {r_diag!r}")
-        use = self._use
+        use = self._use_all[:NY]
         np.isfinite(y, out=use)
         use &= np.isfinite(r)
         if mask is not None:
             use &= np.asarray(mask, dtype=bool)
+        if self.fuse_vz:  # the tenth row: y and r copied in beside it (use is a view of its rows)
+            self._y_all[:NY] = y
+            self._r_all[:NY] = r
+            vz = math.nan if vz is None else float(vz)
+            self._y_all[NY] = vz
+            self._r_all[NY] = self.cfg.r_vz
+            self._use_all[NY] = math.isfinite(vz)
+            self.n_vz_fused += int(self._use_all[NY])
+            y, r, use = self._y_all, self._r_all, self._use_all
         adapt = self.adaptive
         key = self._prep_key
         prepared = key is not None and key[0] == self._gen and key[1] == u.tobytes()
@@ -853,20 +898,20 @@ class AEKF:
             self.n_prepared += 1
             self._p[:] = self._prep_p
             st = _update(self._prep_x, self._prep_P, self._prep_F, self._prep_E, cur["th"], cur["S"], cur["Ups"],
-                         y, r, use, self._lam, adapt, self.cfg.s_min, self.cfg.s_max, self._lo, self._hi,
+                         y, r, use, self._midx, self._lam, adapt, self.cfg.s_min, self.cfg.s_max, self._lo, self._hi,
                          self.cfg.wrap_yaw, self.cfg.p_max_trace,
                          new["x"], new["th"], new["P"], new["S"], new["Ups"],
-                         self.x_prior, self.P_prior, self.innovation, self.innovation_cov, self.K, self.Gamma)
+                         self.x_prior, self.P_prior, self._innov_all, self._sig_all, self._K_all, self._G_all)
         else:
-            st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self.Q,
+            st = _filter_step(cur["x"], cur["th"], cur["P"], cur["S"], cur["Ups"], y, u, r, use, self._midx, self.Q,
                               self._A, self._p, self._dt, self._lam, adapt, self.cfg.s_min,
                               self.cfg.s_max, self._lo, self._hi, self.cfg.wrap_yaw,
                               self.cfg.p_max_trace,
                               new["x"], new["th"], new["P"], new["S"], new["Ups"],
-                              self.x_prior, self.P_prior, self.innovation, self.innovation_cov,
-                              self.K, self.Gamma, self._d_scale, self._tau_scale)
+                              self.x_prior, self.P_prior, self._innov_all, self._sig_all,
+                              self._K_all, self._G_all, self._d_scale, self._tau_scale)
         self.k += 1
-        self.n_rejected_rows += NY - int(np.count_nonzero(use))
+        self.n_rejected_rows += NY - int(np.count_nonzero(self._use_all[:NY]))
         if st == 3:
             self._healthy = False
             self.status = Status.DIVERGED
@@ -881,7 +926,7 @@ class AEKF:
     @property
     def used(self) -> np.ndarray:
         """The measurement rows the last step fused (a copy; all False before the first)."""
-        return self._use.copy()
+        return self._use_all[:NY].copy()
 
     def _lagged_mean(self, u: np.ndarray) -> np.ndarray:
         """The mean over the next step of the thrust that command ``u`` makes through the assumed

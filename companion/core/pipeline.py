@@ -87,7 +87,11 @@ class Excitation:
         once, a stopped pair a third, and the measured vertical velocity shows it within a few
         steps, while the fault estimate may not move (the offset-free estimator's disturbance takes
         a pair's lost thrust first, slowly) and the pair test waits for the burst's excitation.
-        Returns True when it started a burst."""
+        ``vz_estimate`` is the estimator's prediction for the measurement's time (its prior): the
+        estimator that fuses the measured vertical velocity follows it in its estimate, and the
+        drop shows only in what it predicted (against the estimate after the fusion, the sum
+        never reached the threshold on the realistic plant's stopped pairs). Returns True when it
+        started a burst."""
         c = self.cfg
         if c.mode != "on_change" or c.drop_cusum is None or not math.isfinite(vz_measured):
             return False
@@ -331,7 +335,8 @@ class FTCPipeline:
     def observe(self, t: float, y: np.ndarray, vz: float | None = None) -> bool:
         """Fuse the measurement row ``y`` (9 channels, NaN = not measured) taken at time t;
         ``vz``: the vertical velocity measured at t (core frame, up; None or NaN: none), for the
-        excitation's vertical-drop trigger only (the estimator fuses the paper's nine channels).
+        excitation's vertical-drop trigger and, where its config fuses it (``fuse_vz``: the
+        rotor-level plants), the estimator's tenth row.
 
         The estimate is predicted from its own time to t in steps of dt with the commands that
         were in force (rows with NaN, the last one carrying y), so a row that arrives late or
@@ -356,11 +361,12 @@ class FTCPipeline:
         for j in range(k):
             x_prev = self.x_hat if j == 0 else x
             u_j = self._u_at(self.t_est + j * dt)
-            x, th = self.estimator.step(y if j == k - 1 else self._nan_row, u_j, r_diag)
+            last = j == k - 1
+            x, th = self.estimator.step(y if last else self._nan_row, u_j, r_diag, vz=vz if last else None)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, self._theta_flown(th)
         if vz is not None:
-            self.excite.observe_vz(self.t_est, float(vz), float(x_prev[VZ]))
+            self.excite.observe_vz(self.t_est, float(vz), float(self.estimator.x_prior[VZ]))
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
@@ -558,10 +564,10 @@ class FTCPipeline:
             flags, r_diag = self.detector.screen(y, self.r_nominal)
             self.n_anomalies += int(flags.any())
             x_prev = self.x_hat
-            x, th = self.estimator.step(y, self.u_applied, r_diag)
+            x, th = self.estimator.step(y, self.u_applied, r_diag, vz=vz)
             self.x_hat, self.theta_hat = x, self._theta_flown(th)
             if vz is not None:
-                self.excite.observe_vz(t, float(vz), float(x_prev[VZ]))
+                self.excite.observe_vz(t, float(vz), float(self.estimator.x_prior[VZ]))
             self._isolate(t, y, x_prev, self.u_applied)
             if self.t_est is not None:
                 self.t_est = t
