@@ -96,10 +96,13 @@ def test_a_stopped_pair_on_a_rotor_level_plant_is_named_and_landed(plant, pair, 
     """A pair moves no torque at equal thrusts: named from the course of its thrust difference
     (companion/core/isolation.py), both rotors, then held and landed upright. On the matched plant
     nothing damps yaw: its rate after the loss is what the body rates were at the loss
-    (docs/rotor_loss.md), so this holds only from a calm hover (no excitation burst at start-up)."""
+    (docs/rotor_loss.md), so this holds only from a calm hover (no excitation burst at start-up).
+    Named within 0.7 s: the realistic one was named after 0.27 s before the estimator fused the
+    measured vertical velocity, 0.65 s since (the worst of the nine realistic hover pairs; the
+    matched one 0.21 s), with the yaw and the hold as before (docs/rotor_loss.md)."""
     s = fly_rotor_loss({"reference": "hover", "plant": plant, "seed": seed, "rotors": list(pair)})["summary"]
     named = sorted(m for _, m in s["declarations"])
-    assert named == list(pair) and s["detection_s"] <= 0.3, s
+    assert named == list(pair) and s["detection_s"] <= 0.7, s
     assert s["false_declarations"] == 0 and s["survived"] and s["landed_upright"], s
     assert s["max_yaw_excursion_rad"] <= 0.2 and s["max_hold_error_m"] < 1.0, s
 

@@ -34,8 +34,8 @@ class NanAfter:
     def reset(self, x0, theta0=None):
         self.est.reset(x0) if theta0 is None else self.est.reset(x0, theta0)
 
-    def step(self, y, u, r_diag=None):
-        x, th = self.est.step(y, u, r_diag)
+    def step(self, y, u, r_diag=None, **kw):
+        x, th = self.est.step(y, u, r_diag, **kw)
         if self.clock() >= self.t_nan:
             return np.full_like(x, np.nan), th
         return x, th
