@@ -619,8 +619,9 @@ class AEKF:
             for _ in range(2)]
         self.x_prior = np.zeros(NX)
         self.P_prior = np.eye(NX)
-        # the rows fused: the paper's nine, and the vertical velocity as a tenth with ``fuse_vz``;
-        # the logs below are of the nine (views of the update's arrays)
+        # the rows fused: the paper's nine, and the vertical velocity as a tenth with ``fuse_vz``
+        # (not screened: the anomaly detector watches the nine); the logs (``innovation``, ``K``,
+        # ``Gamma``, ``used``) are of the nine
         self.fuse_vz = bool(cfg.fuse_vz)
         ny = NY + int(self.fuse_vz)
         self._midx = np.ascontiguousarray(np.append(MEAS_IDX, [VZ] if self.fuse_vz else []), dtype=np.int64)
