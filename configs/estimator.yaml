@@ -22,7 +22,7 @@ r_diag: [1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-5, 1.0e-4, 1.0e-4, 1.0e-4, 1.0e-4]
 # RTK-class velocity (the realistic plant's sensor; configs/plants/realistic.yaml). Off here: the
 # paper's nine rows have none, and its plant measures none. companion.assemble.offset_free turns it
 # on for every rotor-level plant preset: the position alone, 3 cm of noise, shows a sudden uniform
-# loss late, and the vehicle fell 1.35-1.55 m at 0.5 on the realistic plant (0.90-1.07 m with it;
+# loss late, and the vehicle fell 1.35-1.55 m at 0.5 on the realistic plant (0.92-1.05 m with it;
 # Fig. 3 there tolerates 0.60 against 0.58: docs/estimation.md).
 fuse_vz: false
 r_vz: 2.5e-3

@@ -33,8 +33,10 @@ def hold(x, theta_true, z_ref):
     return (A_PINV @ np.r_[T, tau]) / (1.0 - theta_true)
 
 
-def fly(ests, sched, n, amp=0.3, seed=1, z0=10.0, hook=None):
-    """Drive the plant n steps; every estimator in ests sees the same y and u. Returns arrays."""
+def fly(ests, sched, n, amp=0.3, seed=1, z0=10.0, hook=None, vz_std=None):
+    """Drive the plant n steps; every estimator in ests sees the same y and u (and with ``vz_std``
+    the true vertical velocity with that white noise, as the rotor-level plants' velocity sensor
+    gives it; the paper plant measures none). Returns arrays."""
     x0 = np.zeros(12)
     x0[10] = z0
     plant = Plant(VEH, NOISE, sched, seed=seed, x0=x0)
@@ -45,13 +47,19 @@ def fly(ests, sched, n, amp=0.3, seed=1, z0=10.0, hook=None):
     XH = np.empty((len(ests), n, 12))
     TR = np.empty((n, 6))
     X = np.empty((n, 12))
+    vz_rng = np.random.default_rng(11)
     for k in range(n):
         t = k * MODEL.dt
         u = np.clip(hold(plant.state, sched(t), z0) + amp * np.sin(2 * np.pi * FREQ * t + ph), 0, 8)
         plant.step(u, MODEL.dt)
         y = plant.measure()
         for i, e in enumerate(ests):
-            XH[i, k], TH[i, k] = e.step(y, u) if hook is None else hook(k, e, y, u)
+            if hook is not None:
+                XH[i, k], TH[i, k] = hook(k, e, y, u)
+            elif vz_std is not None:
+                XH[i, k], TH[i, k] = e.step(y, u, vz=plant.state[11] + vz_std * vz_rng.standard_normal())
+            else:
+                XH[i, k], TH[i, k] = e.step(y, u)
         TR[k], X[k] = sched(plant.t), plant.state
     return TH, XH, TR, X
 
@@ -204,18 +212,6 @@ def test_per_channel_variance_makes_update_ignore_channel():
     assert est.innovation_cov[0, 0] > 1e4 - 1   # logged with this step's R
 
 
-def _vz_hook(std: float, seed: int = 11):
-    """A ``fly`` hook that hands each step the true vertical velocity with white noise (the
-    rotor-level plants' velocity sensor; the paper plant measures none)."""
-    rng = np.random.default_rng(seed)
-    box = {}
-
-    def hook(k, e, y, u):
-        vz = box["plant"].state[11] + std * rng.standard_normal()
-        return e.step(y, u, vz=vz)
-    return box, hook
-
-
 def test_a_step_without_a_vertical_velocity_is_the_nine_row_step():
     # fuse_vz on, no vz given (or not finite): the tenth row is not used and the step is the
     # nine-row filter's, bit for bit
@@ -249,20 +245,10 @@ def test_the_measured_vertical_velocity_is_fused():
     # from the 1 cm position alone, and the loss is learned no later (measured: 1.45 s against
     # 1.47; the adaptive law's gain, not the information, sets that pace here)
     sched = FaultSchedule([FaultStep(t_s=0.0, theta=[0] * 6), FaultStep(t_s=1.0, theta=[0.3] * 6)], 6)
-    box, hook = _vz_hook(0.05)
     res = {}
     for fuse in (False, True):
         est = aekf(fuse_vz=fuse)
-        orig = Plant.__init__
-
-        def grab(self, *a, **k):  # the hook reads the plant fly() builds
-            orig(self, *a, **k)
-            box["plant"] = self
-        Plant.__init__ = grab
-        try:
-            TH, XH, TR, X = fly([est], sched, 300, hook=hook if fuse else None)
-        finally:
-            Plant.__init__ = orig
+        TH, XH, TR, X = fly([est], sched, 300, vz_std=0.05 if fuse else None)
         mean_err = np.abs(TH[0].mean(axis=1) - TR.mean(axis=1))
         after = np.arange(300) >= 100
         learned = np.flatnonzero(after & (mean_err < 0.05))

@@ -856,7 +856,7 @@ class AEKF:
             r = np.asarray(r_diag, dtype=float)
             if r.shape != (NY,) or not r.min() > 0.0:  # a NaN's min is NaN, not > 0 either
                 raise ValueError(f"r_diag must be {NY} positive variances (inf drops a row), got {r_diag!r}")
-        use = self._use_all[:NY]
+        use = use9 = self._use_all[:NY]
         np.isfinite(y, out=use)
         use &= np.isfinite(r)
         if mask is not None:
@@ -912,7 +912,7 @@ class AEKF:
                               self.x_prior, self.P_prior, self._innov_all, self._sig_all,
                               self._K_all, self._G_all, self._d_scale, self._tau_scale)
         self.k += 1
-        self.n_rejected_rows += NY - int(np.count_nonzero(self._use_all[:NY]))
+        self.n_rejected_rows += NY - int(np.count_nonzero(use9))
         if st == 3:
             self._healthy = False
             self.status = Status.DIVERGED
