@@ -216,6 +216,8 @@ def main(argv=None) -> int:
         p.error("--frames must be in 1..50,000,000")
     if not 10 <= a.rate <= 100_000:
         p.error("--rate must be in 10..100,000")
+    if a.sim_fallback is not None and not 0.0 < a.sim_fallback <= 5.0:  # sim-bridge's own range
+        p.error(f"--sim-fallback must be in (0, 5] wall seconds, got {a.sim_fallback:g}")
     log = lambda *m: print("[fuzz]", *m, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.monotonic()
     try:
