@@ -70,6 +70,9 @@ def register(sub) -> None:
     w.add_argument("--controller", action="append", default=None, metavar="PRESET",
                    help="NMPC preset(s) to warm (default: the shipped scenarios' preset)")
     w.add_argument("--no-aot", action="store_true", help="numba's cache only, no ahead-of-time module")
+    w.add_argument("--prune", action="store_true",
+                   help="then remove the kernel caches of other versions of the code (every upgrade leaves one "
+                        "behind, some 15 MB each); not with a NUMBA_CACHE_DIR of your own")
     w.set_defaults(func=warmup_main)
 
 
@@ -86,6 +89,12 @@ def warmup_main(args: argparse.Namespace) -> int:
             print(f"companion warmup: no ahead-of-time module: {err}; `companion run` will use numba's cache",
                   file=sys.stderr)
             res["aot"] = {"error": str(err)}
+    if args.prune:
+        from companion.base.kernel_cache import prune_other_versions
+
+        res["pruned"] = prune_other_versions()
+        for e in res["pruned"].get("errors", []):
+            print(f"companion warmup --prune: could not remove {e}", file=sys.stderr)
     res["process_s"] = round(process_age_s(), 3)
     print(json.dumps(res, indent=2))
     return 0

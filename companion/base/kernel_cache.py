@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 from functools import lru_cache
 from pathlib import Path
 
@@ -59,3 +61,57 @@ def configure() -> str | None:
         return None
     os.environ["NUMBA_CACHE_DIR"] = str(d)
     return str(d)
+
+
+_VERSION_DIR = re.compile(r"numba-[0-9a-f]{16}")
+
+
+def _tree_bytes(d: Path) -> int:
+    total = 0
+    for p in d.rglob("*"):
+        try:
+            if p.is_file() and not p.is_symlink():
+                total += p.stat().st_size
+        except OSError:
+            pass
+    return total
+
+
+def prune_other_versions() -> dict:
+    """Remove the kernel caches of other versions of the code from the user cache: every
+    ``numba-<hash>`` directory there but this code's (each holds that version's numba cache and
+    its ahead-of-time module, some 15 MB; every upgrade makes a new one, and nothing else ever
+    removes the old). Only the directories this module names are touched, and nothing when
+    ``NUMBA_CACHE_DIR`` is the user's own choice. A process of another version that is running
+    keeps the module it has loaded, but would compile again on its next start.
+
+    Returns what was done: ``removed`` (directory names), ``freed_mb``, ``kept`` (this code's),
+    ``errors`` (a directory that could not be removed, with the reason), or ``skipped`` with the
+    reason."""
+    own = os.environ.get("NUMBA_CACHE_DIR")
+    root = _user_cache()
+    mine = f"numba-{current_hash()}"
+    if own and Path(own).resolve() != (root / mine).resolve():
+        return {"skipped": f"NUMBA_CACHE_DIR is set ({own}): that cache is the user's to manage"}
+    out = {"root": str(root), "kept": mine, "removed": [], "freed_mb": 0.0, "errors": []}
+    try:
+        entries = sorted(root.iterdir())
+    except FileNotFoundError:
+        return out
+    except OSError as err:
+        out["errors"].append(f"{root}: {err.strerror or err}")
+        return out
+    freed = 0
+    for d in entries:
+        if d.name == mine or not _VERSION_DIR.fullmatch(d.name) or d.is_symlink() or not d.is_dir():
+            continue
+        size = _tree_bytes(d)
+        try:
+            shutil.rmtree(d)
+        except OSError as err:
+            out["errors"].append(f"{d}: {err.strerror or err}")
+            continue
+        out["removed"].append(d.name)
+        freed += size
+    out["freed_mb"] = round(freed / 1e6, 1)
+    return out
