@@ -72,7 +72,7 @@ def register(sub) -> None:
     w.add_argument("--no-aot", action="store_true", help="numba's cache only, no ahead-of-time module")
     w.add_argument("--prune", action="store_true",
                    help="then remove the kernel caches of other versions of the code (every upgrade leaves one "
-                        "behind, some 15 MB each); not with a NUMBA_CACHE_DIR of your own")
+                        "behind, about 10 MB each); not with a NUMBA_CACHE_DIR of your own")
     w.set_defaults(func=warmup_main)
 
 
