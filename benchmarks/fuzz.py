@@ -16,6 +16,12 @@ on and complete (landed, disarmed, exit 0). Here ``nan_setpoints_seen`` counts N
 *companion* sent to the simulator (target: 0). ``--signing``: both signed, the fuzzer keyless.
 
     python benchmarks/fuzz.py --target companion --frames 1000000 --json
+
+``--pause S`` (companion target): the companion process is stopped for S wall seconds, five times
+two seconds apart (``--pauses``, ``--pause-every``), as a board's other work, a storage write or
+the OS can stop it; ``--frames 0`` flies without the fuzz stream:
+
+    python benchmarks/fuzz.py --target companion --frames 0 --mission-s 25 --pause 0.2 --scenario hover_realistic
 """
 from __future__ import annotations
 
@@ -40,9 +46,44 @@ class TargetNotAvailable(RuntimeError):
     pass
 
 
+def _excursions(comp_out: Path) -> dict:
+    """The largest measured tilt and distance from the reference in the companion's mission phase
+    (its log: the measurements it received, noise included)."""
+    import numpy as np
+
+    from companion.app.logs import PHASE_CODES, read_log
+
+    log = read_log(comp_out / "signals.csv")
+    m = log["phase"] == PHASE_CODES["mission"]
+    if not m.any():
+        return {}
+    tilt = np.nanmax(np.maximum(np.abs(log["y_phi"][m]), np.abs(log["y_theta"][m])))
+    h = np.hypot(log["y_x"][m] - log["ref_x"][m], log["y_y"][m] - log["ref_y"][m])
+    v = np.abs(log["y_z"][m] - log["ref_z"][m])
+    return {"max_tilt_rad": round(float(tilt), 3), "max_horizontal_error_m": round(float(np.nanmax(h)), 3),
+            "max_vertical_error_m": round(float(np.nanmax(v)), 3)}
+
+
+def _pauser(pid: int, stop_s: float, count: int, every_s: float, alive, done: list) -> None:
+    """SIGSTOP the process for ``stop_s`` wall seconds, ``count`` times, one every ``every_s``."""
+    import signal
+
+    for _ in range(count):
+        time.sleep(max(0.0, every_s - stop_s))
+        if not alive():
+            return
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(stop_s)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        done.append(round(stop_s, 3))
+
+
 def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = "app_hover",
                            clock: str = "lockstep", signing: bool = False, duration_s: float | None = None,
-                           log=print, hang_s: float = 2.5, sim_fallback_s: float | None = None) -> dict:
+                           log=print, hang_s: float = 2.5, sim_fallback_s: float | None = None,
+                           pause: tuple[float, int, float] | None = None, plant: str | None = None) -> dict:
     """Fuzz ``companion run``'s MAVLink input while it flies the simulator.
 
     Both are child processes on loopback; the fuzz stream goes from a third socket into the
@@ -63,6 +104,13 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     machine can stall the companion longer than 0.05 s, and the plant's own steps in that gap take
     the held command (some commands then act late or never), so a check of command timing needs it
     longer than the stalls it may meet.
+
+    ``frames`` 0: no fuzzing, the flight alone (give ``duration_s``). ``pause`` (seconds, count,
+    every): stop the companion process (SIGSTOP, then SIGCONT) for that many wall seconds, that many
+    times, one every ``every`` seconds from 1.5 s after takeoff on, as a board's other work, a
+    storage write or the OS can; ``excursions`` then says how far the vehicle went (the largest
+    measured tilt and distance from the reference in the mission). ``plant``: what the simulator
+    flies (default: the scenario's ``plant.preset``, the paper plant without one).
     """
     try:
         import companion.app  # noqa: F401
@@ -79,6 +127,10 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
     if duration_s is None:  # lockstep runs up to ~8x faster than real time on an idle machine, ~7x under the fuzz
         duration_s = 8.0 * (fuzz_s + 2.5) + 5.0 if clock == "lockstep" else fuzz_s + 10.0
     env = dict(os.environ, PYTHONPATH=str(REPO))
+    if plant is None:
+        from companion.base.config import load
+
+        plant = load("scenario", scenario).plant.preset
     sec = []
     if signing:
         key_path = tmp / "mav.key"
@@ -88,7 +140,8 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
                             "--link", f"udpout:127.0.0.1:{comp_port}", "--bind", "0",
                             "--gcs", f"udpout:127.0.0.1:{gcs_port}", "--gcs-bind", "0",
                             "--stats-json", str(stats_path), "--ground-truth", str(tmp / "gt.csv"), *sec,
-                            *(["--fallback", f"{sim_fallback_s:g}"] if sim_fallback_s is not None else [])],
+                            *(["--fallback", f"{sim_fallback_s:g}"] if sim_fallback_s is not None else []),
+                            *(["--plant", plant] if plant else [])],
                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp / "sim_stderr.txt", "w"),
                            start_new_session=True)
     key = bytes.fromhex((tmp / "mav.key").read_text()) if signing else None
@@ -100,7 +153,7 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=open(tmp / "companion_stderr.txt", "w"),
                             text=True, start_new_session=True)
     res = {"target": "companion", "frames_requested": frames, "seed": seed, "scenario": scenario, "clock": clock,
-           "signing": signing, "mission_s": duration_s, "logs": str(tmp)}
+           "plant": plant or "paper", "signing": signing, "mission_s": duration_s, "logs": str(tmp)}
     sig_path = comp_out / "signals.csv"
     watch = {"size": 0, "t_grow": time.monotonic(), "max_stall_s": 0.0, "hang": False}
 
@@ -148,6 +201,10 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
         import threading
         th = threading.Thread(target=watcher, daemon=True)
         th.start()
+        paused: list = []
+        if pause is not None:
+            threading.Thread(target=_pauser, args=(comp.pid, *pause, lambda: comp.poll() is None, paused),
+                             daemon=True).start()
         res["fuzz"] = sender.run(frames, max_wall_s=fuzz_s * 3 + 60, should_stop=lambda: comp.poll() is not None)
         sender.close()
         k2, t2 = ticks(), time.monotonic()
@@ -186,6 +243,9 @@ def run_companion_campaign(frames: int, seed: int, rate: float, scenario: str = 
         "sim_counters": {k: v for k, v in stats.items() if not k.startswith("dropped_")},
     })
     res["loop"]["timeout_ticks"] = summary.get("timeout_ticks")
+    if pause is not None:
+        res["pauses"] = {"stop_s": pause[0], "requested": pause[1], "every_s": pause[2], "done": len(paused)}
+        res["excursions"] = _excursions(comp_out) if (comp_out / "signals.csv").exists() else {}
     from companion.demo import flight_command_timing
 
     res["command_timing"] = flight_command_timing(comp_out / "signals.csv", tmp / "gt.csv")
@@ -210,10 +270,25 @@ def main(argv=None) -> int:
                    help="companion target: mission length [simulated s] (default: outlasts the fuzzing)")
     p.add_argument("--sim-fallback", type=float, default=None,
                    help="companion target, lockstep: the simulator's --fallback [wall s] (default its own)")
+    p.add_argument("--plant", default=None, help="companion target: what the simulator flies (paper, matched, "
+                   "realistic; default: the scenario's plant.preset)")
+    p.add_argument("--pause", type=float, default=None, metavar="S",
+                   help="companion target: stop the companion process for S wall seconds (SIGSTOP) --pauses "
+                        "times, one every --pause-every s, from 1.5 s after takeoff; reports the excursions")
+    p.add_argument("--pauses", type=int, default=5)
+    p.add_argument("--pause-every", type=float, default=2.0)
     p.add_argument("--json", action="store_true", help="print the result as JSON (default: also JSON)")
     a = p.parse_args(argv)
-    if not 1 <= a.frames <= 50_000_000:
-        p.error("--frames must be in 1..50,000,000")
+    if a.pause is not None:
+        if a.target != "companion":
+            p.error("--pause needs --target companion")
+        if not 0.0 < a.pause <= 5.0 or not 1 <= a.pauses <= 1000 or not a.pause < a.pause_every <= 600.0:
+            p.error(f"--pause must be in (0, 5] s, --pauses in 1..1000 and --pause-every longer than the "
+                    f"pause and at most 600 s, got {a.pause:g}, {a.pauses}, {a.pause_every:g}")
+    if a.frames == 0 and (a.target != "companion" or a.mission_s is None):
+        p.error("--frames 0 (no fuzzing) needs --target companion and --mission-s")
+    if not (a.frames == 0 or 1 <= a.frames <= 50_000_000):
+        p.error("--frames must be in 1..50,000,000 (or 0 with --target companion: the flight alone)")
     if not 10 <= a.rate <= 100_000:
         p.error("--rate must be in 10..100,000")
     if a.sim_fallback is not None and not 0.0 < a.sim_fallback <= 5.0:  # sim-bridge's own range
@@ -225,8 +300,9 @@ def main(argv=None) -> int:
             res = run_sim_campaign(a.frames, a.seed, a.rate, signing=a.signing,
                                    max_wall_s=a.frames / a.rate * 3 + 120, log=log)
         else:
+            pause = (a.pause, a.pauses, a.pause_every) if a.pause is not None else None
             res = run_companion_campaign(a.frames, a.seed, a.rate, a.scenario, a.clock, a.signing, a.mission_s,
-                                         log=log, sim_fallback_s=a.sim_fallback)
+                                         log=log, sim_fallback_s=a.sim_fallback, pause=pause, plant=a.plant)
     except TargetNotAvailable as err:
         print(f"benchmarks/fuzz.py: {err}", file=sys.stderr)
         return 2

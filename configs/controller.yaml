@@ -72,6 +72,13 @@ presets:
     # lemniscates at 0.5-0.6 s with the 50 deg bound (the reference leaves at 1.7 m/s while the
     # estimator's start transient is under way), none of the same 86 with 25 (docs/rotor_loss.md).
     start_tilt_max_deg: 25.0
+    # Far from the hover the warm start can lead SLSQP into a minimum that turns the vehicle further
+    # away: after a 0.2 s stall of the live loop on the realistic plant (roll -0.37 rad, roll rate
+    # -3.4 rad/s) it converged to -0.3 N m of roll torque at cost 1724 and the vehicle tumbled; from
+    # an attitude loop's thrusts, +4.2 N m at cost 443 (docs/reliability.md, "A stalled companion").
+    # Beyond these a second solve starts there, and the plan of lower cost is flown.
+    multistart_rate_radps: 1.5
+    multistart_tilt_deg: 30.0
   # The single held move throughout, on every vehicle (the default before the two moves above).
   one_move:
     <<: *default

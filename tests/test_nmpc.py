@@ -348,3 +348,64 @@ def test_optional_inputs_that_are_not_usable_are_read_as_absent(model, api):
     blk = mpc._capi.block if api == "c" else mpc._block
     assert np.array_equal(blk.v["p"][6:9], [0.5, -0.2, 1.0])
     assert np.array_equal(blk.v["w0"], model.A @ (omt * np.full(6, model.u_max)))
+
+
+# The estimate after a 0.2 s stall of the live loop on the realistic plant (the plant flew the held
+# command meanwhile): rolling left at 3.4 rad/s, 0.37 rad down; the controller's belief of that
+# vehicle, its two-move NMPC predicting the 30 ms lag.
+_STALLED_X0 = [-0.371, -3.3723, -0.1757, -1.8566, 0.0374, 0.2208, -0.0136, -0.0431, -0.0031, 0.0518, 1.9917, -0.1457]
+_STALLED_THETA = [0.0374, 0.0509, 0.0527, 0.0635, 0.0757, 0.0635]
+_STALLED_U = [3.218, 2.065, 2.571, 2.717, 3.095, 2.147]
+
+
+@pytest.mark.parametrize("multistart", [False, True])
+def test_far_from_the_hover_the_plan_turns_the_vehicle_back(multistart):
+    """From the warm start SLSQP converged to a roll torque that turned the vehicle further over
+    (-0.3 N m, cost 1724) and the vehicle tumbled; the second start (the attitude loop's thrusts)
+    finds the plan that turns it back, at a quarter of the cost."""
+    from companion.core.model import Model
+    from sim_bridge.plants import controller_vehicle
+
+    model = Model.from_config(controller_vehicle("realistic", load("vehicle", "hexacopter")))
+    extra = {} if multistart else {"multistart_rate_radps": None, "multistart_tilt_deg": None}
+    nmpc = NMPC(model, _cfg(horizon_nc=2, r_rate=0.3, **extra))
+    nmpc.set_motor_lag(0.03)
+    u_prev = np.array(_STALLED_U)
+    nmpc.reset(u_prev)
+    res = nmpc.solve(np.array(_STALLED_X0), u_prev, np.array(_STALLED_THETA), np.array([0.0, 0.0, 0.0, 2.0]),
+                     budget_ms=math.inf, u_now=u_prev)
+    roll_torque = float((model.A @ res.u)[1])
+    assert res.usable, res
+    if multistart:
+        assert nmpc.n_multistarts == 1 and nmpc.n_recovery_won == 1, (nmpc.n_multistarts, nmpc.n_recovery_won)
+        assert roll_torque > 2.0 and res.cost < 0.5 * 1724, (roll_torque, res.cost, res.u)
+    else:  # what flew before: the warm start's minimum
+        assert nmpc.n_multistarts == 0 and roll_torque < 0.0 and res.cost > 1500, (roll_torque, res.cost, res.u)
+
+
+def test_near_the_hover_one_start_and_the_same_plan(model):
+    """Below the thresholds no second solve; above them, a second start that finds the same minimum
+    leaves the warm start's plan (bit for bit)."""
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    x0[1] = 0.5  # 0.5 rad/s roll rate: below the default preset's 1.5
+    hover = model.hover_thrust()
+    ref = np.array([0.0, 0.0, 0.0, 1.0])
+    a = NMPC(model, _cfg())
+    ra = a.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
+    assert a.n_multistarts == 0
+    b = NMPC(model, _cfg(multistart_rate_radps=0.1))  # now beyond it: solved twice
+    rb = b.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
+    assert b.n_multistarts == 1 and b.n_recovery_won == 0
+    assert np.array_equal(ra.u, rb.u) and np.array_equal(a._z, b._z)
+
+
+def test_the_recovery_start_leaves_a_lost_rotor_off_and_stays_in_bounds(model):
+    nmpc = NMPC(model, _cfg())
+    lost = np.array([False, False, True, False, False, False])
+    nmpc.set_lost(lost)
+    x0 = np.zeros(12)
+    x0[0], x0[1], x0[3] = -0.6, -5.0, 4.0
+    u = nmpc.recovery_start(x0, np.zeros(6))
+    assert u[2] == model.u_min and np.all(u >= model.u_min) and np.all(u <= model.u_max), u
+    assert (model.A @ u)[1] > 0.0 and (model.A @ u)[2] < 0.0, model.A @ u  # against both rates

@@ -186,6 +186,14 @@ class NMPCConfig(Frozen):
         "with horizon_nc_lagging: the configured NMPC flies the start (the estimator's own start-up); with "
         "2 moves from the first step 2 realistic lemniscates of 4 tipped over within 0.25 s (a first move at "
         "the thrust bounds)"))
+    multistart_rate_radps: PosFloat | None = Field(None, description=(
+        "a roll or pitch rate [rad/s] beyond which each solve is made a second time, from the thrusts of an "
+        "attitude loop that turns the vehicle back (NMPC.recovery_start), and the plan of lower cost flown: far "
+        "from the hover the warm start can lead SLSQP to a minimum that tumbles the vehicle (None: never)"))
+    multistart_tilt_deg: PosFloat | None = Field(None, le=180.0, description=(
+        "the same for a roll or pitch angle [deg] (None: never)"))
+    multistart_bandwidth_radps: PosFloat = Field(10.0, description=(
+        "the natural frequency of that attitude loop (critically damped) [rad/s]"))
     max_eval: int = Field(100, ge=2)
     time_budget_ms: PosFloat = 8.0
     ftol_rel: PosFloat = 1e-6

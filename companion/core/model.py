@@ -126,9 +126,15 @@ class Model:
         the minimum-norm command is within the bounds (every healthy or single-motor case here),
         otherwise it can only overstate the distance. (scipy's bounded least squares costs the
         live companion 21 MB of resident memory to import, for one alert.)"""
+        return self.allocation(np.array([self.weight, 0.0, 0.0, 0.0]), theta)
+
+    def allocation(self, wrench, theta: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """Commands within the thrust bounds whose effective wrench (with the fault theta) comes
+        closest to ``wrench`` [thrust N, roll, pitch, yaw torque N m], and the distance left, by
+        the bounded least squares of :meth:`hover_allocation`."""
         th = np.zeros(self.n_motors) if theta is None else np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 1.0)
         Ae = self.A * (1.0 - th)
-        w = np.array([self.weight, 0.0, 0.0, 0.0])
+        w = np.asarray(wrench, float)
         u = np.zeros(self.n_motors)
         free = np.ones(self.n_motors, bool)
         for _ in range(self.n_motors):

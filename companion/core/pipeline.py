@@ -505,6 +505,14 @@ class FTCPipeline:
             return True
         return False
 
+    @property
+    def multistarts(self) -> dict[str, int]:
+        """Solves made a second time from the recovery start, over this pipeline's NMPCs
+        (:meth:`~companion.core.nmpc.NMPC._solve_recovery`), and how many of them flew its plan."""
+        ms = [n for n in (self._nmpc_nominal, self._nmpc_rotor_lost, self._nmpc_lagging) if n is not None]
+        return {"solved_twice": sum(int(getattr(n, "n_multistarts", 0)) for n in ms),
+                "recovery_flown": sum(int(getattr(n, "n_recovery_won", 0)) for n in ms)}
+
     def predicted_state(self, t: float) -> np.ndarray:
         """The estimate predicted from its time to t with the model, the fault estimate and the
         commands in force (the estimate itself when t is not later)."""

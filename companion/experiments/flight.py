@@ -128,7 +128,7 @@ def fly_branches(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehi
         summary = summarize(arrays, branch.crashed, branch.wall, faults)
         summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
                        controller=solver.cfg.preset, controller_kind=controller_kind,
-                       fallbacks=branch.pipe.n_fallback)
+                       fallbacks=branch.pipe.n_fallback, multistarts=branch.pipe.multistarts)
         results.append(FlightResult(arrays, summary, cfg))
     return results
 

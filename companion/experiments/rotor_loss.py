@@ -134,7 +134,7 @@ def fly_rotor_loss(spec: dict) -> dict:
     summary = _summarize(a, rotors, t_fault, losses, flipped, touchdown, t_land_cmd, plant)
     summary.update(reference=spec["reference"], plant=plant_name, seed=int(spec["seed"]),
                    rotors=rotors, estimator=spec.get("estimator", "aekf"), anomaly=spec.get("anomaly", "esn"),
-                   n_isolations=len(pipe.isolations), wall_s=time.perf_counter() - wall0,
+                   n_isolations=len(pipe.isolations), multistarts=pipe.multistarts, wall_s=time.perf_counter() - wall0,
                    drop_triggers=[round(float(tt), 3) for tt in pipe.excite.drop_times],
                    duration_s=float(a["t"][-1] + dt) if len(a["t"]) else 0.0)
     out = {"summary": summary}

@@ -23,13 +23,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from dataclasses import replace as dc_replace
 from enum import Enum
 
 import nlopt
 import numpy as np
 
 from companion.base.config import NMPCConfig, deg
-from companion.core.model import NX, PZ, Model
+from companion.core.model import NX, PHI, PHID, PZ, THETA, THETAD, Model
 from companion.core.nmpc.kernels import (_finish, _prepare, acting_wrench, block_constraints, block_objective,
                                          cost_grad, finish_block, inside, motor_lag_weights, null_weight,
                                          set_disturbance, stage)
@@ -97,6 +98,12 @@ def _clip_theta(theta: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(theta, 0.0), 0.99)
 
 
+#: How much lower the recovery start's cost must be for its plan to be flown: two starts that find
+#: the same minimum differ in the last digits, and the warm start's plan then stays (the flight is
+#: the same as with one start).
+_RECOVERY_MARGIN = 0.01
+
+
 def _bad_inputs(bad: int) -> str:
     """The message of :func:`_prepare`'s bits for the non-finite inputs."""
     return "non-finite " + ", ".join(nm for bit, nm in enumerate(("state", "u_prev", "theta", "reference"))
@@ -139,6 +146,8 @@ class NMPC:
         self.lost = np.zeros(self.n, dtype=bool)  # rotors declared lost (set_lost)
         self._any_lost = False
         self.n_bound_resolves = 0  # C API: solves repeated with the thrust-bound rows
+        self.n_multistarts = 0  # solves repeated from the recovery start (_solve_recovery)
+        self.n_recovery_won = 0  # ... whose plan was flown
         self.nlopt_api = "python"
         if c.nlopt_api == "c" and c.precondition:
             from companion.core.nmpc import capi  # compiles (or loads) the callbacks
@@ -368,6 +377,60 @@ class NMPC:
         budget = c.time_budget_ms if budget_ms is None else budget_ms
         # inf: no wall-clock guard (deterministic offline runs)
         maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
+        res = self._solve_once(x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
+        if self._recovery_wanted(x0) and res.status is not SolveStatus.INVALID_INPUT:
+            res = self._solve_recovery(res, x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
+        return res
+
+    def _recovery_wanted(self, x0: np.ndarray) -> bool:
+        """Whether the state is far enough from the hover for a second start (:meth:`_solve_recovery`):
+        a roll or pitch rate beyond ``multistart_rate_radps`` or a tilt beyond ``multistart_tilt_deg``."""
+        c = self.cfg
+        rate, tilt = c.multistart_rate_radps, c.multistart_tilt_deg
+        if rate is None and tilt is None:
+            return False
+        r = max(abs(float(x0[PHID])), abs(float(x0[THETAD])))
+        a = max(abs(float(x0[PHI])), abs(float(x0[THETA])))
+        return (rate is not None and r > rate) or (tilt is not None and a > math.radians(tilt))
+
+    def recovery_start(self, x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """The thrusts of the second start: the fault-aware allocation (:meth:`Model.allocation`) of
+        the weight and of the roll and pitch torques that a critically damped attitude loop of
+        ``multistart_bandwidth_radps`` asks for, J (-w^2 angle - 2 w rate), within the thrust bounds
+        (a lost rotor at its lower bound)."""
+        m, w = self.model, self.cfg.multistart_bandwidth_radps
+        jx, jy = float(m.params[2]), float(m.params[3])
+        tx = -jx * (w * w * float(x0[PHI]) + 2.0 * w * float(x0[PHID]))
+        ty = -jy * (w * w * float(x0[THETA]) + 2.0 * w * float(x0[THETAD]))
+        th = np.where(self.lost, 1.0, _clip_theta(np.nan_to_num(np.asarray(theta, float))))
+        u = m.allocation([m.weight, tx, ty, 0.0], np.minimum(th, np.where(self.lost, 1.0, 0.95)))[0]
+        return np.where(self.lost, m.u_min, u)
+
+    def _solve_recovery(self, first: NMPCResult, x0, u_prev, theta, refa, disturbance, u_now, maxtime,
+                        t0) -> NMPCResult:
+        """Far from the hover the cost has more than one minimum, and the warm start (the last plan,
+        made before the disturbance) can lead SLSQP into one that turns the vehicle further away:
+        measured after a 0.2 s stall of the live loop on the realistic plant (roll -0.37 rad, roll
+        rate -3.4 rad/s), the warm start converged to a roll torque of -0.3 N m at cost 1724 and
+        the vehicle tumbled, a start from the attitude loop's torques to +4.2 N m at cost 443
+        (docs/reliability.md, "A stalled companion"). So the problem is solved again from
+        :meth:`recovery_start`, in the time left, and the plan of lower cost is flown."""
+        left = maxtime - (time.perf_counter() - t0) if math.isfinite(maxtime) else math.inf
+        if left <= 5e-5:
+            return first
+        self.n_multistarts += 1
+        keep = self._z.copy()
+        self._z = np.minimum(np.tile(self.recovery_start(x0, theta), self.cfg.horizon_nc), self.ub)
+        second = self._solve_once(x0, u_prev, theta, refa, disturbance, u_now, left, t0)
+        if second.usable and (not first.usable or second.cost < first.cost * (1.0 - _RECOVERY_MARGIN)):
+            self.n_recovery_won += 1
+            return second
+        self._z = keep
+        return dc_replace(first, solve_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _solve_once(self, x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0) -> NMPCResult:
+        """One SLSQP solve from the warm start ``self._z`` (the checked inputs of :meth:`solve`)."""
+        c = self.cfg
         if c.precondition:
             return self._solve_preconditioned(x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
         bad, theta, u_prev, omt, z0, dth = _prepare(x0, u_prev, theta, refa, self._z, self.n, self.model.u_min,
