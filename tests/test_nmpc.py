@@ -383,21 +383,27 @@ def test_far_from_the_hover_the_plan_turns_the_vehicle_back(multistart):
         assert nmpc.n_multistarts == 0 and roll_torque < 0.0 and res.cost > 1500, (roll_torque, res.cost, res.u)
 
 
-def test_near_the_hover_one_start_and_the_same_plan(model):
-    """Below the thresholds no second solve; above them, a second start that finds the same minimum
+def test_a_plan_that_turns_back_is_solved_once(model):
+    """Beyond the thresholds, a first plan whose torque turns the vehicle back is flown as it is;
+    one that turns it further over is solved again, and a second start that finds the same minimum
     leaves the warm start's plan (bit for bit)."""
     x0 = np.zeros(12)
     x0[10] = 1.0
-    x0[1] = 0.5  # 0.5 rad/s roll rate: below the default preset's 1.5
+    x0[1] = 2.0  # rolling at 2 rad/s: beyond the default preset's 1.5
     hover = model.hover_thrust()
     ref = np.array([0.0, 0.0, 0.0, 1.0])
-    a = NMPC(model, _cfg())
+    a = NMPC(model, _cfg(multistart_rate_radps=None, multistart_tilt_deg=None))
     ra = a.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
-    assert a.n_multistarts == 0
-    b = NMPC(model, _cfg(multistart_rate_radps=0.1))  # now beyond it: solved twice
+    b = NMPC(model, _cfg())
     rb = b.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
-    assert b.n_multistarts == 1 and b.n_recovery_won == 0
-    assert np.array_equal(ra.u, rb.u) and np.array_equal(a._z, b._z)
+    assert (model.A @ rb.u)[1] < 0.0 and b.n_multistarts == 0  # it turns back: one solve
+    assert np.array_equal(ra.u, rb.u)
+    # the same state, the plan judged against a loop that wants the other way: solved twice
+    c = NMPC(model, _cfg())
+    c._recovery_torque = lambda x: (1.0, 0.0)
+    rc = c.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
+    assert c.n_multistarts == 1 and c.n_recovery_won == 0, (c.n_multistarts, c.n_recovery_won)
+    assert np.array_equal(ra.u, rc.u) and np.array_equal(a._z, c._z)
 
 
 def test_the_recovery_start_leaves_a_lost_rotor_off_and_stays_in_bounds(model):

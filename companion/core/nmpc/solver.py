@@ -378,9 +378,25 @@ class NMPC:
         # inf: no wall-clock guard (deterministic offline runs)
         maxtime = max(budget, 0.05) / 1000.0 if math.isfinite(budget) else math.inf
         res = self._solve_once(x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
-        if self._recovery_wanted(x0) and res.status is not SolveStatus.INVALID_INPUT:
+        if (self._recovery_wanted(x0) and res.status is not SolveStatus.INVALID_INPUT
+                and (not res.usable or self._turns_away(res.u, x0, theta))):
             res = self._solve_recovery(res, x0, u_prev, theta, refa, disturbance, u_now, maxtime, t0)
         return res
+
+    def _recovery_torque(self, x0: np.ndarray) -> tuple[float, float]:
+        """The roll and pitch torques [N m] a critically damped attitude loop of
+        ``multistart_bandwidth_radps`` asks for at x0: J (-w^2 angle - 2 w rate)."""
+        m, w = self.model, self.cfg.multistart_bandwidth_radps
+        tx = -float(m.params[2]) * (w * w * float(x0[PHI]) + 2.0 * w * float(x0[PHID]))
+        ty = -float(m.params[3]) * (w * w * float(x0[THETA]) + 2.0 * w * float(x0[THETAD]))
+        return tx, ty
+
+    def _turns_away(self, u: np.ndarray, x0: np.ndarray, theta: np.ndarray) -> bool:
+        """Whether the plan's first thrusts (with the fault estimate) make a roll and pitch torque
+        against the attitude loop's, that is, turn the vehicle further from level."""
+        tx, ty = self._recovery_torque(x0)
+        w = self.model.A @ ((1.0 - _clip_theta(np.nan_to_num(np.asarray(theta, float)))) * u)
+        return float(w[1]) * tx + float(w[2]) * ty < 0.0
 
     def _recovery_wanted(self, x0: np.ndarray) -> bool:
         """Whether the state is far enough from the hover for a second start (:meth:`_solve_recovery`):
@@ -395,13 +411,10 @@ class NMPC:
 
     def recovery_start(self, x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
         """The thrusts of the second start: the fault-aware allocation (:meth:`Model.allocation`) of
-        the weight and of the roll and pitch torques that a critically damped attitude loop of
-        ``multistart_bandwidth_radps`` asks for, J (-w^2 angle - 2 w rate), within the thrust bounds
-        (a lost rotor at its lower bound)."""
-        m, w = self.model, self.cfg.multistart_bandwidth_radps
-        jx, jy = float(m.params[2]), float(m.params[3])
-        tx = -jx * (w * w * float(x0[PHI]) + 2.0 * w * float(x0[PHID]))
-        ty = -jy * (w * w * float(x0[THETA]) + 2.0 * w * float(x0[THETAD]))
+        the weight and of the attitude loop's torques (:meth:`_recovery_torque`), within the thrust
+        bounds (a lost rotor at its lower bound)."""
+        m = self.model
+        tx, ty = self._recovery_torque(x0)
         th = np.where(self.lost, 1.0, _clip_theta(np.nan_to_num(np.asarray(theta, float))))
         u = m.allocation([m.weight, tx, ty, 0.0], np.minimum(th, np.where(self.lost, 1.0, 0.95)))[0]
         return np.where(self.lost, m.u_min, u)
@@ -413,7 +426,8 @@ class NMPC:
         measured after a 0.2 s stall of the live loop on the realistic plant (roll -0.37 rad, roll
         rate -3.4 rad/s), the warm start converged to a roll torque of -0.3 N m at cost 1724 and
         the vehicle tumbled, a start from the attitude loop's torques to +4.2 N m at cost 443
-        (docs/reliability.md, "A stalled companion"). So the problem is solved again from
+        (docs/reliability.md, "A stalled companion"). So when the first plan turns the vehicle
+        further from level (:meth:`_turns_away`), the problem is solved again from
         :meth:`recovery_start`, in the time left, and the plan of lower cost is flown."""
         left = maxtime - (time.perf_counter() - t0) if math.isfinite(maxtime) else math.inf
         if left <= 5e-5:
