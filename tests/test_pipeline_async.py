@@ -89,31 +89,6 @@ def test_a_gap_is_predicted_with_the_commands_in_force(model):
     assert np.allclose(p.x_hat, x) and np.allclose(p.theta_hat, np.clip(th, 0, 1))
 
 
-def test_a_long_gap_holds_the_onset_isolator_off(model):
-    """After more than GAP_HOLDOFF_STEPS rows lost the isolator waits its warm-up (the vehicle
-    recovers from the held command meanwhile, and that is not a rotor's loss); a shorter gap, as a
-    lossy link makes, only breaks its window."""
-    from companion.core.pipeline import GAP_HOLDOFF_STEPS
-
-    plant, p, x0 = _setup(model)
-    assert p.isolator is not None
-    p.reset(x0, t=0.0)
-    p.isolator._hold = 0  # past the start's warm-up
-    t, k = 0.0, 0
-    for gap in (1, 3, GAP_HOLDOFF_STEPS, GAP_HOLDOFF_STEPS + 1):
-        for _ in range(gap):
-            k += 1
-            out = p.command(k * model.dt, budget_ms=float("inf"))
-            plant.step(out.u, model.dt)
-        held = p.n_gap_holdoffs
-        assert p.observe(k * model.dt, plant.measure())
-        if gap > GAP_HOLDOFF_STEPS:
-            assert p.n_gap_holdoffs == held + 1
-            assert p.isolator._hold == int(round(p.isolator.cfg.warmup_s / model.dt)), p.isolator._hold
-        else:
-            assert p.n_gap_holdoffs == held and p.isolator._hold == 0, (gap, p.isolator._hold)
-
-
 @pytest.mark.parametrize("plant_preset", [None, "realistic"])
 def test_the_preparation_changes_no_command(model, plant_preset):
     """FTCPipeline.prepare (the live loop's work between a setpoint and the next telemetry: the

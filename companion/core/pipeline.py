@@ -30,11 +30,6 @@ from companion.core.trajectories import HoldThenLand, Trajectory
 
 
 MAX_GAP_STEPS = 200  # observe() predicts through at most this many steps (the command log holds 256)
-#: A gap of more rows than this (0.1 s at 100 Hz; a lossy link rarely loses ten in a row) holds the
-#: onset isolator off for its warm-up: the vehicle then recovers from what it flew meanwhile (the
-#: held command), and that transient is not a rotor's loss. Measured after 0.2 s stalls of the live
-#: loop on the realistic plant: the first window after one named a healthy rotor stopped.
-GAP_HOLDOFF_STEPS = 10
 
 
 class Estimator(Protocol):
@@ -216,7 +211,6 @@ class FTCPipeline:
         self.t_est: float | None = None  # time of the estimate (observe/command); None: step() only
         self._u_log: deque = deque(maxlen=256)  # (t, u) of the commands, for observe's prediction
         self.n_late_rows = 0  # rows not newer than the estimate (dropped by observe)
-        self.n_gap_holdoffs = 0  # gaps after which the onset isolator was held off (GAP_HOLDOFF_STEPS)
         self._nan_row = np.full(NY, np.nan)
         iso = getattr(getattr(self.estimator, "cfg", None), "isolation", None)
         self.isolator = OnsetIsolator(self.model, iso, np.sqrt(self.r_nominal[list(RATE_ROWS)])) if (iso is not None and iso.enabled
@@ -373,9 +367,6 @@ class FTCPipeline:
         self.x_hat, self.theta_hat = x, self._theta_flown(th)
         if vz is not None:
             self.excite.observe_vz(self.t_est, float(vz), float(self.estimator.x_prior[VZ]))
-        if k > GAP_HOLDOFF_STEPS and self.isolator is not None:
-            self.isolator.reset(warmup=True)
-            self.n_gap_holdoffs += 1
         self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
         self.flags = flags
         return True
