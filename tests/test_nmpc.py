@@ -367,7 +367,7 @@ def test_far_from_the_hover_the_plan_turns_the_vehicle_back(multistart):
     from sim_bridge.plants import controller_vehicle
 
     model = Model.from_config(controller_vehicle("realistic", load("vehicle", "hexacopter")))
-    extra = {} if multistart else {"multistart_rate_radps": None, "multistart_tilt_deg": None}
+    extra = {"multistart_rate_radps": 1.5, "multistart_tilt_deg": 30.0} if multistart else {}
     nmpc = NMPC(model, _cfg(horizon_nc=2, r_rate=0.3, **extra))
     nmpc.set_motor_lag(0.03)
     u_prev = np.array(_STALLED_U)
@@ -384,7 +384,8 @@ def test_far_from_the_hover_the_plan_turns_the_vehicle_back(multistart):
 
 
 def test_a_plan_that_turns_back_is_solved_once(model):
-    """Beyond the thresholds, a first plan whose torque turns the vehicle back is flown as it is;
+    """With the second start on and beyond its thresholds, a first plan whose torque turns the
+    vehicle back is flown as it is;
     one that turns it further over is solved again, and a second start that finds the same minimum
     leaves the warm start's plan (bit for bit)."""
     x0 = np.zeros(12)
@@ -392,14 +393,15 @@ def test_a_plan_that_turns_back_is_solved_once(model):
     x0[1] = 2.0  # rolling at 2 rad/s: beyond the default preset's 1.5
     hover = model.hover_thrust()
     ref = np.array([0.0, 0.0, 0.0, 1.0])
-    a = NMPC(model, _cfg(multistart_rate_radps=None, multistart_tilt_deg=None))
+    on = {"multistart_rate_radps": 1.5, "multistart_tilt_deg": 30.0}
+    a = NMPC(model, _cfg())  # the shipped presets: off
     ra = a.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
-    b = NMPC(model, _cfg())
+    b = NMPC(model, _cfg(**on))
     rb = b.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
     assert (model.A @ rb.u)[1] < 0.0 and b.n_multistarts == 0  # it turns back: one solve
     assert np.array_equal(ra.u, rb.u)
     # the same state, the plan judged against a loop that wants the other way: solved twice
-    c = NMPC(model, _cfg())
+    c = NMPC(model, _cfg(**on))
     c._recovery_torque = lambda x: (1.0, 0.0)
     rc = c.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
     assert c.n_multistarts == 1 and c.n_recovery_won == 0, (c.n_multistarts, c.n_recovery_won)
@@ -407,7 +409,7 @@ def test_a_plan_that_turns_back_is_solved_once(model):
 
 
 def test_the_recovery_start_leaves_a_lost_rotor_off_and_stays_in_bounds(model):
-    nmpc = NMPC(model, _cfg())
+    nmpc = NMPC(model, _cfg(multistart_rate_radps=1.5))
     lost = np.array([False, False, True, False, False, False])
     nmpc.set_lost(lost)
     x0 = np.zeros(12)
