@@ -72,11 +72,14 @@ def _pauser(pid: int, stop_s: float, count: int, every_s: float, alive, done: li
         time.sleep(max(0.0, every_s - stop_s))
         if not alive():
             return
-        os.kill(pid, signal.SIGSTOP)
         try:
-            time.sleep(stop_s)
-        finally:
-            os.kill(pid, signal.SIGCONT)
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                time.sleep(stop_s)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:  # it exited meanwhile
+            return
         done.append(round(stop_s, 3))
 
 
