@@ -81,9 +81,9 @@ def prune_other_versions() -> dict:
     """Remove the kernel caches of other versions of the code from the user cache: every
     ``numba-<hash>`` directory there but this code's (each holds that version's numba cache and
     its ahead-of-time module, about 10 MB for one installation; every upgrade makes a new one,
-    and nothing else ever removes the old). Only the directories this module names are touched, and nothing when
-    ``NUMBA_CACHE_DIR`` is the user's own choice. A process of another version that is running
-    keeps the module it has loaded, but would compile again on its next start.
+    and nothing else ever removes the old). Only the directories this module names are touched,
+    and nothing when ``NUMBA_CACHE_DIR`` is the user's own choice. A process of another version
+    that is running keeps the module it has loaded, but would compile again on its next start.
 
     Returns what was done: ``removed`` (directory names), ``freed_mb``, ``kept`` (this code's),
     ``errors`` (a directory that could not be removed, with the reason), or ``skipped`` with the

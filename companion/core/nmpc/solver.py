@@ -341,10 +341,15 @@ class NMPC:
         self._pre_theta = theta.copy()
         return self._pre
 
+    def _allocate(self, wrench, theta) -> np.ndarray:
+        """The fault-aware allocation of ``wrench`` on the rotors not lost (:meth:`Model.allocation`;
+        theta within [0, 0.95], a lost rotor at its lower bound)."""
+        th = np.where(self.lost, 1.0, np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 0.95))
+        return np.where(self.lost, self.model.u_min, self.model.allocation(wrench, th)[0])
+
     def fallback(self, theta) -> np.ndarray:
         if self._any_lost:  # the hover allocation on the rotors left
-            th = np.where(self.lost, 1.0, np.clip(np.nan_to_num(np.asarray(theta, float)), 0.0, 0.95))
-            return np.where(self.lost, self.model.u_min, self.model.hover_allocation(th)[0])
+            return self._allocate([self.model.weight, 0.0, 0.0, 0.0], theta)
         return self.model.hover_thrust(theta)
 
     # ------------------------------------------------------------------ solve
@@ -413,11 +418,8 @@ class NMPC:
         """The thrusts of the second start: the fault-aware allocation (:meth:`Model.allocation`) of
         the weight and of the attitude loop's torques (:meth:`_recovery_torque`), within the thrust
         bounds (a lost rotor at its lower bound)."""
-        m = self.model
         tx, ty = self._recovery_torque(x0)
-        th = np.where(self.lost, 1.0, _clip_theta(np.nan_to_num(np.asarray(theta, float))))
-        u = m.allocation([m.weight, tx, ty, 0.0], np.minimum(th, np.where(self.lost, 1.0, 0.95)))[0]
-        return np.where(self.lost, m.u_min, u)
+        return self._allocate([self.model.weight, tx, ty, 0.0], theta)
 
     def _solve_recovery(self, first: NMPCResult, x0, u_prev, theta, refa, disturbance, u_now, maxtime,
                         t0) -> NMPCResult:
