@@ -9,12 +9,17 @@ and on a loaded 2-core machine the OS scheduler, not the companion, sets the mis
 With ``--busy-wait`` the companion polls the link between steps without sleeping: a shorter
 flight, with and without SCHED_FIFO (under which it sleeps a tenth of each period first), that must
 still complete, having polled hundreds of times a step where the sleeping loop polls a few times."""
-import pytest
 import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.app.logs import read_log
 
 from companion.base.net import free_udp_port
 from sim_bridge.process import SimProcess
-from tests.harness.processes import CompanionProcess, companion_args
+from tests.harness.processes import CompanionProcess, companion_args, read_events
 
 
 def test_realtime_100hz_60s_deadlines(tmp_path):
@@ -69,3 +74,43 @@ def test_realtime_busy_wait(tmp_path, fifo):
     # it never sleeps: the link is polled with a zero timeout over and over between steps (each
     # poll a few microseconds: hundreds a step even on a loaded core, where the sleeping loop makes a few)
     assert s["wait_polls"] > 100 * s["ticks"], (s["wait_polls"], s["ticks"])
+
+
+STALL_COMPANION = Path(__file__).resolve().parent / "harness" / "stall_companion.py"
+
+
+def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
+    """The companion stopped for 0.3 s between an ATTITUDE and its setpoint, three times
+    (tests/harness/stall_companion.py), on the realistic plant: the autopilot holds the command
+    before while the setpoint waits, and the companion books the late one from when it was written
+    (``late_setpoints``), so the rows of the stop are fused with the command that acted. Booked at
+    its planned time (the code before), the first estimate after a stop had a healthy motor at
+    0.20-1.00 in 6 of 14 stops (realistic hover, seeds 1-5); booked when written, 0.05-0.13 in all
+    14. The flight itself may be lost: 0.3 s of a held command tilts this vehicle by up to 0.55 rad
+    at 4 rad/s, and the NMPC's recovery from there does not always hold it (docs/reliability.md,
+    "A stalled companion"); what is checked is each stop the flight lived through."""
+    port = free_udp_port()
+    out = tmp_path / "stall"
+    py, dash_m, module, *rest = companion_args(f"udpin:127.0.0.1:{port}", "hover_realistic", out, "--clock",
+                                               "realtime", "--duration", "14")
+    assert (dash_m, module) == ("-m", "companion")
+    args = [py, str(STALL_COMPANION), "--stall-at", "4,7,10", "--stall-s", "0.3", *rest]
+    with SimProcess(f"udpout:127.0.0.1:{port}", None, clock="realtime", extra=["--plant", "realistic"],
+                    log_path=tmp_path / "sim.log"):
+        with CompanionProcess(args, log_path=tmp_path / "comp.log") as c:
+            rc = c.wait(150)
+    s = json.loads((out / "summary.json").read_text())
+    print(json.dumps({k: s.get(k) for k in ("end", "ticks", "late_setpoints", "deadline_misses")}))
+    assert (rc, s["end"]) in ((0, "COMPLETED"), (22, "FAILSAFE_ESTIMATOR")), s
+    sig = read_log(out / "signals.csv")
+    t_boot, theta = sig["t_boot_ms"], np.column_stack([sig[f"theta_hat{i}"] for i in range(1, 7)])
+    # (a rotor named stopped after a stop, which the recovery's spin-up can make happen, holds 1 from then on)
+    lost = [e["t"] for e in read_events(out) if e["event"] == "rotor_lost"]
+    after = []
+    for i in np.flatnonzero(np.diff(t_boot) > 100.0) + 1:  # the first rows after each stop
+        if lost and sig["t_s"][i] >= lost[0]:
+            break
+        rows = [j for j in range(i, min(i + 3, len(t_boot))) if np.isfinite(theta[j]).all()]
+        after.append(float(theta[rows[0]].max()))
+    assert after and s.get("late_setpoints", 0) >= len(after), (after, s.get("late_setpoints"))
+    assert max(after) < 0.2, after

@@ -148,3 +148,45 @@ def test_the_preparation_changes_no_command(model, plant_preset):
     # and on the rotor-level plant the measured vertical velocity was fused on the rows with one
     fused = b.estimator.n_vz_fused
     assert fused == a.estimator.n_vz_fused and (fused == 0 if plant_preset is None else 0.7 * n < fused < n), fused
+
+
+@pytest.mark.parametrize("booked", [True, False])
+def test_a_late_command_acts_from_when_it_was_written(model, booked):
+    """A companion stopped for 0.3 s between its telemetry and its setpoint: the autopilot holds
+    the command before for those 30 steps. Told when the late command acts
+    (command_acts_from), the estimator fuses the 30 rows of the stop with the command that did
+    act and learns no fault; booked at its planned time instead (the code before), the same
+    rows teach it faults of a few tenths on healthy motors."""
+    scn = load("scenario", "hover")
+    traj = make_trajectory(scn.reference)
+    x0 = initial_state(scn, traj)
+    plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.0, 6, 0.0), seed=5, x0=x0)
+    est, est_cfg = estimator_for("aekf", model)
+    p = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, detector_for("none"),
+                    r_nominal=np.array(est_cfg.r_diag))
+    p.reset(x0, t=0.0)
+    dt = model.dt
+    u_held = None
+    for k in range(1, 200):
+        t = k * dt
+        assert p.observe(t, plant.measure())
+        u = p.command(t + 0.003, budget_ms=float("inf")).u
+        if k == 150:  # this step's setpoint is written 0.3 s late, and it is a different one
+            u = np.clip(u + 0.4 * np.array([1.0, -1.0, -1.0, 1.0, 1.0, -1.0]), model.u_min, model.u_max)
+            p.set_applied(u)
+            if booked:
+                assert p.command_acts_from(t + 0.303)
+                assert not p.command_acts_from(t + 0.1)  # never earlier than booked
+            for _ in range(30):  # the stop: the autopilot holds the last command it was given
+                plant.step(u_held, dt)
+                t += dt
+                assert p.observe(t, plant.measure())
+            theta_after_stop = p.theta_hat.copy()
+            break
+        u_held = u
+        plant.step(u, dt)
+    worst = float(np.abs(theta_after_stop).max())
+    if booked:
+        assert worst < 0.05, theta_after_stop
+    else:
+        assert worst > 0.15, theta_after_stop

@@ -502,6 +502,19 @@ class Companion:
         self.last_send = time.monotonic()
         self.rec.count("setpoints")
 
+    def _book_late(self, planned: float, delay: float) -> None:
+        """Real time: a setpoint written more than half a period after the time its command was
+        planned for (the step overran, or the process was stopped between its telemetry and its
+        setpoint) acts from when it was written, and the pipeline is told so
+        (:meth:`~companion.core.pipeline.FTCPipeline.command_acts_from`): until then the autopilot
+        held the command before it. Counted in ``late_setpoints``."""
+        ap = self.meas.ap_now_ms(self.last_send)
+        if ap is None or self.t0_ms is None:
+            return
+        acts = (ap - self.t0_ms) / 1000.0 + delay
+        if acts > planned + 0.5 * self.period and self.pipe.command_acts_from(acts):
+            self.rec.count("late_setpoints")
+
     def _on_timesync(self, m) -> None:
         if self.rtt.on_timesync(int(m.tc1), int(m.ts1), self.link.rx_time):
             self.meas.link_delay_ms = self.rtt.one_way_ms
@@ -899,6 +912,8 @@ class Companion:
             return None
         u = out.u
         self._send(u, res.predicted, xh)
+        if self.clock != "lockstep":
+            self._book_late(t + delay, delay)
         out.alerts = self.pipe.alerts()
         self._theta_good = np.clip(th, 0.0, 0.99)  # a later step's fallback (after the setpoint is out)
         if self.cfg.output == "rates":

@@ -547,6 +547,21 @@ class FTCPipeline:
         if self._u_log:
             self._u_log[-1] = (self._u_log[-1][0], u)
 
+    def command_acts_from(self, t: float) -> bool:
+        """The last command reached the vehicle late: it acts from time ``t``, not from the time
+        :meth:`command` planned it for (a step that overran its period, or a process stopped
+        between its telemetry and its setpoint). Until then the command before it was in force, and
+        the estimator and the onset isolator are driven with that one for the rows of the gap.
+        Measured on the realistic plant before this existed: a companion stopped for 0.3 s between
+        an ATTITUDE and its setpoint had its late command booked over the whole stop, the
+        estimator explained the torque it had not predicted as motor faults (0.24 / 0.29 / 0.53 on
+        three healthy motors) and the vehicle was lost. Only moves a command later; returns
+        whether it moved it."""
+        if not self._u_log or not t > self._u_log[-1][0]:
+            return False
+        self._u_log[-1] = (float(t), self._u_log[-1][1])
+        return True
+
     def command(self, t: float, budget_ms: float | None = None, alerts: bool = True) -> StepOutput:
         """Plan at time t from the estimate predicted to t (after :meth:`observe`). ``alerts``
         False leaves the output's ``alerts`` empty, for a caller that asks :meth:`alerts` once its
