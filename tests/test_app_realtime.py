@@ -83,7 +83,7 @@ def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
     """The companion stopped for 0.3 s between an ATTITUDE and its setpoint, three times
     (tests/harness/stall_companion.py), on the realistic plant: the autopilot holds the command
     before while the setpoint waits, and the companion books the late one from when it was written
-    (``late_setpoints``), so the rows of the stop are fused with the command that acted. Booked at
+    (``setpoints_written_late``), so the rows of the stop are fused with the command that acted. Booked at
     its planned time (the code before), the first estimate after a stop had a healthy motor at
     0.20-1.00 in 6 of 14 stops (realistic hover, seeds 1-5); booked when written, 0.05-0.13 in all
     14. The flight itself may be lost: 0.3 s of a held command tilts this vehicle by up to 0.55 rad
@@ -100,7 +100,7 @@ def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
         with CompanionProcess(args, log_path=tmp_path / "comp.log") as c:
             rc = c.wait(150)
     s = json.loads((out / "summary.json").read_text())
-    print(json.dumps({k: s.get(k) for k in ("end", "ticks", "late_setpoints", "deadline_misses")}))
+    print(json.dumps({k: s.get(k) for k in ("end", "ticks", "setpoints_written_late", "deadline_misses")}))
     assert (rc, s["end"]) in ((0, "COMPLETED"), (22, "FAILSAFE_ESTIMATOR")), s
     sig = read_log(out / "signals.csv")
     t_boot, theta = sig["t_boot_ms"], np.column_stack([sig[f"theta_hat{i}"] for i in range(1, 7)])
@@ -112,5 +112,5 @@ def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
             break
         rows = [j for j in range(i, min(i + 3, len(t_boot))) if np.isfinite(theta[j]).all()]
         after.append(float(theta[rows[0]].max()))
-    assert after and s.get("late_setpoints", 0) >= len(after), (after, s.get("late_setpoints"))
+    assert after and s.get("setpoints_written_late", 0) >= len(after), (after, s.get("setpoints_written_late"))
     assert max(after) < 0.2, after

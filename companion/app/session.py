@@ -507,13 +507,13 @@ class Companion:
         planned for (the step overran, or the process was stopped between its telemetry and its
         setpoint) acts from when it was written, and the pipeline is told so
         (:meth:`~companion.core.pipeline.FTCPipeline.command_acts_from`): until then the autopilot
-        held the command before it. Counted in ``late_setpoints``."""
+        held the command before it. Counted in ``setpoints_written_late``."""
         ap = self.meas.ap_now_ms(self.last_send)
         if ap is None or self.t0_ms is None:
             return
         acts = (ap - self.t0_ms) / 1000.0 + delay
         if acts > planned + 0.5 * self.period and self.pipe.command_acts_from(acts):
-            self.rec.count("late_setpoints")
+            self.rec.count("setpoints_written_late")
 
     def _on_timesync(self, m) -> None:
         if self.rtt.on_timesync(int(m.tc1), int(m.ts1), self.link.rx_time):
