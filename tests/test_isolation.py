@@ -12,7 +12,7 @@ from sim_bridge.physics import FaultSchedule, Plant
 CFG = IsolationConfig(enabled=True, warmup_s=0.0)
 
 
-def _run(vehicle, model, theta, noise=0.0, seed=0, steps=40, t_fault=0.1):
+def _run(vehicle, model, theta, noise=0.0, seed=0, steps=40, t_fault=0.1, cfg=CFG):
     """Open loop at the hover trim from 50 m up (nothing to crash into): the isolator's first
     detection and the step it came at."""
     sn = SensorNoise(angle_rad=noise * 0.3, rate_radps=noise, position_m=noise)
@@ -20,7 +20,7 @@ def _run(vehicle, model, theta, noise=0.0, seed=0, steps=40, t_fault=0.1):
     x0[10] = 50.0
     plant = Plant(vehicle, PlantConfig(sensor_noise=sn), FaultSchedule([FaultStep(t_s=t_fault, theta=list(theta))], 6),
                   seed=seed, x0=x0)
-    iso = OnsetIsolator(model, CFG)
+    iso = OnsetIsolator(model, cfg)
     u = model.hover_thrust()
     x_prev = plant.state.copy()
     for k in range(steps):
@@ -177,3 +177,63 @@ def test_the_pair_test_waits_while_the_estimates_uniform_part_rises(vehicle, mod
     assert det is not None and det.partner is not None, f"without the wait: {det}"
     det, k = _run_pair(vehicle, model, theta, estimate=one, cfg=cfg)
     assert det is not None and {det.motor, det.partner} == {2, 3}, f"one rotor's estimate rising held the test: {det}"
+
+
+STOPPED_ONLY = CFG.stopped_only().model_copy(update={"warmup_s": 0.0})
+
+
+def test_a_stopped_rotor_is_still_named_with_the_stopped_only_gates(vehicle, model):
+    """The gates of the stopped-only settings (``spinup_thrust_n``, ``max_rate_radps``) leave a
+    rotor that stops at the hover to be named, as fast as without them."""
+    theta = np.zeros(6)
+    theta[2] = 1.0
+    det, k = _run(vehicle, model, theta, noise=0.01, cfg=STOPPED_ONLY)
+    assert det is not None and det.motor == 2 and det.theta_after >= 0.75, det
+    det0, k0 = _run(vehicle, model, theta, noise=0.01,
+                    cfg=STOPPED_ONLY.model_copy(update={"spinup_thrust_n": 0.0, "max_rate_radps": None}))
+    assert (det0.motor, k0) == (det.motor, k), (det0, k0, det, k)
+    # the settings for stopped rotors only (rotor-level plants, the real-time clock) carry the gates
+    so = IsolationConfig().stopped_only()
+    assert IsolationConfig().spinup_thrust_n == 0.0 and IsolationConfig().max_rate_radps is None
+    assert so.spinup_thrust_n == 1.0 and so.max_rate_radps == 3.0
+
+
+def test_no_rotor_is_named_in_a_tumble(model):
+    """Open loop on the realistic plant, rotors 5 and 6 at 8 N, then rotor 5 commanded to 0: the
+    vehicle tumbles, and what the isolator's model leaves out at 6-8 rad/s was read as a healthy
+    rotor stopped (the realistic plant's rotor-level dynamics, not the model's). With
+    ``max_rate_radps`` (the stopped-only settings: 3 rad/s) no window of such rates is tested."""
+    from sim_bridge.plants import controller_vehicle, make_plant
+
+    veh = controller_vehicle("realistic", load("vehicle"))
+    hover = model.hover_thrust()
+
+    def course(k):
+        u = hover.copy()
+        u[4:] = 8.0
+        if k >= 20:
+            u[4] = 0.0
+        return u
+
+    def first_detection(cfg):
+        x0 = np.zeros(12)
+        x0[10] = 50.0
+        plant = make_plant("realistic", veh, PlantConfig(), FaultSchedule([], 6), seed=0, x0=x0)
+        iso = OnsetIsolator(model, cfg)
+        a = 1.0 - np.exp(-model.dt / 0.03)  # the estimator's lag on thrust, then its 10 ms measurement delay
+        u_eff = course(0)
+        u_seen = u_eff.copy()
+        x_prev = plant.state.copy()
+        for k in range(60):
+            cmd = course(k)
+            plant.step(cmd, model.dt)
+            u_seen, u_eff = u_eff.copy(), u_eff + a * (cmd - u_eff)
+            det = iso.step(plant.measure(), x_prev, u_seen, np.full(6, 0.05), u_command=cmd)
+            x_prev = plant.state.copy()
+            if det is not None:
+                return det, float(np.abs(x_prev[[1, 3, 5]]).max())
+        return None, None
+
+    det, rate = first_detection(STOPPED_ONLY.model_copy(update={"max_rate_radps": None}))
+    assert det is not None and det.motor != 4 and rate > 3.0, (det, rate)  # the hazard: a healthy rotor named
+    assert first_detection(STOPPED_ONLY) == (None, None)

@@ -99,6 +99,27 @@ class IsolationConfig(Frozen):
         "estimator's start transient on the realistic lemniscate tilts the vehicle up to 50 deg, and with the "
         "1 s hold-off a healthy rotor was named at 1.3 s in one of 24 flights"))
 
+    spinup_thrust_n: NonNegFloat = Field(0.0, description=(
+        "a rotor whose thrust in the window (the estimator's, through its motor lag) was below this [N] is "
+        "not a single-rotor candidate (0: every rotor is; the settings for stopped rotors only use "
+        "stopped_spinup_thrust_n)"))
+    stopped_spinup_thrust_n: NonNegFloat = Field(1.0, description=(
+        "spinup_thrust_n when the isolator looks for stopped rotors only (stopped_only: the rotor-level "
+        "plants and the real-time clock). A rotor spun up from a stop gives its thrust (k_T w^2, the speed "
+        "lagging) later than the first-order lag on thrust the model assumes: measured on the realistic "
+        "plant, 0.45 / 1.21 / 1.98 N in the first three steps after a step from 0 to 5 N where the model "
+        "says 1.50 / 2.49 / 3.20, and a healthy rotor so spun up in the recovery after a stalled companion "
+        "was named stopped. A rotor commanded near 0 N has little thrust to lose anyway"))
+    max_rate_radps: PosFloat | None = Field(None, description=(
+        "no window is tested while the estimated roll, pitch or yaw rate in it exceeds this [rad/s] (None: "
+        "always tested; the settings for stopped rotors only use stopped_max_rate_radps)"))
+    stopped_max_rate_radps: PosFloat | None = Field(3.0, description=(
+        "max_rate_radps when the isolator looks for stopped rotors only. The isolator's model is the "
+        "controller's (Euler-angle rates, small-angle torques); in a tumble what it leaves out grows with the "
+        "square of the rates: measured on the realistic plant, open loop with a rotor commanded from 6-8 N "
+        "to 0, a healthy rotor was named stopped at 6-8 rad/s in 6 of 12 cases, and healthy rotors were named "
+        "in the recoveries after a stalled companion. A rotor that stops at the hover is named 0.06-0.08 s "
+        "after, at 1-2 rad/s"))
     pairs: bool = Field(False, description=(
         "also test the opposite-pair hypotheses (two rotors on opposite arms, spinning opposite ways, "
         "stopped together: no torque at equal thrusts, so the single-rotor bank cannot name them)"))
@@ -132,7 +153,10 @@ class IsolationConfig(Frozen):
         from what the model leaves out: a vehicle that is not its own model, or the real-time clock)."""
         return self.model_copy(update={"pairs": True, "min_delta": max(self.min_delta, self.stopped_theta),
                                        "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm),
-                                       "warmup_s": max(self.warmup_s, self.stopped_warmup_s)})
+                                       "warmup_s": max(self.warmup_s, self.stopped_warmup_s),
+                                       "spinup_thrust_n": max(self.spinup_thrust_n, self.stopped_spinup_thrust_n),
+                                       "max_rate_radps": min((r for r in (self.max_rate_radps, self.stopped_max_rate_radps)
+                                                              if r is not None), default=None)})
 
 
 class DisturbanceConfig(Frozen):

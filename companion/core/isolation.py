@@ -87,16 +87,22 @@ def _unexplained_kernel(R, E, U, TH, lo, hi, A, p, dt, max_bend, slope, J, d, rh
 
 
 @kernel
-def _single_kernel(rho, U, lo, hi, theta0, G):
+def _single_kernel(rho, U, C, lo, hi, theta0, G, u_floor):
     """The single-rotor hypotheses on the window's constant torque: (motor, delta, misfit) of the
-    best one with a positive delta (motor -1: none)."""
+    best one with a positive delta (motor -1: none); a rotor whose thrust ``U`` or command ``C`` in
+    the window fell below ``u_floor`` is none (``spinup_thrust_n``)."""
     n = U.shape[1]
     mag = math.hypot(rho[0], rho[1])
     best, best_delta, best_misfit = -1, 0.0, 0.0
     for i in range(n):
         u = 0.0
+        low = False
         for r in range(lo, hi):
             u += U[r, i]
+            if U[r, i] < u_floor or C[r, i] < u_floor:
+                low = True
+        if low:
+            continue
         u /= hi - lo
         g0 = (1.0 - theta0[i]) * u * G[0, i]
         g1 = (1.0 - theta0[i]) * u * G[1, i]
@@ -257,7 +263,7 @@ class OnsetIsolator:
         # measured (phid, thetad), the estimate's (phid, thetad, psid), the thrusts, the fault estimate
         k, n = self._keep, self.n
         self._R, self._E = np.zeros((k, 2)), np.zeros((k, 3))
-        self._U, self._TH = np.zeros((k, n)), np.zeros((k, n))
+        self._U, self._C, self._TH = np.zeros((k, n)), np.zeros((k, n)), np.zeros((k, n))
         self._n_rows = 0
         self._hold = int(round(self.cfg.warmup_s / self.model.dt)) if warmup else 0
         self._pair_run, self._pair_count = None, 0
@@ -265,11 +271,12 @@ class OnsetIsolator:
         self._floor = np.full(max(1, int(round(getattr(self.cfg, "pair_quiet_s", 0.0) / self.model.dt))), np.nan)
         self._floor_i = 0
 
-    def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray
-             ) -> Isolation | None:
+    def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray,
+             u_command: np.ndarray | None = None) -> Isolation | None:
         """One period: ``y`` the measurement (9 channels, NaN = missing), ``x_prev`` the estimate the
         step started from (its rates enter the model's coupling terms), ``u_applied`` the thrusts
-        applied over the step, ``theta_hat`` the current fault estimate (clipped to [0, 1]).
+        applied over the step, ``theta_hat`` the current fault estimate (clipped to [0, 1]);
+        ``u_command`` the commands behind them (None: ``u_applied``), for ``spinup_thrust_n``.
 
         The hypotheses are tested against the fault estimate of the window's first step (``theta0``
         of the detection): what the adaptive law did inside the window, on the very data being
@@ -280,7 +287,7 @@ class OnsetIsolator:
                 and np.isfinite(theta_hat).all()):
             self._n_rows = 0  # a gap (a missing sample) breaks the slope fit, not the hold-off
             return None
-        self._push(r, x_prev[RATE_IDX], u_applied, theta_hat)
+        self._push(r, x_prev[RATE_IDX], u_applied, u_applied if u_command is None else u_command, theta_hat)
         if self.pairs:  # (only the pair test reads it)
             floor = self._floor
             self._floor_i = (self._floor_i + 1) % floor.size
@@ -291,6 +298,9 @@ class OnsetIsolator:
         if self._n_rows < self.window:
             return None
         m, c = self.model, self.cfg
+        lim = getattr(c, "max_rate_radps", None)
+        if lim is not None and np.abs(self._E[:self._n_rows]).max() > lim:
+            return None  # the kept rows (either test's window) hold a tumble: beyond the model (``max_rate_radps``)
         win = self._unexplained(self.window)
         if win is None:
             return None  # a spike (a sensor fault the detector let through), not a torque
@@ -306,7 +316,8 @@ class OnsetIsolator:
                     return pair
         if mag < c.threshold_nm:
             return None
-        i, delta, misfit = _single_kernel(rho, self._U, lo, self._n_rows, theta0, self.G)
+        i, delta, misfit = _single_kernel(rho, self._U, self._C, lo, self._n_rows, theta0, self.G,
+                                          float(getattr(c, "spinup_thrust_n", 0.0)))
         if i < 0 or misfit > c.max_misfit or delta < c.min_delta:
             return None
         th0 = float(theta0[i])
@@ -328,16 +339,16 @@ class OnsetIsolator:
         f = self._floor
         return bool(f[self._floor_i] - np.nanmin(f) > c.pair_quiet_rise)  # (the newest entry is finite)
 
-    def _push(self, r, rates, u, theta) -> None:
+    def _push(self, r, rates, u, cmd, theta) -> None:
         """Append one step's row to the window (the oldest row drops out once it is full)."""
         i = self._n_rows
         if i == self._keep:
-            for b in (self._R, self._E, self._U, self._TH):
+            for b in (self._R, self._E, self._U, self._C, self._TH):
                 b[:-1] = b[1:]
             i -= 1
         else:
             self._n_rows += 1
-        self._R[i], self._E[i], self._U[i], self._TH[i] = r, rates, u, theta
+        self._R[i], self._E[i], self._U[i], self._C[i], self._TH[i] = r, rates, u, cmd, theta
 
     def _unexplained(self, w: int) -> tuple | None:
         """What the model leaves of the last ``w`` steps' roll and pitch rates: (d: w x 2, lo: the
@@ -440,7 +451,7 @@ def warm_kernels(model: Model) -> None:
     iso._U[:] = 1.0
     iso._n_rows = iso._keep
     d, lo, theta0, rho = iso._unexplained(iso.window)  # a still window: no spike
-    _single_kernel(rho + 0.1, iso._U, lo, iso._n_rows, theta0, iso.G)
+    _single_kernel(rho + 0.1, iso._U, iso._C, lo, iso._n_rows, theta0, iso.G, 0.0)
     if iso.pairs:
         iso._pair(d, lo, theta0, rho)
 

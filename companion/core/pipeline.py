@@ -423,7 +423,7 @@ class FTCPipeline:
         # the model of this measurement is driven with the thrusts that acted over its step (through
         # the motor lag and the measurement delay the estimator assumes), not the commands
         u_acted = getattr(self.estimator, "u_measured", None)
-        iso = self.isolator.step(y, x_prev, u if u_acted is None else u_acted, self.theta_hat)
+        iso = self.isolator.step(y, x_prev, u if u_acted is None else u_acted, self.theta_hat, u_command=u)
         if iso is not None and self.any_lost:
             # once a rotor is lost, a second isolation is the recovery's own transient (measured on
             # the realistic plant: rotor 4 named 0.8 s after rotor 2 stopped, rotor 4 (the idle
