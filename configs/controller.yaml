@@ -72,13 +72,16 @@ presets:
     # lemniscates at 0.5-0.6 s with the 50 deg bound (the reference leaves at 1.7 m/s while the
     # estimator's start transient is under way), none of the same 86 with 25 (docs/rotor_loss.md).
     start_tilt_max_deg: 25.0
-    # A second start far from the hover (multistart_rate_radps, multistart_tilt_deg): off. After a
-    # 0.2 s stall of the live loop on the realistic plant the warm start led SLSQP to a plan that
-    # rolled the vehicle further over (cost 1724) where one that turns it back exists (cost 443),
-    # and the second start finds it; but the live stall flights show no difference beyond their
-    # spread (0.2 s stalls: 8 of 8 completed with it, 5 of 6 without; 0.3 s: 0 of 3, 1 of 3), the
-    # onset isolator naming healthy rotors stopped after the stalls either way (docs/reliability.md,
+    # A second start far from the hover: beyond 1.5 rad/s of roll or pitch rate or 30 deg of tilt,
+    # when the first plan's torque turns the vehicle further from level, the problem is solved
+    # again from an attitude loop's thrusts and the cheaper plan flown. After a stall of the live
+    # loop on the realistic plant the warm start led SLSQP to a plan that rolled the vehicle
+    # further over (cost 1724) where one that turns it back exists (cost 443). Three 0.3 s stalls
+    # between a step's telemetry and its setpoint (tests/harness/stall_companion.py, realistic
+    # hover, seeds 1-16): 16 of 16 flights held with it, 13 of 16 without (docs/reliability.md,
     # "A stalled companion").
+    multistart_rate_radps: 1.5
+    multistart_tilt_deg: 30.0
   # The single held move throughout, on every vehicle (the default before the two moves above).
   one_move:
     <<: *default

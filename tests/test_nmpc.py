@@ -367,7 +367,8 @@ def test_far_from_the_hover_the_plan_turns_the_vehicle_back(multistart):
     from sim_bridge.plants import controller_vehicle
 
     model = Model.from_config(controller_vehicle("realistic", load("vehicle", "hexacopter")))
-    extra = {"multistart_rate_radps": 1.5, "multistart_tilt_deg": 30.0} if multistart else {}
+    extra = ({"multistart_rate_radps": 1.5, "multistart_tilt_deg": 30.0} if multistart
+             else {"multistart_rate_radps": None, "multistart_tilt_deg": None})
     nmpc = NMPC(model, _cfg(horizon_nc=2, r_rate=0.3, **extra))
     nmpc.set_motor_lag(0.03)
     u_prev = np.array(_STALLED_U)
@@ -394,7 +395,7 @@ def test_a_plan_that_turns_back_is_solved_once(model):
     hover = model.hover_thrust()
     ref = np.array([0.0, 0.0, 0.0, 1.0])
     on = {"multistart_rate_radps": 1.5, "multistart_tilt_deg": 30.0}
-    a = NMPC(model, _cfg())  # the shipped presets: off
+    a = NMPC(model, _cfg(multistart_rate_radps=None, multistart_tilt_deg=None))  # no second start
     ra = a.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
     b = NMPC(model, _cfg(**on))
     rb = b.solve(x0, hover, np.zeros(6), ref, budget_ms=math.inf)
