@@ -1,12 +1,14 @@
 """Single-motor isolation at fault onset: the hypothesis bank names the motor and its loss from the
 roll and pitch torque the model does not explain, and keeps quiet on what is not one motor."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from companion.base.config import FaultStep, load, PlantConfig, SensorNoise
 from companion.core.estimation import IsolationConfig
 from companion.core.isolation import OnsetIsolator
-from companion.core.model import MEAS_IDX
+from companion.core.model import MEAS_IDX, Model
 from sim_bridge.physics import FaultSchedule, Plant
 
 CFG = IsolationConfig(enabled=True, warmup_s=0.0)
@@ -237,3 +239,35 @@ def test_no_rotor_is_named_in_a_tumble(model):
     det, rate = first_detection(STOPPED_ONLY.model_copy(update={"max_rate_radps": None}))
     assert det is not None and det.motor != 4 and rate > 3.0, (det, rate)  # the hazard: a healthy rotor named
     assert first_detection(STOPPED_ONLY) == (None, None)
+
+
+def test_a_recovery_after_a_stall_names_no_healthy_rotor():
+    """The isolator's inputs recorded in a live flight (realistic plant, real time, the companion
+    stopped 0.3 s between a step's telemetry and its setpoint: tests/harness/stall_companion.py,
+    simulator seed 11; tests/data/isolation/stall_recovery.npz, 70 steps): in the recovery rotor 1
+    was commanded from 7.8 N to 0 and, 50 ms later, named stopped with a loss of 0.77 (it was
+    healthy). Replayed through the live settings: without the gates it is named again; the
+    rate gate alone names it two steps later; the 1 N floor alone, or both, name none."""
+    from companion.assemble import estimator_config
+    from companion.core.isolation import RATE_ROWS
+    from sim_bridge.plants import controller_vehicle
+
+    model = Model.from_config(controller_vehicle("realistic", load("vehicle")))
+    ec = estimator_config("aekf", model.dt, "realistic")
+    # the real-time clock's settings (companion.app.session: _isolation_off_grid), no hold-off
+    live = ec.isolation.model_copy(update={"min_delta": max(ec.isolation.min_delta, 0.75), "pair_window_steps": 0,
+                                           "warmup_s": 0.0, **ec.isolation.stopped_gates()})
+    z = np.load(Path(__file__).parent / "data" / "isolation" / "stall_recovery.npz")
+
+    def first(**update):
+        iso = OnsetIsolator(model, live.model_copy(update=update), np.sqrt(np.array(ec.r_diag)[list(RATE_ROWS)]))
+        for j in range(len(z["y"])):
+            det = iso.step(z["y"][j], z["x_prev"][j], z["u"][j], z["theta"][j], u_command=z["cmd"][j])
+            if det is not None:
+                return j, det.motor
+        return None
+
+    assert first(spinup_thrust_n=0.0, max_rate_radps=None) == (45, 0)
+    assert first(spinup_thrust_n=0.0) == (47, 0)
+    assert first(max_rate_radps=None) is None
+    assert first() is None

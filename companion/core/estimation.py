@@ -154,9 +154,14 @@ class IsolationConfig(Frozen):
         return self.model_copy(update={"pairs": True, "min_delta": max(self.min_delta, self.stopped_theta),
                                        "threshold_nm": max(self.threshold_nm, self.stopped_threshold_nm),
                                        "warmup_s": max(self.warmup_s, self.stopped_warmup_s),
-                                       "spinup_thrust_n": max(self.spinup_thrust_n, self.stopped_spinup_thrust_n),
-                                       "max_rate_radps": min((r for r in (self.max_rate_radps, self.stopped_max_rate_radps)
-                                                              if r is not None), default=None)})
+                                       **self.stopped_gates()})
+
+    def stopped_gates(self) -> dict:
+        """The gates of the stopped-only settings (``spinup_thrust_n``, ``max_rate_radps``, from their
+        ``stopped_`` values), as a model_copy update: also for the live real-time clock's settings."""
+        rates = [r for r in (self.max_rate_radps, self.stopped_max_rate_radps) if r is not None]
+        return {"spinup_thrust_n": max(self.spinup_thrust_n, self.stopped_spinup_thrust_n),
+                "max_rate_radps": min(rates) if rates else None}
 
 
 class DisturbanceConfig(Frozen):
