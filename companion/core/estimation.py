@@ -100,16 +100,17 @@ class IsolationConfig(Frozen):
         "1 s hold-off a healthy rotor was named at 1.3 s in one of 24 flights"))
 
     spinup_thrust_n: NonNegFloat = Field(0.0, description=(
-        "a rotor whose thrust in the window (the estimator's, through its motor lag) was below this [N] is "
-        "not a single-rotor candidate (0: every rotor is; the settings for stopped rotors only use "
-        "stopped_spinup_thrust_n)"))
+        "a rotor whose command or modelled thrust (the estimator's, through its motor lag) in the window was "
+        "below this [N] is not a single-rotor candidate (0: every rotor is; the settings for stopped rotors "
+        "only use stopped_spinup_thrust_n)"))
     stopped_spinup_thrust_n: NonNegFloat = Field(1.0, description=(
         "spinup_thrust_n when the isolator looks for stopped rotors only (stopped_only: the rotor-level "
-        "plants and the real-time clock). A rotor spun up from a stop gives its thrust (k_T w^2, the speed "
-        "lagging) later than the first-order lag on thrust the model assumes: measured on the realistic "
-        "plant, 0.45 / 1.21 / 1.98 N in the first three steps after a step from 0 to 5 N where the model "
-        "says 1.50 / 2.49 / 3.20, and a healthy rotor so spun up in the recovery after a stalled companion "
-        "was named stopped. A rotor commanded near 0 N has little thrust to lose anyway"))
+        "plants and the real-time clock). A rotor spun down to a stop or up from one does not follow the "
+        "first-order lag on thrust the model assumes (its thrust is k_T w^2, the speed lagging: measured on "
+        "the realistic plant, 0.45 / 1.21 / 1.98 N in the first three steps after a step from 0 to 5 N where "
+        "the model says 1.50 / 2.49 / 3.20), and a healthy rotor commanded from 7.8 N to 0 in the recovery "
+        "after a stalled companion was named stopped 50 ms later (tests/data/isolation/stall_recovery.npz). "
+        "A rotor commanded near 0 N has little thrust to lose anyway"))
     max_rate_radps: PosFloat | None = Field(None, description=(
         "no window is tested while the estimated roll, pitch or yaw rate in it exceeds this [rad/s] (None: "
         "always tested; the settings for stopped rotors only use stopped_max_rate_radps)"))
