@@ -15,6 +15,9 @@ from companion.core.trajectories import make_trajectory
 from companion.experiments.rotor_loss import fly_rotor_loss
 from sim_bridge.plants import controller_vehicle, known_latency
 
+#: the NMPC's second start far from the hover off (the default preset has it on)
+NO_SECOND_START = {"multistart_rate_radps": None, "multistart_tilt_deg": None}
+
 
 def _pipeline(plant, controller=None):
     scn = load("scenario", "motor_sweep_hover")
@@ -214,7 +217,8 @@ def test_the_realistic_figure_eight_start_holds_with_the_start_tilt_bound(seed):
     r = fly(scn, estimator="aekf", anomaly="esn", seed=seed, plant="realistic")
     assert not r.summary["crashed"], f"seed {seed}: flipped at {r.summary['duration_s']:.2f} s"
     assert r.summary["max_tilt_deg"] < 60.0, f"seed {seed}: tilted to {r.summary['max_tilt_deg']:.1f} deg"
-    wide = load("controller", scn.controller).model_copy(update={"start_tilt_max_deg": None})
+    # (without the NMPC's second start far from the hover: with it these flights fly at 50 deg too)
+    wide = load("controller", scn.controller).model_copy(update={"start_tilt_max_deg": None, **NO_SECOND_START})
     r = fly(scn, wide, estimator="aekf", anomaly="esn", seed=seed, plant="realistic")
     assert r.summary["crashed"], f"seed {seed} no longer flips with 50 deg: the test above proves nothing"
 
@@ -240,7 +244,8 @@ def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_p
     from sim_bridge.plant.faults import FaultSchedule
 
     scn = load("scenario", "motor_sweep_hover").model_copy(update={"duration_s": 9.0})
-    one, two = load("controller", "one_move"), load("controller", scn.controller)
+    # (the single move without the NMPC's second start far from the hover, which holds these two too)
+    one, two = load("controller", "one_move").model_copy(update=NO_SECOND_START), load("controller", scn.controller)
     tilts = {}
     for name, ctrl in (("one move", one), ("two moves", two)):
         r = fly(scn, controller=ctrl, estimator="aekf", anomaly="esn", seed=seed, plant="realistic",
