@@ -255,8 +255,7 @@ def test_a_recovery_after_a_stall_names_no_healthy_rotor():
     model = Model.from_config(controller_vehicle("realistic", load("vehicle")))
     ec = estimator_config("aekf", model.dt, "realistic")
     # the real-time clock's settings (companion.app.session: _isolation_off_grid), no hold-off
-    live = ec.isolation.model_copy(update={"min_delta": max(ec.isolation.min_delta, 0.75), "pair_window_steps": 0,
-                                           "warmup_s": 0.0, **ec.isolation.stopped_gates()})
+    live = ec.isolation.off_grid(ec.isolation.stopped_theta).model_copy(update={"warmup_s": 0.0})
     z = np.load(Path(__file__).parent / "data" / "isolation" / "stall_recovery.npz")
 
     def first(**update):

@@ -15,11 +15,11 @@ from companion.experiments.flight import initial_state
 from sim_bridge.physics import FaultSchedule, Plant
 
 
-def _setup(model, seed=3):
-    scn = load("scenario", "lemniscate")
+def _setup(model, seed=3, scenario="lemniscate", fault=0.2):
+    scn = load("scenario", scenario)
     traj = make_trajectory(scn.reference)
     x0 = initial_state(scn, traj)
-    plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.2, 6, 1.0), seed=seed, x0=x0)
+    plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(fault, 6, 1.0), seed=seed, x0=x0)
     est, est_cfg = estimator_for("aekf", model)
     pipe = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, detector_for("none"),
                        r_nominal=np.array(est_cfg.r_diag))
@@ -157,13 +157,7 @@ def test_a_late_command_acts_from_when_it_was_written(model, booked):
     (command_acts_from), the estimator fuses the 30 rows of the stop with the command that did
     act and learns no fault; booked at its planned time instead (the code before), the same
     rows teach it faults of a few tenths on healthy motors."""
-    scn = load("scenario", "hover")
-    traj = make_trajectory(scn.reference)
-    x0 = initial_state(scn, traj)
-    plant = Plant(model_vehicle(), scn.plant, FaultSchedule.constant(0.0, 6, 0.0), seed=5, x0=x0)
-    est, est_cfg = estimator_for("aekf", model)
-    p = FTCPipeline(model, NMPC(model, load("controller", "default")), traj, est, detector_for("none"),
-                    r_nominal=np.array(est_cfg.r_diag))
+    plant, p, x0 = _setup(model, seed=5, scenario="hover", fault=0.0)
     p.reset(x0, t=0.0)
     dt = model.dt
     u_held = None

@@ -662,8 +662,7 @@ class Companion:
         # test's window: over 16 off-grid steps it fitted a pair's pattern at a mission start
         # (PX4 HIL bench: pair 3+4 named 4 s after takeoff, and the flight held and landed).
         iso = self.pipe.isolator
-        iso.cfg = iso.cfg.model_copy(update={"min_delta": max(iso.cfg.min_delta, self.pipe.stopped_theta),
-                                             "pair_window_steps": 0, **iso.cfg.stopped_gates()})
+        iso.cfg = iso.cfg.off_grid(self.pipe.stopped_theta)
         ex = self.pipe.excite.cfg
         self.pipe.excite.cfg = ex.model_copy(update={"burst_amplitude_n": ex.amplitude_n})
         self.event("isolation", "real-time clock: onset isolation for stopped rotors only, the excitation burst "

@@ -157,9 +157,17 @@ class IsolationConfig(Frozen):
                                        "warmup_s": max(self.warmup_s, self.stopped_warmup_s),
                                        **self.stopped_gates()})
 
+    def off_grid(self, stopped_theta: float) -> "IsolationConfig":
+        """These settings for the live real-time clock, whose samples are off the control grid:
+        losses of at least ``stopped_theta`` only, the pair test over the single-rotor test's window,
+        and the stopped-only settings' gates (:meth:`stopped_gates`; the reasons are in
+        ``companion.app.session``'s ``_isolation_off_grid``)."""
+        return self.model_copy(update={"min_delta": max(self.min_delta, stopped_theta), "pair_window_steps": 0,
+                                       **self.stopped_gates()})
+
     def stopped_gates(self) -> dict:
         """The gates of the stopped-only settings (``spinup_thrust_n``, ``max_rate_radps``, from their
-        ``stopped_`` values), as a model_copy update: also for the live real-time clock's settings."""
+        ``stopped_`` values), as a model_copy update."""
         rates = [r for r in (self.max_rate_radps, self.stopped_max_rate_radps) if r is not None]
         return {"spinup_thrust_n": max(self.spinup_thrust_n, self.stopped_spinup_thrust_n),
                 "max_rate_radps": min(rates) if rates else None}
