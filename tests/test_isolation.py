@@ -97,7 +97,8 @@ def test_alerts_say_when_the_faults_leave_no_hover(model, ctrl_default):
     assert set(FTCPipeline.ALERTS) >= {"theta_out_of_range", "theta_nonfinite", "no_hover_margin", "rotor_lost"}
 
 
-def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, cfg=None, estimate=None):
+def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, cfg=None, estimate=None,
+              pairs=True):
     """Open loop from 50 m up with the commands a controller and its excitation give (the hover
     trim plus a seeded 0.5 N per motor and step): a stopped pair shows only in the course of its
     two thrusts' difference, so the commands must move (at the bare trim nothing can name a pair)."""
@@ -114,7 +115,7 @@ def _run_pair(vehicle, model, theta, noise=0.01, seed=0, steps=60, t_fault=0.1, 
     for k in range(steps):
         u = model.hover_thrust() + rng.uniform(-0.5, 0.5, 6)
         plant.step(u, model.dt)
-        det = iso.step(plant.measure(), x_prev, u, np.zeros(6) if estimate is None else estimate(k))
+        det = iso.step(plant.measure(), x_prev, u, np.zeros(6) if estimate is None else estimate(k), pairs=pairs)
         x_prev = plant.state.copy()
         if det is not None:
             return det, k
@@ -179,6 +180,18 @@ def test_the_pair_test_waits_while_the_estimates_uniform_part_rises(vehicle, mod
     assert det is not None and det.partner is not None, f"without the wait: {det}"
     det, k = _run_pair(vehicle, model, theta, estimate=one, cfg=cfg)
     assert det is not None and {det.motor, det.partner} == {2, 3}, f"one rotor's estimate rising held the test: {det}"
+
+
+def test_no_pair_is_tested_without_its_lost_thrust(vehicle, model):
+    """The caller says whether a pair's lost thrust shows (the vertical-drop evidence,
+    ``pair_drop_cusum``): without it no pair is named, the same stopped pair 3+4 that is named
+    with it (the single-rotor test still runs: it may name a rotor, never a pair)."""
+    theta = np.zeros(6)
+    theta[[2, 3]] = 1.0
+    det, k = _run_pair(vehicle, model, theta, pairs=False)
+    assert det is None or det.partner is None, f"a pair named without the evidence of its lost thrust: {det}"
+    det, k = _run_pair(vehicle, model, theta, pairs=True)
+    assert det is not None and {det.motor, det.partner} == {2, 3}, f"with it: {det}"
 
 
 STOPPED_ONLY = CFG.stopped_only().model_copy(update={"warmup_s": 0.0})

@@ -172,6 +172,38 @@ def test_a_vertical_drop_starts_a_burst_and_noise_does_not():
     assert not any(off.observe_vz(1.0 + 0.01 * k, -1.0, 0.0) for k in range(100))
 
 
+def test_the_drop_evidence_for_the_pair_test_lasts_its_memory():
+    """Excitation.drop_seen: the vertical-drop sum at or above its evidence level (or the trigger
+    firing) is evidence for pair_drop_memory_s; healthy noise is not; with no measured vertical
+    velocity in that time (none, or only NaN) there is no evidence either way and the test is open."""
+    from companion.base.config import ExcitationConfig
+    from companion.core.pipeline import Excitation
+
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=4.0, startup_s=3.0,
+                           drop_cusum=20.0, drop_std_mps=0.05, drop_slack=2.0)
+    ex = Excitation(cfg, 6, 0.01)
+    ex.evidence_level = 6.0
+    assert ex.drop_seen(0.0, 1.0)  # nothing measured yet
+    rng = np.random.default_rng(3)
+    for k in range(3000):  # 30 s of healthy noise
+        t = 10.0 + 0.01 * k
+        ex.observe_vz(t, float(0.05 * rng.standard_normal()), 0.0)
+        assert not ex.drop_seen(t, 1.0), f"healthy noise taken for a drop at {t:.2f} s (sum {ex.drop_sum:.1f})"
+    t_loss = 40.0
+    for k in range(30):  # a third of the thrust gone: 3.3 m/s^2 down
+        ex.observe_vz(t_loss + 0.01 * k, -3.3 * 0.01 * k, 0.0)
+    t = t_loss + 0.29
+    assert ex.drop_seen(t, 1.0) and ex.drop_high_t > t_loss
+    # it lasts the memory, then only while the sum stays high
+    for k in range(1, 150):
+        ex.observe_vz(t + 0.01 * k, 0.0, 0.0)
+    assert not ex.drop_seen(t + 1.49, 1.0)
+    assert ex.drop_seen(t + 3.0, 1.0)  # no vertical velocity for over a second: no evidence either way
+    for k in range(100):
+        ex.observe_vz(t + 3.0 + 0.01 * k, math.nan, 0.0)
+    assert ex.drop_seen(t + 4.0, 1.0)
+
+
 def test_the_default_flies_two_moves_that_predict_the_lag_after_the_start_on_a_lagging_vehicle():
     assert _pipeline("realistic", "one_move")[1]._nmpc_lagging is None  # the configured NMPC throughout
     model, pipe = _pipeline("realistic")

@@ -144,6 +144,18 @@ class IsolationConfig(Frozen):
         "before the pair was named"))
     pair_quiet_rise: PosFloat = Field(0.1, description=(
         "the rise of the fault estimate's smallest entry within pair_quiet_s that holds the pair test"))
+    pair_drop_cusum: NonNegFloat | None = Field(6.0, description=(
+        "a pair is tested only while the excitation's vertical-drop sum (its CUSUM of the measured vertical "
+        "velocity's shortfall, drop_cusum in the controller's excitation) has reached this level or fired "
+        "within pair_drop_memory_s (None: always tested; where no vertical velocity is measured, or the sum "
+        "does not run, always). A stopped pair takes a third of the thrust, and the vertical velocity shows "
+        "it: measured on the realistic plant, 18 stopped-pair flights (the three pairs, hover and "
+        "lemniscate, 3 seeds) peaked at 13.4-20 (20: fired) in the second before the pair was named, "
+        "healthy hover and lemniscates at most 2.8 in 120 s each; and at the eq. (15) 70 s change, a "
+        "partial loss on several rotors (peak 2.4), the pair 1+2 was named stopped with the estimator's "
+        "yaw torque on, and the vehicle was lost"))
+    pair_drop_memory_s: PosFloat = Field(1.0, description=(
+        "how long a vertical drop stays evidence for the pair test [s] (pair_drop_cusum)"))
     pair_window_steps: int = Field(0, ge=0, le=200, description=(
         "the pair test's own window [steps] (0: window_steps): a pair shows only through its thrust "
         "difference's course, which a longer window sees more of than the single-rotor test needs"))

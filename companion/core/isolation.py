@@ -272,11 +272,13 @@ class OnsetIsolator:
         self._floor_i = 0
 
     def step(self, y: np.ndarray, x_prev: np.ndarray, u_applied: np.ndarray, theta_hat: np.ndarray,
-             u_command: np.ndarray | None = None) -> Isolation | None:
+             u_command: np.ndarray | None = None, pairs: bool = True) -> Isolation | None:
         """One period: ``y`` the measurement (9 channels, NaN = missing), ``x_prev`` the estimate the
         step started from (its rates enter the model's coupling terms), ``u_applied`` the thrusts
         applied over the step, ``theta_hat`` the current fault estimate (clipped to [0, 1]);
-        ``u_command`` the commands behind them (None: ``u_applied``), for ``spinup_thrust_n``.
+        ``u_command`` the commands behind them (None: ``u_applied``), for ``spinup_thrust_n``;
+        ``pairs`` False: no pair test this step (the caller has no evidence of a pair's lost
+        thrust: ``pair_drop_cusum``).
 
         The hypotheses are tested against the fault estimate of the window's first step (``theta0``
         of the detection): what the adaptive law did inside the window, on the very data being
@@ -307,7 +309,7 @@ class OnsetIsolator:
         d, lo, theta0, rho = win
         mag = float(np.hypot(*rho))
         if self.pairs and self._n_rows >= self.pair_window:
-            if self._estimate_moving():
+            if not pairs or self._estimate_moving():
                 self._pair_run, self._pair_count = None, 0
             else:
                 pw = win if self.pair_window == self.window else self._unexplained(self.pair_window)
