@@ -79,11 +79,13 @@ isolation: {enabled: true, window_steps: 8, threshold_nm: 0.03, min_delta: 0.05,
 # random_walk: the disturbance's own process noise (its block of S grows by rw^2 dt per step), so
 # it follows the drag along a manoeuvre and the slow part of the turbulence instead of only the
 # forgetting's 2 s memory.
-# yaw_torque_*: a yaw torque [N m] estimated beside the force (0 here: off; 0.05 N m per unit of S
-# turns it on, a prior of 0.009 N m). Rotor drag at unequal rotor speeds leaves a yaw moment of
+# yaw_torque_*: a yaw torque [N m] estimated beside the force (0.05 N m per unit of S, a prior of
+# 0.009 N m; scale 0: off). Rotor drag at unequal rotor speeds leaves a yaw moment of
 # 0.003-0.005 N m along the realistic figure-eight, which without it is read as a loss on the rotors
-# of one spin direction. Off because with it the onset isolator's opposite-pair test named a pair
-# lost at a partial-fault change in 2 of 5 realistic eq. (15) flights (docs/estimation.md).
+# of one spin direction: Fig. 4 on the realistic plant settles within 0.020 / 0.023 / 0.023 with it,
+# 0.031 / 0.021 / 0.037 without (docs/estimation.md). Bounded to 0.01 N m, twice the drag's: with
+# 0.1 N m it also took part of a weak motor's yaw signature, and one weak motor flipped 4 of 240
+# realistic hovers against 1 without it (2 with the bound).
 disturbance: {enabled: false, scale_mps2: 10.0, max_mps2: 5.0, fault_warmup_s: 0.0,
               output_time_constant_s: 0.2, random_walk_mps2_per_sqrt_s: 0.3,
-              yaw_torque_scale_nm: 0.0, yaw_torque_max_nm: 0.1, yaw_torque_random_walk_nm_per_sqrt_s: 0.0}
+              yaw_torque_scale_nm: 0.05, yaw_torque_max_nm: 0.01, yaw_torque_random_walk_nm_per_sqrt_s: 0.0}

@@ -149,7 +149,7 @@ def test_a_yaw_torque_is_estimated_as_a_torque_not_as_a_split_by_spin():
     est, _, _ = _fly_open_loop(with_tau, np.zeros(3), n=1500, yaw_torque=tau)
     assert est.yaw_torque == pytest.approx(tau, abs=0.001)
     assert abs(_spin_split(est.theta_internal)) < 0.002, est.theta_internal  # measured 2e-5
-    without, _, _ = _fly_open_loop(_cfg(), np.zeros(3), n=1500, yaw_torque=tau)  # as configured: off
+    without, _, _ = _fly_open_loop(_cfg({"yaw_torque_scale_nm": 0.0}), np.zeros(3), n=1500, yaw_torque=tau)
     assert without.yaw_torque is None
     assert abs(_spin_split(without.theta_internal)) > 0.01, without.theta_internal  # measured 0.015
     # no torque there: none estimated
