@@ -283,3 +283,41 @@ def test_a_recovery_after_a_stall_names_no_healthy_rotor():
     assert first(spinup_thrust_n=0.0) == (47, 0)
     assert first(max_rate_radps=None) is None
     assert first() is None
+
+
+def test_a_partial_change_on_several_rotors_names_no_pair():
+    """The isolator's and the vertical-drop trigger's inputs recorded in Fig. 4 on the realistic plant
+    (seed 2001, 68.5-71.5 s, the estimator's yaw torque on,
+    tests/data/isolation/partial_change_pair.npz): at the 70 s change the losses rise by 0.05-0.10
+    on four rotors at once, and the pair test, flown without its vertical evidence, named 1+2
+    stopped at 70.78 s and the vehicle was lost. Replayed: without the evidence the same pair at the
+    same step; with it (the drop sum never reaches pair_drop_cusum there) none."""
+    from companion.assemble import estimator_config
+    from companion.core.isolation import RATE_ROWS
+    from companion.core.pipeline import Excitation
+    from sim_bridge.plants import controller_vehicle
+
+    model = Model.from_config(controller_vehicle("realistic", load("vehicle")))
+    ec = estimator_config("aekf", model.dt, "realistic")
+    cfg = ec.isolation.model_copy(update={"warmup_s": 0.0})  # the rotor-level plants' settings, no hold-off
+    assert cfg.pairs and cfg.pair_drop_cusum == 6.0
+    z = np.load(Path(__file__).parent / "data" / "isolation" / "partial_change_pair.npz")
+
+    def first(evidence: bool):
+        iso = OnsetIsolator(model, cfg, np.sqrt(np.array(ec.r_diag)[list(RATE_ROWS)]))
+        ex = Excitation(load("controller").excitation, model.n_motors, model.dt)
+        ex.evidence_level = cfg.pair_drop_cusum
+        peak = 0.0
+        for j in range(len(z["t"])):
+            t = float(z["t"][j])
+            ex.observe_vz(t, float(z["vz"][j]), float(z["vz_prior"][j]))
+            peak = max(peak, ex.drop_sum)
+            det = iso.step(z["y"][j], z["x_prev"][j], z["u"][j], z["theta"][j], u_command=z["cmd"][j],
+                           pairs=not evidence or ex.drop_seen(t, cfg.pair_drop_memory_s))
+            if det is not None:
+                return round(t, 2), det.motor, det.partner
+        assert peak < cfg.pair_drop_cusum, peak
+        return None
+
+    assert first(evidence=False) == (70.78, 0, 1)
+    assert first(evidence=True) is None
