@@ -65,7 +65,9 @@ class Excitation:
         self.w = 2 * np.pi * f
         self.phase = 1.1 * np.arange(n_motors)
         self.window = max(1, int(round(cfg.trigger_window_s / dt)))
-        self.evidence_level = math.inf  # see drop_seen (the pipeline sets it from the pair test's config)
+        # the drop sum that is evidence for the pair test (drop_seen; the pipeline sets it from the
+        # pair test's pair_drop_cusum, inf: none asked for)
+        self.evidence_level = math.inf
         self.reset()
 
     def reset(self) -> None:
@@ -112,9 +114,11 @@ class Excitation:
 
     def drop_seen(self, t: float, memory_s: float) -> bool:
         """Whether the vertical-drop sum reached :attr:`evidence_level` (or the trigger fired)
-        within ``memory_s`` before t; True when no measured vertical velocity was watched in that
-        time (no evidence either way: the sum does not run without one, or without ``drop_cusum``)."""
-        return t - self.vz_t > memory_s or t - self.drop_high_t <= memory_s
+        within ``memory_s`` before t; True when no evidence is asked for (an infinite level), or when
+        no measured vertical velocity was watched in that time (no evidence either way: the sum does
+        not run without one, or without ``drop_cusum``)."""
+        return (self.evidence_level == math.inf or t - self.vz_t > memory_s
+                or t - self.drop_high_t <= memory_s)
 
     def __call__(self, t: float, theta_hat: np.ndarray) -> np.ndarray:
         c = self.cfg
@@ -233,11 +237,9 @@ class FTCPipeline:
         self.any_lost = False  # self.lost.any(), kept with it (asked several times a step)
         self.rotor_losses: list[tuple[float, int]] = []  # (time, motor index) of each declaration
         iso_cfg = getattr(self.isolator, "cfg", None)
-        level = getattr(iso_cfg, "pair_drop_cusum", None) if self.isolator is not None and self.isolator.pairs else None
+        level = getattr(iso_cfg, "pair_drop_cusum", None) if getattr(self.isolator, "pairs", ()) else None
+        self.excite.evidence_level = math.inf if level is None else float(level)
         self._pair_drop_memory_s = float(getattr(iso_cfg, "pair_drop_memory_s", 1.0))
-        self._pair_drop = level is not None
-        if level is not None:
-            self.excite.evidence_level = float(level)
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
         self._stopped_count = np.zeros(n, dtype=np.int64)
@@ -443,9 +445,8 @@ class FTCPipeline:
         u_acted = getattr(self.estimator, "u_measured", None)
         # a stopped pair loses a third of the thrust, and the measured vertical velocity shows it
         # (IsolationConfig.pair_drop_cusum)
-        pair_ok = not self._pair_drop or self.excite.drop_seen(t, self._pair_drop_memory_s)
         iso = self.isolator.step(y, x_prev, u if u_acted is None else u_acted, self.theta_hat, u_command=u,
-                                 pairs=pair_ok)
+                                 pairs=self.excite.drop_seen(t, self._pair_drop_memory_s))
         if iso is not None and self.any_lost:
             # once a rotor is lost, a second isolation is the recovery's own transient (measured on
             # the realistic plant: rotor 4 named 0.8 s after rotor 2 stopped, rotor 4 (the idle
