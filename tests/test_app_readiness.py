@@ -25,7 +25,11 @@ def _fly(tmp_path, boot_s, *extra, config=None):
 
 
 def test_waits_for_a_booting_autopilot_then_flies(tmp_path):
-    rc, out, log = _fly(tmp_path, 7)  # ATTITUDE withheld 7 s: longer than streams_timeout_s (5 s)
+    # ATTITUDE withheld 12 s from the simulator's start: longer than streams_timeout_s (5 s) after
+    # the companion's wait for the streams begins, with room for a slow start of the companion
+    # (with 7 s, in one fresh-clone run on a loaded machine, the streams came 6 s after the
+    # heartbeat but within the 5 s of that wait, and no waiting_streams was said)
+    rc, out, log = _fly(tmp_path, 12)
     ev = {e["event"]: e for e in read_events(out)}
     assert rc == 0, log[-2000:]
     assert "waiting_streams" in ev and "UNINIT" in ev["waiting_streams"]["text"]
