@@ -19,7 +19,8 @@ def offset_free(plant: str | None, dt: float) -> dict:
     external acceleration estimated with the faults (``configs/estimator.yaml``'s ``disturbance``,
     its random walk included) and fed to the NMPC's prediction, the
     measurement delay and motor time constant the controller knows of the vehicle, the measured
-    vertical velocity fused (``fuse_vz``: these plants measure it, as PX4 does), and the onset
+    vertical velocity fused (``fuse_vz``: these plants measure it, as PX4 does), the long memory
+    with covariance resetting of ``configs/estimator.yaml``'s ``offset_free`` block, and the onset
     isolator for stopped rotors only (partial faults of a few percent are not told apart from the
     turbulence and model error there: with its paper settings it isolated healthy motors 8 times in
     5 s of realistic hover; docs/rotor_loss.md). None on ``paper`` (or no plant): the paper's
@@ -32,7 +33,8 @@ def offset_free(plant: str | None, dt: float) -> dict:
     base = load("estimator")
     return {"disturbance": {**base.disturbance.model_dump(), "enabled": True},
             "measurement_delay_steps": int(round(delay_s / dt)), "motor_time_constant_s": tau_s,
-            "isolation": base.isolation.stopped_only().model_dump(), "fuse_vz": True}
+            "isolation": base.isolation.stopped_only().model_dump(), "fuse_vz": True,
+            **base.offset_free.model_dump()}
 
 
 def estimator_config(kind: str, dt: float, plant: str | None = None, **overrides) -> EstimatorConfig:

@@ -238,3 +238,70 @@ def test_the_excitation_burst_ramps_down_on_a_vehicle_not_its_own_model(offset_f
     else:
         assert _envelope(exc, 2.02) == pytest.approx(0.2)
     assert _envelope(exc, 2.02 + ramp) == pytest.approx(0.2)
+
+
+def test_a_change_of_the_fault_estimate_is_marked_once_per_burst_and_not_in_the_start_up():
+    """The change the pipeline's covariance resetting answers: the estimate moving by trigger_theta
+    when no burst runs, outside the start-up (there the estimator's own start moves it); a move
+    inside a running burst only extends the burst."""
+    from companion.base.config import ExcitationConfig
+    from companion.core.pipeline import Excitation
+
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=2.0, startup_s=3.0)
+    exc = Excitation(cfg, 6, MODEL.dt)
+    theta = np.zeros(6)
+
+    def hold(t0, t1, value):  # the estimate at value, a call per control step from t0 to t1
+        theta[3] = value
+        for t in np.arange(t0, t1 - 1e-9, MODEL.dt):
+            exc(round(float(t), 2), theta)
+
+    hold(0.0, 1.0, 0.0)
+    hold(1.0, 5.0, 0.1)  # the start-up's own transient at 1 s: a burst, no change
+    assert exc.bursting and exc.n_changes == 0
+    hold(5.0, 6.0, 0.2)  # a change at 5 s: the burst starts
+    assert exc.change_times == [5.0]
+    hold(6.0, 9.0, 0.3)  # within the burst: extended (the window sees the step until 6.48 s), no new change
+    assert exc.n_changes == 1 and exc.burst_until == pytest.approx(8.48)
+    hold(9.0, 10.0, 0.2)  # after it: a new change
+    assert exc.change_times == [5.0, 9.0]
+    exc.reset()
+    assert exc.n_changes == 0
+
+
+def test_covariance_resetting_restarts_the_fault_block_of_s_and_keeps_the_estimates():
+    est, _, _ = _fly_open_loop(_cfg(), np.array([0.3, 0.0, -0.5]), n=300)
+    S, th, d = est.S.copy(), est.theta_internal.copy(), est.disturbance_raw.copy()
+    assert np.trace(S[:6, :6]) < 0.5 * 6 * est.cfg.s0  # shrunk by the data
+    est.restart_fault_gain()
+    assert np.array_equal(est.S[:6, :6], est.cfg.s0 * np.eye(6))
+    assert not est.S[:6, 6:].any() and not est.S[6:, :6].any()
+    assert np.array_equal(est.S[6:, 6:], S[6:, 6:])  # the disturbance keeps its own
+    assert np.array_equal(est.theta_internal, th) and np.array_equal(est.disturbance_raw, d)
+
+
+def test_offset_free_estimator_has_the_long_memory_with_resetting_and_the_paper_plant_keeps_its_own():
+    from companion.assemble import estimator_config
+
+    base = load("estimator")
+    rotor_level = estimator_config("aekf", MODEL.dt, "realistic")
+    assert rotor_level.forgetting == base.offset_free.forgetting == 0.998 and rotor_level.reset_on_change
+    paper = estimator_config("aekf", MODEL.dt, "paper")
+    assert paper.forgetting == base.forgetting and not paper.reset_on_change
+
+
+def test_a_partial_fault_change_on_the_realistic_plant_is_found_within_3_s_on_every_motor():
+    """Paper eq. (15)'s first two changes on the realistic plant (Fig. 4's seed 2000): every motor's
+    estimate within 0.03 of the plant's effective loss from 3 s after each change to the next.
+    With one memory (forgetting 0.995, no reset) this flight's rotor 4 took 5.4 s after the 0.10
+    drop at 40 s, and excursions of the weakly excited directions crossed 0.03 later still."""
+    from companion.experiments.campaigns import flight_task
+
+    r = flight_task({"scenario": "asymmetric", "estimator": "aekf", "seed": 2000, "stride": 1,
+                     "keep": ("t", "theta", "theta_hat"), "duration_s": 45.0, "plant": "realistic"})
+    t, truth, est = r["t"], r["theta"], r["theta_hat"]
+    assert not r["summary"]["crashed"]
+    for t_change, t_next in ((10.0, 40.0), (40.0, 45.0)):
+        seg = (t >= t_change + 3.0) & (t < t_next)
+        err = np.abs(est[seg] - truth[seg]).max(axis=0)
+        assert err.max() <= 0.03, f"after the change at {t_change} s: largest error per motor {np.round(err, 3)}"

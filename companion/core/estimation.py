@@ -222,6 +222,15 @@ class DisturbanceConfig(Frozen):
     yaw_torque_random_walk_nm_per_sqrt_s: NonNegFloat = 0.0
 
 
+class OffsetFreeConfig(Frozen):
+    """Estimator settings for a vehicle that is not the estimator's model (the rotor-level plants,
+    a real vehicle: :func:`companion.assemble.offset_free`), beside the disturbance it turns on;
+    ``configs/estimator.yaml`` says why each."""
+
+    forgetting: float = Field(0.998, gt=0.0, le=1.0, allow_inf_nan=False)
+    reset_on_change: bool = True
+
+
 class EstimatorConfig(Frozen):
     """State/fault estimator settings (``configs/estimator.yaml`` documents every default)."""
 
@@ -252,6 +261,12 @@ class EstimatorConfig(Frozen):
     # variance per step [m^2/s^2] (the paper's nine rows have none: off)
     fuse_vz: bool = False
     r_vz: PosFloat = 2.5e-3
+    # covariance resetting: S's motor block restarts at s0 when the pipeline sees the fault
+    # estimate change (the excitation's change trigger starting a burst, outside the start-up), so
+    # the law re-identifies at full gain while the forgetting's memory stays long for steady faults
+    reset_on_change: bool = False
+    # the settings of a vehicle that is not the estimator's model (companion.assemble.offset_free)
+    offset_free: OffsetFreeConfig = OffsetFreeConfig()
 
     @model_validator(mode="after")
     def _check(self) -> "EstimatorConfig":
@@ -840,10 +855,24 @@ class AEKF:
         n = self.n
         b["th"][:n] = np.clip(th, self._th_lo, self._th_hi)
         b["Ups"][:, :n] = 0.0
-        b["S"][:n, :] = 0.0  # the motor block restarts; the disturbance keeps its own
-        b["S"][:, :n] = 0.0
-        b["S"][:n, :n] = self.cfg.s0 * np.eye(n)
+        self._set_fault_gain(b, self.cfg.s0)
         self._warm_steps = max(0, int(round(hold_s / self.model.dt))) if math.isfinite(hold_s) else sys.maxsize
+
+    def restart_fault_gain(self) -> None:
+        """Covariance resetting after a detected change of the faults: S's motor block back to s0,
+        its cross terms with the disturbance cleared; the estimates, Upsilon and the state are
+        kept. Under a long memory (forgetting 0.998: 5 s) S has shrunk to what seconds of steady
+        data justify, and the law would take a new fault in as slowly as that memory forgets the
+        old one (docs/estimation.md, "Covariance resetting")."""
+        if self.adaptive:
+            self._set_fault_gain(self._buf[0], self.cfg.s0)
+
+    def _set_fault_gain(self, b, s: float) -> None:
+        """S's motor block of buffer set ``b`` to s I (the disturbance keeps its own block)."""
+        n = self.n
+        b["S"][:n, :] = 0.0
+        b["S"][:, :n] = 0.0
+        b["S"][:n, :n] = s * np.eye(n)
 
     def seed_disturbance(self, d: np.ndarray) -> None:
         """Set the disturbance estimate (and what the NMPC is handed) to ``d`` [m/s^2, world, z
@@ -987,14 +1016,10 @@ class AEKF:
     def _hold_faults(self, b) -> None:
         """During the fault warm-up: the motor block of S at s_min (the law leaves theta where it
         is, the disturbance adapts); at its end S's motor block restarts at s0."""
-        n = self.n
         self._warm_steps -= 1
-        s = self.cfg.s_min if self._warm_steps > 0 else self.cfg.s0
-        b["S"][:n, :] = 0.0
-        b["S"][:, :n] = 0.0
-        b["S"][:n, :n] = s * np.eye(n)
+        self._set_fault_gain(b, self.cfg.s_min if self._warm_steps > 0 else self.cfg.s0)
         if self._warm_steps == 0:
-            b["Ups"][:, :n] = 0.0
+            b["Ups"][:, :self.n] = 0.0
 
     def _predict_out(self) -> np.ndarray:
         """The filter's estimate (at the measurement's time) predicted over the latency: the
