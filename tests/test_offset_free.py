@@ -240,15 +240,19 @@ def test_the_excitation_burst_ramps_down_on_a_vehicle_not_its_own_model(offset_f
     assert _envelope(exc, 2.02 + ramp) == pytest.approx(0.2)
 
 
-def test_a_change_of_the_fault_estimate_is_marked_once_per_burst_and_not_in_the_start_up():
-    """The change the pipeline's covariance resetting answers: the estimate moving by trigger_theta
-    when no burst runs, outside the start-up (there the estimator's own start moves it); a move
-    inside a running burst only extends the burst."""
+def test_a_change_of_the_faults_is_marked_once_per_burst_and_not_in_the_start_up():
+    """The change the pipeline's covariance resetting answers: a trigger starting a burst (the
+    estimate moving by trigger_theta, or the vertical drop) when none runs, outside the start-up
+    (there the estimator's own start moves the estimate); a trigger inside a running burst only
+    extends the burst."""
     from companion.base.config import ExcitationConfig
     from companion.core.pipeline import Excitation
 
-    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=2.0, startup_s=3.0)
+    cfg = ExcitationConfig(mode="on_change", amplitude_n=0.2, burst_amplitude_n=0.8, burst_s=2.0, startup_s=3.0,
+                           drop_cusum=20.0, drop_std_mps=0.05, drop_slack=2.0)
     exc = Excitation(cfg, 6, MODEL.dt)
+    told = []
+    exc.on_change = lambda: told.append(True)
     theta = np.zeros(6)
 
     def hold(t0, t1, value):  # the estimate at value, a call per control step from t0 to t1
@@ -265,6 +269,12 @@ def test_a_change_of_the_fault_estimate_is_marked_once_per_burst_and_not_in_the_
     assert exc.n_changes == 1 and exc.burst_until == pytest.approx(8.48)
     hold(9.0, 10.0, 0.2)  # after it: a new change
     assert exc.change_times == [5.0, 9.0]
+    hold(9.0, 20.0, 0.2)
+    # the vertical-drop trigger's burst is a change too (a sudden thrust loss): 0.5 m/s below the
+    # prediction adds 8 a step to the sum, which passes 20 at the third
+    fired = [exc.observe_vz(20.0 + k * MODEL.dt, -0.5, 0.0) for k in range(3)]
+    assert fired == [False, False, True] and exc.change_times[2:] == [pytest.approx(20.02)]
+    assert len(told) == 3
     exc.reset()
     assert exc.n_changes == 0
 

@@ -19,7 +19,7 @@ import copy
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -68,6 +68,7 @@ class Excitation:
         # the drop sum that is evidence for the pair test (drop_seen; the pipeline sets it from the
         # pair test's pair_drop_cusum, inf: none asked for)
         self.evidence_level = math.inf
+        self.on_change: Callable[[], None] | None = None  # called when a change starts a burst
         self.reset()
 
     def reset(self) -> None:
@@ -77,8 +78,9 @@ class Excitation:
         self.t0: float | None = None
         self.drop_sum = 0.0
         self.drop_times: list[float] = []  # when the vertical-drop trigger started a burst
-        # when the fault estimate's change trigger started a burst outside the start-up, none
-        # running (the pipeline's covariance resetting: EstimatorConfig.reset_on_change)
+        # when a trigger started a burst outside the start-up with none running: a change of the
+        # faults, which on_change is told of (the pipeline's covariance resetting:
+        # EstimatorConfig.reset_on_change)
         self.change_times: list[float] = []
         self.vz_t = -math.inf  # when a measured vertical velocity was last watched
         self.drop_high_t = -math.inf  # when the sum was last at or above evidence_level (or fired)
@@ -86,6 +88,10 @@ class Excitation:
     def _start_burst(self, t: float) -> None:
         if self.t0 is None:
             self.t0 = t
+        if t >= self.burst_until and t - self.t0 >= self.cfg.startup_s:
+            self.change_times.append(t)
+            if self.on_change is not None:
+                self.on_change()
         # in the estimator's start-up the burst is its identification and ends with it
         end = t + self.cfg.burst_s
         self.burst_until = min(end, self.t0 + self.cfg.startup_s) if t - self.t0 < self.cfg.startup_s else end
@@ -135,8 +141,6 @@ class Excitation:
             if self.t0 is None:
                 self.t0 = t
             if np.abs(self.hist[-1] - self.hist[0]).max() > c.trigger_theta:  # (np.max's wrapper costs more)
-                if t >= self.burst_until and t - self.t0 >= c.startup_s:
-                    self.change_times.append(t)
                 self._start_burst(t)
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
@@ -249,8 +253,8 @@ class FTCPipeline:
         level = getattr(iso_cfg, "pair_drop_cusum", None) if getattr(self.isolator, "pairs", ()) else None
         self.excite.evidence_level = math.inf if level is None else float(level)
         self._pair_drop_memory_s = float(getattr(iso_cfg, "pair_drop_memory_s", 1.0))
-        est_cfg = getattr(self.estimator, "cfg", None)
-        self._reset_on_change = bool(getattr(est_cfg, "reset_on_change", False)) and getattr(self.estimator, "adaptive", False)
+        if getattr(getattr(self.estimator, "cfg", None), "reset_on_change", False):
+            self.excite.on_change = self.estimator.restart_fault_gain
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
         self._stopped_count = np.zeros(n, dtype=np.int64)
@@ -703,10 +707,7 @@ class FTCPipeline:
         if res.usable and not lost:
             # no excitation on five rotors: the opposite rotor sits at its lower bound, so a clipped
             # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s)
-            n_changes = self.excite.n_changes
             u = (u + self.excite(t, self.theta_hat)).clip(self.model.u_min, self.model.u_max)
-            if self._reset_on_change and self.excite.n_changes != n_changes:
-                self.estimator.restart_fault_gain()
         if lost:
             u = np.where(self.lost, self.model.u_min, u)
             move = np.where(self.lost, self.model.u_min, move)
