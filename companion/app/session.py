@@ -1013,6 +1013,8 @@ class Companion:
                    "vz_fused_steps": int(getattr(self.est, "n_vz_fused", 0)),
                    "cpu": self._cpu_use(), "wait_polls": self.n_wait_polls,
                    "pipeline_fallbacks": self.pipe.n_fallback, "nmpc_multistarts": self.pipe.multistarts,
+                   # when the excitation saw the faults change (a burst; with reset_on_change, S's reset)
+                   "fault_changes_s": [round(float(t), 3) for t in self.pipe.excite.change_times],
                    "first_setpoint_boot_ms": self.first_setpoint_boot_ms,
                    "t0_boot_ms": self.t0_ms, "measurement": dict(self.meas.counters),
                    "link_delay": {"one_way_ms": self.rtt.one_way_ms, "rtt_min_ms": self.rtt.rtt_min_ms,

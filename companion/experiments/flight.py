@@ -128,7 +128,8 @@ def fly_branches(scn: ScenarioConfig, controller: NMPCConfig | None = None, vehi
         summary = summarize(arrays, branch.crashed, branch.wall, faults)
         summary.update(scenario=scn.name, plant=plant_name, estimator=estimator, anomaly=anomaly, seed=seed,
                        controller=solver.cfg.preset, controller_kind=controller_kind,
-                       fallbacks=branch.pipe.n_fallback, multistarts=branch.pipe.multistarts)
+                       fallbacks=branch.pipe.n_fallback, multistarts=branch.pipe.multistarts,
+                       fault_changes=[round(float(tt), 3) for tt in branch.pipe.excite.change_times])
         results.append(FlightResult(arrays, summary, cfg))
     return results
 

@@ -136,6 +136,7 @@ def fly_rotor_loss(spec: dict) -> dict:
                    rotors=rotors, estimator=spec.get("estimator", "aekf"), anomaly=spec.get("anomaly", "esn"),
                    n_isolations=len(pipe.isolations), multistarts=pipe.multistarts, wall_s=time.perf_counter() - wall0,
                    drop_triggers=[round(float(tt), 3) for tt in pipe.excite.drop_times],
+                   fault_changes=[round(float(tt), 3) for tt in pipe.excite.change_times],
                    duration_s=float(a["t"][-1] + dt) if len(a["t"]) else 0.0)
     out = {"summary": summary}
     if spec.get("keep"):
@@ -260,6 +261,9 @@ def aggregate(flights: list[dict]) -> dict:
         # on a healthy vehicle each is a false alarm of that trigger (it only excites, never declares)
         agg["healthy"]["drop_triggers_after_3s"] = int(sum(sum(t > 3.0 for t in f.get("drop_triggers", []))
                                                            for f in healthy))
+        # changes of the faults the excitation saw (each one a covariance reset where the estimator
+        # resets on change): on a healthy vehicle each is a false one
+        agg["healthy"]["fault_changes"] = int(sum(len(f.get("fault_changes", [])) for f in healthy))
     return agg
 
 
