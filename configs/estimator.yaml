@@ -45,10 +45,10 @@ theta0: 0.0           # start healthy
 # convergence 0.58 s against "never" for one motor, because a noise excursion crossed 0.02).
 forgetting: 0.995
 
-# Covariance resetting (reset_on_change): when the fault estimate moves by the excitation's
-# trigger_theta within its trigger_window_s (configs/controller.yaml) and no burst is running, the
-# pipeline restarts S's motor block at s0 as the burst starts. Off here: the paper's plant has the
-# onset isolator for that.
+# Covariance resetting (reset_on_change): when one of the excitation's triggers starts a burst
+# while none is running, outside the start-up (configs/controller.yaml: the fault estimate moving
+# by trigger_theta within trigger_window_s, or the vertical-drop CUSUM), the pipeline restarts S's
+# motor block at s0. Off here: the paper's plant has the onset isolator for that.
 reset_on_change: false
 
 # On a vehicle that is not the estimator's model (the rotor-level plants, a real vehicle:
@@ -58,10 +58,12 @@ reset_on_change: false
 # trades its noise against its speed: Fig. 4 (eq. 15) on the realistic plant, 5 trials, with 0.995
 # settled within 0.020 / 0.023 / 0.023 but half of the motors and changes took 3.1-22 s to stay
 # within 0.03 (noise excursions of the weakly excited directions, and the 0.10 drops 5.4-5.6 s);
-# 0.998 alone settled within 0.014 / 0.019 / 0.020 and took up to 24 s. 0.998 with the reset:
+# 0.998 alone settled within 0.014 / 0.019 / 0.020 and took up to 20 s. 0.998 with the reset:
 # 0.015 / 0.016 / 0.014, and every trial within 0.03 for good after at most 1.31 s. 0.995 with the
 # reset retriggered itself (its noise moved the estimate by the trigger's 0.02 in 0.5 s, each
-# trigger a new reset): estimates swung to 0.69 (docs/estimation.md, "Covariance resetting").
+# trigger a new reset): estimates swung to 0.69. The vertical drop resets too: a large uniform
+# loss starts the burst by the drop before the estimate moves, and without that reset the
+# realistic Fig. 3 lost 2 of 5 at 0.57 (docs/estimation.md, "Covariance resetting").
 offset_free: {forgetting: 0.998, reset_on_change: true}
 
 # Anti wind-up: S's eigenvalues are kept in [s_min, s_max]. Without a cap, S grows by 1/lambda per
