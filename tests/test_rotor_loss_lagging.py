@@ -267,9 +267,10 @@ def test_with_rates_output_the_single_move_flies_throughout():
 
 @pytest.mark.parametrize("seed", [1000, 1002])
 def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_predict_the_lag(seed):
-    """Hover, motor 2 at 0.3 from 5 s (the realistic plant, in-process): with a single held move
+    """Hover, motor 1 at 0.3 from 5 s (the realistic plant, in-process): with a single held move
     (preset one_move) the roll grows while the estimates spread and the vehicle flips; with the
-    default's two moves it is held. (Not every weak motor is: some sweep flights still flip.)"""
+    default's two moves it is held. (Motor 2 at 0.3 flipped the single move too until the
+    estimator's covariance resetting, which holds that one.)"""
     from types import SimpleNamespace
 
     from companion.experiments.flight import fly
@@ -281,7 +282,7 @@ def test_a_weak_motor_that_tipped_one_held_move_over_is_held_by_two_moves_that_p
     tilts = {}
     for name, ctrl in (("one move", one), ("two moves", two)):
         r = fly(scn, controller=ctrl, estimator="aekf", anomaly="esn", seed=seed, plant="realistic",
-                faults=FaultSchedule([SimpleNamespace(t_s=5.0, theta=[0.0, 0.3, 0.0, 0.0, 0.0, 0.0])], 6))
+                faults=FaultSchedule([SimpleNamespace(t_s=5.0, theta=[0.3, 0.0, 0.0, 0.0, 0.0, 0.0])], 6))
         x = r.arrays["x"]
         tilts[name] = (len(x) / 100, float(np.degrees(np.max(np.abs(x[:, [0, 2]])))), r.summary["crashed"])
     assert tilts["one move"][2], f"the single move held it: {tilts}"
