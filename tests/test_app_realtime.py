@@ -113,7 +113,7 @@ def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
         rows = [j for j in range(i, min(i + 3, len(t_boot))) if np.isfinite(theta[j]).all()]
         after.append(float(theta[rows[0]].max()))
     assert after and s.get("setpoints_written_late", 0) >= len(after), (after, s.get("setpoints_written_late"))
-    # On a slower day of this machine one stop of the three (the one at 7 s) left 0.21-0.45, in the
-    # code before the estimator's covariance resetting as in the code after it (four runs alone):
-    # the middle stop and the largest are what this holds, not every stop
+    # On a slower day of this machine one stop of the three (the one at 7 s, where all three were
+    # seen) left 0.21-0.45, with the estimator's covariance resetting (three runs) as without it
+    # (one run): the middle stop and the largest are what this holds, not every stop
     assert sorted(after)[len(after) // 2] < 0.2 and max(after) < 0.6, after
