@@ -252,7 +252,7 @@ def test_a_change_of_the_faults_is_marked_once_per_burst_and_not_in_the_start_up
                            drop_cusum=20.0, drop_std_mps=0.05, drop_slack=2.0)
     exc = Excitation(cfg, 6, MODEL.dt)
     told = []
-    exc.on_change = lambda: told.append(True)
+    exc.on_change = told.append
     theta = np.zeros(6)
 
     def hold(t0, t1, value):  # the estimate at value, a call per control step from t0 to t1
@@ -274,7 +274,7 @@ def test_a_change_of_the_faults_is_marked_once_per_burst_and_not_in_the_start_up
     # prediction adds 8 a step to the sum, which passes 20 at the third
     fired = [exc.observe_vz(20.0 + k * MODEL.dt, -0.5, 0.0) for k in range(3)]
     assert fired == [False, False, True] and exc.change_times[2:] == [pytest.approx(20.02)]
-    assert len(told) == 3
+    assert told == ["estimate", "estimate", "drop"]  # each with its trigger
     exc.reset()
     assert exc.n_changes == 0
 
@@ -288,6 +288,45 @@ def test_covariance_resetting_restarts_the_fault_block_of_s_and_keeps_the_estima
     assert not est.S[:6, 6:].any() and not est.S[6:, :6].any()
     assert np.array_equal(est.S[6:, 6:], S[6:, 6:])  # the disturbance keeps its own
     assert np.array_equal(est.theta_internal, th) and np.array_equal(est.disturbance_raw, d)
+    est.restart_fault_gain(disturbance=True)  # all of S, the disturbance's block too
+    assert np.array_equal(est.S, est.cfg.s0 * np.eye(len(est.S)))
+    assert np.array_equal(est.theta_internal, th) and np.array_equal(est.disturbance_raw, d)
+
+
+def test_the_pipeline_restarts_all_of_s_when_the_estimate_moved_and_the_motor_block_at_a_drop():
+    """The pipeline's answer to a change (FTCPipeline._fault_change): the fault estimate's trigger
+    restarts S whole, the vertical drop its motor block only (a stopped rotor's thrust must not go
+    to a disturbance restarted with it); a copy of the pipeline (fly_branches flies copies)
+    restarts its own estimator's, not the original's."""
+    import copy
+
+    from companion.assemble import detector_for, estimator_for
+    from companion.core.pipeline import FTCPipeline
+    from companion.core.trajectories import make_trajectory
+
+    est, est_cfg = estimator_for("aekf", MODEL, plant="realistic")
+    assert est_cfg.reset_on_change and est.n_dist
+    pipe = FTCPipeline(MODEL, NMPC(MODEL, load("controller", "default")),
+                       make_trajectory(load("scenario", "hover").reference), est, detector_for("none"),
+                       r_nominal=np.array(est_cfg.r_diag))
+    x0 = np.zeros(12)
+    x0[10] = 1.0
+    pipe.reset(x0)
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=est.S.shape) * 1e-3
+    shrunk = a @ a.T + 1e-4 * np.eye(len(a))  # an S the data have shrunk, with cross terms
+    n = MODEL.n_motors
+    for trigger, whole in (("estimate", True), ("drop", False)):
+        est.S[:, :] = shrunk
+        twin = copy.deepcopy(pipe)
+        pipe.excite.on_change(trigger)
+        want = est.cfg.s0 * np.eye(len(a))
+        if not whole:
+            want[n:, n:] = shrunk[n:, n:]
+        assert np.array_equal(est.S, want), trigger
+        assert np.array_equal(twin.estimator.S, shrunk)  # the copy untouched
+        twin.excite.on_change(trigger)
+        assert np.array_equal(twin.estimator.S, want) and twin.estimator is not est
 
 
 def test_offset_free_estimator_has_the_long_memory_with_resetting_and_the_paper_plant_keeps_its_own():
@@ -315,3 +354,20 @@ def test_a_partial_fault_change_on_the_realistic_plant_is_found_within_3_s_on_ev
         seg = (t >= t_change + 3.0) & (t < t_next)
         err = np.abs(est[seg] - truth[seg]).max(axis=0)
         assert err.max() <= 0.03, f"after the change at {t_change} s: largest error per motor {np.round(err, 3)}"
+
+
+def test_the_first_change_on_the_matched_plant_is_not_held_off_by_a_uniform_excess():
+    """Fig. 4's first change on the matched plant, seed 2003: every motor within 0.03 of the truth
+    from 5 s after it. A uniform loss and an upward force look the same in hover; restarting S's
+    motor block alone at the change kept the split the start-up had made (every motor 0.02-0.05
+    high, a 0.3 m/s^2 upward force), and this flight took 18.9 s; with the disturbance's block
+    restarted too, 2.9 s."""
+    from companion.experiments.campaigns import flight_task
+
+    r = flight_task({"scenario": "asymmetric", "estimator": "aekf", "seed": 2003, "stride": 1,
+                     "keep": ("t", "theta", "theta_hat"), "duration_s": 25.0, "plant": "matched"})
+    t, truth, est = r["t"], r["theta"], r["theta_hat"]
+    assert not r["summary"]["crashed"] and r["summary"]["fault_changes"], r["summary"]["fault_changes"]
+    seg = t >= 15.0
+    err = np.abs(est[seg] - truth[seg]).max(axis=0)
+    assert err.max() <= 0.03, f"from 15 s: largest error per motor {np.round(err, 3)}"

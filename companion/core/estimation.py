@@ -859,14 +859,25 @@ class AEKF:
         self._set_fault_gain(b, self.cfg.s0)
         self._warm_steps = max(0, int(round(hold_s / self.model.dt))) if math.isfinite(hold_s) else sys.maxsize
 
-    def restart_fault_gain(self) -> None:
+    def restart_fault_gain(self, disturbance: bool = False) -> None:
         """Covariance resetting after a detected change of the faults: S's motor block back to s0,
-        its cross terms with the disturbance cleared; the estimates, Upsilon and the state are
-        kept. Under a long memory (forgetting 0.998: 5 s) S has shrunk to what seconds of steady
-        data justify, and the law would take a new fault in as slowly as that memory forgets the
-        old one (docs/estimation.md, "Covariance resetting")."""
+        its cross terms with the disturbance cleared; with ``disturbance`` the disturbance's block
+        too (all of S at s0, as at the start). The estimates, Upsilon and the state are kept.
+        Under a long memory (forgetting 0.998: 5 s) S has shrunk to what seconds of steady data
+        justify, and the law would take a new fault in as slowly as that memory forgets the old one
+        (docs/estimation.md, "Covariance resetting").
+
+        Why the disturbance may be restarted too: a uniform loss and a vertical force look the same
+        in hover, and the split between them that the old S carries (made under the old faults, the
+        start-up's included) is kept by the fault block's restart alone; on the matched plant two of
+        five Fig. 4 trials then kept a uniform 0.03-0.07 excess on every motor, paired with a 0.3-0.4
+        m/s^2 upward force that is not there, for up to 19 s after the change."""
         if self.adaptive:
-            self._set_fault_gain(self._buf[0], self.cfg.s0)
+            if disturbance:
+                b = self._buf[0]
+                b["S"][:, :] = self.cfg.s0 * np.eye(len(b["th"]))
+            else:
+                self._set_fault_gain(self._buf[0], self.cfg.s0)
 
     def _set_fault_gain(self, b, s: float) -> None:
         """S's motor block of buffer set ``b`` to s I (the disturbance keeps its own block)."""

@@ -68,7 +68,9 @@ class Excitation:
         # the drop sum that is evidence for the pair test (drop_seen; the pipeline sets it from the
         # pair test's pair_drop_cusum, inf: none asked for)
         self.evidence_level = math.inf
-        self.on_change: Callable[[], None] | None = None  # called when a change starts a burst
+        # called when a change starts a burst, with its trigger: "estimate" (the fault estimate
+        # moved) or "drop" (the vertical-drop sum)
+        self.on_change: Callable[[str], None] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -85,13 +87,13 @@ class Excitation:
         self.vz_t = -math.inf  # when a measured vertical velocity was last watched
         self.drop_high_t = -math.inf  # when the sum was last at or above evidence_level (or fired)
 
-    def _start_burst(self, t: float) -> None:
+    def _start_burst(self, t: float, trigger: str) -> None:
         if self.t0 is None:
             self.t0 = t
         if t >= self.burst_until and t - self.t0 >= self.cfg.startup_s:
             self.change_times.append(t)
             if self.on_change is not None:
-                self.on_change()
+                self.on_change(trigger)
         # in the estimator's start-up the burst is its identification and ends with it
         end = t + self.cfg.burst_s
         self.burst_until = min(end, self.t0 + self.cfg.startup_s) if t - self.t0 < self.cfg.startup_s else end
@@ -118,7 +120,7 @@ class Excitation:
         self.drop_high_t = t
         self.drop_sum = 0.0
         self.drop_times.append(t)
-        self._start_burst(t)
+        self._start_burst(t, "drop")
         return True
 
     def drop_seen(self, t: float, memory_s: float) -> bool:
@@ -141,7 +143,7 @@ class Excitation:
             if self.t0 is None:
                 self.t0 = t
             if np.abs(self.hist[-1] - self.hist[0]).max() > c.trigger_theta:  # (np.max's wrapper costs more)
-                self._start_burst(t)
+                self._start_burst(t, "estimate")
             if t < self.burst_until:
                 amp = max(amp, c.burst_amplitude_n)
             elif t < self.burst_until + self.ramp_s:
@@ -254,7 +256,7 @@ class FTCPipeline:
         self.excite.evidence_level = math.inf if level is None else float(level)
         self._pair_drop_memory_s = float(getattr(iso_cfg, "pair_drop_memory_s", 1.0))
         if getattr(getattr(self.estimator, "cfg", None), "reset_on_change", False):
-            self.excite.on_change = self.estimator.restart_fault_gain
+            self.excite.on_change = self._fault_change  # (a bound method: a copy of the pipeline calls its own)
         self.stopped_theta = float(getattr(iso_cfg, "stopped_theta", 0.75))
         self._confirm_steps = max(1, int(round(getattr(iso_cfg, "stopped_confirm_s", 0.05) / self.model.dt)))
         self._stopped_count = np.zeros(n, dtype=np.int64)
@@ -297,6 +299,15 @@ class FTCPipeline:
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
+
+    def _fault_change(self, trigger: str) -> None:
+        """A change of the faults seen by the excitation's ``trigger``: covariance resetting
+        (EstimatorConfig.reset_on_change). Where the fault estimate moved, S restarts whole, the
+        disturbance's block too; where the vehicle dropped, its motor block only: a stopped rotor
+        or pair takes thrust at once, and a disturbance restarted with it took that thrust instead
+        (realistic lemniscate, pair 3+4: held within 1.50 m, against 0.39 m with the motor block
+        only; docs/estimation.md, "Covariance resetting")."""
+        self.estimator.restart_fault_gain(disturbance=trigger == "estimate")
 
     def _nmpc_variant(self, horizon_nc: int, tau: float, r_rate: float | None = None):
         """The configured NMPC with ``horizon_nc`` moves, predicting a motor lag ``tau`` [s] if > 0,
