@@ -47,8 +47,11 @@ forgetting: 0.995
 
 # Covariance resetting (reset_on_change): when one of the excitation's triggers starts a burst
 # while none is running, outside the start-up (configs/controller.yaml: the fault estimate moving
-# by trigger_theta within trigger_window_s, or the vertical-drop CUSUM), the pipeline restarts S's
-# motor block at s0. Off here: the paper's plant has the onset isolator for that.
+# by trigger_theta within trigger_window_s, or the vertical-drop CUSUM), the pipeline restarts S at
+# s0: all of it where the estimate moved (the disturbance's block too: a uniform loss and a
+# vertical force look the same in hover, and the split the old S made between them would be kept),
+# the motor block only at a drop (a stopped rotor's thrust must not go to a restarted disturbance).
+# Off here: the paper's plant has the onset isolator for that.
 reset_on_change: false
 
 # On a vehicle that is not the estimator's model (the rotor-level plants, a real vehicle:

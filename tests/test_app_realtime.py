@@ -82,13 +82,19 @@ STALL_COMPANION = Path(__file__).resolve().parent / "harness" / "stall_companion
 def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
     """The companion stopped for 0.3 s between an ATTITUDE and its setpoint, three times
     (tests/harness/stall_companion.py), on the realistic plant: the autopilot holds the command
-    before while the setpoint waits, and the companion books the late one from when it was written
-    (``setpoints_written_late``), so the rows of the stop are fused with the command that acted. Booked at
-    its planned time (the code before), the first estimate after a stop had a healthy motor at
-    0.20-1.00 in 6 of 14 stops (realistic hover, seeds 1-5); booked when written, 0.05-0.13 in all
-    14. The flight itself may be lost: 0.3 s of a held command tilts this vehicle by up to 0.55 rad
-    at 4 rad/s, and the NMPC's recovery from there does not always hold it (docs/reliability.md,
-    "A stalled companion"); what is checked is each stop the flight lived through."""
+    before while the setpoint waits, and the live companion books the late one from when it was
+    written (``setpoints_written_late``: one for every stop the flight lived through), so the rows
+    of the stop are fused with the command that acted: the estimate at the first row after the
+    first stop (the flight steady before it) has moved by little over the stop.
+
+    What the booking does to the estimate either way is held in-process, without a clock's luck,
+    by tests/test_pipeline_async.py (``test_a_late_command_acts_from_when_it_was_written``). Here
+    the estimates after the later stops say nothing of it: the NMPC's recovery from the first stop
+    drives the motors between 0 and 8 N with roll rates up to 7 rad/s, and during it the fault
+    estimates swing to 0.5-1.0 on this plant whether the setpoint was booked when written or at its
+    planned time (measured: with the booking, a healthy motor still at 0.42 when the second stop
+    came). The flight itself may be lost: 0.3 s of a held command tilts this vehicle by up to 0.6 rad
+    (docs/reliability.md, "A stalled companion"); what is checked is each stop it lived through."""
     port = free_udp_port()
     out = tmp_path / "stall"
     py, dash_m, module, *rest = companion_args(f"udpin:127.0.0.1:{port}", "hover_realistic", out, "--clock",
@@ -104,16 +110,16 @@ def test_a_setpoint_written_late_is_booked_when_it_acts(tmp_path):
     assert (rc, s["end"]) in ((0, "COMPLETED"), (22, "FAILSAFE_ESTIMATOR")), s
     sig = read_log(out / "signals.csv")
     t_boot, theta = sig["t_boot_ms"], np.column_stack([sig[f"theta_hat{i}"] for i in range(1, 7)])
+    finite = np.isfinite(theta).all(axis=1)
     # (a rotor named stopped after a stop, which the recovery's spin-up can make happen, holds 1 from then on)
     lost = [e["t"] for e in read_events(out) if e["event"] == "rotor_lost"]
-    after = []
-    for i in np.flatnonzero(np.diff(t_boot) > 100.0) + 1:  # the first rows after each stop
-        if lost and sig["t_s"][i] >= lost[0]:
-            break
-        rows = [j for j in range(i, min(i + 3, len(t_boot))) if np.isfinite(theta[j]).all()]
-        after.append(float(theta[rows[0]].max()))
-    assert after and s.get("setpoints_written_late", 0) >= len(after), (after, s.get("setpoints_written_late"))
-    # On a slower day of this machine one stop of the three (the one at 7 s, where all three were
-    # seen) left 0.21-0.45, with the estimator's covariance resetting (three runs) as without it
-    # (one run): the middle stop and the largest are what this holds, not every stop
-    assert sorted(after)[len(after) // 2] < 0.2 and max(after) < 0.6, after
+    stops = [i for i in np.flatnonzero(np.diff(t_boot) > 100.0) + 1 if not (lost and sig["t_s"][i] >= lost[0])]
+    assert stops and s.get("setpoints_written_late", 0) >= len(stops), (len(stops), s.get("setpoints_written_late"))
+    i = stops[0]
+    before = next(j for j in range(i - 1, 0, -1) if finite[j])
+    after = next(j for j in range(i, min(i + 3, len(t_boot))) if finite[j])
+    # measured on the first stop, booked when written: 0.065-0.135 in 12 runs, moved by 0.02-0.03 in
+    # the two where it was seen. This does not tell the booking from its absence (booked at the
+    # planned time: 0.05-0.10, moved by 0.04-0.06, 3 runs); it holds the live path's fusion after
+    # a stop, and the count above holds that the live companion books
+    assert theta[after].max() < 0.2 and np.abs(theta[after] - theta[before]).max() < 0.1, (theta[before], theta[after])

@@ -261,10 +261,11 @@ class EstimatorConfig(Frozen):
     # variance per step [m^2/s^2] (the paper's nine rows have none: off)
     fuse_vz: bool = False
     r_vz: PosFloat = 2.5e-3
-    # covariance resetting: S's motor block restarts at s0 when the pipeline sees the faults change
-    # (one of the excitation's triggers, the estimate moving or the vertical drop, starting a burst
-    # while none runs, outside the start-up), so the law re-identifies at full gain while the
-    # forgetting's memory stays long for steady faults
+    # covariance resetting: S restarts at s0 when the pipeline sees the faults change (one of the
+    # excitation's triggers, the estimate moving or the vertical drop, starting a burst while none
+    # runs, outside the start-up; all of S for the first, the motor block for the second:
+    # FTCPipeline._fault_change), so the law re-identifies at full gain while the forgetting's
+    # memory stays long for steady faults
     reset_on_change: bool = False
     # the settings of a vehicle that is not the estimator's model (companion.assemble.offset_free)
     offset_free: OffsetFreeConfig = OffsetFreeConfig()
