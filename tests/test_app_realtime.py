@@ -21,6 +21,12 @@ from companion.base.net import free_udp_port
 from sim_bridge.process import SimProcess
 from tests.harness.processes import CompanionProcess, companion_args, read_events
 
+# every flight here runs on the wall clock and is judged by its deadlines, latency or tracking:
+# `make test` runs them after the parallel part, one at a time (measured: with three workers on
+# two cores of a slow day, the 60 s flight's latency p99 6.9 ms and its RMSE 0.103 m, the
+# busy-wait flight's 0.105 m, against the 0.1 m they are held to)
+pytestmark = pytest.mark.serial
+
 
 def test_realtime_100hz_60s_deadlines(tmp_path):
     port = free_udp_port()

@@ -36,6 +36,8 @@ def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     assert jit["late_rows"] is not None and jit["fusion_lag_ms"] > 5.0  # the lag followed the jitter
 
 
+# real time, judged against the clean flight: the other workers' load made it 1.8x on a slow day
+@pytest.mark.serial
 def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
     """10 ms each way: the samples' stamps alone read a constant delay as a clock offset, so the
     companion measures it from TIMESYNC round trips (sim-bridge answers them, behind the proxy's
@@ -51,6 +53,8 @@ def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
     assert d["rmse_true_m"] <= 1.5 * clean["rmse_true_m"], (d["rmse_true_m"], clean["rmse_true_m"])
 
 
+# its 20 ms backstop is wall time: with the other workers beside it on a slow day 834 of 884 rows were found
+@pytest.mark.serial
 def test_lockstep_answers_each_state_once_when_its_telemetry_is_late(tmp_path):
     """Lockstep, 30 ms from the simulator to the companion (in order): each step's telemetry comes
     after the companion's 20 ms backstop, which answers the next state from the estimate's
