@@ -13,6 +13,13 @@ bench = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(bench)
 
 
+# every flight here is judged by wall time (its RMSE against the clean flight's, the backstop's 20 ms,
+# an outage's seconds): `make test` runs them after the parallel part, one at a time. Measured with
+# three workers on two cores on a slow day: the delayed link 1.8x the clean flight (held to 1.5x),
+# the lossy one 2.4x (held to 2x), the lockstep backstop 834 of 884 rows found (held to 98 %).
+pytestmark = pytest.mark.serial
+
+
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
     return bench.fly_impaired(0.0, 0.0, scenario="app_lemniscate", duration_s=6, out_dir=tmp_path_factory.mktemp("clean"))
@@ -36,8 +43,6 @@ def test_lossy_jittery_link_keeps_flying(clean, tmp_path):
     assert jit["late_rows"] is not None and jit["fusion_lag_ms"] > 5.0  # the lag followed the jitter
 
 
-# real time, judged against the clean flight: the other workers' load made it 1.8x on a slow day
-@pytest.mark.serial
 def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
     """10 ms each way: the samples' stamps alone read a constant delay as a clock offset, so the
     companion measures it from TIMESYNC round trips (sim-bridge answers them, behind the proxy's
@@ -53,8 +58,6 @@ def test_a_delayed_link_is_measured_and_planned_for(clean, tmp_path):
     assert d["rmse_true_m"] <= 1.5 * clean["rmse_true_m"], (d["rmse_true_m"], clean["rmse_true_m"])
 
 
-# its 20 ms backstop is wall time: with the other workers beside it on a slow day 834 of 884 rows were found
-@pytest.mark.serial
 def test_lockstep_answers_each_state_once_when_its_telemetry_is_late(tmp_path):
     """Lockstep, 30 ms from the simulator to the companion (in order): each step's telemetry comes
     after the companion's 20 ms backstop, which answers the next state from the estimate's
