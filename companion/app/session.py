@@ -968,10 +968,14 @@ class Companion:
         if self._flight_phase(self.t) not in ("land", "landed"):
             return None
         z = self.meas.latest_state()
+        height = math.inf if z is None else float(z[PZ]) - self._ground_z
         on_ground = z is not None and touched_down(
-            float(z[PZ]) - self._ground_z, float(z[VZ]), self._flight_phase(self.t) == "landed",
+            height, float(z[VZ]), self._flight_phase(self.t) == "landed",
             float(np.mean(self.last_u)), self.model.weight / self.n,
             self.ap.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND, s.landed_z_m)
+        # resting, or in the landing's last centimetres: the ground is about to carry what the
+        # thrust does not, and the fault estimation waits in the air's estimates (FTCPipeline.set_ground_contact)
+        self.pipe.set_ground_contact(on_ground or height < s.landed_z_m)
         if not on_ground:
             self._landed_since = None
             if self.t > self._t_end() + 15.0:

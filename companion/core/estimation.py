@@ -827,6 +827,7 @@ class AEKF:
         self.P_prior[:, :] = b["P"]
         self._u_last = self.model.hover_thrust()
         self._healthy = True
+        self._held = False  # adaptation held (hold_adaptation: the vehicle rests on the ground)
         self.status = Status.OK
         self.k = 0
         self.n_prepared = 0  # steps that used the time update prepare() had made
@@ -879,6 +880,27 @@ class AEKF:
                 b["S"][:, :] = self.cfg.s0 * np.eye(len(b["th"]))
             else:
                 self._set_fault_gain(self._buf[0], self.cfg.s0)
+
+    def hold_adaptation(self, on: bool) -> None:
+        """Hold the adaptive law (``on``) or let it run again: while held, the fault and disturbance
+        estimates, S and Upsilon stay as they are and only the state is filtered, with the faults
+        last estimated. For a vehicle resting on the ground: the ground's reaction is a force the
+        model does not have, and the law took it for lost thrust (measured in the live landing on
+        the realistic plant: motor estimates from 0.06 to 0.2-1.0 within 0.3 s of touching down,
+        then a rotor pair named lost and an 8 N command on one motor while on the ground). Let go,
+        Upsilon restarts at zero: it describes how the state moved with the parameters, and was not
+        propagated meanwhile. No-op for the EKF."""
+        on = bool(on)
+        if not self.adaptive or on == self._held:
+            return
+        self._held = on
+        self._gen += 1
+        if not on:
+            self._buf[0]["Ups"][:, :] = 0.0
+
+    @property
+    def adaptation_held(self) -> bool:
+        return self._held
 
     def _set_fault_gain(self, b, s: float) -> None:
         """S's motor block of buffer set ``b`` to s I (the disturbance keeps its own block)."""
@@ -962,7 +984,7 @@ class AEKF:
             self._use_all[NY] = math.isfinite(vz)
             self.n_vz_fused += int(self._use_all[NY])
             y, r, use = self._y_all, self._r_all, self._use_all
-        adapt = self.adaptive
+        adapt = self.adaptive and not self._held
         key = self._prep_key
         prepared = key is not None and key[0] == self._gen and key[1] == u.tobytes()
         self._prep_key = None
@@ -983,7 +1005,7 @@ class AEKF:
         del hist[0]
         u = hist[0]  # with a measurement delay the filter runs that many steps behind
         cur, new = self._buf
-        if self._warm_steps:
+        if self._warm_steps and not self._held:  # (a hold pauses the warm-up's count)
             self._hold_faults(cur)
         if self._walk_idx.size and adapt and not self._warm_steps:
             cur["S"].reshape(-1)[self._walk_flat] += self._walk_step  # (a view: S is contiguous)

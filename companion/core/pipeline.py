@@ -296,6 +296,7 @@ class FTCPipeline:
         # the disturbance estimate of the last steps, to give back what a stopped rotor's onset put
         # there once the rotor is named
         self._dist_log: deque = deque(maxlen=int(round(self.DIST_LOG_S / self.model.dt)) + 1)
+        self.on_ground = False  # resting on the ground (set_ground_contact): fault estimation held
         self._margin_theta: np.ndarray | None = None  # theta of the last hover-margin check
         self._hover_gap = 0.0
         self._warm_up()
@@ -357,6 +358,7 @@ class FTCPipeline:
             self.isolations.clear()
         self.lost[:] = False
         self.any_lost = False
+        self.on_ground = False  # (the estimator's reset lets its adaptation run)
         self._stopped_count[:] = 0
         self._dist_log.clear()
         self.rotor_losses.clear()
@@ -411,11 +413,38 @@ class FTCPipeline:
             x, th = self.estimator.step(y if last else self._nan_row, u_j, r_diag, vz=vz if last else None)
         self.t_est += k * dt
         self.x_hat, self.theta_hat = x, self._theta_flown(th)
-        if vz is not None:
-            self.excite.observe_vz(self.t_est, float(vz), float(self.estimator.x_prior[VZ]))
-        self._isolate(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j)
+        self._watch(self.t_est, y if k == 1 else self._nan_row, x_prev, u_j, vz)
         self.flags = flags
         return True
+
+    def set_ground_contact(self, on: bool) -> None:
+        """Whether the vehicle rests on the ground (the caller's landing check says so: the last
+        centimetres of a landing and the wait before the motors stop). While it does, the ground
+        carries what the thrust does not, a force no model here has: the estimator's adaptive law is
+        held (the faults and the disturbance stay as they were in the air), and nothing looks for a
+        change of the faults: no excitation, no onset isolation, no stopped rotor named. Measured on
+        the live landings before this existed (realistic plant): the estimates rose from 0.06 to
+        0.2-1.0 within 0.3 s of touching down, a pair was named lost (then 5 s of holding on the
+        ground instead of stopping), and the NMPC commanded 8 N on one motor and 0 on others."""
+        on = bool(on)
+        if on == self.on_ground:
+            return
+        self.on_ground = on
+        hold = getattr(self.estimator, "hold_adaptation", None)
+        if hold is not None:
+            hold(on)
+        if not on:
+            self._stopped_count[:] = 0
+
+    def _watch(self, t: float, y: np.ndarray, x_prev: np.ndarray, u: np.ndarray, vz: float | None) -> None:
+        """After the estimator's step: the excitation's vertical-drop trigger and the onset
+        isolator, in the air only (:meth:`set_ground_contact`)."""
+        if self.on_ground:
+            self._log_disturbance(t)
+            return
+        if vz is not None:
+            self.excite.observe_vz(t, float(vz), float(self.estimator.x_prior[VZ]))
+        self._isolate(t, y, x_prev, u)
 
     def _theta_flown(self, th: np.ndarray) -> np.ndarray:
         """The estimator's fault estimate in [0, 1], 1 for the rotors declared lost."""
@@ -638,9 +667,7 @@ class FTCPipeline:
             x_prev = self.x_hat
             x, th = self.estimator.step(y, self.u_applied, r_diag, vz=vz)
             self.x_hat, self.theta_hat = x, self._theta_flown(th)
-            if vz is not None:
-                self.excite.observe_vz(t, float(vz), float(self.estimator.x_prior[VZ]))
-            self._isolate(t, y, x_prev, self.u_applied)
+            self._watch(t, y, x_prev, self.u_applied, vz)
             if self.t_est is not None:
                 self.t_est = t
         return self._plan(t, self.x_hat, flags, budget_ms)
@@ -715,9 +742,10 @@ class FTCPipeline:
         # (the solver's u is finite by contract; nan_to_num only where it is not, the same numbers)
         u = (res.u if np.isfinite(res.u).all() else np.nan_to_num(res.u, nan=0.0)).clip(self.model.u_min, self.model.u_max)
         move = u
-        if res.usable and not lost:
+        if res.usable and not lost and not self.on_ground:
             # no excitation on five rotors: the opposite rotor sits at its lower bound, so a clipped
-            # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s)
+            # multi-sine on it is a mean yaw torque (measured: the vehicle spun up to 0.9 rad/s);
+            # none on the ground, where there is nothing to identify (set_ground_contact)
             u = (u + self.excite(t, self.theta_hat)).clip(self.model.u_min, self.model.u_max)
         if lost:
             u = np.where(self.lost, self.model.u_min, u)
