@@ -427,3 +427,30 @@ def test_udpin_answers_the_autopilot_not_a_sender_posing_as_it(monkeypatch):
         ap.close()
         rogue.close()
         link.transport.close()
+
+
+def test_fault_estimates_are_reported_from_the_start_ups_end():
+    """In the start-up's identification (its burst moves healthy estimates by tenths) no motor fault
+    and no clipped-estimate alert is reported; every other alert is. A fault still there at the
+    start-up's end is reported then; the NAMED_VALUE_FLOATs carry the estimates throughout."""
+    from types import SimpleNamespace
+
+    from companion.app.reports import Reporter
+    from companion.core.pipeline import Excitation
+
+    excite = Excitation(load("controller").excitation, 6, 0.01)
+    excite(0.0, np.zeros(6))  # the first excited step: the start-up runs from t = 0
+    end = excite.cfg.startup_s
+    assert end > 0 and excite.identifying(end - 0.01) and not excite.identifying(end)
+    pipe = SimpleNamespace(excite=excite, isolations=[], rotor_losses=[], lost=np.zeros(6, bool))
+    said, sent = [], []
+    link = SimpleNamespace(named_value_float=lambda ms, name, v: sent.append((name, v)))
+    rep = Reporter(link, lambda kind, text, **kw: said.append((kind, kw.get("motor"), kw.get("alert"))),
+                   CompanionConfig(), 6)
+    out = SimpleNamespace(theta_hat=np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0]), flags=np.zeros(9, bool),
+                          alerts=("theta_out_of_range", "no_hover_margin"))
+    rep.step(1000.0, out, np.zeros(9), pipe, t=1.0)
+    assert said == [("controller_alert", None, "no_hover_margin")] and ("theta1", 0.3) in sent
+    rep.step(1000.0 * (end + 1.0), out, np.zeros(9), pipe, t=end)
+    assert ("motor_fault", 1, None) in said and ("controller_alert", None, "theta_out_of_range") in said
+    assert len(said) == 3

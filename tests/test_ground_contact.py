@@ -107,12 +107,14 @@ def test_a_held_adaptation_filters_the_state_and_keeps_the_faults():
     assert not ekf.adaptation_held
 
 
-def test_a_live_landing_reports_no_motor_fault(tmp_path):
-    """Lockstep over UDP on the realistic plant, a hover and the landing: from the landing's start
-    to the disarm no motor fault, lost rotor or hover-margin alert, and the commands stay near the
-    hover's on the ground. Measured before the contact was held (seeds 0-2, the same flight): every
-    motor reported at 0.1-1.0 in the 0.2 s before the touchdown was declared, rotor 5 named lost in
-    one, commands from 0 to 7.2 N on the ground."""
+def test_a_live_healthy_flight_reports_no_motor_fault_at_takeoff_or_landing(tmp_path):
+    """Lockstep over UDP on the realistic plant, the healthy vehicle's takeoff, hover and landing:
+    no motor fault, isolation, lost rotor or controller alert from the takeoff to the disarm, and
+    the commands stay near the hover's on the ground. Measured before (seeds 0-2, the same flight):
+    before the contact was held, every motor reported at 0.1-1.0 in the 0.2 s before the touchdown
+    was declared, rotor 5 named lost in one, commands from 0 to 7.2 N on the ground; before the
+    start-up's identification was waited for, 2-6 motors reported 1.0-1.3 s after the takeoff, and
+    "fault estimate outside [0, 1]" alerts with them (seeds 0-5)."""
     port = free_udp_port()
     out = tmp_path / "land"
     with SimProcess(f"udpout:127.0.0.1:{port}", None, clock="lockstep", extra=["--plant", "realistic", "--seed", "0"],
@@ -125,10 +127,9 @@ def test_a_live_landing_reports_no_motor_fault(tmp_path):
     assert rc == 0 and s["end"] == "COMPLETED", (rc, s["end"], [e["event"] for e in events])
     sig = read_log(out / "signals.csv")
     landing = sig["phase"] >= PHASE_CODES["land"]
-    t_land = float(sig["t_s"][np.flatnonzero(landing)[0]])
-    late = [(e["event"], e.get("text"), e["t"]) for e in events
-            if (e.get("t") or 0.0) >= t_land and e["event"] in ("motor_fault", "motor_isolated", "rotor_lost", "controller_alert")]
-    assert not late, late
+    said = [(e["event"], e.get("text"), e["t"]) for e in events
+            if e["event"] in ("motor_fault", "motor_isolated", "rotor_lost", "controller_alert")]
+    assert not said, said
     assert any(e["event"] == "touchdown" for e in events)
     u = np.column_stack([sig[f"u{i}"] for i in range(1, 7)])[landing]
     assert u.min() > 1.0 and u.max() < 4.5, (u.min(), u.max())

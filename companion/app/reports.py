@@ -26,23 +26,32 @@ class Reporter:
         self.last_anomaly_ms = -math.inf
         self.last_report_ms = -math.inf
 
-    def step(self, ap_ms: float, out, y: np.ndarray, pipe: FTCPipeline) -> None:
+    def step(self, ap_ms: float, out, y: np.ndarray, pipe: FTCPipeline, t: float | None = None) -> None:
+        """``t``: the flight time of the step (None: not known, every fault estimate reported)."""
         rep = self.cfg.report
         th = out.theta_hat
         if ap_ms - self.last_report_ms >= 1000.0 / rep.fault_hz:
             self.last_report_ms = ap_ms
             for i, v in enumerate(th):
                 self.link.named_value_float(ap_ms, f"theta{i + 1}", float(v))
+        # In the start-up's identification the estimates are still being found: its burst moves
+        # them by tenths (measured in live lockstep flights on the realistic plant, seeds 0-5: every
+        # flight reported 2-6 healthy motors 1.0-1.3 s after the takeoff, estimates up to 0.29). A fault
+        # estimate is reported from the start-up's end (the NAMED_VALUE_FLOATs carry it before).
         hi = th > rep.fault_threshold
+        alerts = set(out.alerts)
+        if t is not None and pipe.excite.identifying(t):
+            hi[:] = False
+            alerts.discard("theta_out_of_range")  # (the burst's, as above; every other alert is reported)
         for i in np.flatnonzero(hi & ~self.fault_reported):
             self.event("motor_fault", f"motor {i + 1} fault estimate {th[i]:.2f}",
                        severity=mavlink.MAV_SEVERITY_WARNING, motor=int(i + 1), theta=float(th[i]))
         self.fault_reported = (self.fault_reported & (th > 0.8 * rep.fault_threshold)) | hi
         # the controller's alerts, each reported when it appears (and again after it cleared)
-        for a in set(out.alerts) - self.alerts_active:
+        for a in alerts - self.alerts_active:
             self.event("controller_alert", FTCPipeline.ALERTS[a], severity=mavlink.MAV_SEVERITY_CRITICAL
                        if a != "theta_out_of_range" else mavlink.MAV_SEVERITY_WARNING, alert=a)
-        self.alerts_active = set(out.alerts)
+        self.alerts_active = alerts
         if len(pipe.isolations) < self.isolations_reported:  # the pipeline was reset
             self.isolations_reported = 0
         if len(pipe.rotor_losses) < self.losses_reported:

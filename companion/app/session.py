@@ -924,7 +924,7 @@ class Companion:
         if fallback:
             self.rec.count("fallbacks")
         self._log_row(y, out, tick_start, trig, u_sent=u, fallback=fallback)
-        self.reports.step(self.ap_ms, out, y, self.pipe)
+        self.reports.step(self.ap_ms, out, y, self.pipe, self.t)
         return self._landing_check(y)
 
     def _fuse(self) -> np.ndarray:

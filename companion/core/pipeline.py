@@ -153,6 +153,12 @@ class Excitation:
                 amp = max(amp, amp + (c.burst_amplitude_n - amp) * left)
         return amp * np.sin(self.w * t + self.phase)
 
+    def identifying(self, t: float) -> bool:
+        """Whether t is in the start-up's identification (the first ``startup_s`` from the first
+        excited step since the reset; on-change excitation only)."""
+        c = self.cfg
+        return c.mode == "on_change" and self.t0 is not None and t - self.t0 < c.startup_s
+
     @property
     def n_drop_triggers(self) -> int:
         return len(self.drop_times)
