@@ -89,7 +89,8 @@ def main(argv=None) -> int:
             with SimProcess(f"udpout:127.0.0.1:{port}", "app_hover.yaml", clock="realtime", extra=sim_extra) as sim:
                 if a.pin is not None and others:
                     os.sched_setaffinity(sim.proc.pid, {others[0]})
-                with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, *comp_extra)) as c:
+                with CompanionProcess(companion_args(f"udpin:127.0.0.1:{port}", "app_hover", out, *comp_extra),
+                                      log_path=Path(tmp) / "companion.log") as c:
                     if a.pin is not None:  # from outside, as taskset does (`companion run --pin` does it from inside)
                         os.sched_setaffinity(c.proc.pid, {a.pin})
                     t_end = time.monotonic() + a.duration + 60
@@ -100,6 +101,11 @@ def main(argv=None) -> int:
                         hwm = max(hwm, h) if h == h else hwm
                         time.sleep(0.1)
                     rc = c.wait(10)
+            if not (out / "summary.json").exists():
+                log = (Path(tmp) / "companion.log").read_text(errors="replace").strip().splitlines()
+                print(f"loop.py: the companion exited {rc} without a summary; its last output:\n  "
+                      + "\n  ".join(log[-8:] or ["(none)"]), file=sys.stderr)
+                return 2
             s = json.loads((out / "summary.json").read_text())
     finally:
         for h in hogs:
