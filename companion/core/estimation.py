@@ -884,12 +884,10 @@ class AEKF:
     def hold_adaptation(self, on: bool) -> None:
         """Hold the adaptive law (``on``) or let it run again: while held, the fault and disturbance
         estimates, S and Upsilon stay as they are and only the state is filtered, with the faults
-        last estimated. For a vehicle resting on the ground: the ground's reaction is a force the
-        model does not have, and the law took it for lost thrust (measured in the live landing on
-        the realistic plant: motor estimates from 0.06 to 0.2-1.0 within 0.3 s of touching down,
-        then a rotor pair named lost and an 8 N command on one motor while on the ground). Let go,
-        Upsilon restarts at zero: it describes how the state moved with the parameters, and was not
-        propagated meanwhile. No-op for the EKF."""
+        last estimated (for a vehicle resting on the ground, whose reaction the law takes for lost
+        thrust: :meth:`FTCPipeline.set_ground_contact <companion.core.pipeline.FTCPipeline.set_ground_contact>`).
+        Let go, Upsilon restarts at zero: it describes how the state moved with the parameters, and
+        was not propagated meanwhile. No-op for the EKF."""
         on = bool(on)
         if not self.adaptive or on == self._held:
             return
