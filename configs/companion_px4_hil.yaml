@@ -36,6 +36,7 @@ streams_hz:
   ODOMETRY: -1
   ALTITUDE: -1
 stream_min_fraction: 0.5
+streams_check_s: 0.5            # the rates counted this long once each stream arrives (a slow one is reported)
 thrust_curve:                   # the measured motor thrust (vehicles/px4_hil_hexa.yaml: 7.6 N at full command,
   min_n: 0.0                    # linear: THR_MDL_FAC 0 on PX4 and the plant's ESC map k 0), so the
   max_n: 7.6                    # normalised collective thrust is the mean motor thrust over 7.6 N

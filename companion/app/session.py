@@ -350,11 +350,11 @@ class Companion:
             self.event("streams_missing", f"no {', '.join(missing)} within {dt:.0f} s "
                        f"({self.ap.why_not_ready()})", rates=rates, severity=SEV.MAV_SEVERITY_ERROR)
             return End.STREAMS_MISSING
-        # the rates over one second once everything arrives
+        # the rates over streams_check_s once everything arrives
         for k in counts:
             counts[k] = 0
         t1 = time.monotonic()
-        self._wait(1.0)
+        self._wait(cfg.streams_check_s)
         self.link.any_handlers.remove(count)
         dt = time.monotonic() - t1
         rates = {k: v / dt for k, v in counts.items()}

@@ -174,6 +174,10 @@ class CompanionConfig(Frozen):
     command_retries: int = Field(4, ge=0, le=50)
     streams_hz: dict[str, float] = {"ATTITUDE": 100.0, "LOCAL_POSITION_NED": 50.0}
     stream_min_fraction: float = Field(0.5, gt=0.0, le=1.0)
+    # how long the streams' rates are counted once each has arrived (a slow one is reported); half a
+    # second counts 50 ATTITUDEs and 25 positions at the rates asked, and is most of a warm start's
+    # time to ready (docs/performance.md, "Start-up")
+    streams_check_s: float = Field(0.5, gt=0.0, le=10.0)
     thrust_curve: ThrustCurve = ThrustCurve()
     sequence: Sequence = Sequence()
     failsafe: Failsafe = Failsafe()
