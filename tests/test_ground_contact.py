@@ -111,8 +111,9 @@ def test_a_live_healthy_flight_reports_no_motor_fault_at_takeoff_or_landing(tmp_
     """Lockstep over UDP on the realistic plant, the healthy vehicle's takeoff, hover and landing:
     no motor fault, isolation, lost rotor or controller alert from the takeoff to the disarm, and
     the commands stay near the hover's on the ground. Measured before (seeds 0-2, the same flight):
-    before the contact was held, every motor reported at 0.1-1.0 in the 0.2 s before the touchdown
-    was declared, rotor 5 named lost in one, commands from 0 to 7.2 N on the ground; before the
+    before the contact was held, 3-6 motors reported in the 0.2 s before the touchdown was declared
+    (estimates up to 0.68-1.0), commands from 0 to 7.2 N on the ground, and in one of four flights
+    rotor 5 named lost and the estimator failsafe on the ground; before the
     start-up's identification was waited for, 2-6 motors reported 1.0-1.3 s after the takeoff, and
     "fault estimate outside [0, 1]" alerts with them (seeds 0-5)."""
     port = free_udp_port()
