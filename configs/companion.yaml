@@ -30,6 +30,9 @@ streams_hz:
   ALTITUDE: -1
 stream_min_fraction: 0.5        # a requested stream must arrive at >= this fraction of its rate
 streams_check_s: 0.5            # the rates counted this long once each stream arrives (a slow one is reported)
+telemetry:
+  clock_rate_tolerance: 0.05    # the autopilot clock's rate may be this far from the wall's (real time);
+                                # a growing link delay beyond it is not taken for a slow clock
 thrust_curve:                   # PX4's THR_MDL_FAC model: F = min + (max - min) ((1-k) c + k c^2)
   min_n: 0.0
   max_n: 8.0

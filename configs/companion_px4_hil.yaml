@@ -37,6 +37,9 @@ streams_hz:
   ALTITUDE: -1
 stream_min_fraction: 0.5
 streams_check_s: 0.5            # the rates counted this long once each stream arrives (a slow one is reported)
+telemetry:
+  clock_rate_tolerance: 0.25    # PX4's lockstep clock (with sim-bridge --px4-sim) falls behind the wall
+                                # on a loaded host, like SIH's (0.88 measured)
 thrust_curve:                   # the measured motor thrust (vehicles/px4_hil_hexa.yaml: 7.6 N at full command,
   min_n: 0.0                    # linear: THR_MDL_FAC 0 on PX4 and the plant's ESC map k 0), so the
   max_n: 7.6                    # normalised collective thrust is the mean motor thrust over 7.6 N

@@ -35,6 +35,9 @@ streams_hz:
   ALTITUDE: -1
 stream_min_fraction: 0.5        # a requested stream must arrive at >= this fraction of its rate
 streams_check_s: 0.5            # the rates counted this long once each stream arrives (a slow one is reported)
+telemetry:
+  clock_rate_tolerance: 0.25    # SITL's lockstep clock ran at 0.88 of the wall on a loaded host (a real
+                                # autopilot keeps the wall's pace: companion.yaml's 0.05)
 thrust_curve:                   # SIH: each motor gives SIH_T_MAX c newtons (linear, THR_MDL_FAC 0), so the
   min_n: 0.0                    # normalised collective thrust of SET_ATTITUDE_TARGET is the mean motor
   max_n: 5.0                    # thrust over SIH_T_MAX (hover: 9.81 / 4 / 5 = 0.49; PX4's MPC_THR_HOVER 0.5)

@@ -316,6 +316,56 @@ def test_samples_that_do_not_fit_the_clock_are_dropped():
     assert a.ap_now_ms(now + 0.010 * a.CLOCK_CONFIRM) == pytest.approx(15500 + 10 * (a.CLOCK_CONFIRM - 1), abs=1)
 
 
+def _slowing_clock(a: MeasurementAssembler, seconds: float = 25.0) -> list[float]:
+    """100 Hz attitudes from an autopilot whose clock's rate against the wall falls from 0.98 to
+    0.88 in 20 s (PX4 SITL with SIH on a loaded CI host), 1-15 ms on the way; returns the newest
+    sample's age at its arrival once 4 s have passed."""
+    rng = np.random.default_rng(3)
+    wall, ages, k = 0.0, [], 0
+    while wall < seconds:
+        rate = max(0.88, 0.98 - 0.005 * wall)
+        wall += 0.010 / rate
+        t_ms = 5000 + 10 * k
+        rx = wall + rng.uniform(0.001, 0.015)
+        a.on_attitude(_att(t_ms), rx)
+        if wall > 4.0 and a.att is not None and a.att.time_boot_ms == t_ms:
+            ages.append(a.ap_now_ms(rx) - t_ms)
+        k += 1
+    return ages
+
+
+def test_clock_follows_an_autopilot_that_slows_to_088_of_the_wall():
+    """With the SITL configs' clock_rate_tolerance (0.25) the estimate follows a clock that slows
+    to 0.88 of the wall: the newest sample's age at its arrival stays the link's delay and no
+    sample is dropped. With a real autopilot's tolerance (0.05, the default, as every config had)
+    the same clock ages by the rest of its drift, 70 ms per s, until its samples are dropped as
+    too old: what made the loaded CI host's flights go stale at their takeoff."""
+    from companion.base.config import load
+
+    a = MeasurementAssembler()
+    a.max_skew = load("companion", "configs/companion_px4_sih.yaml").telemetry.clock_rate_tolerance
+    ages = _slowing_clock(a)
+    assert a.counters["clock_outliers"] == 0, dict(a.counters)
+    assert max(ages) < 40.0, f"largest age at arrival {max(ages):.0f} ms"
+    assert a.clock_rate == pytest.approx(0.88, abs=0.01)
+    strict = MeasurementAssembler()
+    assert strict.max_skew == load("companion").telemetry.clock_rate_tolerance == 0.05
+    ages = _slowing_clock(strict)
+    assert strict.counters["clock_outliers"] > 0 and max(ages) > 300.0, (max(ages), dict(strict.counters))
+
+
+def test_a_growing_link_delay_is_not_taken_for_a_slow_clock():
+    """A queue filling on a real autopilot's link (each sample 100 ms later than the one 1 s
+    before): with the default tolerance the estimate does not take it for a clock at 0.9 of the
+    wall, so the samples age past the stale threshold (0.1 s) within seconds."""
+    a = MeasurementAssembler()
+    for k in range(800):  # 8 s; the delay grows 0.1 s per second from the third
+        t_ms = 5000 + 10 * k
+        a.on_attitude(_att(t_ms), 0.010 * k + 0.002 + max(0.0, 0.1 * (0.010 * k - 2.0)))
+    now = 0.010 * 799 + 0.002 + 0.1 * (7.99 - 2.0)
+    assert a.ap_now_ms(now) - 5000 - 10 * 799 > 200.0
+
+
 def test_lockstep_clock_is_not_checked_against_the_wall():
     """In lockstep the autopilot clock runs at whatever pace the steps go (here half the wall's):
     with the check off (the runner's setting for lockstep) no sample is dropped; a real-time

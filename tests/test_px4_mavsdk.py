@@ -113,7 +113,9 @@ def test_mavsdk_discovers_arms_flies_offboard_and_sees_failsafe(px4):
         tel, act, off = Telemetry(system), Action(system), Offboard(system)
         # PX4 is armable once its pre-flight checks pass (about 35-40 s after boot here)
         _wait(lambda: tel.health_all_ok() and tel.health().is_armable, 90.0, "health OK and armable", px4)
-        _wait(lambda: tel.landed_state() == LandedState.ON_GROUND, 5.0, "landed state ON_GROUND", px4)
+        # after the takeover test PX4 may still be landing the vehicle: wait for it to come down
+        _wait(lambda: tel.landed_state() == LandedState.ON_GROUND and not tel.armed(), 60.0,
+              "landed state ON_GROUND, disarmed", px4)
 
         counts = {"pos": 0, "att": 0}
         tel.subscribe_position(lambda d, u: counts.__setitem__("pos", counts["pos"] + 1))

@@ -4,8 +4,9 @@ One PX4 instance for the module (booting to armable takes about 40 s on the 2-co
 companion itself waits for it: streams, then system_status STANDBY). ``companion run --output
 rates`` flies takeoff, the settle hover, a short lemniscate and the landing, disarms and exits 0
 with a lemniscate RMSE within 0.5 m; ``--output motors`` (SET_ACTUATOR_CONTROL_TARGET, which
-v1.15 ignores) is refused by name with exit 15, without flying. Skips when ../shared/px4/v1.15.4
-(relative to the repository root) is not there.
+v1.15 ignores) is refused by name with exit 15, without flying; and a PX4 slowed to 0.9 of the
+wall, as a loaded host slows it, is flown as well. Skips when ../shared/px4/v1.15.4 (relative to
+the repository root) is not there.
 """
 import json
 import subprocess
@@ -74,3 +75,19 @@ def test_motors_output_is_refused_by_name_on_v115(px4, tmp_path):
     ev = {e["event"]: e for e in read_events(out)}
     assert "SET_ACTUATOR_CONTROL_TARGET" in ev["setpoint_ignored"]["text"], seen
     assert "takeoff" not in ev, seen
+
+
+def test_companion_flies_a_px4_whose_clock_runs_slow(px4, tmp_path):
+    """On a loaded CI host PX4 SITL's clock (lockstep with SIH) ran at 0.88-0.92 of the wall, and
+    every flight went stale at its takeoff (exit 21): the companion followed a clock rate within
+    5 % of the wall's only. Here PX4 is stopped 10 ms in every 100 ms, so its clock runs at about
+    0.9 (less on a busy host); the SITL config's clock_rate_tolerance (0.25) follows it, and the
+    hover completes without a stale step."""
+    out = tmp_path / "slow"
+    with px4.throttled(10.0, 100.0):
+        rc, text, s = _run(px4, out, "--output", "rates", "--scenario", "px4_sih_hover", "--duration", "4")
+    seen = _seen(rc, text, out, px4, s) + f"\nautopilot clock rate {s.get('autopilot_clock_rate')}"
+    assert rc == 0 and s.get("end") == "COMPLETED", seen
+    assert s["autopilot_clock_rate"] < 0.95, seen  # the throttle slowed PX4's clock
+    kinds = [e["event"] for e in read_events(out)]
+    assert "stale" not in kinds and "touchdown" in kinds, seen

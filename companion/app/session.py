@@ -154,6 +154,7 @@ class Companion:
         self.clock = cfg.clock
         # the autopilot clock follows the wall only in real time (a lockstep clock runs at any pace)
         self.meas.clock_check = self.clock == "realtime"
+        self.meas.max_skew = cfg.telemetry.clock_rate_tolerance
         self.phase = Phase.CONNECT
         self.t0_ms = None
         self.ap_ms = 0.0
@@ -1010,6 +1011,9 @@ class Companion:
                "output": self.cfg.output, "clock": self.clock, "rate_hz": self.cfg.rate_hz,
                "flight_s": float(self.t) if math.isfinite(self.t) else 0.0}
         context = {"late_rows": self.pipe.n_late_rows, "fusion_lag_ms": self.meas.delay_spread_p95_ms,
+                   # the autopilot clock's pace against the wall as estimated (PX4 SITL on a loaded
+                   # host: below 1); 1.0 in lockstep, where the clock is not checked
+                   "autopilot_clock_rate": round(self.meas.clock_rate, 4),
                    # filter steps whose time update was made between steps (FTCPipeline.prepare)
                    "prepared_steps": int(getattr(self.est, "n_prepared", 0)),
                    "estimator_steps": int(getattr(self.est, "k", 0)),

@@ -122,6 +122,11 @@ class TelemetrySettings(Frozen):
     # (the samples' stamps alone read a constant delay as a clock offset); 0: none, the delay
     # taken as 0. PX4 and sim-bridge answer them
     timesync_hz: float = Field(10.0, ge=0.0, le=50.0)
+    # how far the autopilot clock's rate may be from the wall's and still be followed (real time):
+    # a real autopilot keeps the wall's pace to parts per million, and a growing link delay (a
+    # queue filling) must not pass for a slow clock; PX4 SITL in lockstep with its simulator ran
+    # at 0.88 of the wall on a loaded host, so its configs allow more
+    clock_rate_tolerance: float = Field(0.05, gt=0.0, lt=0.5)
 
 
 #: with busy_wait under SCHED_FIFO, the share of each period the loop sleeps after its step (by

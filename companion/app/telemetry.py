@@ -163,7 +163,11 @@ class MeasurementAssembler:
     CLOCK_CONFIRM = 10  # agreeing samples needed to move the clock anchor
     SKEW_BUCKET_MS = 500.0  # the clock rate is fitted to the least-delayed sample of each bucket
     SKEW_WINDOW = 20  # ... over this many buckets
-    MAX_SKEW = 0.05  # |autopilot clock rate - 1| at most this (a real-time autopilot)
+    # |autopilot clock rate - 1| followed at most this by default (``max_skew``; the setting
+    # telemetry.clock_rate_tolerance): a real autopilot's clock keeps the wall's pace to within
+    # parts per million, and a link whose delay grows (a queue filling) must not read as a slow
+    # clock. PX4 SITL in lockstep runs slower on a loaded host (its configs allow more)
+    MAX_SKEW = 0.05
     STEP_WINDOW_MS = 500.0  # no sample this long within STEP_MIN_MS of the offset: the clock stepped
     STEP_MIN_MS = 3.0
     STEP_GAP_MS = 2000.0
@@ -197,6 +201,7 @@ class MeasurementAssembler:
         self._n_clock = 0
         self._anchors: list = []  # [offset, count, first seen] of candidate new clock anchors
         self.clock_check = True  # False: a lockstep autopilot, whose clock does not follow the wall
+        self.max_skew = self.MAX_SKEW
         # the least-delayed samples' own one-way delay [ms] (:class:`RoundTrips`; 0: unknown). A
         # constant delay moves every arrival alike, so from the samples it reads as a clock offset:
         # measured over a link with 10 ms each way, the plan then started 10 ms in the past
@@ -319,8 +324,9 @@ class MeasurementAssembler:
         SKEW_BUCKET_MS of wall time over the last SKEW_WINDOW buckets (the median pairwise slope of
         those minima). A simulator in lockstep with its own physics (PX4 SITL with SIH) runs a few
         % slower than the wall on a loaded host: a fixed offset would make every sample look older
-        and older (measured: 1.4 %, 14 ms per s, stale after 7 s). Bounded by MAX_SKEW: a clock that
-        runs at half the wall's pace is not a real-time autopilot."""
+        and older (measured: 1.4 %, 14 ms per s, stale after 7 s; on a loaded CI host the rate fell
+        from 0.98 to 0.88 in 20 s, and a bound of 5 % let the error reach 440 ms, stale at the
+        takeoff). Bounded by ``max_skew``."""
         b = int(now_ms // self.SKEW_BUCKET_MS)
         if self._buckets and self._buckets[-1][0] == b:
             if d < self._buckets[-1][2]:
@@ -332,7 +338,7 @@ class MeasurementAssembler:
             # first after an anchor, a burst of delay) does not tilt the fit
             slope = theil_sen_slope([x[1] for x in self._buckets], [x[2] for x in self._buckets])
             if slope is not None:
-                self._skew = min(max(slope, -self.MAX_SKEW), self.MAX_SKEW)
+                self._skew = min(max(slope, -self.max_skew), self.max_skew)
                 self._skew_known = True
 
     def _follow_step(self, now_ms: float, res: float) -> None:
@@ -340,13 +346,14 @@ class MeasurementAssembler:
         measured 105 ms) steps the offset up for good: no later sample is as fast as before. When
         no sample of a STEP_WINDOW_MS window came within STEP_MIN_MS of the offset, the offset
         moves up to the window's fastest sample (until the clock rate is known, at most once per
-    STEP_GAP_MS: a slow clock looks like steps), and not for a clock
-    whose rate is beyond MAX_SKEW (such a clock is not followed: its samples end up dropped). (So a link delay that grows and stays is taken
-        as the autopilot's clock after that window; samples that stop coming still age.)"""
+        STEP_GAP_MS: a slow clock looks like steps), and not for a clock whose rate is beyond
+        ``max_skew`` (such a clock is not followed: its samples end up dropped). (So a link delay that
+        grows and stays is taken as the autopilot's clock after that window; samples that stop
+        coming still age.)"""
         if self._win_start is None or now_ms - self._win_start >= self.STEP_WINDOW_MS:
             if (self._win_start is not None and self._win_min > self.STEP_MIN_MS
                     and (self._skew_known or now_ms - self._last_step >= self.STEP_GAP_MS)
-                    and abs(self._skew) < self.MAX_SKEW):
+                    and abs(self._skew) < self.max_skew):
                 self._offset_ms += self._win_min
                 self._last_step = now_ms
                 self.counters["clock_steps_followed"] += 1

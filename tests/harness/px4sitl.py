@@ -18,12 +18,14 @@ and every later client of the same instance uses that same port.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import socket
 import subprocess
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -149,16 +151,57 @@ class PX4Sitl:
     def set_param(self, name: str, value) -> str:
         return self.module("param", "set", name, str(value))
 
+    def descendants(self) -> list[int]:
+        """The pids below the one we started (run.sh's PX4), from /proc."""
+        out, todo = [], [self.proc.pid] if self.proc is not None else []
+        while todo:
+            pid = todo.pop()
+            try:
+                kids = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+            except (OSError, ValueError):
+                kids = []
+            out += kids
+            todo += kids
+        return out
+
+    @contextlib.contextmanager
+    def throttled(self, stop_ms: float, period_ms: float):
+        """PX4 stopped (SIGSTOP, by its pids) for ``stop_ms`` of every ``period_ms``: a host too
+        busy to give it the CPU. Its clock, in lockstep with SIH, then runs at about
+        1 - stop_ms / period_ms of the wall. Continued (SIGCONT) on the way out."""
+        pids = self.descendants()
+        assert pids, "no PX4 process below run.sh to throttle"
+        done = threading.Event()
+
+        def signal_all(sig):
+            for pid in pids:
+                try:
+                    os.kill(pid, sig)
+                except ProcessLookupError:
+                    pass
+
+        def run():
+            while not done.is_set():
+                signal_all(signal.SIGSTOP)
+                done.wait(stop_ms / 1000.0)
+                signal_all(signal.SIGCONT)
+                done.wait((period_ms - stop_ms) / 1000.0)
+
+        th = threading.Thread(target=run, name="px4-throttle", daemon=True)
+        th.start()
+        try:
+            yield
+        finally:
+            done.set()
+            th.join(5.0)
+            signal_all(signal.SIGCONT)
+
     def stop(self) -> None:
         """SIGTERM to the pid we started (run.sh forwards it to PX4), then SIGKILL to it and to its
         children by pid if it does not end; the working directory is removed."""
         p = self.proc
         if p is not None and p.poll() is None:
-            children = []
-            try:
-                children = [int(c) for c in Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split()]
-            except (OSError, ValueError):
-                pass
+            children = self.descendants()
             p.send_signal(signal.SIGTERM)
             try:
                 p.wait(15)
