@@ -146,7 +146,7 @@ class Companion:
         self.n = self.model.n_motors
         self.period = cfg.period_s
         self.ap = AutopilotState()
-        self.meas = MeasurementAssembler()
+        self.meas = MeasurementAssembler(max_skew=cfg.telemetry.clock_rate_tolerance)
         self.rec = Recorder(self.out, self.n, self.period, est, cfg.log)
         self.health = self.rec.health  # the estimator's covariance checks (its estimator may be swapped)
         self.link: Link | None = None
@@ -154,7 +154,6 @@ class Companion:
         self.clock = cfg.clock
         # the autopilot clock follows the wall only in real time (a lockstep clock runs at any pace)
         self.meas.clock_check = self.clock == "realtime"
-        self.meas.max_skew = cfg.telemetry.clock_rate_tolerance
         self.phase = Phase.CONNECT
         self.t0_ms = None
         self.ap_ms = 0.0

@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.core.frames import body_to_euler_rates, frd_euler_to_core, ned_to_core, ned_to_core_xyz, unwrap_to
 from companion.app.link import Attitude, CommandAck, ExtendedSysState, Heartbeat, LocalPosition
+from companion.app.settings import TelemetrySettings
 from companion.base.px4 import Main, mode_name
 from companion.core.model import NX, NY, PHI, PHID, PSI, PSID, PX, PY, PZ, THETA, THETAD, VX, VY, VZ, Y_ATT, Y_POS
 
@@ -163,16 +164,13 @@ class MeasurementAssembler:
     CLOCK_CONFIRM = 10  # agreeing samples needed to move the clock anchor
     SKEW_BUCKET_MS = 500.0  # the clock rate is fitted to the least-delayed sample of each bucket
     SKEW_WINDOW = 20  # ... over this many buckets
-    # |autopilot clock rate - 1| followed at most this by default (``max_skew``; the setting
-    # telemetry.clock_rate_tolerance): a real autopilot's clock keeps the wall's pace to within
-    # parts per million, and a link whose delay grows (a queue filling) must not read as a slow
-    # clock. PX4 SITL in lockstep runs slower on a loaded host (its configs allow more)
-    MAX_SKEW = 0.05
     STEP_WINDOW_MS = 500.0  # no sample this long within STEP_MIN_MS of the offset: the clock stepped
     STEP_MIN_MS = 3.0
     STEP_GAP_MS = 2000.0
 
-    def __init__(self):
+    def __init__(self, max_skew: float = TelemetrySettings.model_fields["clock_rate_tolerance"].default):
+        """``max_skew``: |autopilot clock rate - 1| followed at most this (the setting
+        telemetry.clock_rate_tolerance, whose comment says why)."""
         self.att: Attitude | None = None
         self.pos: LocalPosition | None = None
         self.att_rx = self.pos_rx = None  # monotonic arrival times
@@ -201,7 +199,7 @@ class MeasurementAssembler:
         self._n_clock = 0
         self._anchors: list = []  # [offset, count, first seen] of candidate new clock anchors
         self.clock_check = True  # False: a lockstep autopilot, whose clock does not follow the wall
-        self.max_skew = self.MAX_SKEW
+        self.max_skew = max_skew
         # the least-delayed samples' own one-way delay [ms] (:class:`RoundTrips`; 0: unknown). A
         # constant delay moves every arrival alike, so from the samples it reads as a clock offset:
         # measured over a link with 10 ms each way, the plan then started 10 ms in the past
